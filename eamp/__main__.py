@@ -1,0 +1,3 @@
+from eamp.cli import app
+
+app(prog_name="eamp")

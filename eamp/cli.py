@@ -1,0 +1,78 @@
+"""The ``eamp`` command line.
+
+Subcommands live next to the code they drive (``services/world/cli.py`` ...). This module
+only assembles them from the :data:`COMMANDS` table, importing each lazily-light module
+(heavy libraries such as torch or casadi are imported inside the commands, never here).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+import typer
+
+from eamp import __version__
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+app = typer.Typer(
+    help="EAMP: event-adaptive motion planning over Zenoh.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+bench_app = typer.Typer(help="Benchmarks: print figures (--json for machines).", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+# (group or "" for top level, command name, "module:function"). A group whose name matches a
+# typer.Typer object ("module:app") is mounted as a sub-application.
+COMMANDS: list[tuple[str, str, str]] = [
+    ("", "up", "eamp.launch:up"),
+    ("", "router", "eamp.launch:router"),
+    ("bench", "bus", "eamp.bench_bus:bench_bus"),
+]
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"eamp {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version."
+    ),
+) -> None:
+    """EAMP command line."""
+
+
+def _load(target: str):
+    module, _, attr = target.partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name and module.startswith(exc.name):
+            return None  # the module is not built (yet): its command is not offered
+        raise
+    return getattr(mod, attr)
+
+
+_groups: dict[str, typer.Typer] = {"bench": bench_app}
+for group, name, target in COMMANDS:
+    obj = _load(target)
+    if obj is None:
+        continue
+    if isinstance(obj, typer.Typer):
+        app.add_typer(obj, name=name)
+        continue
+    if group and group not in _groups:
+        _groups[group] = typer.Typer(no_args_is_help=True)
+        app.add_typer(_groups[group], name=group)
+    (_groups[group] if group else app).command(name)(obj)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,104 @@
+"""``eamp up`` and ``eamp router``: the stack as local processes, as docker-compose runs it."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import typer
+
+SERVICES = ("world", "trigger", "strategy", "controller")
+
+
+def available_services() -> list[str]:
+    """Services that have a runnable ``python -m services.NAME`` entry point."""
+    return [s for s in SERVICES if importlib.util.find_spec(f"services.{s}.__main__") is not None]
+
+
+def stack_env(endpoint: str, namespace: str | None = None) -> dict[str, str]:
+    """Environment that points a service at the router on ``endpoint``."""
+    env = dict(os.environ)
+    env["EAMP_ZENOH__MODE"] = "client"
+    env["EAMP_ZENOH__CONNECT"] = f'["{endpoint}"]'
+    env["EAMP_ZENOH__MULTICAST"] = "false"
+    env.setdefault("HF_HUB_OFFLINE", "1")
+    if namespace:
+        env["EAMP_ZENOH__NAMESPACE"] = namespace
+    return env
+
+
+def start_router(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "eamp", "router", "--listen", endpoint], env=env
+    )
+
+
+def stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 8.0) -> None:
+    """SIGTERM everything, then SIGKILL what is still there after ``timeout_s``."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for p in procs.values():
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def up(
+    endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Router endpoint to listen on."),
+    service: list[str] = typer.Option(
+        None, "--service", "-s", help="Only these services (default: all that exist)."
+    ),
+    no_router: bool = typer.Option(False, help="Join an existing router instead of starting one."),
+) -> None:
+    """Start the router and the services as local processes; Ctrl-C stops them all."""
+    names = service or available_services()
+    unknown = sorted(set(names) - set(SERVICES))
+    if unknown:
+        raise typer.BadParameter(f"unknown service(s) {unknown}; known: {list(SERVICES)}")
+    env = stack_env(endpoint)
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    stopping = False
+
+    def on_signal(*_: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        if not no_router:
+            procs["router"] = start_router(endpoint, env)
+            time.sleep(0.5)
+        for name in names:
+            procs[name] = subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=env)
+        typer.echo(f"eamp up: {', '.join(procs)} running (Ctrl-C stops them)", err=True)
+        code = 0
+        while not stopping:
+            for name, p in procs.items():
+                if p.poll() is not None:
+                    typer.echo(f"eamp up: {name} exited with code {p.returncode}", err=True)
+                    code = 1
+                    stopping = True
+            time.sleep(0.2)
+    finally:
+        stop_all(procs)
+    raise typer.Exit(code)
+
+
+def router(
+    listen: list[str] = typer.Option(
+        ["tcp/127.0.0.1:7447"], "--listen", "-l", help="Endpoints to listen on."
+    ),
+) -> None:
+    """Run a Zenoh router (what the eclipse/zenoh container does under docker-compose)."""
+    from shared.router import run_router
+
+    run_router(listen)

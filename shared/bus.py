@@ -1,0 +1,293 @@
+"""asyncio bus over a real Zenoh session: publish, subscribe, request/reply, liveliness.
+
+Zenoh calls back on its own threads. Payloads are decoded and validated there (off the
+event loop) and handed to the loop with ``call_soon_threadsafe``. A payload that fails is
+dropped and counted per topic (:class:`shared.codec.DropCounter`), never raised.
+
+Two delivery policies:
+
+- ``latest`` (sensor topics): keep the newest ``depth`` samples; a slow consumer sees fresh
+  frames, never a backlog. Overwritten samples are counted in ``Subscription.overwritten``.
+- ``queue`` (control topics): keep every sample up to ``depth``; past that the sample is
+  dropped *loudly* (error log, ``Subscription.overflowed``), never silently.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable
+from typing import Any, Generic, Literal, TypeVar
+
+from shared.codec import DecodeError, DropCounter, decode, encode
+from shared.keys import Keys
+from shared.messages import Message
+from shared.settings import ZenohSettings
+
+M = TypeVar("M", bound=Message)
+R = TypeVar("R", bound=Message)
+log = logging.getLogger("eamp.bus")
+
+Policy = Literal["latest", "queue"]
+
+
+class BusUnavailable(RuntimeError):
+    """The Zenoh session could not be opened (no router reachable, bad endpoint)."""
+
+
+class QueryError(RuntimeError):
+    """A request/reply call got no valid answer."""
+
+
+class Subscription(Generic[M]):
+    """An async iterator of validated messages from one key expression."""
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        key: str,
+        model: type[M],
+        drops: DropCounter,
+        policy: Policy,
+        depth: int,
+    ) -> None:
+        self.key = key
+        self.model = model
+        self.policy = policy
+        self.depth = depth
+        self.last: M | None = None
+        self.received = 0
+        self.overwritten = 0
+        self.overflowed = 0
+        self._loop = loop
+        self._drops = drops
+        self._buf: deque[M] = deque()
+        self._waiter: asyncio.Future[None] | None = None
+        self._closed = False
+        self._zsub: Any = None
+
+    # --- zenoh thread -------------------------------------------------------------------
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), self.model)
+        except DecodeError as exc:
+            self._drops.drop(str(sample.key_expr), str(exc))
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._deliver, msg)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
+    # --- event loop ---------------------------------------------------------------------
+    def _deliver(self, msg: M) -> None:
+        if self._closed:
+            return
+        self.received += 1
+        self.last = msg
+        if len(self._buf) >= self.depth:
+            if self.policy == "latest":
+                self._buf.popleft()
+                self.overwritten += 1
+            else:
+                self.overflowed += 1
+                log.error("queue full on %s (depth %d): sample dropped", self.key, self.depth)
+                return
+        self._buf.append(msg)
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    def __aiter__(self) -> Subscription[M]:
+        return self
+
+    async def __anext__(self) -> M:
+        while not self._buf:
+            if self._closed:
+                raise StopAsyncIteration
+            self._waiter = self._loop.create_future()
+            await self._waiter
+        return self._buf.popleft()
+
+    async def get(self, timeout_s: float | None = None) -> M:
+        """The next message, or TimeoutError."""
+        return await asyncio.wait_for(self.__anext__(), timeout_s)
+
+    def pending(self) -> int:
+        return len(self._buf)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._zsub is not None:
+            try:
+                self._zsub.undeclare()
+            except Exception:  # session already closed
+                pass
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+
+class Bus:
+    """One Zenoh session with typed, asyncio-friendly helpers; use ``async with``."""
+
+    def __init__(self, settings: ZenohSettings | None = None, service: str = "") -> None:
+        self.settings = settings or ZenohSettings()
+        self.service = service
+        self.keys = Keys(self.settings.namespace)
+        self.drops = DropCounter()
+        self.session: Any = None
+        self._publishers: dict[str, Any] = {}
+        self._subs: list[Subscription[Any]] = []
+        self._undeclare: list[Any] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    async def open(self, timeout_s: float = 5.0) -> Bus:
+        """Open the session, retrying while no router answers (up to ``timeout_s``)."""
+        import zenoh
+
+        self._loop = asyncio.get_running_loop()
+        conf = self.settings.to_config()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.session = await asyncio.to_thread(zenoh.open, conf)
+                return self
+            except Exception as exc:
+                if time.monotonic() >= deadline:
+                    raise BusUnavailable(
+                        f"cannot join the Zenoh bus (mode={self.settings.mode}, "
+                        f"connect={self.settings.connect}): {exc}. Start a router with "
+                        "`eamp router` or set EAMP_ZENOH__CONNECT / EAMP_ZENOH__MODE."
+                    ) from exc
+                await asyncio.sleep(0.2)
+                conf = self.settings.to_config()
+
+    async def __aenter__(self) -> Bus:
+        return await self.open()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        for ent in [*self._undeclare, *self._publishers.values()]:
+            try:
+                ent.undeclare()
+            except Exception:
+                pass
+        self._subs.clear()
+        self._undeclare.clear()
+        self._publishers.clear()
+        if self.session is not None:
+            session, self.session = self.session, None
+            await asyncio.to_thread(session.close)
+
+    # --- pub/sub ------------------------------------------------------------------------
+    def publish(self, key: str, msg: Message) -> None:
+        """Encode and put; non-blocking (Zenoh queues the write)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key)
+            self._publishers[key] = pub
+        pub.put(encode(msg))
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        """Put bytes as they are (tests and foreign publishers)."""
+        self.session.put(key, payload)
+
+    def subscribe(
+        self, key: str, model: type[M], policy: Policy = "queue", depth: int | None = None
+    ) -> Subscription[M]:
+        """Subscribe to ``key``; ``depth`` defaults to 1 for ``latest``, 4096 for ``queue``."""
+        assert self._loop is not None, "open the bus first"
+        depth = depth if depth is not None else (1 if policy == "latest" else 4096)
+        sub: Subscription[M] = Subscription(self._loop, key, model, self.drops, policy, depth)
+        sub._zsub = self.session.declare_subscriber(key, sub._on_sample)
+        self._subs.append(sub)
+        return sub
+
+    # --- request/reply ------------------------------------------------------------------
+    def serve(
+        self,
+        key: str,
+        request_model: type[M],
+        handler: Callable[[M], Awaitable[Message]],
+    ) -> None:
+        """Answer queries on ``key`` with ``handler`` run on the event loop.
+
+        A request that does not decode gets an error reply naming the problem.
+        """
+        loop = self._loop
+        assert loop is not None, "open the bus first"
+
+        async def answer(query: Any, payload: bytes | None) -> None:
+            try:
+                if payload is None:
+                    raise DecodeError("empty query payload")
+                req = decode(payload, request_model)
+            except DecodeError as exc:
+                self.drops.drop(key, str(exc))
+                query.reply_err(str(exc).encode())
+                query.drop()
+                return
+            try:
+                rep = await handler(req)
+                query.reply(key, encode(rep))
+            except Exception as exc:
+                log.exception("query handler on %s failed", key)
+                query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            finally:
+                query.drop()
+
+        def on_query(query: Any) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            asyncio.run_coroutine_threadsafe(answer(query, payload), loop)
+
+        self._undeclare.append(self.session.declare_queryable(key, on_query))
+
+    async def query(
+        self, key: str, request: Message, reply_model: type[R], timeout_s: float = 5.0
+    ) -> R:
+        """Send ``request`` to the queryable on ``key`` and return the first valid reply."""
+
+        def call() -> list[tuple[bool, bytes]]:
+            out = []
+            for rep in self.session.get(key, payload=encode(request), timeout=timeout_s):
+                if rep.ok is not None:
+                    out.append((True, rep.ok.payload.to_bytes()))
+                else:
+                    out.append((False, rep.err.payload.to_bytes()))
+            return out
+
+        replies = await asyncio.to_thread(call)
+        errors = []
+        for ok, data in replies:
+            if not ok:
+                errors.append(data.decode(errors="replace"))
+                continue
+            try:
+                return decode(data, reply_model)
+            except DecodeError as exc:
+                errors.append(str(exc))
+        raise QueryError(f"no valid reply on {key}: {errors or 'no queryable answered'}")
+
+    # --- liveliness ---------------------------------------------------------------------
+    def declare_alive(self, service: str | None = None) -> None:
+        """Announce ``{ns}/alive/{service}``; it vanishes when the session ends or dies."""
+        name = service or self.service
+        self._undeclare.append(self.session.liveliness().declare_token(self.keys.alive(name)))
+
+    async def alive_services(self, timeout_s: float = 1.0) -> set[str]:
+        """The services whose liveliness token is visible now."""
+
+        def call() -> set[str]:
+            found = set()
+            for rep in self.session.liveliness().get(self.keys.alive("*"), timeout=timeout_s):
+                if rep.ok is not None:
+                    found.add(str(rep.ok.key_expr).rsplit("/", 1)[-1])
+            return found
+
+        return await asyncio.to_thread(call)

@@ -1,0 +1,61 @@
+"""msgpack codec for bus messages, with validation on decode and counted drops."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from typing import TypeVar
+
+import msgpack
+from pydantic import ValidationError
+
+from shared.messages import Message
+
+M = TypeVar("M", bound=Message)
+log = logging.getLogger("eamp.codec")
+
+
+class DecodeError(ValueError):
+    """A payload that is not valid msgpack of the expected message."""
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message; bytes fields stay binary (msgpack bin), never base64."""
+    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+
+
+def decode(data: bytes, model: type[M]) -> M:
+    """Parse and validate ``data`` as ``model``; raise DecodeError with the reason."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise DecodeError(f"not msgpack: {exc}") from exc
+    if not isinstance(obj, dict):
+        raise DecodeError(f"expected a map, got {type(obj).__name__}")
+    try:
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        raise DecodeError(f"invalid {model.SCHEMA}: {exc.errors(include_url=False)}") from exc
+
+
+class DropCounter:
+    """Counts dropped payloads per topic and logs at most once per second per topic."""
+
+    def __init__(self, log_interval_s: float = 1.0, clock=time.monotonic) -> None:
+        self.counts: Counter[str] = Counter()
+        self._last_log: dict[str, float] = {}
+        self._interval = log_interval_s
+        self._clock = clock
+
+    def drop(self, topic: str, reason: str) -> None:
+        self.counts[topic] += 1
+        now = self._clock()
+        if now - self._last_log.get(topic, -1e9) >= self._interval:
+            self._last_log[topic] = now
+            log.warning(
+                "dropped payload on %s (%d so far): %s", topic, self.counts[topic], reason[:300]
+            )
+
+    def total(self) -> int:
+        return sum(self.counts.values())

@@ -1,0 +1,224 @@
+"""Wire messages of the EAMP bus: one versioned pydantic model per topic.
+
+Every message carries ``sim_time_s``: the simulation time of the data it was computed from,
+so a consumer can gate its effect on (input time + latency) and lockstep runs stay
+deterministic. Units are in the field names. docs/protocol.md documents the same fields.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Strategy(StrEnum):
+    """The discrete strategy set S of the paper (eq. 9)."""
+
+    CRUISE = "cruise"
+    FOLLOW = "follow"
+    YIELD = "yield"
+    NUDGE = "nudge"
+    OVERTAKE = "overtake"
+    STOP = "stop"
+
+
+STRATEGIES: tuple[Strategy, ...] = tuple(Strategy)
+
+
+class ObjectClass(StrEnum):
+    CAR = "car"
+    TWO_WHEELER = "two_wheeler"
+    PEDESTRIAN = "pedestrian"
+    UNKNOWN = "unknown"
+
+
+class EventKind(StrEnum):
+    """Kinds of scripted anomaly with a recorded ground-truth onset."""
+
+    JAYWALK = "jaywalk"
+    CUT_IN = "cut_in"
+    HARD_BRAKE = "hard_brake"
+    STATIC_OBSTACLE = "static_obstacle"
+    SLOW_TRAFFIC = "slow_traffic"
+
+
+class Record(BaseModel):
+    """Base of nested records: strict, immutable, no unknown keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Message(Record):
+    """Base of every bus payload."""
+
+    SCHEMA: ClassVar[str] = "eamp.Message"
+    schema_version: Literal[1] = 1
+    sim_time_s: float = Field(ge=0.0, description="sim time of the input data, seconds")
+
+
+class CameraFrame(Message):
+    SCHEMA: ClassVar[str] = "eamp.CameraFrame"
+    tick: int = Field(ge=0)
+    encoding: Literal["jpeg", "rgb8"]
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    data: bytes
+    fov_deg: float = Field(default=90.0, gt=0.0, lt=180.0)
+    camera_height_m: float = 1.2
+
+
+class EgoState(Message):
+    SCHEMA: ClassVar[str] = "eamp.EgoState"
+    tick: int = Field(ge=0)
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    steer_rad: float = 0.0
+    accel_mps2: float = 0.0
+    wheelbase_m: float = 1.0
+    length_m: float = 1.6
+    width_m: float = 0.9
+
+
+class TrackedObject(Record):
+    id: int
+    cls: ObjectClass
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    length_m: float = Field(gt=0.0)
+    width_m: float = Field(gt=0.0)
+    confidence: float = Field(ge=0.0, le=1.0)
+
+
+class ObjectList(Message):
+    SCHEMA: ClassVar[str] = "eamp.ObjectList"
+    tick: int = Field(ge=0)
+    objects: list[TrackedObject] = Field(default_factory=list)
+
+
+class RoutePoint(Record):
+    """A centreline point of the ego lane with the drivable corridor around it.
+
+    ``left_bound_m``/``right_bound_m`` are distances from the point to the road edges,
+    measured perpendicular to the route (left positive), so a lane change to the left is
+    possible where ``left_bound_m`` exceeds one lane width.
+    """
+
+    x_m: float
+    y_m: float
+    left_bound_m: float = Field(gt=0.0)
+    right_bound_m: float = Field(gt=0.0)
+    speed_limit_mps: float = Field(gt=0.0)
+
+
+class Route(Message):
+    SCHEMA: ClassVar[str] = "eamp.Route"
+    route_id: str
+    lane_width_m: float = Field(gt=0.0)
+    points: list[RoutePoint] = Field(min_length=2)
+
+
+class WorldTick(Message):
+    SCHEMA: ClassVar[str] = "eamp.WorldTick"
+    tick: int = Field(ge=0)
+    dt_s: float = Field(gt=0.0)
+    mode: Literal["lockstep", "realtime"]
+    episode_id: str = ""
+
+
+class TriggerEvent(Message):
+    """One gate evaluation (eq. 5-8); takes effect at sim_time_s + latency_ms / 1000."""
+
+    SCHEMA: ClassVar[str] = "eamp.TriggerEvent"
+    eval_id: int = Field(ge=0)
+    raw: bool
+    filtered: bool
+    description: str = ""
+    policy: Literal["none", "periodic", "confidence", "pcset"]
+    backend: str = ""
+    latency_ms: float = Field(ge=0.0)
+
+
+class StrategyDecision(Message):
+    """One strategy choice (eq. 9); takes effect at sim_time_s + latency_ms / 1000."""
+
+    SCHEMA: ClassVar[str] = "eamp.StrategyDecision"
+    strategy: Strategy
+    confidence: float = Field(ge=0.0, le=1.0)
+    rationale: str = ""
+    backend: str
+    model: str = ""
+    latency_ms: float = Field(ge=0.0)
+    trigger_eval_id: int | None = None
+    fallback: str | None = Field(default=None, description="why a fallback answered, if one did")
+
+
+class ControlCommand(Message):
+    SCHEMA: ClassVar[str] = "eamp.ControlCommand"
+    tick: int = Field(ge=0)
+    speed_mps: float
+    steer_rad: float
+    active_strategy: Strategy | None = None
+    solve_ms: float = Field(ge=0.0, default=0.0)
+    solver_status: str = "ok"
+    fallback: str | None = Field(default=None, description="none, shifted_plan or emergency_stop")
+
+
+class EpisodeMetrics(Record):
+    """End-of-episode metrics; see docs/metrics.md for the definitions."""
+
+    success: bool
+    collision: bool
+    timeout: bool
+    min_ttc_s: float | None = Field(description="worst-case constant-velocity TTC; None: never")
+    ftime_s: float
+    tlen_m: float
+    svar_mps: float = Field(description="standard deviation of the ego speed over the episode")
+    min_distance_m: float | None = None
+    triggers: int = 0
+    false_triggers_per_min: float = 0.0
+    trigger_delays_s: dict[str, float | None] = Field(default_factory=dict)
+    strategies: dict[str, int] = Field(default_factory=dict)
+    watchdog_stops: int = 0
+
+
+class EpisodeStatus(Message):
+    SCHEMA: ClassVar[str] = "eamp.EpisodeStatus"
+    episode_id: str
+    scenario: str
+    seed: int
+    tick: int = Field(ge=0)
+    state: Literal["running", "success", "collision", "timeout", "aborted"]
+    reason: str = ""
+    metrics: EpisodeMetrics | None = None
+
+
+class StrategyQuery(Message):
+    """Request body of the ``strategy/query`` queryable and of ``POST /v1/strategy``."""
+
+    SCHEMA: ClassVar[str] = "eamp.StrategyQuery"
+    image: CameraFrame
+    clip: list[CameraFrame] = Field(default_factory=list, max_length=3)
+    ego: EgoState
+    description: str = ""
+    backend: str | None = None
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    CameraFrame,
+    EgoState,
+    ObjectList,
+    Route,
+    WorldTick,
+    TriggerEvent,
+    StrategyDecision,
+    ControlCommand,
+    EpisodeStatus,
+    StrategyQuery,
+)

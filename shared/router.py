@@ -1,0 +1,42 @@
+"""A Zenoh router inside a Python process, for machines without ``zenohd``.
+
+Services join as clients (see :class:`shared.settings.ZenohSettings`); docker-compose
+uses the ``eclipse/zenoh`` image for the same role.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+
+
+def router_config(listen: list[str]):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def open_router(listen: list[str]):
+    """Open and return a router session (the caller closes it)."""
+    import zenoh
+
+    return zenoh.open(router_config(listen))
+
+
+def run_router(listen: list[str]) -> None:
+    """Serve until SIGINT/SIGTERM."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_router(listen)
+    print(f"zenoh router listening on {', '.join(listen)}", flush=True)
+    try:
+        stop.wait()
+    finally:
+        session.close()

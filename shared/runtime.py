@@ -1,0 +1,97 @@
+"""Service runtime: logging, signals, bus session, liveliness, graceful stop.
+
+A service is an ``async def main(bus, stop)`` that returns when ``stop`` is set. The runtime
+opens the bus, declares ``{ns}/alive/{service}``, turns SIGINT/SIGTERM into ``stop`` and
+closes the session on the way out, so no process hangs at exit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from collections.abc import Awaitable, Callable
+
+from shared.bus import Bus, BusUnavailable
+from shared.settings import ZenohSettings
+
+ServiceMain = Callable[[Bus, asyncio.Event], Awaitable[None]]
+
+
+class JsonLineFormatter(logging.Formatter):
+    """One JSON object per log line: easy to grep, easy to parse."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out = {
+            "t": round(time.time(), 3),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        extra = getattr(record, "fields", None)
+        if isinstance(extra, dict):
+            out.update(extra)
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def setup_logging(level: str = "INFO") -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonLineFormatter())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+
+
+def log_event(logger: logging.Logger, msg: str, **fields: object) -> None:
+    """Log one structured event line with extra fields."""
+    logger.info(msg, extra={"fields": fields})
+
+
+async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
+    """Run ``main`` on an open bus until it returns or a stop signal arrives."""
+    log = logging.getLogger(f"eamp.{name}")
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):  # not the main thread
+            pass
+    bus = Bus(zenoh, service=name)
+    await bus.open()
+    try:
+        bus.declare_alive()
+        log_event(log, "started", service=name, namespace=zenoh.namespace)
+        task = asyncio.create_task(main(bus, stop))
+        stopper = asyncio.create_task(stop.wait())
+        done, _ = await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        if task not in done:
+            try:
+                await asyncio.wait_for(task, timeout=5.0)
+            except TimeoutError:
+                task.cancel()
+                log.warning("main did not stop within 5 s; cancelled")
+        else:
+            stopper.cancel()
+            task.result()
+    finally:
+        await bus.close()
+        log_event(log, "stopped", service=name, dropped=bus.drops.total())
+
+
+def run_service(name: str, zenoh: ZenohSettings, main: ServiceMain, log_level: str) -> int:
+    """Blocking entry point for ``python -m services.NAME``; returns the exit code."""
+    setup_logging(log_level)
+    try:
+        asyncio.run(serve(name, zenoh, main))
+    except BusUnavailable as exc:
+        logging.getLogger(f"eamp.{name}").error(str(exc))
+        return 2
+    except KeyboardInterrupt:
+        pass
+    return 0

@@ -1,0 +1,66 @@
+"""Settings shared by every service: Zenoh endpoints and the namespace.
+
+Each service defines its own ``BaseSettings`` subclass with its own env prefix
+(``EAMP_WORLD_``, ...) and embeds :class:`ZenohSettings`, which reads ``EAMP_ZENOH__*``.
+Nothing is read at import time: settings are built at the entry point.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class ZenohSettings(BaseModel):
+    """How a process joins the bus. Defaults are safe for one machine: loopback, no multicast.
+
+    Services are Zenoh *clients* of one router (``eamp router`` locally, the ``eclipse/zenoh``
+    container under docker-compose): peers without listeners cannot reach each other when
+    multicast scouting is off, and a router is what compose runs anyway.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    listen: list[str] = Field(default_factory=list)
+    multicast: bool = False
+    namespace: str = "eamp/robot0"
+
+    def to_config(self):
+        """Build a ``zenoh.Config``; imported lazily so pure modules never import zenoh."""
+        import zenoh
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        return conf
+
+
+class BusSettings(BaseSettings):
+    """The bus part alone, for tools (bench, eamp up) that need no service settings."""
+
+    model_config = SettingsConfigDict(env_prefix="EAMP_", env_nested_delimiter="__", extra="ignore")
+
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    log_level: str = "INFO"
+
+
+class ServiceSettings(BaseSettings):
+    """Base of every service's settings; subclasses set their own ``env_prefix``.
+
+    The Zenoh block is always read from ``EAMP_ZENOH__*`` (e.g. ``EAMP_ZENOH__CONNECT``
+    as a JSON list), whatever the service's prefix, so one environment configures the stack.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="EAMP_", env_nested_delimiter="__", extra="ignore")
+
+    zenoh: ZenohSettings = Field(default_factory=lambda: BusSettings().zenoh)
+    log_level: str = Field(default_factory=lambda: BusSettings().log_level)
