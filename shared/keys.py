@@ -53,6 +53,9 @@ class Keys:
     def strategy_query(self) -> str:
         return f"{self.ns}/strategy/query"
 
+    def lockstep(self, service: str = "*") -> str:
+        return f"{self.ns}/lockstep/{service}"
+
     def alive(self, service: str = "*") -> str:
         return f"{self.ns}/alive/{service}"
 

@@ -199,6 +199,21 @@ class EpisodeStatus(Message):
     metrics: EpisodeMetrics | None = None
 
 
+class LockstepAck(Message):
+    """Lockstep barrier: ``service`` has finished tick ``tick``.
+
+    ``published`` counts every message the service has published on its output topic in
+    this episode, so a consumer can wait until it has *received* that many before acting
+    on the tick (ordering across keys is then irrelevant).
+    """
+
+    SCHEMA: ClassVar[str] = "eamp.LockstepAck"
+    service: str
+    tick: int = Field(ge=0)
+    published: int = Field(ge=0)
+    episode_id: str = ""
+
+
 class StrategyQuery(Message):
     """Request body of the ``strategy/query`` queryable and of ``POST /v1/strategy``."""
 
@@ -220,5 +235,6 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     StrategyDecision,
     ControlCommand,
     EpisodeStatus,
+    LockstepAck,
     StrategyQuery,
 )

@@ -12,6 +12,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ["EAMP_ZENOH__MULTICAST"] = "false"
 
+pytest_plugins = ["tests.support.fixtures"]
+
 from shared.bus import Bus  # noqa: E402
 from shared.router import open_router  # noqa: E402
 from shared.settings import ZenohSettings  # noqa: E402
