@@ -1,0 +1,90 @@
+"""Retry policy shared by the remote VLM clients: bounded attempts, exponential backoff on
+timeouts, connection errors, 429 and 5xx; other statuses fail at once. Keys never reach logs."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any
+
+import httpx
+
+from shared.vlm.errors import (
+    VLMBadResponse,
+    VLMConnectionError,
+    VLMHTTPError,
+    VLMTimeout,
+)
+
+log = logging.getLogger("shared.vlm")
+
+_BODY_EXCERPT_CHARS = 200
+
+
+def redact(text: str, secret: str | None) -> str:
+    """`text` with every occurrence of `secret` replaced (servers sometimes echo keys)."""
+    if secret:
+        text = text.replace(secret, "***")
+    return text
+
+
+def _retryable_status(status: int) -> bool:
+    return status == 429 or 500 <= status <= 599
+
+
+async def post_json(
+    http: httpx.AsyncClient,
+    *,
+    url: str,
+    headers: dict[str, str],
+    payload: dict[str, Any],
+    timeout_s: float,
+    retries: int,
+    backoff_s: float,
+    provider: str,
+    secret: str | None,
+) -> Any:
+    """POST `payload` as JSON and return the decoded JSON body of the first 2xx answer.
+
+    Raises VLMTimeout / VLMConnectionError / VLMHTTPError after 1 + `retries` attempts, or
+    VLMHTTPError at once on a non-retryable status, or VLMBadResponse if the body is not JSON.
+    """
+    attempts = 1 + max(0, retries)
+    last: Exception | None = None
+    for attempt in range(attempts):
+        if attempt:
+            delay_s = backoff_s * (2 ** (attempt - 1))
+            log.info("%s retry %d/%d in %.2f s after %s", provider, attempt, retries, delay_s, last)
+            await asyncio.sleep(delay_s)
+        try:
+            response = await http.post(url, headers=headers, json=payload, timeout=timeout_s)
+        except httpx.TimeoutException:
+            last = VLMTimeout(
+                f"{provider} at {url} did not answer within {timeout_s:g} s "
+                f"(attempt {attempt + 1} of {attempts})"
+            )
+            continue
+        except httpx.TransportError as exc:
+            last = VLMConnectionError(
+                f"{provider} at {url} unreachable: {type(exc).__name__}: "
+                f"{redact(str(exc), secret)} (attempt {attempt + 1} of {attempts})"
+            )
+            continue
+        status = response.status_code
+        if 200 <= status <= 299:
+            try:
+                return response.json()
+            except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+                excerpt = redact(response.text[:_BODY_EXCERPT_CHARS], secret)
+                raise VLMBadResponse(
+                    f"{provider} at {url} answered {status} with a body that is not JSON: "
+                    f"{excerpt!r}"
+                ) from None
+        excerpt = redact(response.text[:_BODY_EXCERPT_CHARS], secret)
+        error = VLMHTTPError(status, f"{provider} at {url} answered HTTP {status}: {excerpt!r}")
+        if not _retryable_status(status):
+            raise error
+        last = error
+    assert last is not None
+    raise last

@@ -1,0 +1,119 @@
+"""Client for the Gemini API `generateContent` method (REST, v1beta), API key in a header.
+
+Handed its `httpx.AsyncClient`, so tests aim it at a local stand-in speaking the same API.
+"""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Sequence
+from typing import Any
+
+import httpx
+
+from shared.vlm._http import post_json
+from shared.vlm.errors import VLMBadResponse
+
+PROVIDER = "Gemini API"
+GEMINI_BASE_URL = "https://generativelanguage.googleapis.com"
+
+
+class GeminiClient:
+    """`generate()` sends one user turn (images, then text); returns the first candidate text."""
+
+    def __init__(
+        self,
+        base_url: str = GEMINI_BASE_URL,
+        *,
+        model: str,
+        api_key: str | None,
+        http: httpx.AsyncClient,
+        timeout_s: float = 30,
+        retries: int = 2,
+        backoff_s: float = 0.5,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.model = model
+        self._api_key = api_key or None
+        self._http = http
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.backoff_s = float(backoff_s)
+
+    def __repr__(self) -> str:
+        key = "set" if self._api_key else "none"
+        return f"GeminiClient(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
+
+    def build_payload(
+        self,
+        prompt: str,
+        images: Sequence[bytes] = (),
+        system: str | None = None,
+        response_schema: dict | None = None,
+    ) -> dict[str, Any]:
+        """The request body (no secrets in it)."""
+        parts: list[dict[str, Any]] = [
+            {
+                "inline_data": {
+                    "mime_type": "image/jpeg",
+                    "data": base64.b64encode(img).decode("ascii"),
+                }
+            }
+            for img in images
+        ]
+        parts.append({"text": prompt})
+        payload: dict[str, Any] = {"contents": [{"role": "user", "parts": parts}]}
+        if system is not None:
+            payload["system_instruction"] = {"parts": [{"text": system}]}
+        config: dict[str, Any] = {"temperature": 0}
+        if response_schema is not None:
+            config["responseMimeType"] = "application/json"
+            config["responseSchema"] = response_schema
+        payload["generationConfig"] = config
+        return payload
+
+    async def generate(
+        self,
+        prompt: str,
+        images: Sequence[bytes] = (),
+        system: str | None = None,
+        response_schema: dict | None = None,
+    ) -> str:
+        """Text of candidates[0] (its text parts joined). `images` are JPEG bytes (inline_data)."""
+        headers = {"Content-Type": "application/json"}
+        if self._api_key:
+            headers["x-goog-api-key"] = self._api_key
+        url = f"{self.base_url}/v1beta/models/{self.model}:generateContent"
+        body = await post_json(
+            self._http,
+            url=url,
+            headers=headers,
+            payload=self.build_payload(prompt, images, system, response_schema),
+            timeout_s=self.timeout_s,
+            retries=self.retries,
+            backoff_s=self.backoff_s,
+            provider=PROVIDER,
+            secret=self._api_key,
+        )
+        return _first_candidate_text(body, url)
+
+
+def _first_candidate_text(body: Any, url: str) -> str:
+    if not isinstance(body, dict):
+        raise VLMBadResponse(f"{PROVIDER} at {url} answered with a non-object JSON body")
+    candidates = body.get("candidates")
+    if not candidates:
+        reason = (body.get("promptFeedback") or {}).get("blockReason")
+        why = f" (prompt blocked: {reason})" if reason else ""
+        raise VLMBadResponse(f"{PROVIDER} at {url} answered without candidates{why}")
+    try:
+        parts = candidates[0]["content"]["parts"]
+        texts = [p["text"] for p in parts if isinstance(p, dict) and "text" in p]
+    except (KeyError, IndexError, TypeError):
+        raise VLMBadResponse(
+            f"{PROVIDER} at {url} answered without candidates[0].content.parts"
+        ) from None
+    if not texts or not all(isinstance(t, str) for t in texts):
+        finish = candidates[0].get("finishReason") if isinstance(candidates[0], dict) else None
+        raise VLMBadResponse(f"{PROVIDER} at {url} answered with no text (finish {finish})")
+    return "".join(texts)

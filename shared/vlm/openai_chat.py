@@ -1,0 +1,125 @@
+"""Client for any OpenAI-compatible chat-completions server (OpenAI, vLLM, SGLang, Ollama).
+
+It is handed its `httpx.AsyncClient`, so tests aim it at a local stand-in speaking the same API.
+"""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Sequence
+from typing import Any
+
+import httpx
+
+from shared.vlm._http import post_json
+from shared.vlm.errors import VLMBadResponse
+
+PROVIDER = "OpenAI-compatible server"
+
+
+def image_data_url(jpeg: bytes) -> str:
+    """A `data:` URL for JPEG bytes, as chat-completions `image_url` parts expect."""
+    return "data:image/jpeg;base64," + base64.b64encode(jpeg).decode("ascii")
+
+
+class OpenAIChatClient:
+    """`complete()` sends one user turn (images then text) and returns the assistant's text."""
+
+    def __init__(
+        self,
+        base_url: str,
+        model: str,
+        api_key: str | None,
+        http: httpx.AsyncClient,
+        timeout_s: float = 30,
+        retries: int = 2,
+        backoff_s: float = 0.5,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.model = model
+        self._api_key = api_key or None
+        self._http = http
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.backoff_s = float(backoff_s)
+
+    def __repr__(self) -> str:
+        key = "set" if self._api_key else "none"
+        return f"OpenAIChatClient(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
+
+    def build_payload(
+        self,
+        prompt: str,
+        images: Sequence[bytes] = (),
+        system: str | None = None,
+        json_schema: dict | None = None,
+        max_tokens: int = 256,
+    ) -> dict[str, Any]:
+        """The request body (no secrets in it)."""
+        content: list[dict[str, Any]] = [
+            {"type": "image_url", "image_url": {"url": image_data_url(img)}} for img in images
+        ]
+        content.append({"type": "text", "text": prompt})
+        messages: list[dict[str, Any]] = []
+        if system is not None:
+            messages.append({"role": "system", "content": system})
+        messages.append({"role": "user", "content": content})
+        payload: dict[str, Any] = {
+            "model": self.model,
+            "messages": messages,
+            "max_tokens": int(max_tokens),
+            "temperature": 0,
+            "stream": False,
+        }
+        if json_schema is not None:
+            payload["response_format"] = {
+                "type": "json_schema",
+                "json_schema": {
+                    "name": str(json_schema.get("title", "answer")),
+                    "schema": json_schema,
+                    "strict": True,
+                },
+            }
+        return payload
+
+    async def complete(
+        self,
+        prompt: str,
+        images: Sequence[bytes] = (),
+        system: str | None = None,
+        json_schema: dict | None = None,
+        max_tokens: int = 256,
+    ) -> str:
+        """The text of the first choice. `images` are JPEG bytes, sent as `image_url` parts."""
+        headers = {"Content-Type": "application/json"}
+        if self._api_key:
+            headers["Authorization"] = f"Bearer {self._api_key}"
+        url = f"{self.base_url}/chat/completions"
+        body = await post_json(
+            self._http,
+            url=url,
+            headers=headers,
+            payload=self.build_payload(prompt, images, system, json_schema, max_tokens),
+            timeout_s=self.timeout_s,
+            retries=self.retries,
+            backoff_s=self.backoff_s,
+            provider=PROVIDER,
+            secret=self._api_key,
+        )
+        return _first_choice_text(body, url)
+
+
+def _first_choice_text(body: Any, url: str) -> str:
+    try:
+        content = body["choices"][0]["message"]["content"]
+    except (KeyError, IndexError, TypeError):
+        raise VLMBadResponse(
+            f"{PROVIDER} at {url} answered without choices[0].message.content"
+        ) from None
+    if isinstance(content, list):  # some servers return content parts
+        texts = [p.get("text") for p in content if isinstance(p, dict)]
+        if texts and all(isinstance(t, str) for t in texts):
+            return "".join(texts)
+    if not isinstance(content, str):
+        raise VLMBadResponse(f"{PROVIDER} at {url} answered with non-text content")
+    return content

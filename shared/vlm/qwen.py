@@ -1,0 +1,215 @@
+"""Local Qwen3-VL inference (optionally with a PEFT LoRA adapter), and the one input builder that
+inference and LoRA training share, so both see byte-identical prompts.
+
+`Qwen3VLProcessor` cannot be built here (its video processor needs torchvision), so the chat
+template is written out explicitly and images go through `Qwen2VLImageProcessorPil`; the same path
+works for the tiny offline model and for real Qwen3-VL checkpoints.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from shared.vlm.errors import VLMError
+
+if TYPE_CHECKING:
+    from PIL import Image
+
+log = logging.getLogger(__name__)
+
+IM_START = "<|im_start|>"
+IM_END = "<|im_end|>"
+VISION_START = "<|vision_start|>"
+VISION_END = "<|vision_end|>"
+IMAGE_PAD = "<|image_pad|>"
+
+_DTYPES = ("float32", "bfloat16", "float16", "auto")
+
+
+def _image_block(n_pad: int) -> str:
+    return VISION_START + IMAGE_PAD * n_pad + VISION_END
+
+
+def build_inputs(
+    tokenizer: Any,
+    image_processor: Any,
+    images: Sequence[Image.Image],
+    prompt: str,
+    system: str | None = None,
+    answer: str | None = None,
+) -> dict[str, Any]:
+    """Model inputs (batch of one) for the Qwen chat format:
+
+    `<|im_start|>system\\n{system}<|im_end|>\\n` (only if given), then
+    `<|im_start|>user\\n` + one `<|vision_start|><|image_pad|>*n<|vision_end|>` block per image +
+    `{prompt}<|im_end|>\\n<|im_start|>assistant\\n`, with n = t*h*w / merge^2 of that image's grid.
+    With `answer`, the sequence continues with `{answer}<|im_end|>` and `labels` are -100 everywhere
+    except those answer tokens (the closing `<|im_end|>` included, so the model learns to stop).
+    Returns input_ids, attention_mask, mm_token_type_ids (1 on image pads), and, when there are
+    images, pixel_values and image_grid_thw; all torch tensors.
+    """
+    import torch
+
+    images = list(images)
+    merge = int(getattr(image_processor, "merge_size", 2))
+    vision: dict[str, Any] = {}
+    pads: list[int] = []
+    if images:
+        vision = dict(
+            image_processor(images=[im.convert("RGB") for im in images], return_tensors="pt")
+        )
+        grid = vision["image_grid_thw"]
+        pads = [int(t * h * w) // (merge * merge) for t, h, w in grid.tolist()]
+
+    head = ""
+    if system is not None:
+        head += f"{IM_START}system\n{system}{IM_END}\n"
+    head += f"{IM_START}user\n" + "".join(_image_block(n) for n in pads)
+    head += f"{prompt}{IM_END}\n{IM_START}assistant\n"
+    ids: list[int] = tokenizer.encode(head, add_special_tokens=False)
+    labels: list[int] = [-100] * len(ids)
+    if answer is not None:
+        answer_ids = tokenizer.encode(answer, add_special_tokens=False)
+        answer_ids.append(tokenizer.convert_tokens_to_ids(IM_END))
+        ids += answer_ids
+        labels += answer_ids
+
+    image_pad_id = tokenizer.convert_tokens_to_ids(IMAGE_PAD)
+    input_ids = torch.tensor([ids], dtype=torch.long)
+    mm = (input_ids == image_pad_id).to(torch.int32)
+    if int(mm.sum()) != sum(pads):
+        raise VLMError(
+            f"prompt expands to {int(mm.sum())} image-pad tokens but the images need {sum(pads)};"
+            " does the prompt or system text contain a vision special token?"
+        )
+    out: dict[str, Any] = {
+        "input_ids": input_ids,
+        "attention_mask": torch.ones_like(input_ids),
+        "mm_token_type_ids": mm,
+    }
+    if images:
+        out["pixel_values"] = vision["pixel_values"]
+        out["image_grid_thw"] = vision["image_grid_thw"]
+    if answer is not None:
+        out["labels"] = torch.tensor([labels], dtype=torch.long)
+    return out
+
+
+def load_image_processor(model_path: str | Path, max_pixels: int | None = None) -> Any:
+    """The checkpoint's image processor as `Qwen2VLImageProcessorPil` (patch/merge from its
+    `preprocessor_config.json`); `max_pixels` caps the resized area (fewer vision tokens)."""
+    from transformers import Qwen2VLImageProcessorPil
+
+    kwargs: dict[str, Any] = {"local_files_only": True}
+    processor = Qwen2VLImageProcessorPil.from_pretrained(str(model_path), **kwargs)
+    if max_pixels is not None:
+        size = dict(processor.size)
+        size["longest_edge"] = int(max_pixels)
+        size["shortest_edge"] = min(int(size.get("shortest_edge", 0)), int(max_pixels))
+        processor.size = (
+            type(processor.size)(**size) if not isinstance(processor.size, dict) else size
+        )
+    return processor
+
+
+def _check_model_dir(model_path: Path) -> None:
+    if not model_path.is_dir():
+        raise VLMError(f"model path {model_path} is not a directory")
+    missing = [
+        f for f in ("config.json", "preprocessor_config.json") if not (model_path / f).exists()
+    ]
+    if not (model_path / "tokenizer.json").exists() and not (model_path / "vocab.json").exists():
+        missing.append("tokenizer.json")
+    if missing:
+        raise VLMError(f"model path {model_path} lacks {', '.join(missing)}")
+
+
+@dataclass
+class QwenVL:
+    """A loaded Qwen3-VL (+ optional LoRA adapter) with its tokenizer and image processor."""
+
+    model: Any
+    tokenizer: Any
+    image_processor: Any
+    model_path: Path
+    adapter_path: Path | None = None
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+
+    @classmethod
+    def load(
+        cls,
+        model_path: str | Path,
+        adapter_path: str | Path | None = None,
+        dtype: str = "float32",
+        max_pixels: int | None = None,
+    ) -> QwenVL:
+        """Load from local directories only (never the hub). `dtype` is float32, bfloat16,
+        float16 or auto."""
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        import torch
+        from transformers import AutoModelForImageTextToText, AutoTokenizer
+
+        if dtype not in _DTYPES:
+            raise VLMError(f"unknown dtype {dtype!r}; known: {', '.join(_DTYPES)}")
+        model_path = Path(model_path)
+        _check_model_dir(model_path)
+        torch_dtype = dtype if dtype == "auto" else getattr(torch, dtype)
+        tokenizer = AutoTokenizer.from_pretrained(str(model_path), local_files_only=True)
+        image_processor = load_image_processor(model_path, max_pixels)
+        model = AutoModelForImageTextToText.from_pretrained(
+            str(model_path), dtype=torch_dtype, local_files_only=True
+        )
+        adapter = None
+        if adapter_path is not None:
+            from peft import PeftModel
+
+            adapter = Path(adapter_path)
+            if not (adapter / "adapter_config.json").exists():
+                raise VLMError(f"adapter path {adapter} has no adapter_config.json")
+            model = PeftModel.from_pretrained(model, str(adapter), is_trainable=False)
+        model.eval()
+        log.info("loaded VLM %s (adapter %s, dtype %s)", model_path, adapter, dtype)
+        return cls(model, tokenizer, image_processor, model_path, adapter)
+
+    def generate(
+        self,
+        images: list[Image.Image],
+        prompt: str,
+        system: str | None = None,
+        max_new_tokens: int = 32,
+    ) -> str:
+        """Greedy decoding of the assistant's answer; special tokens stripped."""
+        import torch
+
+        inputs = build_inputs(self.tokenizer, self.image_processor, images, prompt, system)
+        device = next(self.model.parameters()).device
+        dtype = next(self.model.parameters()).dtype
+        inputs = {k: v.to(device) for k, v in inputs.items()}
+        if "pixel_values" in inputs:
+            inputs["pixel_values"] = inputs["pixel_values"].to(dtype)
+        eos = [self.tokenizer.convert_tokens_to_ids(IM_END)]
+        if self.tokenizer.eos_token_id is not None and self.tokenizer.eos_token_id not in eos:
+            eos.append(self.tokenizer.eos_token_id)
+        pad = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else eos[0]
+        with self._lock, torch.inference_mode():
+            out = self.model.generate(
+                **inputs,
+                max_new_tokens=max_new_tokens,
+                do_sample=False,
+                num_beams=1,
+                eos_token_id=eos,
+                pad_token_id=pad,
+                temperature=None,
+                top_p=None,
+                top_k=None,
+            )
+        new = out[0, inputs["input_ids"].shape[1] :]
+        return self.tokenizer.decode(new, skip_special_tokens=True).strip()

@@ -1,0 +1,209 @@
+"""The OpenAI-compatible and Gemini clients against real local HTTP servers speaking those APIs."""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import pytest
+
+from shared.vlm import (
+    GeminiClient,
+    OpenAIChatClient,
+    VLMBadResponse,
+    VLMConnectionError,
+    VLMHTTPError,
+    VLMTimeout,
+)
+from tests.support.standins import Reply, StandinServer
+
+KEY = "sk-test-SECRET-7f3a9c"
+JPEGS = [b"\xff\xd8\xff\xe0fake-jpeg-%d" % i for i in range(3)]
+SCHEMA = {
+    "title": "strategy_answer",
+    "type": "object",
+    "properties": {"strategy": {"type": "string", "enum": ["cruise", "yield", "stop"]}},
+    "required": ["strategy"],
+}
+
+
+@dataclass
+class Provider:
+    """One remote API: its stand-in and a call through the real client."""
+
+    name: str
+    server: StandinServer
+    call: Callable[..., Awaitable[str]]
+    client: Any
+
+
+def _make(name: str, server: StandinServer, http: httpx.AsyncClient, **kw: Any) -> Provider:
+    opts = {"timeout_s": 0.5, "retries": 2, "backoff_s": 0.01} | kw
+    if name == "openai":
+        client = OpenAIChatClient(server.base_url, "standin-vl", KEY, http, **opts)
+
+        async def call(prompt: str, images=(), system=None, schema=None) -> str:
+            return await client.complete(prompt, images, system=system, json_schema=schema)
+
+    else:
+        client = GeminiClient(
+            server.base_url, model="gemini-standin", api_key=KEY, http=http, **opts
+        )
+
+        async def call(prompt: str, images=(), system=None, schema=None) -> str:
+            return await client.generate(prompt, images, system=system, response_schema=schema)
+
+    return Provider(name, server, call, client)
+
+
+@pytest.fixture(params=["openai", "gemini"])
+async def provider(request, openai_standin, gemini_standin):
+    server = openai_standin if request.param == "openai" else gemini_standin
+    async with httpx.AsyncClient() as http:
+        yield _make(request.param, server, http)
+
+
+async def test_success_sends_images_schema_and_key_header(provider: Provider) -> None:
+    provider.server.push(Reply.answer('{"strategy": "yield"}'))
+    text = await provider.call("Pick a strategy.", JPEGS, system="You drive.", schema=SCHEMA)
+    assert json.loads(text) == {"strategy": "yield"}
+    [req] = provider.server.requests
+    assert req.image_parts == 3
+    assert "Pick a strategy." in req.texts
+    body = req.body
+    if provider.name == "openai":
+        assert req.path == "/v1/chat/completions"
+        assert req.headers["authorization"] == f"Bearer {KEY}"
+        assert body["model"] == "standin-vl"
+        assert body["messages"][0] == {"role": "system", "content": "You drive."}
+        parts = body["messages"][1]["content"]
+        urls = [p["image_url"]["url"] for p in parts if p["type"] == "image_url"]
+        assert urls[0].startswith("data:image/jpeg;base64,")
+        assert base64.b64decode(urls[0].split(",", 1)[1]) == JPEGS[0]
+        assert body["response_format"]["type"] == "json_schema"
+        assert body["response_format"]["json_schema"]["schema"] == SCHEMA
+    else:
+        assert req.path == "/v1beta/models/gemini-standin:generateContent"
+        assert req.headers["x-goog-api-key"] == KEY
+        assert "authorization" not in req.headers
+        parts = body["contents"][0]["parts"]
+        inline = [p["inline_data"] for p in parts if "inline_data" in p]
+        assert inline[2]["mime_type"] == "image/jpeg"
+        assert base64.b64decode(inline[2]["data"]) == JPEGS[2]
+        assert body["system_instruction"] == {"parts": [{"text": "You drive."}]}
+        assert body["generationConfig"]["responseMimeType"] == "application/json"
+        assert body["generationConfig"]["responseSchema"] == SCHEMA
+
+
+async def test_no_schema_means_no_structured_output_request(provider: Provider) -> None:
+    assert await provider.call("Hello") == "ok"
+    body = provider.server.requests[0].body
+    if provider.name == "openai":
+        assert "response_format" not in body
+    else:
+        assert "responseSchema" not in body["generationConfig"]
+        assert "system_instruction" not in body
+
+
+@pytest.mark.parametrize("status", [500, 502, 503, 429])
+async def test_retries_retryable_status_then_succeeds(provider: Provider, status: int) -> None:
+    provider.server.push(Reply.error(status), Reply.error(status), Reply.answer("stop"))
+    assert await provider.call("go") == "stop"
+    assert len(provider.server.requests) == 3
+
+
+async def test_gives_up_after_bounded_retries(provider: Provider) -> None:
+    provider.server.default = Reply.error(503)
+    with pytest.raises(VLMHTTPError) as info:
+        await provider.call("go")
+    assert info.value.status == 503
+    assert len(provider.server.requests) == 3  # 1 + retries
+
+
+@pytest.mark.parametrize("status", [400, 401, 403, 404, 422])
+async def test_other_4xx_fail_at_once(provider: Provider, status: int) -> None:
+    provider.server.default = Reply.error(status)
+    with pytest.raises(VLMHTTPError) as info:
+        await provider.call("go")
+    assert info.value.status == status
+    assert len(provider.server.requests) == 1
+
+
+async def test_wrong_key_is_401_without_retry(provider: Provider) -> None:
+    provider.server.require_key = "another-key"
+    with pytest.raises(VLMHTTPError) as info:
+        await provider.call("go")
+    assert info.value.status == 401
+    assert len(provider.server.requests) == 1
+
+
+async def test_timeout_raises_after_bounded_retries(openai_standin, gemini_standin) -> None:
+    for name, server in (("openai", openai_standin), ("gemini", gemini_standin)):
+        server.default = Reply.hang()
+        async with httpx.AsyncClient() as http:
+            p = _make(name, server, http, timeout_s=0.2, retries=1)
+            with pytest.raises(VLMTimeout, match="did not answer within"):
+                await p.call("go")
+        assert len(server.requests) == 2
+
+
+async def test_slow_answer_within_timeout_is_fine(provider: Provider) -> None:
+    provider.server.push(Reply.answer("cruise", delay_s=0.05))
+    assert await provider.call("go") == "cruise"
+
+
+async def test_timeout_then_success_recovers(provider: Provider) -> None:
+    provider.server.push(Reply.hang(), Reply.answer("follow"))
+    assert await provider.call("go") == "follow"
+    assert len(provider.server.requests) == 2
+
+
+@pytest.mark.parametrize("reply", [Reply.garbage(), Reply.malformed(), Reply.empty()])
+async def test_garbage_raises_bad_response_without_retry(provider: Provider, reply: Reply) -> None:
+    provider.server.push(reply)
+    with pytest.raises(VLMBadResponse):
+        await provider.call("go")
+    assert len(provider.server.requests) == 1
+
+
+async def test_unreachable_server_raises_connection_error() -> None:
+    from tests.conftest import free_port
+
+    url = f"http://127.0.0.1:{free_port()}"
+    async with httpx.AsyncClient() as http:
+        client = OpenAIChatClient(
+            url + "/v1", "m", KEY, http, timeout_s=0.5, retries=1, backoff_s=0.01
+        )
+        with pytest.raises(VLMConnectionError) as info:
+            await client.complete("go")
+    assert KEY not in str(info.value)
+
+
+async def test_key_never_in_logs_exceptions_or_repr(
+    provider: Provider, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG)
+    # a server that echoes the key back in its error body, as some do
+    echo = f'{{"error": "invalid key {KEY}"}}'
+    provider.server.push(Reply.error(500, body=echo), Reply.error(401, body=echo))
+    with pytest.raises(VLMHTTPError) as info:
+        await provider.call("go")
+    assert len(provider.server.requests) == 2
+    seen = [
+        r.headers.get("authorization", "") + r.headers.get("x-goog-api-key", "")
+        for r in provider.server.requests
+    ]
+    assert all(KEY in s for s in seen)  # it was sent as a header ...
+    assert caplog.records  # ... the retry was logged ...
+    for record in caplog.records:  # ... but the key appears nowhere else
+        assert KEY not in record.getMessage()
+        assert KEY not in str(record.args)
+    assert KEY not in str(info.value) and KEY not in repr(info.value)
+    assert "***" in str(info.value)
+    assert KEY not in repr(provider.client)
+    assert KEY not in str(vars(provider.client).get("api_key", ""))
