@@ -1,0 +1,66 @@
+"""``python -m services.trigger``: the trigger service (PC-SET and the RDA/PCS/OCP baselines)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+cli = typer.Typer(add_completion=False)
+
+
+@cli.command()
+def main(
+    policy: str = typer.Option(None, help="none | periodic | confidence | pcset"),
+    backend: str = typer.Option(None, help="pcset gate backend: compact | hf-vlm | openai"),
+    rate_hz: float = typer.Option(None, help="max evaluations per sim second (default 3)"),
+    k: int = typer.Option(None, "--k", help="temporal filter window K"),
+    m: int = typer.Option(None, "--m", help="temporal filter threshold m"),
+    kinds: str = typer.Option(None, help="comma-separated event kinds that count (compact)"),
+    latency: str = typer.Option(None, help="latency profile: measured | paper | <ms>"),
+    prompt_file: Path = typer.Option(None, help="PC-SET prompt file (hf-vlm, openai)"),
+    checkpoint: Path = typer.Option(None, help="compact gate checkpoint"),
+    hf_model_path: Path = typer.Option(None, help="local Qwen3-VL directory (hf-vlm)"),
+    openai_base_url: str = typer.Option(None, help="OpenAI-compatible base URL (openai)"),
+    openai_model: str = typer.Option(None, help="model name on that server (openai)"),
+    log_level: str = typer.Option(None, help="log level"),
+) -> None:
+    """Trigger service. Every option also reads EAMP_TRIGGER_<NAME> (e.g. EAMP_TRIGGER_K);
+    the API key only from EAMP_TRIGGER_OPENAI_API_KEY."""
+    from services.trigger.node import run_trigger
+    from services.trigger.settings import TriggerSettings
+    from shared.runtime import run_service
+
+    overrides = {
+        k_: v
+        for k_, v in dict(
+            policy=policy,
+            backend=backend,
+            rate_hz=rate_hz,
+            k=k,
+            m=m,
+            kinds=kinds,
+            latency=latency,
+            prompt_file=prompt_file,
+            checkpoint=checkpoint,
+            hf_model_path=hf_model_path,
+            openai_base_url=openai_base_url,
+            openai_model=openai_model,
+            log_level=log_level,
+        ).items()
+        if v is not None
+    }
+    settings = TriggerSettings(**overrides)
+
+    async def service(bus, stop):
+        await run_trigger(bus, stop, settings)
+
+    raise typer.Exit(run_service("trigger", settings.zenoh, service, settings.log_level))
+
+
+if __name__ == "__main__":
+    cli()

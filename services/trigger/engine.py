@@ -1,0 +1,86 @@
+"""The trigger's per-tick logic, shared by the bus node and the in-process benchmark.
+
+Feed it decoded frames, objects and ego states; call :meth:`TriggerEngine.step` once per
+tick. On evaluation ticks it builds the clip, asks the policy and returns the
+TriggerEvent to publish (with the latency from the profile). No bus, no sockets: the
+wall clock is injected, used only for the ``measured`` latency.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from services.trigger.clip import Clip, ClipBuilder, Frame
+from services.trigger.latency import LatencyProfile
+from services.trigger.policies import Policy
+from services.trigger.schedule import EvalSchedule
+from shared.messages import EgoState, ObjectList, TriggerEvent
+
+
+class TriggerEngine:
+    def __init__(
+        self,
+        policy: Policy,
+        latency: LatencyProfile,
+        rate_hz: float = 3.0,
+        clip_stride_ticks: int = 3,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.policy = policy
+        self.latency = latency
+        self.schedule = EvalSchedule(rate_hz)
+        self.clips = ClipBuilder(clip_stride_ticks)
+        self.clock = clock
+        self.published = 0
+        self.episode_id: str | None = None
+        self.last_event: TriggerEvent | None = None
+
+    def reset(self, episode_id: str = "") -> None:
+        """Start a new episode: empty history, filter, schedule and event count."""
+        self.episode_id = episode_id
+        self.schedule.reset()
+        self.clips.reset()
+        self.policy.reset()
+        self.published = 0
+        self.last_event = None
+
+    def add_frame(self, frame: Frame) -> None:
+        self.clips.add_frame(frame)
+
+    def add_objects(self, objects: ObjectList) -> None:
+        self.clips.add_objects(objects)
+
+    def add_ego(self, ego: EgoState) -> None:
+        self.clips.add_ego(ego)
+
+    @property
+    def filtered(self) -> bool:
+        """The zero-order-held filtered bit."""
+        return bool(self.last_event and self.last_event.filtered)
+
+    async def step(self, tick: int, sim_time_s: float) -> list[TriggerEvent]:
+        """Evaluate if ``tick`` is an evaluation tick; the events to publish (0 or 1)."""
+        if self.policy.needs_frames and not self.clips.has_frame():
+            return []
+        if not self.schedule.due(sim_time_s):
+            return []
+        clip = self.clips.clip(tick, sim_time_s)
+        if clip is None:
+            clip = Clip(tick, sim_time_s, ())
+        t0 = self.clock()
+        d = await self.policy.evaluate(clip)
+        measured_ms = (self.clock() - t0) * 1000.0
+        ev = TriggerEvent(
+            sim_time_s=sim_time_s,
+            eval_id=self.published,
+            raw=d.raw,
+            filtered=d.filtered,
+            description=d.description,
+            policy=self.policy.name,  # type: ignore[arg-type]
+            backend=self.policy.backend_name,
+            latency_ms=round(self.latency.latency_ms(measured_ms), 3),
+        )
+        self.published += 1
+        self.last_event = ev
+        return [ev]

@@ -1,0 +1,198 @@
+"""Bus wiring of the trigger service (LOCKSTEP and realtime); the logic is in engine.py.
+
+Lockstep, on ``WorldTick`` k: wait (up to ``lockstep_wait_s`` wall seconds) for the camera
+frame and objects of tick k, let the engine evaluate if k is an evaluation tick, publish
+the TriggerEvent(s), then ``LockstepAck(service="trigger", tick=k, published=<events this
+episode>)``. Realtime: no waiting, only the newest tick is handled, on the newest data.
+A frame that fails to decode is dropped and counted in ``bus.drops`` like any malformed
+payload; the node goes on with the frames it has.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections import Counter
+from typing import Any
+
+from services.trigger.clip import Frame, FrameError, decode_frame
+from services.trigger.engine import TriggerEngine
+from services.trigger.policies import Policy, build_policy
+from services.trigger.settings import TriggerSettings
+from shared.bus import Bus, Subscription
+from shared.messages import CameraFrame, EgoState, LockstepAck, ObjectList, WorldTick
+from shared.runtime import log_event
+
+log = logging.getLogger("eamp.trigger")
+
+
+class TriggerNode:
+    def __init__(self, bus: Bus, settings: TriggerSettings, policy: Policy) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.engine = TriggerEngine(
+            policy, settings.latency_profile(), settings.rate_hz, settings.clip_stride_ticks
+        )
+        self.stats: Counter[str] = Counter()
+        self._frames: dict[int, Frame] = {}
+        self._objects: dict[int, ObjectList] = {}
+        self._egos: dict[int, EgoState] = {}
+        self._changed = asyncio.Event()
+        self._last_tick: int | None = None
+        self._episode: str | None = None
+
+    # --- inputs (event loop) ------------------------------------------------------------
+    async def _pump(self, sub: Subscription[Any], put: Any) -> None:
+        async for msg in sub:
+            put(msg)
+            self._changed.set()
+
+    def _put_frame(self, msg: CameraFrame) -> None:
+        try:
+            self._frames[msg.tick] = decode_frame(msg)
+        except FrameError as exc:
+            self.stats["frame_errors"] += 1
+            self.bus.drops.drop(self.bus.keys.camera, str(exc))
+
+    def _move_into_engine(self, k: int) -> None:
+        for buf, add in (
+            (self._frames, self.engine.add_frame),
+            (self._objects, self.engine.add_objects),
+            (self._egos, self.engine.add_ego),
+        ):
+            for t in sorted(t for t in buf if t <= k):
+                add(buf.pop(t))
+
+    def _new_episode(self, tick: WorldTick) -> bool:
+        if self._episode is None:
+            return True
+        if tick.episode_id != self._episode:
+            return True
+        return self._last_tick is not None and tick.tick <= self._last_tick
+
+    def _start_episode(self, tick: WorldTick) -> None:
+        self.engine.reset(tick.episode_id)
+        for buf in (self._frames, self._objects, self._egos):
+            for t in [t for t in buf if t > tick.tick]:  # leftovers of the last episode
+                del buf[t]
+        self._episode = tick.episode_id
+        log_event(log, "episode", episode_id=tick.episode_id, tick=tick.tick)
+
+    def _have(self, k: int) -> bool:
+        got_frame = k in self._frames or self._frames_seen(k)
+        got_objs = k in self._objects or self._objects_seen(k)
+        return got_frame and got_objs
+
+    def _frames_seen(self, k: int) -> bool:
+        s = self.engine.clips._samples.get(k)
+        return s is not None and s.frame is not None
+
+    def _objects_seen(self, k: int) -> bool:
+        s = self.engine.clips._samples.get(k)
+        return s is not None and s.objects is not None
+
+    async def _wait_inputs(self, k: int) -> bool:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.settings.lockstep_wait_s
+        while not self._have(k):
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return False
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), remaining)
+        return True
+
+    # --- ticks --------------------------------------------------------------------------
+    async def handle_tick(self, tick: WorldTick) -> None:
+        if self._new_episode(tick):
+            self._start_episode(tick)
+        self._last_tick = tick.tick
+        self.stats["ticks"] += 1
+        k = tick.tick
+        if tick.mode == "lockstep" and not await self._wait_inputs(k):
+            self.stats["missing_inputs"] += 1
+            log.warning(
+                "tick %d: frame/objects not received within %.1f s; evaluating on what "
+                "arrived (%d so far)",
+                k,
+                self.settings.lockstep_wait_s,
+                self.stats["missing_inputs"],
+            )
+        self._move_into_engine(k)
+        events = await self.engine.step(k, tick.sim_time_s)
+        for ev in events:
+            self.bus.publish(self.bus.keys.trigger, ev)
+            self.stats["evaluations"] += 1
+        if tick.mode == "lockstep":
+            ack = LockstepAck(
+                sim_time_s=tick.sim_time_s,
+                service="trigger",
+                tick=k,
+                published=self.engine.published,
+                episode_id=tick.episode_id,
+            )
+            self.bus.publish(self.bus.keys.lockstep("trigger"), ack)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        keys = self.bus.keys
+        subs = [
+            (self.bus.subscribe(keys.camera, CameraFrame, "queue", 512), self._put_frame),
+            (
+                self.bus.subscribe(keys.objects, ObjectList, "queue", 512),
+                lambda o: self._objects.__setitem__(o.tick, o),
+            ),
+            (
+                self.bus.subscribe(keys.ego, EgoState, "queue", 512),
+                lambda e: self._egos.__setitem__(e.tick, e),
+            ),
+        ]
+        ticks = self.bus.subscribe(keys.tick, WorldTick, "queue", 4096)
+        pumps = [asyncio.create_task(self._pump(s, put)) for s, put in subs]
+        stopper = asyncio.create_task(stop.wait())
+        try:
+            while not stop.is_set():
+                getter = asyncio.create_task(ticks.get())
+                done, _ = await asyncio.wait({getter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+                if getter not in done:
+                    getter.cancel()
+                    break
+                tick = getter.result()
+                if tick.mode == "realtime":
+                    while ticks.pending():  # only the newest tick matters in realtime
+                        self.stats["skipped_ticks"] += 1
+                        tick = await ticks.get()
+                try:
+                    await self.handle_tick(tick)
+                except Exception:
+                    self.stats["tick_errors"] += 1
+                    log.exception("tick %d failed; going on", tick.tick)
+        finally:
+            stopper.cancel()
+            for p in pumps:
+                p.cancel()
+            await self.engine.policy.aclose()
+            log_event(log, "trigger stats", **dict(self.stats), dropped=self.bus.drops.total())
+
+
+async def run_trigger(
+    bus: Bus, stop: asyncio.Event, settings: TriggerSettings, policy: Policy | None = None
+) -> TriggerNode:
+    """Serve the trigger on ``bus`` until ``stop``; the policy is built (models loaded)
+    off the event loop unless one is passed in."""
+    if policy is None:
+        policy = await asyncio.to_thread(build_policy, settings)
+    node = TriggerNode(bus, settings, policy)
+    log_event(
+        log,
+        "trigger ready",
+        policy=settings.policy,
+        backend=policy.backend_name,
+        rate_hz=settings.rate_hz,
+        k=settings.k,
+        m=settings.m,
+        latency=settings.latency,
+    )
+    await node.run(stop)
+    return node

@@ -1,0 +1,149 @@
+"""Coordination policies: when the stack asks for semantic reasoning.
+
+``none`` (RDA: geometric MPC only), ``periodic`` (PCS: every N s), ``confidence`` (OCP:
+any tracked object below confidence C), ``pcset`` (EAMP: gate + temporal filter). Each is
+a class in :data:`POLICIES`; an unknown name lists the known ones. Policies only see
+clips and sim time, never a clock or the bus.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+from services.trigger.clip import Clip
+from services.trigger.filter import TemporalFilter
+
+if TYPE_CHECKING:
+    from services.trigger.backends.base import GateBackend
+    from services.trigger.settings import TriggerSettings
+
+
+@dataclass(frozen=True)
+class Decision:
+    raw: bool
+    filtered: bool
+    description: str = ""
+
+
+class Policy(ABC):
+    name: ClassVar[str]
+    needs_frames: ClassVar[bool] = False
+    backend_name: str = ""
+
+    @abstractmethod
+    async def evaluate(self, clip: Clip) -> Decision: ...
+
+    def reset(self) -> None:  # noqa: B027 (optional hook)
+        """Forget everything from the previous episode."""
+
+    async def aclose(self) -> None:  # noqa: B027 (optional hook)
+        """Release the gate's clients and models."""
+
+
+class NonePolicy(Policy):
+    """RDA: never triggers; evaluations are still published (all zero) for the record."""
+
+    name = "none"
+
+    async def evaluate(self, clip: Clip) -> Decision:
+        return Decision(False, False)
+
+
+class PeriodicPolicy(Policy):
+    """PCS: a trigger pulse at sim time 0, N, 2N, ... (first evaluation at or after each)."""
+
+    name = "periodic"
+
+    def __init__(self, period_s: float = 5.0) -> None:
+        if period_s <= 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        self.period_s = period_s
+        self._next_s = 0.0
+
+    async def evaluate(self, clip: Clip) -> Decision:
+        if clip.sim_time_s + 1e-9 >= self._next_s:
+            while self._next_s <= clip.sim_time_s + 1e-9:
+                self._next_s += self.period_s
+            return Decision(True, True, f"periodic query (every {self.period_s:g} s)")
+        return Decision(False, False)
+
+    def reset(self) -> None:
+        self._next_s = 0.0
+
+
+class ConfidencePolicy(Policy):
+    """OCP: triggers while any tracked object's confidence is below C; no gate."""
+
+    name = "confidence"
+
+    def __init__(self, threshold: float = 0.8) -> None:
+        self.threshold = threshold
+
+    async def evaluate(self, clip: Clip) -> Decision:
+        objs = clip.newest_objects
+        low = [o for o in (objs.objects if objs else []) if o.confidence < self.threshold]
+        if not low:
+            return Decision(False, False)
+        o = min(low, key=lambda o: o.confidence)
+        desc = f"low-confidence {o.cls.value} id={o.id} (confidence {o.confidence:.2f})"
+        return Decision(True, True, desc)
+
+
+class PCSETPolicy(Policy):
+    """EAMP: the gate's raw bit through the m-of-K temporal filter (eq. 6-8)."""
+
+    name = "pcset"
+    needs_frames = True
+
+    def __init__(self, gate: GateBackend, k: int = 3, m: int = 2) -> None:
+        self.gate = gate
+        self.backend_name = gate.name
+        self.filter = TemporalFilter(k, m)
+        self._last_desc = ""
+
+    async def evaluate(self, clip: Clip) -> Decision:
+        res = await self.gate.evaluate(clip)
+        filtered = self.filter.update(res.bit)
+        if res.bit:
+            self._last_desc = res.description
+        desc = res.description if res.bit else (self._last_desc if filtered else "")
+        if not filtered:
+            self._last_desc = ""
+        return Decision(res.bit, filtered, desc)
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self._last_desc = ""
+
+    async def aclose(self) -> None:
+        await self.gate.aclose()
+
+
+def _pcset(s: TriggerSettings) -> Policy:
+    from services.trigger.backends import build_backend
+
+    return PCSETPolicy(build_backend(s.backend, s), s.k, s.m)
+
+
+POLICIES: dict[str, Callable[[TriggerSettings], Policy]] = {
+    "none": lambda s: NonePolicy(),
+    "periodic": lambda s: PeriodicPolicy(s.period_s),
+    "confidence": lambda s: ConfidencePolicy(s.confidence_threshold),
+    "pcset": _pcset,
+}
+
+
+class UnknownPolicyError(ValueError):
+    pass
+
+
+def build_policy(settings: TriggerSettings) -> Policy:
+    factory = POLICIES.get(settings.policy)
+    if factory is None:
+        raise UnknownPolicyError(
+            f"unknown policy {settings.policy!r} (EAMP_TRIGGER_POLICY); known: {sorted(POLICIES)}"
+        )
+    return factory(settings)

@@ -1,0 +1,134 @@
+"""Each coordination policy on a scripted object stream, through the engine."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.trigger.backends.base import GateBackend, GateResult
+from services.trigger.clip import Clip, decode_frame
+from services.trigger.engine import TriggerEngine
+from services.trigger.latency import LatencyProfile
+from services.trigger.policies import (
+    POLICIES,
+    ConfidencePolicy,
+    NonePolicy,
+    PCSETPolicy,
+    PeriodicPolicy,
+    Policy,
+    UnknownPolicyError,
+    build_policy,
+)
+from services.trigger.settings import TriggerSettings
+from shared.messages import ObjectClass
+from tests.trigger.helpers import DT_S, ego, jpeg_frame, obj, objects
+
+
+class ScriptedGate(GateBackend):
+    """A gate whose raw bits follow a script indexed by evaluation (a test double of the
+    *model*, so the policy and filter logic under test are the real ones)."""
+
+    name = "scripted"
+
+    def __init__(self, bits: str) -> None:
+        super().__init__()
+        self.bits = bits
+        self.n = 0
+
+    async def evaluate(self, clip: Clip) -> GateResult:
+        bit = self.bits[self.n] == "1"
+        self.n += 1
+        return GateResult(bit, "scripted anomaly" if bit else "")
+
+
+def stream(tick: int):
+    """An unknown low-confidence obstacle is in view from tick 40 to tick 80."""
+    objs = [obj(1, 0.95)]
+    if 40 <= tick < 80:
+        objs.append(obj(2, 0.45, x_m=15.0, cls=ObjectClass.UNKNOWN))
+    return objects(tick, *objs)
+
+
+async def run(policy: Policy, ticks: int = 200, latency: str = "paper"):
+    eng = TriggerEngine(policy, LatencyProfile.parse(latency), rate_hz=3.0, clip_stride_ticks=3)
+    eng.reset("ep")
+    events = []
+    for t in range(ticks):
+        eng.add_frame(decode_frame(jpeg_frame(t)))
+        eng.add_objects(stream(t))
+        eng.add_ego(ego(t))
+        events += await eng.step(t, t * DT_S)
+    return eng, events
+
+
+async def test_none_never_triggers_but_publishes_every_evaluation() -> None:
+    eng, events = await run(NonePolicy())
+    assert len(events) == len(range(0, 200, 7))
+    assert not any(e.raw or e.filtered for e in events)
+    assert [e.eval_id for e in events] == list(range(len(events)))
+    assert eng.published == len(events)
+    assert all(e.policy == "none" and e.latency_ms == 333.0 for e in events)
+
+
+async def test_periodic_fires_every_period() -> None:
+    _, events = await run(PeriodicPolicy(period_s=2.0), ticks=201)
+    fired = [round(e.sim_time_s, 2) for e in events if e.filtered]
+    # evaluations are every 0.35 s (ticks 0, 7, ..., 196); the first one at or after
+    # 0, 2, 4, 6 and 8 s fires
+    assert fired == [0.0, 2.1, 4.2, 6.3, 8.05]
+    assert all(e.raw == e.filtered for e in events)
+
+
+async def test_confidence_triggers_while_a_low_confidence_object_is_seen() -> None:
+    _, events = await run(ConfidencePolicy(0.8))
+    on = [e for e in events if e.filtered]
+    assert on and all(40 * DT_S <= e.sim_time_s < 80 * DT_S for e in on)
+    assert len(on) == len([t for t in range(0, 200, 7) if 40 <= t < 80])
+    assert "unknown id=2" in on[0].description
+    _, none = await run(ConfidencePolicy(0.4))  # C below every confidence: never
+    assert not any(e.filtered for e in none)
+
+
+async def test_pcset_filters_the_gate_bits() -> None:
+    bits = "0100110111000" + "0" * 20
+    pol = PCSETPolicy(ScriptedGate(bits), k=3, m=2)
+    _, events = await run(pol, ticks=7 * len(bits))
+    assert "".join("1" if e.raw else "0" for e in events) == bits[: len(events)]
+    filt = "".join("1" if e.filtered else "0" for e in events)
+    assert filt[:13] == "0000011111100"
+    assert all(e.backend == "scripted" for e in events)
+    held = [e for e in events if e.filtered and not e.raw]
+    assert held and all(e.description == "scripted anomaly" for e in held)
+
+
+async def test_measured_latency_is_wall_time() -> None:
+    ticks = iter(range(10**6))
+    eng = TriggerEngine(
+        NonePolicy(), LatencyProfile.parse("measured"), clock=lambda: next(ticks) * 0.010
+    )
+    eng.reset()
+    eng.add_objects(stream(0))
+    (ev,) = await eng.step(0, 0.0)
+    assert ev.latency_ms == pytest.approx(10.0)
+
+
+def test_registry_lists_known_names() -> None:
+    assert set(POLICIES) == {"none", "periodic", "confidence", "pcset"}
+    with pytest.raises(UnknownPolicyError, match=r"known:.*confidence"):
+        build_policy(TriggerSettings(policy="magic"))
+    assert isinstance(build_policy(TriggerSettings(policy="periodic", period_s=3)), PeriodicPolicy)
+
+
+def test_settings_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("EAMP_TRIGGER_K", "5")
+    monkeypatch.setenv("EAMP_TRIGGER_M", "3")
+    monkeypatch.setenv("EAMP_TRIGGER_KINDS", "hard_brake,jaywalk")
+    monkeypatch.setenv("EAMP_TRIGGER_LATENCY", "paper")
+    s = TriggerSettings()
+    assert (s.k, s.m, [k.value for k in s.kinds]) == (5, 3, ["hard_brake", "jaywalk"])
+    monkeypatch.setenv("EAMP_TRIGGER_M", "6")
+    with pytest.raises(ValueError, match="EAMP_TRIGGER_M"):
+        TriggerSettings()
+    monkeypatch.setenv("EAMP_TRIGGER_M", "1")
+    monkeypatch.setenv("EAMP_TRIGGER_LATENCY", "soon")
+    with pytest.raises(ValueError, match="latency"):
+        TriggerSettings()
