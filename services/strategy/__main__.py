@@ -1,0 +1,100 @@
+"""``python -m services.strategy``: the REST server and the Zenoh node in one event loop."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from pathlib import Path
+from typing import Any
+
+import typer
+
+cli = typer.Typer(add_completion=False, help=__doc__)
+log = logging.getLogger("eamp.strategy")
+
+
+async def serve_all(settings: Any, bus: Any, stop: asyncio.Event) -> None:
+    """Serve HTTP (and, with a bus, the node) until ``stop`` is set or the server exits."""
+    from services.strategy.engine import StrategyEngine
+    from services.strategy.main import create_app
+    from services.strategy.node import StrategyNode
+    from services.strategy.server import make_server
+
+    engine = StrategyEngine(settings)
+    app = create_app(settings, engine)
+    server = make_server(app, settings.host, settings.port, settings.log_level)
+    node_task = None
+    if bus is not None:
+        node = StrategyNode(bus, engine, settings)
+        node_task = asyncio.create_task(node.run(stop))
+    server_task = asyncio.create_task(server.serve())
+    stopper = asyncio.create_task(stop.wait())
+    await asyncio.wait({server_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+    server.should_exit = True
+    stop.set()
+    await server_task
+    if node_task is not None:
+        await node_task
+
+
+def _run_without_bus(settings: Any) -> int:
+    from shared.runtime import setup_logging
+
+    setup_logging(settings.log_level)
+
+    async def amain() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await serve_all(settings, None, stop)
+
+    asyncio.run(amain())
+    return 0
+
+
+@cli.command()
+def main(
+    host: str = typer.Option(None, help="HTTP bind address (default 127.0.0.1)."),
+    port: int = typer.Option(None, help="HTTP port (default 8000)."),
+    backend: str = typer.Option(None, help="Backend: compact, hf-lora or teacher."),
+    fallback: str = typer.Option(None, help="A backend name, 'keep' or 'none'."),
+    checkpoint: Path = typer.Option(None, help="compact: student checkpoint file."),
+    model_path: Path = typer.Option(None, help="hf-lora: local VLM directory."),
+    adapter_path: Path = typer.Option(None, help="hf-lora: PEFT adapter directory."),
+    latency_profile: str = typer.Option(None, help="measured or paper."),
+    bus: bool = typer.Option(True, "--bus/--no-bus", help="Run the Zenoh node (default on)."),
+    log_level: str = typer.Option(None, help="Log level (default INFO)."),
+) -> None:
+    """Serve POST /v1/strategy and answer trigger edges on the bus.
+
+    Every option is also an EAMP_STRATEGY_* variable (EAMP_API_TOKEN for the bearer token);
+    options given here win.
+    """
+    from services.strategy.config import Settings
+    from shared.runtime import run_service
+
+    overrides = {
+        "host": host,
+        "port": port,
+        "backend": backend,
+        "fallback": fallback,
+        "checkpoint_path": checkpoint,
+        "model_path": model_path,
+        "adapter_path": adapter_path,
+        "latency_profile": latency_profile,
+        "log_level": log_level,
+    }
+    settings = Settings(**{k: v for k, v in overrides.items() if v is not None}, bus=bus)
+    if not settings.bus:
+        raise typer.Exit(_run_without_bus(settings))
+
+    async def service_main(b: Any, stop: asyncio.Event) -> None:
+        await serve_all(settings, b, stop)
+
+    raise typer.Exit(run_service("strategy", settings.zenoh, service_main, settings.log_level))
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,59 @@
+"""``compact``: the distilled torch student (services/strategy/student.py) from a checkpoint."""
+
+from __future__ import annotations
+
+import math
+
+from services.strategy.backends import register
+from services.strategy.backends.base import (
+    BackendAnswer,
+    BackendError,
+    BackendNotLoadedError,
+    StrategyInput,
+    ThreadedBackend,
+)
+from shared.messages import Strategy
+
+
+@register
+class CompactBackend(ThreadedBackend):
+    name = "compact"
+    kind = "student"
+    description = "small torch student: image + ego state -> distribution over S"
+
+    def load_sync(self) -> None:
+        import torch
+
+        from services.strategy import student
+
+        torch.set_num_threads(self.ctx.settings.torch_threads)
+        path = self.ctx.settings.checkpoint_path
+        try:
+            self.loaded_student = student.load_checkpoint(path)
+        except student.CheckpointError as exc:
+            raise BackendNotLoadedError(
+                f"no student is loaded: {exc}. Train one (`eamp train student --kind compact`) "
+                "or set EAMP_STRATEGY_CHECKPOINT_PATH"
+            ) from exc
+        meta = self.loaded_student.meta
+        self.model_name = str(meta.get("name", f"student:{path.name}"))
+        self._student = student
+
+    def decide_sync(self, inp: StrategyInput) -> BackendAnswer:
+        st = self._student
+        loaded = self.loaded_student
+        img, ego = st.preprocess(inp.image.image, inp.ego, loaded.config)
+        probs = loaded.model.predict_proba(img[None], ego[None])[0]
+        dist = st.distribution(probs)
+        if not all(math.isfinite(p) for p in dist.values()):
+            raise BackendError("student produced non-finite probabilities")
+        best: Strategy = max(dist, key=lambda s: dist[s])
+        top = sorted(dist.items(), key=lambda kv: -kv[1])[:3]
+        rationale = "student: " + ", ".join(f"p({s.value})={p:.2f}" for s, p in top)
+        return BackendAnswer(
+            strategy=best,
+            confidence=min(1.0, max(0.0, dist[best])),
+            rationale=rationale,
+            model=self.model_name,
+            probabilities={s.value: round(p, 6) for s, p in dist.items()},
+        )

@@ -1,0 +1,69 @@
+"""``hf-lora``: a local Qwen3-VL plus a PEFT LoRA adapter (shared.vlm.qwen), strict parsing."""
+
+from __future__ import annotations
+
+import logging
+
+from services.strategy.backends import register
+from services.strategy.backends.base import (
+    BackendAnswer,
+    BackendError,
+    BackendNotLoadedError,
+    StrategyInput,
+    ThreadedBackend,
+)
+from services.strategy.parsing import AnswerError, parse_strategy_text
+from services.strategy.prompt import WORD_ANSWER, PromptError, StrategyPrompt
+
+log = logging.getLogger("eamp.strategy.hf_lora")
+
+
+@register
+class HFLoraBackend(ThreadedBackend):
+    name = "hf-lora"
+    kind = "student"
+    description = (
+        "Qwen3-VL from a local path + PEFT LoRA adapter, prompted with the strategy prompt"
+    )
+
+    def load_sync(self) -> None:
+        s = self.ctx.settings
+        if s.model_path is None:
+            raise BackendNotLoadedError("hf-lora needs a model path: set EAMP_STRATEGY_MODEL_PATH")
+        try:
+            self.prompt = StrategyPrompt.load(s.prompt_path)
+        except PromptError as exc:
+            raise BackendNotLoadedError(str(exc)) from exc
+        import torch
+
+        from shared.vlm.errors import VLMError
+        from shared.vlm.qwen import QwenVL
+
+        torch.set_num_threads(s.torch_threads)
+        try:
+            self.vlm = QwenVL.load(s.model_path, adapter_path=s.adapter_path)
+        except (VLMError, OSError, ValueError) as exc:
+            raise BackendNotLoadedError(f"hf-lora could not load {s.model_path}: {exc}") from exc
+        adapter = f"+{s.adapter_path.name}" if s.adapter_path else ""
+        self.model_name = f"{s.model_path.name}{adapter}"
+
+    def decide_sync(self, inp: StrategyInput) -> BackendAnswer:
+        from shared.vlm.errors import VLMError
+
+        text = self.prompt.render(inp.ego, inp.description, WORD_ANSWER)
+        images = [c.image for c in inp.clip] or [inp.image.image]
+        try:
+            raw = self.vlm.generate(images, text, max_new_tokens=self.ctx.settings.max_new_tokens)
+        except VLMError as exc:
+            raise BackendError(f"hf-lora generation failed: {exc}") from exc
+        try:
+            parsed = parse_strategy_text(raw)
+        except AnswerError as exc:
+            log.warning("hf-lora answer rejected: %s", exc, extra={"fields": {"raw": raw[:300]}})
+            raise BackendError(f"hf-lora answer rejected: {exc}") from exc
+        return BackendAnswer(
+            strategy=parsed.strategy,
+            confidence=1.0 if parsed.confidence is None else parsed.confidence,
+            rationale=f"hf-lora answered {raw.strip()[:80]!r}",
+            model=self.model_name,
+        )

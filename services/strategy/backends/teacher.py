@@ -1,0 +1,134 @@
+"""``teacher``: proxy to a cloud VLM (Gemini generateContent or any OpenAI-compatible server).
+
+The answer must be JSON whose ``strategy`` is one of S (the schema says so too); anything else
+is rejected as a BackendError so the service's fallback policy decides. The API key lives
+only inside the shared.vlm client; it is never logged or echoed.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+
+from services.strategy.backends import register
+from services.strategy.backends.base import (
+    Backend,
+    BackendAnswer,
+    BackendError,
+    BackendNotLoadedError,
+    StrategyInput,
+)
+from services.strategy.parsing import AnswerError, parse_strategy_json
+from services.strategy.prompt import JSON_ANSWER, PromptError, StrategyPrompt
+from shared.messages import STRATEGIES
+
+log = logging.getLogger("eamp.strategy.teacher")
+
+SYSTEM = "You are a careful driving-strategy expert. Answer only in the requested JSON format."
+
+
+def answer_schema(provider: str) -> dict:
+    """JSON schema of the answer; ``strategy`` is an enum of S."""
+    props = {
+        "strategy": {"type": "string", "enum": [s.value for s in STRATEGIES]},
+        "confidence": {"type": "number"},
+        "rationale": {"type": "string"},
+    }
+    if provider == "gemini":
+        return {
+            "type": "object",
+            "properties": props,
+            "required": ["strategy", "confidence", "rationale"],
+            "propertyOrdering": ["strategy", "confidence", "rationale"],
+        }
+    return {
+        "title": "strategy_decision",
+        "type": "object",
+        "properties": props,
+        "required": ["strategy", "confidence", "rationale"],
+        "additionalProperties": False,
+    }
+
+
+def _jpeg(data: bytes, mime: str, image) -> bytes:
+    """The teacher clients send image/jpeg: re-encode PNG input."""
+    if mime == "image/jpeg":
+        return data
+    buf = io.BytesIO()
+    image.save(buf, format="JPEG", quality=92)
+    return buf.getvalue()
+
+
+@register
+class TeacherBackend(Backend):
+    name = "teacher"
+    kind = "teacher"
+    description = "cloud teacher proxy: Gemini generateContent or an OpenAI-compatible server"
+
+    async def load(self) -> None:
+        t = self.ctx.settings.teacher
+        if self.ctx.http is None:
+            raise BackendNotLoadedError(
+                "teacher backend needs an HTTP client (service not started)"
+            )
+        if not t.base_url or not t.model:
+            raise BackendNotLoadedError(
+                "teacher needs EAMP_STRATEGY_TEACHER__BASE_URL and EAMP_STRATEGY_TEACHER__MODEL"
+            )
+        try:
+            self.prompt = StrategyPrompt.load(self.ctx.settings.prompt_path)
+        except PromptError as exc:
+            raise BackendNotLoadedError(str(exc)) from exc
+        key = t.api_key.get_secret_value() or None
+        common = dict(
+            model=t.model,
+            api_key=key,
+            http=self.ctx.http,
+            timeout_s=t.timeout_s,
+            retries=t.retries,
+            backoff_s=t.backoff_s,
+        )
+        if t.provider == "gemini":
+            from shared.vlm.gemini import GeminiClient
+
+            self.client = GeminiClient(t.base_url, **common)
+        else:
+            from shared.vlm.openai_chat import OpenAIChatClient
+
+            self.client = OpenAIChatClient(t.base_url, **common)
+        self.provider = t.provider
+        self.schema = answer_schema(t.provider)
+        self.model_name = f"{t.provider}:{t.model}"
+
+    async def decide(self, inp: StrategyInput) -> BackendAnswer:
+        from shared.vlm.errors import VLMError
+
+        text = self.prompt.render(inp.ego, inp.description, JSON_ANSWER)
+        frames = list(inp.clip) or [inp.image]
+        images = [_jpeg(f.data, f.mime, f.image) for f in frames]
+        try:
+            if self.provider == "gemini":
+                raw = await self.client.generate(
+                    text, images, system=SYSTEM, response_schema=self.schema
+                )
+            else:
+                raw = await self.client.complete(
+                    text,
+                    images,
+                    system=SYSTEM,
+                    json_schema=self.schema,
+                    max_tokens=self.ctx.settings.teacher.max_tokens,
+                )
+        except VLMError as exc:
+            raise BackendError(f"teacher {self.model_name} failed: {exc}") from exc
+        try:
+            parsed = parse_strategy_json(raw)
+        except AnswerError as exc:
+            log.warning("teacher answer rejected: %s", exc)
+            raise BackendError(f"teacher {self.model_name} answer rejected: {exc}") from exc
+        return BackendAnswer(
+            strategy=parsed.strategy,
+            confidence=1.0 if parsed.confidence is None else parsed.confidence,
+            rationale=parsed.rationale,
+            model=self.model_name,
+        )

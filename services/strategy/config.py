@@ -1,0 +1,107 @@
+"""Settings of the strategy service (env prefix ``EAMP_STRATEGY_``; token: ``EAMP_API_TOKEN``).
+
+Built at the entry point (or by a test) and handed to :func:`services.strategy.main.create_app`;
+nothing reads the environment at import time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, SecretStr, field_validator
+from pydantic_settings import SettingsConfigDict
+
+from shared.settings import ServiceSettings
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+DEFAULT_CHECKPOINT = PACKAGE_DIR / "checkpoints" / "compact_student.pt"
+DEFAULT_PROMPT = PACKAGE_DIR / "prompts" / "strategy.txt"
+
+
+class LatencyProfile(BaseModel):
+    """Fixed latencies per backend kind (ms); ``measured`` uses real wall time instead."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    student_ms: float = Field(default=1701.0, ge=0.0)
+    teacher_ms: float = Field(default=11569.0, ge=0.0)
+
+
+class TeacherSettings(BaseModel):
+    """The cloud teacher proxy (``teacher`` backend)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    provider: Literal["gemini", "openai"] = "gemini"
+    base_url: str = "https://generativelanguage.googleapis.com"
+    model: str = "gemini-3.0-flash"
+    api_key: SecretStr = SecretStr("")
+    timeout_s: float = Field(default=20.0, gt=0.0)
+    retries: int = Field(default=2, ge=0, le=10)
+    backoff_s: float = Field(default=0.5, ge=0.0)
+    max_tokens: int = Field(default=256, ge=16)
+
+
+class Settings(ServiceSettings):
+    """Everything the service reads; every field is an ``EAMP_STRATEGY_<NAME>`` variable."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="EAMP_STRATEGY_", env_nested_delimiter="__", extra="ignore"
+    )
+
+    backend: str = Field(default="compact", description="selected backend (registry name)")
+    fallback: str = Field(
+        default="keep",
+        description="when the backend fails to answer: another backend's name, 'keep' (the "
+        "current strategy) or 'none' (an error)",
+    )
+    preload: list[str] = Field(
+        default_factory=list, description="extra backends loaded at start-up for overrides"
+    )
+    checkpoint_path: Path = DEFAULT_CHECKPOINT
+    model_path: Path | None = Field(default=None, description="hf-lora: local VLM directory")
+    adapter_path: Path | None = Field(default=None, description="hf-lora: PEFT adapter directory")
+    prompt_path: Path = DEFAULT_PROMPT
+    max_new_tokens: int = Field(default=16, ge=1, le=512)
+    teacher: TeacherSettings = Field(default_factory=TeacherSettings)
+    latency_profile: Literal["measured", "paper"] = "measured"
+    paper_latency: LatencyProfile = Field(default_factory=LatencyProfile)
+    torch_threads: int = Field(default=1, ge=1, le=64)
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)
+    image_min_px: int = Field(default=16, ge=1)
+    image_max_px: int = Field(default=4096, ge=16)
+    api_token: SecretStr | None = Field(
+        default=None,
+        validation_alias=AliasChoices("EAMP_API_TOKEN", "api_token"),
+        description="when set, /v1/* and /metrics need 'Authorization: Bearer <token>'",
+    )
+
+    bus: bool = Field(default=True, description="run the Zenoh node beside the HTTP server")
+    mode: Literal["auto", "lockstep", "realtime"] = Field(
+        default="auto", description="auto follows WorldTick.mode (lockstep until one is seen)"
+    )
+    wait_timeout_s: float = Field(
+        default=5.0, gt=0.0, description="lockstep: wall time to wait for a tick's inputs"
+    )
+
+    @field_validator("backend", "fallback")
+    @classmethod
+    def _lower(cls, v: str) -> str:
+        return v.strip().lower()
+
+    @field_validator("api_token")
+    @classmethod
+    def _empty_token_is_none(cls, v: SecretStr | None) -> SecretStr | None:
+        return None if v is None or not v.get_secret_value() else v
+
+    def backends_to_load(self) -> list[str]:
+        """Selected backend, the fallback backend (if a name) and the preloads, in order."""
+        names = [self.backend]
+        if self.fallback not in ("keep", "none"):
+            names.append(self.fallback)
+        names.extend(p.strip().lower() for p in self.preload)
+        return list(dict.fromkeys(names))

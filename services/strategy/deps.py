@@ -1,0 +1,43 @@
+"""FastAPI dependencies: settings, the engine, and the optional bearer-token check."""
+
+from __future__ import annotations
+
+import secrets
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from services.strategy.config import Settings
+from services.strategy.engine import StrategyEngine
+
+_bearer = HTTPBearer(auto_error=False, description="EAMP_API_TOKEN, when the service sets one")
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_engine(request: Request) -> StrategyEngine:
+    return request.app.state.engine
+
+
+def require_token(
+    settings: Settings = Depends(get_settings),
+    creds: HTTPAuthorizationCredentials | None = Depends(_bearer),
+) -> None:
+    """No-op without a configured token; otherwise 401 unless the bearer token matches."""
+    token = settings.api_token
+    if token is None:
+        return
+    if creds is None or creds.scheme.lower() != "bearer":
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "missing bearer token: send 'Authorization: Bearer <EAMP_API_TOKEN>'",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    if not secrets.compare_digest(creds.credentials.encode(), token.get_secret_value().encode()):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "invalid bearer token",
+            headers={"WWW-Authenticate": "Bearer"},
+        )

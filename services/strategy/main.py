@@ -1,0 +1,45 @@
+"""Assembles the FastAPI app; the lifespan loads the backends (never at import)."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+
+from services.strategy import errors
+from services.strategy.config import Settings
+from services.strategy.engine import StrategyEngine
+from services.strategy.middleware import BodySizeLimit
+from services.strategy.routes import health, metrics, strategy
+
+
+def create_app(
+    settings: Settings | None = None, engine: StrategyEngine | None = None, http: Any = None
+) -> FastAPI:
+    """The strategy service app; pass ``engine`` to share it with the Zenoh node."""
+    settings = settings or Settings()
+    engine = engine or StrategyEngine(settings, http=http)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await engine.start()
+        try:
+            yield
+        finally:
+            await engine.stop()
+
+    app = FastAPI(
+        title="EAMP strategy service",
+        version="1",
+        description="Picks one strategy s in S (eq. 9) from an image and the ego state.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.engine = engine
+    errors.install(app)
+    app.include_router(strategy.router)
+    app.include_router(health.router)
+    app.include_router(metrics.router)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    return app

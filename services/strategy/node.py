@@ -1,0 +1,260 @@
+"""Zenoh wiring of the strategy service: trigger edges in, StrategyDecision + lockstep acks out,
+and the ``strategy/query`` queryable. Decisions come from the same engine as REST.
+
+Lockstep (see the team protocol): on the trigger's ack for tick k, wait until all the trigger
+events it counted have arrived, apply them to the :class:`EdgeTracker`, answer every edge that is
+due at tick k's sim time with tick k's frame and ego state, then ack tick k with the number of
+decisions published this episode. Realtime: an edge is answered when its event arrives, with the
+newest frame and ego state.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+from services.strategy.backends import BackendNotLoadedError, StrategyInput, UnknownBackendError
+from services.strategy.config import Settings
+from services.strategy.edges import Edge, EdgeTracker
+from services.strategy.engine import AnswerFailedError, StrategyEngine
+from services.strategy.images import ImageError, SizeLimits, decode_frame
+from shared.bus import Bus
+from shared.messages import (
+    CameraFrame,
+    EgoState,
+    LockstepAck,
+    StrategyDecision,
+    StrategyQuery,
+    TriggerEvent,
+    WorldTick,
+)
+from shared.runtime import log_event
+
+log = logging.getLogger("eamp.strategy.node")
+KEEP_TICKS = 256
+
+
+class StrategyNode:
+    def __init__(self, bus: Bus, engine: StrategyEngine, settings: Settings) -> None:
+        self.bus = bus
+        self.engine = engine
+        self.settings = settings
+        self.keys = bus.keys
+        self.limits = SizeLimits(settings.image_min_px, settings.image_max_px)
+        self.tracker = EdgeTracker()
+        self.frames: OrderedDict[int, CameraFrame] = OrderedDict()
+        self.egos: OrderedDict[int, EgoState] = OrderedDict()
+        self.tick_times: OrderedDict[int, float] = OrderedDict()
+        self.world_mode: str | None = None
+        self.events: list[TriggerEvent] = []
+        self.fed = 0  # events already given to the tracker
+        self.published = 0  # decisions this episode
+        self.skipped = 0  # edges that could not be answered
+        self.episode_id: str | None = None
+        self._changed = asyncio.Condition()
+        self._realtime_q: asyncio.Queue[Edge] = asyncio.Queue()
+
+    # --- helpers -------------------------------------------------------------------------
+    @property
+    def realtime(self) -> bool:
+        if self.settings.mode != "auto":
+            return self.settings.mode == "realtime"
+        return self.world_mode == "realtime"
+
+    async def _notify(self) -> None:
+        async with self._changed:
+            self._changed.notify_all()
+
+    async def _wait(self, pred: Callable[[], bool], what: str) -> bool:
+        try:
+            async with self._changed:
+                await asyncio.wait_for(
+                    self._changed.wait_for(pred), timeout=self.settings.wait_timeout_s
+                )
+            return True
+        except TimeoutError:
+            log.warning("lockstep: gave up waiting for %s", what)
+            return False
+
+    @staticmethod
+    def _keep(store: OrderedDict, tick: int, value: Any) -> None:
+        store[tick] = value
+        while len(store) > KEEP_TICKS:
+            store.popitem(last=False)
+
+    async def _collect(self, sub, sink: Callable[[Any], None]) -> None:
+        async for msg in sub:
+            sink(msg)
+            await self._notify()
+
+    # --- inputs --------------------------------------------------------------------------
+    def _on_tick(self, t: WorldTick) -> None:
+        self._keep(self.tick_times, t.tick, t.sim_time_s)
+        self.world_mode = t.mode
+
+    def _on_event(self, ev: TriggerEvent) -> None:
+        self.events.append(ev)
+        if self.realtime:
+            self.fed = len(self.events)
+            for edge in self.tracker.observe([ev]):
+                self._realtime_q.put_nowait(edge)
+
+    def _new_episode(self, episode_id: str) -> None:
+        log_event(log, "new episode", episode_id=episode_id, previous=self.episode_id)
+        self.episode_id = episode_id
+        self.events = self.events[self.fed :]  # arrivals after the last handled ack
+        self.fed = 0
+        self.published = 0
+        self.tracker.reset()
+
+    # --- answering -----------------------------------------------------------------------
+    def _inputs_at(self, tick: int | None) -> tuple[CameraFrame, EgoState] | None:
+        frames = [k for k in self.frames if tick is None or k <= tick]
+        egos = [k for k in self.egos if tick is None or k <= tick]
+        if not frames or not egos:
+            return None
+        return self.frames[max(frames)], self.egos[max(egos)]
+
+    async def _answer(self, edge: Edge, frame: CameraFrame, ego: EgoState, sim_time_s: float):
+        try:
+            image = decode_frame(frame, "camera frame", self.limits)
+        except ImageError as exc:
+            self.skipped += 1
+            log.error("edge %d not answered: %s", edge.eval_id, exc)
+            return
+        inp = StrategyInput(image=image, ego=ego, description=edge.description)
+        await self.engine.wait_started()
+        try:
+            out = await self.engine.decide(inp, source="bus")
+        except (BackendNotLoadedError, AnswerFailedError, UnknownBackendError) as exc:
+            self.skipped += 1
+            log.error("edge %d not answered: %s", edge.eval_id, exc)
+            return
+        a = out.answer
+        decision = StrategyDecision(
+            sim_time_s=sim_time_s,
+            strategy=a.strategy,
+            confidence=a.confidence,
+            rationale=a.rationale,
+            backend=out.backend,
+            model=a.model,
+            latency_ms=out.latency_ms,
+            trigger_eval_id=edge.eval_id,
+            fallback=out.fallback,
+        )
+        self.bus.publish(self.keys.decision, decision)
+        self.published += 1
+        self.engine.metrics.decisions.inc()
+        log_event(
+            log,
+            "decision",
+            strategy=a.strategy.value,
+            backend=out.backend,
+            eval_id=edge.eval_id,
+            sim_time_s=sim_time_s,
+            latency_ms=out.latency_ms,
+        )
+
+    async def _lockstep(self, ack: LockstepAck) -> None:
+        if ack.episode_id != self.episode_id:
+            self._new_episode(ack.episode_id)
+        k = ack.tick
+        await self._wait(
+            lambda: len(self.events) >= ack.published, f"{ack.published} trigger events"
+        )
+        new, self.fed = self.events[self.fed :], len(self.events)
+        self.tracker.observe(new)
+        await self._wait(lambda: k in self.tick_times, f"WorldTick {k}")
+        now_s = self.tick_times.get(k, ack.sim_time_s)
+        due = self.tracker.due(now_s)
+        if due:
+            await self._wait(lambda: k in self.frames and k in self.egos, f"frame/ego of tick {k}")
+            got = self._inputs_at(k)
+            for edge in due:
+                if got is None:
+                    self.skipped += 1
+                    log.error("edge %d not answered: no frame/ego up to tick %d", edge.eval_id, k)
+                    continue
+                await self._answer(edge, got[0], got[1], now_s)
+        self.bus.publish(
+            self.keys.lockstep("strategy"),
+            LockstepAck(
+                sim_time_s=now_s,
+                service="strategy",
+                tick=k,
+                published=self.published,
+                episode_id=ack.episode_id,
+            ),
+        )
+
+    async def _lockstep_loop(self, sub) -> None:
+        async for ack in sub:
+            if self.realtime:
+                continue
+            try:
+                await self._lockstep(ack)
+            except Exception:  # one bad tick must not stop the barrier chain
+                log.exception("lockstep tick %d failed", ack.tick)
+
+    async def _realtime_loop(self) -> None:
+        while True:
+            edge = await self._realtime_q.get()
+            got = self._inputs_at(None)
+            if got is None:
+                self.skipped += 1
+                log.error("edge %d not answered: no frame/ego received yet", edge.eval_id)
+                continue
+            frame, ego = got
+            try:
+                await self._answer(edge, frame, ego, max(frame.sim_time_s, ego.sim_time_s))
+            except Exception:
+                log.exception("realtime edge %d failed", edge.eval_id)
+
+    async def _query(self, q: StrategyQuery) -> StrategyDecision:
+        image = decode_frame(q.image, "image", self.limits)
+        clip = tuple(decode_frame(f, f"clip[{i}]", self.limits) for i, f in enumerate(q.clip))
+        inp = StrategyInput(image=image, ego=q.ego, clip=clip, description=q.description)
+        out = await self.engine.decide(inp, backend=q.backend, source="query")
+        a = out.answer
+        return StrategyDecision(
+            sim_time_s=q.sim_time_s,
+            strategy=a.strategy,
+            confidence=a.confidence,
+            rationale=a.rationale,
+            backend=out.backend,
+            model=a.model,
+            latency_ms=out.latency_ms,
+            fallback=out.fallback,
+        )
+
+    # --- entry ---------------------------------------------------------------------------
+    def start(self) -> list[asyncio.Task]:
+        """Declare subscriptions and the queryable now; return the worker tasks."""
+        b, k = self.bus, self.keys
+        subs = [
+            (
+                b.subscribe(k.camera, CameraFrame, "queue", 64),
+                lambda f: self._keep(self.frames, f.tick, f),
+            ),
+            (b.subscribe(k.ego, EgoState, "queue", 64), lambda e: self._keep(self.egos, e.tick, e)),
+            (b.subscribe(k.tick, WorldTick, "queue", 64), self._on_tick),
+            (b.subscribe(k.trigger, TriggerEvent, "queue"), self._on_event),
+        ]
+        acks = b.subscribe(k.lockstep("trigger"), LockstepAck, "queue")
+        b.serve(k.strategy_query, StrategyQuery, self._query)
+        tasks = [asyncio.create_task(self._collect(s, f)) for s, f in subs]
+        tasks.append(asyncio.create_task(self._lockstep_loop(acks)))
+        tasks.append(asyncio.create_task(self._realtime_loop()))
+        return tasks
+
+    async def run(self, stop: asyncio.Event) -> None:
+        tasks = self.start()
+        try:
+            await stop.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)

@@ -1,0 +1,1 @@
+"""One router per module: strategy (``/v1``), health (``/healthz``, ``/readyz``), metrics."""

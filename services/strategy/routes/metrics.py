@@ -1,0 +1,16 @@
+"""``GET /metrics``: Prometheus text format from this instance's registry."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from services.strategy.deps import get_engine, require_token
+from services.strategy.engine import StrategyEngine
+
+router = APIRouter(tags=["metrics"], dependencies=[Depends(require_token)])
+
+
+@router.get("/metrics")
+async def metrics(engine: StrategyEngine = Depends(get_engine)) -> Response:
+    return Response(generate_latest(engine.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,91 @@
+"""``POST /v1/strategy``, ``GET /v1/strategies`` and ``GET /v1/backends``."""
+
+from __future__ import annotations
+
+import asyncio
+
+from fastapi import APIRouter, Depends
+
+from services.strategy.backends import StrategyInput, known_backends
+from services.strategy.deps import get_engine, get_settings, require_token
+from services.strategy.engine import StrategyEngine
+from services.strategy.images import SizeLimits, check_clip, decode_b64, decode_image
+from services.strategy.schemas import (
+    ErrorBody,
+    StrategyInfo,
+    StrategyRequest,
+    StrategyResponse,
+    StrategySet,
+)
+from services.strategy.strategies import MEANINGS
+
+router = APIRouter(prefix="/v1", tags=["strategy"], dependencies=[Depends(require_token)])
+
+_INLINE_DECODE_BYTES = 256 * 1024  # bigger payloads decode on a worker thread
+
+
+def _inputs(req: StrategyRequest, limits: SizeLimits) -> StrategyInput:
+    image = decode_image(decode_b64(req.image_b64, "image_b64"), "image_b64", limits)
+    clip = [
+        decode_image(decode_b64(c, f"clip_b64[{i}]"), f"clip_b64[{i}]", limits)
+        for i, c in enumerate(req.clip_b64)
+    ]
+    check_clip(image, clip, "clip_b64")
+    return StrategyInput(image=image, ego=req.ego, clip=tuple(clip), description=req.description)
+
+
+@router.post(
+    "/strategy",
+    response_model=StrategyResponse,
+    responses={
+        400: {"model": ErrorBody, "description": "bad image or unknown backend"},
+        401: {"model": ErrorBody},
+        413: {"model": ErrorBody, "description": "body over the size limit"},
+        422: {"model": ErrorBody, "description": "missing or invalid field"},
+        502: {"model": ErrorBody, "description": "backend and fallback gave no valid answer"},
+        503: {"model": ErrorBody, "description": "backend not loaded (e.g. no student)"},
+    },
+)
+async def decide_strategy(
+    req: StrategyRequest,
+    engine: StrategyEngine = Depends(get_engine),
+    settings=Depends(get_settings),
+) -> StrategyResponse:
+    """Pick one strategy s in S for the image and ego state (eq. 9)."""
+    limits = SizeLimits(settings.image_min_px, settings.image_max_px)
+    size = len(req.image_b64) + sum(len(c) for c in req.clip_b64)
+    if size > _INLINE_DECODE_BYTES:
+        inp = await asyncio.to_thread(_inputs, req, limits)
+    else:
+        inp = _inputs(req, limits)
+    out = await engine.decide(inp, backend=req.backend, source="rest")
+    a = out.answer
+    return StrategyResponse(
+        strategy=a.strategy,
+        confidence=a.confidence,
+        rationale=a.rationale,
+        backend=out.backend,
+        model=a.model,
+        latency_ms=round(out.latency_ms, 3),
+        compute_ms=round(out.compute_ms, 3),
+        requested_backend=out.requested,
+        fallback=out.fallback,
+        probabilities=a.probabilities,
+    )
+
+
+@router.get("/strategies", response_model=StrategySet)
+async def list_strategies() -> StrategySet:
+    """The strategy set S with what each MPC template means."""
+    return StrategySet(strategies=[StrategyInfo(name=s, meaning=m) for s, m in MEANINGS.items()])
+
+
+@router.get("/backends")
+async def list_backends(engine: StrategyEngine = Depends(get_engine)) -> dict:
+    """Known backend names and the state of the loaded ones."""
+    return {
+        "selected": engine.settings.backend,
+        "fallback": engine.settings.fallback,
+        "known": known_backends(),
+        "loaded": [b.status() for b in engine.backends.values()],
+    }

@@ -1,0 +1,83 @@
+"""REST request/response models (pydantic); the bus uses shared.messages directly."""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from shared.messages import EgoState, Strategy
+
+
+class StrategyRequest(BaseModel):
+    """``POST /v1/strategy``: the paper's eq. 9 inputs (I_t, x_t) plus the trigger's text."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "image_b64": "<base64 JPEG or PNG>",
+                    "ego": {
+                        "sim_time_s": 12.3,
+                        "tick": 246,
+                        "x_m": 10.0,
+                        "y_m": 2.0,
+                        "yaw_rad": 0.0,
+                        "speed_mps": 4.2,
+                    },
+                    "description": "pedestrian stepping onto the road from the right",
+                }
+            ]
+        },
+    )
+
+    image_b64: str = Field(
+        min_length=1, description="front camera image I_t: base64 JPEG or PNG (data URL ok)"
+    )
+    clip_b64: list[str] = Field(
+        default_factory=list,
+        max_length=3,
+        description="optional 3-frame clip (newest first), same size as the image; VLM "
+        "backends see it instead of the single image",
+    )
+    ego: EgoState = Field(description="ego state x_t (shared.messages.EgoState)")
+    description: str = Field(default="", max_length=4000, description="trigger anomaly text y_c")
+    backend: str | None = Field(
+        default=None, max_length=64, description="override the selected backend"
+    )
+
+    @model_validator(mode="after")
+    def _finite_ego(self) -> StrategyRequest:
+        for name, value in self.ego.model_dump().items():
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"ego.{name} must be a finite number, got {value}")
+        return self
+
+
+class StrategyResponse(BaseModel):
+    """One decision; ``fallback`` says why, when the asked backend did not answer."""
+
+    strategy: Strategy
+    confidence: float = Field(ge=0.0, le=1.0)
+    rationale: str
+    backend: str = Field(description="who answered: a backend name or 'keep'")
+    model: str
+    latency_ms: float = Field(description="by the latency profile (measured or paper)")
+    compute_ms: float = Field(description="measured wall time of this decision")
+    requested_backend: str
+    fallback: str | None = None
+    probabilities: dict[str, float] | None = None
+
+
+class StrategyInfo(BaseModel):
+    name: Strategy
+    meaning: str
+
+
+class StrategySet(BaseModel):
+    strategies: list[StrategyInfo]
+
+
+class ErrorBody(BaseModel):
+    detail: str

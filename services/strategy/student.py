@@ -1,0 +1,349 @@
+"""The compact student pi_sem (image + ego state -> distribution over S), pure torch.
+
+Shared by the ``compact`` backend and the distillation trainer so that serving and training
+can never disagree about the input preprocessing:
+
+- :func:`preprocess` / :func:`preprocess_batch` turn (PIL image, EgoState) into tensors;
+- :class:`StudentNet` maps them to logits over :data:`shared.messages.STRATEGIES` (in order);
+- :func:`train_student` minimises the NLL of eq. 13 (cross-entropy), seeded, with a
+  validation-loss early stop;
+- :func:`save_checkpoint` / :func:`load_checkpoint` write and read one self-describing file
+  (config + class order + weights + free-form JSON metadata), loaded with ``weights_only``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from PIL import Image
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from torch import nn
+
+from shared.messages import STRATEGIES, EgoState, Strategy
+
+CHECKPOINT_FORMAT = "eamp.student"
+CHECKPOINT_VERSION = 1
+CLASSES: tuple[str, ...] = tuple(s.value for s in STRATEGIES)
+
+# name -> (EgoState attribute, scale): features are attribute / scale, clipped to +-5.
+EGO_FEATURES: dict[str, tuple[str, float]] = {
+    "speed": ("speed_mps", 10.0),
+    "accel": ("accel_mps2", 5.0),
+    "steer": ("steer_rad", 0.5),
+}
+_MEAN, _STD = 0.5, 0.25
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, unreadable or incompatible; the message says which."""
+
+
+class StudentConfig(BaseModel):
+    """Architecture and preprocessing of one student; stored inside every checkpoint."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    version: Literal[1] = 1
+    image_width: int = Field(default=96, ge=16, le=512)
+    image_height: int = Field(default=72, ge=16, le=512)
+    channels: tuple[int, int, int] = (16, 32, 64)
+    grid_hw: tuple[int, int] = Field(default=(3, 4), description="spatial grid kept for the head")
+    hidden: int = Field(default=64, ge=4)
+    ego_features: tuple[str, ...] = tuple(EGO_FEATURES)
+    dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
+
+
+# --- preprocessing ------------------------------------------------------------------------
+def image_array(image: Image.Image, config: StudentConfig) -> np.ndarray:
+    """RGB, resized (bilinear) to the config's size, normalised, channels first, float32."""
+    img = image.convert("RGB")
+    if img.size != (config.image_width, config.image_height):
+        img = img.resize((config.image_width, config.image_height), Image.Resampling.BILINEAR)
+    arr = np.asarray(img, dtype=np.float32) / 255.0
+    return ((arr - _MEAN) / _STD).transpose(2, 0, 1).copy()
+
+
+def ego_array(ego: EgoState, config: StudentConfig) -> np.ndarray:
+    """The ego features named in the config, scaled; non-finite values become 0."""
+    out = []
+    for name in config.ego_features:
+        attr, scale = EGO_FEATURES[name]
+        out.append(float(getattr(ego, attr)) / scale)
+    arr = np.nan_to_num(np.asarray(out, dtype=np.float32), nan=0.0, posinf=5.0, neginf=-5.0)
+    return np.clip(arr, -5.0, 5.0)
+
+
+def preprocess(
+    image: Image.Image, ego: EgoState, config: StudentConfig | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One sample: (image [3, H, W], ego [E]) float32 tensors."""
+    config = config or StudentConfig()
+    return torch.from_numpy(image_array(image, config)), torch.from_numpy(ego_array(ego, config))
+
+
+def preprocess_batch(
+    images: Sequence[Image.Image], egos: Sequence[EgoState], config: StudentConfig | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch: (images [B, 3, H, W], ego [B, E])."""
+    config = config or StudentConfig()
+    if len(images) != len(egos):
+        raise ValueError(f"{len(images)} images but {len(egos)} ego states")
+    imgs = np.stack([image_array(i, config) for i in images])
+    ego = np.stack([ego_array(e, config) for e in egos])
+    return torch.from_numpy(imgs), torch.from_numpy(ego)
+
+
+# --- model ---------------------------------------------------------------------------------
+class StudentNet(nn.Module):
+    """Three strided conv blocks, a coarse spatial grid (keeps *where* things are), ego MLP."""
+
+    def __init__(self, config: StudentConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or StudentConfig()
+        c1, c2, c3 = self.config.channels
+        gh, gw = self.config.grid_hw
+        self.features = nn.Sequential(
+            nn.Conv2d(3, c1, 5, stride=2, padding=2),
+            nn.BatchNorm2d(c1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+            nn.BatchNorm2d(c2),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c2, c3, 3, stride=2, padding=1),
+            nn.BatchNorm2d(c3),
+            nn.ReLU(inplace=True),
+            nn.AdaptiveAvgPool2d((gh, gw)),
+            nn.Flatten(),
+        )
+        n_ego = len(self.config.ego_features)
+        self.ego = nn.Sequential(nn.Linear(n_ego, 16), nn.ReLU(inplace=True))
+        self.head = nn.Sequential(
+            nn.Dropout(self.config.dropout),
+            nn.Linear(c3 * gh * gw + 16, self.config.hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(self.config.hidden, len(CLASSES)),
+        )
+
+    def forward(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """Logits [B, |S|] in the order of :data:`CLASSES`."""
+        return self.head(torch.cat([self.features(images), self.ego(ego)], dim=1))
+
+    @torch.inference_mode()
+    def predict_proba(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """pi_sem(s | I, x) for a batch, in eval mode."""
+        was_training = self.training
+        self.eval()
+        try:
+            return torch.softmax(self(images, ego), dim=1)
+        finally:
+            self.train(was_training)
+
+
+def distribution(probs: torch.Tensor) -> dict[Strategy, float]:
+    """One row of probabilities as {strategy: p}."""
+    return {Strategy(c): float(p) for c, p in zip(CLASSES, probs.tolist(), strict=True)}
+
+
+# --- checkpoints ---------------------------------------------------------------------------
+@dataclass
+class LoadedStudent:
+    model: StudentNet
+    config: StudentConfig
+    meta: dict[str, Any]
+    path: Path
+
+
+def save_checkpoint(
+    path: str | Path, model: StudentNet, meta: dict[str, Any] | None = None
+) -> Path:
+    """Write config, class order, weights and JSON-serialisable ``meta`` to one file."""
+    meta = dict(meta or {})
+    try:
+        json.dumps(meta)
+    except TypeError as exc:
+        raise ValueError(f"checkpoint meta must be JSON-serialisable: {exc}") from exc
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "config": model.config.model_dump(mode="json"),
+        "classes": list(CLASSES),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta_json": json.dumps(meta, sort_keys=True),
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> LoadedStudent:
+    """Read a checkpoint written by :func:`save_checkpoint`; the model is in eval mode."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no student checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not an EAMP student checkpoint")
+    if payload.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format {payload.get('format_version')}, this code reads "
+            f"{CHECKPOINT_VERSION}"
+        )
+    if tuple(payload.get("classes", ())) != CLASSES:
+        raise CheckpointError(
+            f"{path}: trained for strategies {payload.get('classes')}, "
+            f"this code has {list(CLASSES)}"
+        )
+    try:
+        config = StudentConfig.model_validate(payload["config"])
+    except (ValidationError, KeyError) as exc:
+        raise CheckpointError(f"{path}: bad student config ({exc})") from exc
+    model = StudentNet(config)
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except (RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit the config ({exc})") from exc
+    model.eval()
+    return LoadedStudent(model, config, json.loads(payload.get("meta_json", "{}")), path)
+
+
+# --- training ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StudentSample:
+    """One verified training example (I, x, s) of D_pv."""
+
+    image: Image.Image
+    ego: EgoState
+    strategy: Strategy
+
+
+@dataclass
+class EpochStats:
+    epoch: int
+    train_loss: float
+    val_loss: float | None
+    val_acc: float | None
+
+
+@dataclass
+class TrainResult:
+    model: StudentNet
+    history: list[EpochStats] = field(default_factory=list)
+    best_epoch: int = 0
+    best_val_loss: float | None = None
+
+
+def _tensors(samples: Sequence[StudentSample], config: StudentConfig):
+    imgs, ego = preprocess_batch([s.image for s in samples], [s.ego for s in samples], config)
+    labels = torch.tensor([CLASSES.index(Strategy(s.strategy).value) for s in samples])
+    return imgs, ego, labels
+
+
+def evaluate(
+    model: StudentNet, samples: Sequence[StudentSample], batch_size: int = 256
+) -> tuple[float, float]:
+    """(mean NLL, accuracy) of ``model`` on ``samples``."""
+    imgs, ego, labels = _tensors(samples, model.config)
+    return _evaluate_tensors(model, imgs, ego, labels, batch_size)
+
+
+def _evaluate_tensors(model, imgs, ego, labels, batch_size) -> tuple[float, float]:
+    model.eval()
+    total, correct = 0.0, 0
+    with torch.inference_mode():
+        for i in range(0, len(labels), batch_size):
+            logits = model(imgs[i : i + batch_size], ego[i : i + batch_size])
+            y = labels[i : i + batch_size]
+            total += float(nn.functional.cross_entropy(logits, y, reduction="sum"))
+            correct += int((logits.argmax(1) == y).sum())
+    return total / len(labels), correct / len(labels)
+
+
+def train_student(
+    samples: Sequence[StudentSample],
+    *,
+    val_samples: Sequence[StudentSample] | None = None,
+    config: StudentConfig | None = None,
+    epochs: int = 30,
+    batch_size: int = 32,
+    lr: float = 3e-3,
+    weight_decay: float = 1e-4,
+    patience: int = 5,
+    seed: int = 0,
+    threads: int = 1,
+    max_steps: int | None = None,
+    progress: Callable[[EpochStats], None] | None = None,
+) -> TrainResult:
+    """Fit a fresh :class:`StudentNet` by NLL (eq. 13), seeded; best-val weights are kept.
+
+    With ``val_samples`` training stops after ``patience`` epochs without a lower validation
+    loss and the best epoch's weights are returned; without, the last weights are. The same
+    samples and seed give the same weights (single-threaded CPU).
+    """
+    if not samples:
+        raise ValueError("train_student needs at least one sample")
+    config = config or StudentConfig()
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads))
+    try:
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        model = StudentNet(config)
+        imgs, ego, labels = _tensors(samples, config)
+        val = _tensors(val_samples, config) if val_samples else None
+        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+        result = TrainResult(model=model)
+        best_state: dict[str, torch.Tensor] | None = None
+        bad_epochs, steps = 0, 0
+        for epoch in range(epochs):
+            model.train()
+            order = torch.randperm(len(labels), generator=gen)
+            total = 0.0
+            for i in range(0, len(order), batch_size):
+                idx = order[i : i + batch_size]
+                if len(idx) < 2 and len(order) >= 2:
+                    continue  # batch norm needs two samples
+                loss = nn.functional.cross_entropy(model(imgs[idx], ego[idx]), labels[idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(idx)
+                steps += 1
+                if max_steps is not None and steps >= max_steps:
+                    break
+            stats = EpochStats(epoch, total / len(labels), None, None)
+            if val is not None:
+                stats.val_loss, stats.val_acc = _evaluate_tensors(model, *val, 256)
+            result.history.append(stats)
+            if progress is not None:
+                progress(stats)
+            if stats.val_loss is not None and math.isfinite(stats.val_loss):
+                if result.best_val_loss is None or stats.val_loss < result.best_val_loss:
+                    result.best_val_loss, result.best_epoch, bad_epochs = stats.val_loss, epoch, 0
+                    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+                else:
+                    bad_epochs += 1
+                    if bad_epochs >= patience:
+                        break
+            else:
+                result.best_epoch = epoch
+            if max_steps is not None and steps >= max_steps:
+                break
+        if best_state is not None:
+            model.load_state_dict(best_state)
+        model.eval()
+        return result
+    finally:
+        torch.set_num_threads(old_threads)
