@@ -33,7 +33,7 @@ def main(
     the API key only from EAMP_TRIGGER_OPENAI_API_KEY."""
     from services.trigger.node import run_trigger
     from services.trigger.settings import TriggerSettings
-    from shared.runtime import run_service
+    from shared.runtime import run_service, setup_logging
 
     overrides = {
         k_: v
@@ -55,9 +55,15 @@ def main(
         if v is not None
     }
     settings = TriggerSettings(**overrides)
+    from services.trigger.policies import build_policy
+
+    # models load before the bus session opens, so the liveliness token the world waits
+    # for only appears once the trigger can actually evaluate
+    setup_logging(settings.log_level)
+    policy = build_policy(settings)
 
     async def service(bus, stop):
-        await run_trigger(bus, stop, settings)
+        await run_trigger(bus, stop, settings, policy)
 
     raise typer.Exit(run_service("trigger", settings.zenoh, service, settings.log_level))
 

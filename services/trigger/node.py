@@ -41,6 +41,7 @@ class TriggerNode:
         self._changed = asyncio.Event()
         self._last_tick: int | None = None
         self._episode: str | None = None
+        self.ready = asyncio.Event()  # set once the subscriptions are declared
 
     # --- inputs (event loop) ------------------------------------------------------------
     async def _pump(self, sub: Subscription[Any], put: Any) -> None:
@@ -150,6 +151,7 @@ class TriggerNode:
         ]
         ticks = self.bus.subscribe(keys.tick, WorldTick, "queue", 4096)
         pumps = [asyncio.create_task(self._pump(s, put)) for s, put in subs]
+        self.ready.set()
         stopper = asyncio.create_task(stop.wait())
         try:
             while not stop.is_set():
