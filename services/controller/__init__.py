@@ -1,0 +1,21 @@
+"""Controller service: the semantic MPC (SMPC) of the paper, sec. III-A and IV-B.
+
+Public in-process API (no bus needed; the distillation pipeline rolls out with it):
+
+- ``services.controller.smpc.SemanticMPC(config: ControllerConfig | None = None,
+  solver: str | None = None)``: builds the NLP solver once.
+  ``make_step(ego: EgoState, objects: ObjectList, route: Route,
+  strategy: Strategy | None = None) -> ControlCommand`` solves one tick (None = nominal
+  configuration) and never raises; ``reset()`` forgets the previous plan (new episode);
+  ``builds`` counts solver builds (1).
+- ``services.controller.smpc.simulate_step(ego, cmd, dt_s, tick) -> EgoState``: the same
+  bicycle model, one tick ahead (for simple closed loops).
+- ``services.controller.switching.SustainedActivation(hold_s=3.0)``: sigma_t and eq. 12;
+  ``on_trigger(TriggerEvent)``, ``on_decision(StrategyDecision)``,
+  ``add_trigger(effective_s, filtered)``, ``add_decision(effective_s, strategy)``,
+  ``update(t_s) -> Activation(sigma, strategy, ...)``, ``reset()``.
+- ``services.controller.config.load_config(path=None, **overrides) -> ControllerConfig``:
+  the validated templates file (default ``services/controller/templates.toml``).
+- ``services.controller.ocp.SOLVERS``: the solver registry (``fatrop`` default,
+  ``fatrop_jit``, ``ipopt``, ``ipopt_jit``).
+"""

@@ -1,0 +1,127 @@
+"""Controller configuration and strategy templates, validated when loaded (TOML).
+
+``templates.toml`` holds the nominal configuration (theta_nom, P_nom rule) and one template per
+strategy: theta = Gamma(s) (paper eq. 10) and the path rule Psi(s, P_nom) (eq. 11). Every model
+forbids unknown keys, so a typo in the file is an error that names the field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.messages import Strategy
+
+DEFAULT_TEMPLATES = Path(__file__).with_name("templates.toml")
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ThetaConfig(Strict):
+    """theta = [w_s, w_u, lambda_eps, d_min, alpha_u] (paper eq. 2)."""
+
+    w_s: float = Field(gt=0.0, description="path tracking weight")
+    w_u: float = Field(ge=0.0, description="input regulation weight")
+    lambda_eps: float = Field(gt=0.0, description="slack penalty of the soft obstacle margin")
+    d_min_m: float = Field(ge=0.0, le=5.0, description="safety margin to predicted obstacles")
+    alpha_u: float = Field(ge=0.0, le=1.0, description="scaling of the reference input")
+
+
+class PathRule(Strict):
+    """Psi(s, P_nom): how a strategy bends and times the nominal route.
+
+    ``kind``: ``track`` follows the centreline, ``offset`` shifts laterally within the lane,
+    ``lane_change`` moves to the adjacent left lane to pass the object ahead and returns,
+    ``stop`` halts ``stop_standoff_m`` before the first conflict ahead. Every kind scales the
+    nominal speed by ``speed_scale`` and keeps ``gap_m + time_gap_s * v`` to an object in its
+    path ahead.
+    """
+
+    kind: Literal["track", "offset", "lane_change", "stop"] = "track"
+    speed_scale: float = Field(default=1.0, gt=0.0, le=1.5)
+    gap_m: float = Field(default=2.0, ge=0.0, description="standstill gap to the object ahead")
+    time_gap_s: float = Field(default=1.0, ge=0.0)
+    band_margin_m: float = Field(
+        default=0.3, ge=0.0, description="extra lateral margin deciding that an object is in path"
+    )
+    lateral_offset_m: float = Field(default=0.0, ge=0.0, description="offset: magnitude")
+    offset_side: Literal["left", "right", "away"] = "away"
+    transition_m: float = Field(default=10.0, gt=0.0, description="length of a lateral ramp")
+    pass_clearance_m: float = Field(
+        default=4.0, ge=0.0, description="lane_change: stay out this far before/after the object"
+    )
+    stop_standoff_m: float = Field(default=4.0, ge=0.0)
+    comfort_decel_mps2: float = Field(default=1.5, gt=0.0)
+    lookahead_m: float = Field(default=50.0, gt=0.0, description="objects farther are ignored")
+
+
+class Template(Strict):
+    description: str = ""
+    theta: ThetaConfig
+    path: PathRule = Field(default_factory=PathRule)
+
+
+class LimitsConfig(Strict):
+    speed_max_mps: float = Field(default=8.0, gt=0.0)
+    steer_max_rad: float = Field(default=0.5, gt=0.0, lt=1.5)
+    accel_mps2: float = Field(default=2.0, gt=0.0)
+    decel_mps2: float = Field(default=4.0, gt=0.0)
+    steer_rate_radps: float = Field(default=0.8, gt=0.0)
+
+
+class ControllerConfig(Strict):
+    """Problem shape, solver, limits and the strategy templates."""
+
+    version: Literal[1] = 1
+    horizon: int = Field(default=18, ge=2, le=100)
+    dt_s: float = Field(default=0.3, gt=0.0)
+    tick_dt_s: float = Field(default=0.05, gt=0.0, description="control period of the world")
+    n_obstacles: int = Field(default=8, ge=1, le=32)
+    solver: str = "fatrop"
+    max_iter: int = Field(default=50, ge=1)
+    time_budget_ms: float | None = Field(
+        default=45.0, gt=0.0, description="a slower solve is a failure (None: no budget)"
+    )
+    w_rate: float = Field(default=0.5, ge=0.0, description="input rate smoothing weight")
+    road_margin_m: float = Field(default=0.1, ge=0.0)
+    emergency_decel_mps2: float = Field(default=3.0, gt=0.0)
+    plan_max_age_s: float = Field(default=1.5, gt=0.0, description="shifted plan fallback age")
+    limits: LimitsConfig = Field(default_factory=LimitsConfig)
+    nominal: Template
+    strategies: dict[Strategy, Template]
+
+    @model_validator(mode="after")
+    def _every_strategy(self) -> ControllerConfig:
+        missing = [s.value for s in Strategy if s not in self.strategies]
+        if missing:
+            raise ValueError(f"strategies: missing templates for {missing}")
+        return self
+
+    def template(self, strategy: Strategy | None) -> Template:
+        """Gamma/Psi lookup: the nominal template when no strategy is active."""
+        return self.nominal if strategy is None else self.strategies[Strategy(strategy)]
+
+
+class ConfigError(ValueError):
+    """A controller config file is missing, not TOML, or invalid; the message names it."""
+
+
+def load_config(path: str | Path | None = None, **overrides: object) -> ControllerConfig:
+    """Load and validate a controller TOML (default: the packaged ``templates.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_TEMPLATES
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read controller config: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    data.update(overrides)
+    try:
+        return ControllerConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{p}: invalid controller config:\n{exc}") from exc

@@ -1,0 +1,452 @@
+"""The optimal-control problem of the SMPC (paper eq. 2-4), built once as a CasADi ``nlpsol``.
+
+Everything that changes between ticks is a solver parameter: the current state, the previous
+input, theta = [w_s, w_u, lambda_eps, d_min, alpha_u], the reference path and inputs, the road
+corridor and the predicted obstacles. A strategy switch therefore only changes numbers.
+
+Decision variables are ordered stage by stage, ``z_0, w_0, z_1, w_1, ..., z_T`` with
+``z_k = [x, y, yaw, v_prev, delta_prev]`` (the bicycle state plus the previous input, which
+turns the rate limits into stage-wise constraints) and ``w_k = [v, delta, eps]``. Constraints
+follow the same order (dynamics, then that stage's path constraints), the structure FATROP's
+``structure_detection`` expects; every other solver accepts the same NLP.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.controller.model import NU, NX, BicycleModel
+
+NZ = NX + NU  # stage state: bicycle state + previous input
+NW = NU + 1  # stage control: input + slack
+OBST_FIELDS = 6  # x_m, y_m, cos(yaw), sin(yaw), semi-axis along, semi-axis across (ego included)
+STAGE_FIELDS = 10  # p_ref(2), u_ref(2), road centre(2), road normal(2), left, right
+GLOBAL_FIELDS = 12  # x0(3), u_prev(2), theta(5), w_rate, wheelbase
+FAR_M = 1.0e3  # where padding obstacles live, relative to the ego
+
+
+@dataclass(frozen=True)
+class OcpSpec:
+    """Shape of the problem: fixed at build time."""
+
+    horizon: int = 18
+    dt_s: float = 0.3
+    n_obstacles: int = 8
+
+    @property
+    def n_stage_params(self) -> int:
+        return STAGE_FIELDS + OBST_FIELDS * self.n_obstacles
+
+    @property
+    def n_params(self) -> int:
+        return GLOBAL_FIELDS + (self.horizon + 1) * self.n_stage_params
+
+    @property
+    def n_vars(self) -> int:
+        return (self.horizon + 1) * NZ + self.horizon * NW
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Input bounds and rate limits; the first stage uses the control tick for its rate."""
+
+    speed_max_mps: float = 8.0
+    steer_max_rad: float = 0.5
+    accel_mps2: float = 2.0
+    decel_mps2: float = 4.0
+    steer_rate_radps: float = 0.8
+    tick_dt_s: float = 0.05
+
+
+@dataclass
+class StageData:
+    """Per-stage numbers of one solve (arrays with ``horizon + 1`` rows)."""
+
+    p_ref: np.ndarray  # (T+1, 2)
+    u_ref: np.ndarray  # (T+1, 2)
+    centre: np.ndarray  # (T+1, 2) route centre at the reference arc length
+    normal: np.ndarray  # (T+1, 2) unit left normal of the route there
+    left_m: np.ndarray  # (T+1,) allowed lateral offset to the left (already shrunk by the ego)
+    right_m: np.ndarray  # (T+1,) allowed lateral offset to the right (positive number)
+    obstacles: np.ndarray  # (T+1, N, 6)
+
+
+@dataclass(frozen=True)
+class Theta:
+    """theta = [w_s, w_u, lambda_eps, d_min, alpha_u] (paper eq. 2)."""
+
+    w_s: float
+    w_u: float
+    lambda_eps: float
+    d_min_m: float
+    alpha_u: float
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.w_s, self.w_u, self.lambda_eps, self.d_min_m, self.alpha_u])
+
+
+def pack_params(
+    spec: OcpSpec,
+    x0: np.ndarray,
+    u_prev: np.ndarray,
+    theta: Theta,
+    stages: StageData,
+    w_rate: float,
+    wheelbase_m: float,
+) -> np.ndarray:
+    """Flatten one solve's numbers into the parameter vector, in the layout of :func:`build_nlp`."""
+    glob = np.concatenate([x0, u_prev, theta.as_array(), [w_rate, wheelbase_m]])
+    per = np.concatenate(
+        [
+            stages.p_ref,
+            stages.u_ref,
+            stages.centre,
+            stages.normal,
+            stages.left_m[:, None],
+            stages.right_m[:, None],
+            stages.obstacles.reshape(spec.horizon + 1, -1),
+        ],
+        axis=1,
+    )
+    assert per.shape == (spec.horizon + 1, spec.n_stage_params), per.shape
+    return np.concatenate([glob, per.reshape(-1)])
+
+
+@dataclass
+class Nlp:
+    """The symbolic problem and its bookkeeping, shared by every solver."""
+
+    spec: OcpSpec
+    problem: dict[str, Any]
+    equality: list[bool]
+    n_g: int
+    rate_rows: list[int]  # index of the first of the two rate rows of each stage
+    road_rows: list[int]
+    obstacle_rows: list[int]
+
+
+def build_nlp(spec: OcpSpec, model: BicycleModel | None = None) -> Nlp:
+    """Build the SX problem once; parameters carry every per-tick number."""
+    import casadi as ca
+
+    model = model or BicycleModel()
+    T, N = spec.horizon, spec.n_obstacles
+    F = model.casadi_step(spec.dt_s)
+    P = ca.SX.sym("p", spec.n_params)
+    x0 = P[0:3]
+    u_prev = P[3:5]
+    w_s, w_u, lam, d_min, alpha = (P[5 + i] for i in range(5))
+    w_rate = P[10]
+    wheelbase = P[11]
+    S = ca.reshape(P[GLOBAL_FIELDS:], spec.n_stage_params, T + 1)  # column k = stage k
+
+    Z = [ca.SX.sym(f"z{k}", NZ) for k in range(T + 1)]
+    W = [ca.SX.sym(f"w{k}", NW) for k in range(T)]
+    xs: list[Any] = []
+    for k in range(T):
+        xs += [Z[k], W[k]]
+    xs.append(Z[T])
+
+    g: list[Any] = []
+    eq: list[bool] = []
+    rate_rows: list[int] = []
+    road_rows: list[int] = []
+    obst_rows: list[int] = []
+    n = 0
+
+    def add(expr: Any, is_eq: bool, rows: list[int] | None = None) -> None:
+        nonlocal n
+        if rows is not None:
+            rows.append(n)
+        g.append(expr)
+        eq.extend([is_eq] * expr.numel())
+        n += expr.numel()
+
+    def road(k: int) -> Any:
+        col = S[:, k]
+        lat = ca.dot(col[6:8], Z[k][0:2] - col[4:6])
+        return ca.vertcat(lat - col[8], -lat - col[9])  # both <= 0
+
+    f = 0
+    for k in range(T):
+        col = S[:, k]
+        z, w = Z[k], W[k]
+        u = w[0:2]
+        add(Z[k + 1] - ca.vertcat(F(z[0:3], u, wheelbase), u), True)
+        if k == 0:
+            add(z - ca.vertcat(x0, u_prev), True)
+        add(u - z[3:5], False, rate_rows)
+        if k >= 1:
+            add(road(k), False, road_rows)
+            m = d_min - w[2]
+            hs = []
+            for j in range(N):
+                o = col[STAGE_FIELDS + OBST_FIELDS * j : STAGE_FIELDS + OBST_FIELDS * (j + 1)]
+                dx, dy = z[0] - o[0], z[1] - o[1]
+                lx = o[2] * dx + o[3] * dy
+                ly = -o[3] * dx + o[2] * dy
+                hs.append((lx / (o[4] + m)) ** 2 + (ly / (o[5] + m)) ** 2 - 1)
+            add(ca.vertcat(*hs), False, obst_rows)
+        f += w_s * ca.sumsqr(z[0:2] - col[0:2])
+        f += w_u * ca.sumsqr(u - alpha * col[2:4])
+        f += lam * w[2]
+        f += w_rate * ca.sumsqr(u - z[3:5])
+    add(road(T), False, road_rows)
+    f += w_s * ca.sumsqr(Z[T][0:2] - S[0:2, T])
+
+    problem = {"x": ca.vertcat(*xs), "p": P, "f": f, "g": ca.vertcat(*g)}
+    return Nlp(spec, problem, eq, n, rate_rows, road_rows, obst_rows)
+
+
+# --- solvers ------------------------------------------------------------------------------
+SolverFactory = Callable[[Nlp, int], Any]
+SOLVERS: dict[str, SolverFactory] = {}
+
+
+def register_solver(name: str) -> Callable[[SolverFactory], SolverFactory]:
+    def deco(fn: SolverFactory) -> SolverFactory:
+        SOLVERS[name] = fn
+        return fn
+
+    return deco
+
+
+def _jit_opts() -> dict[str, Any]:
+    return {
+        "jit": True,
+        "compiler": "shell",
+        "jit_options": {"flags": ["-O2"], "verbose": False},
+        "jit_temp_suffix": True,
+    }
+
+
+def _fatrop(nlp: Nlp, max_iter: int, jit: bool) -> Any:
+    import casadi as ca
+
+    opts: dict[str, Any] = {
+        "expand": True,
+        "structure_detection": "auto",
+        "equality": nlp.equality,
+        "print_time": False,
+        "fatrop": {"print_level": 0, "max_iter": max_iter, "tol": 1e-4, "mu_init": 1e-1},
+    }
+    if jit:
+        opts.update(_jit_opts())
+    return ca.nlpsol("smpc_fatrop", "fatrop", nlp.problem, opts)
+
+
+def _ipopt(nlp: Nlp, max_iter: int, jit: bool) -> Any:
+    import casadi as ca
+
+    opts: dict[str, Any] = {
+        "expand": True,
+        "print_time": False,
+        "ipopt": {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": max_iter,
+            "tol": 1e-4,
+            "acceptable_tol": 1e-3,
+            "warm_start_init_point": "yes",
+            "mu_init": 1e-2,
+        },
+    }
+    if jit:
+        opts.update(_jit_opts())
+    return ca.nlpsol("smpc_ipopt", "ipopt", nlp.problem, opts)
+
+
+@register_solver("fatrop")
+def fatrop_solver(nlp: Nlp, max_iter: int) -> Any:
+    """FATROP with stage-wise structure detection (Riccati-based interior point)."""
+    return _fatrop(nlp, max_iter, jit=False)
+
+
+@register_solver("fatrop_jit")
+def fatrop_jit_solver(nlp: Nlp, max_iter: int) -> Any:
+    """FATROP with the NLP functions jit-compiled by gcc."""
+    return _fatrop(nlp, max_iter, jit=True)
+
+
+@register_solver("ipopt")
+def ipopt_solver(nlp: Nlp, max_iter: int) -> Any:
+    """IPOPT (MUMPS) on the expanded SX problem."""
+    return _ipopt(nlp, max_iter, jit=False)
+
+
+@register_solver("ipopt_jit")
+def ipopt_jit_solver(nlp: Nlp, max_iter: int) -> Any:
+    """IPOPT with the NLP functions jit-compiled by gcc."""
+    return _ipopt(nlp, max_iter, jit=True)
+
+
+class UnknownSolverError(ValueError):
+    pass
+
+
+def make_solver(nlp: Nlp, name: str, max_iter: int = 50) -> Any:
+    """Build the named solver for ``nlp``; an unknown name lists the known ones."""
+    try:
+        factory = SOLVERS[name]
+    except KeyError:
+        raise UnknownSolverError(
+            f"unknown MPC solver {name!r}; known solvers: {', '.join(sorted(SOLVERS))}"
+        ) from None
+    return factory(nlp, max_iter)
+
+
+@dataclass
+class OcpSolution:
+    """One solve: success flag, solver status text, the plan and timing."""
+
+    ok: bool
+    status: str
+    states: np.ndarray  # (T+1, 3)
+    inputs: np.ndarray  # (T, 2)
+    slack: np.ndarray  # (T,)
+    w: np.ndarray  # raw decision vector (for warm starts)
+    solve_ms: float
+    iterations: int = 0
+
+
+@dataclass
+class OcpSolver:
+    """The problem and one solver built once; :meth:`solve` is a call with numbers."""
+
+    spec: OcpSpec = field(default_factory=OcpSpec)
+    limits: Limits = field(default_factory=Limits)
+    solver_name: str = "fatrop"
+    max_iter: int = 50
+    model: BicycleModel = field(default_factory=BicycleModel)
+    builds: int = 0  # how many times the NLP solver was built (a strategy switch must not)
+
+    def __post_init__(self) -> None:
+        self.nlp = build_nlp(self.spec, self.model)
+        self.solver = make_solver(self.nlp, self.solver_name, self.max_iter)
+        self.builds += 1
+        self._lbg, self._ubg = self._constraint_bounds()
+
+    def _constraint_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lim, T = self.limits, self.spec.horizon
+        lbg = np.zeros(self.nlp.n_g)
+        ubg = np.zeros(self.nlp.n_g)
+        for k, r in enumerate(self.nlp.rate_rows):
+            dt = lim.tick_dt_s if k == 0 else self.spec.dt_s
+            lbg[r : r + 2] = [-lim.decel_mps2 * dt, -lim.steer_rate_radps * dt]
+            ubg[r : r + 2] = [lim.accel_mps2 * dt, lim.steer_rate_radps * dt]
+        for r in self.nlp.road_rows:
+            lbg[r : r + 2] = -np.inf
+        for r in self.nlp.obstacle_rows:
+            ubg[r : r + self.spec.n_obstacles] = np.inf
+        assert len(self.nlp.rate_rows) == T
+        return lbg, ubg
+
+    def var_bounds(self, theta: Theta) -> tuple[np.ndarray, np.ndarray]:
+        lim, T = self.limits, self.spec.horizon
+        lbx = np.full(self.spec.n_vars, -np.inf)
+        ubx = np.full(self.spec.n_vars, np.inf)
+        for k in range(T):
+            o = k * (NZ + NW) + NZ
+            lbx[o : o + NW] = [0.0, -lim.steer_max_rad, 0.0]
+            ubx[o : o + NW] = [lim.speed_max_mps, lim.steer_max_rad, max(theta.d_min_m, 0.0)]
+        return lbx, ubx
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        T = self.spec.horizon
+        states = np.empty((T + 1, NX))
+        inputs = np.empty((T, NU))
+        slack = np.empty(T)
+        for k in range(T + 1):
+            o = k * (NZ + NW)
+            states[k] = w[o : o + NX]
+            if k < T:
+                inputs[k] = w[o + NZ : o + NZ + NU]
+                slack[k] = w[o + NZ + NU]
+        return states, inputs, slack
+
+    def pack_guess(self, states: np.ndarray, inputs: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """A decision vector from a state/input trajectory (slack zero)."""
+        T = self.spec.horizon
+        w = np.empty(self.spec.n_vars)
+        prev = np.asarray(u_prev, dtype=float)
+        for k in range(T + 1):
+            o = k * (NZ + NW)
+            w[o : o + NX] = states[k]
+            w[o + NX : o + NZ] = prev
+            if k < T:
+                w[o + NZ : o + NZ + NU] = inputs[k]
+                w[o + NZ + NU] = 0.0
+                prev = inputs[k]
+        return w
+
+    def solve(self, params: np.ndarray, guess: np.ndarray, theta: Theta) -> OcpSolution:
+        """Solve once; never raises (a CasADi error becomes a failed solution)."""
+        lbx, ubx = self.var_bounds(theta)
+        guess = np.clip(guess, lbx, ubx)
+        t0 = time.perf_counter()
+        try:
+            res = self.solver(x0=guess, p=params, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+            stats = self.solver.stats()
+            w = np.asarray(res["x"]).reshape(-1)
+            ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+            status = str(stats.get("return_status", "unknown"))
+            iters = int(stats.get("iter_count", 0) or 0)
+        except Exception as exc:  # CasADi raises RuntimeError on evaluation errors
+            w, ok, status, iters = guess.copy(), False, f"error: {exc}"[:200], 0
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        if ok:
+            ok = self._feasible(w, params, theta)
+            if not ok:
+                status = "infeasible_solution"
+        states, inputs, slack = self.unpack(w)
+        return OcpSolution(ok, status, states, inputs, slack, w, solve_ms, iters)
+
+    def _feasible(self, w: np.ndarray, params: np.ndarray, theta: Theta, tol: float = 1e-3) -> bool:
+        """Check the returned point against the constraints (solvers may stop early)."""
+        g = self._g_fn(w, params)
+        lo, hi = self._lbg - tol, self._ubg + tol
+        return bool(np.all(g >= lo) and np.all(g <= hi))
+
+    @property
+    def _g_fn(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        fn = getattr(self, "_g_cached", None)
+        if fn is None:
+            import casadi as ca
+
+            cf = ca.Function(
+                "g", [self.nlp.problem["x"], self.nlp.problem["p"]], [self.nlp.problem["g"]]
+            )
+
+            def fn(w: np.ndarray, p: np.ndarray) -> np.ndarray:
+                return np.asarray(cf(w, p)).reshape(-1)
+
+            self._g_cached = fn
+        return fn
+
+
+def dummy_obstacle(x_m: float, y_m: float) -> np.ndarray:
+    """A padding obstacle far from the ego: keeps the problem shape fixed."""
+    return np.array([x_m + FAR_M, y_m + FAR_M, 1.0, 0.0, 1.0, 1.0])
+
+
+__all__ = [
+    "FAR_M",
+    "SOLVERS",
+    "Limits",
+    "Nlp",
+    "OcpSolution",
+    "OcpSolver",
+    "OcpSpec",
+    "StageData",
+    "Theta",
+    "build_nlp",
+    "dummy_obstacle",
+    "make_solver",
+    "pack_params",
+    "register_solver",
+]

@@ -1,0 +1,249 @@
+"""Reference mapping Psi(s, P_nom) and obstacle prediction (paper eq. 11 and eq. 4).
+
+Pure numpy. Objects are predicted at constant velocity; the reference path is the route
+centreline bent by the strategy's lateral rule (in-lane offset, lane change) and timed by its
+speed rule (speed scaling, gap to the object in path, stop point before the conflict).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.controller.config import PathRule
+from services.controller.ocp import FAR_M, OBST_FIELDS
+from services.controller.route import RouteGeometry
+from shared.messages import EgoState, TrackedObject
+
+SQRT2 = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class Track:
+    """An object in route coordinates (arc length, lateral), moving at constant velocity."""
+
+    obj: TrackedObject
+    s_m: float
+    lat_m: float
+    vs_mps: float
+    vl_mps: float
+    half_length_m: float
+    half_width_m: float
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        return self.s_m + self.vs_mps * t_s, self.lat_m + self.vl_mps * t_s
+
+
+def route_tracks(geom: RouteGeometry, objects: Sequence[TrackedObject]) -> list[Track]:
+    out = []
+    for o in objects:
+        s, lat = geom.project(o.x_m, o.y_m)
+        t, n = geom.tangent(s), geom.normal(s)
+        v = np.array([o.vx_mps, o.vy_mps])
+        # extent along the route of the object's box (it may be crossing)
+        c, sn = math.cos(o.yaw_rad), math.sin(o.yaw_rad)
+        axis_l, axis_w = np.array([c, sn]), np.array([-sn, c])
+        hl = 0.5 * (o.length_m * abs(axis_l @ t) + o.width_m * abs(axis_w @ t))
+        hw = 0.5 * (o.length_m * abs(axis_l @ n) + o.width_m * abs(axis_w @ n))
+        out.append(Track(o, s, lat, float(v @ t), float(v @ n), hl, hw))
+    return out
+
+
+def predict_obstacles(
+    ego: EgoState, objects: Sequence[TrackedObject], n: int, horizon: int, dt_s: float
+) -> np.ndarray:
+    """(T+1, n, 6) constant-velocity predictions of the ``n`` nearest objects, padded far away.
+
+    Each row is ``[x, y, cos yaw, sin yaw, a, b]``: an ellipse that circumscribes the
+    Minkowski sum of the object's and the ego's boxes, so keeping outside it is collision-free.
+    """
+    ehl, ehw = 0.5 * ego.length_m, 0.5 * ego.width_m
+    nearest = sorted(objects, key=lambda o: (math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m), o.id))
+    out = np.zeros((horizon + 1, n, OBST_FIELDS))
+    t = np.arange(horizon + 1) * dt_s
+    for j in range(n):
+        if j < len(nearest):
+            o = nearest[j]
+            out[:, j, 0] = o.x_m + o.vx_mps * t
+            out[:, j, 1] = o.y_m + o.vy_mps * t
+            out[:, j, 2] = math.cos(o.yaw_rad)
+            out[:, j, 3] = math.sin(o.yaw_rad)
+            out[:, j, 4] = SQRT2 * (0.5 * o.length_m + ehl)
+            out[:, j, 5] = SQRT2 * (0.5 * o.width_m + ehw)
+        else:  # padding: far from the ego, a unit circle
+            out[:, j] = [ego.x_m + FAR_M * (1 + j), ego.y_m + FAR_M, 1.0, 0.0, 1.0, 1.0]
+    return out
+
+
+def _smooth(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+@dataclass
+class Reference:
+    """The reference of one solve: arc lengths, offsets, speeds and the road corridor."""
+
+    s_m: np.ndarray
+    offset_m: np.ndarray
+    speed_mps: np.ndarray
+    p_ref: np.ndarray
+    u_ref: np.ndarray
+    centre: np.ndarray
+    normal: np.ndarray
+    left_m: np.ndarray
+    right_m: np.ndarray
+    stop_s_m: float | None
+    target_id: int | None
+    lane_change_allowed: bool | None
+    ego_s_m: float
+    ego_lat_m: float
+
+
+def build_reference(
+    geom: RouteGeometry,
+    ego: EgoState,
+    tracks: Sequence[Track],
+    rule: PathRule,
+    *,
+    horizon: int,
+    dt_s: float,
+    speed_max_mps: float,
+    accel_mps2: float,
+    road_margin_m: float = 0.1,
+) -> Reference:
+    """Psi(s, P_nom): the strategy's reference over the horizon."""
+    s_e, l_e = geom.project(ego.x_m, ego.y_m)
+    v_e = max(ego.speed_mps, 0.0)
+    ehl, ehw = 0.5 * ego.length_m, 0.5 * ego.width_m
+    lane_w = geom.lane_width_m
+    ahead = [tr for tr in tracks if -ehl - tr.half_length_m < tr.s_m - s_e < rule.lookahead_m]
+    in_lane = [tr for tr in ahead if abs(tr.lat_m) < 0.5 * lane_w + tr.half_width_m]
+
+    def room_left(s: float) -> float:
+        return float(geom.left_m(s)) - ehw - road_margin_m
+
+    def room_right(s: float) -> float:
+        return float(geom.right_m(s)) - ehw - road_margin_m
+
+    # --- lateral rule: offset(s, k) -----------------------------------------------------
+    target: Track | None = None
+    lane_ok: bool | None = None
+    offset_fn: Callable[[float, int], float]
+    if rule.kind == "offset":
+        front = [tr for tr in in_lane if tr.s_m + tr.half_length_m > s_e]
+        side = {"left": 1.0, "right": -1.0, "away": 0.0}[rule.offset_side]
+        if rule.offset_side == "away" and front:  # nothing ahead: nothing to move away from
+            near = min(front, key=lambda tr: tr.s_m)
+            target = near
+            side = -1.0 if near.lat_m > 0.05 else 1.0
+        in_lane_room = max(0.5 * lane_w - ehw - road_margin_m, 0.0)
+        goal = side * min(rule.lateral_offset_m, in_lane_room)
+
+        def offset_fn(s: float, k: int) -> float:
+            return l_e + (goal - l_e) * _smooth((s - s_e) / rule.transition_m)
+
+    elif rule.kind == "lane_change":
+        ext = ehl + rule.pass_clearance_m
+        cands = [
+            tr
+            for tr in in_lane
+            if tr.s_m + tr.half_length_m + ext + rule.transition_m > s_e
+            and tr.s_m - s_e < rule.lookahead_m
+        ]
+        target = min(cands, key=lambda tr: tr.s_m) if cands else None
+        shift = 0.0
+        if target is not None:
+            room = min(room_left(s_e), room_left(target.s_m))
+            lane_ok = room >= lane_w
+            shift = lane_w if lane_ok else max(min(room, lane_w), 0.0)
+
+        def offset_fn(s: float, k: int) -> float:
+            if target is None:
+                return 0.0
+            s_o, _ = target.at(k * dt_s)
+            d = s - s_o
+            start = -(target.half_length_m + ext)
+            end = target.half_length_m + ext
+            if d < start:
+                w = _smooth((d - start + rule.transition_m) / rule.transition_m)
+            elif d <= end:
+                w = 1.0
+            else:
+                w = 1.0 - _smooth((d - end) / rule.transition_m)
+            return shift * w
+
+    else:
+
+        def offset_fn(s: float, k: int) -> float:
+            return 0.0
+
+    # --- longitudinal rule: limits on the reference arc length per stage ----------------
+    gap = rule.gap_m + rule.time_gap_s * v_e
+    limits = np.full(horizon + 1, geom.length_m - ehl)
+    conflict_s = math.inf
+    for k in range(horizon + 1):
+        for tr in ahead:
+            s_o, l_o = tr.at(k * dt_s)
+            if s_o - s_e > rule.lookahead_m or s_o + tr.half_length_m < s_e:
+                continue
+            band = tr.half_width_m + ehw + rule.band_margin_m
+            if abs(l_o - offset_fn(s_o, k)) < band:
+                front_edge = s_o - tr.half_length_m - ehl
+                limits[k] = min(limits[k], front_edge - gap)
+                conflict_s = min(conflict_s, front_edge)
+    stop_s: float | None = None
+    if rule.kind == "stop":
+        if math.isfinite(conflict_s):
+            stop_s = conflict_s - rule.stop_standoff_m
+        else:
+            stop_s = s_e + v_e * v_e / (2.0 * rule.comfort_decel_mps2)
+        stop_s = max(stop_s, s_e)
+        limits = np.minimum(limits, stop_s)
+
+    # --- speed profile -----------------------------------------------------------------
+    s_ref = np.empty(horizon + 1)
+    v_ref = np.empty(horizon + 1)
+    s, v = s_e, v_e
+    b = rule.comfort_decel_mps2
+    for k in range(horizon + 1):
+        s_ref[k] = s
+        lim = max(limits[k], s_e) if k == 0 else limits[k]
+        v_goal = min(float(geom.speed_limit_mps(s)), speed_max_mps) * rule.speed_scale
+        v_cap = math.sqrt(2.0 * b * max(lim - s, 0.0))
+        v = max(min(v_goal, v + accel_mps2 * dt_s, v_cap), 0.0)
+        v_ref[k] = v
+        nxt = limits[k + 1] if k < horizon else lim
+        s = max(min(s + v * dt_s, nxt), s)
+
+    offset = np.array([offset_fn(float(s_ref[k]), k) for k in range(horizon + 1)])
+    left = geom.left_m(s_ref) - ehw - road_margin_m
+    right = geom.right_m(s_ref) - ehw - road_margin_m
+    offset = np.clip(offset, -right, left)
+    # never make the current position infeasible: widen the corridor to include it
+    left = np.maximum(left, l_e + 0.05)
+    right = np.maximum(right, -l_e + 0.05)
+    centre = geom.centre(s_ref)
+    normal = geom.normal(s_ref)
+    p_ref = centre + offset[:, None] * normal
+    steer_ref = np.arctan(ego.wheelbase_m * geom.curvature(s_ref))
+    u_ref = np.stack([v_ref, steer_ref], axis=1)
+    return Reference(
+        s_m=s_ref,
+        offset_m=offset,
+        speed_mps=v_ref,
+        p_ref=p_ref,
+        u_ref=u_ref,
+        centre=centre,
+        normal=normal,
+        left_m=left,
+        right_m=right,
+        stop_s_m=stop_s,
+        target_id=None if target is None else target.obj.id,
+        lane_change_allowed=lane_ok,
+        ego_s_m=s_e,
+        ego_lat_m=l_e,
+    )

@@ -1,0 +1,106 @@
+"""Route geometry: arc length, projection and interpolation along the nominal path P_nom."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.messages import Route
+
+
+@dataclass(frozen=True)
+class RoutePose:
+    """The route at one arc length: centre point, unit tangent and left normal, corridor."""
+
+    centre: np.ndarray
+    tangent: np.ndarray
+    normal: np.ndarray
+    left_m: float
+    right_m: float
+    speed_limit_mps: float
+
+
+class RouteGeometry:
+    """Piecewise-linear centreline with per-point bounds; beyond the ends it extrapolates."""
+
+    def __init__(self, route: Route) -> None:
+        pts = np.array([[p.x_m, p.y_m] for p in route.points], dtype=float)
+        seg = np.diff(pts, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        keep = np.concatenate([[True], seg_len > 1e-9])  # drop repeated points
+        pts = pts[keep]
+        self.route_id = route.route_id
+        self.lane_width_m = route.lane_width_m
+        self.points = pts
+        self.left = np.array([p.left_bound_m for p in route.points])[keep]
+        self.right = np.array([p.right_bound_m for p in route.points])[keep]
+        self.speed = np.array([p.speed_limit_mps for p in route.points])[keep]
+        if len(pts) < 2:
+            raise ValueError(f"route {route.route_id!r} has fewer than two distinct points")
+        seg = np.diff(pts, axis=0)
+        self.seg_len = np.linalg.norm(seg, axis=1)
+        self.tangents = seg / self.seg_len[:, None]
+        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        self.length_m = float(self.s[-1])
+        self.heading = np.unwrap(np.arctan2(self.tangents[:, 1], self.tangents[:, 0]))
+
+    def project(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """(arc length, signed lateral offset, left positive) of the nearest route point."""
+        p = np.array([x_m, y_m])
+        d = p - self.points[:-1]
+        t = np.clip(np.einsum("ij,ij->i", d, self.tangents) / self.seg_len, 0.0, 1.0)
+        # the first and last segments extend beyond the ends
+        t_raw = np.einsum("ij,ij->i", d, self.tangents) / self.seg_len
+        t[0] = min(t_raw[0], 1.0)
+        t[-1] = max(t_raw[-1], 0.0)
+        foot = self.points[:-1] + (t * self.seg_len)[:, None] * self.tangents
+        dist = np.linalg.norm(p - foot, axis=1)
+        i = int(np.argmin(dist))
+        s = float(self.s[i] + t[i] * self.seg_len[i])
+        tan = self.tangents[i]
+        lat = float(tan[0] * (p[1] - foot[i][1]) - tan[1] * (p[0] - foot[i][0]))
+        return s, lat
+
+    def _index(self, s: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.seg_len) - 1)
+
+    def centre(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        i = self._index(s)
+        return self.points[i] + (s - self.s[i])[..., None] * self.tangents[i]
+
+    def tangent(self, s: np.ndarray) -> np.ndarray:
+        return self.tangents[self._index(np.asarray(s, dtype=float))]
+
+    def normal(self, s: np.ndarray) -> np.ndarray:
+        t = self.tangent(s)
+        return np.stack([-t[..., 1], t[..., 0]], axis=-1)
+
+    def _interp(self, s: np.ndarray, values: np.ndarray) -> np.ndarray:
+        return np.interp(np.asarray(s, dtype=float), self.s, values)
+
+    def left_m(self, s: np.ndarray) -> np.ndarray:
+        return self._interp(s, self.left)
+
+    def right_m(self, s: np.ndarray) -> np.ndarray:
+        return self._interp(s, self.right)
+
+    def speed_limit_mps(self, s: np.ndarray) -> np.ndarray:
+        return self._interp(s, self.speed)
+
+    def curvature(self, s: np.ndarray, ds_m: float = 1.0) -> np.ndarray:
+        """Heading change per metre, smoothed over ``2 ds_m`` (0 on straight segments)."""
+        s = np.asarray(s, dtype=float)
+        h = lambda q: self.heading[self._index(q)]  # noqa: E731
+        return (h(s + ds_m) - h(s - ds_m)) / (2.0 * ds_m)
+
+    def pose(self, s: float) -> RoutePose:
+        return RoutePose(
+            centre=self.centre(s),
+            tangent=self.tangent(s),
+            normal=self.normal(s),
+            left_m=float(self.left_m(s)),
+            right_m=float(self.right_m(s)),
+            speed_limit_mps=float(self.speed_limit_mps(s)),
+        )

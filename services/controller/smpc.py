@@ -1,0 +1,243 @@
+"""SemanticMPC: one control step from (ego, objects, route, strategy), never raising.
+
+This is the in-process API (no bus): the node calls it each tick, and the distillation
+pipeline calls it to roll out closed loops with the world simulator. The solver is built once
+in ``__init__``; a strategy only selects a template (theta = Gamma(s), Psi(s, P_nom)), i.e.
+different parameter values. Fallback chain: a failed or over-budget solve uses the shifted
+previous plan, and without a usable plan a smooth emergency stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.controller.config import ControllerConfig, Template, load_config
+from services.controller.model import BicycleModel
+from services.controller.ocp import Limits, OcpSolution, OcpSolver, OcpSpec, StageData, Theta
+from services.controller.reference import (
+    Reference,
+    build_reference,
+    predict_obstacles,
+    route_tracks,
+)
+from services.controller.route import RouteGeometry
+from shared.messages import ControlCommand, EgoState, ObjectList, Route, Strategy
+
+log = logging.getLogger("eamp.controller.smpc")
+
+FALLBACK_SHIFTED = "shifted_plan"
+FALLBACK_STOP = "emergency_stop"
+
+
+@dataclass
+class Plan:
+    """A successful solve kept for warm starts and the shifted-plan fallback."""
+
+    sim_time_s: float
+    solution: OcpSolution
+
+
+def theta_of(template: Template) -> Theta:
+    t = template.theta
+    return Theta(t.w_s, t.w_u, t.lambda_eps, t.d_min_m, t.alpha_u)
+
+
+class SemanticMPC:
+    """The semantic MPC of the paper (sec. IV-B): build once, then ``make_step`` per tick."""
+
+    def __init__(self, config: ControllerConfig | None = None, solver: str | None = None) -> None:
+        self.config = config or load_config()
+        cfg = self.config
+        lim = cfg.limits
+        self.spec = OcpSpec(cfg.horizon, cfg.dt_s, cfg.n_obstacles)
+        self.limits = Limits(
+            speed_max_mps=lim.speed_max_mps,
+            steer_max_rad=lim.steer_max_rad,
+            accel_mps2=lim.accel_mps2,
+            decel_mps2=lim.decel_mps2,
+            steer_rate_radps=lim.steer_rate_radps,
+            tick_dt_s=cfg.tick_dt_s,
+        )
+        self.solver_name = solver or cfg.solver
+        self.ocp = OcpSolver(self.spec, self.limits, self.solver_name, cfg.max_iter)
+        self._geom: RouteGeometry | None = None
+        self._route_key: tuple[object, ...] | None = None
+        self.plan: Plan | None = None
+        self.last_reference: Reference | None = None
+        self.last_solution: OcpSolution | None = None
+        self.last_params: np.ndarray | None = None
+        self.last_theta: Theta | None = None
+
+    @property
+    def builds(self) -> int:
+        """How many times the NLP solver was built (stays 1 across strategy switches)."""
+        return self.ocp.builds
+
+    def reset(self) -> None:
+        """Forget the previous plan (new episode); the solver is kept."""
+        self.plan = None
+        self.last_reference = None
+        self.last_solution = None
+        self.last_params = None
+
+    # --- helpers -----------------------------------------------------------------------
+    def geometry(self, route: Route) -> RouteGeometry:
+        key = (route.route_id, len(route.points), route.points[0], route.points[-1])
+        if self._geom is None or key != self._route_key:
+            self._geom = RouteGeometry(route)
+            self._route_key = key
+        return self._geom
+
+    def _guess(self, ego: EgoState, ref: Reference, u_prev: np.ndarray) -> np.ndarray:
+        T, dt = self.spec.horizon, self.spec.dt_s
+        x0 = np.array([ego.x_m, ego.y_m, ego.yaw_rad])
+        plan = self.plan
+        age = None if plan is None else ego.sim_time_s - plan.sim_time_s
+        if plan is not None and age is not None and 0.0 <= age <= 0.5 * T * dt:
+            sol = plan.solution
+            tq = age + np.arange(T + 1) * dt
+            grid = np.arange(T + 1) * dt
+            states = np.stack([np.interp(tq, grid, sol.states[:, i]) for i in range(3)], axis=1)
+            ugrid = np.arange(T) * dt
+            inputs = np.stack(
+                [np.interp(tq[:T], ugrid, sol.inputs[:, i]) for i in range(2)], axis=1
+            )
+            states += x0 - states[0]  # re-anchor on the measured state
+            states[0] = x0
+            return self.ocp.pack_guess(states, inputs, u_prev)
+        # cold start: the reference itself, heading along the path
+        d = np.diff(ref.p_ref, axis=0)
+        yaw = np.concatenate([[ego.yaw_rad], np.unwrap(np.arctan2(d[:, 1], d[:, 0]))])
+        moving = np.linalg.norm(d, axis=1) > 1e-3
+        yaw[1:][~moving] = ego.yaw_rad
+        states = np.column_stack([ref.p_ref, yaw])
+        states[0] = x0
+        return self.ocp.pack_guess(states, ref.u_ref[:T], u_prev)
+
+    def _fallback(
+        self, ego: EgoState, status: str, solve_ms: float, strategy: Strategy | None
+    ) -> ControlCommand:
+        plan = self.plan
+        if plan is not None:
+            age = ego.sim_time_s - plan.sim_time_s
+            if 0.0 <= age <= self.config.plan_max_age_s:
+                i = min(int(age / self.spec.dt_s), self.spec.horizon - 1)
+                v, steer = plan.solution.inputs[i]
+                return self._command(ego, v, steer, strategy, solve_ms, status, FALLBACK_SHIFTED)
+        v = max(ego.speed_mps - self.config.emergency_decel_mps2 * self.config.tick_dt_s, 0.0)
+        return self._command(ego, v, ego.steer_rad, strategy, solve_ms, status, FALLBACK_STOP)
+
+    def _command(
+        self,
+        ego: EgoState,
+        speed: float,
+        steer: float,
+        strategy: Strategy | None,
+        solve_ms: float,
+        status: str,
+        fallback: str | None,
+    ) -> ControlCommand:
+        lim = self.limits
+        speed = float(np.clip(speed, 0.0, lim.speed_max_mps)) if math.isfinite(speed) else 0.0
+        steer = float(np.clip(steer, -lim.steer_max_rad, lim.steer_max_rad))
+        steer = steer if math.isfinite(steer) else 0.0
+        return ControlCommand(
+            sim_time_s=ego.sim_time_s,
+            tick=ego.tick,
+            speed_mps=speed,
+            steer_rad=steer,
+            active_strategy=strategy,
+            solve_ms=max(float(solve_ms), 0.0),
+            solver_status=status,
+            fallback=fallback,
+        )
+
+    # --- the step ------------------------------------------------------------------------
+    def prepare(
+        self, ego: EgoState, objects: ObjectList, route: Route, strategy: Strategy | None
+    ) -> tuple[np.ndarray, np.ndarray, Theta, Reference]:
+        """Parameters, initial guess, theta and reference of one solve (pure numbers)."""
+        cfg = self.config
+        template = cfg.template(strategy)
+        theta = theta_of(template)
+        geom = self.geometry(route)
+        tracks = route_tracks(geom, objects.objects)
+        ref = build_reference(
+            geom,
+            ego,
+            tracks,
+            template.path,
+            horizon=self.spec.horizon,
+            dt_s=self.spec.dt_s,
+            speed_max_mps=self.limits.speed_max_mps,
+            accel_mps2=self.limits.accel_mps2,
+            road_margin_m=cfg.road_margin_m,
+        )
+        obstacles = predict_obstacles(
+            ego, objects.objects, self.spec.n_obstacles, self.spec.horizon, self.spec.dt_s
+        )
+        stages = StageData(
+            p_ref=ref.p_ref,
+            u_ref=ref.u_ref,
+            centre=ref.centre,
+            normal=ref.normal,
+            left_m=ref.left_m,
+            right_m=ref.right_m,
+            obstacles=obstacles,
+        )
+        x0 = np.array([ego.x_m, ego.y_m, ego.yaw_rad])
+        u_prev = np.array([max(ego.speed_mps, 0.0), ego.steer_rad])
+        from services.controller.ocp import pack_params
+
+        params = pack_params(self.spec, x0, u_prev, theta, stages, cfg.w_rate, ego.wheelbase_m)
+        guess = self._guess(ego, ref, u_prev)
+        return params, guess, theta, ref
+
+    def make_step(
+        self,
+        ego: EgoState,
+        objects: ObjectList,
+        route: Route,
+        strategy: Strategy | None = None,
+    ) -> ControlCommand:
+        """Solve once and return the command for this tick (the plan's first input)."""
+        try:
+            params, guess, theta, ref = self.prepare(ego, objects, route, strategy)
+            self.last_reference, self.last_params, self.last_theta = ref, params, theta
+            sol = self.ocp.solve(params, guess, theta)
+            self.last_solution = sol
+        except Exception as exc:  # the loop never raises: stop smoothly instead
+            log.exception("controller step failed")
+            return self._fallback(ego, f"error: {type(exc).__name__}: {exc}"[:200], 0.0, strategy)
+        budget = self.config.time_budget_ms
+        if not sol.ok:
+            return self._fallback(ego, f"failed: {sol.status}", sol.solve_ms, strategy)
+        if budget is not None and sol.solve_ms > budget:
+            return self._fallback(ego, "time_budget_exceeded", sol.solve_ms, strategy)
+        self.plan = Plan(ego.sim_time_s, sol)
+        v, steer = sol.inputs[0]
+        return self._command(ego, v, steer, strategy, sol.solve_ms, "ok", None)
+
+
+def simulate_step(ego: EgoState, cmd: ControlCommand, dt_s: float, tick: int) -> EgoState:
+    """Advance an ego state by one tick under a command (bicycle model; tests and rollouts)."""
+    model = BicycleModel(ego.wheelbase_m)
+    x = model.step(
+        np.array([ego.x_m, ego.y_m, ego.yaw_rad]), np.array([cmd.speed_mps, cmd.steer_rad]), dt_s
+    )
+    return ego.model_copy(
+        update={
+            "sim_time_s": ego.sim_time_s + dt_s,
+            "tick": tick,
+            "x_m": float(x[0]),
+            "y_m": float(x[1]),
+            "yaw_rad": float(x[2]),
+            "accel_mps2": (cmd.speed_mps - ego.speed_mps) / dt_s,
+            "speed_mps": cmd.speed_mps,
+            "steer_rad": cmd.steer_rad,
+        }
+    )
