@@ -179,22 +179,21 @@ class QwenVL:
         log.info("loaded VLM %s (adapter %s, dtype %s)", model_path, adapter, dtype)
         return cls(model, tokenizer, image_processor, model_path, adapter)
 
-    def generate(
+    def generate_ids(
         self,
         images: list[Image.Image],
         prompt: str,
         system: str | None = None,
         max_new_tokens: int = 32,
-    ) -> str:
-        """Greedy decoding of the assistant's answer; special tokens stripped."""
+    ) -> list[int]:
+        """Greedy decoding; the new token ids (end-of-turn included if reached)."""
         import torch
 
         inputs = build_inputs(self.tokenizer, self.image_processor, images, prompt, system)
-        device = next(self.model.parameters()).device
-        dtype = next(self.model.parameters()).dtype
-        inputs = {k: v.to(device) for k, v in inputs.items()}
+        first = next(self.model.parameters())
+        inputs = {k: v.to(first.device) for k, v in inputs.items()}
         if "pixel_values" in inputs:
-            inputs["pixel_values"] = inputs["pixel_values"].to(dtype)
+            inputs["pixel_values"] = inputs["pixel_values"].to(first.dtype)
         eos = [self.tokenizer.convert_tokens_to_ids(IM_END)]
         if self.tokenizer.eos_token_id is not None and self.tokenizer.eos_token_id not in eos:
             eos.append(self.tokenizer.eos_token_id)
@@ -211,5 +210,15 @@ class QwenVL:
                 top_p=None,
                 top_k=None,
             )
-        new = out[0, inputs["input_ids"].shape[1] :]
-        return self.tokenizer.decode(new, skip_special_tokens=True).strip()
+        return out[0, inputs["input_ids"].shape[1] :].tolist()
+
+    def generate(
+        self,
+        images: list[Image.Image],
+        prompt: str,
+        system: str | None = None,
+        max_new_tokens: int = 32,
+    ) -> str:
+        """Greedy (deterministic) answer text, special tokens stripped, whitespace trimmed."""
+        ids = self.generate_ids(images, prompt, system, max_new_tokens)
+        return self.tokenizer.decode(ids, skip_special_tokens=True).strip()

@@ -29,6 +29,7 @@ TINY_MIN_PIXELS = 32 * 32
 TINY_MAX_PIXELS = 256 * 256
 
 _BPE_VOCAB_SIZE = 640
+TINY_LM_HEAD_STD = 0.3
 
 # A small corpus covering the characters and words of the project's prompts and answers
 # (gate bits and descriptions, strategy names, JSON), so the tokenizer stays compact.
@@ -158,6 +159,10 @@ def build_tiny_qwen3_vl(out_dir: Path, seed: int = 0) -> Path:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen3VLForConditionalGeneration(config)
+        # With hidden 64 and the default init (std 0.02) the output logits span about +-1, so
+        # no adapter could ever make an answer likely; a wider head keeps it trainable.
+        with torch.no_grad():
+            model.lm_head.weight.normal_(0.0, TINY_LM_HEAD_STD)
     model.eval()
     model.generation_config = GenerationConfig(
         eos_token_id=[ids["<|im_end|>"], ids["<|endoftext|>"]],
@@ -177,3 +182,43 @@ def build_tiny_qwen3_vl(out_dir: Path, seed: int = 0) -> Path:
     )
     image_processor.save_pretrained(out_dir)
     return out_dir
+
+
+#: Answers of `tiny_samples`, keyed by the colour of the object drawn in the frame.
+TINY_COLOUR_ANSWERS: dict[str, str] = {"red": "stop", "green": "cruise", "blue": "yield"}
+_COLOURS = {"red": (220, 30, 30), "green": (30, 200, 40), "blue": (30, 60, 220)}
+
+
+def tiny_samples(
+    n: int = 6, seed: int = 0, images_per_sample: int = 1, size: tuple[int, int] = (128, 96)
+) -> list:
+    """`n` seeded `VLSample`s for smoke-training: grey frames with one coloured box whose colour
+    decides the answer (see TINY_COLOUR_ANSWERS), so there is something learnable."""
+    import numpy as np
+    from PIL import Image
+
+    from shared.vlm.lora import VLSample
+
+    rng = np.random.default_rng(seed)
+    names = list(TINY_COLOUR_ANSWERS)
+    width, height = size
+    samples = []
+    for i in range(n):
+        colour = names[i % len(names)]
+        frames = []
+        for _ in range(images_per_sample):
+            arr = np.full((height, width, 3), 128, dtype=np.uint8)
+            arr += rng.integers(0, 12, arr.shape, dtype=np.uint8)
+            x0 = int(rng.integers(0, width // 2))
+            y0 = int(rng.integers(0, height // 2))
+            arr[y0 : y0 + height // 3, x0 : x0 + width // 3] = _COLOURS[colour]
+            frames.append(Image.fromarray(arr, "RGB"))
+        samples.append(
+            VLSample(
+                images=frames,
+                prompt="Strategies: cruise, follow, yield, nudge, overtake, stop. Pick one.",
+                answer=TINY_COLOUR_ANSWERS[colour],
+                system="You are the driving assistant of a delivery robot.",
+            )
+        )
+    return samples

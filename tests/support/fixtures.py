@@ -55,19 +55,23 @@ def tiny_qwen_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_qwen_lora_dir(tiny_qwen_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A LoRA adapter directory for `tiny_qwen_dir`, trained for a few steps (seeded)."""
-    from shared.vlm.lora import tiny_samples, train_lora
+    """A LoRA adapter directory for `tiny_qwen_dir`, trained for a few seeded epochs on
+    `shared.vlm.tiny.tiny_samples` (its `lora_metrics.json` holds the losses)."""
+    from shared.vlm.lora import train_lora
+    from shared.vlm.tiny import tiny_samples
 
     out = tmp_path_factory.mktemp("tiny-qwen3-vl-lora")
     train_lora(
         tiny_qwen_dir,
-        tiny_samples(),
+        tiny_samples(9, seed=0),
         out,
-        epochs=3,
+        epochs=4,
         lr=5e-3,
-        rank=4,
-        alpha=8,
+        rank=8,
+        alpha=16,
         seed=0,
+        val_samples=tiny_samples(3, seed=1),
         progress=False,
+        num_threads=1,
     )
     return out
