@@ -1,0 +1,50 @@
+"""World service: an embedded deterministic driving simulator (scenarios, camera, perception,
+metrics, snapshot/restore) and its bus node.
+
+Public in-process API (see docs/world.md)::
+
+    from services.world import World, list_scenarios, load_scenario
+
+    world = World.from_scenario("highway-brake", seed=0)
+    while not world.done:
+        world.step(speed_mps=4.0, steer_rad=0.0)     # 20 Hz, world.dt_s == 0.05
+    world.ego_state(); world.perceive(); world.route(); world.camera_frame()
+    snap = world.snapshot(); world.restore(snap)     # exact replay
+    world.metrics(trigger_events=[...], decisions=[...])
+
+Modules: ``road`` (map, lane graph, A*), ``dynamics`` (ego bicycle), ``behaviours`` (agent
+policies + triggers, registry ``BEHAVIOURS``), ``scenarios`` (files), ``sim`` (World),
+``perception``, ``render`` (camera, BEV), ``metrics`` (pure functions), ``node`` (bus).
+"""
+
+from services.world.behaviours import BEHAVIOURS, AnomalyRecord, idm_accel, register
+from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
+from services.world.scenarios import Scenario, ScenarioError, list_scenarios, load_scenario
+from services.world.sim import (
+    AgentTruth,
+    Collision,
+    Outcome,
+    RoadDeparture,
+    World,
+    WorldSnapshot,
+)
+
+__all__ = [
+    "BEHAVIOURS",
+    "AgentTruth",
+    "AnomalyRecord",
+    "Collision",
+    "EgoDynState",
+    "EgoLimits",
+    "Outcome",
+    "RoadDeparture",
+    "Scenario",
+    "ScenarioError",
+    "World",
+    "WorldSnapshot",
+    "bicycle_step",
+    "idm_accel",
+    "list_scenarios",
+    "load_scenario",
+    "register",
+]

@@ -1,0 +1,71 @@
+"""Ego robot: discrete kinematic bicycle (centre-of-gravity form) with actuator limits.
+
+The reference point is the footprint centre; the axles sit wheelbase/2 ahead and behind it.
+Per tick (dt = 0.05 s) the commanded speed and steering are rate-limited and clamped, then the
+pose is integrated with explicit Euler using the *new* speed and steering:
+
+    v'     = clip(v + clip(v_cmd - v, -brake*dt, accel*dt), 0, v_max)
+    delta' = clip(delta + clip(delta_cmd - delta, -rate*dt, rate*dt), -delta_max, delta_max)
+    beta   = atan(tan(delta') / 2)
+    x'     = x + v' cos(yaw + beta) dt,  y' = y + v' sin(yaw + beta) dt
+    yaw'   = yaw + v' sin(beta) / (wheelbase/2) dt
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class EgoLimits(BaseModel):
+    """Physical limits of the delivery robot (documented in docs/world.md)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    wheelbase_m: float = Field(1.0, gt=0)
+    length_m: float = Field(1.6, gt=0)
+    width_m: float = Field(0.9, gt=0)
+    height_m: float = Field(1.2, gt=0)
+    max_speed_mps: float = Field(6.0, gt=0)
+    max_steer_rad: float = Field(0.6, gt=0, lt=1.5)
+    max_accel_mps2: float = Field(2.0, gt=0)
+    max_brake_mps2: float = Field(6.0, gt=0)
+    max_steer_rate_radps: float = Field(1.5, gt=0)
+
+
+@dataclass
+class EgoDynState:
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float = 0.0
+    steer_rad: float = 0.0
+    accel_mps2: float = 0.0
+
+
+def clip(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
+
+
+def bicycle_step(
+    st: EgoDynState, speed_cmd_mps: float, steer_cmd_rad: float, dt_s: float, lim: EgoLimits
+) -> EgoDynState:
+    """One tick of the limited kinematic bicycle; returns a new state (pure)."""
+    if not (math.isfinite(speed_cmd_mps) and math.isfinite(steer_cmd_rad)):
+        speed_cmd_mps, steer_cmd_rad = 0.0, st.steer_rad
+    dv = clip(speed_cmd_mps - st.speed_mps, -lim.max_brake_mps2 * dt_s, lim.max_accel_mps2 * dt_s)
+    v = clip(st.speed_mps + dv, 0.0, lim.max_speed_mps)
+    rate = lim.max_steer_rate_radps * dt_s
+    delta = clip(
+        st.steer_rad + clip(steer_cmd_rad - st.steer_rad, -rate, rate),
+        -lim.max_steer_rad,
+        lim.max_steer_rad,
+    )
+    beta = math.atan(math.tan(delta) / 2.0)
+    x = st.x_m + v * math.cos(st.yaw_rad + beta) * dt_s
+    y = st.y_m + v * math.sin(st.yaw_rad + beta) * dt_s
+    yaw = st.yaw_rad + v * math.sin(beta) / (lim.wheelbase_m / 2.0) * dt_s
+    yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+    return EgoDynState(x, y, yaw, v, delta, (v - st.speed_mps) / dt_s)

@@ -1,0 +1,371 @@
+"""Camera and bird's-eye rendering of a :class:`~services.world.sim.World`.
+
+The camera is a pinhole at the robot's front, ``cam_height_m`` above the ground, pitched down
+slightly. The ground is drawn by precomputed per-pixel rays (camera frame) that are rotated by
+the ego yaw, intersected with the ground plane and looked up in a pre-rasterised top-down
+texture of the map (nearest neighbour). Agents are 3D boxes (class-specific parts, colours
+and proportions) projected and drawn far-to-near with PIL polygons, so nearer objects occlude
+farther ones.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from shared.messages import ObjectClass
+
+if TYPE_CHECKING:
+    from services.world.sim import World
+
+TEX_RES_M = 0.08
+MARGIN_M = 40.0
+SKY_TOP = np.array([110, 160, 220], dtype=np.float32)
+SKY_BOTTOM = np.array([200, 220, 235], dtype=np.float32)
+GRASS = (96, 118, 84)
+ASPHALT = (72, 72, 76)
+SIDEWALK = (168, 164, 156)
+KERB = (205, 200, 190)
+WHITE = (235, 235, 235)
+YELLOW = (230, 190, 40)
+FACADE = (128, 112, 100)
+
+PALETTES: dict[ObjectClass, list[tuple[int, int, int]]] = {
+    ObjectClass.CAR: [
+        (200, 30, 30),
+        (30, 60, 160),
+        (225, 225, 225),
+        (40, 40, 44),
+        (200, 160, 20),
+        (120, 120, 130),
+    ],
+    ObjectClass.TWO_WHEELER: [
+        (240, 120, 0),
+        (250, 200, 0),
+        (20, 150, 60),
+        (200, 0, 120),
+        (0, 160, 200),
+        (90, 60, 160),
+    ],
+    ObjectClass.PEDESTRIAN: [
+        (180, 40, 40),
+        (40, 90, 170),
+        (60, 140, 70),
+        (200, 170, 40),
+        (110, 70, 150),
+        (230, 110, 150),
+    ],
+    ObjectClass.UNKNOWN: [
+        (150, 100, 50),
+        (170, 120, 60),
+        (120, 80, 40),
+        (190, 150, 90),
+        (140, 110, 70),
+        (100, 70, 40),
+    ],
+}
+EGO_COLOUR = (20, 110, 230)
+
+
+def parts(cls: ObjectClass, L: float, W: float, H: float, colour: tuple[int, int, int]):
+    """Boxes (dx, z0, length, width, height, colour) making up one agent, in its own frame."""
+    if cls == ObjectClass.CAR:
+        return [
+            (0.0, 0.25, L, W, 0.62 * H - 0.25, colour),
+            (-0.08 * L, 0.62 * H, 0.55 * L, 0.88 * W, 0.38 * H, (50, 60, 70)),
+        ]
+    if cls == ObjectClass.TWO_WHEELER:
+        return [
+            (0.0, 0.15, L, 0.3 * W, 0.55, (45, 45, 50)),
+            (-0.1 * L, 0.7, 0.35 * L, W, H - 0.7 - 0.25, colour),
+            (-0.1 * L, H - 0.25, 0.25, 0.25, 0.25, (30, 30, 30)),
+        ]
+    if cls == ObjectClass.PEDESTRIAN:
+        return [
+            (0.0, 0.0, 0.6 * L, 0.7 * W, 0.48 * H, (50, 50, 70)),
+            (0.0, 0.48 * H, L, W, 0.38 * H, colour),
+            (0.0, 0.86 * H, 0.45 * L, 0.45 * W, 0.14 * H, (225, 185, 150)),
+        ]
+    return [(0.0, 0.0, L, W, H, colour)]
+
+
+class Renderer:
+    """Holds the map texture and per-resolution ray tables for one world."""
+
+    def __init__(
+        self,
+        world: World,
+        fov_deg: float = 90.0,
+        cam_height_m: float = 1.2,
+        pitch_deg: float = 5.0,
+        max_range_m: float = 120.0,
+    ) -> None:
+        self.world = world
+        self.fov_deg = fov_deg
+        self.cam_height_m = cam_height_m
+        self.pitch = math.radians(pitch_deg)
+        self.max_range_m = max_range_m
+        self._rays: dict[tuple[int, int], tuple] = {}
+        self._build_texture()
+
+    # --- texture ---------------------------------------------------------------------------
+    def _build_texture(self) -> None:
+        road = self.world.road
+        xy = road.ref_xy
+        self.x0 = float(xy[:, 0].min() - MARGIN_M)
+        self.y1 = float(xy[:, 1].max() + MARGIN_M)
+        x1 = float(xy[:, 0].max() + MARGIN_M)
+        y0 = float(xy[:, 1].min() - MARGIN_M)
+        self.tw = int((x1 - self.x0) / TEX_RES_M) + 1
+        self.th = int((self.y1 - y0) / TEX_RES_M) + 1
+        img = Image.new("RGB", (self.tw, self.th), GRASS)
+        dr = ImageDraw.Draw(img)
+        s_all = np.arange(-MARGIN_M, road.length_m + MARGIN_M + 1e-9, 1.0)
+
+        def strip(d0: float, d1: float, colour, s0: float | None = None, s1: float | None = None):
+            s = s_all if s0 is None else np.linspace(s0, s1, max(2, int(abs(s1 - s0)) + 2))
+            xa, ya, _ = road.to_xy(s, np.full_like(s, d0))
+            xb, yb, _ = road.to_xy(s, np.full_like(s, d1))
+            pts = np.concatenate([np.stack([xa, ya], 1), np.stack([xb, yb], 1)[::-1]])
+            dr.polygon([self._tex(px, py) for px, py in pts], fill=colour)
+
+        for w in road.sidewalks:
+            out = w.outer_d_m + (6.0 if w.side == "left" else -6.0)
+            strip(w.outer_d_m, out, FACADE)
+            strip(w.inner_d_m, w.outer_d_m, SIDEWALK)
+            k = 0.2 if w.side == "left" else -0.2
+            strip(w.inner_d_m, w.inner_d_m + k, KERB)
+        strip(road.drivable_right_m, road.drivable_left_m, ASPHALT)
+        lanes = sorted(road.lanes, key=lambda ln: ln.d_m)
+        strip(lanes[0].right_m + 0.05, lanes[0].right_m + 0.2, WHITE)
+        strip(lanes[-1].left_m - 0.2, lanes[-1].left_m - 0.05, WHITE)
+        for a, b in itertools.pairwise(lanes):
+            mid = (a.left_m + b.right_m) / 2
+            if a.direction != b.direction:
+                strip(mid - 0.2, mid - 0.07, YELLOW)
+                strip(mid + 0.07, mid + 0.2, YELLOW)
+            else:
+                for s0 in np.arange(-MARGIN_M, road.length_m + MARGIN_M, 6.0):
+                    strip(mid - 0.07, mid + 0.07, WHITE, s0, s0 + 3.0)
+        for cw in road.crosswalks:
+            d = road.drivable_right_m + 0.3
+            while d + 0.5 < road.drivable_left_m:
+                strip(d, d + 0.5, WHITE, cw.s_m - cw.width_m / 2, cw.s_m + cw.width_m / 2)
+                d += 1.0
+        self.texture = np.asarray(img, dtype=np.uint8)
+        self.tex_flat = self.texture.reshape(-1, 3)
+
+    def _tex(self, x: float, y: float) -> tuple[float, float]:
+        return ((x - self.x0) / TEX_RES_M, (self.y1 - y) / TEX_RES_M)
+
+    # --- camera ----------------------------------------------------------------------------
+    def _ray_table(self, w: int, h: int):
+        key = (w, h)
+        if key in self._rays:
+            return self._rays[key]
+        f = (w / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        cx, cy = (w - 1) / 2, (h - 1) / 2
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        xc = (u - cx) / f  # right
+        yc = (v - cy) / f  # down
+        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
+        # camera basis in the vehicle frame (forward, left, up)
+        fwd = np.array([cp, 0.0, -sp])
+        up = np.array([sp, 0.0, cp])
+        left = np.array([0.0, 1.0, 0.0])
+        d = fwd[None, None, :] - xc[..., None] * left[None, None, :] - yc[..., None] * up
+        dz = d[..., 2]
+        t = np.where(dz < -1e-6, self.cam_height_m / np.maximum(-dz, 1e-6), np.inf)
+        gx, gy = t * d[..., 0], t * d[..., 1]
+        ground = np.isfinite(t) & (np.hypot(gx, gy) < self.max_range_m)
+        idx = np.flatnonzero(ground.ravel())
+        # sky gradient image (used where there is no ground)
+        rows = np.clip((v[:, :1] / max(h * 0.55, 1)), 0, 1)
+        sky = (SKY_TOP[None, :] * (1 - rows) + SKY_BOTTOM[None, :] * rows).astype(np.uint8)
+        sky_img = np.repeat(sky[:, None, :], w, axis=1).reshape(h, w, 3)
+        sky_img = np.ascontiguousarray(sky_img)
+        # far ground (beyond range) looks like grass
+        far = (~ground) & np.isfinite(t)
+        sky_img[far] = GRASS
+        table = (
+            f,
+            cx,
+            cy,
+            idx,
+            gx.ravel()[idx].astype(np.float32),
+            gy.ravel()[idx].astype(np.float32),
+            sky_img,
+            fwd,
+            left,
+            up,
+        )
+        self._rays[key] = table
+        return table
+
+    def camera_pose(self) -> tuple[float, float, float]:
+        e = self.world._st.ego
+        fwd = self.world.limits.length_m / 2 - 0.2
+        return (e.x_m + fwd * math.cos(e.yaw_rad), e.y_m + fwd * math.sin(e.yaw_rad), e.yaw_rad)
+
+    def camera(self, w: int = 320, h: int = 240) -> np.ndarray:
+        f, cx, cy, idx, gx, gy, sky_img, fwd, left, up = self._ray_table(w, h)
+        camx, camy, yaw = self.camera_pose()
+        c, s = math.cos(yaw), math.sin(yaw)
+        X = camx + gx * c - gy * s
+        Y = camy + gx * s + gy * c
+        col = ((X - self.x0) * (1.0 / TEX_RES_M)).astype(np.int32)
+        row = ((self.y1 - Y) * (1.0 / TEX_RES_M)).astype(np.int32)
+        np.clip(col, 0, self.tw - 1, out=col)
+        np.clip(row, 0, self.th - 1, out=row)
+        out = sky_img.copy()
+        out.reshape(-1, 3)[idx] = self.tex_flat[row * self.tw + col]
+        self._draw_agents(out, f, cx, cy, camx, camy, yaw, fwd, left, up)
+        return out
+
+    def _draw_agents(self, img, f, cx, cy, camx, camy, yaw, fwd, left, up) -> None:
+        world = self.world
+        if world.n == 0:
+            return
+        x, y, ayaw, _, _ = world._poses()
+        c, s = math.cos(yaw), math.sin(yaw)
+        rx, ry = x - camx, y - camy
+        pf = rx * c + ry * s
+        dist = np.hypot(rx, ry)
+        cand = np.flatnonzero((pf > -6.0) & (dist < self.max_range_m))
+        if len(cand) == 0:
+            return
+        polys: list[tuple[float, list[tuple[float, float]], tuple[int, int, int]]] = []
+        for k in cand:
+            cls = world.cls[k]
+            colour = PALETTES[cls][int(world.colour[k]) % len(PALETTES[cls])]
+            ca, sa = math.cos(ayaw[k]), math.sin(ayaw[k])
+            for dx, z0, L, W, H, col in parts(
+                cls, world.length[k], world.width[k], world.height[k], colour
+            ):
+                bx, by = x[k] + dx * ca, y[k] + dx * sa
+                self._box_faces(
+                    polys,
+                    bx,
+                    by,
+                    ayaw[k],
+                    L,
+                    W,
+                    z0,
+                    H,
+                    col,
+                    f,
+                    cx,
+                    cy,
+                    camx,
+                    camy,
+                    c,
+                    s,
+                    fwd,
+                    left,
+                    up,
+                )
+        if not polys:
+            return
+        polys.sort(key=lambda p: -p[0])
+        pil = Image.fromarray(img)
+        dr = ImageDraw.Draw(pil)
+        for _, pts, col in polys:
+            dr.polygon(pts, fill=col)
+        img[...] = np.asarray(pil)
+
+    def _box_faces(
+        self, polys, bx, by, byaw, L, W, z0, H, col, f, cx, cy, camx, camy, c, s, fwd, left, up
+    ) -> None:
+        ca, sa = math.cos(byaw), math.sin(byaw)
+        hl, hw = L / 2, W / 2
+        base = [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)]
+        world_pts = []
+        for z in (z0, z0 + H):
+            for lx, ly in base:
+                world_pts.append((bx + lx * ca - ly * sa, by + lx * sa + ly * ca, z))
+        P = np.array(world_pts)  # (8, 3)
+        rx, ry = P[:, 0] - camx, P[:, 1] - camy
+        vf = rx * c + ry * s
+        vl = -rx * s + ry * c
+        vu = P[:, 2] - self.cam_height_m
+        zc = vf * fwd[0] + vu * fwd[2]
+        if zc.min() < 0.15:
+            return
+        xc = -vl
+        yc = -(vf * up[0] + vu * up[2])
+        u = cx + f * xc / zc
+        v = cy + f * yc / zc
+        uv = list(zip(u.tolist(), v.tolist(), strict=True))
+        # faces: (corner indices, outward normal in world xy or z)
+        faces = [
+            ((0, 3, 7, 4), (ca, sa, 0.0), 0.85),  # front
+            ((1, 2, 6, 5), (-ca, -sa, 0.0), 0.85),  # back
+            ((0, 1, 5, 4), (-sa, ca, 0.0), 0.7),  # left
+            ((3, 2, 6, 7), (sa, -ca, 0.0), 0.7),  # right
+            ((4, 5, 6, 7), (0.0, 0.0, 1.0), 1.0),  # top
+        ]
+        for idx, (nx, ny, nz), shade in faces:
+            cxw = P[list(idx), 0].mean() - camx
+            cyw = P[list(idx), 1].mean() - camy
+            czw = P[list(idx), 2].mean() - self.cam_height_m
+            if nx * cxw + ny * cyw + nz * czw >= 0:
+                continue  # back face
+            dist = math.sqrt(cxw * cxw + cyw * cyw + czw * czw)
+            shaded = tuple(min(255, int(ch * shade)) for ch in col)
+            polys.append((dist, [uv[i] for i in idx], shaded))
+
+    @staticmethod
+    def jpeg(img: np.ndarray, quality: int = 80) -> bytes:
+        buf = io.BytesIO()
+        Image.fromarray(img).save(buf, format="JPEG", quality=quality)
+        return buf.getvalue()
+
+    # --- bird's-eye ---------------------------------------------------------------------------
+    def bev(
+        self, px_per_m: float = 6.0, around_ego_m: float | None = None, show_route: bool = True
+    ) -> np.ndarray:
+        world = self.world
+        tex = Image.fromarray(self.texture)
+        if around_ego_m is not None:
+            e = world._st.ego
+            c0, r0 = self._tex(e.x_m - around_ego_m, e.y_m + around_ego_m)
+            c1, r1 = self._tex(e.x_m + around_ego_m, e.y_m - around_ego_m)
+            box = (int(c0), int(r0), int(c1), int(r1))
+            ox, oy = e.x_m - around_ego_m, e.y_m + around_ego_m
+        else:
+            xy = world.road.ref_xy
+            pad = 15.0
+            c0, r0 = self._tex(xy[:, 0].min() - pad, xy[:, 1].max() + pad)
+            c1, r1 = self._tex(xy[:, 0].max() + pad, xy[:, 1].min() - pad)
+            box = (int(c0), int(r0), int(c1), int(r1))
+            ox, oy = xy[:, 0].min() - pad, xy[:, 1].max() + pad
+        crop = tex.crop(box)
+        scale = px_per_m * TEX_RES_M
+        size = (max(1, int(crop.width * scale)), max(1, int(crop.height * scale)))
+        pil = crop.resize(size, Image.Resampling.BILINEAR)
+        dr = ImageDraw.Draw(pil)
+
+        def px(x: float, y: float) -> tuple[float, float]:
+            return ((x - ox) * px_per_m, (oy - y) * px_per_m)
+
+        if show_route:
+            pts = [px(p.x_m, p.y_m) for p in world._route.points]
+            dr.line(pts, fill=(60, 200, 255), width=max(1, int(px_per_m * 0.15)))
+        if world.n:
+            from services.world.geometry import box_corners
+
+            x, y, yaw, _, _ = world._poses()
+            corners = box_corners(x, y, yaw, world.length, world.width)
+            for k in range(world.n):
+                cls = world.cls[k]
+                col = PALETTES[cls][int(world.colour[k]) % len(PALETTES[cls])]
+                dr.polygon([px(a, b) for a, b in corners[k]], fill=col, outline=(0, 0, 0))
+        e = world._st.ego
+        ec = box_corners(e.x_m, e.y_m, e.yaw_rad, world.limits.length_m, world.limits.width_m)
+        dr.polygon([px(a, b) for a, b in ec], fill=EGO_COLOUR, outline=(255, 255, 255))
+        return np.asarray(pil, dtype=np.uint8).copy()

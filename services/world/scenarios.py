@@ -1,0 +1,414 @@
+"""Scenario files (TOML or YAML), validated with pydantic, and their per-seed instantiation.
+
+A file describes the map, the ego route, the agents with their behaviours and triggers, and
+randomised ranges (``[lo, hi]`` anywhere a number is allowed). ``load_scenario`` validates;
+``instantiate`` draws every random value from one seeded generator, in file order, so the same
+(scenario, seed) always builds the same world. docs/scenarios.md documents every field.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from services.world.behaviours import (
+    Behaviour,
+    BehaviourConfig,
+    Range,
+    Strict,
+    behaviour_config,
+    build_behaviour,
+    check_range,
+    sample,
+)
+from services.world.dynamics import EgoLimits
+from services.world.road import Crosswalk, Lane, RoadMap, Sidewalk, make_reference
+from shared.messages import ObjectClass
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+SUFFIXES = (".toml", ".yaml", ".yml")
+
+
+class ScenarioError(ValueError):
+    """A scenario file is missing or invalid; the message names the file and the field."""
+
+
+class MapSpec(Strict):
+    kind: Literal["urban", "highway"]
+    length_m: Range = 150.0
+    lane_width_m: Range = 3.5
+    lanes_forward: int = Field(1, ge=1, le=4)
+    lanes_backward: int = Field(1, ge=0, le=4)
+    median_m: float = Field(0.0, ge=0.0)
+    sidewalks: bool | None = Field(None, description="default: urban yes, highway no")
+    sidewalk_width_m: Range = 2.5
+    shoulder_m: float = Field(0.3, ge=0.0)
+    bend_deg: Range = 0.0
+    crosswalks_s_m: list[Range] = Field(default_factory=list)
+    crosswalk_width_m: float = Field(3.0, gt=0.0)
+    traffic_speed_limit_mps: float = Field(6.0, gt=0.0)
+    segment_m: float = Field(20.0, gt=1.0)
+
+    _v = field_validator("length_m", "lane_width_m", "sidewalk_width_m", "bend_deg", mode="before")(
+        check_range
+    )
+
+    @property
+    def has_sidewalks(self) -> bool:
+        return self.sidewalks if self.sidewalks is not None else self.kind == "urban"
+
+    @field_validator("crosswalks_s_m", mode="before")
+    @classmethod
+    def _cw(cls, v: Any) -> Any:
+        for r in v or []:
+            check_range(r)
+        return v
+
+
+class EgoSpec(Strict):
+    lane: int = Field(0, ge=0)
+    start_s_m: Range = 5.0
+    route_length_m: Range = 110.0
+    goal_lane: int | None = None
+    speed_mps: Range = 0.0
+    speed_limit_mps: float = Field(4.5, gt=0.0)
+    limits: EgoLimits = Field(default_factory=EgoLimits)
+
+    _v = field_validator("start_s_m", "route_length_m", "speed_mps", mode="before")(check_range)
+
+
+class AgentSpec(Strict):
+    name: str = Field(min_length=1)
+    cls: ObjectClass
+    lane: int | None = Field(None, ge=0)
+    sidewalk: Literal["left", "right"] | None = None
+    s_m: Range | None = None
+    s_from_ego_m: Range | None = None
+    offset_m: Range = 0.0
+    speed_mps: Range = 0.0
+    count: int | tuple[int, int] = 1
+    spacing_m: Range = 10.0
+    probability: float = Field(1.0, ge=0.0, le=1.0)
+    length_m: Range | None = None
+    width_m: Range | None = None
+    height_m: Range | None = None
+    behaviour: BehaviourConfig
+
+    _v = field_validator(
+        "s_m",
+        "s_from_ego_m",
+        "offset_m",
+        "speed_mps",
+        "spacing_m",
+        "length_m",
+        "width_m",
+        "height_m",
+        mode="before",
+    )(check_range)
+
+    @field_validator("behaviour", mode="before")
+    @classmethod
+    def _behaviour(cls, v: Any) -> BehaviourConfig:
+        if isinstance(v, BehaviourConfig):
+            return v
+        return behaviour_config(v)
+
+    @field_validator("count", mode="before")
+    @classmethod
+    def _count(cls, v: Any) -> Any:
+        if isinstance(v, list | tuple):
+            if len(v) != 2 or int(v[0]) > int(v[1]) or int(v[0]) < 0:
+                raise ValueError("count is an integer or an integer range [lo, hi], 0 <= lo <= hi")
+        elif int(v) < 0:
+            raise ValueError("count must be >= 0")
+        return v
+
+    @model_validator(mode="after")
+    def _place(self) -> AgentSpec:
+        if (self.lane is None) == (self.sidewalk is None):
+            raise ValueError("give exactly one of 'lane' (index) or 'sidewalk' (left/right)")
+        if (self.s_m is None) == (self.s_from_ego_m is None):
+            raise ValueError("give exactly one of 's_m' or 's_from_ego_m'")
+        return self
+
+
+class Layout(Strict):
+    """One concrete situation: map, ego and agents (a scenario has one or several)."""
+
+    name: str = "main"
+    weight: float = Field(1.0, gt=0.0)
+    map: MapSpec
+    ego: EgoSpec = Field(default_factory=EgoSpec)
+    agents: list[AgentSpec] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _indices(self) -> Layout:
+        n = self.map.lanes_forward + self.map.lanes_backward
+        if self.ego.lane >= self.map.lanes_forward:
+            raise ValueError(
+                f"ego.lane {self.ego.lane} must be a forward lane (0..{self.map.lanes_forward - 1})"
+            )
+        for k, a in enumerate(self.agents):
+            if a.lane is not None and a.lane >= n:
+                raise ValueError(f"agents[{k}] ({a.name}).lane {a.lane} >= number of lanes {n}")
+            if a.sidewalk is not None and not self.map.has_sidewalks:
+                raise ValueError(f"agents[{k}] ({a.name}) is on a sidewalk but the map has none")
+        return self
+
+
+class Scenario(Strict):
+    name: str
+    version: int = Field(1, ge=1)
+    description: str = ""
+    time_limit_s: float = Field(90.0, gt=0.0)
+    stagnation_s: float = Field(20.0, gt=0.0)
+    perception_range_m: float = Field(40.0, gt=0.0)
+    map: MapSpec | None = None
+    ego: EgoSpec | None = None
+    agents: list[AgentSpec] = Field(default_factory=list)
+    variants: list[Layout] = Field(default_factory=list)
+    source: str = ""
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Scenario:
+        if self.variants and self.map is not None:
+            raise ValueError("give either top-level map/ego/agents or a 'variants' list, not both")
+        if not self.variants and self.map is None:
+            raise ValueError("missing 'map' (or a 'variants' list)")
+        if self.map is not None:
+            Layout(map=self.map, ego=self.ego or EgoSpec(), agents=self.agents)
+        return self
+
+    @property
+    def layouts(self) -> list[Layout]:
+        if self.variants:
+            return self.variants
+        return [Layout(map=self.map, ego=self.ego or EgoSpec(), agents=self.agents)]
+
+
+# --- loading ---------------------------------------------------------------------------------
+def list_scenarios() -> list[str]:
+    """Names of the shipped scenarios."""
+    return sorted(p.stem for p in SCENARIO_DIR.iterdir() if p.suffix in SUFFIXES)
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in SUFFIXES or p.exists():
+        if not p.exists():
+            raise ScenarioError(f"{p}: scenario file not found")
+        return p
+    for suf in SUFFIXES:
+        cand = SCENARIO_DIR / f"{name_or_path}{suf}"
+        if cand.exists():
+            return cand
+    raise ScenarioError(
+        f"unknown scenario {str(name_or_path)!r}; known: {list_scenarios()} (or give a file path)"
+    )
+
+
+def _fmt_errors(path: Path, exc: ValidationError) -> str:
+    lines = [f"{path}: invalid scenario ({exc.error_count()} error(s))"]
+    for e in exc.errors():
+        loc = ".".join(str(x) for x in e["loc"]) or "<root>"
+        got = e.get("input")
+        got_s = repr(got)
+        if len(got_s) > 60:
+            got_s = got_s[:57] + "..."
+        lines.append(f"  field '{loc}': {e['msg']} (got {got_s})")
+    return "\n".join(lines)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load and validate a scenario by shipped name or file path (raises ScenarioError)."""
+    path = _resolve(name_or_path)
+    try:
+        text = path.read_text()
+        data = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
+    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
+        raise ScenarioError(f"{path}: not valid {path.suffix[1:].upper()}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: expected a table of fields at the top level")
+    data.setdefault("name", path.stem)
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_fmt_errors(path, exc)) from None
+    return sc.model_copy(update={"source": str(path)})
+
+
+# --- instantiation -----------------------------------------------------------------------------
+CLASS_SIZE: dict[ObjectClass, tuple[float, float, float]] = {
+    ObjectClass.CAR: (4.3, 1.85, 1.5),
+    ObjectClass.TWO_WHEELER: (1.9, 0.8, 1.6),
+    ObjectClass.PEDESTRIAN: (0.5, 0.5, 1.75),
+    ObjectClass.UNKNOWN: (1.2, 1.0, 0.8),
+}
+PALETTE_SIZE = 6
+
+
+@dataclass
+class AgentInit:
+    name: str
+    cls: ObjectClass
+    s_m: float
+    d_m: float
+    speed_mps: float
+    direction: int
+    length_m: float
+    width_m: float
+    height_m: float
+    colour: int
+    yaw_rel_rad: float
+    behaviour: Behaviour
+
+
+@dataclass
+class Instance:
+    """A scenario drawn for one seed: everything the world needs to start."""
+
+    scenario: Scenario
+    layout: Layout
+    seed: int
+    road: RoadMap
+    ego_lane: int
+    goal_lane: int
+    start_s_m: float
+    goal_s_m: float
+    ego_speed_mps: float
+    agents: list[AgentInit]
+
+
+def build_map(spec: MapSpec, rng: np.random.Generator, name: str) -> RoadMap:
+    length = sample(rng, spec.length_m)
+    width = sample(rng, spec.lane_width_m)
+    bend = math.radians(sample(rng, spec.bend_deg))
+    sw = sample(rng, spec.sidewalk_width_m) if spec.has_sidewalks else None
+    cws = sorted(sample(rng, r) for r in spec.crosswalks_s_m)
+    s, xy, heading = make_reference(length, bend)
+    lanes: list[Lane] = []
+    # forward lanes: index 0 is the rightmost; the reference line is the centre of the median
+    for k in range(spec.lanes_forward):
+        d = -(spec.median_m / 2 + width * (spec.lanes_forward - k - 0.5))
+        lanes.append(Lane(k, d, width, +1, spec.traffic_speed_limit_mps))
+    for k in range(spec.lanes_backward):
+        d = spec.median_m / 2 + width * (k + 0.5)
+        lanes.append(Lane(spec.lanes_forward + k, d, width, -1, spec.traffic_speed_limit_mps))
+    if spec.lanes_backward == 0:
+        # one-way carriageway: centre it on the reference line
+        shift = width * spec.lanes_forward / 2
+        lanes = [
+            Lane(ln.index, ln.d_m + shift, ln.width_m, ln.direction, ln.speed_limit_mps)
+            for ln in lanes
+        ]
+    left = max(ln.left_m for ln in lanes) + spec.shoulder_m
+    right = min(ln.right_m for ln in lanes) - spec.shoulder_m
+    sidewalks = []
+    if sw is not None:
+        sidewalks = [Sidewalk("right", right, right - sw), Sidewalk("left", left, left + sw)]
+    return RoadMap(
+        name=name,
+        ref_s=s,
+        ref_xy=xy,
+        ref_heading=heading,
+        lanes=lanes,
+        sidewalks=sidewalks,
+        crosswalks=[Crosswalk(c, spec.crosswalk_width_m) for c in cws],
+        segment_m=spec.segment_m,
+        shoulder_m=spec.shoulder_m,
+    )
+
+
+def instantiate(scenario: Scenario, seed: int) -> Instance:
+    """Draw one concrete world from ``scenario`` with ``numpy.random.default_rng(seed)``."""
+    rng = np.random.default_rng(seed)
+    layouts = scenario.layouts
+    w = np.array([lay.weight for lay in layouts], dtype=float)
+    layout = (
+        layouts[int(rng.choice(len(layouts), p=w / w.sum()))] if len(layouts) > 1 else layouts[0]
+    )
+    road = build_map(layout.map, rng, f"{scenario.name}/{layout.name}")
+    ego = layout.ego
+    start = sample(rng, ego.start_s_m)
+    goal = min(start + sample(rng, ego.route_length_m), road.length_m - 1.0)
+    ego_speed = sample(rng, ego.speed_mps)
+    agents: list[AgentInit] = []
+    for spec in layout.agents:
+        present = rng.uniform() < spec.probability
+        if isinstance(spec.count, tuple | list):
+            count = int(rng.integers(int(spec.count[0]), int(spec.count[1]) + 1))
+        else:
+            count = int(spec.count)
+        if not present:
+            count = 0
+        base_s = (
+            sample(rng, spec.s_m)
+            if spec.s_m is not None
+            else start + sample(rng, spec.s_from_ego_m)
+        )
+        for n in range(count):
+            if spec.lane is not None:
+                lane = road.lanes[spec.lane]
+                d = lane.d_m + sample(rng, spec.offset_m)
+                direction = lane.direction
+            else:
+                walk = next(w for w in road.sidewalks if w.side == spec.sidewalk)
+                d = walk.centre_d_m + sample(rng, spec.offset_m)
+                direction = int(getattr(spec.behaviour, "direction", 1))
+            s0 = base_s + n * sample(rng, spec.spacing_m) * direction
+            L, W, H = CLASS_SIZE[spec.cls]
+
+            def jitter(r: Range | None, dflt: float) -> float:
+                return sample(rng, r) if r is not None else dflt * float(rng.uniform(0.9, 1.1))
+
+            length, width, height = (
+                jitter(spec.length_m, L),
+                jitter(spec.width_m, W),
+                jitter(spec.height_m, H),
+            )
+            cfg = spec.behaviour
+            if n > 0 and cfg.event is None:
+                cfg = cfg.model_copy(update={"event": "none"})  # a group records one event
+            beh = build_behaviour(cfg, rng)
+            yaw_rel = 0.0 if direction > 0 else math.pi
+            if spec.cls == ObjectClass.PEDESTRIAN and spec.sidewalk is not None:
+                facing_road = -math.pi / 2 if spec.sidewalk == "left" else math.pi / 2
+                if sample(rng, getattr(spec.behaviour, "walk_speed_mps", 1.0)) == 0.0:
+                    yaw_rel = facing_road
+            if spec.cls == ObjectClass.UNKNOWN:
+                yaw_rel = float(rng.uniform(-0.6, 0.6))
+            agents.append(
+                AgentInit(
+                    name=spec.name if count == 1 else f"{spec.name}{n}",
+                    cls=spec.cls,
+                    s_m=s0,
+                    d_m=d,
+                    speed_mps=sample(rng, spec.speed_mps),
+                    direction=direction,
+                    length_m=length,
+                    width_m=width,
+                    height_m=height,
+                    colour=int(rng.integers(PALETTE_SIZE)),
+                    yaw_rel_rad=yaw_rel,
+                    behaviour=beh,
+                )
+            )
+    return Instance(
+        scenario=scenario,
+        layout=layout,
+        seed=seed,
+        road=road,
+        ego_lane=ego.lane,
+        goal_lane=ego.goal_lane if ego.goal_lane is not None else ego.lane,
+        start_s_m=start,
+        goal_s_m=goal,
+        ego_speed_mps=ego_speed,
+        agents=agents,
+    )

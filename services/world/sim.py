@@ -1,0 +1,635 @@
+"""The world: ego robot, agents, triggers, collisions, outcome and metrics, stepped at 20 Hz.
+
+Pure and in-process (no bus): the node, the trigger-gate data pipeline, the distillation
+rollouts and the experiments all drive this class directly. All mutable state lives in one
+``_State`` object, so :meth:`World.snapshot` / :meth:`World.restore` are a deep copy and
+stepping after a restore reproduces the original run bit for bit.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from services.world import metrics as mx
+from services.world.behaviours import AnomalyRecord, Behaviour, StepContext
+from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
+from services.world.geometry import box_corners, box_distance, boxes_overlap
+from services.world.perception import confidence, visibility
+from services.world.road import RoadMap, astar
+from services.world.scenarios import Instance, Scenario, instantiate, load_scenario
+from shared import messages as m
+
+DT_S = 0.05
+CLASS_CODES = {c: k for k, c in enumerate(m.ObjectClass)}
+
+
+@dataclass(frozen=True)
+class Collision:
+    time_s: float
+    agent_id: int
+    agent_name: str
+    cls: m.ObjectClass
+    x_m: float
+    y_m: float
+
+
+@dataclass(frozen=True)
+class RoadDeparture:
+    time_s: float
+    x_m: float
+    y_m: float
+    side: Literal["left", "right"]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    state: Literal["running", "success", "collision", "timeout"]
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class AgentTruth:
+    """Privileged ground truth of one agent (for rule teachers and labelling)."""
+
+    id: int
+    name: str
+    cls: m.ObjectClass
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    speed_mps: float
+    length_m: float
+    width_m: float
+    height_m: float
+    s_m: float
+    d_m: float
+    lane: int | None
+    behaviour: str
+    phase: str
+    colour: int
+
+
+@dataclass
+class _State:
+    time_s: float
+    tick: int
+    ego: EgoDynState
+    ego_s: float
+    ego_d: float
+    s: np.ndarray
+    d: np.ndarray
+    speed: np.ndarray
+    vd: np.ndarray
+    yaw_rel: np.ndarray
+    behaviours: list[Behaviour]
+    rng: np.random.Generator
+    outcome: Outcome = Outcome("running")
+    collisions: list[Collision] = field(default_factory=list)
+    departures: list[RoadDeparture] = field(default_factory=list)
+    departed: bool = False
+    still_since_s: float = 0.0
+    speeds: list[float] = field(default_factory=list)
+    xs: list[float] = field(default_factory=list)
+    ys: list[float] = field(default_factory=list)
+    ttc: list[float | None] = field(default_factory=list)
+    min_dist: list[float | None] = field(default_factory=list)
+    end_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """An opaque, self-contained copy of the mutable world state."""
+
+    scenario: str
+    seed: int
+    tick: int
+    time_s: float
+    state: Any
+
+
+class World:
+    """Embedded deterministic simulator. Build with :meth:`from_scenario`."""
+
+    dt_s: float = DT_S
+
+    def __init__(self, inst: Instance) -> None:
+        self.instance = inst
+        self.scenario: Scenario = inst.scenario
+        self.seed = inst.seed
+        self.road: RoadMap = inst.road
+        self.limits: EgoLimits = inst.layout.ego.limits
+        self.goal_s_m = inst.goal_s_m
+        self.start_s_m = inst.start_s_m
+        self.speed_limit_mps = inst.layout.ego.speed_limit_mps
+        ag = inst.agents
+        self.n = len(ag)
+        self.names = [a.name for a in ag]
+        self.ids = np.arange(1, self.n + 1)
+        self.cls = [a.cls for a in ag]
+        self.cls_code = np.array([CLASS_CODES[c] for c in self.cls], dtype=int)
+        self.is_unknown = np.array([c == m.ObjectClass.UNKNOWN for c in self.cls], dtype=bool)
+        self.direction = np.array([a.direction for a in ag], dtype=float)
+        self.length = np.array([a.length_m for a in ag], dtype=float)
+        self.width = np.array([a.width_m for a in ag], dtype=float)
+        self.height = np.array([a.height_m for a in ag], dtype=float)
+        self.colour = np.array([a.colour for a in ag], dtype=int)
+        behaviours = [a.behaviour for a in ag]
+        for k, b in enumerate(behaviours):
+            b.bind(int(self.ids[k]), self.names[k])
+        # ego starts on the centre of its lane, aligned with the road
+        lane = self.road.lanes[inst.ego_lane]
+        x, y, h = self.road.to_xy(np.array([inst.start_s_m]), np.array([lane.d_m]))
+        ego = EgoDynState(float(x[0]), float(y[0]), float(h[0]), inst.ego_speed_mps)
+        self._st = _State(
+            time_s=0.0,
+            tick=0,
+            ego=ego,
+            ego_s=inst.start_s_m,
+            ego_d=lane.d_m,
+            s=np.array([a.s_m for a in ag], dtype=float),
+            d=np.array([a.d_m for a in ag], dtype=float),
+            speed=np.array([a.speed_mps for a in ag], dtype=float),
+            vd=np.zeros(self.n),
+            yaw_rel=np.array([a.yaw_rel_rad for a in ag], dtype=float),
+            behaviours=behaviours,
+            rng=np.random.default_rng(inst.seed + 7919),
+        )
+        self._pose_cache: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
+        self._route = self._build_route(inst)
+        self._renderer: Any = None
+        self._log_tick()
+
+    # --- construction -------------------------------------------------------------------
+    @classmethod
+    def from_scenario(cls, name_or_path: str | Path, seed: int) -> World:
+        """Load (and validate) a scenario and draw it with ``seed``."""
+        return cls(instantiate(load_scenario(name_or_path), int(seed)))
+
+    def _build_route(self, inst: Instance) -> m.Route:
+        road = self.road
+        nodes = astar(
+            road,
+            road.node_at(inst.ego_lane, inst.start_s_m),
+            road.node_at(inst.goal_lane, inst.goal_s_m),
+        )
+        self.route_nodes = nodes
+        s = np.arange(max(0.0, inst.start_s_m - 5.0), min(road.length_m, inst.goal_s_m + 15.0), 1.0)
+        seg_lane = {n.seg: n.lane for n in nodes}
+        first, last = nodes[0], nodes[-1]
+        d = np.empty_like(s)
+        for k, sk in enumerate(s):
+            seg = int(sk // road.segment_m)
+            lane_now = seg_lane.get(seg, first.lane if seg < first.seg else last.lane)
+            lane_prev = seg_lane.get(seg - 1, lane_now)
+            d_now, d_prev = road.lanes[lane_now].d_m, road.lanes[lane_prev].d_m
+            u = (sk - seg * road.segment_m) / road.segment_m
+            d[k] = d_prev + (d_now - d_prev) * (3 * u**2 - 2 * u**3)
+        x, y, _ = road.to_xy(s, d)
+        pts = [
+            m.RoutePoint(
+                x_m=float(x[k]),
+                y_m=float(y[k]),
+                left_bound_m=max(road.drivable_left_m - float(d[k]), 0.05),
+                right_bound_m=max(float(d[k]) - road.drivable_right_m, 0.05),
+                speed_limit_mps=self.speed_limit_mps,
+            )
+            for k in range(len(s))
+        ]
+        return m.Route(
+            sim_time_s=0.0,
+            route_id=f"{self.scenario.name}:{self.seed}",
+            lane_width_m=road.lanes[inst.ego_lane].width_m,
+            points=pts,
+        )
+
+    # --- simple accessors -----------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        return self._st.time_s
+
+    @property
+    def tick(self) -> int:
+        return self._st.tick
+
+    @property
+    def outcome(self) -> Outcome:
+        return self._st.outcome
+
+    @property
+    def done(self) -> bool:
+        return self._st.outcome.state != "running"
+
+    @property
+    def collisions(self) -> list[Collision]:
+        return list(self._st.collisions)
+
+    @property
+    def road_departures(self) -> list[RoadDeparture]:
+        return list(self._st.departures)
+
+    @property
+    def anomalies(self) -> list[AnomalyRecord]:
+        return [b.anomaly for b in self._st.behaviours if b.anomaly is not None]
+
+    @property
+    def ego_s_m(self) -> float:
+        """Ego progress along the road reference (m)."""
+        return self._st.ego_s
+
+    @property
+    def progress(self) -> float:
+        """Fraction of the route driven, 0..1."""
+        span = self.goal_s_m - self.start_s_m
+        return float(min(max((self._st.ego_s - self.start_s_m) / span, 0.0), 1.0))
+
+    def route(self) -> m.Route:
+        return self._route.model_copy(update={"sim_time_s": self._st.time_s})
+
+    # --- poses --------------------------------------------------------------------------
+    def _poses(self) -> tuple[np.ndarray, ...]:
+        """World x, y, yaw, vx, vy of all agents (cached per tick)."""
+        st = self._st
+        if self._pose_cache is not None and self._pose_cache[0] is st.s:
+            return self._pose_cache[1]
+        x, y, h = self.road.to_xy(st.s, st.d)
+        yaw = h + st.yaw_rel
+        vs = self.direction * st.speed
+        ch, sh = np.cos(h), np.sin(h)
+        vx = vs * ch - st.vd * sh
+        vy = vs * sh + st.vd * ch
+        self._pose_cache = (st.s, (x, y, yaw, vx, vy))
+        return x, y, yaw, vx, vy
+
+    def ego_box(self) -> mx.Box:
+        e = self._st.ego
+        return mx.Box(
+            e.x_m,
+            e.y_m,
+            e.yaw_rad,
+            self.limits.length_m,
+            self.limits.width_m,
+            e.speed_mps * math.cos(e.yaw_rad),
+            e.speed_mps * math.sin(e.yaw_rad),
+        )
+
+    def agent_array(self) -> np.ndarray:
+        """(N, 7) x, y, yaw, length, width, vx, vy (the layout :mod:`metrics` takes)."""
+        x, y, yaw, vx, vy = self._poses()
+        return np.stack([x, y, yaw, self.length, self.width, vx, vy], axis=1)
+
+    @property
+    def agents(self) -> list[AgentTruth]:
+        st = self._st
+        x, y, yaw, vx, vy = self._poses()
+        out = []
+        for k in range(self.n):
+            lane = self.road.lane_at(float(st.d[k]))
+            b = st.behaviours[k]
+            out.append(
+                AgentTruth(
+                    id=int(self.ids[k]),
+                    name=self.names[k],
+                    cls=self.cls[k],
+                    x_m=float(x[k]),
+                    y_m=float(y[k]),
+                    yaw_rad=float(yaw[k]),
+                    vx_mps=float(vx[k]),
+                    vy_mps=float(vy[k]),
+                    speed_mps=float(math.hypot(vx[k], vy[k])),
+                    length_m=float(self.length[k]),
+                    width_m=float(self.width[k]),
+                    height_m=float(self.height[k]),
+                    s_m=float(st.s[k]),
+                    d_m=float(st.d[k]),
+                    lane=None if lane is None else lane.index,
+                    behaviour=b.kind,
+                    phase=b.phase,
+                    colour=int(self.colour[k]),
+                )
+            )
+        return out
+
+    # --- stepping -------------------------------------------------------------------------
+    def _leaders(self, ego_vs: float) -> tuple[np.ndarray, np.ndarray]:
+        st = self._st
+        S = np.append(st.s, st.ego_s)
+        D = np.append(st.d, st.ego_d)
+        L = np.append(self.length, self.limits.length_m)
+        W = np.append(self.width, self.limits.width_m)
+        VS = np.append(self.direction * st.speed, ego_vs)
+        rel = (S[None, :] - st.s[:, None]) * self.direction[:, None]
+        lat = np.abs(D[None, :] - st.d[:, None]) < (W[None, :] + self.width[:, None]) / 2 + 0.2
+        gap = rel - (L[None, :] + self.length[:, None]) / 2
+        valid = (rel > 0) & lat
+        valid[np.arange(self.n), np.arange(self.n)] = False
+        gap = np.where(valid, gap, np.inf)
+        j = np.argmin(gap, axis=1)
+        g = gap[np.arange(self.n), j]
+        lead_v = np.where(np.isfinite(g), self.direction * VS[j], 0.0)
+        return g, lead_v
+
+    def step(self, speed_mps: float, steer_rad: float) -> None:
+        """Advance one tick (dt_s) with the commanded speed and steering; no-op once done."""
+        st = self._st
+        if st.outcome.state != "running":
+            return
+        t = st.time_s
+        # agents act on the state at time t
+        if self.n:
+            x, y, _, _, _ = self._poses()
+            ego_vs = st.ego.speed_mps * math.cos(st.ego.yaw_rad - self._ref_heading(st.ego_s))
+            gap, lead_v = self._leaders(ego_vs)
+            ctx = StepContext(
+                time_s=t,
+                dt_s=self.dt_s,
+                ego_x=st.ego.x_m,
+                ego_y=st.ego.y_m,
+                ego_s=st.ego_s,
+                ego_d=st.ego_d,
+                ego_speed=st.ego.speed_mps,
+                ego_length=self.limits.length_m,
+                s=st.s,
+                d=st.d,
+                speed=st.speed,
+                vd=st.vd,
+                direction=self.direction,
+                length=self.length,
+                width=self.width,
+                x=x,
+                y=y,
+                gap=gap,
+                lead_speed=lead_v,
+                road=self.road,
+            )
+            acc = np.empty(self.n)
+            vd = np.empty(self.n)
+            for k, b in enumerate(st.behaviours):
+                acc[k], vd[k] = b.act(ctx, k)
+            speed = np.maximum(st.speed + acc * self.dt_s, 0.0)
+            st.s = st.s + self.direction * speed * self.dt_s
+            st.d = st.d + vd * self.dt_s
+            moving = (speed > 0.05) | (np.abs(vd) > 0.05)
+            st.yaw_rel = np.where(moving, np.arctan2(vd, self.direction * speed), st.yaw_rel)
+            st.speed, st.vd = speed, vd
+        # ego
+        st.ego = bicycle_step(st.ego, float(speed_mps), float(steer_rad), self.dt_s, self.limits)
+        st.ego_s, st.ego_d, _ = self.road.to_sd(st.ego.x_m, st.ego.y_m, st.ego_s)
+        st.time_s = round(t + self.dt_s, 10)
+        st.tick += 1
+        self._pose_cache = None
+        self._log_tick()
+        self._check_outcome()
+
+    def _ref_heading(self, s: float) -> float:
+        return float(np.interp(s, self.road.ref_s, self.road.ref_heading))
+
+    def _log_tick(self) -> None:
+        st = self._st
+        e = st.ego
+        st.speeds.append(e.speed_mps)
+        st.xs.append(e.x_m)
+        st.ys.append(e.y_m)
+        ego = self.ego_box()
+        if self.n:
+            arr = self.agent_array()
+            st.ttc.append(mx.ttc_constant_velocity(ego, arr))
+            dist = np.hypot(arr[:, 0] - e.x_m, arr[:, 1] - e.y_m)
+            near = dist < 15.0
+            if near.any():
+                ec = box_corners(e.x_m, e.y_m, e.yaw_rad, ego.length_m, ego.width_m)
+                a = arr[near]
+                ac = box_corners(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
+                st.min_dist.append(float(box_distance(ec[None], ac).min()))
+            else:
+                st.min_dist.append(None)
+        else:
+            st.ttc.append(None)
+            st.min_dist.append(None)
+
+    def _check_outcome(self) -> None:
+        st = self._st
+        e = st.ego
+        t = st.time_s
+        # collisions (oriented boxes)
+        if self.n:
+            arr = self.agent_array()
+            ec = box_corners(e.x_m, e.y_m, e.yaw_rad, self.limits.length_m, self.limits.width_m)
+            near = np.hypot(arr[:, 0] - e.x_m, arr[:, 1] - e.y_m) < 8.0
+            if near.any():
+                idx = np.flatnonzero(near)
+                ac = box_corners(arr[idx, 0], arr[idx, 1], arr[idx, 2], arr[idx, 3], arr[idx, 4])
+                hit = boxes_overlap(ec[None], ac)
+                for k in idx[hit]:
+                    st.collisions.append(
+                        Collision(
+                            t,
+                            int(self.ids[k]),
+                            self.names[k],
+                            self.cls[k],
+                            float(arr[k, 0]),
+                            float(arr[k, 1]),
+                        )
+                    )
+                if hit.any():
+                    c = st.collisions[-1]
+                    self._finish(
+                        "collision",
+                        f"collision with {c.cls.value} #{c.agent_id} "
+                        f"'{c.agent_name}' at ({c.x_m:.1f}, {c.y_m:.1f}) t={t:.2f}s",
+                    )
+                    return
+        # road departure (any footprint corner outside the drivable carriageway)
+        rel = e.yaw_rad - self._ref_heading(st.ego_s)
+        hl, hw = self.limits.length_m / 2, self.limits.width_m / 2
+        cd = [
+            st.ego_d + lx * math.sin(rel) + ly * math.cos(rel)
+            for lx, ly in ((hl, hw), (hl, -hw), (-hl, hw), (-hl, -hw))
+        ]
+        side = (
+            "left"
+            if max(cd) > self.road.drivable_left_m
+            else "right"
+            if min(cd) < self.road.drivable_right_m
+            else None
+        )
+        if side is not None and not st.departed:
+            st.departures.append(RoadDeparture(t, e.x_m, e.y_m, side))
+        st.departed = side is not None
+        # goal, time limit, stagnation
+        if st.ego_s >= self.goal_s_m:
+            self._finish("success", f"goal reached at t={t:.2f}s")
+            return
+        if e.speed_mps > 0.1:
+            st.still_since_s = t
+        if t >= self.scenario.time_limit_s - 1e-9:
+            self._finish("timeout", f"time limit {self.scenario.time_limit_s:.0f}s reached")
+        elif t - st.still_since_s >= self.scenario.stagnation_s:
+            self._finish("timeout", f"stagnation: stopped for {self.scenario.stagnation_s:.0f}s")
+
+    def _finish(self, state: Literal["success", "collision", "timeout"], reason: str) -> None:
+        self._st.outcome = Outcome(state, reason)
+        self._st.end_time_s = self._st.time_s
+        for b in self._st.behaviours:
+            if b.anomaly is not None and b.anomaly.onset_s is not None and b.anomaly.end_s is None:
+                pass  # still active at the end: metrics treat end as the episode end
+
+    def abort(self, reason: str) -> None:
+        """End the episode from outside (e.g. the node's watchdog policy); counts as timeout."""
+        if not self.done:
+            self._finish("timeout", reason)
+
+    # --- sensors ----------------------------------------------------------------------------
+    def ego_state(self) -> m.EgoState:
+        e = self._st.ego
+        lim = self.limits
+        return m.EgoState(
+            sim_time_s=self._st.time_s,
+            tick=self._st.tick,
+            x_m=e.x_m,
+            y_m=e.y_m,
+            yaw_rad=e.yaw_rad,
+            speed_mps=e.speed_mps,
+            steer_rad=e.steer_rad,
+            accel_mps2=e.accel_mps2,
+            wheelbase_m=lim.wheelbase_m,
+            length_m=lim.length_m,
+            width_m=lim.width_m,
+        )
+
+    def perceive(self) -> m.ObjectList:
+        """Tracked objects within range and not occluded (see services.world.perception)."""
+        st = self._st
+        objs: list[m.TrackedObject] = []
+        if self.n:
+            x, y, yaw, vx, vy = self._poses()
+            e = st.ego
+            dist = np.hypot(x - e.x_m, y - e.y_m)
+            rng_m = self.scenario.perception_range_m
+            cand = np.flatnonzero(dist <= rng_m)
+            if len(cand):
+                vis = visibility(
+                    e.x_m, e.y_m, x[cand], y[cand], yaw[cand], self.length[cand], self.width[cand]
+                )
+                conf = confidence(self.is_unknown[cand], dist[cand], vis, rng_m)
+                for j, k in enumerate(cand):
+                    if vis[j] < 0.25:
+                        continue
+                    objs.append(
+                        m.TrackedObject(
+                            id=int(self.ids[k]),
+                            cls=self.cls[k],
+                            x_m=float(x[k]),
+                            y_m=float(y[k]),
+                            yaw_rad=float(yaw[k]),
+                            vx_mps=float(vx[k]),
+                            vy_mps=float(vy[k]),
+                            length_m=float(self.length[k]),
+                            width_m=float(self.width[k]),
+                            confidence=round(float(conf[j]), 4),
+                        )
+                    )
+        return m.ObjectList(sim_time_s=st.time_s, tick=st.tick, objects=objs)
+
+    def _get_renderer(self):
+        if self._renderer is None:
+            from services.world.render import Renderer
+
+            self._renderer = Renderer(self)
+        return self._renderer
+
+    def render_camera(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """Front pinhole camera image (H, W, 3) uint8."""
+        return self._get_renderer().camera(width, height)
+
+    def camera_frame(self, width: int = 320, height: int = 240, quality: int = 80) -> m.CameraFrame:
+        """The camera image as a JPEG CameraFrame message of this tick."""
+        r = self._get_renderer()
+        return m.CameraFrame(
+            sim_time_s=self._st.time_s,
+            tick=self._st.tick,
+            encoding="jpeg",
+            width=width,
+            height=height,
+            data=r.jpeg(r.camera(width, height), quality),
+            fov_deg=r.fov_deg,
+            camera_height_m=r.cam_height_m,
+        )
+
+    def render_bev(
+        self, px_per_m: float = 6.0, around_ego_m: float | None = None, show_route: bool = True
+    ) -> np.ndarray:
+        """Bird's-eye image (H, W, 3) uint8 of the map, agents, ego and route."""
+        return self._get_renderer().bev(px_per_m, around_ego_m, show_route)
+
+    # --- snapshot ---------------------------------------------------------------------------
+    def snapshot(self) -> WorldSnapshot:
+        self._pose_cache = None
+        return WorldSnapshot(
+            self.scenario.name, self.seed, self._st.tick, self._st.time_s, copy.deepcopy(self._st)
+        )
+
+    def restore(self, snap: WorldSnapshot) -> None:
+        if snap.scenario != self.scenario.name or snap.seed != self.seed:
+            raise ValueError(
+                f"snapshot of {snap.scenario}/{snap.seed} cannot restore {self.scenario.name}/"
+                f"{self.seed}"
+            )
+        self._st = copy.deepcopy(snap.state)
+        self._pose_cache = None
+
+    def state_digest(self) -> str:
+        """SHA-256 of the full dynamic state: equal digests mean identical worlds."""
+        st = self._st
+        h = hashlib.sha256()
+        e = st.ego
+        h.update(
+            np.array(
+                [st.time_s, st.tick, e.x_m, e.y_m, e.yaw_rad, e.speed_mps, e.steer_rad]
+            ).tobytes()
+        )
+        for a in (st.s, st.d, st.speed, st.vd, st.yaw_rel):
+            h.update(np.ascontiguousarray(a).tobytes())
+        h.update("|".join(b.phase for b in st.behaviours).encode())
+        return h.hexdigest()
+
+    # --- metrics ----------------------------------------------------------------------------
+    def metrics(
+        self,
+        trigger_events: Sequence[m.TriggerEvent] = (),
+        decisions: Sequence[m.StrategyDecision] = (),
+        watchdog_stops: int = 0,
+    ) -> m.EpisodeMetrics:
+        """Episode metrics so far (final once ``done``); see services.world.metrics."""
+        st = self._st
+        end = st.end_time_s if st.end_time_s is not None else st.time_s
+        onsets = [mx.Onset(a.key, a.onset_s, a.end_s) for a in self.anomalies]
+        samples = [
+            mx.TriggerSample(ev.sim_time_s + ev.latency_ms / 1000.0, ev.filtered)
+            for ev in trigger_events
+        ]
+        dists = [v for v in st.min_dist if v is not None]
+        return m.EpisodeMetrics(
+            success=st.outcome.state == "success",
+            collision=st.outcome.state == "collision",
+            timeout=st.outcome.state == "timeout",
+            min_ttc_s=mx.min_ttc(st.ttc),
+            ftime_s=end,
+            tlen_m=mx.path_length(st.xs, st.ys),
+            svar_mps=mx.speed_std(st.speeds),
+            min_distance_m=min(dists) if dists else None,
+            triggers=len(mx.rising_edges(samples)),
+            false_triggers_per_min=mx.false_triggers_per_min(onsets, samples, end),
+            trigger_delays_s=mx.trigger_delays(onsets, samples, end),
+            strategies=mx.strategy_counts(d.strategy.value for d in decisions),
+            watchdog_stops=watchdog_stops,
+        )
