@@ -17,7 +17,15 @@ import numpy as np
 
 from services.controller.config import ControllerConfig, Template, load_config
 from services.controller.model import BicycleModel
-from services.controller.ocp import Limits, OcpSolution, OcpSolver, OcpSpec, StageData, Theta
+from services.controller.ocp import (
+    Limits,
+    OcpSolution,
+    OcpSolver,
+    OcpSpec,
+    StageData,
+    Theta,
+    pack_params,
+)
 from services.controller.reference import (
     Reference,
     build_reference,
@@ -63,6 +71,7 @@ class SemanticMPC:
             tick_dt_s=cfg.tick_dt_s,
         )
         self.solver_name = solver or cfg.solver
+        self.time_budget_ms: float | None = cfg.time_budget_ms  # None: no budget
         self.ocp = OcpSolver(self.spec, self.limits, self.solver_name, cfg.max_iter)
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
@@ -191,8 +200,6 @@ class SemanticMPC:
         )
         x0 = np.array([ego.x_m, ego.y_m, ego.yaw_rad])
         u_prev = np.array([max(ego.speed_mps, 0.0), ego.steer_rad])
-        from services.controller.ocp import pack_params
-
         params = pack_params(self.spec, x0, u_prev, theta, stages, cfg.w_rate, ego.wheelbase_m)
         guess = self._guess(ego, ref, u_prev)
         return params, guess, theta, ref
@@ -213,7 +220,7 @@ class SemanticMPC:
         except Exception as exc:  # the loop never raises: stop smoothly instead
             log.exception("controller step failed")
             return self._fallback(ego, f"error: {type(exc).__name__}: {exc}"[:200], 0.0, strategy)
-        budget = self.config.time_budget_ms
+        budget = self.time_budget_ms
         if not sol.ok:
             return self._fallback(ego, f"failed: {sol.status}", sol.solve_ms, strategy)
         if budget is not None and sol.solve_ms > budget:

@@ -1,0 +1,60 @@
+"""``python -m services.controller``: the semantic MPC service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+cli = typer.Typer(add_completion=False)
+
+
+@cli.command()
+def main(
+    solver: str = typer.Option(None, help="MPC solver: fatrop | fatrop_jit | ipopt | ipopt_jit"),
+    templates: Path = typer.Option(None, help="controller TOML with the strategy templates"),
+    upstream: str = typer.Option(
+        None,
+        help="comma-separated lockstep participants to wait for (default trigger,strategy;"
+        " '' for none)",
+    ),
+    hold_s: float = typer.Option(None, help="minimum hold of a strategy after its trigger, s"),
+    lockstep_wait_s: float = typer.Option(None, help="wall-clock wait for a tick's inputs, s"),
+    log_level: str = typer.Option(None, help="log level"),
+) -> None:
+    """Controller service. Every option also reads EAMP_CONTROLLER_<NAME>
+    (e.g. EAMP_CONTROLLER_SOLVER, EAMP_CONTROLLER_UPSTREAM='trigger,strategy')."""
+    from services.controller.config import ConfigError
+    from services.controller.node import build_mpc, run_controller
+    from services.controller.ocp import UnknownSolverError
+    from services.controller.settings import ControllerSettings
+    from shared.runtime import run_service, setup_logging
+
+    overrides = {
+        k: v
+        for k, v in {
+            "solver": solver,
+            "templates": templates,
+            "upstream": upstream,
+            "hold_s": hold_s,
+            "lockstep_wait_s": lockstep_wait_s,
+            "log_level": log_level,
+        }.items()
+        if v is not None
+    }
+    settings = ControllerSettings(**overrides)
+    setup_logging(settings.log_level)
+    try:
+        mpc = build_mpc(settings)  # the solver is built before the bus opens
+    except (ConfigError, UnknownSolverError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+
+    async def service_main(bus, stop):
+        await run_controller(bus, stop, settings, mpc)
+
+    raise typer.Exit(run_service("controller", settings.zenoh, service_main, settings.log_level))
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,155 @@
+"""Bookkeeping of the controller's inputs per tick: the LOCKSTEP barrier, pure (no I/O).
+
+For tick k the controller needs the ego state and objects of tick k, a route, and for each
+configured upstream participant its ``LockstepAck`` of tick k with every message it counted
+(``published``) received. Messages of a previous episode are told apart by episode id and sim
+time, because ordering across keys is not guaranteed.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+from services.controller.switching import Activation, SustainedActivation
+from shared.messages import (
+    EgoState,
+    LockstepAck,
+    ObjectList,
+    Route,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+
+KEEP = 256  # per-tick entries kept (a few seconds at 20 Hz)
+COUNTED_TOPIC = {"trigger": "trigger", "strategy": "decision"}  # service -> counted input
+
+
+def _put(store: OrderedDict, key: object, value: object) -> None:
+    store[key] = value
+    store.move_to_end(key)
+    while len(store) > KEEP:
+        store.popitem(last=False)
+
+
+@dataclass
+class TickBook:
+    """What has been received, and whether tick k may be solved."""
+
+    upstream: list[str] = field(default_factory=lambda: ["trigger", "strategy"])
+    hold_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        self.switching = SustainedActivation(self.hold_s)
+        self.egos: OrderedDict[int, EgoState] = OrderedDict()
+        self.objects: OrderedDict[int, ObjectList] = OrderedDict()
+        self.acks: OrderedDict[tuple[str, int], LockstepAck] = OrderedDict()
+        self.route: Route | None = None
+        self.latest_ego: EgoState | None = None
+        self.latest_objects: ObjectList | None = None
+        self.episode_id: str | None = None
+        self.last_tick: WorldTick | None = None
+        # every counted input of the current episode, in arrival order
+        self.triggers: list[TriggerEvent] = []
+        self.decisions: list[StrategyDecision] = []
+
+    # --- inputs --------------------------------------------------------------------------
+    def add_ego(self, msg: EgoState) -> None:
+        _put(self.egos, msg.tick, msg)
+        self.latest_ego = msg
+
+    def add_objects(self, msg: ObjectList) -> None:
+        _put(self.objects, msg.tick, msg)
+        self.latest_objects = msg
+
+    def add_route(self, msg: Route) -> None:
+        self.route = msg
+
+    def add_ack(self, msg: LockstepAck) -> None:
+        _put(self.acks, (msg.service, msg.tick), msg)
+
+    def add_trigger(self, msg: TriggerEvent) -> None:
+        self.triggers.append(msg)
+        self.switching.on_trigger(msg)
+
+    def add_decision(self, msg: StrategyDecision) -> None:
+        self.decisions.append(msg)
+        self.switching.on_decision(msg)
+
+    def received(self, service: str) -> int | None:
+        topic = COUNTED_TOPIC.get(service)
+        if topic == "trigger":
+            return len(self.triggers)
+        if topic == "decision":
+            return len(self.decisions)
+        return None  # a participant whose output we do not consume: its ack is enough
+
+    # --- ticks ---------------------------------------------------------------------------
+    def begin_tick(self, tick: WorldTick) -> bool:
+        """Register tick k; returns True when it starts a new episode (state was reset)."""
+        prev = self.last_tick
+        new = prev is None or tick.episode_id != self.episode_id or tick.tick < prev.tick
+        self.last_tick = tick
+        if not new:
+            return False
+        self.episode_id = tick.episode_id
+        # keep inputs that already belong to the new episode (sim time not past its start)
+        horizon = tick.sim_time_s + 0.5 * tick.dt_s
+        triggers = [e for e in self.triggers if e.sim_time_s <= horizon] if prev else self.triggers
+        decisions = (
+            [d for d in self.decisions if d.sim_time_s <= horizon] if prev else self.decisions
+        )
+        self.switching.reset()
+        self.triggers, self.decisions = [], []
+        for e in triggers:
+            self.add_trigger(e)
+        for d in decisions:
+            self.add_decision(d)
+        return True
+
+    def _same_time(self, msg_time_s: float, tick: WorldTick) -> bool:
+        return abs(msg_time_s - tick.sim_time_s) <= 0.5 * tick.dt_s
+
+    def ego_for(self, tick: WorldTick) -> EgoState | None:
+        e = self.egos.get(tick.tick)
+        return e if e is not None and self._same_time(e.sim_time_s, tick) else None
+
+    def objects_for(self, tick: WorldTick) -> ObjectList | None:
+        o = self.objects.get(tick.tick)
+        return o if o is not None and self._same_time(o.sim_time_s, tick) else None
+
+    def missing(self, tick: WorldTick) -> list[str]:
+        """What tick k still waits for (empty: ready to solve)."""
+        out = []
+        if self.route is None:
+            out.append("route")
+        if self.ego_for(tick) is None:
+            out.append("ego")
+        if self.objects_for(tick) is None:
+            out.append("objects")
+        for svc in self.upstream:
+            ack = self.acks.get((svc, tick.tick))
+            if ack is None or not self._ack_matches(ack, tick):
+                out.append(f"ack:{svc}")
+                continue
+            got = self.received(svc)
+            if got is not None and got < ack.published:
+                out.append(f"{COUNTED_TOPIC[svc]}:{got}/{ack.published}")
+        return out
+
+    def _ack_matches(self, ack: LockstepAck, tick: WorldTick) -> bool:
+        if ack.episode_id and tick.episode_id and ack.episode_id != tick.episode_id:
+            return False
+        return self._same_time(ack.sim_time_s, tick)
+
+    def inputs(self, tick: WorldTick) -> tuple[EgoState | None, ObjectList | None, Route | None]:
+        """Tick k's inputs, or the newest ones (realtime mode, or a lockstep timeout)."""
+        ego = self.ego_for(tick) or self.latest_ego
+        objects = self.objects_for(tick) or self.latest_objects
+        if objects is None and ego is not None:
+            objects = ObjectList(sim_time_s=ego.sim_time_s, tick=ego.tick, objects=[])
+        return ego, objects, self.route
+
+    def activation(self, t_s: float) -> Activation:
+        return self.switching.update(t_s)

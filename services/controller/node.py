@@ -1,0 +1,138 @@
+"""Bus wiring of the controller: subscriptions into the TickBook, one solve per world tick.
+
+No control logic lives here: the barrier is :mod:`services.controller.lockstep`, switching is
+:mod:`services.controller.switching`, the MPC is :mod:`services.controller.smpc`. Each solve
+runs in a worker thread so message handling never blocks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+
+from services.controller.config import load_config
+from services.controller.lockstep import TickBook
+from services.controller.settings import ControllerSettings
+from services.controller.smpc import SemanticMPC
+from shared.bus import Bus, Subscription
+from shared.messages import (
+    EgoState,
+    LockstepAck,
+    ObjectList,
+    Route,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+from shared.runtime import log_event
+
+log = logging.getLogger("eamp.controller")
+
+
+def build_mpc(settings: ControllerSettings) -> SemanticMPC:
+    """Load the templates and build the solver (once, at start-up)."""
+    return SemanticMPC(load_config(settings.templates), solver=settings.solver)
+
+
+async def run_controller(
+    bus: Bus, stop: asyncio.Event, settings: ControllerSettings, mpc: SemanticMPC
+) -> None:
+    keys = bus.keys
+    book = TickBook(upstream=list(settings.upstream), hold_s=settings.hold_s)
+    changed = asyncio.Event()
+    budget_ms = mpc.time_budget_ms
+
+    async def pump(sub: Subscription, add: Callable[[object], None]) -> None:
+        async for msg in sub:
+            add(msg)
+            changed.set()
+
+    feeds = [
+        (keys.ego, EgoState, "queue", book.add_ego),
+        (keys.objects, ObjectList, "queue", book.add_objects),
+        (keys.route, Route, "latest", book.add_route),
+        (keys.trigger, TriggerEvent, "queue", book.add_trigger),
+        (keys.decision, StrategyDecision, "queue", book.add_decision),
+        (keys.lockstep("*"), LockstepAck, "queue", book.add_ack),
+    ]
+    tasks = [
+        asyncio.create_task(pump(bus.subscribe(key, model, policy), add))
+        for key, model, policy, add in feeds
+    ]
+    ticks = bus.subscribe(keys.tick, WorldTick, "queue")
+    log_event(
+        log, "controller ready", solver=mpc.solver_name, upstream=book.upstream, hold_s=book.hold_s
+    )
+
+    async def wait_ready(tick: WorldTick) -> None:
+        deadline = time.monotonic() + settings.lockstep_wait_s
+        while not stop.is_set():
+            missing = book.missing(tick)
+            if not missing:
+                return
+            changed.clear()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                log_event(
+                    log,
+                    "lockstep wait timed out; using newest inputs",
+                    tick=tick.tick,
+                    missing=missing,
+                )
+                return
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(changed.wait(), min(remaining, 0.5))
+
+    last_strategy: object = None
+    try:
+        while not stop.is_set():
+            try:
+                tick = await ticks.get(timeout_s=0.5)
+            except TimeoutError:
+                continue
+            if tick.mode == "realtime":
+                while ticks.pending():  # use the newest tick, skip a backlog
+                    tick = await ticks.get(timeout_s=0.0)
+            if book.begin_tick(tick):
+                mpc.reset()
+                log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
+            if tick.mode == "lockstep":
+                await wait_ready(tick)
+                mpc.time_budget_ms = budget_ms if settings.budget_in_lockstep else None
+            else:
+                mpc.time_budget_ms = budget_ms
+            ego, objects, route = book.inputs(tick)
+            if ego is None or objects is None or route is None:
+                log_event(
+                    log,
+                    "no inputs for tick; skipped",
+                    tick=tick.tick,
+                    has_ego=ego is not None,
+                    has_route=route is not None,
+                )
+                continue
+            act = book.activation(tick.sim_time_s)
+            cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
+            cmd = cmd.model_copy(update={"tick": tick.tick})
+            bus.publish(keys.command, cmd)
+            if act.strategy != last_strategy:
+                log_event(
+                    log,
+                    "strategy",
+                    tick=tick.tick,
+                    sim_time_s=tick.sim_time_s,
+                    strategy=act.strategy,
+                    sigma=act.sigma,
+                )
+                last_strategy = act.strategy
+            if cmd.fallback is not None:
+                log_event(
+                    log, "fallback", tick=tick.tick, fallback=cmd.fallback, status=cmd.solver_status
+                )
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)

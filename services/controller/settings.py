@@ -1,0 +1,44 @@
+"""Settings of the controller service (env prefix ``EAMP_CONTROLLER_``), built at start-up."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode, SettingsConfigDict
+
+from shared.settings import ServiceSettings
+
+
+class ControllerSettings(ServiceSettings):
+    """Which templates and solver, whom to wait for in lockstep, how long to hold."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="EAMP_CONTROLLER_", env_nested_delimiter="__", extra="ignore"
+    )
+
+    templates: Path | None = Field(None, description="controller TOML (default: packaged)")
+    solver: str | None = Field(None, description="override the config's solver name")
+    upstream: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["trigger", "strategy"],
+        description="lockstep participants whose acks tick k waits for (empty: none)",
+    )
+    hold_s: float = Field(3.0, ge=0.0, description="minimum hold of sigma_t after a trigger")
+    lockstep_wait_s: float = Field(
+        30.0, gt=0.0, description="wall-clock wait for tick k's inputs before using the newest"
+    )
+    budget_in_lockstep: bool = Field(
+        False, description="enforce the solve time budget in lockstep (off: deterministic)"
+    )
+
+    @field_validator("upstream", mode="before")
+    @classmethod
+    def _csv(cls, v: object) -> object:
+        if isinstance(v, str):
+            s = v.strip()
+            if s.startswith("["):
+                return json.loads(s)
+            return [p.strip() for p in s.split(",") if p.strip()]
+        return v
