@@ -20,6 +20,8 @@ from shared.vlm.errors import (
 log = logging.getLogger("shared.vlm")
 
 _BODY_EXCERPT_CHARS = 200
+#: A numeric Retry-After from the server (on 429/5xx) is honoured, capped at this many seconds.
+MAX_RETRY_AFTER_S = 10.0
 
 
 def redact(text: str, secret: str | None) -> str:
@@ -52,11 +54,13 @@ async def post_json(
     """
     attempts = 1 + max(0, retries)
     last: Exception | None = None
+    retry_after_s = 0.0
     for attempt in range(attempts):
         if attempt:
-            delay_s = backoff_s * (2 ** (attempt - 1))
+            delay_s = max(backoff_s * (2 ** (attempt - 1)), retry_after_s)
             log.info("%s retry %d/%d in %.2f s after %s", provider, attempt, retries, delay_s, last)
             await asyncio.sleep(delay_s)
+            retry_after_s = 0.0
         try:
             response = await http.post(url, headers=headers, json=payload, timeout=timeout_s)
         except httpx.TimeoutException:
@@ -85,6 +89,16 @@ async def post_json(
         error = VLMHTTPError(status, f"{provider} at {url} answered HTTP {status}: {excerpt!r}")
         if not _retryable_status(status):
             raise error
+        retry_after_s = _retry_after_s(response)
         last = error
     assert last is not None
     raise last
+
+
+def _retry_after_s(response: httpx.Response) -> float:
+    """Seconds from a numeric Retry-After header, capped; 0 when absent or not a number."""
+    try:
+        value = float(response.headers.get("retry-after", "0"))
+    except ValueError:
+        return 0.0
+    return min(max(value, 0.0), MAX_RETRY_AFTER_S)

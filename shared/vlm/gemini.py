@@ -31,6 +31,7 @@ class GeminiClient:
         timeout_s: float = 30,
         retries: int = 2,
         backoff_s: float = 0.5,
+        extra_generation_config: dict[str, Any] | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.model = model
@@ -39,6 +40,8 @@ class GeminiClient:
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.backoff_s = float(backoff_s)
+        # merged into generationConfig, e.g. {"maxOutputTokens": 256}; None removes a field
+        self.extra_generation_config = dict(extra_generation_config or {})
 
     def __repr__(self) -> str:
         key = "set" if self._api_key else "none"
@@ -69,6 +72,11 @@ class GeminiClient:
         if response_schema is not None:
             config["responseMimeType"] = "application/json"
             config["responseSchema"] = response_schema
+        for key, value in self.extra_generation_config.items():
+            if value is None:
+                config.pop(key, None)
+            else:
+                config[key] = value
         payload["generationConfig"] = config
         return payload
 

@@ -6,6 +6,7 @@ It is handed its `httpx.AsyncClient`, so tests aim it at a local stand-in speaki
 from __future__ import annotations
 
 import base64
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,6 +35,8 @@ class OpenAIChatClient:
         timeout_s: float = 30,
         retries: int = 2,
         backoff_s: float = 0.5,
+        *,
+        extra_body: dict[str, Any] | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.model = model
@@ -42,6 +45,9 @@ class OpenAIChatClient:
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.backoff_s = float(backoff_s)
+        # merged last into every request body, e.g. {"max_completion_tokens": 256} for servers
+        # that refuse `max_tokens`, or {"temperature": None} to drop a field (None removes it)
+        self.extra_body = dict(extra_body or {})
 
     def __repr__(self) -> str:
         key = "set" if self._api_key else "none"
@@ -72,14 +78,21 @@ class OpenAIChatClient:
             "stream": False,
         }
         if json_schema is not None:
+            name = re.sub(r"[^A-Za-z0-9_-]", "_", str(json_schema.get("title", "answer")))[:64]
             payload["response_format"] = {
                 "type": "json_schema",
                 "json_schema": {
-                    "name": str(json_schema.get("title", "answer")),
+                    "name": name or "answer",
                     "schema": json_schema,
-                    "strict": True,
+                    # OpenAI's strict mode demands closed objects; only ask for it then
+                    "strict": json_schema.get("additionalProperties") is False,
                 },
             }
+        for key, value in self.extra_body.items():
+            if value is None:
+                payload.pop(key, None)
+            else:
+                payload[key] = value
         return payload
 
     async def complete(

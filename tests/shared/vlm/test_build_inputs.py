@@ -9,7 +9,7 @@ import torch
 
 from shared.vlm import VLMError
 from shared.vlm.qwen import QwenVL, build_inputs, load_image_processor
-from tests.shared.vlm.conftest import frames
+from tests.shared.vlm.helpers import frames
 
 
 @pytest.fixture(scope="module")

@@ -207,3 +207,36 @@ async def test_key_never_in_logs_exceptions_or_repr(
     assert "***" in str(info.value)
     assert KEY not in repr(provider.client)
     assert KEY not in str(vars(provider.client).get("api_key", ""))
+
+
+def test_retry_after_is_read_and_capped() -> None:
+    from shared.vlm._http import MAX_RETRY_AFTER_S, _retry_after_s
+
+    def resp(value: str | None) -> httpx.Response:
+        return httpx.Response(429, headers={} if value is None else {"Retry-After": value})
+
+    assert _retry_after_s(resp("2")) == 2.0
+    assert _retry_after_s(resp("3600")) == MAX_RETRY_AFTER_S
+    assert _retry_after_s(resp("Wed, 21 Oct 2015 07:28:00 GMT")) == 0.0
+    assert _retry_after_s(resp(None)) == 0.0
+
+
+async def test_extra_body_and_schema_name(openai_standin, gemini_standin) -> None:
+    async with httpx.AsyncClient() as http:
+        oa = OpenAIChatClient(
+            openai_standin.base_url, "m", None, http,
+            extra_body={"max_completion_tokens": 64, "max_tokens": None, "seed": 7},
+        )  # fmt: skip
+        await oa.complete("hi", json_schema={"title": "my answer!", "type": "object"})
+        gm = GeminiClient(
+            gemini_standin.base_url, model="g", api_key=None, http=http,
+            extra_generation_config={"maxOutputTokens": 64},
+        )  # fmt: skip
+        await gm.generate("hi")
+    body = openai_standin.requests[0].body
+    assert body["max_completion_tokens"] == 64 and "max_tokens" not in body and body["seed"] == 7
+    assert body["response_format"]["json_schema"]["name"] == "my_answer_"
+    assert body["response_format"]["json_schema"]["strict"] is False
+    assert "authorization" not in openai_standin.requests[0].headers  # no key, no header
+    assert gemini_standin.requests[0].body["generationConfig"]["maxOutputTokens"] == 64
+    assert "x-goog-api-key" not in gemini_standin.requests[0].headers

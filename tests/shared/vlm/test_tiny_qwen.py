@@ -10,7 +10,7 @@ import pytest
 from shared.vlm import VLMError
 from shared.vlm.qwen import QwenVL
 from shared.vlm.tiny import SPECIAL_TOKENS, build_tiny_qwen3_vl
-from tests.shared.vlm.conftest import frames
+from tests.shared.vlm.helpers import frames
 
 CHECKPOINT_FILES = {
     "config.json",
@@ -104,3 +104,40 @@ def test_bfloat16_load_generates(tiny_qwen_dir: Path) -> None:
     model = QwenVL.load(tiny_qwen_dir, dtype="bfloat16", max_pixels=64 * 64)
     assert next(model.model.parameters()).dtype.__repr__() == "torch.bfloat16"
     assert isinstance(model.generate(frames(2), "Look.", max_new_tokens=3), str)
+
+
+def test_loads_a_real_style_checkpoint_directory(tiny_qwen_dir: Path, tmp_path: Path) -> None:
+    """Real Qwen3-VL directories name the fast processor and ship video/chat-template files."""
+    import shutil
+
+    real = tmp_path / "real-style"
+    shutil.copytree(tiny_qwen_dir, real)
+    (real / "preprocessor_config.json").write_text(
+        json.dumps(
+            {
+                "size": {"longest_edge": 16777216, "shortest_edge": 65536},
+                "patch_size": 16,
+                "temporal_patch_size": 2,
+                "merge_size": 2,
+                "image_mean": [0.5, 0.5, 0.5],
+                "image_std": [0.5, 0.5, 0.5],
+                "processor_class": "Qwen3VLProcessor",
+                "image_processor_type": "Qwen2VLImageProcessorFast",
+            }
+        )
+    )
+    (real / "video_preprocessor_config.json").write_text(
+        json.dumps({"patch_size": 16, "video_processor_type": "Qwen3VLVideoProcessor"})
+    )
+    (real / "chat_template.json").write_text(json.dumps({"chat_template": "{{ messages }}"}))
+    vlm = QwenVL.load(real)
+    assert vlm.image_processor.patch_size == 16 and vlm.image_processor.merge_size == 2
+    from shared.vlm.qwen import build_inputs
+
+    grid = build_inputs(vlm.tokenizer, vlm.image_processor, frames(1), "x")["image_grid_thw"]
+    _t, h, w = grid[0].tolist()
+    assert h * w * 16 * 16 >= 65536  # the checkpoint's minimum area is respected
+    capped = QwenVL.load(real, max_pixels=128 * 96)
+    grid = build_inputs(capped.tokenizer, capped.image_processor, frames(1), "x")["image_grid_thw"]
+    assert grid[0].tolist() == [1, 6, 8]
+    assert isinstance(capped.generate(frames(3), "Anything odd?", max_new_tokens=3), str)
