@@ -3,11 +3,12 @@
 Definitions (also in docs/world.md):
 
 - **TTC** (:func:`ttc_constant_velocity`): both the ego and each agent keep their current
-  velocity vector; their oriented boxes are swept forward in steps of ``step_s`` (0.05 s) up to
-  ``horizon_s`` (5 s). The TTC is the first sampled time at which the boxes overlap (0 if they
-  overlap now); None if they never do within the horizon. Only agents whose centre is ahead of
-  the ego's centre (in the ego frame) *or* whose boxes already overlap count ("front and crossing
-  agents"): the ego cannot act on traffic closing in from behind.
+  velocity vector and heading; their oriented boxes translate up to ``horizon_s`` (5 s). The
+  TTC is the first time the boxes overlap (0 if they overlap now), computed exactly with the
+  separating-axis theorem in continuous time; None if they never do within the horizon.
+  Only agents whose centre is ahead of the ego's centre (in the ego frame) *or* whose boxes
+  already overlap count ("front and crossing agents"): the ego cannot act on traffic closing
+  in from behind.
 - **min TTC**: the smallest per-tick TTC of the episode; None if no tick had a finite TTC.
 - **SVar**: the population standard deviation (ddof=0) of the ego speed over all ticks.
 - **TLen**: the length of the path driven by the ego (sum of step displacements).
@@ -29,10 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.world.geometry import box_corners, box_distance, boxes_overlap
+from services.world.geometry import box_corners, box_distance
 
 TTC_HORIZON_S = 5.0
-TTC_STEP_S = 0.05
 TRIGGER_GRACE_S = 2.0
 
 
@@ -49,71 +49,96 @@ class Box:
     vy_mps: float = 0.0
 
 
+def _as_array(agents: Sequence[Box] | np.ndarray) -> np.ndarray:
+    if isinstance(agents, np.ndarray):
+        return np.asarray(agents, dtype=float).reshape(-1, 7)
+    return np.array(
+        [[b.x_m, b.y_m, b.yaw_rad, b.length_m, b.width_m, b.vx_mps, b.vy_mps] for b in agents],
+        dtype=float,
+    ).reshape(-1, 7)
+
+
+def pair_geometry(
+    ego: Box, agents: Sequence[Box] | np.ndarray, horizon_s: float = TTC_HORIZON_S
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per agent: (clearance_m, ttc_s) against the ego, exactly, by the separating-axis theorem.
+
+    ``clearance_m`` is the largest gap between the boxes' projections over the four box axes
+    (<= 0: overlapping). It equals the Euclidean clearance when the closest features are
+    parallel faces and is a lower bound otherwise (corner to corner).
+
+    ``ttc_s`` is the first time in [0, horizon_s] at which the boxes overlap when both keep
+    their current velocity vector and heading (constant-velocity translation); inf if never.
+    Projections move linearly in time, so each axis gives an interval of overlapping times and
+    the TTC is the start of their intersection: exact, no time sampling.
+    """
+    a = _as_array(agents)
+    n = len(a)
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+    ce, se = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+    ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
+    # axes (N, 4, 2): ego forward, ego left, agent forward, agent left
+    axes = np.empty((n, 4, 2))
+    axes[:, 0] = (ce, se)
+    axes[:, 1] = (-se, ce)
+    axes[:, 2, 0], axes[:, 2, 1] = ca, sa
+    axes[:, 3, 0], axes[:, 3, 1] = -sa, ca
+    # projection of a box = centre projection +- half extents along the axis
+    ecx = axes[..., 0] * ego.x_m + axes[..., 1] * ego.y_m
+    acx = axes[..., 0] * a[:, None, 0] + axes[..., 1] * a[:, None, 1]
+    hl_e, hw_e = ego.length_m / 2, ego.width_m / 2
+    er = (
+        np.abs(axes[..., 0] * ce + axes[..., 1] * se) * hl_e
+        + np.abs(-axes[..., 0] * se + axes[..., 1] * ce) * hw_e
+    )
+    ar = np.abs(axes[..., 0] * ca[:, None] + axes[..., 1] * sa[:, None]) * (a[:, None, 3] / 2) + (
+        np.abs(-axes[..., 0] * sa[:, None] + axes[..., 1] * ca[:, None]) * (a[:, None, 4] / 2)
+    )
+    e0, e1 = ecx - er, ecx + er
+    a0, a1 = acx - ar, acx + ar
+    gaps = np.maximum(e0 - a1, a0 - e1)  # (N, 4)
+    clearance = gaps.max(axis=1)
+    rate = axes[..., 0] * (a[:, None, 5] - ego.vx_mps) + axes[..., 1] * (a[:, None, 6] - ego.vy_mps)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_a = (e0 - a1) / rate  # agent's max edge reaches the ego's min edge
+        t_b = (e1 - a0) / rate  # agent's min edge passes the ego's max edge
+    pos = rate > 1e-12
+    neg = rate < -1e-12
+    still = ~(pos | neg)
+    lo = np.where(pos, t_a, np.where(neg, t_b, -np.inf))
+    hi = np.where(pos, t_b, np.where(neg, t_a, np.inf))
+    # a non-moving axis either always overlaps or never does
+    never = still & (gaps > 0)
+    lo = np.where(never, np.inf, lo)
+    t_in = np.maximum(lo.max(axis=1), 0.0)
+    t_out = hi.min(axis=1)
+    ttc = np.where((t_in <= t_out) & (t_in <= horizon_s), t_in, np.inf)
+    return clearance, ttc
+
+
 def ttc_constant_velocity(
     ego: Box,
     agents: Sequence[Box] | np.ndarray,
     horizon_s: float = TTC_HORIZON_S,
-    step_s: float = TTC_STEP_S,
     front_only: bool = True,
 ) -> float | None:
     """Worst (smallest) constant-velocity TTC between ``ego`` and any agent; None: no conflict.
 
     ``agents`` is a sequence of :class:`Box` or an (N, 7) array with the same field order.
+    With ``front_only`` only agents whose centre is ahead of the ego centre (or that overlap
+    already) count: front and crossing agents, not traffic closing in from behind.
     """
-    a = (
-        np.asarray(agents, dtype=float).reshape(-1, 7)
-        if isinstance(agents, np.ndarray)
-        else np.array(
-            [[b.x_m, b.y_m, b.yaw_rad, b.length_m, b.width_m, b.vx_mps, b.vy_mps] for b in agents],
-            dtype=float,
-        ).reshape(-1, 7)
-    )
+    a = _as_array(agents)
     if len(a) == 0:
         return None
-    c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+    clearance, ttc = pair_geometry(ego, a, horizon_s)
     if front_only:
-        # the agent centre must be ahead of the ego centre, or the boxes overlap already
+        c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
         ahead = ((a[:, 0] - ego.x_m) * c + (a[:, 1] - ego.y_m) * s) > 0.0
-        now = boxes_overlap(
-            box_corners(ego.x_m, ego.y_m, ego.yaw_rad, ego.length_m, ego.width_m),
-            box_corners(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4]),
-        )
-        a = a[ahead | now]
-        if len(a) == 0:
-            return None
-    # reach filter: boxes that cannot meet within the horizon are skipped
-    rx, ry = a[:, 0] - ego.x_m, a[:, 1] - ego.y_m
-    rvx, rvy = a[:, 5] - ego.vx_mps, a[:, 6] - ego.vy_mps
-    reach = (
-        np.hypot(rvx, rvy) * horizon_s
-        + (np.hypot(a[:, 3], a[:, 4]) + math.hypot(ego.length_m, ego.width_m)) / 2
-    )
-    a = a[np.hypot(rx, ry) <= reach]
-    if len(a) == 0:
-        return None
-    t = np.arange(0.0, horizon_s + 1e-9, step_s)  # (T,)
-    ego_c = box_corners(
-        ego.x_m + ego.vx_mps * t,
-        ego.y_m + ego.vy_mps * t,
-        np.full_like(t, ego.yaw_rad),
-        np.full_like(t, ego.length_m),
-        np.full_like(t, ego.width_m),
-    )  # (T, 4, 2)
-    ax = a[:, None, 0] + a[:, None, 5] * t[None, :]
-    ay = a[:, None, 1] + a[:, None, 6] * t[None, :]
-    ag_c = box_corners(
-        ax,
-        ay,
-        np.broadcast_to(a[:, None, 2], ax.shape),
-        np.broadcast_to(a[:, None, 3], ax.shape),
-        np.broadcast_to(a[:, None, 4], ax.shape),
-    )  # (N, T, 4, 2)
-    hit = boxes_overlap(ego_c[None], ag_c)  # (N, T)
-    any_hit = hit.any(axis=1)
-    if not any_hit.any():
-        return None
-    first = np.argmax(hit, axis=1)
-    return float(t[first[any_hit]].min())
+        ttc = np.where(ahead | (clearance <= 0), ttc, np.inf)
+    best = float(ttc.min())
+    return best if math.isfinite(best) else None
 
 
 def min_ttc(per_tick: Iterable[float | None]) -> float | None:

@@ -179,31 +179,17 @@ class Renderer:
         up = np.array([sp, 0.0, cp])
         left = np.array([0.0, 1.0, 0.0])
         d = fwd[None, None, :] - xc[..., None] * left[None, None, :] - yc[..., None] * up
-        dz = d[..., 2]
-        t = np.where(dz < -1e-6, self.cam_height_m / np.maximum(-dz, 1e-6), np.inf)
-        gx, gy = t * d[..., 0], t * d[..., 1]
-        ground = np.isfinite(t) & (np.hypot(gx, gy) < self.max_range_m)
-        idx = np.flatnonzero(ground.ravel())
-        # sky gradient image (used where there is no ground)
-        rows = np.clip((v[:, :1] / max(h * 0.55, 1)), 0, 1)
-        sky = (SKY_TOP[None, :] * (1 - rows) + SKY_BOTTOM[None, :] * rows).astype(np.uint8)
-        sky_img = np.repeat(sky[:, None, :], w, axis=1).reshape(h, w, 3)
-        sky_img = np.ascontiguousarray(sky_img)
-        # far ground (beyond range) looks like grass
-        far = (~ground) & np.isfinite(t)
-        sky_img[far] = GRASS
-        table = (
-            f,
-            cx,
-            cy,
-            idx,
-            gx.ravel()[idx].astype(np.float32),
-            gy.ravel()[idx].astype(np.float32),
-            sky_img,
-            fwd,
-            left,
-            up,
-        )
+        dz = d[:, 0, 2]  # the pitch axis is horizontal: ground rows depend on v only
+        rows = np.flatnonzero(dz < -1e-3)
+        v0 = int(rows[0]) if len(rows) else h
+        t = self.cam_height_m / -d[v0:, :, 2]
+        far = self.max_range_m * 4
+        gx = np.clip(t * d[v0:, :, 0], -far, far).astype(np.float32).ravel()
+        gy = np.clip(t * d[v0:, :, 1], -far, far).astype(np.float32).ravel()
+        grad = np.clip(v[:v0, :1] / max(v0, 1), 0, 1)
+        sky = (SKY_TOP[None, :] * (1 - grad) + SKY_BOTTOM[None, :] * grad).astype(np.uint8)
+        sky_img = np.ascontiguousarray(np.repeat(sky[:, None, :], w, axis=1).reshape(v0, w, 3))
+        table = (f, cx, cy, v0, gx, gy, sky_img, fwd, left, up)
         self._rays[key] = table
         return table
 
@@ -213,19 +199,40 @@ class Renderer:
         return (e.x_m + fwd * math.cos(e.yaw_rad), e.y_m + fwd * math.sin(e.yaw_rad), e.yaw_rad)
 
     def camera(self, w: int = 320, h: int = 240) -> np.ndarray:
-        f, cx, cy, idx, gx, gy, sky_img, fwd, left, up = self._ray_table(w, h)
+        f, cx, cy, v0, gx, gy, sky_img, fwd, left, up = self._ray_table(w, h)
         camx, camy, yaw = self.camera_pose()
         c, s = math.cos(yaw), math.sin(yaw)
-        X = camx + gx * c - gy * s
-        Y = camy + gx * s + gy * c
-        col = ((X - self.x0) * (1.0 / TEX_RES_M)).astype(np.int32)
-        row = ((self.y1 - Y) * (1.0 / TEX_RES_M)).astype(np.int32)
-        np.clip(col, 0, self.tw - 1, out=col)
-        np.clip(row, 0, self.th - 1, out=row)
-        out = sky_img.copy()
-        out.reshape(-1, 3)[idx] = self.tex_flat[row * self.tw + col]
+        k = 1.0 / TEX_RES_M
+        col = gx * np.float32(c * k) - gy * np.float32(s * k) + np.float32((camx - self.x0) * k)
+        row = gx * np.float32(-s * k) - gy * np.float32(c * k) + np.float32((self.y1 - camy) * k)
+        ci = col.astype(np.int32)
+        ri = row.astype(np.int32)
+        np.clip(ci, 0, self.tw - 1, out=ci)
+        np.clip(ri, 0, self.th - 1, out=ri)
+        ri *= self.tw
+        ri += ci
+        out = np.empty((h, w, 3), dtype=np.uint8)
+        out[:v0] = sky_img
+        np.take(self.tex_flat, ri, axis=0, out=out[v0:].reshape(-1, 3))
         self._draw_agents(out, f, cx, cy, camx, camy, yaw, fwd, left, up)
         return out
+
+    def _part_table(self):
+        """Static per-part arrays (agent index, dx, z0, L, W, H, colour) built once."""
+        if getattr(self, "_parts", None) is None:
+            world = self.world
+            rows, cols = [], []
+            for k in range(world.n):
+                cls = world.cls[k]
+                colour = PALETTES[cls][int(world.colour[k]) % len(PALETTES[cls])]
+                for dx, z0, L, W, H, col in parts(
+                    cls, world.length[k], world.width[k], world.height[k], colour
+                ):
+                    rows.append((k, dx, z0, L, W, H))
+                    cols.append(col)
+            arr = np.array(rows, dtype=float).reshape(-1, 6)
+            self._parts = (arr[:, 0].astype(int), arr[:, 1:], np.array(cols).reshape(-1, 3))
+        return self._parts
 
     def _draw_agents(self, img, f, cx, cy, camx, camy, yaw, fwd, left, up) -> None:
         world = self.world
@@ -233,91 +240,57 @@ class Renderer:
             return
         x, y, ayaw, _, _ = world._poses()
         c, s = math.cos(yaw), math.sin(yaw)
-        rx, ry = x - camx, y - camy
-        pf = rx * c + ry * s
-        dist = np.hypot(rx, ry)
-        cand = np.flatnonzero((pf > -6.0) & (dist < self.max_range_m))
-        if len(cand) == 0:
+        pa, geo, pcol = self._part_table()
+        rx, ry = x[pa] - camx, y[pa] - camy
+        keep = ((rx * c + ry * s) > -6.0) & (np.hypot(rx, ry) < self.max_range_m)
+        if not keep.any():
             return
-        polys: list[tuple[float, list[tuple[float, float]], tuple[int, int, int]]] = []
-        for k in cand:
-            cls = world.cls[k]
-            colour = PALETTES[cls][int(world.colour[k]) % len(PALETTES[cls])]
-            ca, sa = math.cos(ayaw[k]), math.sin(ayaw[k])
-            for dx, z0, L, W, H, col in parts(
-                cls, world.length[k], world.width[k], world.height[k], colour
-            ):
-                bx, by = x[k] + dx * ca, y[k] + dx * sa
-                self._box_faces(
-                    polys,
-                    bx,
-                    by,
-                    ayaw[k],
-                    L,
-                    W,
-                    z0,
-                    H,
-                    col,
-                    f,
-                    cx,
-                    cy,
-                    camx,
-                    camy,
-                    c,
-                    s,
-                    fwd,
-                    left,
-                    up,
-                )
-        if not polys:
+        pa, geo, pcol = pa[keep], geo[keep], pcol[keep]
+        dx, z0, L, W, H = geo.T
+        ca, sa = np.cos(ayaw[pa]), np.sin(ayaw[pa])
+        bx, by = x[pa] + dx * ca, y[pa] + dx * sa
+        # 8 corners per part: bottom ring then top ring (front-left, back-left, back-right,
+        # front-right)
+        lx = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=float)[None, :] * (L / 2)[:, None]
+        ly = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=float)[None, :] * (W / 2)[:, None]
+        lz = np.where(np.arange(8) < 4, 0.0, 1.0)[None, :] * H[:, None] + z0[:, None]
+        wx = bx[:, None] + lx * ca[:, None] - ly * sa[:, None] - camx
+        wy = by[:, None] + lx * sa[:, None] + ly * ca[:, None] - camy
+        wz = lz - self.cam_height_m
+        vf = wx * c + wy * s
+        vl = -wx * s + wy * c
+        zc = vf * fwd[0] + wz * fwd[2]
+        ok = zc.min(axis=1) >= 0.15
+        if not ok.any():
             return
-        polys.sort(key=lambda p: -p[0])
+        wx, wy, wz, vl, zc, vf = wx[ok], wy[ok], wz[ok], vl[ok], zc[ok], vf[ok]
+        pcol, ca, sa = pcol[ok], ca[ok], sa[ok]
+        yc = -(vf * up[0] + wz * up[2])
+        u = cx + f * (-vl) / zc
+        v = cy + f * yc / zc
+        faces = np.array([[0, 3, 7, 4], [1, 2, 6, 5], [0, 1, 5, 4], [3, 2, 6, 7], [4, 5, 6, 7]])
+        shade = np.array([0.85, 0.85, 0.7, 0.7, 1.0])
+        fx = wx[:, faces].mean(axis=2)  # (P, 5) face centres relative to the camera
+        fy = wy[:, faces].mean(axis=2)
+        fz = wz[:, faces].mean(axis=2)
+        nx = np.stack([ca, -ca, -sa, sa, np.zeros_like(ca)], axis=1)
+        ny = np.stack([sa, -sa, ca, -ca, np.zeros_like(ca)], axis=1)
+        nz = np.zeros_like(nx)
+        nz[:, 4] = 1.0
+        visible = (nx * fx + ny * fy + nz * fz) < 0
+        dist = np.sqrt(wx.mean(axis=1) ** 2 + wy.mean(axis=1) ** 2)
+        order = np.argsort(-dist, kind="stable")
+        uv = np.stack([u[:, faces], v[:, faces]], axis=-1)[order].tolist()  # (P, 5, 4, 2)
+        cols = np.minimum(pcol[:, None, :] * shade[None, :, None], 255).astype(int)[order].tolist()
+        vis = visible[order].tolist()
         pil = Image.fromarray(img)
         dr = ImageDraw.Draw(pil)
-        for _, pts, col in polys:
-            dr.polygon(pts, fill=col)
+        for p in range(len(vis)):
+            vp, up_, cp = vis[p], uv[p], cols[p]
+            for k in range(5):
+                if vp[k]:
+                    dr.polygon([tuple(q) for q in up_[k]], fill=tuple(cp[k]))
         img[...] = np.asarray(pil)
-
-    def _box_faces(
-        self, polys, bx, by, byaw, L, W, z0, H, col, f, cx, cy, camx, camy, c, s, fwd, left, up
-    ) -> None:
-        ca, sa = math.cos(byaw), math.sin(byaw)
-        hl, hw = L / 2, W / 2
-        base = [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)]
-        world_pts = []
-        for z in (z0, z0 + H):
-            for lx, ly in base:
-                world_pts.append((bx + lx * ca - ly * sa, by + lx * sa + ly * ca, z))
-        P = np.array(world_pts)  # (8, 3)
-        rx, ry = P[:, 0] - camx, P[:, 1] - camy
-        vf = rx * c + ry * s
-        vl = -rx * s + ry * c
-        vu = P[:, 2] - self.cam_height_m
-        zc = vf * fwd[0] + vu * fwd[2]
-        if zc.min() < 0.15:
-            return
-        xc = -vl
-        yc = -(vf * up[0] + vu * up[2])
-        u = cx + f * xc / zc
-        v = cy + f * yc / zc
-        uv = list(zip(u.tolist(), v.tolist(), strict=True))
-        # faces: (corner indices, outward normal in world xy or z)
-        faces = [
-            ((0, 3, 7, 4), (ca, sa, 0.0), 0.85),  # front
-            ((1, 2, 6, 5), (-ca, -sa, 0.0), 0.85),  # back
-            ((0, 1, 5, 4), (-sa, ca, 0.0), 0.7),  # left
-            ((3, 2, 6, 7), (sa, -ca, 0.0), 0.7),  # right
-            ((4, 5, 6, 7), (0.0, 0.0, 1.0), 1.0),  # top
-        ]
-        for idx, (nx, ny, nz), shade in faces:
-            cxw = P[list(idx), 0].mean() - camx
-            cyw = P[list(idx), 1].mean() - camy
-            czw = P[list(idx), 2].mean() - self.cam_height_m
-            if nx * cxw + ny * cyw + nz * czw >= 0:
-                continue  # back face
-            dist = math.sqrt(cxw * cxw + cyw * cyw + czw * czw)
-            shaded = tuple(min(255, int(ch * shade)) for ch in col)
-            polys.append((dist, [uv[i] for i in idx], shaded))
 
     @staticmethod
     def jpeg(img: np.ndarray, quality: int = 80) -> bytes:

@@ -21,7 +21,6 @@ import numpy as np
 from services.world import metrics as mx
 from services.world.behaviours import AnomalyRecord, Behaviour, StepContext
 from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
-from services.world.geometry import box_corners, box_distance, boxes_overlap
 from services.world.perception import confidence, visibility
 from services.world.road import RoadMap, astar
 from services.world.scenarios import Instance, Scenario, instantiate, load_scenario
@@ -167,6 +166,7 @@ class World:
         self._pose_cache: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
         self._route = self._build_route(inst)
         self._renderer: Any = None
+        self._overlap = np.zeros(0, dtype=int)
         self._log_tick()
 
     # --- construction -------------------------------------------------------------------
@@ -394,60 +394,48 @@ class World:
         return float(np.interp(s, self.road.ref_s, self.road.ref_heading))
 
     def _log_tick(self) -> None:
+        """Record speed, position, TTC and clearance of this tick (and the overlap for
+        :meth:`_check_outcome`): one separating-axis pass over all agents."""
         st = self._st
         e = st.ego
         st.speeds.append(e.speed_mps)
         st.xs.append(e.x_m)
         st.ys.append(e.y_m)
-        ego = self.ego_box()
-        if self.n:
-            arr = self.agent_array()
-            st.ttc.append(mx.ttc_constant_velocity(ego, arr))
-            dist = np.hypot(arr[:, 0] - e.x_m, arr[:, 1] - e.y_m)
-            near = dist < 15.0
-            if near.any():
-                ec = box_corners(e.x_m, e.y_m, e.yaw_rad, ego.length_m, ego.width_m)
-                a = arr[near]
-                ac = box_corners(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
-                st.min_dist.append(float(box_distance(ec[None], ac).min()))
-            else:
-                st.min_dist.append(None)
-        else:
+        self._overlap = np.zeros(0, dtype=int)
+        if not self.n:
             st.ttc.append(None)
             st.min_dist.append(None)
+            return
+        ego = self.ego_box()
+        arr = self.agent_array()
+        clearance, ttc = mx.pair_geometry(ego, arr)
+        c, s = math.cos(e.yaw_rad), math.sin(e.yaw_rad)
+        ahead = ((arr[:, 0] - e.x_m) * c + (arr[:, 1] - e.y_m) * s) > 0.0
+        ttc = np.where(ahead | (clearance <= 0), ttc, np.inf)
+        best = float(ttc.min())
+        st.ttc.append(best if math.isfinite(best) else None)
+        st.min_dist.append(max(float(clearance.min()), 0.0))
+        self._overlap = np.flatnonzero(clearance <= 0.0)
 
     def _check_outcome(self) -> None:
         st = self._st
         e = st.ego
         t = st.time_s
-        # collisions (oriented boxes)
-        if self.n:
-            arr = self.agent_array()
-            ec = box_corners(e.x_m, e.y_m, e.yaw_rad, self.limits.length_m, self.limits.width_m)
-            near = np.hypot(arr[:, 0] - e.x_m, arr[:, 1] - e.y_m) < 8.0
-            if near.any():
-                idx = np.flatnonzero(near)
-                ac = box_corners(arr[idx, 0], arr[idx, 1], arr[idx, 2], arr[idx, 3], arr[idx, 4])
-                hit = boxes_overlap(ec[None], ac)
-                for k in idx[hit]:
-                    st.collisions.append(
-                        Collision(
-                            t,
-                            int(self.ids[k]),
-                            self.names[k],
-                            self.cls[k],
-                            float(arr[k, 0]),
-                            float(arr[k, 1]),
-                        )
+        if len(self._overlap):
+            x, y, _, _, _ = self._poses()
+            for k in self._overlap:
+                st.collisions.append(
+                    Collision(
+                        t, int(self.ids[k]), self.names[k], self.cls[k], float(x[k]), float(y[k])
                     )
-                if hit.any():
-                    c = st.collisions[-1]
-                    self._finish(
-                        "collision",
-                        f"collision with {c.cls.value} #{c.agent_id} "
-                        f"'{c.agent_name}' at ({c.x_m:.1f}, {c.y_m:.1f}) t={t:.2f}s",
-                    )
-                    return
+                )
+            c = st.collisions[-1]
+            self._finish(
+                "collision",
+                f"collision with {c.cls.value} #{c.agent_id} '{c.agent_name}' at "
+                f"({c.x_m:.1f}, {c.y_m:.1f}) t={t:.2f}s",
+            )
+            return
         # road departure (any footprint corner outside the drivable carriageway)
         rel = e.yaw_rad - self._ref_heading(st.ego_s)
         hl, hw = self.limits.length_m / 2, self.limits.width_m / 2
