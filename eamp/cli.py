@@ -31,6 +31,10 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("", "up", "eamp.launch:up"),
     ("", "router", "eamp.launch:router"),
     ("bench", "bus", "eamp.bench_bus:bench_bus"),
+    ("train", "gate", "services.trigger.train:gate"),
+    ("bench", "trigger", "services.trigger.bench:bench_trigger"),
+    ("", "scenario", "services.world.cli:app"),
+    ("bench", "world", "services.world.bench:bench_world"),
 ]
 
 

@@ -1,0 +1,56 @@
+"""``python -m services.world``: the embedded simulator on the bus."""
+
+from __future__ import annotations
+
+import typer
+
+cli = typer.Typer(add_completion=False)
+
+
+@cli.command()
+def main(
+    scenario: str = typer.Option(None, help="scenario name (eamp scenario list) or file path"),
+    seed: int = typer.Option(None, help="random seed of the scenario draw"),
+    mode: str = typer.Option(None, help="lockstep | realtime"),
+    wait_for: str = typer.Option(
+        None, help="comma-separated services to wait for before tick 0 (default controller)"
+    ),
+    command_timeout_s: float = typer.Option(None, help="wall-clock wait for a command, s"),
+    time_limit_s: float = typer.Option(None, help="override the episode time limit, sim s"),
+    log_level: str = typer.Option(None, help="log level"),
+) -> None:
+    """World service. Every option also reads EAMP_WORLD_<NAME> (e.g. EAMP_WORLD_SCENARIO,
+    EAMP_WORLD_WAIT_FOR='controller,trigger', EAMP_WORLD_START_TIMEOUT_S)."""
+    from services.world.node import run_world
+    from services.world.scenarios import ScenarioError, load_scenario
+    from services.world.settings import WorldSettings
+    from shared.runtime import run_service
+
+    overrides = {
+        k: v
+        for k, v in {
+            "scenario": scenario,
+            "seed": seed,
+            "mode": mode,
+            "wait_for": wait_for,
+            "command_timeout_s": command_timeout_s,
+            "episode_time_limit_s": time_limit_s,
+            "log_level": log_level,
+        }.items()
+        if v is not None
+    }
+    settings = WorldSettings(**overrides)
+    try:
+        load_scenario(settings.scenario)
+    except ScenarioError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+    async def service(bus, stop):
+        await run_world(settings, bus, stop)
+
+    raise typer.Exit(run_service("world", settings.zenoh, service, settings.log_level))
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,262 @@
+"""Bus wiring of the world: publish sensors and ticks, wait for commands, step, report.
+
+No simulation logic lives here (that is :mod:`services.world.sim`); this module only follows
+the LOCKSTEP / realtime protocol of docs/protocol.md:
+
+- start: wait until the liveliness tokens of ``settings.wait_for`` are visible, publish the
+  route and the first ``EpisodeStatus(state="running")``;
+- tick k: publish camera frame, ego state, objects (all ``tick=k``), then ``WorldTick(k)``;
+  the route again every ``route_period_s`` of sim time (before the tick's sensors);
+- lockstep: wait for ``ControlCommand(tick=k)``; a stale (other tick) or malformed (undecodable
+  or non-finite) command is ignored and counted; on a wall-clock timeout the robot's watchdog
+  brakes (speed 0, steering held) for that tick and the event is counted;
+- realtime: step every 50 ms of wall time with the newest command (watchdog if none is fresher
+  than ``command_timeout_s``);
+- end: ``EpisodeStatus`` with the final state and ``EpisodeMetrics`` (trigger events and
+  decisions received on ``keys.trigger`` / ``keys.decision`` feed trigger delay, false triggers
+  and strategy counts).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+from services.world.settings import WorldSettings
+from services.world.sim import World
+from shared.bus import Bus, Subscription
+from shared.messages import (
+    ControlCommand,
+    EpisodeStatus,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+from shared.runtime import log_event
+
+log = logging.getLogger("eamp.world")
+
+
+@dataclass
+class Counters:
+    commands: int = 0
+    stale: int = 0
+    malformed: int = 0
+    watchdog: int = 0
+
+
+class WorldNode:
+    """One episode of ``world`` on ``bus``; counters are public for tests and logs."""
+
+    def __init__(self, settings: WorldSettings, bus: Bus, world: World | None = None) -> None:
+        self.settings = settings
+        self.bus = bus
+        self.keys = bus.keys
+        self.world = world or World.from_scenario(settings.scenario, settings.seed)
+        if settings.episode_time_limit_s is not None:
+            sc = self.world.scenario.model_copy(
+                update={"time_limit_s": settings.episode_time_limit_s}
+            )
+            self.world.scenario = sc
+        self.episode_id = settings.episode_id or f"{self.world.scenario.name}-s{settings.seed}"
+        self.counters = Counters()
+        self.triggers: list[TriggerEvent] = []
+        self.decisions: list[StrategyDecision] = []
+        self.final: EpisodeStatus | None = None
+        self._last_route_s = -math.inf
+        self._cmd_drops_seen = 0
+
+    # --- helpers ------------------------------------------------------------------------
+    def _status(self, metrics: bool = False) -> EpisodeStatus:
+        w = self.world
+        out = w.outcome
+        c = self.counters
+        reason = out.reason
+        if metrics:
+            reason = (
+                f"{out.reason}; commands ok={c.commands} stale={c.stale} "
+                f"malformed={c.malformed} watchdog={c.watchdog}"
+            )
+        return EpisodeStatus(
+            sim_time_s=w.time_s,
+            episode_id=self.episode_id,
+            scenario=w.scenario.name,
+            seed=w.seed,
+            tick=w.tick,
+            state=out.state,
+            reason=reason,
+            metrics=w.metrics(self.triggers, self.decisions, c.watchdog) if metrics else None,
+        )
+
+    def _publish_tick(self) -> None:
+        w, k, s = self.world, self.keys, self.settings
+        if w.time_s - self._last_route_s >= s.route_period_s - 1e-9:
+            self.bus.publish(k.route, w.route())
+            self._last_route_s = w.time_s
+        self.bus.publish(k.camera, w.camera_frame(s.camera_width, s.camera_height, s.jpeg_quality))
+        self.bus.publish(k.ego, w.ego_state())
+        self.bus.publish(k.objects, w.perceive())
+        self.bus.publish(
+            k.tick,
+            WorldTick(
+                sim_time_s=w.time_s,
+                tick=w.tick,
+                dt_s=w.dt_s,
+                mode=s.mode,
+                episode_id=self.episode_id,
+            ),
+        )
+
+    def _drain(self, trig: Subscription, dec: Subscription) -> None:
+        while trig.pending():
+            self.triggers.append(trig._buf.popleft())
+        while dec.pending():
+            self.decisions.append(dec._buf.popleft())
+
+    def _count_drops(self) -> None:
+        n = self.bus.drops.counts.get(self.keys.command, 0)
+        if n > self._cmd_drops_seen:
+            self.counters.malformed += n - self._cmd_drops_seen
+            self._cmd_drops_seen = n
+
+    def _valid(self, cmd: ControlCommand) -> bool:
+        if not (math.isfinite(cmd.speed_mps) and math.isfinite(cmd.steer_rad)):
+            self.counters.malformed += 1
+            log_event(log, "malformed command ignored", tick=cmd.tick, reason="non-finite")
+            return False
+        return True
+
+    def _watchdog(self) -> None:
+        self.counters.watchdog += 1
+        e = self.world.ego_state()
+        log_event(log, "watchdog brake", tick=self.world.tick, sim_time_s=self.world.time_s)
+        self.world.step(0.0, e.steer_rad)
+
+    async def _wait_for_services(self, stop: asyncio.Event) -> bool:
+        want = set(self.settings.wait_for)
+        if not want:
+            return True
+        deadline = time.monotonic() + self.settings.start_timeout_s
+        seen: set[str] = set()
+        while not stop.is_set():
+            seen = await self.bus.alive_services(timeout_s=0.5)
+            if want <= seen:
+                return True
+            if time.monotonic() >= deadline:
+                break
+            await asyncio.sleep(0.1)
+        log_event(log, "start timeout", waiting_for=sorted(want - seen), seen=sorted(seen))
+        return self.settings.start_anyway
+
+    # --- main loop ----------------------------------------------------------------------
+    async def run(self, stop: asyncio.Event) -> EpisodeStatus:
+        bus, k = self.bus, self.keys
+        cmds = bus.subscribe(k.command, ControlCommand, "queue")
+        trig = bus.subscribe(k.trigger, TriggerEvent, "queue")
+        dec = bus.subscribe(k.decision, StrategyDecision, "queue")
+        if not await self._wait_for_services(stop):
+            status = self._status().model_copy(
+                update={"state": "aborted", "reason": "start timeout: services not alive"}
+            )
+            bus.publish(k.episode, status)
+            self.final = status
+            return status
+        log_event(
+            log,
+            "episode start",
+            episode_id=self.episode_id,
+            mode=self.settings.mode,
+            scenario=self.world.scenario.name,
+            seed=self.world.seed,
+        )
+        bus.publish(k.episode, self._status())
+        if self.settings.mode == "lockstep":
+            await self._lockstep(stop, cmds, trig, dec)
+        else:
+            await self._realtime(stop, cmds, trig, dec)
+        self._drain(trig, dec)
+        self._count_drops()
+        if not self.world.done:
+            self.world.abort("aborted by stop signal")
+        status = self._status(metrics=True)
+        bus.publish(k.episode, status)
+        self.final = status
+        log_event(
+            log,
+            "episode end",
+            state=status.state,
+            reason=status.reason,
+            metrics=status.metrics.model_dump() if status.metrics else None,
+        )
+        if self.settings.linger_s > 0:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), self.settings.linger_s)
+        return status
+
+    async def _lockstep(self, stop, cmds, trig, dec) -> None:
+        w = self.world
+        timeout = self.settings.command_timeout_s
+        while not w.done and not stop.is_set():
+            self._publish_tick()
+            k = w.tick
+            deadline = time.monotonic() + timeout
+            cmd: ControlCommand | None = None
+            while cmd is None:
+                left = deadline - time.monotonic()
+                if left <= 0 or stop.is_set():
+                    break
+                try:
+                    got = await cmds.get(timeout_s=min(left, 0.25))
+                except TimeoutError:
+                    self._count_drops()
+                    continue
+                self._count_drops()
+                if got.tick != k:
+                    self.counters.stale += 1
+                    log_event(log, "stale command ignored", tick=got.tick, expected=k)
+                    continue
+                if self._valid(got):
+                    cmd = got
+            self._drain(trig, dec)
+            if stop.is_set():
+                break
+            if cmd is None:
+                self._watchdog()
+            else:
+                self.counters.commands += 1
+                w.step(cmd.speed_mps, cmd.steer_rad)
+            await asyncio.sleep(0)
+
+    async def _realtime(self, stop, cmds, trig, dec) -> None:
+        w = self.world
+        period = w.dt_s
+        nxt = time.monotonic()
+        last: ControlCommand | None = None
+        last_wall = -math.inf
+        while not w.done and not stop.is_set():
+            self._publish_tick()
+            nxt += period
+            await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+            while cmds.pending():
+                got = cmds._buf.popleft()
+                if last is not None and got.tick < last.tick:
+                    self.counters.stale += 1
+                    continue
+                if self._valid(got):
+                    last, last_wall = got, time.monotonic()
+            self._count_drops()
+            self._drain(trig, dec)
+            if last is None or time.monotonic() - last_wall > self.settings.command_timeout_s:
+                self._watchdog()
+            else:
+                self.counters.commands += 1
+                w.step(last.speed_mps, last.steer_rad)
+
+
+async def run_world(settings: WorldSettings, bus: Bus, stop: asyncio.Event) -> EpisodeStatus:
+    """Service main: one episode, then return (the process exits)."""
+    return await WorldNode(settings, bus).run(stop)

@@ -1,0 +1,51 @@
+"""Settings of the world service (env prefix ``EAMP_WORLD_``), built at start-up."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode, SettingsConfigDict
+
+from shared.settings import ServiceSettings
+
+
+class WorldSettings(ServiceSettings):
+    """Which scenario and seed, lockstep or realtime, whom to wait for, how long to wait."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="EAMP_WORLD_", env_nested_delimiter="__", extra="ignore"
+    )
+
+    scenario: str = Field("logistics-easy", description="shipped scenario name or file path")
+    seed: int = Field(0, ge=0)
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    wait_for: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["controller"],
+        description="services whose liveliness token must be visible before tick 0 (csv)",
+    )
+    start_timeout_s: float = Field(60.0, gt=0.0, description="wall-clock wait for wait_for")
+    start_anyway: bool = Field(False, description="start after start_timeout_s instead of abort")
+    command_timeout_s: float = Field(
+        5.0, gt=0.0, description="wall-clock wait for tick k's command before the watchdog brakes"
+    )
+    episode_time_limit_s: float | None = Field(
+        None, gt=0.0, description="override the scenario's time limit (sim seconds)"
+    )
+    camera_width: int = Field(320, ge=64)
+    camera_height: int = Field(240, ge=48)
+    jpeg_quality: int = Field(80, ge=10, le=100)
+    route_period_s: float = Field(1.0, gt=0.0, description="re-publish the route every ... sim s")
+    episode_id: str = Field("", description="default: <scenario>-s<seed>")
+    linger_s: float = Field(0.5, ge=0.0, description="wall time to stay up after the end status")
+
+    @field_validator("wait_for", mode="before")
+    @classmethod
+    def _csv(cls, v: object) -> object:
+        if isinstance(v, str):
+            s = v.strip()
+            if s.startswith("["):
+                return json.loads(s)
+            return [p.strip() for p in s.split(",") if p.strip()]
+        return v
