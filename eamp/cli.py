@@ -22,7 +22,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
-bench_app = typer.Typer(help="Benchmarks: print figures (--json for machines).", no_args_is_help=True)
+bench_app = typer.Typer(
+    help="Benchmarks: print figures (--json for machines).", no_args_is_help=True
+)
 app.add_typer(bench_app, name="bench")
 
 # (group or "" for top level, command name, "module:function"). A group whose name matches a

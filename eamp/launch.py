@@ -32,9 +32,7 @@ def stack_env(endpoint: str, namespace: str | None = None) -> dict[str, str]:
 
 
 def start_router(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "eamp", "router", "--listen", endpoint], env=env
-    )
+    return subprocess.Popen([sys.executable, "-m", "eamp", "router", "--listen", endpoint], env=env)
 
 
 def stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 8.0) -> None:

@@ -59,6 +59,8 @@ class Message(Record):
 
 
 class CameraFrame(Message):
+    """One front-camera image (JPEG bytes, or raw rgb8 with width/height)."""
+
     SCHEMA: ClassVar[str] = "eamp.CameraFrame"
     tick: int = Field(ge=0)
     encoding: Literal["jpeg", "rgb8"]
@@ -70,6 +72,8 @@ class CameraFrame(Message):
 
 
 class EgoState(Message):
+    """The robot's pose and motion at one tick (world frame)."""
+
     SCHEMA: ClassVar[str] = "eamp.EgoState"
     tick: int = Field(ge=0)
     x_m: float
@@ -84,6 +88,8 @@ class EgoState(Message):
 
 
 class TrackedObject(Record):
+    """One perceived road user or obstacle (centre of its box, world frame)."""
+
     id: int
     cls: ObjectClass
     x_m: float
@@ -97,6 +103,8 @@ class TrackedObject(Record):
 
 
 class ObjectList(Message):
+    """Everything perception tracks at one tick, within sensor range and not occluded."""
+
     SCHEMA: ClassVar[str] = "eamp.ObjectList"
     tick: int = Field(ge=0)
     objects: list[TrackedObject] = Field(default_factory=list)
@@ -118,6 +126,8 @@ class RoutePoint(Record):
 
 
 class Route(Message):
+    """The global route (shared A* path): the nominal reference path P_nom."""
+
     SCHEMA: ClassVar[str] = "eamp.Route"
     route_id: str
     lane_width_m: float = Field(gt=0.0)
@@ -125,6 +135,8 @@ class Route(Message):
 
 
 class WorldTick(Message):
+    """The world has published all sensor data of tick ``tick``."""
+
     SCHEMA: ClassVar[str] = "eamp.WorldTick"
     tick: int = Field(ge=0)
     dt_s: float = Field(gt=0.0)
@@ -160,6 +172,8 @@ class StrategyDecision(Message):
 
 
 class ControlCommand(Message):
+    """The controller's input for one tick, with how the solve went."""
+
     SCHEMA: ClassVar[str] = "eamp.ControlCommand"
     tick: int = Field(ge=0)
     speed_mps: float
@@ -189,6 +203,8 @@ class EpisodeMetrics(Record):
 
 
 class EpisodeStatus(Message):
+    """Episode life cycle; the final one carries the metrics."""
+
     SCHEMA: ClassVar[str] = "eamp.EpisodeStatus"
     episode_id: str
     scenario: str

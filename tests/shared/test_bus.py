@@ -1,0 +1,115 @@
+"""The bus over real Zenoh sessions on loopback, across two processes."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+
+import pytest
+
+from shared import messages as m
+from shared.bus import Bus
+from shared.codec import encode
+from tests.shared.samples import camera, ego, samples
+
+
+async def wait_alive(bus: Bus, name: str, present: bool = True, timeout_s: float = 15.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while (name in await bus.alive_services(0.5)) != present:
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError(f"{name} alive={not present} after {timeout_s} s")
+        await asyncio.sleep(0.1)
+
+
+@pytest.fixture
+def echo_process(zenoh_env):
+    proc = subprocess.Popen([sys.executable, "-m", "tests.shared.echo_peer"], env=zenoh_env)
+    yield proc
+    proc.kill()
+    proc.wait()
+
+
+async def test_every_message_round_trips_through_another_process(bus, echo_process):
+    await wait_alive(bus, "echo")
+    ns = bus.keys.ns
+    subs = {
+        type(s).__name__: bus.subscribe(f"{ns}/echo/{type(s).__name__}", type(s)) for s in samples()
+    }
+    await asyncio.sleep(0.3)
+    for msg in samples():
+        bus.publish(f"{ns}/in/{type(msg).__name__}", msg)
+    for msg in samples():
+        got = await subs[type(msg).__name__].get(timeout_s=10.0)
+        assert got == msg
+
+
+async def test_garbage_and_wrong_schema_are_dropped_and_counted(zenoh_settings):
+    async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
+        key = sub_bus.keys.ego
+        sub = sub_bus.subscribe(key, m.EgoState)
+        await asyncio.sleep(0.3)
+        pub.put_raw(key, b"\x00\x01 not msgpack at all")
+        pub.put_raw(key, encode(camera()))  # valid msgpack, wrong schema
+        pub.put_raw(key, b"\x93\x01\x02\x03")  # msgpack array, not a map
+        pub.publish(key, ego(tick=9))
+        got = await sub.get(timeout_s=5.0)
+        assert got.tick == 9
+        assert sub_bus.drops.counts[key] == 3
+        pub.publish(key, ego(tick=10))
+        assert (await sub.get(timeout_s=5.0)).tick == 10
+
+
+async def test_slow_consumer_on_sensor_topic_gets_newest_not_backlog(zenoh_settings):
+    async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
+        key = sub_bus.keys.camera
+        sub = sub_bus.subscribe(key, m.CameraFrame, policy="latest")
+        await asyncio.sleep(0.3)
+        for tick in range(50):
+            pub.publish(key, camera(tick=tick))
+        # Let every sample arrive while the consumer is "busy".
+        deadline = asyncio.get_running_loop().time() + 5.0
+        while (
+            sub.last is None or sub.last.tick != 49
+        ) and asyncio.get_running_loop().time() < deadline:
+            await asyncio.sleep(0.05)
+        assert sub.pending() == 1
+        assert (await sub.get(timeout_s=1.0)).tick == 49
+        assert sub.overwritten >= 40
+        assert sub.pending() == 0
+
+
+async def test_control_topic_queue_keeps_every_message(zenoh_settings):
+    async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
+        key = sub_bus.keys.command
+        sub = sub_bus.subscribe(key, m.ControlCommand, policy="queue")
+        await asyncio.sleep(0.3)
+        for tick in range(200):
+            pub.publish(
+                key, m.ControlCommand(sim_time_s=0.0, tick=tick, speed_mps=1.0, steer_rad=0.0)
+            )
+        ticks = [(await sub.get(timeout_s=5.0)).tick for _ in range(200)]
+        assert ticks == list(range(200))
+
+
+async def test_liveliness_token_follows_the_process(bus, echo_process):
+    await wait_alive(bus, "echo", present=True)
+    echo_process.kill()
+    echo_process.wait()
+    await wait_alive(bus, "echo", present=False)
+
+
+async def test_request_reply_and_bad_request(zenoh_settings):
+    async with Bus(zenoh_settings) as server, Bus(zenoh_settings) as client:
+
+        async def handler(req: m.EgoState) -> m.EgoState:
+            return req.model_copy(update={"tick": req.tick + 1})
+
+        server.serve(server.keys.strategy_query, m.EgoState, handler)
+        await asyncio.sleep(0.3)
+        rep = await client.query(client.keys.strategy_query, ego(tick=4), m.EgoState)
+        assert rep.tick == 5
+        from shared.bus import QueryError
+
+        with pytest.raises(QueryError, match="invalid eamp.EgoState"):
+            await client.query(client.keys.strategy_query, camera(), m.EgoState)
