@@ -64,6 +64,7 @@ class Settings(ServiceSettings):
     adapter_path: Path | None = Field(default=None, description="hf-lora: PEFT adapter directory")
     prompt_path: Path = DEFAULT_PROMPT
     max_new_tokens: int = Field(default=16, ge=1, le=512)
+    hf_system: str | None = Field(default=None, description="hf-lora: system prompt, if any")
     teacher: TeacherSettings = Field(default_factory=TeacherSettings)
     latency_profile: Literal["measured", "paper"] = "measured"
     paper_latency: LatencyProfile = Field(default_factory=LatencyProfile)

@@ -47,25 +47,34 @@ class BodySizeLimit:
                     await self._reject(send)
                     return
         seen = 0
-        started = False
+        exceeded = False
+        replied = False
 
         async def limited_receive() -> Any:
-            nonlocal seen
+            nonlocal seen, exceeded
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
+                    exceeded = True
                     raise _TooLargeError
             return message
 
-        async def tracking_send(message: Any) -> None:
-            nonlocal started
+        async def guarded_send(message: Any) -> None:
+            # frameworks may turn the aborted read into their own 400: answer 413 instead
+            nonlocal replied
+            if exceeded:
+                if not replied:
+                    replied = True
+                    await self._reject(send)
+                return
             if message["type"] == "http.response.start":
-                started = True
+                replied = True
             await send(message)
 
         try:
-            await self.app(scope, limited_receive, tracking_send)
+            await self.app(scope, limited_receive, guarded_send)
         except _TooLargeError:
-            if not started:
+            if not replied:
+                replied = True
                 await self._reject(send)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING
 
 from services.strategy.backends import register
 from services.strategy.backends.base import (
@@ -15,7 +16,21 @@ from services.strategy.backends.base import (
 from services.strategy.parsing import AnswerError, parse_strategy_text
 from services.strategy.prompt import WORD_ANSWER, PromptError, StrategyPrompt
 
+if TYPE_CHECKING:
+    from PIL import Image
+
 log = logging.getLogger("eamp.strategy.hf_lora")
+
+
+def vlm_request(
+    prompt: StrategyPrompt, inp: StrategyInput, system: str | None = None
+) -> tuple[list[Image.Image], str, str | None]:
+    """(images, user prompt, system) exactly as this backend sends them to the VLM.
+
+    LoRA training builds its samples with this too, so train and serve prompts are identical.
+    """
+    images = [c.image for c in inp.clip] or [inp.image.image]
+    return images, prompt.render(inp.ego, inp.description, WORD_ANSWER), system
 
 
 @register

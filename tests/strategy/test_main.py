@@ -1,0 +1,60 @@
+"""``python -m services.strategy`` as a real process: --help, and HTTP + Zenoh in one loop."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+
+from shared.messages import StrategyDecision, StrategyQuery
+from tests.conftest import free_port
+from tests.strategy.test_node import ego, frame
+
+
+def test_help():
+    r = subprocess.run(
+        [sys.executable, "-m", "services.strategy", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0 and "--backend" in r.stdout and "--no-bus" in r.stdout
+
+
+async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
+    port = free_port()
+    env = dict(zenoh_env, EAMP_STRATEGY_CHECKPOINT_PATH=str(student_ckpt))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.strategy", "--port", str(port)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        async with httpx.AsyncClient(base_url=url, timeout=5) as c:
+            while True:
+                try:
+                    if (await c.get("/readyz")).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+                await asyncio.sleep(0.1)
+            assert "strategy" in await bus.alive_services()
+            q = StrategyQuery(sim_time_s=1.0, image=frame(1), ego=ego(1))
+            d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+            assert d.backend == "compact" and d.model == "test-student"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            rc = proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait()
+    assert rc == 0, proc.stderr.read().decode()[-2000:]

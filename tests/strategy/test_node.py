@@ -1,0 +1,193 @@
+"""The Zenoh side over real sessions on the test router: lockstep and realtime trigger edges,
+the lockstep acks, and the strategy/query queryable."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+
+import pytest
+
+from services.strategy.config import Settings
+from services.strategy.engine import StrategyEngine
+from services.strategy.images import encode_jpeg
+from services.strategy.node import StrategyNode
+from services.strategy.synthetic import synthetic_image
+from shared.bus import Bus, QueryError
+from shared.messages import (
+    STRATEGIES,
+    CameraFrame,
+    EgoState,
+    LockstepAck,
+    StrategyDecision,
+    StrategyQuery,
+    TriggerEvent,
+    WorldTick,
+)
+
+DT = 0.05
+
+
+def frame(k: int) -> CameraFrame:
+    data = encode_jpeg(synthetic_image(k % 6, random.Random(k)))
+    return CameraFrame(sim_time_s=k * DT, tick=k, encoding="jpeg", width=128, height=96, data=data)
+
+
+def ego(k: int) -> EgoState:
+    return EgoState(sim_time_s=k * DT, tick=k, x_m=k * 0.2, y_m=0, yaw_rad=0, speed_mps=4.0)
+
+
+def event(i: int, t: float, filtered: bool, latency_ms: float = 100.0) -> TriggerEvent:
+    return TriggerEvent(
+        sim_time_s=t,
+        eval_id=i,
+        raw=filtered,
+        filtered=filtered,
+        description=f"ev{i}",
+        policy="pcset",
+        latency_ms=latency_ms,
+    )
+
+
+@pytest.fixture
+async def service(zenoh_settings, student_ckpt):
+    """A StrategyNode on its own Zenoh session, with the tiny student, paper latencies."""
+    settings = Settings(
+        checkpoint_path=student_ckpt,
+        latency_profile="paper",
+        zenoh=zenoh_settings,
+        wait_timeout_s=3.0,
+    )
+    engine = StrategyEngine(settings)
+    await engine.start()
+    stop = asyncio.Event()
+    async with Bus(zenoh_settings, service="strategy") as b:
+        node = StrategyNode(b, engine, settings)
+        task = asyncio.create_task(node.run(stop))
+        await asyncio.sleep(0.3)  # subscriptions reach the router
+        yield node
+        stop.set()
+        await task
+    await engine.stop()
+
+
+async def test_lockstep_rising_edge_gives_exactly_one_decision(bus, service):
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    await asyncio.sleep(0.3)
+    # evaluations: 0 at tick 0 (off), 1 at tick 2 (on: the edge, effective 0.1 + 0.1 = 0.2 s =
+    # tick 4), 2 at tick 4 (still on: no new edge), 3 at tick 6 (off)
+    schedule = {
+        0: [event(0, 0.0, False)],
+        2: [event(1, 0.1, True)],
+        4: [event(2, 0.2, True)],
+        6: [event(3, 0.3, False)],
+    }
+    published = 0
+    for tick in range(8):
+        bus.publish(k.camera, frame(tick))
+        bus.publish(k.ego, ego(tick))
+        bus.publish(
+            k.tick,
+            WorldTick(sim_time_s=tick * DT, tick=tick, dt_s=DT, mode="lockstep", episode_id="ep1"),
+        )
+        for ev in schedule.get(tick, []):
+            bus.publish(k.trigger, ev)
+            published += 1
+        bus.publish(
+            k.lockstep("trigger"),
+            LockstepAck(
+                sim_time_s=tick * DT,
+                service="trigger",
+                tick=tick,
+                published=published,
+                episode_id="ep1",
+            ),
+        )
+        ack = await acks.get(timeout_s=10)
+        assert (ack.service, ack.tick, ack.episode_id) == ("strategy", tick, "ep1")
+        assert ack.published == (1 if tick >= 4 else 0), tick
+    d = await decisions.get(timeout_s=1)
+    assert d.trigger_eval_id == 1 and d.sim_time_s == pytest.approx(4 * DT)
+    assert d.latency_ms == 1701.0 and d.backend == "compact" and d.strategy in STRATEGIES
+    await asyncio.sleep(0.3)
+    assert decisions.pending() == 0  # exactly one
+    assert service.engine.current == d.strategy
+
+
+async def test_lockstep_waits_for_late_trigger_events(bus, service):
+    """The ack counts 1 event that arrives after it: the node waits for it before acking."""
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    await asyncio.sleep(0.3)
+    bus.publish(k.camera, frame(0))
+    bus.publish(k.ego, ego(0))
+    bus.publish(k.tick, WorldTick(sim_time_s=0.0, tick=0, dt_s=DT, mode="lockstep"))
+    bus.publish(
+        k.lockstep("trigger"), LockstepAck(sim_time_s=0.0, service="trigger", tick=0, published=1)
+    )
+    await asyncio.sleep(0.3)
+    assert acks.pending() == 0  # still waiting for the counted event
+    bus.publish(k.trigger, event(0, 0.0, True, latency_ms=0.0))
+    ack = await acks.get(timeout_s=5)
+    assert ack.published == 1
+    d = await decisions.get(timeout_s=1)
+    assert d.trigger_eval_id == 0 and d.sim_time_s == 0.0
+
+
+async def test_realtime_edge_is_answered_on_arrival(bus, service):
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    await asyncio.sleep(0.3)
+    bus.publish(k.tick, WorldTick(sim_time_s=1.0, tick=20, dt_s=DT, mode="realtime"))
+    bus.publish(k.camera, frame(20))
+    bus.publish(k.ego, ego(20))
+    await asyncio.sleep(0.2)
+    for i, on in enumerate([False, True, True, True]):
+        bus.publish(k.trigger, event(i, 1.0 + 0.3 * i, on))
+    d = await decisions.get(timeout_s=10)
+    assert d.trigger_eval_id == 1 and d.sim_time_s == pytest.approx(20 * DT)
+    await asyncio.sleep(0.5)
+    assert decisions.pending() == 0
+
+
+async def test_queryable_answers_a_strategy_query(bus, service):
+    q = StrategyQuery(sim_time_s=2.5, image=frame(3), ego=ego(3), description="cut-in")
+    d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+    assert d.sim_time_s == 2.5 and d.backend == "compact" and d.latency_ms == 1701.0
+    bad = StrategyQuery(sim_time_s=0, image=frame(3), ego=ego(3), backend="oracle")
+    with pytest.raises(QueryError, match="unknown backend 'oracle'"):
+        await bus.query(bus.keys.strategy_query, bad, StrategyDecision, timeout_s=10)
+
+
+async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
+    bus, zenoh_settings, tmp_path
+):
+    settings = Settings(checkpoint_path=tmp_path / "none.pt", zenoh=zenoh_settings)
+    engine = StrategyEngine(settings)
+    await engine.start()
+    stop = asyncio.Event()
+    async with Bus(zenoh_settings, service="strategy") as b:
+        node = StrategyNode(b, engine, settings)
+        task = asyncio.create_task(node.run(stop))
+        k = bus.keys
+        decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+        acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+        await asyncio.sleep(0.4)
+        bus.publish(k.camera, frame(0))
+        bus.publish(k.ego, ego(0))
+        bus.publish(k.tick, WorldTick(sim_time_s=0.0, tick=0, dt_s=DT, mode="lockstep"))
+        bus.publish(k.trigger, event(0, 0.0, True, latency_ms=0.0))
+        bus.publish(
+            k.lockstep("trigger"),
+            LockstepAck(sim_time_s=0.0, service="trigger", tick=0, published=1),
+        )
+        ack = await acks.get(timeout_s=5)
+        assert ack.published == 0 and node.skipped == 1
+        await asyncio.sleep(0.2)
+        assert decisions.pending() == 0  # never a made-up strategy
+        stop.set()
+        await task
+    await engine.stop()

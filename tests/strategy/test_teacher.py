@@ -1,0 +1,133 @@
+"""The teacher proxy against local servers speaking the Gemini and OpenAI APIs, with slow,
+failing and garbage-answering ones, and the fallback policies."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+
+from services.strategy.config import TeacherSettings
+from shared.messages import STRATEGIES
+from tests.strategy.conftest import body, jpeg_b64
+from tests.support.standins import Reply
+
+KEY = "sk-test-SECRET-4242"
+S = [s.value for s in STRATEGIES]
+
+
+def _answer(strategy: str, confidence: float = 0.9) -> Reply:
+    return Reply.answer(
+        json.dumps({"strategy": strategy, "confidence": confidence, "rationale": "ped ahead"})
+    )
+
+
+@pytest.fixture(params=["gemini", "openai"])
+def teacher(request, gemini_standin, openai_standin):
+    """(provider, stand-in server, settings factory) for each provider."""
+    server = gemini_standin if request.param == "gemini" else openai_standin
+
+    def settings(**kw):
+        t = TeacherSettings(
+            provider=request.param,
+            base_url=server.base_url,
+            model="teacher-test",
+            api_key=KEY,
+            timeout_s=kw.pop("timeout_s", 5.0),
+            retries=kw.pop("retries", 1),
+            backoff_s=0.01,
+        )
+        return {"backend": "teacher", "teacher": t, **kw}
+
+    return request.param, server, settings
+
+
+def _sent_schema(provider: str, req) -> dict:
+    if provider == "gemini":
+        return req.body["generationConfig"]["responseSchema"]
+    return req.body["response_format"]["json_schema"]["schema"]
+
+
+def test_teacher_answers_with_a_schema_enum_of_s(serve, teacher, caplog):
+    provider, server, settings = teacher
+    server.push(_answer("yield", 0.8))
+    caplog.set_level(logging.DEBUG)
+    with serve(**settings()) as c:
+        assert c.get("/readyz").json()["ready"] is True
+        clip = [jpeg_b64(1, seed=i) for i in range(3)]
+        r = c.post("/v1/strategy", json=body(1, clip_b64=clip, description="child on the kerb"))
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert (out["strategy"], out["confidence"], out["backend"]) == ("yield", 0.8, "teacher")
+        assert out["model"] == f"{provider}:teacher-test" and out["rationale"] == "ped ahead"
+        backends = c.get("/v1/backends").text
+    req = server.requests[-1]
+    assert _sent_schema(provider, req)["properties"]["strategy"]["enum"] == S
+    assert req.image_parts == 3 and any("child on the kerb" in t for t in req.texts)
+    assert req.model == "teacher-test"
+    # the key went to the server, and nowhere else
+    if provider == "gemini":
+        assert req.headers["x-goog-api-key"] == KEY
+    else:
+        assert req.headers["authorization"] == f"Bearer {KEY}"
+    assert KEY not in r.text and KEY not in backends and KEY not in caplog.text
+
+
+def test_answer_outside_s_is_rejected_and_the_current_strategy_kept(serve, teacher):
+    _, server, settings = teacher
+    server.push(_answer("teleport"))
+    with serve(**settings(fallback="keep")) as c:
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["backend"] == "keep" and out["requested_backend"] == "teacher"
+    assert out["strategy"] == "cruise" and out["confidence"] == 0.0  # nominal: none decided yet
+    assert "teleport" in out["fallback"] and "not one of" in out["fallback"]
+
+
+def test_failing_teacher_retries_then_falls_back_to_the_student(serve, teacher, student_ckpt):
+    _, server, settings = teacher
+    server.push(Reply.error(503), Reply.error(500))
+    with serve(**settings(fallback="compact", checkpoint_path=student_ckpt, retries=1)) as c:
+        r = c.post("/v1/strategy", json=body(3))
+        metrics = c.get("/metrics").text
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["backend"] == "compact" and out["requested_backend"] == "teacher"
+    assert out["model"] == "test-student" and "HTTP 500" in out["fallback"]
+    assert len(server.requests) == 2  # one try + one bounded retry
+    assert 'eamp_strategy_fallbacks_total{from_backend="teacher",to="compact"} 1.0' in metrics
+    assert 'eamp_strategy_errors_total{backend="teacher",kind="answer"} 1.0' in metrics
+
+
+def test_slow_teacher_times_out_into_the_fallback(serve, teacher):
+    _, server, settings = teacher
+    server.push(Reply.hang(5.0))
+    with serve(**settings(fallback="keep", timeout_s=0.3, retries=0)) as c:
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 200, r.text
+    assert "did not answer within 0.3 s" in r.json()["fallback"]
+
+
+@pytest.mark.parametrize("reply", [Reply.garbage(), Reply.malformed(), Reply.answer("stop!!")])
+def test_garbage_answers_with_no_fallback_are_502(serve, teacher, reply):
+    _, server, settings = teacher
+    server.push(reply)
+    server.default = reply
+    with serve(**settings(fallback="none", retries=0)) as c:
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 502
+    assert "teacher" in r.json()["detail"] and "fallback policy: none" in r.json()["detail"]
+
+
+def test_unloadable_fallback_is_reported(serve, teacher, tmp_path):
+    _, server, settings = teacher
+    server.default = Reply.error(400)
+    with serve(**settings(fallback="compact", checkpoint_path=tmp_path / "none.pt")) as c:
+        assert c.get("/readyz").status_code == 200  # the selected backend is the teacher
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 502
+    detail = r.json()["detail"]
+    assert "HTTP 400" in detail and "fallback compact failed too" in detail
+    assert "no student is loaded" in detail
