@@ -15,6 +15,7 @@ Two delivery policies:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import deque
@@ -33,7 +34,7 @@ log = logging.getLogger("eamp.bus")
 Policy = Literal["latest", "queue"]
 
 
-class BusUnavailable(RuntimeError):
+class BusUnavailableError(RuntimeError):
     """The Zenoh session could not be opened (no router reachable, bad endpoint)."""
 
 
@@ -156,7 +157,7 @@ class Bus:
                 return self
             except Exception as exc:
                 if time.monotonic() >= deadline:
-                    raise BusUnavailable(
+                    raise BusUnavailableError(
                         f"cannot join the Zenoh bus (mode={self.settings.mode}, "
                         f"connect={self.settings.connect}): {exc}. Start a router with "
                         "`eamp router` or set EAMP_ZENOH__CONNECT / EAMP_ZENOH__MODE."
@@ -174,10 +175,8 @@ class Bus:
         for sub in self._subs:
             sub.close()
         for ent in [*self._undeclare, *self._publishers.values()]:
-            try:
+            with contextlib.suppress(Exception):
                 ent.undeclare()
-            except Exception:
-                pass
         self._subs.clear()
         self._undeclare.clear()
         self._publishers.clear()

@@ -15,7 +15,7 @@ import sys
 import time
 from collections.abc import Awaitable, Callable
 
-from shared.bus import Bus, BusUnavailable
+from shared.bus import Bus, BusUnavailableError
 from shared.settings import ZenohSettings
 
 ServiceMain = Callable[[Bus, asyncio.Event], Awaitable[None]]
@@ -89,7 +89,7 @@ def run_service(name: str, zenoh: ZenohSettings, main: ServiceMain, log_level: s
     setup_logging(log_level)
     try:
         asyncio.run(serve(name, zenoh, main))
-    except BusUnavailable as exc:
+    except BusUnavailableError as exc:
         logging.getLogger(f"eamp.{name}").error(str(exc))
         return 2
     except KeyboardInterrupt:

@@ -111,5 +111,5 @@ async def test_request_reply_and_bad_request(zenoh_settings):
         assert rep.tick == 5
         from shared.bus import QueryError
 
-        with pytest.raises(QueryError, match="invalid eamp.EgoState"):
+        with pytest.raises(QueryError, match=r"invalid eamp\.EgoState"):
             await client.query(client.keys.strategy_query, camera(), m.EgoState)
