@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Response
 
 from services.strategy.backends import StrategyInput, known_backends
 from services.strategy.deps import get_engine, get_settings, require_token
@@ -50,7 +50,7 @@ async def decide_strategy(
     req: StrategyRequest,
     engine: StrategyEngine = Depends(get_engine),
     settings=Depends(get_settings),
-) -> StrategyResponse:
+) -> Response:
     """Pick one strategy s in S for the image and ego state (eq. 9)."""
     limits = SizeLimits(settings.image_min_px, settings.image_max_px)
     size = len(req.image_b64) + sum(len(c) for c in req.clip_b64)
@@ -60,7 +60,7 @@ async def decide_strategy(
         inp = _inputs(req, limits)
     out = await engine.decide(inp, backend=req.backend, source="rest")
     a = out.answer
-    return StrategyResponse(
+    resp = StrategyResponse(
         strategy=a.strategy,
         confidence=a.confidence,
         rationale=a.rationale,
@@ -72,6 +72,8 @@ async def decide_strategy(
         fallback=out.fallback,
         probabilities=a.probabilities,
     )
+    # already validated: serialise once instead of re-validating through response_model
+    return Response(resp.model_dump_json(), media_type="application/json")
 
 
 @router.get("/strategies", response_model=StrategySet)

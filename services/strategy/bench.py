@@ -1,0 +1,230 @@
+"""``eamp bench strategy``: the compact student through the real HTTP server, and alone.
+
+The server is a real ``python -m services.strategy --no-bus`` process; the client keeps one
+connection per worker. ``model_p50_ms`` is the same checkpoint on the same image in this
+process (preprocess + forward, one thread), measured in the same run.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import typer
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _student(checkpoint: Path | None, seed: int, workdir: Path) -> tuple[Path, str]:
+    """The checkpoint to serve and where it came from."""
+    from services.strategy.config import DEFAULT_CHECKPOINT
+
+    if checkpoint is not None:
+        return checkpoint, f"given: {checkpoint}"
+    if DEFAULT_CHECKPOINT.is_file():
+        return DEFAULT_CHECKPOINT, f"shipped: {DEFAULT_CHECKPOINT.name}"
+    from services.strategy.student import save_checkpoint, train_student
+    from services.strategy.synthetic import synthetic_samples
+
+    _say("no shipped student checkpoint: training a small one on synthetic images ...")
+    res = train_student(synthetic_samples(60, seed), epochs=5, seed=seed)
+    path = save_checkpoint(workdir / "bench_student.pt", res.model, {"name": "bench-synthetic"})
+    return path, "trained now on synthetic images (no shipped checkpoint yet)"
+
+
+def _pct(values: list[float], q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(values), q))
+
+
+def run_bench(
+    n: int,
+    concurrency: int,
+    n_concurrent: int,
+    width: int,
+    height: int,
+    seed: int,
+    checkpoint: Path | None,
+) -> dict:
+    import random
+
+    import httpx
+
+    from services.strategy.images import encode_jpeg
+    from services.strategy.synthetic import synthetic_image
+
+    workdir = Path(tempfile.mkdtemp(prefix="eamp-bench-strategy-"))
+    ckpt, source = _student(checkpoint, seed, workdir)
+    jpeg = encode_jpeg(synthetic_image(2, random.Random(seed), (width, height)))
+    payload = {
+        "image_b64": base64.b64encode(jpeg).decode(),
+        "ego": {
+            "sim_time_s": 1.0,
+            "tick": 20,
+            "x_m": 0.0,
+            "y_m": 0.0,
+            "yaw_rad": 0.0,
+            "speed_mps": 4.0,
+        },
+        "description": "pedestrian crossing ahead",
+    }
+    body = json.dumps(payload).encode()
+    port = _free_port()
+    env = dict(os.environ, EAMP_STRATEGY_TORCH_THREADS="1", EAMP_STRATEGY_CHECKPOINT_PATH=str(ckpt))
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.strategy",
+        "--no-bus",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+    ]
+    _say(f"starting {' '.join(cmd[1:])}")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    headers = {"content-type": "application/json"}
+    try:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    if c.get("/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"server did not become ready: {proc.stderr.read()[-2000:]}")
+                time.sleep(0.1)
+            for _ in range(30):  # warm-up
+                c.post("/v1/strategy", content=body, headers=headers).raise_for_status()
+            _say(f"{n} sequential requests ...")
+            rest_ms, compute_ms = [], []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                r = c.post("/v1/strategy", content=body, headers=headers)
+                rest_ms.append((time.perf_counter() - t0) * 1e3)
+                r.raise_for_status()
+                compute_ms.append(r.json()["compute_ms"])
+
+        _say(f"{n_concurrent} requests from {concurrency} concurrent clients ...")
+        per = max(1, n_concurrent // concurrency)
+        conc_ms: list[float] = []
+        lock = threading.Lock()
+
+        def worker() -> None:
+            local = []
+            with httpx.Client(base_url=url, timeout=30) as wc:
+                for _ in range(per):
+                    t0 = time.perf_counter()
+                    wc.post("/v1/strategy", content=body, headers=headers).raise_for_status()
+                    local.append((time.perf_counter() - t0) * 1e3)
+            with lock:
+                conc_ms.extend(local)
+
+        threads = [threading.Thread(target=worker) for _ in range(concurrency)]
+        t0 = time.perf_counter()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        elapsed = time.perf_counter() - t0
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+    _say(f"{n} model-only calls (same checkpoint, same image) ...")
+    import torch
+
+    from services.strategy import student as st
+    from services.strategy.images import decode_image
+    from shared.messages import EgoState
+
+    torch.set_num_threads(1)
+    loaded = st.load_checkpoint(ckpt)
+    ego = EgoState(**payload["ego"])
+    image = decode_image(jpeg, "bench").image
+    model_ms, decode_model_ms = [], []
+    for i in range(n + 30):
+        t0 = time.perf_counter()
+        x, e = st.preprocess(image, ego, loaded.config)
+        loaded.model.predict_proba(x[None], e[None])
+        t1 = time.perf_counter()
+        img2 = decode_image(base64.b64decode(payload["image_b64"]), "bench").image
+        x, e = st.preprocess(img2, ego, loaded.config)
+        loaded.model.predict_proba(x[None], e[None])
+        t2 = time.perf_counter()
+        if i >= 30:
+            model_ms.append((t1 - t0) * 1e3)
+            decode_model_ms.append((t2 - t1) * 1e3)
+
+    rest_p50, model_p50 = _pct(rest_ms, 50), _pct(model_ms, 50)
+    return {
+        "backend": "compact",
+        "student": source,
+        "student_params": sum(p.numel() for p in loaded.model.parameters()),
+        "image": f"{width}x{height} JPEG ({len(jpeg)} bytes)",
+        "requests": n,
+        "rest_p50_ms": round(rest_p50, 3),
+        "rest_p99_ms": round(_pct(rest_ms, 99), 3),
+        "server_compute_p50_ms": round(_pct(compute_ms, 50), 3),
+        "model_p50_ms": round(model_p50, 3),
+        "decode_and_model_p50_ms": round(_pct(decode_model_ms, 50), 3),
+        "http_overhead_ms": round(rest_p50 - model_p50, 3),
+        "concurrency": concurrency,
+        "rps": round(len(conc_ms) / elapsed, 1),
+        "concurrent_p50_ms": round(_pct(conc_ms, 50), 3),
+        "goal_rest_p50_ms_le_15": rest_p50 <= 15.0,
+        "goal_overhead_ms_le_3": (rest_p50 - model_p50) <= 3.0,
+        "cpu_count": os.cpu_count(),
+        "loadavg_1m": round(os.getloadavg()[0], 2),
+        "note": "client, server and other jobs share this machine's cores; see loadavg_1m",
+    }
+
+
+def bench_strategy(
+    n: int = typer.Option(300, help="Sequential requests (and model-only calls)."),
+    concurrency: int = typer.Option(4, help="Concurrent clients for the rps figure."),
+    n_concurrent: int = typer.Option(400, help="Requests in the concurrent phase."),
+    width: int = typer.Option(320, help="Test image width (px)."),
+    height: int = typer.Option(240, help="Test image height (px)."),
+    seed: int = typer.Option(0, help="Seed of the test image and of a freshly trained student."),
+    checkpoint: Path = typer.Option(None, help="Student checkpoint (default: the shipped one)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+) -> None:
+    """REST latency and throughput of the compact student vs the model alone."""
+    res = run_bench(n, concurrency, n_concurrent, width, height, seed, checkpoint)
+    if json_out:
+        typer.echo(json.dumps(res))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="eamp bench strategy (compact backend, real HTTP server)")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for k, v in res.items():
+        table.add_row(k, str(v))
+    Console().print(table)
