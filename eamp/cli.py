@@ -35,6 +35,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "bus", "eamp.bench_bus:bench_bus"),
     ("train", "gate", "services.trigger.train:gate"),
     ("bench", "trigger", "services.trigger.bench:bench_trigger"),
+    ("bench", "strategy", "services.strategy.bench:bench_strategy"),
     ("", "scenario", "services.world.cli:app"),
     ("bench", "world", "services.world.bench:bench_world"),
 ]
