@@ -1,0 +1,224 @@
+"""``eamp bench trigger``: the gate on held-out episodes of every anomaly kind.
+
+The world runs in-process with the scripted driver (no bus); the trigger engine is the
+service's own (same schedule, clip builder, policy and filter). Seeds are the held-out
+range (>= 1000, never used for training or validation). Figures:
+
+- ``recall``: anomalies whose first filtered rising edge comes within 2 s of onset;
+- ``median_delay_s``: median onset-to-edge delay of those;
+- ``false_per_min``: rising edges outside every anomaly window (onset .. end + 2 s), per
+  minute of driving;
+- ``ms_per_clip``: wall time of one evaluation (features + model), the ``measured``
+  latency the events carry.
+
+Edges are taken at the events' effective time (sim time + measured latency), as the world
+metrics do; ``median_delay_paper_latency_s`` repeats the delay with the paper's fixed
+333 ms latency added.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import typer
+
+RECALL_WINDOW_S = 2.0
+
+
+def _episode(spec, engine, rate_hz: float, stride: int, max_time_s: float):
+    import asyncio
+
+    import numpy as np
+
+    from services.trigger.clip import decode_frame
+    from services.trigger.dataset import period_ticks
+    from services.trigger.driver import DriverConfig, ScriptedDriver
+    from services.world.sim import World
+
+    world = World.from_scenario(spec.scenario, spec.seed)
+    rng = np.random.default_rng([spec.seed, 7411])
+    driver = ScriptedDriver(world.route(), DriverConfig(speed_scale=float(rng.uniform(0.6, 1.0))))
+    period = period_ticks(rate_hz, world.dt_s)
+    need = {(-i * stride) % period for i in range(3)}
+    engine.reset(f"{spec.scenario}:{spec.seed}")
+    events = []
+
+    async def run() -> None:
+        while not world.done and world.time_s < max_time_s:
+            k = world.tick
+            ego, objs = world.ego_state(), world.perceive()
+            engine.add_ego(ego)
+            engine.add_objects(objs)
+            if k % period in need:
+                engine.add_frame(decode_frame(world.camera_frame()))
+            events.extend(await engine.step(k, world.time_s))
+            world.step(*driver.act(ego, objs))
+
+    asyncio.run(run())
+    return world, events
+
+
+def run_bench(settings, per_scenario: int, max_time_s: float, progress: bool = True) -> dict:
+    from services.trigger import splits
+    from services.trigger.engine import TriggerEngine
+    from services.trigger.policies import build_policy
+    from services.world import metrics as mx
+
+    policy = build_policy(settings)
+    engine = TriggerEngine(
+        policy, settings.latency_profile(), settings.rate_hz, settings.clip_stride_ticks
+    )
+    specs = splits.episodes("test", per_scenario, splits.available(), keyframes_factor=2)
+    rows: list[dict] = []
+    minutes = 0.0
+    false_edges = 0
+    ms: list[float] = []
+    evals = 0
+    t_start = time.perf_counter()
+    bar = None
+    if progress:
+        from rich.console import Console
+        from rich.progress import Progress
+
+        bar = Progress(console=Console(stderr=True))
+        bar.start()
+        task = bar.add_task("bench trigger", total=len(specs))
+    try:
+        for spec in specs:
+            world, events = _episode(
+                spec, engine, settings.rate_hz, settings.clip_stride_ticks, max_time_s
+            )
+            end = world.time_s
+            minutes += end / 60.0
+            evals += len(events)
+            ms += [e.latency_ms for e in events]
+            onsets = [
+                mx.Onset(a.key, a.onset_s, a.end_s)
+                for a in world.anomalies
+                if a.onset_s is not None
+            ]
+            for extra_s, tag in ((0.0, "delay"), (0.333, "delay_paper")):
+                samples = [
+                    mx.TriggerSample(e.sim_time_s + e.latency_ms / 1000.0 + extra_s, e.filtered)
+                    for e in events
+                ]
+                delays = mx.trigger_delays(onsets, samples, end)
+                for o in onsets:
+                    kind = o.key.split(":", 1)[0]
+                    d = delays.get(o.key)
+                    key = (spec.scenario, spec.seed, o.key)
+                    row = next((r for r in rows if r["id"] == key), None)
+                    if row is None:
+                        row = {"id": key, "kind": kind, "scenario": spec.scenario}
+                        rows.append(row)
+                    row[tag] = d
+                if extra_s == 0.0:
+                    windows = [
+                        (o.onset_s, (o.end_s if o.end_s is not None else end) + mx.TRIGGER_GRACE_S)
+                        for o in onsets
+                    ]
+                    false_edges += sum(
+                        1
+                        for t in mx.rising_edges(samples)
+                        if not any(lo <= t <= hi for lo, hi in windows)
+                    )
+            if bar is not None:
+                bar.update(task, advance=1, description=f"{spec.scenario}/{spec.seed}")
+    finally:
+        if bar is not None:
+            bar.stop()
+
+    def summary(sel: list[dict]) -> dict:
+        hit = [r["delay"] for r in sel if r["delay"] is not None and r["delay"] <= RECALL_WINDOW_S]
+        hitp = [
+            r["delay_paper"]
+            for r in sel
+            if r["delay_paper"] is not None and r["delay_paper"] <= RECALL_WINDOW_S
+        ]
+        return {
+            "anomalies": len(sel),
+            "recall": round(len(hit) / len(sel), 4) if sel else None,
+            "median_delay_s": round(statistics.median(hit), 3) if hit else None,
+            "recall_paper_latency": round(len(hitp) / len(sel), 4) if sel else None,
+            "median_delay_paper_latency_s": round(statistics.median(hitp), 3) if hitp else None,
+        }
+
+    kinds = sorted({r["kind"] for r in rows})
+    overall = summary(rows)
+    ms_sorted = sorted(ms)
+    out = {
+        "backend": policy.backend_name or settings.policy,
+        "policy": settings.policy,
+        **overall,
+        "false_per_min": round(false_edges / minutes, 3) if minutes else None,
+        "ms_per_clip": round(statistics.fmean(ms), 3) if ms else None,
+        "ms_per_clip_p95": round(ms_sorted[int(0.95 * (len(ms) - 1))], 3) if ms else None,
+        "episodes": len(specs),
+        "evaluations": evals,
+        "driving_min": round(minutes, 2),
+        "seeds": f"held-out, >= {splits.TEST_SEED0}, {per_scenario} per scenario (keyframes x2)",
+        "settings": {
+            "rate_hz": settings.rate_hz,
+            "k": settings.k,
+            "m": settings.m,
+            "stride_ticks": settings.clip_stride_ticks,
+            "threshold": settings.threshold,
+            "kinds": [k.value for k in settings.kinds],
+        },
+        "per_kind": {k: summary([r for r in rows if r["kind"] == k]) for k in kinds},
+        "per_scenario": {
+            s: summary([r for r in rows if r["scenario"] == s]) for s in splits.available()
+        },
+        "wall_s": round(time.perf_counter() - t_start, 1),
+    }
+    stats = getattr(getattr(policy, "gate", None), "stats", None)
+    if stats:
+        out["gate_stats"] = dict(stats)
+    return out
+
+
+def bench_trigger(
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    backend: str = typer.Option("compact", help="gate backend (pcset policy)"),
+    policy: str = typer.Option("pcset", help="coordination policy to measure"),
+    per_scenario: int = typer.Option(8, help="held-out seeds per scenario"),
+    checkpoint: Path = typer.Option(None, help="compact checkpoint (default: the shipped one)"),
+    max_time_s: float = typer.Option(45.0, help="episode length cap (sim s)"),
+) -> None:
+    """Trigger recall, delay, false triggers and cost on held-out episodes."""
+    from services.trigger.settings import TriggerSettings
+
+    over: dict = {"backend": backend, "policy": policy, "latency": "measured"}
+    if checkpoint is not None:
+        over["checkpoint"] = checkpoint
+    settings = TriggerSettings(**over)
+    res = run_bench(settings, per_scenario, max_time_s)
+    if json_out:
+        sys.stdout.write(json.dumps(res) + "\n")
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"trigger bench: {res['policy']}/{res['backend']} ({res['seeds']})")
+    for col in ("kind", "anomalies", "recall", "median delay s", "recall @333ms", "delay @333ms"):
+        t.add_column(col)
+    for name, r in [*res["per_kind"].items(), ("ALL", res)]:
+        t.add_row(
+            name,
+            str(r["anomalies"]),
+            str(r["recall"]),
+            str(r["median_delay_s"]),
+            str(r["recall_paper_latency"]),
+            str(r["median_delay_paper_latency_s"]),
+        )
+    console = Console()
+    console.print(t)
+    console.print(
+        f"false_per_min {res['false_per_min']}  ms_per_clip {res['ms_per_clip']} "
+        f"(p95 {res['ms_per_clip_p95']})  episodes {res['episodes']}  "
+        f"driving {res['driving_min']} min"
+    )

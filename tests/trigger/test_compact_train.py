@@ -1,0 +1,98 @@
+"""The compact gate learns from a tiny rendered set, and the shipped checkpoint loads.
+
+Real pipeline: the world simulator renders clips (JPEG round trip), labels come from the
+ground-truth anomaly intervals, a GateNet trains from scratch (seeded, 2 threads) and is
+judged on clips of *held-out* seeds it never saw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.trigger.dataset import EpisodeSpec, label_clip, render_clips
+from services.trigger.train import TrainConfig, evaluate, save_checkpoint, train_gate
+
+TRAIN = [EpisodeSpec("logistics-easy", s) for s in range(4)] + [
+    EpisodeSpec("highway-brake", s) for s in range(3)
+]
+HELD_OUT = [EpisodeSpec("logistics-easy", 1000), EpisodeSpec("highway-brake", 1000)]
+VAL = [EpisodeSpec("logistics-easy", 500), EpisodeSpec("highway-brake", 500)]
+
+
+def balanced_accuracy(probs: np.ndarray, labels: np.ndarray, weight: np.ndarray) -> float:
+    y = labels.max(axis=1) > 0
+    keep = (weight.min(axis=1) > 0) | y
+    pred = probs.max(axis=1) >= 0.5
+    y, pred = y[keep], pred[keep]
+    return 0.5 * (float((pred[y]).mean()) + float((~pred[~y]).mean()))
+
+
+def test_labels_follow_the_ground_truth_intervals() -> None:
+    kinds = ("jaywalk", "hard_brake")
+    rec = [("hard_brake", 10.0, 10.5), ("cut_in", 3.0, 4.0)]
+    assert label_clip(9.9, rec, kinds)[0].tolist() == [0, 0]
+    assert label_clip(10.0, rec, kinds)[0].tolist() == [0, 1]
+    assert label_clip(11.4, rec, kinds)[0].tolist() == [0, 1]  # end + 1 s still positive
+    lab, w = label_clip(12.0, rec, kinds)  # end + 1..2 s: no loss either way
+    assert lab.tolist() == [0, 0] and w.tolist() == [1, 0]
+    assert label_clip(3.5, rec, kinds)[0].tolist() == [0, 0]  # cut_in is not counted here
+
+
+@pytest.fixture(scope="module")
+def data():
+    kw = {"max_time_s": 30.0}
+    return render_clips(TRAIN, **kw), render_clips(VAL, **kw), render_clips(HELD_OUT, **kw)
+
+
+def test_compact_gate_learns_and_round_trips(data, tmp_path: Path) -> None:
+    import torch
+
+    from services.trigger.backends.compact import CompactGate
+    from services.trigger.model import GateNet, ModelConfig
+
+    train, val, test = data
+    assert train.labels.sum() > 20 and test.labels.sum() > 5  # both classes present
+    cfg = ModelConfig(image_channels=8, object_hidden=32, head_hidden=32, kinds=train.kinds)
+    torch.manual_seed(0)
+    untrained, _ = evaluate(GateNet(cfg), test)
+    net, hist = train_gate(
+        train, val, cfg, TrainConfig(epochs=25, patience=8, seed=0, threads=2), progress=False
+    )
+    assert hist["history"][-1]["train_loss"] < hist["history"][0]["train_loss"]
+    _, probs = evaluate(net, test)
+    bacc = balanced_accuracy(probs, test.labels, test.weight)
+    assert bacc >= 0.75, f"held-out balanced accuracy {bacc:.3f}"
+    chance = balanced_accuracy(evaluate(GateNet(cfg), test)[1], test.labels, test.weight)
+    assert bacc > chance + 0.15
+    assert untrained["clips"] == len(test)
+
+    # the saved checkpoint loads into the backend and gives the same probabilities
+    path = tmp_path / "gate.pt"
+    save_checkpoint(net, path, {"test": True})
+    assert path.with_suffix(".json").is_file()
+    gate = CompactGate(path)
+    batch = [
+        {
+            "image": test.image[i].astype(np.float32) / 255.0,
+            "objects": test.objects[i],
+            "mask": test.mask[i],
+            "ego": test.ego[i],
+        }
+        for i in range(8)
+    ]
+    np.testing.assert_allclose(gate.probabilities(batch), probs[:8], atol=1e-4)
+
+
+def test_shipped_checkpoint_loads_and_is_small() -> None:
+    from services.trigger.backends.compact import CompactGate
+    from services.trigger.settings import DEFAULT_CHECKPOINT
+    from shared.messages import EventKind
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("no shipped checkpoint yet (eamp train gate)")
+    assert DEFAULT_CHECKPOINT.stat().st_size < 5 * 1024 * 1024
+    gate = CompactGate(DEFAULT_CHECKPOINT, kinds=[EventKind.HARD_BRAKE])
+    assert [gate.cfg.kinds[i] for i in gate.kind_index] == ["hard_brake"]
