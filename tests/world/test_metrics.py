@@ -1,0 +1,136 @@
+"""Metrics and box geometry: collision and TTC cases with analytic answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.world import metrics as mx
+from services.world.geometry import box_corners, box_distance, boxes_overlap
+
+
+def box(x, y, yaw=0.0, L=4.0, W=2.0, vx=0.0, vy=0.0):
+    return mx.Box(x, y, yaw, L, W, vx, vy)
+
+
+def test_overlap_axis_aligned_and_rotated():
+    a = box_corners(0, 0, 0, 4, 2)
+    assert boxes_overlap(a, box_corners(3.9, 0, 0, 4, 2))
+    assert not boxes_overlap(a, box_corners(4.1, 0, 0, 4, 2))
+    # a 45-degree box whose corner pokes in at x ~ 2 + tiny
+    r = 0.5 * math.sqrt(2)
+    assert boxes_overlap(a, box_corners(2.0 + r - 0.05, 0, math.pi / 4, 1, 1))
+    assert not boxes_overlap(a, box_corners(2.0 + r + 0.05, 0, math.pi / 4, 1, 1))
+    # diagonal neighbours: AABBs would overlap, the SAT must not
+    assert not boxes_overlap(
+        box_corners(0, 0, math.pi / 4, 2, 2), box_corners(1.6, 1.6, 0, 0.8, 0.8)
+    )
+
+
+def test_box_distance():
+    a = box_corners(0, 0, 0, 4, 2)
+    assert box_distance(a, box_corners(7, 0, 0, 4, 2)) == pytest.approx(3.0)
+    assert box_distance(a, box_corners(2, 0, 0, 4, 2)) == 0.0
+
+
+def test_ttc_head_on():
+    ego = box(0, 0, vx=5.0)
+    other = box(30, 0, yaw=math.pi, vx=-5.0)
+    # gap 30 - 4 = 26 m closing at 10 m/s -> 2.6 s
+    assert mx.ttc_constant_velocity(ego, [other]) == pytest.approx(2.6)
+
+
+def test_ttc_following():
+    ego = box(0, 0, vx=5.0)
+    lead = box(12, 0, vx=3.0)
+    assert mx.ttc_constant_velocity(ego, [lead]) == pytest.approx((12 - 4) / 2.0)
+
+
+def test_ttc_crossing():
+    ego = box(0, 0, L=2.0, W=1.0, vx=2.0)
+    # a pedestrian 0.5 x 0.5 crossing from the right 6 m ahead, 3 m to the side, 1.5 m/s
+    ped = box(6.0, -3.0, yaw=math.pi / 2, L=0.5, W=0.5, vy=1.5)
+    # ego front reaches x = 5.75 at t = (5.75 - 1) / 2 = 2.375 and leaves x = 6.25 at 3.625;
+    # pedestrian enters y in [-0.75, 0.75] at t = (3 - 0.75) / 1.5 = 1.5, leaves at 2.5
+    assert mx.ttc_constant_velocity(ego, [ped]) == pytest.approx(2.375)
+    late = box(6.0, -6.0, yaw=math.pi / 2, L=0.5, W=0.5, vy=1.5)  # arrives after the ego passed
+    # pedestrian in the lane band from t = 3.5 to 4.5 while the ego is there 2.375..3.625
+    assert mx.ttc_constant_velocity(ego, [late]) == pytest.approx(3.5)
+    never = box(6.0, -12.0, yaw=math.pi / 2, L=0.5, W=0.5, vy=1.5)
+    assert mx.ttc_constant_velocity(ego, [never]) is None
+
+
+def test_ttc_parallel_miss_and_horizon():
+    ego = box(0, 0, vx=5.0)
+    beside = box(10, 3.5, vx=-5.0)  # next lane, passes without touching
+    assert mx.ttc_constant_velocity(ego, [beside]) is None
+    far = box(100, 0, vx=0.0)
+    assert mx.ttc_constant_velocity(ego, [far]) is None  # beyond the 5 s horizon
+    assert mx.ttc_constant_velocity(ego, [far], horizon_s=30.0) == pytest.approx(96 / 5)
+
+
+def test_ttc_ignores_traffic_from_behind_but_counts_overlap():
+    ego = box(0, 0, vx=2.0)
+    behind = box(-10, 0, vx=6.0)
+    assert mx.ttc_constant_velocity(ego, [behind]) is None
+    assert mx.ttc_constant_velocity(ego, [behind], front_only=False) == pytest.approx(6 / 4)
+    assert mx.ttc_constant_velocity(ego, [box(-1, 0)]) == 0.0
+
+
+def test_pair_geometry_clearance():
+    clearance, ttc = mx.pair_geometry(box(0, 0), np.array([[10, 0, 0, 4, 2, 0, 0]]))
+    assert clearance[0] == pytest.approx(6.0)
+    assert math.isinf(ttc[0])
+
+
+def test_min_ttc_speed_std_path_length():
+    assert mx.min_ttc([None, 3.0, 1.5, None]) == 1.5
+    assert mx.min_ttc([None, None]) is None
+    assert mx.speed_std([1.0, 3.0]) == pytest.approx(1.0)  # population std
+    assert mx.speed_std([]) == 0.0
+    assert mx.path_length([0, 3, 3], [0, 4, 0]) == pytest.approx(9.0)
+
+
+def sample(t, f, latency=0.0):
+    return mx.TriggerSample(t + latency, f)
+
+
+def test_rising_edges_and_trigger_delay():
+    samples = [
+        sample(1, False),
+        sample(2, True),
+        sample(3, True),
+        sample(4, False),
+        sample(10.5, True),
+    ]
+    assert mx.rising_edges(samples) == [2, 10.5]
+    onsets = [
+        mx.Onset("jaywalk:p", 10.0, 12.0),
+        mx.Onset("cut_in:b", 30.0, 31.0),
+        mx.Onset("hard_brake:l", None, None),
+    ]
+    delays = mx.trigger_delays(onsets, samples, episode_end_s=40.0)
+    assert delays == {"jaywalk:p": pytest.approx(0.5), "cut_in:b": None}
+
+
+def test_false_triggers_per_minute():
+    samples = [
+        sample(2, True),
+        sample(3, False),
+        sample(10.5, True),
+        sample(11, False),
+        sample(50, True),
+    ]
+    onsets = [mx.Onset("jaywalk:p", 10.0, 12.0)]
+    # edges at 2 (false), 10.5 (true), 50 (false) over 60 s -> 2 per minute
+    assert mx.false_triggers_per_min(onsets, samples, 60.0) == pytest.approx(2.0)
+    # an anomaly that never ended covers the rest of the episode (+ grace)
+    assert mx.false_triggers_per_min([mx.Onset("x", 40.0, None)], samples, 60.0) == pytest.approx(
+        2.0
+    )
+
+
+def test_strategy_counts():
+    assert mx.strategy_counts(["stop", "yield", "stop"]) == {"stop": 2, "yield": 1}

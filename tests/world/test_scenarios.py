@@ -1,0 +1,141 @@
+"""Every shipped scenario loads, draws and runs; bad files get errors naming file and field."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.world.autopilot import PurePursuit
+from services.world.scenarios import (
+    Scenario,
+    ScenarioError,
+    instantiate,
+    list_scenarios,
+    load_scenario,
+)
+from services.world.sim import World
+from shared.messages import EventKind
+
+MAIN = ["logistics-easy", "logistics-medium", "logistics-hard", "highway-brake"]
+
+
+def test_shipped_set():
+    assert set([*MAIN, "keyframes"]) <= set(list_scenarios())
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_scenario_loads_and_runs(name):
+    sc = load_scenario(name)
+    assert sc.name == name and sc.version >= 1
+    for seed in (0, 1):
+        w = World.from_scenario(name, seed)
+        route = w.route()
+        assert len(route.points) >= 2
+        assert all(p.left_bound_m > 0 and p.right_bound_m > 0 for p in route.points)
+        pp = PurePursuit(route, 3.5)
+        for _ in range(100):
+            w.step(*pp.command(w.ego_state()))
+        assert w.perceive().tick == w.tick == 100 or w.done
+
+
+@pytest.mark.parametrize("name", MAIN)
+def test_main_scenarios_have_a_110m_route_and_anomalies(name):
+    w = World.from_scenario(name, 0)
+    assert w.goal_s_m - w.start_s_m == pytest.approx(110.0)
+    assert 4.0 <= w.speed_limit_mps <= 5.0
+    assert w.anomalies, "every main scenario scripts at least one anomaly"
+
+
+def test_highway_brake_matches_the_paper_setup():
+    w = World.from_scenario("highway-brake", 0)
+    assert len([ln for ln in w.road.lanes if ln.direction > 0]) >= 2  # a lane change is possible
+    kinds = {a.kind for a in w.anomalies}
+    assert kinds == {EventKind.STATIC_OBSTACLE, EventKind.HARD_BRAKE}
+    assert any(a.behaviour == "idm" for a in w.agents)  # regular traffic
+
+
+def test_seed_randomises_within_ranges():
+    a = World.from_scenario("logistics-medium", 0)
+    b = World.from_scenario("logistics-medium", 1)
+    assert [x.s_m for x in a.agents] != [x.s_m for x in b.agents]
+
+
+def test_keyframes_cover_every_event_kind_on_both_maps():
+    sc = load_scenario("keyframes")
+    covered: dict[str, set[EventKind]] = {"highway": set(), "urban": set()}
+    for lay in sc.layouts:
+        one = Scenario.model_validate(
+            {
+                "name": "k",
+                "map": lay.map.model_dump(),
+                "ego": lay.ego.model_dump(),
+                "agents": [
+                    a.model_dump() | {"behaviour": a.behaviour.model_dump()} for a in lay.agents
+                ],
+            }
+        )
+        w = World(instantiate(one, 0))
+        covered[lay.map.kind] |= {r.kind for r in w.anomalies}
+    assert covered["highway"] == set(EventKind)
+    assert covered["urban"] == set(EventKind)
+
+
+def write(tmp_path, text, suffix=".toml"):
+    p = tmp_path / f"bad{suffix}"
+    p.write_text(text)
+    return p
+
+
+GOOD = """
+name = "t"
+[map]
+kind = "urban"
+[[agents]]
+name = "a"
+cls = "car"
+lane = 0
+s_m = 30
+behaviour = { kind = "idm" }
+"""
+
+
+def test_valid_minimal_file(tmp_path):
+    sc = load_scenario(write(tmp_path, GOOD))
+    assert sc.name == "t" and len(sc.agents) == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "expected"),
+    [
+        (GOOD.replace('cls = "car"', 'cls = "truck"'), "agents.0.cls", "car"),
+        (GOOD.replace("s_m = 30", "s_m = [40, 30]"), "agents.0.s_m", "lo <= hi"),
+        (GOOD.replace('kind = "idm"', 'kind = "teleport"'), "agents.0.behaviour", "cut_in"),
+        (GOOD.replace("lane = 0\n", ""), "agents.0", "exactly one of 'lane'"),
+        (GOOD.replace('kind = "urban"', 'kind = "urban"\nlanes = 3'), "map.lanes", "Extra"),
+        (
+            GOOD.replace('{ kind = "idm" }', '{ kind = "idm", idm = { speed = 3 } }'),
+            "agents.0.behaviour",
+            "speed",
+        ),
+        (GOOD.replace("lane = 0", "lane = 7"), "lane 7", "number of lanes"),
+    ],
+)
+def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field, expected):
+    p = write(tmp_path, text)
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(p)
+    msg = str(err.value)
+    assert str(p) in msg and field in msg and expected in msg
+
+
+def test_yaml_and_syntax_errors(tmp_path):
+    y = write(tmp_path, "name: y\nmap:\n  kind: highway\n  lanes_forward: 0\n", ".yaml")
+    with pytest.raises(ScenarioError, match=r"map\.lanes_forward"):
+        load_scenario(y)
+    t = write(tmp_path, "name = [unclosed\n")
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(t)
+
+
+def test_unknown_scenario_lists_known():
+    with pytest.raises(ScenarioError, match="logistics-easy"):
+        load_scenario("no-such-scenario")
