@@ -17,6 +17,7 @@ from shared.settings import ServiceSettings
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_CHECKPOINT = PACKAGE_DIR / "checkpoints" / "compact_student.pt"
 DEFAULT_PROMPT = PACKAGE_DIR / "prompts" / "strategy.txt"
+DEFAULT_TEMPLATES = PACKAGE_DIR.parent / "controller" / "templates.toml"
 
 
 class LatencyProfile(BaseModel):
@@ -63,6 +64,9 @@ class Settings(ServiceSettings):
     model_path: Path | None = Field(default=None, description="hf-lora: local VLM directory")
     adapter_path: Path | None = Field(default=None, description="hf-lora: PEFT adapter directory")
     prompt_path: Path = DEFAULT_PROMPT
+    templates_path: Path | None = Field(
+        default=DEFAULT_TEMPLATES, description="controller templates shown by /v1/strategies"
+    )
     max_new_tokens: int = Field(default=16, ge=1, le=512)
     hf_system: str | None = Field(default=None, description="hf-lora: system prompt, if any")
     teacher: TeacherSettings = Field(default_factory=TeacherSettings)

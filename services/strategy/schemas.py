@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -73,6 +74,9 @@ class StrategyResponse(BaseModel):
 class StrategyInfo(BaseModel):
     name: Strategy
     meaning: str
+    template: dict[str, Any] | None = Field(
+        default=None, description="the controller's template (theta, path rule), if readable"
+    )
 
 
 class StrategySet(BaseModel):

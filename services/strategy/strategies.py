@@ -6,7 +6,14 @@ file; these sentences describe their intent for people and for the strategy prom
 
 from __future__ import annotations
 
+import logging
+import tomllib
+from pathlib import Path
+from typing import Any
+
 from shared.messages import STRATEGIES, Strategy
+
+log = logging.getLogger("eamp.strategy")
 
 MEANINGS: dict[Strategy, str] = {
     Strategy.CRUISE: "Nominal driving: track the route at the reference speed (theta_nom, P_nom).",
@@ -26,3 +33,22 @@ assert set(MEANINGS) == set(STRATEGIES), "every strategy needs a meaning"
 
 def strategy_names() -> list[str]:
     return [s.value for s in STRATEGIES]
+
+
+def strategy_table(templates_path: Path | None) -> list[dict[str, Any]]:
+    """One row per strategy: name, meaning and, if the controller's template file is readable,
+    its ``description``, ``theta`` and ``path`` rule (read as data, never imported)."""
+    templates: dict[str, Any] = {}
+    if templates_path is not None:
+        try:
+            templates = tomllib.loads(templates_path.read_text())["strategies"]
+        except (OSError, tomllib.TOMLDecodeError, KeyError, TypeError) as exc:
+            log.warning("strategy templates %s not used: %s", templates_path, exc)
+    rows = []
+    for s in STRATEGIES:
+        row: dict[str, Any] = {"name": s.value, "meaning": MEANINGS[s]}
+        t = templates.get(s.value)
+        if isinstance(t, dict):
+            row["template"] = {k: t[k] for k in ("description", "theta", "path") if k in t}
+        rows.append(row)
+    return rows

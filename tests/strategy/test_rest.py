@@ -29,8 +29,9 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
         assert c.get("/healthz").json() == {"status": "ok"}
         ready = c.get("/readyz")
         assert ready.status_code == 200 and ready.json()["ready"] is True
-        names = [s["name"] for s in c.get("/v1/strategies").json()["strategies"]]
-        assert names == [s.value for s in STRATEGIES]
+        rows = c.get("/v1/strategies").json()["strategies"]
+        assert [s["name"] for s in rows] == [s.value for s in STRATEGIES]
+        assert all(r["meaning"] for r in rows)
         assert c.get("/docs").status_code == 200
         assert "/v1/strategy" in c.get("/openapi.json").json()["paths"]
         assert c.get("/v1/backends").json()["known"] == ["compact", "hf-lora", "teacher"]
@@ -126,6 +127,15 @@ def test_no_student_means_not_ready_and_503(serve, tmp_path):
         assert r.status_code == 503
         assert "no student is loaded" in r.json()["detail"] and "strategy" not in r.json()
         assert 'outcome="unavailable"' in c.get("/metrics").text
+
+
+def test_strategies_show_the_controller_templates(serve, student_ckpt, tmp_path):
+    toml = tmp_path / "t.toml"
+    toml.write_text('[strategies.stop]\ndescription = "halt"\ntheta = { d_min_m = 1.0 }\n')
+    with serve(checkpoint_path=student_ckpt, templates_path=toml) as c:
+        rows = {r["name"]: r for r in c.get("/v1/strategies").json()["strategies"]}
+    assert rows["stop"]["template"] == {"description": "halt", "theta": {"d_min_m": 1.0}}
+    assert rows["cruise"]["template"] is None and rows["cruise"]["meaning"]
 
 
 def test_bearer_auth_on(serve, student_ckpt):

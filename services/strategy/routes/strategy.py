@@ -17,7 +17,7 @@ from services.strategy.schemas import (
     StrategyResponse,
     StrategySet,
 )
-from services.strategy.strategies import MEANINGS
+from services.strategy.strategies import strategy_table
 
 router = APIRouter(prefix="/v1", tags=["strategy"], dependencies=[Depends(require_token)])
 
@@ -77,9 +77,10 @@ async def decide_strategy(
 
 
 @router.get("/strategies", response_model=StrategySet)
-async def list_strategies() -> StrategySet:
+async def list_strategies(settings=Depends(get_settings)) -> StrategySet:
     """The strategy set S with what each MPC template means."""
-    return StrategySet(strategies=[StrategyInfo(name=s, meaning=m) for s, m in MEANINGS.items()])
+    rows = strategy_table(settings.templates_path)
+    return StrategySet(strategies=[StrategyInfo(**r) for r in rows])
 
 
 @router.get("/backends")
