@@ -1,0 +1,67 @@
+"""``eamp scenario list|show`` and the bench's result shape (no timing asserted)."""
+
+from __future__ import annotations
+
+import json
+
+from PIL import Image
+from typer.testing import CliRunner
+
+from services.world.bench import run_bench
+from services.world.cli import app
+from services.world.scenarios import list_scenarios
+
+runner = CliRunner()
+
+
+def test_scenario_list():
+    res = runner.invoke(app, ["list"])
+    assert res.exit_code == 0
+    for name in list_scenarios():
+        assert name in res.output
+
+
+def test_scenario_show_writes_bev_png(tmp_path):
+    out = tmp_path / "bev.png"
+    cam = tmp_path / "cam.png"
+    res = runner.invoke(
+        app,
+        [
+            "show",
+            "logistics-hard",
+            "--seed",
+            "2",
+            "--out",
+            str(out),
+            "--at-s",
+            "1",
+            "--camera",
+            str(cam),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert "jaywalk" in res.output and "scooter-1" in res.output
+    assert Image.open(out).size[0] > 300
+    assert Image.open(cam).size == (640, 480)
+
+
+def test_scenario_show_bad_name():
+    res = runner.invoke(app, ["show", "nope"])
+    assert res.exit_code == 2
+
+
+def test_bench_reports_the_three_figures():
+    res = run_bench(ticks=20, renders=5, scenario="logistics-easy")
+    assert res["agents"] == 30
+    for key in ("step_ms_p50", "render_ms_p50", "realtime_factor"):
+        assert res[key] > 0
+    json.dumps(res)
+
+
+def test_eamp_cli_mounts_the_commands():
+    from eamp.cli import app as eamp_app
+
+    res = runner.invoke(eamp_app, ["scenario", "list"])
+    assert res.exit_code == 0 and "highway-brake" in res.output
+    res = runner.invoke(eamp_app, ["bench", "world", "--help"])
+    assert res.exit_code == 0 and "--json" in res.output

@@ -1,0 +1,219 @@
+"""The world node over real Zenoh: this test plays the controller in lockstep."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+
+import pytest
+
+from services.world.node import WorldNode
+from services.world.settings import WorldSettings
+from shared.bus import Bus
+from shared.messages import (
+    CameraFrame,
+    ControlCommand,
+    EgoState,
+    EpisodeStatus,
+    ObjectList,
+    Route,
+    Strategy,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+
+
+def cmd(tick: int, speed: float = 3.0, steer: float = 0.0) -> ControlCommand:
+    return ControlCommand(sim_time_s=tick * 0.05, tick=tick, speed_mps=speed, steer_rad=steer)
+
+
+async def final_status(sub, timeout_s: float = 10.0) -> EpisodeStatus:
+    while True:
+        st = await sub.get(timeout_s)
+        if st.metrics is not None or st.state == "aborted":
+            return st
+
+
+async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
+    settings = WorldSettings(
+        scenario="logistics-easy",
+        seed=0,
+        wait_for=["controller"],
+        start_timeout_s=20.0,
+        command_timeout_s=1.0,
+        episode_time_limit_s=0.6,
+        linger_s=0.0,
+        zenoh=zenoh_settings,
+    )
+    k = bus.keys
+    ticks = bus.subscribe(k.tick, WorldTick, "queue")
+    egos = bus.subscribe(k.ego, EgoState, "queue")
+    objs = bus.subscribe(k.objects, ObjectList, "queue")
+    cams = bus.subscribe(k.camera, CameraFrame, "queue")
+    routes = bus.subscribe(k.route, Route, "queue")
+    status = bus.subscribe(k.episode, EpisodeStatus, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        node = WorldNode(settings, wbus)
+        stop = asyncio.Event()
+        task = asyncio.create_task(node.run(stop))
+        # the world waits for the controller's liveliness token before tick 0
+        with pytest.raises(TimeoutError):
+            await ticks.get(0.6)
+        bus.declare_alive("controller")
+        t0 = await ticks.get(10.0)
+        assert t0.tick == 0 and t0.mode == "lockstep" and t0.dt_s == 0.05
+        assert (await routes.get(2.0)).points
+        assert (await egos.get(2.0)).tick == 0
+        assert (await objs.get(2.0)).tick == 0
+        frame = await cams.get(2.0)
+        assert frame.tick == 0 and frame.encoding == "jpeg" and frame.width == 320
+        # malformed (undecodable, non-finite) and stale commands are ignored: no step
+        bus.put_raw(k.command, b"\x00not msgpack")
+        bus.publish(k.command, cmd(7))
+        bus.publish(k.command, cmd(0, speed=float("nan")))
+        with pytest.raises(TimeoutError):
+            await ticks.get(0.4)
+        bus.publish(k.command, cmd(0, speed=3.0))
+        t1 = await ticks.get(5.0)
+        assert t1.tick == 1
+        ego1 = await egos.get(2.0)
+        assert ego1.tick == 1 and ego1.speed_mps > 0
+        # no command for tick 1: after the timeout the watchdog brakes and the world goes on
+        t2 = await ticks.get(10.0)
+        assert t2.tick == 2
+        ego2 = await egos.get(2.0)
+        assert ego2.speed_mps < ego1.speed_mps
+        assert node.counters.watchdog == 1
+        assert node.counters.stale == 1
+        assert node.counters.malformed == 2
+        bus.publish(
+            k.trigger,
+            TriggerEvent(
+                sim_time_s=0.05, eval_id=0, raw=True, filtered=True, policy="pcset", latency_ms=0.0
+            ),
+        )
+        bus.publish(
+            k.decision,
+            StrategyDecision(
+                sim_time_s=0.1,
+                strategy=Strategy.YIELD,
+                confidence=0.8,
+                backend="test",
+                latency_ms=1.0,
+            ),
+        )
+        tick = t2
+        while tick.tick < 12:
+            bus.publish(k.command, cmd(tick.tick))
+            try:
+                tick = await ticks.get(5.0)
+            except TimeoutError:
+                break
+        final = await final_status(status)
+        await asyncio.wait_for(task, 10.0)
+    assert final.state == "timeout" and final.tick == 12
+    m = final.metrics
+    assert m is not None and m.watchdog_stops == 1
+    assert m.strategies == {"yield": 1} and m.triggers == 1
+    assert "stale=1" in final.reason and "malformed=2" in final.reason
+
+
+async def test_start_timeout_aborts(zenoh_settings, bus):
+    settings = WorldSettings(
+        scenario="logistics-easy",
+        wait_for=["nobody"],
+        start_timeout_s=0.5,
+        linger_s=0.0,
+        zenoh=zenoh_settings,
+    )
+    status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        result = await WorldNode(settings, wbus).run(asyncio.Event())
+    assert result.state == "aborted"
+    assert (await status.get(5.0)).state == "aborted"
+
+
+async def test_realtime_uses_newest_command(zenoh_settings, bus):
+    settings = WorldSettings(
+        scenario="highway-brake",
+        mode="realtime",
+        wait_for=[],
+        episode_time_limit_s=0.5,
+        linger_s=0.0,
+        zenoh=zenoh_settings,
+    )
+    ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        node = WorldNode(settings, wbus)
+        task = asyncio.create_task(node.run(asyncio.Event()))
+        seen = []
+        while not task.done():
+            try:
+                t = await ticks.get(1.0)
+            except TimeoutError:
+                continue
+            seen.append(t.tick)
+            assert t.mode == "realtime"
+            bus.publish(bus.keys.command, cmd(t.tick, speed=4.0))
+        final = await task
+    assert final.state == "timeout" and final.tick == 10
+    assert seen == sorted(seen) and seen[0] == 0
+    assert node.counters.commands > 0
+
+
+def test_module_entry_point_help():
+    out = subprocess.run(
+        [sys.executable, "-m", "services.world", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0 and "--scenario" in out.stdout and "--mode" in out.stdout
+
+
+async def test_service_process_runs_an_episode(zenoh_env, bus):
+    status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
+    env = dict(
+        zenoh_env,
+        EAMP_WORLD_WAIT_FOR="",
+        EAMP_WORLD_COMMAND_TIMEOUT_S="0.05",
+        EAMP_WORLD_LINGER_S="0",
+    )
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "services.world",
+        "--scenario",
+        "highway-brake",
+        "--seed",
+        "2",
+        "--mode",
+        "lockstep",
+        "--time-limit-s",
+        "0.5",
+        env=env,
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.DEVNULL,
+    )
+    try:
+        final = await final_status(status, timeout_s=60.0)
+        rc = await asyncio.wait_for(proc.wait(), 30.0)
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+    assert rc == 0
+    assert final.scenario == "highway-brake" and final.seed == 2
+    assert final.state == "timeout" and final.metrics is not None
+    assert final.metrics.watchdog_stops == 10  # nobody sent commands
+
+
+def test_bad_scenario_exits_with_a_clear_error():
+    out = subprocess.run(
+        [sys.executable, "-m", "services.world", "--scenario", "nope"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "unknown scenario 'nope'" in out.stderr
