@@ -94,6 +94,7 @@ class StandinServer:
         self._server: Any = None
         self._thread: threading.Thread | None = None
         self._ids = itertools.count(1)
+        self._epoch = 0  # bumped by reset()/stop(): releases delays and hangs still pending
         self.port = 0
 
     # scripting -----------------------------------------------------------------------------
@@ -106,6 +107,7 @@ class StandinServer:
         with self._lock:
             self._script.clear()
             self.requests.clear()
+            self._epoch += 1
         self.default = Reply.answer("ok")
         self.responder = None
         self.require_key = None
@@ -154,6 +156,7 @@ class StandinServer:
         return self
 
     def stop(self) -> None:
+        self._epoch += 1
         if self._server is not None:
             self._server.should_exit = True
         if self._thread is not None:
@@ -189,8 +192,10 @@ class StandinServer:
             self._next_reply_record_only(recorded)
             return JSONResponse(self.error_body(401, "invalid API key"), status_code=401)
         reply = self._next_reply(recorded)
-        if reply.delay_s > 0:
-            await asyncio.sleep(reply.delay_s)
+        epoch = self._epoch
+        deadline = time.monotonic() + reply.delay_s
+        while self._epoch == epoch and (left := deadline - time.monotonic()) > 0:
+            await asyncio.sleep(min(left, 0.05))
         if reply.kind == "hang":
             return Response(status_code=504)
         if reply.kind == "status":

@@ -77,7 +77,9 @@ def test_reload_gives_identical_outputs_and_differs_from_base(
         la, lb, l0 = (m.model(**inputs).logits for m in (a, b, base))
     assert torch.equal(la, lb)
     assert not torch.allclose(la, l0, atol=1e-3)
-    assert a.generate(s.images, s.prompt, s.system) == b.generate(s.images, s.prompt, s.system)
+    assert a.generate_ids(s.images, s.prompt, s.system, 8) == b.generate_ids(
+        s.images, s.prompt, s.system, 8
+    )
 
 
 def test_same_seed_same_run_and_progress_bar(tiny_qwen_dir: Path, tmp_path: Path, capsys):
