@@ -86,7 +86,16 @@ def main(
         "latency_profile": latency_profile,
         "log_level": log_level,
     }
-    settings = Settings(**{k: v for k, v in overrides.items() if v is not None}, bus=bus)
+    from pydantic import ValidationError
+
+    from services.strategy.engine import check_names
+
+    try:
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None}, bus=bus)
+        check_names(settings)
+    except (ValidationError, KeyError, ValueError) as exc:
+        typer.echo(f"strategy service: bad configuration: {exc}", err=True)
+        raise typer.Exit(2) from None
     if not settings.bus:
         raise typer.Exit(_run_without_bus(settings))
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from services.strategy.backends import BackendNotLoadedError, StrategyInput, UnknownBackendError
 from services.strategy.config import Settings
-from services.strategy.edges import Edge, EdgeTracker
+from services.strategy.edges import EPS_S, Edge, EdgeTracker
 from services.strategy.engine import AnswerFailedError, StrategyEngine
 from services.strategy.images import ImageError, SizeLimits, decode_frame
 from shared.bus import Bus
@@ -54,6 +54,8 @@ class StrategyNode:
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
         self.episode_id: str | None = None
+        self.last_ack_tick: int | None = None
+        self.dt_s = 0.05
         self._changed = asyncio.Condition()
         self._realtime_q: asyncio.Queue[Edge] = asyncio.Queue()
 
@@ -94,6 +96,7 @@ class StrategyNode:
     def _on_tick(self, t: WorldTick) -> None:
         self._keep(self.tick_times, t.tick, t.sim_time_s)
         self.world_mode = t.mode
+        self.dt_s = t.dt_s
 
     def _on_event(self, ev: TriggerEvent) -> None:
         self.events.append(ev)
@@ -102,13 +105,34 @@ class StrategyNode:
             for edge in self.tracker.observe([ev]):
                 self._realtime_q.put_nowait(edge)
 
-    def _new_episode(self, episode_id: str) -> None:
-        log_event(log, "new episode", episode_id=episode_id, previous=self.episode_id)
-        self.episode_id = episode_id
-        self.events = self.events[self.fed :]  # arrivals after the last handled ack
+    def _is_new_episode(self, ack: LockstepAck) -> bool:
+        if self.last_ack_tick is None or ack.episode_id != self.episode_id:
+            return True
+        return ack.tick <= self.last_ack_tick  # the world restarted without a new id
+
+    def _new_episode(self, ack: LockstepAck) -> None:
+        log_event(log, "new episode", episode_id=ack.episode_id, previous=self.episode_id)
+        self.episode_id = ack.episode_id
+        # keep only arrivals that can belong to the new episode: not yet handled, and not
+        # later in sim time than the tick that starts it
+        start_s = ack.sim_time_s + EPS_S
+        self.events = [e for e in self.events[self.fed :] if e.sim_time_s <= start_s]
+        for store in (self.frames, self.egos, self.tick_times):
+            for t in [t for t in store if t > ack.tick]:
+                del store[t]
         self.fed = 0
         self.published = 0
         self.tracker.reset()
+
+    def _tick_inputs(self, k: int, now_s: float) -> tuple[CameraFrame, EgoState] | None:
+        """Tick k's frame and ego state, if both arrived and carry tick k's sim time."""
+        f, e = self.frames.get(k), self.egos.get(k)
+        tol = 0.5 * self.dt_s
+        if f is None or e is None:
+            return None
+        if abs(f.sim_time_s - now_s) > tol or abs(e.sim_time_s - now_s) > tol:
+            return None  # leftovers of another episode
+        return f, e
 
     # --- answering -----------------------------------------------------------------------
     def _inputs_at(self, tick: int | None) -> tuple[CameraFrame, EgoState] | None:
@@ -159,8 +183,9 @@ class StrategyNode:
         )
 
     async def _lockstep(self, ack: LockstepAck) -> None:
-        if ack.episode_id != self.episode_id:
-            self._new_episode(ack.episode_id)
+        if self._is_new_episode(ack):
+            self._new_episode(ack)
+        self.last_ack_tick = ack.tick
         k = ack.tick
         await self._wait(
             lambda: len(self.events) >= ack.published, f"{ack.published} trigger events"
@@ -171,8 +196,10 @@ class StrategyNode:
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
         if due:
-            await self._wait(lambda: k in self.frames and k in self.egos, f"frame/ego of tick {k}")
-            got = self._inputs_at(k)
+            await self._wait(
+                lambda: self._tick_inputs(k, now_s) is not None, f"frame/ego of tick {k}"
+            )
+            got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:
                 if got is None:
                     self.skipped += 1

@@ -58,3 +58,15 @@ async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
             proc.kill()
             rc = proc.wait()
     assert rc == 0, proc.stderr.read().decode()[-2000:]
+
+
+def test_bad_configuration_is_a_clean_error():
+    r = subprocess.run(
+        [sys.executable, "-m", "services.strategy", "--no-bus", "--backend", "oracle"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert "unknown backend 'oracle'; known: compact, hf-lora, teacher" in r.stderr
+    assert "Traceback" not in r.stderr

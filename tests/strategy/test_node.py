@@ -191,3 +191,41 @@ async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
         stop.set()
         await task
     await engine.stop()
+
+
+@pytest.mark.parametrize("episode_ids", [("ep-a", "ep-b"), ("", "")])
+async def test_each_episode_counts_its_own_decisions(bus, service, episode_ids):
+    """A second episode (new id, or ticks restarting at 0) resets edges and counts."""
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    await asyncio.sleep(0.3)
+    for episode in episode_ids:
+        published = 0
+        for tick in range(3):
+            bus.publish(k.camera, frame(tick))
+            bus.publish(k.ego, ego(tick))
+            bus.publish(
+                k.tick,
+                WorldTick(
+                    sim_time_s=tick * DT, tick=tick, dt_s=DT, mode="lockstep", episode_id=episode
+                ),
+            )
+            if tick == 1:
+                bus.publish(k.trigger, event(0, tick * DT, True, latency_ms=0.0))
+                published += 1
+            bus.publish(
+                k.lockstep("trigger"),
+                LockstepAck(
+                    sim_time_s=tick * DT,
+                    service="trigger",
+                    tick=tick,
+                    published=published,
+                    episode_id=episode,
+                ),
+            )
+            ack = await acks.get(timeout_s=10)
+            assert (ack.tick, ack.published) == (tick, 1 if tick >= 1 else 0)
+        d = await decisions.get(timeout_s=2)
+        assert d.trigger_eval_id == 0 and d.sim_time_s == pytest.approx(DT)
+    assert decisions.pending() == 0
