@@ -24,6 +24,17 @@ _BODY_EXCERPT_CHARS = 200
 MAX_RETRY_AFTER_S = 10.0
 
 
+def image_mime(data: bytes) -> str:
+    """MIME type from the magic bytes (PNG, WebP, GIF); JPEG otherwise, as the project sends."""
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return "image/png"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "image/webp"
+    if data[:6] in (b"GIF87a", b"GIF89a"):
+        return "image/gif"
+    return "image/jpeg"
+
+
 def redact(text: str, secret: str | None) -> str:
     """`text` with every occurrence of `secret` replaced (servers sometimes echo keys)."""
     if secret:

@@ -11,7 +11,7 @@ from typing import Any
 
 import httpx
 
-from shared.vlm._http import post_json
+from shared.vlm._http import image_mime, post_json
 from shared.vlm.errors import VLMBadResponse
 
 PROVIDER = "Gemini API"
@@ -58,7 +58,7 @@ class GeminiClient:
         parts: list[dict[str, Any]] = [
             {
                 "inline_data": {
-                    "mime_type": "image/jpeg",
+                    "mime_type": image_mime(img),
                     "data": base64.b64encode(img).decode("ascii"),
                 }
             }
@@ -87,7 +87,8 @@ class GeminiClient:
         system: str | None = None,
         response_schema: dict | None = None,
     ) -> str:
-        """Text of candidates[0] (its text parts joined). `images` are JPEG bytes (inline_data)."""
+        """Text of candidates[0] (its text parts joined). `images` are encoded image bytes
+        (JPEG, or PNG/WebP), sent as `inline_data` parts."""
         headers = {"Content-Type": "application/json"}
         if self._api_key:
             headers["x-goog-api-key"] = self._api_key

@@ -12,15 +12,15 @@ from typing import Any
 
 import httpx
 
-from shared.vlm._http import post_json
+from shared.vlm._http import image_mime, post_json
 from shared.vlm.errors import VLMBadResponse
 
 PROVIDER = "OpenAI-compatible server"
 
 
-def image_data_url(jpeg: bytes) -> str:
-    """A `data:` URL for JPEG bytes, as chat-completions `image_url` parts expect."""
-    return "data:image/jpeg;base64," + base64.b64encode(jpeg).decode("ascii")
+def image_data_url(image: bytes) -> str:
+    """A base64 `data:` URL for encoded image bytes (JPEG; PNG/WebP/GIF are recognised)."""
+    return f"data:{image_mime(image)};base64," + base64.b64encode(image).decode("ascii")
 
 
 class OpenAIChatClient:
@@ -103,7 +103,8 @@ class OpenAIChatClient:
         json_schema: dict | None = None,
         max_tokens: int = 256,
     ) -> str:
-        """The text of the first choice. `images` are JPEG bytes, sent as `image_url` parts."""
+        """The text of the first choice. `images` are encoded image bytes (JPEG, or PNG/WebP),
+        sent as `image_url` parts with base64 `data:` URLs."""
         headers = {"Content-Type": "application/json"}
         if self._api_key:
             headers["Authorization"] = f"Bearer {self._api_key}"

@@ -9,6 +9,8 @@ or `responder` (a function of the recorded request, e.g. to answer from the prom
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
 import contextlib
 import itertools
 import json
@@ -79,6 +81,7 @@ class RecordedRequest:
     image_parts: int
     texts: list[str] = field(default_factory=list)
     model: str | None = None
+    images: list[tuple[str, bytes]] = field(default_factory=list)  # (mime type, decoded bytes)
 
 
 class StandinServer:
@@ -175,17 +178,19 @@ class StandinServer:
             body = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError):
             body = None
-        n_images, texts = (0, [])
+        images: list[tuple[str, bytes]] = []
+        texts: list[str] = []
         with contextlib.suppress(Exception):
-            n_images, texts = parse(body)
+            images, texts = parse(body)
         recorded = RecordedRequest(
             method=request.method,
             path=request.url.path,
             headers={k.lower(): v for k, v in request.headers.items()},
             body=body,
             raw=raw,
-            image_parts=n_images,
+            image_parts=len(images),
             texts=texts,
+            images=images,
             model=self._model_of(request, body),
         )
         if self.require_key is not None and self._key_of(recorded) != self.require_key:
@@ -326,8 +331,15 @@ class GeminiStandin(StandinServer):
         }
 
 
-def _openai_parts(body: Any) -> tuple[int, list[str]]:
-    images, texts = 0, []
+def _b64(data: str) -> bytes:
+    try:
+        return base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError):
+        return b""
+
+
+def _openai_parts(body: Any) -> tuple[list[tuple[str, bytes]], list[str]]:
+    images, texts = [], []
     for message in body.get("messages", []):
         content = message.get("content")
         if isinstance(content, str):
@@ -335,18 +347,25 @@ def _openai_parts(body: Any) -> tuple[int, list[str]]:
             continue
         for part in content or []:
             if part.get("type") == "image_url":
-                images += 1
+                url = str((part.get("image_url") or {}).get("url", ""))
+                head, _, data = url.partition(",")
+                mime = (
+                    head.removeprefix("data:").split(";", 1)[0] if head.startswith("data:") else ""
+                )
+                images.append((mime, _b64(data) if ";base64" in head else b""))
             elif part.get("type") == "text":
                 texts.append(part.get("text", ""))
     return images, texts
 
 
-def _gemini_parts(body: Any) -> tuple[int, list[str]]:
-    images, texts = 0, []
+def _gemini_parts(body: Any) -> tuple[list[tuple[str, bytes]], list[str]]:
+    images, texts = [], []
     for content in body.get("contents", []):
         for part in content.get("parts", []):
-            if "inline_data" in part or "inlineData" in part:
-                images += 1
+            inline = part.get("inline_data") or part.get("inlineData")
+            if inline is not None:
+                mime = inline.get("mime_type") or inline.get("mimeType") or ""
+                images.append((str(mime), _b64(str(inline.get("data", "")))))
             elif "text" in part:
                 texts.append(part["text"])
     return images, texts

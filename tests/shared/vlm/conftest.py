@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import sys
 
 import pytest
 
@@ -30,9 +31,12 @@ def no_network(monkeypatch: pytest.MonkeyPatch) -> list[object]:
 
 @pytest.fixture(autouse=True)
 def _one_torch_thread():
-    """The machine's 2 cores are shared; one thread avoids OpenMP oversubscription stalls."""
-    import torch
-
+    """The machine's 2 cores are shared; one thread avoids OpenMP oversubscription stalls.
+    (Tests that use torch import it at module level, so it is loaded by now if needed.)"""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -240,3 +240,20 @@ async def test_extra_body_and_schema_name(openai_standin, gemini_standin) -> Non
     assert "authorization" not in openai_standin.requests[0].headers  # no key, no header
     assert gemini_standin.requests[0].body["generationConfig"]["maxOutputTokens"] == 64
     assert "x-goog-api-key" not in gemini_standin.requests[0].headers
+
+
+async def test_png_bytes_are_labelled_png(provider: Provider) -> None:
+    png = b"\x89PNG\r\n\x1a\n" + b"\x00" * 8
+    await provider.call("what is this?", [png, JPEGS[0]])
+    [req] = provider.server.requests
+    assert req.images == [("image/png", png), ("image/jpeg", JPEGS[0])]
+
+
+async def test_standin_responder_answers_from_the_request(provider: Provider) -> None:
+    provider.server.responder = lambda req: Reply.answer(
+        f"{req.image_parts} images: {req.texts[-1]}"
+    )
+    assert await provider.call("count them", JPEGS[:2]) == "2 images: count them"
+    provider.server.push(Reply.answer("scripted first"))
+    assert await provider.call("again") == "scripted first"  # the script wins over the responder
+    assert await provider.call("x", JPEGS) == "3 images: x"
