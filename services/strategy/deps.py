@@ -1,4 +1,8 @@
-"""FastAPI dependencies: settings, the engine, and the optional bearer-token check."""
+"""FastAPI dependencies: settings, the engine, and the optional bearer-token check.
+
+All are ``async def``: FastAPI runs plain ``def`` dependencies on a thread pool, a hop per
+dependency per request that costs more than the work they do.
+"""
 
 from __future__ import annotations
 
@@ -13,15 +17,15 @@ from services.strategy.engine import StrategyEngine
 _bearer = HTTPBearer(auto_error=False, description="EAMP_API_TOKEN, when the service sets one")
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_engine(request: Request) -> StrategyEngine:
+async def get_engine(request: Request) -> StrategyEngine:
     return request.app.state.engine
 
 
-def require_token(
+async def require_token(
     settings: Settings = Depends(get_settings),
     creds: HTTPAuthorizationCredentials | None = Depends(_bearer),
 ) -> None:

@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
+
+import typer
+from typer.testing import CliRunner
+
+from services.strategy.bench import bench_strategy
 
 
 def test_bench_strategy_json(student_ckpt):
-    cmd = [
-        sys.executable,
-        "-m",
-        "eamp",
-        "bench",
-        "strategy",
+    app = typer.Typer()
+    app.command()(bench_strategy)
+    args = [
         "--json",
         "--n",
         "10",
@@ -24,11 +24,11 @@ def test_bench_strategy_json(student_ckpt):
         "--checkpoint",
         str(student_ckpt),
     ]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads(r.stdout)
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
     for key in ("rest_p50_ms", "rest_p99_ms", "rps", "model_p50_ms", "http_overhead_ms"):
         assert isinstance(res[key], float) and res[key] > 0, key
     assert res["rest_p99_ms"] >= res["rest_p50_ms"]
     assert res["student"].startswith("given:") and res["requests"] == 10
-    assert "requests from 2 concurrent clients" in r.stderr
+    assert res["concurrency"] == 2

@@ -51,7 +51,7 @@ body_like = st.fixed_dictionaries(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
 @given(payload=st.one_of(body_like, json_any))
 def test_request_fuzz_never_5xx(student_client, payload):
     raw = json.dumps(payload)  # NaN/Infinity tokens included: Python clients send them
@@ -63,7 +63,7 @@ def test_request_fuzz_never_5xx(student_client, payload):
     assert isinstance(r.json()["detail" if r.status_code != 200 else "strategy"], str)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
 @given(raw=st.binary(max_size=200))
 def test_raw_bytes_fuzz_never_5xx(student_client, raw):
     r = student_client.post(

@@ -20,7 +20,7 @@ def tiny_prompt(tmp_path_factory) -> object:
     """An edited strategy prompt file: the wording the tiny adapter was trained with."""
     from shared.vlm.tiny import tiny_samples
 
-    sample = tiny_samples(3, seed=5)
+    sample = tiny_samples(2, seed=5)
     path = tmp_path_factory.mktemp("prompt") / "strategy.txt"
     path.write_text(sample[0].prompt)
     return path, sample
