@@ -286,9 +286,9 @@ class HardBrakeConfig(BehaviourConfig):
     idm: IdmParams = Field(default_factory=IdmParams)
     trigger: TriggerSpec = Field(default_factory=lambda: TriggerSpec(kind="distance"))
     decel_mps2: Range = (5.0, 7.0)
-    resume_after_s: float | None = None
+    resume_after_s: Range | None = None
 
-    _v = field_validator("decel_mps2", mode="before")(check_range)
+    _v = field_validator("decel_mps2", "resume_after_s", mode="before")(check_range)
 
 
 @register
@@ -304,7 +304,9 @@ class HardBrake(Behaviour):
         self.idm = Idm(cfg.idm, rng)
         self.trigger = Trigger.build(cfg.trigger, rng)
         self.decel = sample(rng, cfg.decel_mps2)
-        self.resume_after_s = cfg.resume_after_s
+        self.resume_after_s = (
+            sample(rng, cfg.resume_after_s) if cfg.resume_after_s is not None else None
+        )
         self.phase = "cruise"
         self.stopped_at: float | None = None
 
