@@ -106,14 +106,16 @@ def load_image_processor(model_path: str | Path, max_pixels: int | None = None) 
     `preprocessor_config.json`); `max_pixels` caps the resized area (fewer vision tokens)."""
     from transformers import Qwen2VLImageProcessorPil
 
-    kwargs: dict[str, Any] = {"local_files_only": True}
-    processor = Qwen2VLImageProcessorPil.from_pretrained(str(model_path), **kwargs)
+    if max_pixels is not None and max_pixels < 1:
+        raise VLMError(f"max_pixels must be a positive pixel count, got {max_pixels}")
+    processor = Qwen2VLImageProcessorPil.from_pretrained(str(model_path), local_files_only=True)
     if max_pixels is not None:
-        size = dict(processor.size)
-        size["longest_edge"] = int(max_pixels)
-        size["shortest_edge"] = min(int(size.get("shortest_edge", 0)), int(max_pixels))
-        processor.size = (
-            type(processor.size)(**size) if not isinstance(processor.size, dict) else size
+        # the checkpoint's minimum area is lowered too when it exceeds the cap
+        low = min(int(processor.size.shortest_edge or 0), int(max_pixels))
+        processor = Qwen2VLImageProcessorPil.from_pretrained(
+            str(model_path),
+            local_files_only=True,
+            size={"shortest_edge": low, "longest_edge": int(max_pixels)},
         )
     return processor
 

@@ -107,3 +107,8 @@ def test_max_pixels_caps_the_vision_tokens(tiny_qwen_dir: Path, tiny: QwenVL) ->
     _t, h, w = capped["image_grid_thw"][0].tolist()
     assert h * w * 16 * 16 <= 64 * 64
     assert int(capped["mm_token_type_ids"].sum()) < int(full["mm_token_type_ids"].sum())
+
+
+def test_max_pixels_must_be_positive(tiny_qwen_dir: Path) -> None:
+    with pytest.raises(VLMError, match="max_pixels must be a positive"):
+        load_image_processor(tiny_qwen_dir, max_pixels=0)
