@@ -14,9 +14,11 @@ Public in-process API (see docs/world.md)::
 
 Modules: ``road`` (map, lane graph, A*), ``dynamics`` (ego bicycle), ``behaviours`` (agent
 policies + triggers, registry ``BEHAVIOURS``), ``scenarios`` (files), ``sim`` (World),
-``perception``, ``render`` (camera, BEV), ``metrics`` (pure functions), ``node`` (bus).
+``perception``, ``render`` (camera, BEV), ``metrics`` (pure functions: TTC, SVar, trigger
+delay, ...), ``autopilot`` (PurePursuit, CautiousPursuit: simple drivers), ``node`` (bus).
 """
 
+from services.world.autopilot import CautiousPursuit, PurePursuit
 from services.world.behaviours import BEHAVIOURS, AnomalyRecord, idm_accel, register
 from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
 from services.world.scenarios import Scenario, ScenarioError, list_scenarios, load_scenario
@@ -33,10 +35,12 @@ __all__ = [
     "BEHAVIOURS",
     "AgentTruth",
     "AnomalyRecord",
+    "CautiousPursuit",
     "Collision",
     "EgoDynState",
     "EgoLimits",
     "Outcome",
+    "PurePursuit",
     "RoadDeparture",
     "Scenario",
     "ScenarioError",

@@ -111,26 +111,27 @@ def _p50(xs: list[float]) -> float:
 
 
 def run_bench(
-    ticks: int = 400, renders: int = 100, scenario: str = "logistics-medium", speed_mps: float = 3.5
+    ticks: int = 400, renders: int = 100, scenario: str = "logistics-easy", speed_mps: float = 3.5
 ) -> dict[str, float | int | str]:
     """Measure the three figures; pure function of the machine's speed (seeded worlds)."""
-    from services.world.autopilot import PurePursuit
+    from services.world.autopilot import CautiousPursuit, PurePursuit
     from services.world.scenarios import Scenario, instantiate
     from services.world.sim import World
 
     sc = Scenario.model_validate(BENCH_SCENARIO)
     world = World(instantiate(sc, 0))
     n_agents = world.n
-    pp = PurePursuit(world.route(), speed_mps)
+    driver = CautiousPursuit(world.route(), speed_mps)
     step_ms: list[float] = []
     print(f"step: {ticks} ticks, {n_agents} agents", file=sys.stderr)
+    objects = world.perceive()
     for _ in range(ticks):
         if world.done:
             break
-        cmd = pp.command(world.ego_state())
+        cmd = driver.command_with_objects(world.ego_state(), objects)
         t0 = time.perf_counter()
         world.step(*cmd)
-        world.perceive()
+        objects = world.perceive()
         step_ms.append((time.perf_counter() - t0) * 1e3)
     world = World(instantiate(sc, 0))
     world.render_camera()  # builds the texture and ray tables once
@@ -156,6 +157,7 @@ def run_bench(
     wall = time.perf_counter() - t0
     return {
         "agents": n_agents,
+        "step_ticks": len(step_ms),
         "step_ms_p50": round(_p50(step_ms), 4),
         "step_goal_ms": 0.5,
         "render_ms_p50": round(_p50(render_ms), 3),

@@ -19,16 +19,21 @@ def box_corners(
     x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray
 ) -> np.ndarray:
     """Corners (..., 4, 2) of boxes centred at (x, y), counter-clockwise from front-left."""
-    x, y, yaw, length, width = np.broadcast_arrays(
-        *(np.asarray(v, dtype=float) for v in (x, y, yaw, length, width))
-    )
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    yaw = np.asarray(yaw, dtype=float)
     c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = length / 2.0, width / 2.0
-    lx = np.stack([hl, -hl, -hl, hl], axis=-1)
-    ly = np.stack([hw, hw, -hw, -hw], axis=-1)
-    cx = x[..., None] + lx * c[..., None] - ly * s[..., None]
-    cy = y[..., None] + lx * s[..., None] + ly * c[..., None]
-    return np.stack([cx, cy], axis=-1)
+    hl = np.asarray(length, dtype=float) / 2.0
+    hw = np.asarray(width, dtype=float) / 2.0
+    shape = np.broadcast_shapes(x.shape, y.shape, c.shape, hl.shape, hw.shape)
+    fx, fy = hl * c, hl * s  # half length along the heading
+    lx, ly = -hw * s, hw * c  # half width to the left
+    out = np.empty((*shape, 4, 2))
+    out[..., 0, 0], out[..., 0, 1] = x + fx + lx, y + fy + ly
+    out[..., 1, 0], out[..., 1, 1] = x - fx + lx, y - fy + ly
+    out[..., 2, 0], out[..., 2, 1] = x - fx - lx, y - fy - ly
+    out[..., 3, 0], out[..., 3, 1] = x + fx - lx, y + fy - ly
+    return out
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -38,13 +38,16 @@ def visibility(
     ca = (ca + np.pi) % (2 * np.pi) - np.pi
     lo, hi = ca.min(axis=1), ca.max(axis=1)  # relative to each centre
     dist = np.hypot(x - sx, y - sy)
-    # rays across each object's extent, absolute angles (N, R)
+    # rays across each object's extent (N, R) as unit vectors; object j's extent is the cone
+    # between its two extreme corner directions (< pi wide), so "ray inside cone j" is two
+    # cross-product signs (no angle wrapping needed)
     frac = (np.arange(rays) + 0.5) / rays
-    ray_abs = centre_ang[:, None] + lo[:, None] + (hi - lo)[:, None] * frac[None, :]
-    # is ray r of object i inside the extent of object j? (N, R, N)
-    rel = ray_abs[:, :, None] - centre_ang[None, None, :]
-    rel = (rel + np.pi) % (2 * np.pi) - np.pi
-    inside = (rel >= lo[None, None, :]) & (rel <= hi[None, None, :])
+    ray_ang = centre_ang[:, None] + lo[:, None] + (hi - lo)[:, None] * frac[None, :]
+    rx, ry = np.cos(ray_ang), np.sin(ray_ang)
+    lx, ly = np.cos(centre_ang + lo), np.sin(centre_ang + lo)
+    hx, hy = np.cos(centre_ang + hi), np.sin(centre_ang + hi)
+    rx3, ry3 = rx[:, :, None], ry[:, :, None]
+    inside = ((lx * ry3 - ly * rx3) >= 0) & ((rx3 * hy - ry3 * hx) >= 0)  # (N, R, N)
     nearer = dist[None, :] < dist[:, None] - 0.05  # (N, N): j nearer than i
     np.fill_diagonal(nearer, False)
     blocked = (inside & nearer[:, None, :]).any(axis=2)  # (N, R)

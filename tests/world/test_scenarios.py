@@ -139,3 +139,16 @@ def test_yaml_and_syntax_errors(tmp_path):
 def test_unknown_scenario_lists_known():
     with pytest.raises(ScenarioError, match="logistics-easy"):
         load_scenario("no-such-scenario")
+
+
+@pytest.mark.parametrize("name", ["logistics-easy", "logistics-medium"])
+def test_scenarios_are_not_impossible(name):
+    """A cautious lane keeper (brakes for what it perceives, never changes lanes) finishes."""
+    from services.world.autopilot import CautiousPursuit
+
+    w = World.from_scenario(name, 0)
+    d = CautiousPursuit(w.route(), 3.8)
+    while not w.done:
+        w.step(*d.command_with_objects(w.ego_state(), w.perceive()))
+    assert w.outcome.state == "success", w.outcome.reason
+    assert all(a.onset_s is not None for a in w.anomalies)
