@@ -70,14 +70,17 @@ class LoraReport:
         return asdict(self)
 
 
-def _sample_inputs(tokenizer: Any, image_processor: Any, samples: Sequence[VLSample]) -> list:
+def _sample_inputs(
+    tokenizer: Any, image_processor: Any, samples: Sequence[VLSample], device: str
+) -> list:
     from shared.vlm.qwen import build_inputs
 
     out = []
     for i, s in enumerate(samples):
         if not s.answer:
             raise VLMError(f"sample {i} has an empty answer")
-        out.append(build_inputs(tokenizer, image_processor, s.images, s.prompt, s.system, s.answer))
+        b = build_inputs(tokenizer, image_processor, s.images, s.prompt, s.system, s.answer)
+        out.append({k: v.to(device) for k, v in b.items()})
     return out
 
 
@@ -112,19 +115,21 @@ def train_lora(
     grad_accum: int = 1,
     max_grad_norm: float = 1.0,
     num_threads: int | None = 2,
+    device: str = "auto",
 ) -> LoraReport:
     """Train a LoRA adapter on `samples` and save it (plus `lora_metrics.json`) into `out_dir`.
 
     Batch size 1 (frames differ in size), AdamW with gradient clipping at `max_grad_norm`,
     `grad_accum` steps per update, seeded shuffling.
     With `val_samples`, the adapter of the best validation epoch is kept and training stops after
-    `patience` epochs without improvement. `num_threads` caps torch threads for the run.
+    `patience` epochs without improvement. `num_threads` caps torch threads for the run;
+    `device` is auto (CUDA if available, else CPU), cpu or cuda[:n]. Weights train in float32.
     """
     import torch
     from peft import LoraConfig, get_peft_model
     from transformers import AutoModelForImageTextToText, AutoTokenizer
 
-    from shared.vlm.qwen import _check_model_dir, load_image_processor
+    from shared.vlm.qwen import _check_model_dir, load_image_processor, resolve_device
 
     if not samples:
         raise VLMError("train_lora needs at least one sample")
@@ -153,11 +158,12 @@ def train_lora(
                 bias="none",
                 target_modules=LORA_TARGET_REGEX,
             )
-            model = get_peft_model(base, config)
+            target = resolve_device(device)
+            model = get_peft_model(base.to(target), config)
             report = _fit(
                 model,
-                _sample_inputs(tokenizer, image_processor, samples),
-                _sample_inputs(tokenizer, image_processor, val_samples or []),
+                _sample_inputs(tokenizer, image_processor, samples, target),
+                _sample_inputs(tokenizer, image_processor, val_samples or [], target),
                 epochs=epochs,
                 lr=lr,
                 seed=seed,

@@ -120,6 +120,15 @@ def load_image_processor(model_path: str | Path, max_pixels: int | None = None) 
     return processor
 
 
+def resolve_device(device: str) -> str:
+    """`auto` means the first CUDA GPU when torch sees one, else the CPU."""
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
 def _check_model_dir(model_path: Path) -> None:
     if not model_path.is_dir():
         raise VLMError(f"model path {model_path} is not a directory")
@@ -152,9 +161,10 @@ class QwenVL:
         adapter_path: str | Path | None = None,
         dtype: str = "float32",
         max_pixels: int | None = None,
+        device: str = "auto",
     ) -> QwenVL:
         """Load from local directories only (never the hub). `dtype` is float32, bfloat16,
-        float16 or auto."""
+        float16 or auto; `device` is auto (CUDA if available, else CPU), cpu, cuda, cuda:1..."""
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         import torch
         from transformers import AutoModelForImageTextToText, AutoTokenizer
@@ -169,6 +179,7 @@ class QwenVL:
         model = AutoModelForImageTextToText.from_pretrained(
             str(model_path), dtype=torch_dtype, local_files_only=True
         )
+        model.to(resolve_device(device))
         adapter = None
         if adapter_path is not None:
             from peft import PeftModel
@@ -178,7 +189,13 @@ class QwenVL:
                 raise VLMError(f"adapter path {adapter} has no adapter_config.json")
             model = PeftModel.from_pretrained(model, str(adapter), is_trainable=False)
         model.eval()
-        log.info("loaded VLM %s (adapter %s, dtype %s)", model_path, adapter, dtype)
+        log.info(
+            "loaded VLM %s (adapter %s, dtype %s, device %s)",
+            model_path,
+            adapter,
+            dtype,
+            next(model.parameters()).device,
+        )
         return cls(model, tokenizer, image_processor, model_path, adapter)
 
     def generate_ids(
