@@ -111,7 +111,11 @@ def _p50(xs: list[float]) -> float:
 
 
 def run_bench(
-    ticks: int = 400, renders: int = 100, scenario: str = "logistics-easy", speed_mps: float = 3.5
+    ticks: int = 400,
+    renders: int = 100,
+    scenario: str = "logistics-easy",
+    speed_mps: float = 3.5,
+    episode_ticks: int | None = None,
 ) -> dict[str, float | int | str]:
     """Measure the three figures; pure function of the machine's speed (seeded worlds)."""
     from services.world.autopilot import CautiousPursuit, PurePursuit
@@ -151,7 +155,7 @@ def run_bench(
     world = World.from_scenario(scenario, 0)
     pp = PurePursuit(world.route(), speed_mps)
     t0 = time.perf_counter()
-    while not world.done:
+    while not world.done and (episode_ticks is None or world.tick < episode_ticks):
         world.step(*pp.command(world.ego_state()))
         world.perceive()
     wall = time.perf_counter() - t0

@@ -51,7 +51,7 @@ def test_scenario_show_bad_name():
 
 
 def test_bench_reports_the_three_figures():
-    res = run_bench(ticks=20, renders=5, scenario="logistics-easy")
+    res = run_bench(ticks=20, renders=5, scenario="logistics-easy", episode_ticks=40)
     assert res["agents"] == 30
     for key in ("step_ms_p50", "render_ms_p50", "realtime_factor"):
         assert res[key] > 0

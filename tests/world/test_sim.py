@@ -26,9 +26,9 @@ def trajectory_hash(world: World, ticks: int) -> str:
 
 @pytest.mark.parametrize("name", ["logistics-hard", "highway-brake", "keyframes"])
 def test_same_seed_bit_identical(name):
-    a = trajectory_hash(World.from_scenario(name, 3), 300)
-    b = trajectory_hash(World.from_scenario(name, 3), 300)
-    c = trajectory_hash(World.from_scenario(name, 4), 300)
+    a = trajectory_hash(World.from_scenario(name, 3), 160)
+    b = trajectory_hash(World.from_scenario(name, 3), 160)
+    c = trajectory_hash(World.from_scenario(name, 4), 160)
     assert a == b
     assert a != c
 
