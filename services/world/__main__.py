@@ -15,7 +15,9 @@ def main(
     wait_for: str = typer.Option(
         None, help="comma-separated services to wait for before tick 0 (default controller)"
     ),
-    command_timeout_s: float = typer.Option(None, help="wall-clock wait for a command, s"),
+    command_timeout_s: float = typer.Option(
+        None, help="lockstep: wall-clock wait for a command before the watchdog brakes, s"
+    ),
     time_limit_s: float = typer.Option(None, help="override the episode time limit, sim s"),
     log_level: str = typer.Option(None, help="log level"),
 ) -> None:

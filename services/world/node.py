@@ -11,7 +11,7 @@ the LOCKSTEP / realtime protocol of docs/protocol.md:
   or non-finite) command is ignored and counted; on a wall-clock timeout the robot's watchdog
   brakes (speed 0, steering held) for that tick and the event is counted;
 - realtime: step every 50 ms of wall time with the newest command (watchdog if none is fresher
-  than ``command_timeout_s``);
+  than ``realtime_watchdog_s``);
 - end: ``EpisodeStatus`` with the final state and ``EpisodeMetrics`` (trigger events and
   decisions received on ``keys.trigger`` / ``keys.decision`` feed trigger delay, false triggers
   and strategy counts).
@@ -180,9 +180,11 @@ class WorldNode:
             await self._realtime(stop, cmds, trig, dec)
         self._drain(trig, dec)
         self._count_drops()
-        if not self.world.done:
-            self.world.abort("aborted by stop signal")
         status = self._status(metrics=True)
+        if not self.world.done:  # stopped from outside before the episode ended
+            status = status.model_copy(
+                update={"state": "aborted", "reason": "stopped: " + status.reason}
+            )
         bus.publish(k.episode, status)
         self.final = status
         log_event(
@@ -250,7 +252,7 @@ class WorldNode:
                     last, last_wall = got, time.monotonic()
             self._count_drops()
             self._drain(trig, dec)
-            if last is None or time.monotonic() - last_wall > self.settings.command_timeout_s:
+            if last is None or time.monotonic() - last_wall > self.settings.realtime_watchdog_s:
                 self._watchdog()
             else:
                 self.counters.commands += 1

@@ -28,7 +28,13 @@ class WorldSettings(ServiceSettings):
     start_timeout_s: float = Field(60.0, gt=0.0, description="wall-clock wait for wait_for")
     start_anyway: bool = Field(False, description="start after start_timeout_s instead of abort")
     command_timeout_s: float = Field(
-        5.0, gt=0.0, description="wall-clock wait for tick k's command before the watchdog brakes"
+        60.0,
+        gt=0.0,
+        description="lockstep: wall-clock wait for tick k's command before the watchdog brakes "
+        "(longer than the controller's own wait for its upstream acks)",
+    )
+    realtime_watchdog_s: float = Field(
+        0.5, gt=0.0, description="realtime: brake when no command is fresher than this (wall s)"
     )
     episode_time_limit_s: float | None = Field(
         None, gt=0.0, description="override the scenario's time limit (sim seconds)"

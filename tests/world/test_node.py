@@ -217,3 +217,17 @@ def test_bad_scenario_exits_with_a_clear_error():
         timeout=60,
     )
     assert out.returncode == 2 and "unknown scenario 'nope'" in out.stderr
+
+
+async def test_stop_signal_ends_with_aborted_status(zenoh_settings, bus):
+    settings = WorldSettings(
+        scenario="logistics-easy", wait_for=[], linger_s=0.0, zenoh=zenoh_settings
+    )
+    ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        stop = asyncio.Event()
+        task = asyncio.create_task(WorldNode(settings, wbus).run(stop))
+        assert (await ticks.get(10.0)).tick == 0
+        stop.set()  # nobody answers tick 0; the world must not wait for its long timeout
+        final = await asyncio.wait_for(task, 10.0)
+    assert final.state == "aborted" and final.metrics is not None and final.tick == 0
