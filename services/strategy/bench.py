@@ -49,6 +49,15 @@ def _student(checkpoint: Path | None, seed: int, workdir: Path) -> tuple[Path, s
     return path, "trained now on synthetic images (no shipped checkpoint yet)"
 
 
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process (Linux /proc), None elsewhere."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _pct(values: list[float], q: float) -> float:
     import numpy as np
 
@@ -119,12 +128,15 @@ def run_bench(
                 c.post("/v1/strategy", content=body, headers=headers).raise_for_status()
             _say(f"{n} sequential requests ...")
             rest_ms, compute_ms = [], []
+            cpu0 = _cpu_s(proc.pid)
             for _ in range(n):
                 t0 = time.perf_counter()
                 r = c.post("/v1/strategy", content=body, headers=headers)
                 rest_ms.append((time.perf_counter() - t0) * 1e3)
                 r.raise_for_status()
                 compute_ms.append(r.json()["compute_ms"])
+            cpu1 = _cpu_s(proc.pid)
+            server_cpu_ms = (cpu1 - cpu0) * 1e3 / n if cpu0 is not None and cpu1 else None
 
         _say(f"{n_concurrent} requests from {concurrency} concurrent clients ...")
         per = max(1, n_concurrent // concurrency)
@@ -167,11 +179,15 @@ def run_bench(
     ego = EgoState(**payload["ego"])
     image = decode_image(jpeg, "bench").image
     model_ms, decode_model_ms = [], []
+    cpu_model = 0.0
     for i in range(n + 30):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         x, e = st.preprocess(image, ego, loaded.config)
         loaded.model.predict_proba(x[None], e[None])
         t1 = time.perf_counter()
+        if i >= 30:
+            cpu_model += time.process_time() - c0
         img2 = decode_image(base64.b64decode(payload["image_b64"]), "bench").image
         x, e = st.preprocess(img2, ego, loaded.config)
         loaded.model.predict_proba(x[None], e[None])
@@ -193,6 +209,8 @@ def run_bench(
         "model_p50_ms": round(model_p50, 3),
         "decode_and_model_p50_ms": round(_pct(decode_model_ms, 50), 3),
         "http_overhead_ms": round(rest_p50 - model_p50, 3),
+        "server_cpu_ms_per_request": None if server_cpu_ms is None else round(server_cpu_ms, 3),
+        "model_cpu_ms_per_call": round(cpu_model * 1e3 / n, 3),
         "concurrency": concurrency,
         "rps": round(len(conc_ms) / elapsed, 1),
         "concurrent_p50_ms": round(_pct(conc_ms, 50), 3),

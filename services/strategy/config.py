@@ -7,10 +7,10 @@ nothing reads the environment at import time.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, SecretStr, field_validator
-from pydantic_settings import SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
 
 from shared.settings import ServiceSettings
 
@@ -57,8 +57,9 @@ class Settings(ServiceSettings):
         description="when the backend fails to answer: another backend's name, 'keep' (the "
         "current strategy) or 'none' (an error)",
     )
-    preload: list[str] = Field(
-        default_factory=list, description="extra backends loaded at start-up for overrides"
+    preload: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="extra backends loaded at start-up for overrides (comma-separated)",
     )
     checkpoint_path: Path = DEFAULT_CHECKPOINT
     model_path: Path | None = Field(default=None, description="hf-lora: local VLM directory")
@@ -97,6 +98,13 @@ class Settings(ServiceSettings):
     @classmethod
     def _lower(cls, v: str) -> str:
         return v.strip().lower()
+
+    @field_validator("preload", mode="before")
+    @classmethod
+    def _split(cls, v: object) -> object:
+        if isinstance(v, str):
+            return [p.strip() for p in v.split(",") if p.strip()]
+        return v
 
     @field_validator("api_token")
     @classmethod

@@ -1,5 +1,9 @@
 """A pure ASGI body-size limit: 413 before the body is read (Content-Length) or while
-streaming (chunked), so an oversized upload never reaches JSON parsing."""
+streaming (chunked), so an oversized upload never reaches JSON parsing.
+
+FastAPI's own ``max_body_size`` answers plain text without the limit; this keeps every error
+of the API a JSON ``{"detail": ...}`` that says what the limit is.
+"""
 
 from __future__ import annotations
 

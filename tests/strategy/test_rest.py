@@ -167,7 +167,9 @@ def test_env_token_and_prefix(monkeypatch, student_ckpt):
     monkeypatch.setenv("EAMP_API_TOKEN", "tok-xyz-123")
     monkeypatch.setenv("EAMP_STRATEGY_BACKEND", "Teacher")
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER__PROVIDER", "openai")
+    monkeypatch.setenv("EAMP_STRATEGY_PRELOAD", "compact, hf-lora")
     s = Settings()
+    assert s.backends_to_load() == ["teacher", "compact", "hf-lora"]
     assert s.api_token.get_secret_value() == "tok-xyz-123" and s.backend == "teacher"
     assert s.teacher.provider == "openai" and "tok-xyz-123" not in repr(s)
 
