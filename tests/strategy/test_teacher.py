@@ -89,13 +89,15 @@ def test_answer_outside_s_is_rejected_and_the_current_strategy_kept(serve, teach
 def test_failing_teacher_retries_then_falls_back_to_the_student(serve, teacher, student_ckpt):
     _, server, settings = teacher
     server.push(Reply.error(503), Reply.error(500))
-    with serve(**settings(fallback="compact", checkpoint_path=student_ckpt, retries=1)) as c:
+    kw = {"fallback": "compact", "checkpoint_path": student_ckpt, "retries": 1}
+    with serve(**settings(latency_profile="paper", **kw)) as c:
         r = c.post("/v1/strategy", json=body(3))
         metrics = c.get("/metrics").text
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["backend"] == "compact" and out["requested_backend"] == "teacher"
     assert out["model"] == "test-student" and "HTTP 500" in out["fallback"]
+    assert out["latency_ms"] == 11569.0 + 1701.0  # paper profile: both backends were asked
     assert len(server.requests) == 2  # one try + one bounded retry
     assert 'eamp_strategy_fallbacks_total{from_backend="teacher",to="compact"} 1.0' in metrics
     assert 'eamp_strategy_errors_total{backend="teacher",kind="answer"} 1.0' in metrics
