@@ -62,7 +62,9 @@ def _episode(spec, engine, rate_hz: float, stride: int, max_time_s: float):
     return world, events
 
 
-def run_bench(settings, per_scenario: int, max_time_s: float, progress: bool = True) -> dict:
+def run_bench(
+    settings, per_scenario: int, max_time_s: float, progress: bool = True, split: str = "test"
+) -> dict:
     from services.trigger import splits
     from services.trigger.engine import TriggerEngine
     from services.trigger.policies import build_policy
@@ -72,7 +74,7 @@ def run_bench(settings, per_scenario: int, max_time_s: float, progress: bool = T
     engine = TriggerEngine(
         policy, settings.latency_profile(), settings.rate_hz, settings.clip_stride_ticks
     )
-    specs = splits.episodes("test", per_scenario, splits.available(), keyframes_factor=2)
+    specs = splits.episodes(split, per_scenario, splits.available(), keyframes_factor=2)
     rows: list[dict] = []
     minutes = 0.0
     false_edges = 0
@@ -188,6 +190,10 @@ def bench_trigger(
     per_scenario: int = typer.Option(8, help="held-out seeds per scenario"),
     checkpoint: Path = typer.Option(None, help="compact checkpoint (default: the shipped one)"),
     max_time_s: float = typer.Option(45.0, help="episode length cap (sim s)"),
+    split: str = typer.Option("test", help="test (held-out seeds) or val (for tuning)"),
+    k: int = typer.Option(None, "--k", help="override EAMP_TRIGGER_K"),
+    m: int = typer.Option(None, "--m", help="override EAMP_TRIGGER_M"),
+    threshold: float = typer.Option(None, help="override EAMP_TRIGGER_THRESHOLD"),
 ) -> None:
     """Trigger recall, delay, false triggers and cost on held-out episodes."""
     from services.trigger.settings import TriggerSettings
@@ -195,8 +201,13 @@ def bench_trigger(
     over: dict = {"backend": backend, "policy": policy, "latency": "measured"}
     if checkpoint is not None:
         over["checkpoint"] = checkpoint
+    for name, v in (("k", k), ("m", m), ("threshold", threshold)):
+        if v is not None:
+            over[name] = v
+    if split not in ("test", "val"):
+        raise typer.BadParameter("split must be test or val")
     settings = TriggerSettings(**over)
-    res = run_bench(settings, per_scenario, max_time_s)
+    res = run_bench(settings, per_scenario, max_time_s, split=split)
     if json_out:
         sys.stdout.write(json.dumps(res) + "\n")
         return

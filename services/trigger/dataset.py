@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -167,14 +168,66 @@ def render_episode(
     )
 
 
+def _cache_path(cache_dir: Path, spec: EpisodeSpec, kw: dict[str, object]) -> Path:
+    tag = "-".join(f"{k}{kw[k]}" for k in sorted(kw))
+    return cache_dir / f"{spec.scenario}-{spec.seed}-{tag}.npz"
+
+
+def _save(path: Path, cs: ClipSet) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(
+        tmp,
+        image=cs.image,
+        objects=cs.objects,
+        mask=cs.mask,
+        ego=cs.ego,
+        labels=cs.labels,
+        weight=cs.weight,
+        time_s=cs.time_s,
+        kinds=np.array(cs.kinds),
+    )
+    tmp.replace(path)
+
+
+def _load(path: Path, spec: EpisodeSpec) -> ClipSet:
+    z = np.load(path)
+    n = len(z["labels"])
+    return ClipSet(
+        z["image"],
+        z["objects"],
+        z["mask"],
+        z["ego"],
+        z["labels"],
+        z["weight"],
+        np.zeros(n, dtype=np.int64),
+        z["time_s"],
+        [spec],
+        tuple(str(k) for k in z["kinds"]),
+    )
+
+
 def render_clips(
     specs: list[EpisodeSpec],
     progress: Callable[[EpisodeSpec], None] | None = None,
+    cache_dir: Path | None = None,
     **kw: object,
 ) -> ClipSet:
+    """Render (or load from ``cache_dir``, keyed by scenario, seed and options) episodes.
+
+    The cache is a convenience for iterating; it does not notice a changed simulator, so
+    clear it when the world changes.
+    """
     parts = []
     for spec in specs:
-        parts.append(render_episode(spec, **kw))  # type: ignore[arg-type]
+        path = _cache_path(cache_dir, spec, kw) if cache_dir is not None else None
+        if path is not None and path.is_file():
+            parts.append(_load(path, spec))
+        else:
+            cs = render_episode(spec, **kw)  # type: ignore[arg-type]
+            if path is not None:
+                _save(path, cs)
+            parts.append(cs)
         if progress is not None:
             progress(spec)
     return ClipSet.concat(parts)

@@ -28,7 +28,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     patience: int = 6
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
 
 
 def _tensors(cs: ClipSet):
@@ -200,10 +200,13 @@ def gate(
     keyframes_factor: int = typer.Option(3, help="keyframes gets this many times more seeds"),
     epochs: int = typer.Option(40),
     seed: int = typer.Option(0, help="seed of initialisation and batching"),
-    threads: int = typer.Option(2, help="torch threads"),
+    threads: int = typer.Option(1, help="torch threads (1 is fastest on a busy 2-core machine)"),
     no_image: bool = typer.Option(False, help="objects only (ablation)"),
     no_objects: bool = typer.Option(False, help="pixels only (ablation)"),
     max_time_s: float = typer.Option(45.0, help="episode length cap (sim s)"),
+    cache: Path = typer.Option(
+        None, help="cache rendered episodes here (clear it when the world changes)"
+    ),
 ) -> None:
     """Train the compact PC-SET gate on clips rendered by the world simulator."""
     from rich.progress import Progress
@@ -219,8 +222,8 @@ def gate(
     with Progress(console=console) as bar:
         task = bar.add_task("rendering clips", total=len(tr_specs) + len(va_specs))
         step = lambda spec: bar.update(task, advance=1, description=f"{spec.scenario}/{spec.seed}")  # noqa: E731
-        train = render_clips(tr_specs, step, max_time_s=max_time_s)
-        val = render_clips(va_specs, step, max_time_s=max_time_s)
+        train = render_clips(tr_specs, step, cache, max_time_s=max_time_s)
+        val = render_clips(va_specs, step, cache, max_time_s=max_time_s)
     console.print(f"train clips {len(train)} {train.positives()}; val clips {len(val)}")
     mcfg = ModelConfig(use_image=not no_image, use_objects=not no_objects, kinds=train.kinds)
     tcfg = TrainConfig(epochs=epochs, seed=seed, threads=threads)

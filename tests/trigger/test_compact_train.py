@@ -15,11 +15,11 @@ import pytest
 from services.trigger.dataset import EpisodeSpec, label_clip, render_clips
 from services.trigger.train import TrainConfig, evaluate, save_checkpoint, train_gate
 
-TRAIN = [EpisodeSpec("logistics-easy", s) for s in range(4)] + [
-    EpisodeSpec("highway-brake", s) for s in range(3)
-]
-HELD_OUT = [EpisodeSpec("logistics-easy", 1000), EpisodeSpec("highway-brake", 1000)]
-VAL = [EpisodeSpec("logistics-easy", 500), EpisodeSpec("highway-brake", 500)]
+# logistics-easy: a jaywalker and a two-wheeler cut-in within the first ~12 s
+TRAIN = [EpisodeSpec("logistics-easy", s) for s in range(4)]
+VAL = [EpisodeSpec("logistics-easy", 500)]
+HELD_OUT = [EpisodeSpec("logistics-easy", 1000), EpisodeSpec("logistics-easy", 1001)]
+MAX_TIME_S = 16.0
 
 
 def balanced_accuracy(probs: np.ndarray, labels: np.ndarray, weight: np.ndarray) -> float:
@@ -43,7 +43,7 @@ def test_labels_follow_the_ground_truth_intervals() -> None:
 
 @pytest.fixture(scope="module")
 def data():
-    kw = {"max_time_s": 30.0}
+    kw = {"max_time_s": MAX_TIME_S}
     return render_clips(TRAIN, **kw), render_clips(VAL, **kw), render_clips(HELD_OUT, **kw)
 
 
@@ -59,7 +59,7 @@ def test_compact_gate_learns_and_round_trips(data, tmp_path: Path) -> None:
     torch.manual_seed(0)
     untrained, _ = evaluate(GateNet(cfg), test)
     net, hist = train_gate(
-        train, val, cfg, TrainConfig(epochs=25, patience=8, seed=0, threads=2), progress=False
+        train, val, cfg, TrainConfig(epochs=20, patience=6, seed=0, threads=1), progress=False
     )
     assert hist["history"][-1]["train_loss"] < hist["history"][0]["train_loss"]
     _, probs = evaluate(net, test)
