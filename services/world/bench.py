@@ -117,7 +117,8 @@ def run_bench(
     speed_mps: float = 3.5,
     episode_ticks: int | None = None,
 ) -> dict[str, float | int | str]:
-    """Measure the three figures; pure function of the machine's speed (seeded worlds)."""
+    """Measure the three figures (wall clock; ``*_cpu`` variants use process CPU time, which
+    a busy machine inflates less). The worlds are seeded, so only the machine varies."""
     from services.world.autopilot import CautiousPursuit, PurePursuit
     from services.world.scenarios import Scenario, instantiate
     from services.world.sim import World
@@ -127,16 +128,18 @@ def run_bench(
     n_agents = world.n
     driver = CautiousPursuit(world.route(), speed_mps)
     step_ms: list[float] = []
+    step_cpu: list[float] = []
     print(f"step: {ticks} ticks, {n_agents} agents", file=sys.stderr)
     objects = world.perceive()
     for _ in range(ticks):
         if world.done:
             break
         cmd = driver.command_with_objects(world.ego_state(), objects)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         world.step(*cmd)
         objects = world.perceive()
         step_ms.append((time.perf_counter() - t0) * 1e3)
+        step_cpu.append((time.process_time() - c0) * 1e3)
     world = World(instantiate(sc, 0))
     world.render_camera()  # builds the texture and ray tables once
     render_ms: list[float] = []
@@ -154,20 +157,23 @@ def run_bench(
     print(f"headless episode: {scenario} seed 0, fixed {speed_mps} m/s", file=sys.stderr)
     world = World.from_scenario(scenario, 0)
     pp = PurePursuit(world.route(), speed_mps)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     while not world.done and (episode_ticks is None or world.tick < episode_ticks):
         world.step(*pp.command(world.ego_state()))
         world.perceive()
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     return {
         "agents": n_agents,
         "step_ticks": len(step_ms),
         "step_ms_p50": round(_p50(step_ms), 4),
+        "step_cpu_ms_p50": round(_p50(step_cpu), 4),
         "step_goal_ms": 0.5,
         "render_ms_p50": round(_p50(render_ms), 3),
         "render_raw_ms_p50": round(_p50(raw_ms), 3),
         "render_goal_ms": 5.0,
         "realtime_factor": round(world.time_s / wall, 1),
+        "realtime_factor_cpu": round(world.time_s / max(cpu, 1e-9), 1),
         "realtime_goal": 50.0,
         "episode_sim_s": round(world.time_s, 2),
         "episode_outcome": world.outcome.state,
@@ -194,5 +200,7 @@ def bench_world(
     table.add_row("step_ms_p50 (physics+perception, 30 agents)", f"{res['step_ms_p50']}", "<= 0.5")
     table.add_row("render_ms_p50 (320x240 JPEG frame)", f"{res['render_ms_p50']}", "<= 5")
     table.add_row("render_raw_ms_p50 (RGB only)", f"{res['render_raw_ms_p50']}", "")
+    table.add_row("step_cpu_ms_p50 (process CPU time)", f"{res['step_cpu_ms_p50']}", "")
     table.add_row("realtime_factor (headless episode)", f"{res['realtime_factor']}", ">= 50")
+    table.add_row("realtime_factor_cpu", f"{res['realtime_factor_cpu']}", "")
     Console().print(table)

@@ -167,6 +167,7 @@ class World:
         self._route = self._build_route(inst)
         self._renderer: Any = None
         self._overlap = np.zeros(0, dtype=int)
+        self._objects_cache: tuple[np.ndarray, m.ObjectList] | None = None
         self._log_tick()
 
     # --- construction -------------------------------------------------------------------
@@ -494,39 +495,63 @@ class World:
             width_m=lim.width_m,
         )
 
+    def perceive_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (into the agent arrays) of the perceived agents and their confidences."""
+        if self.n == 0:
+            return np.zeros(0, dtype=int), np.zeros(0)
+        x, y, yaw, _, _ = self._poses()
+        e = self._st.ego
+        dist = np.hypot(x - e.x_m, y - e.y_m)
+        rng_m = self.scenario.perception_range_m
+        cand = np.flatnonzero(dist <= rng_m)
+        if len(cand) == 0:
+            return cand, np.zeros(0)
+        vis = visibility(
+            e.x_m, e.y_m, x[cand], y[cand], yaw[cand], self.length[cand], self.width[cand]
+        )
+        conf = confidence(self.is_unknown[cand], dist[cand], vis, rng_m)
+        seen = vis >= 0.25
+        return cand[seen], np.round(conf[seen], 4)
+
     def perceive(self) -> m.ObjectList:
         """Tracked objects within range and not occluded (see services.world.perception)."""
         st = self._st
-        objs: list[m.TrackedObject] = []
-        if self.n:
-            x, y, yaw, vx, vy = self._poses()
-            e = st.ego
-            dist = np.hypot(x - e.x_m, y - e.y_m)
-            rng_m = self.scenario.perception_range_m
-            cand = np.flatnonzero(dist <= rng_m)
-            if len(cand):
-                vis = visibility(
-                    e.x_m, e.y_m, x[cand], y[cand], yaw[cand], self.length[cand], self.width[cand]
-                )
-                conf = confidence(self.is_unknown[cand], dist[cand], vis, rng_m)
-                for j, k in enumerate(cand):
-                    if vis[j] < 0.25:
-                        continue
-                    objs.append(
-                        m.TrackedObject(
-                            id=int(self.ids[k]),
-                            cls=self.cls[k],
-                            x_m=float(x[k]),
-                            y_m=float(y[k]),
-                            yaw_rad=float(yaw[k]),
-                            vx_mps=float(vx[k]),
-                            vy_mps=float(vy[k]),
-                            length_m=float(self.length[k]),
-                            width_m=float(self.width[k]),
-                            confidence=round(float(conf[j]), 4),
-                        )
-                    )
-        return m.ObjectList(sim_time_s=st.time_s, tick=st.tick, objects=objs)
+        cached = self._objects_cache
+        if cached is not None and cached[0] is st.s and cached[1].tick == st.tick:
+            return cached[1]
+        idx, conf = self.perceive_arrays()
+        x, y, yaw, vx, vy = self._poses() if self.n else ((),) * 5
+        rows = zip(
+            self.ids[idx].tolist(),
+            idx.tolist(),
+            x[idx].tolist() if len(idx) else [],
+            y[idx].tolist() if len(idx) else [],
+            yaw[idx].tolist() if len(idx) else [],
+            vx[idx].tolist() if len(idx) else [],
+            vy[idx].tolist() if len(idx) else [],
+            self.length[idx].tolist(),
+            self.width[idx].tolist(),
+            conf.tolist(),
+            strict=True,
+        )
+        objs = [
+            m.TrackedObject(
+                id=i,
+                cls=self.cls[k],
+                x_m=px,
+                y_m=py,
+                yaw_rad=pyaw,
+                vx_mps=pvx,
+                vy_mps=pvy,
+                length_m=L,
+                width_m=W,
+                confidence=c,
+            )
+            for i, k, px, py, pyaw, pvx, pvy, L, W, c in rows
+        ]
+        out = m.ObjectList(sim_time_s=st.time_s, tick=st.tick, objects=objs)
+        self._objects_cache = (st.s, out)
+        return out
 
     def _get_renderer(self):
         if self._renderer is None:
