@@ -1,7 +1,8 @@
 """``eamp bench strategy``: the compact student through the real HTTP server, and alone.
 
-The server is a real ``python -m services.strategy --no-bus`` process; the client keeps one
-connection per worker. ``model_p50_ms`` is the same checkpoint on the same image in this
+The server is a real ``python -m services.strategy --no-bus`` process; the client is the stdlib
+``http.client`` with one keep-alive connection per worker (a lean client, so the figures are
+the server's). ``model_p50_ms`` is the same checkpoint on the same image in this
 process (preprocess + forward, one thread), measured in the same run.
 """
 
@@ -47,6 +48,29 @@ def _student(checkpoint: Path | None, seed: int, workdir: Path) -> tuple[Path, s
     res = train_student(synthetic_samples(60, seed), epochs=5, seed=seed)
     path = save_checkpoint(workdir / "bench_student.pt", res.model, {"name": "bench-synthetic"})
     return path, "trained now on synthetic images (no shipped checkpoint yet)"
+
+
+class _Client:
+    """A lean keep-alive HTTP/1.1 client (stdlib), so the figures are the server's, not the
+    client library's."""
+
+    def __init__(self, port: int) -> None:
+        import http.client
+
+        self._conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+
+    def post(self, body: bytes) -> bytes:
+        self._conn.request(
+            "POST", "/v1/strategy", body=body, headers={"Content-Type": "application/json"}
+        )
+        resp = self._conn.getresponse()
+        data = resp.read()
+        if resp.status != 200:
+            raise RuntimeError(f"POST /v1/strategy answered {resp.status}: {data[:300]!r}")
+        return data
+
+    def close(self) -> None:
+        self._conn.close()
 
 
 def _cpu_s(pid: int) -> float | None:
@@ -111,7 +135,6 @@ def run_bench(
     _say(f"starting {' '.join(cmd[1:])}")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}"
-    headers = {"content-type": "application/json"}
     try:
         with httpx.Client(base_url=url, timeout=30) as c:
             deadline = time.monotonic() + 120
@@ -124,19 +147,20 @@ def run_bench(
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError(f"server did not become ready: {proc.stderr.read()[-2000:]}")
                 time.sleep(0.1)
-            for _ in range(30):  # warm-up
-                c.post("/v1/strategy", content=body, headers=headers).raise_for_status()
-            _say(f"{n} sequential requests ...")
-            rest_ms, compute_ms = [], []
-            cpu0 = _cpu_s(proc.pid)
-            for _ in range(n):
-                t0 = time.perf_counter()
-                r = c.post("/v1/strategy", content=body, headers=headers)
-                rest_ms.append((time.perf_counter() - t0) * 1e3)
-                r.raise_for_status()
-                compute_ms.append(r.json()["compute_ms"])
-            cpu1 = _cpu_s(proc.pid)
-            server_cpu_ms = (cpu1 - cpu0) * 1e3 / n if cpu0 is not None and cpu1 else None
+        conn = _Client(port)
+        for _ in range(30):  # warm-up
+            conn.post(body)
+        _say(f"{n} sequential requests ...")
+        rest_ms, compute_ms = [], []
+        cpu0 = _cpu_s(proc.pid)
+        for _ in range(n):
+            t0 = time.perf_counter()
+            data = conn.post(body)
+            rest_ms.append((time.perf_counter() - t0) * 1e3)
+            compute_ms.append(json.loads(data)["compute_ms"])
+        cpu1 = _cpu_s(proc.pid)
+        conn.close()
+        server_cpu_ms = (cpu1 - cpu0) * 1e3 / n if cpu0 is not None and cpu1 else None
 
         _say(f"{n_concurrent} requests from {concurrency} concurrent clients ...")
         per = max(1, n_concurrent // concurrency)
@@ -145,11 +169,12 @@ def run_bench(
 
         def worker() -> None:
             local = []
-            with httpx.Client(base_url=url, timeout=30) as wc:
-                for _ in range(per):
-                    t0 = time.perf_counter()
-                    wc.post("/v1/strategy", content=body, headers=headers).raise_for_status()
-                    local.append((time.perf_counter() - t0) * 1e3)
+            wc = _Client(port)
+            for _ in range(per):
+                t0 = time.perf_counter()
+                wc.post(body)
+                local.append((time.perf_counter() - t0) * 1e3)
+            wc.close()
             with lock:
                 conc_ms.extend(local)
 
