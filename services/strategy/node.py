@@ -99,11 +99,11 @@ class StrategyNode:
         self.dt_s = t.dt_s
 
     def _on_event(self, ev: TriggerEvent) -> None:
-        self.events.append(ev)
-        if self.realtime:
-            self.fed = len(self.events)
+        if self.realtime:  # react on arrival; nothing is counted, nothing kept
             for edge in self.tracker.observe([ev]):
                 self._realtime_q.put_nowait(edge)
+            return
+        self.events.append(ev)
 
     def _is_new_episode(self, ack: LockstepAck) -> bool:
         if self.last_ack_tick is None or ack.episode_id != self.episode_id:
