@@ -1,0 +1,70 @@
+"""`eamp up` and the service runtime: processes start, announce themselves, stop on signals."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+import uuid
+
+from shared.bus import Bus
+from shared.settings import ZenohSettings
+from tests.conftest import free_port
+
+
+async def _alive(bus: Bus, name: str, present: bool, timeout_s: float) -> bool:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while loop.time() < deadline:
+        if (name in await bus.alive_services(0.5)) == present:
+            return True
+        await asyncio.sleep(0.2)
+    return False
+
+
+async def test_service_stops_cleanly_on_sigterm(bus, zenoh_env) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "tests.shared.echo_peer"], env=zenoh_env)
+    try:
+        assert await _alive(bus, "echo", True, 20.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
+        assert await _alive(bus, "echo", False, 10.0)
+    finally:
+        proc.kill()
+
+
+async def test_eamp_up_starts_router_and_services_and_stops_on_ctrl_c() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ns = f"eamp/up-{uuid.uuid4().hex[:6]}"
+    env = {"EAMP_ZENOH__NAMESPACE": ns}
+    import os
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "controller"],
+        env={**os.environ, **env},
+    )
+    try:
+        settings = ZenohSettings(connect=[endpoint], namespace=ns)
+        bus = Bus(settings)
+        await bus.open(timeout_s=20.0)
+        try:
+            assert await _alive(bus, "controller", True, 60.0)
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=30) == 0
+        finally:
+            await bus.close()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_eamp_up_rejects_unknown_service() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "eamp", "up", "-s", "planner", "--no-router"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode != 0
+    assert "unknown service" in out.stderr and "controller" in out.stderr
