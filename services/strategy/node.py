@@ -49,8 +49,8 @@ class StrategyNode:
         self.egos: OrderedDict[int, EgoState] = OrderedDict()
         self.tick_times: OrderedDict[int, float] = OrderedDict()
         self.world_mode: str | None = None
-        self.events: list[TriggerEvent] = []
-        self.fed = 0  # events already given to the tracker
+        self.unfed: list[TriggerEvent] = []  # arrived, not yet given to the tracker
+        self.received = 0  # trigger events received this episode
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
         self.episode_id: str | None = None
@@ -103,7 +103,8 @@ class StrategyNode:
             for edge in self.tracker.observe([ev]):
                 self._realtime_q.put_nowait(edge)
             return
-        self.events.append(ev)
+        self.unfed.append(ev)
+        self.received += 1
 
     def _is_new_episode(self, ack: LockstepAck) -> bool:
         if self.last_ack_tick is None or ack.episode_id != self.episode_id:
@@ -116,11 +117,11 @@ class StrategyNode:
         # keep only arrivals that can belong to the new episode: not yet handled, and not
         # later in sim time than the tick that starts it
         start_s = ack.sim_time_s + EPS_S
-        self.events = [e for e in self.events[self.fed :] if e.sim_time_s <= start_s]
+        self.unfed = [e for e in self.unfed if e.sim_time_s <= start_s]
+        self.received = len(self.unfed)
         for store in (self.frames, self.egos, self.tick_times):
             for t in [t for t in store if t > ack.tick]:
                 del store[t]
-        self.fed = 0
         self.published = 0
         self.tracker.reset()
 
@@ -187,10 +188,8 @@ class StrategyNode:
             self._new_episode(ack)
         self.last_ack_tick = ack.tick
         k = ack.tick
-        await self._wait(
-            lambda: len(self.events) >= ack.published, f"{ack.published} trigger events"
-        )
-        new, self.fed = self.events[self.fed :], len(self.events)
+        await self._wait(lambda: self.received >= ack.published, f"{ack.published} trigger events")
+        new, self.unfed = self.unfed, []
         self.tracker.observe(new)
         await self._wait(lambda: k in self.tick_times, f"WorldTick {k}")
         now_s = self.tick_times.get(k, ack.sim_time_s)
