@@ -70,6 +70,24 @@ PALETTES: dict[ObjectClass, list[tuple[int, int, int]]] = {
     ],
 }
 EGO_COLOUR = (20, 110, 230)
+NEAR_M = 0.15
+FACES = np.array([[0, 3, 7, 4], [1, 2, 6, 5], [0, 1, 5, 4], [3, 2, 6, 7], [4, 5, 6, 7]])
+
+
+def clip_near(poly: np.ndarray, f: float, cx: float, cy: float) -> list[tuple[float, float]]:
+    """Clip a face (K, 3 camera coords x right, y down, z forward) to z >= NEAR_M
+    (Sutherland-Hodgman) and project it, so boxes beside the camera are cut, not dropped."""
+    out: list[tuple[float, float, float]] = []
+    pts = [tuple(q) for q in poly.tolist()]
+    for i, a in enumerate(pts):
+        b = pts[(i + 1) % len(pts)]
+        a_in, b_in = a[2] >= NEAR_M, b[2] >= NEAR_M
+        if a_in:
+            out.append(a)
+        if a_in != b_in:
+            t = (NEAR_M - a[2]) / (b[2] - a[2])
+            out.append((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), NEAR_M))
+    return [(cx + f * x / z, cy + f * y / z) for x, y, z in out]
 
 
 def parts(cls: ObjectClass, L: float, W: float, H: float, colour: tuple[int, int, int]):
@@ -260,15 +278,18 @@ class Renderer:
         vf = wx * c + wy * s
         vl = -wx * s + wy * c
         zc = vf * fwd[0] + wz * fwd[2]
-        ok = zc.min(axis=1) >= 0.15
+        ok = zc.max(axis=1) >= NEAR_M  # not entirely behind the near plane
         if not ok.any():
             return
         wx, wy, wz, vl, zc, vf = wx[ok], wy[ok], wz[ok], vl[ok], zc[ok], vf[ok]
         pcol, ca, sa = pcol[ok], ca[ok], sa[ok]
+        xc = -vl
         yc = -(vf * up[0] + wz * up[2])
-        u = cx + f * (-vl) / zc
-        v = cy + f * yc / zc
-        faces = np.array([[0, 3, 7, 4], [1, 2, 6, 5], [0, 1, 5, 4], [3, 2, 6, 7], [4, 5, 6, 7]])
+        straddle = zc.min(axis=1) < NEAR_M
+        zs = np.maximum(zc, NEAR_M)
+        u = cx + f * xc / zs
+        v = cy + f * yc / zs
+        faces = FACES
         shade = np.array([0.85, 0.85, 0.7, 0.7, 1.0])
         fx = wx[:, faces].mean(axis=2)  # (P, 5) face centres relative to the camera
         fy = wy[:, faces].mean(axis=2)
@@ -283,12 +304,20 @@ class Renderer:
         uv = np.stack([u[:, faces], v[:, faces]], axis=-1)[order].tolist()  # (P, 5, 4, 2)
         cols = np.minimum(pcol[:, None, :] * shade[None, :, None], 255).astype(int)[order].tolist()
         vis = visible[order].tolist()
+        cut = straddle[order].tolist()
+        cam = np.stack([xc, yc, zc], axis=-1)[order]  # (P, 8, 3) camera coordinates
         pil = Image.fromarray(img)
         dr = ImageDraw.Draw(pil)
         for p in range(len(vis)):
             vp, up_, cp = vis[p], uv[p], cols[p]
             for k in range(5):
-                if vp[k]:
+                if not vp[k]:
+                    continue
+                if cut[p]:
+                    pts = clip_near(cam[p, faces[k]], f, cx, cy)
+                    if len(pts) >= 3:
+                        dr.polygon(pts, fill=tuple(cp[k]))
+                else:
                     dr.polygon([tuple(q) for q in up_[k]], fill=tuple(cp[k]))
         img[...] = np.asarray(pil)
 

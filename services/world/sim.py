@@ -164,6 +164,18 @@ class World:
             rng=np.random.default_rng(inst.seed + 7919),
         )
         self._pose_cache: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
+        # static helpers of the leader search (agents + the ego as the last entity)
+        L_all = np.append(self.length, self.limits.length_m)
+        W_all = np.append(self.width, self.limits.width_m)
+        self._Lsum = (L_all[None, :] + self.length[:, None]) / 2
+        self._Wsum = (W_all[None, :] + self.width[:, None]) / 2 + 0.2
+        self._S = np.empty(self.n + 1)
+        self._D = np.empty(self.n + 1)
+        self._VS = np.empty(self.n + 1)
+        self._rows = np.arange(self.n)
+        self._diag = (self._rows, self._rows)
+        self._radius = np.hypot(self.length, self.width) / 2
+        self._ego_radius = math.hypot(self.limits.length_m, self.limits.width_m) / 2
         self._route = self._build_route(inst)
         self._renderer: Any = None
         self._overlap = np.zeros(0, dtype=int)
@@ -322,20 +334,21 @@ class World:
 
     # --- stepping -------------------------------------------------------------------------
     def _leaders(self, ego_vs: float) -> tuple[np.ndarray, np.ndarray]:
+        """Gap to, and speed of, the nearest entity ahead in each agent's lane corridor."""
         st = self._st
-        S = np.append(st.s, st.ego_s)
-        D = np.append(st.d, st.ego_d)
-        L = np.append(self.length, self.limits.length_m)
-        W = np.append(self.width, self.limits.width_m)
-        VS = np.append(self.direction * st.speed, ego_vs)
+        n = self.n
+        S, D, VS = self._S, self._D, self._VS
+        S[:n], S[n] = st.s, st.ego_s
+        D[:n], D[n] = st.d, st.ego_d
+        np.multiply(self.direction, st.speed, out=VS[:n])
+        VS[n] = ego_vs
         rel = (S[None, :] - st.s[:, None]) * self.direction[:, None]
-        lat = np.abs(D[None, :] - st.d[:, None]) < (W[None, :] + self.width[:, None]) / 2 + 0.2
-        gap = rel - (L[None, :] + self.length[:, None]) / 2
+        lat = np.abs(D[None, :] - st.d[:, None]) < self._Wsum
         valid = (rel > 0) & lat
-        valid[np.arange(self.n), np.arange(self.n)] = False
-        gap = np.where(valid, gap, np.inf)
+        valid[self._diag] = False
+        gap = np.where(valid, rel - self._Lsum, np.inf)
         j = np.argmin(gap, axis=1)
-        g = gap[np.arange(self.n), j]
+        g = gap[self._rows, j]
         lead_v = np.where(np.isfinite(g), self.direction * VS[j], 0.0)
         return g, lead_v
 
@@ -409,14 +422,28 @@ class World:
             return
         ego = self.ego_box()
         arr = self.agent_array()
-        clearance, ttc = mx.pair_geometry(ego, arr)
-        c, s = math.cos(e.yaw_rad), math.sin(e.yaw_rad)
-        ahead = ((arr[:, 0] - e.x_m) * c + (arr[:, 1] - e.y_m) * s) > 0.0
-        ttc = np.where(ahead | (clearance <= 0), ttc, np.inf)
-        best = float(ttc.min())
+        # circle bound first: only agents that could touch the ego within the TTC horizon get
+        # the exact box test; for the others the centre distance minus both radii (a lower
+        # bound of the clearance, and > 0) stands in
+        dx, dy = arr[:, 0] - e.x_m, arr[:, 1] - e.y_m
+        bound = np.hypot(dx, dy) - self._radius - self._ego_radius
+        vrel = np.hypot(arr[:, 5] - ego.vx_mps, arr[:, 6] - ego.vy_mps)
+        near = np.flatnonzero(bound <= vrel * mx.TTC_HORIZON_S + 0.5)
+        clearance = bound
+        best = math.inf
+        self._overlap = np.zeros(0, dtype=int)
+        if len(near):
+            sub = arr[near]
+            clr, ttc = mx.pair_geometry(ego, sub)
+            clearance = bound.copy()
+            clearance[near] = clr
+            c, s = math.cos(e.yaw_rad), math.sin(e.yaw_rad)
+            ahead = (dx[near] * c + dy[near] * s) > 0.0
+            ttc = np.where(ahead | (clr <= 0), ttc, np.inf)
+            best = float(ttc.min())
+            self._overlap = near[clr <= 0.0]
         st.ttc.append(best if math.isfinite(best) else None)
         st.min_dist.append(max(float(clearance.min()), 0.0))
-        self._overlap = np.flatnonzero(clearance <= 0.0)
 
     def _check_outcome(self) -> None:
         st = self._st

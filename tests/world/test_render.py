@@ -74,3 +74,18 @@ def test_bev_image():
     assert img.ndim == 3 and img.shape[2] == 3 and img.shape[1] > 400
     crop = w.render_bev(px_per_m=5.0, around_ego_m=20.0)
     assert abs(crop.shape[0] - 200) <= 2 and abs(crop.shape[1] - 200) <= 2
+
+
+def test_box_beside_the_camera_is_clipped_not_dropped():
+    # a car in the left lane whose rear is behind the camera plane and front is ahead of it
+    side = {
+        "name": "side",
+        "cls": "car",
+        "lane": 1,
+        "s_m": 11.5,
+        "behaviour": {"kind": "static", "event": "none"},
+    }
+    mask = diff_mask(make_world([side]).render_camera(), make_world([]).render_camera())
+    ys, xs = np.nonzero(mask)
+    assert len(xs) > 50
+    assert xs.max() < 320 * 0.25  # on the left edge of the image
