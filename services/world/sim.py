@@ -202,11 +202,13 @@ class World:
         d = np.empty_like(s)
         for k, sk in enumerate(s):
             seg = int(sk // road.segment_m)
+            # a lane change on the edge seg -> seg + 1 is driven across segment seg, so the
+            # route is in the next node's lane when that node's segment starts
             lane_now = seg_lane.get(seg, first.lane if seg < first.seg else last.lane)
-            lane_prev = seg_lane.get(seg - 1, lane_now)
-            d_now, d_prev = road.lanes[lane_now].d_m, road.lanes[lane_prev].d_m
+            lane_next = seg_lane.get(seg + 1, lane_now)
+            d_now, d_next = road.lanes[lane_now].d_m, road.lanes[lane_next].d_m
             u = (sk - seg * road.segment_m) / road.segment_m
-            d[k] = d_prev + (d_now - d_prev) * (3 * u**2 - 2 * u**3)
+            d[k] = d_now + (d_next - d_now) * (3 * u**2 - 2 * u**3)
         x, y, _ = road.to_xy(s, d)
         pts = [
             m.RoutePoint(

@@ -86,6 +86,6 @@ def test_box_beside_the_camera_is_clipped_not_dropped():
         "behaviour": {"kind": "static", "event": "none"},
     }
     mask = diff_mask(make_world([side]).render_camera(), make_world([]).render_camera())
-    ys, xs = np.nonzero(mask)
+    _ys, xs = np.nonzero(mask)
     assert len(xs) > 50
     assert xs.max() < 320 * 0.25  # on the left edge of the image
