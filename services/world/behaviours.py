@@ -10,6 +10,7 @@ Adding a behaviour is a new class decorated with :func:`register`; nothing else 
 
 from __future__ import annotations
 
+import copy
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -227,6 +228,10 @@ class Behaviour(ABC):
         a = self.anomaly
         if a is not None and a.onset_s is not None and a.end_s is None:
             a.end_s = ctx.time_s
+
+    def clone(self) -> Behaviour:
+        """Deep copy of the mutable state; the (never mutated) config is shared."""
+        return copy.deepcopy(self, memo={id(self.cfg): self.cfg})
 
     @abstractmethod
     def act(self, ctx: StepContext, i: int) -> tuple[float, float]:

@@ -111,11 +111,12 @@ class WorldNode:
             ),
         )
 
-    def _drain(self, trig: Subscription, dec: Subscription) -> None:
+    async def _drain(self, trig: Subscription, dec: Subscription) -> None:
+        # __anext__ returns at once while messages are pending (no wait)
         while trig.pending():
-            self.triggers.append(trig._buf.popleft())
+            self.triggers.append(await trig.__anext__())
         while dec.pending():
-            self.decisions.append(dec._buf.popleft())
+            self.decisions.append(await dec.__anext__())
 
     def _count_drops(self) -> None:
         n = self.bus.drops.counts.get(self.keys.command, 0)
@@ -178,7 +179,7 @@ class WorldNode:
             await self._lockstep(stop, cmds, trig, dec)
         else:
             await self._realtime(stop, cmds, trig, dec)
-        self._drain(trig, dec)
+        await self._drain(trig, dec)
         self._count_drops()
         status = self._status(metrics=True)
         if not self.world.done:  # stopped from outside before the episode ended
@@ -223,7 +224,7 @@ class WorldNode:
                     continue
                 if self._valid(got):
                     cmd = got
-            self._drain(trig, dec)
+            await self._drain(trig, dec)
             if stop.is_set():
                 break
             if cmd is None:
@@ -244,14 +245,14 @@ class WorldNode:
             nxt += period
             await asyncio.sleep(max(0.0, nxt - time.monotonic()))
             while cmds.pending():
-                got = cmds._buf.popleft()
+                got = await cmds.__anext__()
                 if last is not None and got.tick < last.tick:
                     self.counters.stale += 1
                     continue
                 if self._valid(got):
                     last, last_wall = got, time.monotonic()
             self._count_drops()
-            self._drain(trig, dec)
+            await self._drain(trig, dec)
             if last is None or time.monotonic() - last_wall > self.settings.realtime_watchdog_s:
                 self._watchdog()
             else:

@@ -104,6 +104,19 @@ class _State:
     min_dist: list[float | None] = field(default_factory=list)
     end_time_s: float | None = None
 
+    def copy(self) -> _State:
+        """An independent copy: arrays and logs copied, behaviours deep-copied (their configs
+        are shared: they are never mutated), the generator state cloned."""
+        out = copy.copy(self)
+        for name in ("s", "d", "speed", "vd", "yaw_rel"):
+            setattr(out, name, getattr(self, name).copy())
+        for name in ("collisions", "departures", "speeds", "xs", "ys", "ttc", "min_dist"):
+            setattr(out, name, list(getattr(self, name)))
+        out.ego = copy.copy(self.ego)
+        out.behaviours = [b.clone() for b in self.behaviours]
+        out.rng = copy.deepcopy(self.rng)
+        return out
+
 
 @dataclass(frozen=True)
 class WorldSnapshot:
@@ -617,7 +630,7 @@ class World:
     def snapshot(self) -> WorldSnapshot:
         self._pose_cache = None
         return WorldSnapshot(
-            self.scenario.name, self.seed, self._st.tick, self._st.time_s, copy.deepcopy(self._st)
+            self.scenario.name, self.seed, self._st.tick, self._st.time_s, self._st.copy()
         )
 
     def restore(self, snap: WorldSnapshot) -> None:
@@ -626,8 +639,9 @@ class World:
                 f"snapshot of {snap.scenario}/{snap.seed} cannot restore {self.scenario.name}/"
                 f"{self.seed}"
             )
-        self._st = copy.deepcopy(snap.state)
+        self._st = snap.state.copy()
         self._pose_cache = None
+        self._objects_cache = None
 
     def state_digest(self) -> str:
         """SHA-256 of the full dynamic state: equal digests mean identical worlds."""
