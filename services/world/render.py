@@ -70,6 +70,14 @@ PALETTES: dict[ObjectClass, list[tuple[int, int, int]]] = {
     ],
 }
 EGO_COLOUR = (20, 110, 230)
+BUILDING_PALETTE = [
+    (150, 130, 115),
+    (175, 160, 140),
+    (120, 115, 125),
+    (190, 175, 150),
+    (140, 100, 85),
+    (160, 150, 150),
+]
 NEAR_M = 0.15
 FACES = np.array([[0, 3, 7, 4], [1, 2, 6, 5], [0, 1, 5, 4], [3, 2, 6, 7], [4, 5, 6, 7]])
 
@@ -129,7 +137,33 @@ class Renderer:
         self.pitch = math.radians(pitch_deg)
         self.max_range_m = max_range_m
         self._rays: dict[tuple[int, int], tuple] = {}
+        self.buildings, self.building_cols = self._make_buildings()
         self._build_texture()
+
+    def _make_buildings(self) -> tuple[np.ndarray, np.ndarray]:
+        """Scenery blocks behind urban sidewalks: (B, 6) x, y, yaw, length, depth, height.
+
+        Drawn from their own generator (seeded from the world seed) so scenery never shifts
+        the scenario's random draws; perception ignores them (they are off the road)."""
+        road = self.world.road
+        rng = np.random.default_rng([int(self.world.seed), 0xB1D])
+        rows, cols = [], []
+        for w in road.sidewalks:
+            sign = 1.0 if w.side == "left" else -1.0
+            s = -20.0 + float(rng.uniform(0, 6))
+            while s < road.length_m + 20.0:
+                length = float(rng.uniform(8.0, 18.0))
+                depth = float(rng.uniform(7.0, 12.0))
+                height = float(rng.uniform(5.0, 14.0))
+                sc = s + length / 2
+                d = w.outer_d_m + sign * (depth / 2 + 0.3)
+                x, y, h = road.to_xy(np.array([sc]), np.array([d]))
+                rows.append((float(x[0]), float(y[0]), float(h[0]), length, depth, height))
+                cols.append(BUILDING_PALETTE[int(rng.integers(len(BUILDING_PALETTE)))])
+                s += length + float(rng.uniform(0.5, 5.0))
+        return np.array(rows, dtype=float).reshape(-1, 6), np.array(cols, dtype=float).reshape(
+            -1, 3
+        )
 
     # --- texture ---------------------------------------------------------------------------
     def _build_texture(self) -> None:
@@ -158,6 +192,13 @@ class Renderer:
             strip(w.inner_d_m, w.outer_d_m, SIDEWALK)
             k = 0.2 if w.side == "left" else -0.2
             strip(w.inner_d_m, w.inner_d_m + k, KERB)
+        if len(self.buildings):
+            from services.world.geometry import box_corners
+
+            b = self.buildings
+            for k, corners in enumerate(box_corners(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4])):
+                col = tuple(int(c * 0.8) for c in self.building_cols[k])
+                dr.polygon([self._tex(px, py) for px, py in corners], fill=col)
         strip(road.drivable_right_m, road.drivable_left_m, ASPHALT)
         lanes = sorted(road.lanes, key=lambda ln: ln.d_m)
         strip(lanes[0].right_m + 0.05, lanes[0].right_m + 0.2, WHITE)
@@ -253,20 +294,54 @@ class Renderer:
         return self._parts
 
     def _draw_agents(self, img, f, cx, cy, camx, camy, yaw, fwd, left, up) -> None:
+        """Agents (class parts) and scenery blocks as shaded 3D boxes, far to near."""
         world = self.world
-        if world.n == 0:
-            return
-        x, y, ayaw, _, _ = world._poses()
         c, s = math.cos(yaw), math.sin(yaw)
-        pa, geo, pcol = self._part_table()
-        rx, ry = x[pa] - camx, y[pa] - camy
-        keep = ((rx * c + ry * s) > -6.0) & (np.hypot(rx, ry) < self.max_range_m)
+        blocks = []  # (bx, by, byaw, L, W, H, z0, colour, radius) per source
+        if world.n:
+            x, y, ayaw, _, _ = world._poses()
+            pa, geo, pcol = self._part_table()
+            dx, z0, L, W, H = geo.T
+            pyaw = ayaw[pa]
+            blocks.append(
+                (
+                    x[pa] + dx * np.cos(pyaw),
+                    y[pa] + dx * np.sin(pyaw),
+                    pyaw,
+                    L,
+                    W,
+                    H,
+                    z0,
+                    pcol,
+                    np.full(len(pa), 3.0),
+                )
+            )
+        if len(self.buildings):
+            b = self.buildings
+            blocks.append(
+                (
+                    b[:, 0],
+                    b[:, 1],
+                    b[:, 2],
+                    b[:, 3],
+                    b[:, 4],
+                    b[:, 5],
+                    np.zeros(len(b)),
+                    self.building_cols,
+                    np.hypot(b[:, 3], b[:, 4]) / 2,
+                )
+            )
+        if not blocks:
+            return
+        bx, by, pyaw, L, W, H, z0, pcol, rad = (
+            np.concatenate(v) for v in zip(*blocks, strict=True)
+        )
+        rx, ry = bx - camx, by - camy
+        keep = ((rx * c + ry * s) > -rad - 3.0) & (np.hypot(rx, ry) - rad < self.max_range_m)
         if not keep.any():
             return
-        pa, geo, pcol = pa[keep], geo[keep], pcol[keep]
-        dx, z0, L, W, H = geo.T
-        ca, sa = np.cos(ayaw[pa]), np.sin(ayaw[pa])
-        bx, by = x[pa] + dx * ca, y[pa] + dx * sa
+        bx, by, pyaw, L, W, H, z0, pcol = (v[keep] for v in (bx, by, pyaw, L, W, H, z0, pcol))
+        ca, sa = np.cos(pyaw), np.sin(pyaw)
         # 8 corners per part: bottom ring then top ring (front-left, back-left, back-right,
         # front-right)
         lx = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=float)[None, :] * (L / 2)[:, None]
