@@ -14,8 +14,9 @@ Definitions (also in docs/world.md):
 - **TLen**: the length of the path driven by the ego (sum of step displacements).
 - **FTime**: the sim time at which the episode ended (goal reached, collision or timeout).
 - **trigger delay** of an anomaly: effective time (``sim_time_s + latency_ms/1000``) of the first
-  rising edge of the *filtered* trigger at or after the onset and before ``end + grace_s`` minus
-  the onset; None if there is none (missed).
+  trigger evaluation with ``filtered=True`` at or after the onset and before ``end + grace_s``
+  minus the onset; None if there is none (missed). (A bit still high from an earlier event
+  counts at its next evaluation after the onset.)
 - **false triggers per minute**: rising edges of the filtered trigger outside every anomaly
   window ``[onset, end + grace_s]`` (end: episode end if the anomaly never ended), divided by
   the episode duration in minutes.
@@ -203,14 +204,14 @@ def trigger_delays(
     episode_end_s: float,
     grace_s: float = TRIGGER_GRACE_S,
 ) -> dict[str, float | None]:
-    """Per anomaly: delay from onset to the first filtered rising edge in its window."""
-    edges = rising_edges(samples)
+    """Per anomaly: delay from onset to the first filtered trigger in its window."""
+    fired = sorted(smp.effective_s for smp in samples if smp.filtered)
     out: dict[str, float | None] = {}
     for o in onsets:
         if o.onset_s is None:
             continue
         end = (o.end_s if o.end_s is not None else episode_end_s) + grace_s
-        hits = [t for t in edges if o.onset_s <= t <= end]
+        hits = [t for t in fired if o.onset_s <= t <= end]
         out[o.key] = (hits[0] - o.onset_s) if hits else None
     return out
 

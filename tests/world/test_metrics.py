@@ -113,6 +113,12 @@ def test_rising_edges_and_trigger_delay():
     ]
     delays = mx.trigger_delays(onsets, samples, episode_end_s=40.0)
     assert delays == {"jaywalk:p": pytest.approx(0.5), "cut_in:b": None}
+    # the first filtered evaluation after the onset counts, even if the bit was already high
+    held = [sample(9.0, True), sample(9.5, True), sample(10.2, True)]
+    assert mx.trigger_delays(onsets[:1], held, 40.0) == {"jaywalk:p": pytest.approx(0.2)}
+    # evaluations after the window (end + 2 s grace) do not count
+    late = [sample(14.5, True)]
+    assert mx.trigger_delays(onsets[:1], late, 40.0) == {"jaywalk:p": None}
 
 
 def test_false_triggers_per_minute():
