@@ -4,10 +4,17 @@ The world runs in-process with the scripted driver (no bus); the trigger engine 
 service's own (same schedule, clip builder, policy and filter). Seeds are the held-out
 range (>= 1000, never used for training or validation). Figures:
 
-- ``recall``: anomalies whose first filtered rising edge comes within 2 s of onset;
-- ``median_delay_s``: median onset-to-edge delay of those;
+- ``recall``: anomalies whose first filtered trigger (an evaluation whose filtered bit is 1,
+  at effective time >= onset) comes within 2 s of onset; a bit that is still on from an
+  overlapping earlier anomaly counts at the first evaluation after onset;
+- ``median_delay_s``: median onset-to-trigger delay of those;
+- ``recall_rising_edge`` / ``median_delay_rising_edge_s``: the stricter world-metric reading
+  (only a False->True edge inside the anomaly window counts; a bit already on, or switched
+  on a moment before onset, is a miss);
 - ``false_per_min``: rising edges outside every anomaly window (onset .. end + 2 s), per
   minute of driving;
+- ``on_fraction_outside_anomalies``: share of evaluations outside every window whose
+  filtered bit is on (guards against a gate that is simply always on);
 - ``ms_per_clip``: wall time of one evaluation (features + model), the ``measured``
   latency the events carry.
 
@@ -27,6 +34,7 @@ from pathlib import Path
 import typer
 
 RECALL_WINDOW_S = 2.0
+PAPER_MS = 333.0
 
 
 def _episode(spec, engine, rate_hz: float, stride: int, max_time_s: float):
@@ -78,6 +86,8 @@ def run_bench(
     rows: list[dict] = []
     minutes = 0.0
     false_edges = 0
+    evals_outside = 0
+    on_outside = 0
     ms: list[float] = []
     evals = 0
     t_start = time.perf_counter()
@@ -103,31 +113,32 @@ def run_bench(
                 for a in world.anomalies
                 if a.onset_s is not None
             ]
-            for extra_s, tag in ((0.0, "delay"), (0.333, "delay_paper")):
-                samples = [
-                    mx.TriggerSample(e.sim_time_s + e.latency_ms / 1000.0 + extra_s, e.filtered)
-                    for e in events
-                ]
-                delays = mx.trigger_delays(onsets, samples, end)
+            windows = [
+                (o.onset_s, (o.end_s if o.end_s is not None else end) + mx.TRIGGER_GRACE_S)
+                for o in onsets
+            ]
+            for extra_s, tag in ((0.0, ""), (PAPER_MS / 1000.0, "_paper")):
+                eff = [(e.sim_time_s + e.latency_ms / 1000.0 + extra_s, e.filtered) for e in events]
+                samples = [mx.TriggerSample(t, f) for t, f in eff]
+                edge_delays = mx.trigger_delays(onsets, samples, end)
                 for o in onsets:
-                    kind = o.key.split(":", 1)[0]
-                    d = delays.get(o.key)
                     key = (spec.scenario, spec.seed, o.key)
                     row = next((r for r in rows if r["id"] == key), None)
                     if row is None:
-                        row = {"id": key, "kind": kind, "scenario": spec.scenario}
+                        row = {"id": key, "kind": o.key.split(":", 1)[0], "scenario": spec.scenario}
                         rows.append(row)
-                    row[tag] = d
-                if extra_s == 0.0:
-                    windows = [
-                        (o.onset_s, (o.end_s if o.end_s is not None else end) + mx.TRIGGER_GRACE_S)
-                        for o in onsets
-                    ]
+                    on = [t for t, f in eff if f and o.onset_s <= t <= o.onset_s + RECALL_WINDOW_S]
+                    row["delay" + tag] = (on[0] - o.onset_s) if on else None
+                    row["edge_delay" + tag] = edge_delays.get(o.key)
+                if not tag:
                     false_edges += sum(
                         1
                         for t in mx.rising_edges(samples)
                         if not any(lo <= t <= hi for lo, hi in windows)
                     )
+                    outside = [f for t, f in eff if not any(lo <= t <= hi for lo, hi in windows)]
+                    evals_outside += len(outside)
+                    on_outside += sum(outside)
             if bar is not None:
                 bar.update(task, advance=1, description=f"{spec.scenario}/{spec.seed}")
     finally:
@@ -135,19 +146,16 @@ def run_bench(
             bar.stop()
 
     def summary(sel: list[dict]) -> dict:
-        hit = [r["delay"] for r in sel if r["delay"] is not None and r["delay"] <= RECALL_WINDOW_S]
-        hitp = [
-            r["delay_paper"]
-            for r in sel
-            if r["delay_paper"] is not None and r["delay_paper"] <= RECALL_WINDOW_S
-        ]
-        return {
-            "anomalies": len(sel),
-            "recall": round(len(hit) / len(sel), 4) if sel else None,
-            "median_delay_s": round(statistics.median(hit), 3) if hit else None,
-            "recall_paper_latency": round(len(hitp) / len(sel), 4) if sel else None,
-            "median_delay_paper_latency_s": round(statistics.median(hitp), 3) if hitp else None,
-        }
+        def rate(key: str) -> tuple[float | None, float | None]:
+            hit = [r[key] for r in sel if r[key] is not None and r[key] <= RECALL_WINDOW_S]
+            recall = round(len(hit) / len(sel), 4) if sel else None
+            return recall, (round(statistics.median(hit), 3) if hit else None)
+
+        out: dict = {"anomalies": len(sel)}
+        out["recall"], out["median_delay_s"] = rate("delay")
+        out["recall_paper_latency"], out["median_delay_paper_latency_s"] = rate("delay_paper")
+        out["recall_rising_edge"], out["median_delay_rising_edge_s"] = rate("edge_delay")
+        return out
 
     kinds = sorted({r["kind"] for r in rows})
     overall = summary(rows)
@@ -157,6 +165,9 @@ def run_bench(
         "policy": settings.policy,
         **overall,
         "false_per_min": round(false_edges / minutes, 3) if minutes else None,
+        "on_fraction_outside_anomalies": (
+            round(on_outside / evals_outside, 4) if evals_outside else None
+        ),
         "ms_per_clip": round(statistics.fmean(ms), 3) if ms else None,
         "ms_per_clip_p95": round(ms_sorted[int(0.95 * (len(ms) - 1))], 3) if ms else None,
         "episodes": len(specs),
@@ -215,7 +226,16 @@ def bench_trigger(
     from rich.table import Table
 
     t = Table(title=f"trigger bench: {res['policy']}/{res['backend']} ({res['seeds']})")
-    for col in ("kind", "anomalies", "recall", "median delay s", "recall @333ms", "delay @333ms"):
+    cols = (
+        "kind",
+        "anomalies",
+        "recall",
+        "delay s",
+        "recall @333ms",
+        "delay @333ms",
+        "recall (edge)",
+    )
+    for col in cols:
         t.add_column(col)
     for name, r in [*res["per_kind"].items(), ("ALL", res)]:
         t.add_row(
@@ -225,6 +245,7 @@ def bench_trigger(
             str(r["median_delay_s"]),
             str(r["recall_paper_latency"]),
             str(r["median_delay_paper_latency_s"]),
+            str(r["recall_rising_edge"]),
         )
     console = Console()
     console.print(t)
