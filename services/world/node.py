@@ -202,11 +202,10 @@ class WorldNode:
 
     async def _lockstep(self, stop, cmds, trig, dec) -> None:
         w = self.world
-        timeout = self.settings.command_timeout_s
         while not w.done and not stop.is_set():
             self._publish_tick()
             k = w.tick
-            deadline = time.monotonic() + timeout
+            deadline = time.monotonic() + self.settings.command_timeout_s
             cmd: ControlCommand | None = None
             while cmd is None:
                 left = deadline - time.monotonic()

@@ -42,7 +42,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         seed=0,
         wait_for=["controller"],
         start_timeout_s=20.0,
-        command_timeout_s=1.0,
+        command_timeout_s=30.0,
         episode_time_limit_s=0.6,
         linger_s=0.0,
         zenoh=zenoh_settings,
@@ -73,8 +73,13 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         bus.put_raw(k.command, b"\x00not msgpack")
         bus.publish(k.command, cmd(7))
         bus.publish(k.command, cmd(0, speed=float("nan")))
-        with pytest.raises(TimeoutError):
-            await ticks.get(0.4)
+        for _ in range(200):
+            if node.counters.malformed == 2 and node.counters.stale == 1:
+                break
+            await asyncio.sleep(0.05)
+        assert node.counters.malformed == 2 and node.counters.stale == 1
+        assert node.world.tick == 0 and ticks.pending() == 0  # still waiting for tick 0
+        node.settings.command_timeout_s = 0.5  # short, for the watchdog phase below
         bus.publish(k.command, cmd(0, speed=3.0))
         t1 = await ticks.get(5.0)
         assert t1.tick == 1
@@ -88,6 +93,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         assert node.counters.watchdog == 1
         assert node.counters.stale == 1
         assert node.counters.malformed == 2
+        node.settings.command_timeout_s = 30.0  # no more watchdog: the test answers each tick
         bus.publish(
             k.trigger,
             TriggerEvent(
