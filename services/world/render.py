@@ -353,12 +353,16 @@ class Renderer:
         vf = wx * c + wy * s
         vl = -wx * s + wy * c
         zc = vf * fwd[0] + wz * fwd[2]
-        ok = zc.max(axis=1) >= NEAR_M  # not entirely behind the near plane
+        xc = -vl
+        # cull parts entirely behind the near plane or entirely left/right of the view frustum
+        half = (cx + 1.0) / f  # tan of the half horizontal field of view
+        ok = zc.max(axis=1) >= NEAR_M
+        in_front = zc.min(axis=1) > 0
+        ok &= ~(in_front & ((xc > zc * half).all(axis=1) | (xc < -zc * half).all(axis=1)))
         if not ok.any():
             return
-        wx, wy, wz, vl, zc, vf = wx[ok], wy[ok], wz[ok], vl[ok], zc[ok], vf[ok]
+        wx, wy, wz, xc, zc, vf = wx[ok], wy[ok], wz[ok], xc[ok], zc[ok], vf[ok]
         pcol, ca, sa = pcol[ok], ca[ok], sa[ok]
-        xc = -vl
         yc = -(vf * up[0] + wz * up[2])
         straddle = zc.min(axis=1) < NEAR_M
         zs = np.maximum(zc, NEAR_M)
@@ -376,24 +380,26 @@ class Renderer:
         visible = (nx * fx + ny * fy + nz * fz) < 0
         dist = np.sqrt(wx.mean(axis=1) ** 2 + wy.mean(axis=1) ** 2)
         order = np.argsort(-dist, kind="stable")
-        uv = np.stack([u[:, faces], v[:, faces]], axis=-1)[order].tolist()  # (P, 5, 4, 2)
-        cols = np.minimum(pcol[:, None, :] * shade[None, :, None], 255).astype(int)[order].tolist()
-        vis = visible[order].tolist()
-        cut = straddle[order].tolist()
-        cam = np.stack([xc, yc, zc], axis=-1)[order]  # (P, 8, 3) camera coordinates
+        # visible faces, far to near (row-major nonzero keeps the part order)
+        pi, ki = np.nonzero(visible[order])
+        parts_idx = order[pi]
+        corner_idx = faces[ki]  # (F, 4)
+        uv = np.stack(
+            [u[parts_idx[:, None], corner_idx], v[parts_idx[:, None], corner_idx]], axis=-1
+        ).tolist()
+        cols = np.minimum(pcol[parts_idx] * shade[ki][:, None], 255).astype(int).tolist()
+        cut = straddle[parts_idx].tolist()
         pil = Image.fromarray(img)
         dr = ImageDraw.Draw(pil)
-        for p in range(len(vis)):
-            vp, up_, cp = vis[p], uv[p], cols[p]
-            for k in range(5):
-                if not vp[k]:
-                    continue
-                if cut[p]:
-                    pts = clip_near(cam[p, faces[k]], f, cx, cy)
-                    if len(pts) >= 3:
-                        dr.polygon(pts, fill=tuple(cp[k]))
-                else:
-                    dr.polygon([tuple(q) for q in up_[k]], fill=tuple(cp[k]))
+        for n in range(len(cut)):
+            if cut[n]:
+                p = parts_idx[n]
+                cam = np.stack([xc[p], yc[p], zc[p]], axis=-1)[corner_idx[n]]
+                pts = clip_near(cam, f, cx, cy)
+                if len(pts) >= 3:
+                    dr.polygon(pts, fill=tuple(cols[n]))
+            else:
+                dr.polygon([tuple(q) for q in uv[n]], fill=tuple(cols[n]))
         img[...] = np.asarray(pil)
 
     @staticmethod
