@@ -152,3 +152,19 @@ def test_scenarios_are_not_impossible(name):
         w.step(*d.command_with_objects(w.ego_state(), w.perceive()))
     assert w.outcome.state == "success", w.outcome.reason
     assert all(a.onset_s is not None for a in w.anomalies)
+
+
+def test_yaml_scenario_equals_its_toml_twin(tmp_path):
+    y = write(
+        tmp_path,
+        "name: t\nmap:\n  kind: urban\nagents:\n  - name: a\n    cls: car\n    lane: 0\n"
+        "    s_m: 30\n    behaviour: {kind: idm}\n",
+        ".yaml",
+    )
+    t = write(tmp_path, GOOD)
+    wy, wt = World.from_scenario(y, 5), World.from_scenario(t, 5)
+    assert wy.state_digest() == wt.state_digest()
+    for _ in range(20):
+        wy.step(3.0, 0.0)
+        wt.step(3.0, 0.0)
+    assert wy.state_digest() == wt.state_digest()
