@@ -79,7 +79,8 @@ class WorldNode:
         if metrics:
             reason = (
                 f"{out.reason}; commands ok={c.commands} stale={c.stale} "
-                f"malformed={c.malformed} watchdog={c.watchdog}"
+                f"malformed={c.malformed} watchdog={c.watchdog}; "
+                f"road departures={len(w.road_departures)}"
             )
         return EpisodeStatus(
             sim_time_s=w.time_s,
