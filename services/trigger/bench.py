@@ -120,7 +120,7 @@ def run_bench(
             for extra_s, tag in ((0.0, ""), (PAPER_MS / 1000.0, "_paper")):
                 eff = [(e.sim_time_s + e.latency_ms / 1000.0 + extra_s, e.filtered) for e in events]
                 samples = [mx.TriggerSample(t, f) for t, f in eff]
-                edge_delays = mx.trigger_delays(onsets, samples, end)
+                edges = mx.rising_edges(samples)
                 for o in onsets:
                     key = (spec.scenario, spec.seed, o.key)
                     row = next((r for r in rows if r["id"] == key), None)
@@ -129,7 +129,9 @@ def run_bench(
                         rows.append(row)
                     on = [t for t, f in eff if f and o.onset_s <= t <= o.onset_s + RECALL_WINDOW_S]
                     row["delay" + tag] = (on[0] - o.onset_s) if on else None
-                    row["edge_delay" + tag] = edge_delays.get(o.key)
+                    hi = (o.end_s if o.end_s is not None else end) + mx.TRIGGER_GRACE_S
+                    hit = [t for t in edges if o.onset_s <= t <= hi]
+                    row["edge_delay" + tag] = (hit[0] - o.onset_s) if hit else None
                 if not tag:
                     false_edges += sum(
                         1

@@ -195,7 +195,7 @@ def _stderr_console():
 
 def gate(
     out: Path = typer.Option(CHECKPOINTS / "compact.pt", help="checkpoint to write"),
-    train_per_scenario: int = typer.Option(16, help="training seeds per scenario"),
+    train_per_scenario: int = typer.Option(14, help="training seeds per scenario"),
     val_per_scenario: int = typer.Option(3, help="validation seeds per scenario"),
     keyframes_factor: int = typer.Option(3, help="keyframes gets this many times more seeds"),
     epochs: int = typer.Option(40),
