@@ -38,6 +38,9 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "strategy", "services.strategy.bench:bench_strategy"),
     ("", "scenario", "services.world.cli:app"),
     ("bench", "world", "services.world.bench:bench_world"),
+    ("", "run", "eamp.experiments.run:run"),
+    ("bench", "exp2", "eamp.experiments.bench:bench_exp2"),
+    ("bench", "exp3", "eamp.experiments.bench:bench_exp3"),
 ]
 
 

@@ -1,0 +1,7 @@
+"""Closed-loop experiments: ``eamp run`` (one episode) and ``eamp bench exp2/exp3``.
+
+Modules: :mod:`methods` (RDA/PCS/OCP/EAMP as configuration), :mod:`stack` (one namespaced
+stack of processes), :mod:`episode` (run and record one episode), :mod:`trace` (the JSONL
+trace), :mod:`plots` (figures), :mod:`bench` (parallel, resumable experiment runs).
+Nothing heavy is imported here, so ``eamp --help`` stays fast.
+"""

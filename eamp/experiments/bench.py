@@ -1,0 +1,571 @@
+"""``eamp bench exp2`` / ``exp3``: the paper's Experiments 2 and 3, parallel and resumable.
+
+Each worker process owns one namespaced stack (trigger, strategy, controller stay up across
+episodes; only the services whose settings change between methods are restarted) and runs
+episodes from a shared queue, ordered by method so restarts are rare. Every finished episode
+is one JSON file under ``<out>/episodes/``; a rerun skips the episodes whose file exists (with
+the same latency profile and mode), so an interrupted run resumes where it stopped.
+
+Aggregation (:func:`aggregate`): per (level, method) ``srate`` is the fraction of successful
+episodes (no collision, no timeout); ``ttc`` is the mean over trials of each episode's min TTC
+(an episode in which no agent ever came within the 5 s TTC horizon counts as the horizon, 5 s);
+``ftime``, ``tlen`` and ``svar`` are means over the successful episodes (a collision or a
+stagnation ends an episode early, which would otherwise look "fast").
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import typer
+
+LEVELS: dict[str, str] = {
+    "easy": "logistics-easy",
+    "medium": "logistics-medium",
+    "hard": "logistics-hard",
+}
+EXP2_METHODS = ("rda", "ocp", "pcs", "eamp")
+EXP3_SCENARIO = "highway-brake"
+EXP3_METHODS = ("ocp", "eamp")
+TTC_HORIZON_S = 5.0  # services.world.metrics.TTC_HORIZON_S (kept literal: no heavy import)
+METHOD_ORDER = {"rda": 0, "ocp": 1, "pcs": 2, "eamp": 3}
+
+
+@dataclass(frozen=True)
+class Task:
+    """One episode of an experiment."""
+
+    exp: str
+    group: str  # level (exp2) or "" (exp3)
+    scenario: str
+    method: str
+    seed: int
+    trace: bool = False  # record the JSONL trace (first trial of each cell, for the figures)
+    time_limit_s: float | None = None
+
+    @property
+    def key(self) -> str:
+        return f"{self.group + '-' if self.group else ''}{self.method}-s{self.seed}"
+
+
+def plan_exp2(
+    trials: int,
+    first_seed: int = 0,
+    methods: Sequence[str] = EXP2_METHODS,
+    levels: Sequence[str] = tuple(LEVELS),
+    time_limit_s: float | None = None,
+) -> list[Task]:
+    return [
+        Task("exp2", lv, LEVELS[lv], m, first_seed + i, i == 0, time_limit_s)
+        for lv in levels
+        for m in methods
+        for i in range(trials)
+    ]
+
+
+def plan_exp3(
+    trials: int,
+    first_seed: int = 0,
+    methods: Sequence[str] = EXP3_METHODS,
+    scenario: str = EXP3_SCENARIO,
+    time_limit_s: float | None = None,
+) -> list[Task]:
+    return [
+        Task("exp3", "", scenario, m, first_seed + i, i == 0, time_limit_s)
+        for m in methods
+        for i in range(trials)
+    ]
+
+
+# --- result files -------------------------------------------------------------------------
+def result_path(out: Path, task: Task) -> Path:
+    return out / "episodes" / f"{task.key}.json"
+
+
+def trace_path(out: Path, task: Task) -> Path:
+    return out / "traces" / f"{task.key}.jsonl"
+
+
+def load_result(out: Path, task: Task, latency_profile: str) -> dict[str, Any] | None:
+    """The stored result of ``task`` if it is complete and was run the same way."""
+    p = result_path(out, task)
+    try:
+        rec = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    ok = (
+        isinstance(rec, dict)
+        and rec.get("latency_profile") == latency_profile
+        and rec.get("mode") == "lockstep"
+        and rec.get("scenario_arg") == task.scenario
+        and rec.get("method") == task.method
+        and rec.get("seed") == task.seed
+        and rec.get("time_limit_s") == task.time_limit_s
+        and (not task.trace or trace_path(out, task).is_file())
+    )
+    return rec if ok else None
+
+
+def pending(tasks: Iterable[Task], out: Path, latency_profile: str) -> list[Task]:
+    return [t for t in tasks if load_result(out, t, latency_profile) is None]
+
+
+def write_result(out: Path, task: Task, summary: dict[str, Any]) -> Path:
+    p = result_path(out, task)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    rec = {**summary, **{f"task_{k}": v for k, v in asdict(task).items()}}
+    rec["scenario_arg"] = task.scenario
+    rec["time_limit_s"] = task.time_limit_s
+    tmp = p.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(rec, indent=1) + "\n")
+    tmp.replace(p)
+    return p
+
+
+# --- aggregation (pure) -------------------------------------------------------------------
+def _mean(xs: list[float]) -> float | None:
+    return sum(xs) / len(xs) if xs else None
+
+
+def aggregate(records: Sequence[dict[str, Any]], by_level: bool = True) -> list[dict[str, Any]]:
+    """Rows ``{level?, method, srate, ttc, ftime, tlen, svar, n, n_success}``."""
+    cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        cells.setdefault((r.get("task_group", "") if by_level else "", r["method"]), []).append(r)
+    rows = []
+    level_rank = {lv: i for i, lv in enumerate(LEVELS)}
+    for (level, method), rs in sorted(
+        cells.items(), key=lambda kv: (level_rank.get(kv[0][0], 9), METHOD_ORDER.get(kv[0][1], 9))
+    ):
+        ok = [r for r in rs if r["success"]]
+        ttcs = [TTC_HORIZON_S if r["min_ttc"] is None else float(r["min_ttc"]) for r in rs]
+        row: dict[str, Any] = {"level": level} if by_level else {}
+        row.update(
+            method=method,
+            srate=len(ok) / len(rs),
+            ttc=_mean(ttcs),
+            ftime=_mean([r["ftime"] for r in ok]),
+            tlen=_mean([r["tlen"] for r in ok]),
+            svar=_mean([r["svar"] for r in ok]),
+            n=len(rs),
+            n_success=len(ok),
+            collisions=sum(1 for r in rs if r["collision"]),
+            timeouts=sum(1 for r in rs if r["timeout"]),
+            triggers=_mean([float(r["triggers"]) for r in rs]),
+        )
+        rows.append(row)
+    return rows
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def markdown_table(rows: Sequence[dict[str, Any]], by_level: bool = True) -> str:
+    """A Markdown table like the paper's Table III (by level) or Table IV; best in bold."""
+    cols = [
+        ("srate", "SRate (%) ↑", max, lambda v: f"{100 * v:.0f}"),
+        ("ttc", "TTC (s) ↑", max, lambda v: f"{v:.2f}"),
+        ("ftime", "FTime (s) ↓", min, lambda v: f"{v:.2f}"),
+        ("tlen", "TLen (m) ↓", min, lambda v: f"{v:.2f}"),
+        ("svar", "SVar (m/s) ↓", min, lambda v: f"{v:.2f}"),
+    ]
+    if not by_level:
+        cols = [c for c in cols if c[0] != "ttc"]
+    head = (["Level"] if by_level else []) + ["Method"] + [c[1] for c in cols] + ["n"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r.get("level", ""), []).append(r)
+    for level, rs in groups.items():
+        best = {}
+        for key, _, pick, fmt in cols:
+            vals = [fmt(r[key]) for r in rs if r[key] is not None]
+            if vals:
+                best[key] = fmt(pick(r[key] for r in rs if r[key] is not None))
+        for i, r in enumerate(rs):
+            cells = ([level.capitalize() if i == 0 else ""] if by_level else []) + [
+                r["method"].upper()
+            ]
+            for key, _, _, fmt in cols:
+                if r[key] is None:
+                    cells.append("-")
+                    continue
+                s = fmt(r[key])
+                cells.append(f"**{s}**" if len(rs) > 1 and s == best.get(key) else s)
+            cells.append(str(r["n"]))
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- workers --------------------------------------------------------------------------------
+def _worker_main(
+    index: int,
+    endpoint: str,
+    out: str,
+    latency_profile: str,
+    tasks: Any,
+    results: Any,
+) -> None:
+    """Entry point of one worker process (spawned): run tasks until a None arrives."""
+    import asyncio
+
+    def on_term(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    holder: dict[str, Any] = {}
+    try:
+        asyncio.run(_worker(index, endpoint, Path(out), latency_profile, tasks, results, holder))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stack = holder.get("stack")
+        if stack is not None:
+            stack.close()
+
+
+async def _worker(
+    index: int,
+    endpoint: str,
+    out: Path,
+    latency_profile: str,
+    tasks: Any,
+    results: Any,
+    holder: dict[str, Any],
+) -> None:
+    import asyncio
+    import uuid
+
+    from eamp.experiments.episode import run_episode
+    from eamp.experiments.methods import get_method
+    from eamp.experiments.stack import Stack
+    from shared.bus import Bus
+    from shared.settings import ZenohSettings
+
+    ns = f"eamp/bench-w{index}-{uuid.uuid4().hex[:6]}"
+    log_dir = out / "logs" / f"worker{index}"
+    stack: Stack | None = None
+    zs = ZenohSettings(mode="client", connect=[endpoint], namespace=ns)
+    try:
+        async with Bus(zs, service="bench") as bus:
+            while True:
+                task: Task | None = await asyncio.to_thread(tasks.get)
+                if task is None:
+                    break
+                method = get_method(task.method)
+                try:
+                    t0 = time.monotonic()
+                    if stack is None:
+                        stack = Stack(endpoint, method, latency_profile, ns, log_dir)
+                        holder["stack"] = stack
+                        stack.start()
+                    else:
+                        stack.set_method(method)
+                    res, trace = await run_episode(
+                        stack,
+                        bus,
+                        task.scenario,
+                        task.seed,
+                        time_limit_s=task.time_limit_s,
+                        record=task.trace,
+                    )
+                    if task.trace:
+                        p = trace.write_jsonl(trace_path(out, task))
+                        res = res.model_copy(update={"trace": str(p)})
+                    summary = res.summary()
+                    summary["wall_with_setup_s"] = round(time.monotonic() - t0, 2)
+                    write_result(out, task, summary)
+                    results.put(("ok", index, task, summary))
+                except Exception as exc:  # one bad episode must not stop the experiment
+                    results.put(("error", index, task, f"{type(exc).__name__}: {exc}"))
+                    if stack is not None:
+                        stack.close()
+                        stack = None
+    finally:
+        if stack is not None:
+            stack.close()
+        results.put(("done", index, None, None))
+
+
+def run_tasks(
+    tasks: Sequence[Task],
+    out: Path,
+    workers: int = 2,
+    latency_profile: str = "paper",
+    show_progress: bool = True,
+    title: str = "episodes",
+) -> dict[str, Any]:
+    """Run ``tasks`` on ``workers`` parallel stacks; returns timing and error figures."""
+    import multiprocessing as mp
+    import queue
+
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from eamp.experiments.stack import Router
+
+    out.mkdir(parents=True, exist_ok=True)
+    todo = sorted(tasks, key=lambda t: (METHOD_ORDER.get(t.method, 9), t.group, t.seed))
+    stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
+    if not todo:
+        return stats
+    workers = max(1, min(workers, len(todo)))
+    ctx = mp.get_context("spawn")
+    q_tasks: Any = ctx.Queue()
+    q_results: Any = ctx.Queue()
+    for t in todo:
+        q_tasks.put(t)
+    for _ in range(workers):
+        q_tasks.put(None)
+    router = Router(out / "logs")
+    procs = []
+    console = Console(stderr=True)
+    t0 = time.monotonic()
+    try:
+        for i in range(workers):
+            p = ctx.Process(
+                target=_worker_main,
+                args=(i, router.endpoint, str(out), latency_profile, q_tasks, q_results),
+            )
+            p.start()
+            procs.append(p)
+        done_workers = 0
+        with Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[last]}"),
+            console=console,
+            disable=not show_progress,
+        ) as bar:
+            pid = bar.add_task(title, total=len(todo), last="")
+            while done_workers < workers:
+                try:
+                    kind, _idx, task, payload = q_results.get(timeout=1.0)
+                except queue.Empty:
+                    if all(not p.is_alive() for p in procs):
+                        break
+                    continue
+                if kind == "done":
+                    done_workers += 1
+                    continue
+                if kind == "ok":
+                    stats["ran"] += 1
+                    stats["episode_wall_s"].append(payload["wall_s"])
+                    stats["ticks"].append(payload["ticks"])
+                    last = f"{task.key}: {payload['state']} ({payload['wall_s']:.0f} s)"
+                else:
+                    stats["errors"].append({"task": task.key, "error": payload})
+                    last = f"[red]{task.key}: {payload}[/red]"
+                    console.print(f"[red]episode {task.key} failed:[/red] {payload}")
+                bar.update(pid, advance=1, last=last)
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()  # SIGTERM: the worker stops its stack
+        for p in procs:
+            p.join(15)
+            if p.is_alive():
+                p.kill()
+                p.join()
+        router.close()
+    stats["wall_s"] = time.monotonic() - t0
+    return stats
+
+
+# --- experiments ---------------------------------------------------------------------------
+def _check(methods: Sequence[str], latency_profile: str) -> None:
+    from eamp.experiments.methods import check_latency_profile, check_models, get_method
+
+    check_latency_profile(latency_profile)
+    for m in methods:
+        check_models(get_method(m))
+
+
+def run_experiment(
+    exp: str,
+    tasks: list[Task],
+    out: Path,
+    workers: int,
+    latency_profile: str,
+    show_progress: bool = True,
+) -> dict[str, Any]:
+    """Run what is missing, aggregate everything planned, write table/rows/plots."""
+    from eamp.experiments import plots
+    from eamp.experiments.trace import load_trace
+
+    todo = pending(tasks, out, latency_profile)
+    stats = run_tasks(todo, out, workers, latency_profile, show_progress, title=exp)
+    records = [r for t in tasks if (r := load_result(out, t, latency_profile)) is not None]
+    by_level = exp == "exp2"
+    rows = aggregate(records, by_level=by_level)
+    md = markdown_table(rows, by_level=by_level)
+    (out / "table.md").write_text(md)
+    (out / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
+    figures = []
+    if rows:
+        figures.append(
+            str((plots.plot_exp2 if by_level else plots.plot_exp3)(rows, out / f"{exp}.png"))
+        )
+    # the qualitative figures: first trial of each cell, methods side by side
+    groups = sorted({t.group for t in tasks})
+    for g in groups:
+        cell = [t for t in tasks if t.group == g and t.trace]
+        cell.sort(key=lambda t: METHOD_ORDER.get(t.method, 9))
+        traces = [load_trace(trace_path(out, t)) for t in cell if trace_path(out, t).is_file()]
+        if traces:
+            name = "fig7.png" if exp == "exp3" else f"traj-{g}.png"
+            figures.append(str(plots.plot_fig7(traces, out / name)))
+    walls = stats["episode_wall_s"]
+    ticks = stats["ticks"]
+    return {
+        "experiment": exp,
+        "latency_profile": latency_profile,
+        "rows": rows,
+        "episodes_planned": len(tasks),
+        "episodes_run_now": stats["ran"],
+        "episodes_resumed": len(tasks) - len(todo),
+        "episodes_missing": len(tasks) - len(records),
+        "errors": stats["errors"],
+        "wall_s": round(stats.get("wall_s", 0.0), 1),
+        "episode_wall_mean_s": round(sum(walls) / len(walls), 2) if walls else None,
+        "ms_per_tick": round(1000 * sum(walls) / sum(ticks), 2) if ticks else None,
+        "table_md": str(out / "table.md"),
+        "figures": figures,
+        "out": str(out),
+    }
+
+
+def _print(report: dict[str, Any], json_out: bool) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    if json_out:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    rows = report["rows"]
+    t = Table(title=f"{report['experiment']} ({report['latency_profile']} latency profile)")
+    keys = [
+        k
+        for k in ("level", "method", "srate", "ttc", "ftime", "tlen", "svar", "n")
+        if rows and k in rows[0]
+    ]
+    for k in keys:
+        t.add_column(k, justify="left" if k in ("level", "method") else "right")
+    for r in rows:
+        t.add_row(*[_fmt(r[k], 3) for k in keys])
+    c = Console()
+    c.print(t)
+    c.print(
+        f"{report['episodes_run_now']} episodes run now, {report['episodes_resumed']} resumed, "
+        f"{report['episodes_missing']} missing, {len(report['errors'])} errors; "
+        f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
+        f"{report['ms_per_tick']} ms per tick"
+    )
+    c.print(f"table: {report['table_md']}")
+    for f in report["figures"]:
+        c.print(f"figure: {f}")
+
+
+def _guard(fn):
+    """Clear errors for missing models / bad options; Ctrl-C stops every process cleanly."""
+    from rich.console import Console
+
+    from eamp.experiments.methods import MissingModelError, UnknownMethodError
+
+    err = Console(stderr=True)
+    try:
+        return fn()
+    except (MissingModelError, UnknownMethodError, ValueError) as exc:
+        err.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted; finished episodes are kept (rerun to resume)[/yellow]")
+        raise typer.Exit(130) from None
+
+
+def _methods(csv: str | None, default: Sequence[str]) -> list[str]:
+    return [m.strip().lower() for m in csv.split(",") if m.strip()] if csv else list(default)
+
+
+def bench_exp2(
+    trials: int = typer.Option(20, min=1, help="trials (seeds) per level and method"),
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    workers: int = typer.Option(2, min=1, help="parallel stacks"),
+    out: Path = typer.Option(Path("runs/exp2"), help="results directory (resumable)"),
+    latency_profile: str = typer.Option("paper", help="paper | measured"),
+    first_seed: int = typer.Option(0, help="seed of the first trial"),
+    methods: str = typer.Option(None, help="comma-separated subset of rda,ocp,pcs,eamp"),
+    levels: str = typer.Option(None, help="comma-separated subset of easy,medium,hard"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
+) -> None:
+    """Experiment 2 (Table III): logistics easy/medium/hard x RDA, OCP, PCS, EAMP."""
+    ms = _methods(methods, EXP2_METHODS)
+    lv = _methods(levels, tuple(LEVELS))
+
+    def go() -> dict[str, Any]:
+        bad = sorted(set(lv) - set(LEVELS))
+        if bad:
+            raise ValueError(f"unknown level(s) {bad}; known: {', '.join(LEVELS)}")
+        _check(ms, latency_profile)
+        tasks = plan_exp2(trials, first_seed, ms, lv)
+        return run_experiment("exp2", tasks, out, workers, latency_profile, progress)
+
+    _print(_guard(go), json_out)
+
+
+def bench_exp3(
+    trials: int = typer.Option(20, min=1, help="trials (seeds) per method"),
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    workers: int = typer.Option(2, min=1, help="parallel stacks"),
+    out: Path = typer.Option(Path("runs/exp3"), help="results directory (resumable)"),
+    latency_profile: str = typer.Option("paper", help="paper | measured"),
+    first_seed: int = typer.Option(0, help="seed of the first trial"),
+    methods: str = typer.Option(None, help="comma-separated subset of ocp,eamp"),
+    scenario: str = typer.Option(EXP3_SCENARIO, help="scenario name or file"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
+) -> None:
+    """Experiment 3 (Table IV, Fig. 7): highway-brake x OCP, EAMP."""
+    ms = _methods(methods, EXP3_METHODS)
+
+    def go() -> dict[str, Any]:
+        _check(ms, latency_profile)
+        tasks = plan_exp3(trials, first_seed, ms, scenario)
+        return run_experiment("exp3", tasks, out, workers, latency_profile, progress)
+
+    _print(_guard(go), json_out)
+
+
+__all__ = [
+    "LEVELS",
+    "Task",
+    "aggregate",
+    "markdown_table",
+    "pending",
+    "plan_exp2",
+    "plan_exp3",
+    "run_experiment",
+    "run_tasks",
+]

@@ -1,0 +1,257 @@
+"""Run one episode on a running :class:`~eamp.experiments.stack.Stack` and record its trace.
+
+The runner is a passive listener on the bus (never a lockstep participant): it subscribes to
+every topic before the world starts, starts the world process, waits for the world's final
+``EpisodeStatus`` (watching that the processes stay alive and a wall-clock limit), then waits
+briefly for the last in-flight messages and returns the metrics with the :class:`Trace`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+
+from eamp.experiments.stack import LONG_LIVED, Stack, StackError
+from eamp.experiments.trace import Trace
+from shared.bus import Bus
+from shared.messages import (
+    ControlCommand,
+    EgoState,
+    EpisodeMetrics,
+    EpisodeStatus,
+    ObjectList,
+    Route,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+
+BIG = 1 << 20  # queue depth of the recorder's subscriptions: it never drops a tick
+
+
+class EpisodeResult(BaseModel):
+    """One finished episode: what ran, how it ended, its metrics."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scenario: str
+    seed: int
+    method: str
+    latency_profile: str
+    mode: str
+    episode_id: str
+    state: str
+    reason: str
+    metrics: EpisodeMetrics
+    ticks: int
+    wall_s: float
+    trace: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """The ``eamp run --json`` object (metric names as in the paper's tables)."""
+        m = self.metrics
+        return {
+            "scenario": self.scenario,
+            "method": self.method,
+            "seed": self.seed,
+            "mode": self.mode,
+            "latency_profile": self.latency_profile,
+            "state": self.state,
+            "reason": self.reason,
+            "success": m.success,
+            "collision": m.collision,
+            "timeout": m.timeout,
+            "min_ttc": m.min_ttc_s,
+            "ftime": m.ftime_s,
+            "tlen": m.tlen_m,
+            "svar": m.svar_mps,
+            "triggers": m.triggers,
+            "strategies": m.strategies,
+            "min_distance": m.min_distance_m,
+            "trigger_delays": m.trigger_delays_s,
+            "false_triggers_per_min": m.false_triggers_per_min,
+            "watchdog_stops": m.watchdog_stops,
+            "ticks": self.ticks,
+            "wall_s": round(self.wall_s, 2),
+            "trace": self.trace,
+        }
+
+
+def deterministic_metrics(summary: dict[str, Any]) -> dict[str, Any]:
+    """The part of a summary that must repeat exactly in lockstep (drops wall time, paths)."""
+    return {k: v for k, v in summary.items() if k not in ("wall_s", "trace")}
+
+
+class TraceRecorder:
+    """Subscribes to every topic of a namespace and fills a :class:`Trace`."""
+
+    def __init__(self, bus: Bus, episode_id: str, full: bool = True) -> None:
+        self.bus = bus
+        self.episode_id = episode_id
+        self.trace = Trace()
+        self.final: EpisodeStatus | None = None
+        self._final_evt = asyncio.Event()
+        self._changed = asyncio.Event()
+        k = bus.keys
+        t = self.trace
+        feeds: list[tuple[str, type, Callable[[Any], None]]] = [
+            (k.tick, WorldTick, lambda m: t.ticks.__setitem__(m.tick, m)),
+            (k.ego, EgoState, lambda m: t.egos.__setitem__(m.tick, m)),
+            (k.command, ControlCommand, lambda m: t.commands.__setitem__(m.tick, m)),
+            (k.objects, ObjectList, lambda m: t.objects.__setitem__(m.tick, m)),
+            (k.trigger, TriggerEvent, t.triggers.append),
+            (k.decision, StrategyDecision, t.decisions.append),
+            (k.route, Route, self._on_route),
+            (k.episode, EpisodeStatus, self._on_status),
+        ]
+        if not full:  # metrics only: the world's final status carries them
+            feeds = feeds[-1:]
+        self.full = full
+        self._tasks = [
+            asyncio.create_task(self._pump(bus.subscribe(key, model, "queue", BIG), sink))
+            for key, model, sink in feeds
+        ]
+
+    async def _pump(self, sub: Any, sink: Callable[[Any], None]) -> None:
+        async for msg in sub:
+            sink(msg)
+            self._changed.set()
+
+    def _on_route(self, r: Route) -> None:
+        if self.trace.route is None:
+            self.trace.route = r
+
+    def _on_status(self, s: EpisodeStatus) -> None:
+        if s.episode_id != self.episode_id:
+            return
+        if s.state != "running":
+            self.final = s
+            self.trace.status = s
+            self._final_evt.set()
+
+    async def wait_final(self, timeout_s: float) -> EpisodeStatus | None:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._final_evt.wait(), timeout_s)
+        return self.final
+
+    async def settle(self, last_tick: int, timeout_s: float = 2.0) -> None:
+        """Wait until the commands up to ``last_tick`` are in (they are in flight)."""
+        deadline = time.monotonic() + timeout_s
+        t = self.trace
+        while self.full and time.monotonic() < deadline:
+            if all(k in t.commands and k in t.egos for k in range(last_tick + 1)):
+                return
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), 0.1)
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+
+async def wait_alive(
+    bus: Bus, stack: Stack, services: tuple[str, ...] = LONG_LIVED, timeout_s: float = 180.0
+) -> float:
+    """Wait until ``services`` show their liveliness tokens; returns the wall seconds waited."""
+    t0 = time.monotonic()
+    want = set(services)
+    while True:
+        stack.check_alive()
+        seen = await bus.alive_services(timeout_s=0.5)
+        if want <= seen:
+            return time.monotonic() - t0
+        if time.monotonic() - t0 > timeout_s:
+            raise StackError(
+                f"services {sorted(want - seen)} did not come up within {timeout_s:.0f} s "
+                f"(logs in {stack.log_dir})"
+            )
+        await asyncio.sleep(0.1)
+
+
+def new_episode_id(scenario: str, seed: int, method: str) -> str:
+    """Unique per run, so long-lived services reset even when the same seed repeats."""
+    return f"{scenario}-s{seed}-{method}-{uuid.uuid4().hex[:8]}"
+
+
+async def run_episode(
+    stack: Stack,
+    bus: Bus,
+    scenario: str,
+    seed: int,
+    *,
+    mode: str = "lockstep",
+    time_limit_s: float | None = None,
+    wall_timeout_s: float = 900.0,
+    world_env: dict[str, str] | None = None,
+    during: Callable[[Trace], Any] | None = None,
+    record: bool = True,
+) -> tuple[EpisodeResult, Trace]:
+    """Start the world for one episode, wait for its end, return (result, trace).
+
+    ``during`` (tests: fault injection) is called about every 50 ms of wall time with the trace
+    so far while the episode runs. With ``record=False`` only the final status is heard
+    (the trace is then empty apart from it): cheaper, for experiment episodes without figures.
+    """
+    episode_id = new_episode_id(scenario, seed, stack.method.name)
+    rec = TraceRecorder(bus, episode_id, full=record)
+    t0 = time.monotonic()
+    try:
+        await wait_alive(bus, stack)
+        world = stack.start_world(
+            scenario, seed, episode_id, mode, time_limit_s, extra_env=world_env
+        )
+        final = None
+        while final is None:
+            final = await rec.wait_final(0.05)
+            if final is not None:
+                break
+            if during is not None:
+                during(rec.trace)
+            if world.poll() is not None:
+                final = await rec.wait_final(1.0)  # the status may still be in flight
+                if final is None:
+                    raise StackError(
+                        f"the world exited with code {world.returncode} before the episode "
+                        f"ended (log: {stack.log_dir})"
+                    )
+            if time.monotonic() - t0 > wall_timeout_s:
+                raise StackError(f"episode {episode_id} did not end within {wall_timeout_s:.0f} s")
+        await rec.settle(final.tick - 1)
+        with contextlib.suppress(Exception):
+            await asyncio.to_thread(world.wait, 10.0)
+    finally:
+        await rec.close()
+    wall = time.monotonic() - t0
+    trace = rec.trace
+    trace.meta = {
+        "scenario": scenario,
+        "seed": seed,
+        "method": stack.method.name,
+        "latency_profile": stack.latency_profile,
+        "mode": mode,
+        "episode_id": episode_id,
+        "namespace": stack.namespace,
+    }
+    assert final.metrics is not None, "the final EpisodeStatus carries metrics"
+    result = EpisodeResult(
+        scenario=final.scenario,
+        seed=seed,
+        method=stack.method.name,
+        latency_profile=stack.latency_profile,
+        mode=mode,
+        episode_id=episode_id,
+        state=final.state,
+        reason=final.reason,
+        metrics=final.metrics,
+        ticks=final.tick,
+        wall_s=wall,
+    )
+    return result, trace

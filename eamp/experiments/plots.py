@@ -1,0 +1,254 @@
+"""Figures from traces and experiment rows (matplotlib, Agg, imported inside functions).
+
+- :func:`plot_bev`: bird's-eye view of the road corridor, the ego path (coloured by speed),
+  the tracks of the perceived agents and boxes at the trigger edges;
+- :func:`plot_speed`: the speed profile with the trigger and the active-strategy bars over
+  time (the paper's Fig. 7 bottom row);
+- :func:`plot_fig7`: both for several methods side by side (Fig. 7 / Fig. 9 comparisons);
+- :func:`plot_exp2` / :func:`plot_exp3`: grouped bars of the experiment tables.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from eamp.experiments.trace import TraceFile
+
+STRATEGY_COLOURS = {
+    "cruise": "#4c72b0",
+    "follow": "#55a868",
+    "yield": "#dd8452",
+    "nudge": "#8172b3",
+    "overtake": "#937860",
+    "stop": "#c44e52",
+}
+CLASS_COLOURS = {
+    "car": "#1f77b4",
+    "two_wheeler": "#9467bd",
+    "pedestrian": "#2ca02c",
+    "unknown": "#ff7f0e",
+}
+METHOD_COLOURS = {"rda": "#7f7f7f", "ocp": "#1f77b4", "pcs": "#2ca02c", "eamp": "#d62728"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _spans(ts: Sequence[float], on: Sequence[Any], dt: float) -> list[tuple[float, float, Any]]:
+    """Merge consecutive ticks with the same truthy value into (start, width, value)."""
+    out: list[tuple[float, float, Any]] = []
+    start = None
+    cur = None
+    for t, v in zip(ts, on, strict=True):
+        if v != cur:
+            if cur and start is not None:
+                out.append((start, t - start, cur))
+            start, cur = t, v
+    if cur and start is not None and ts:
+        out.append((start, ts[-1] + dt - start, cur))
+    return out
+
+
+def _edges(trace: TraceFile) -> list[float]:
+    """Effective times of the rising edges of the filtered trigger bit."""
+    out, prev = [], False
+    for ev in sorted(trace.triggers, key=lambda e: e["effective_s"]):
+        if ev["filtered"] and not prev:
+            out.append(ev["effective_s"])
+        prev = ev["filtered"]
+    return out
+
+
+def _title(trace: TraceFile) -> str:
+    m = trace.meta
+    st = trace.status or {}
+    return f"{m.get('method', '?').upper()} on {m.get('scenario')} seed {m.get('seed')}: " + str(
+        st.get("state", "?")
+    )
+
+
+def draw_bev(ax: Any, trace: TraceFile) -> None:
+    import numpy as np
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Polygon
+
+    if trace.route is not None:
+        pts = np.asarray(trace.route["points"], dtype=float)
+        xy = pts[:, :2]
+        d = np.gradient(xy, axis=0)
+        n = np.stack([-d[:, 1], d[:, 0]], axis=1)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+        left = xy + n * pts[:, 2:3]
+        right = xy - n * pts[:, 3:4]
+        ax.add_patch(
+            Polygon(np.vstack([left, right[::-1]]), closed=True, fc="#e8e8e8", ec="#999999")
+        )
+        ax.plot(xy[:, 0], xy[:, 1], ls="--", lw=0.8, c="#777777", label="route")
+    tracks: dict[int, list[tuple[float, float, str]]] = {}
+    for tk in trace.ticks:
+        for o in tk["objects"]:
+            tracks.setdefault(o[0], []).append((o[2], o[3], o[1]))
+    for pts_ in tracks.values():
+        arr = np.asarray([(p[0], p[1]) for p in pts_])
+        ax.plot(arr[:, 0], arr[:, 1], lw=0.8, alpha=0.6, c=CLASS_COLOURS.get(pts_[0][2], "k"))
+    ego = [
+        (t["ego"]["x_m"], t["ego"]["y_m"], t["ego"]["speed_mps"]) for t in trace.ticks if t["ego"]
+    ]
+    if len(ego) >= 2:
+        e = np.asarray(ego)
+        segs = np.stack([e[:-1, :2], e[1:, :2]], axis=1)
+        lc = LineCollection(segs, cmap="viridis", lw=2.5)
+        lc.set_array(e[:-1, 2])
+        ax.add_collection(lc)
+        ax.figure.colorbar(lc, ax=ax, label="ego speed (m/s)", fraction=0.02, pad=0.01, shrink=0.8)
+    # agent and ego boxes at each trigger edge
+    by_t = {round(t["t_s"], 3): t for t in trace.ticks}
+    times = sorted(by_t)
+    for te in _edges(trace):
+        if not times:
+            break
+        tk = by_t[min(times, key=lambda x: abs(x - te))]
+        for o in tk["objects"]:
+            _box(ax, o[2], o[3], o[4], o[5], o[6], CLASS_COLOURS.get(o[1], "k"))
+        if tk["ego"]:
+            g = tk["ego"]
+            _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], 1.6, 0.9, "#d62728")
+            ax.annotate(f"trigger t={te:.1f}s", (g["x_m"], g["y_m"]), fontsize=7, color="#d62728")
+    for cls, c in CLASS_COLOURS.items():
+        ax.plot([], [], c=c, label=cls)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(_title(trace), fontsize=9)
+
+
+def _box(ax: Any, x: float, y: float, yaw: float, length: float, width: float, c: str) -> None:
+    from matplotlib.patches import Polygon
+
+    cs, sn = math.cos(yaw), math.sin(yaw)
+    hl, hw = length / 2, width / 2
+    corners = [
+        (x + cs * lx - sn * ly, y + sn * lx + cs * ly)
+        for lx, ly in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))
+    ]
+    ax.add_patch(Polygon(corners, closed=True, fc=c, ec="k", lw=0.4, alpha=0.7))
+
+
+def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
+    ts = [t["t_s"] for t in trace.ticks if t["ego"]]
+    v = [t["ego"]["speed_mps"] for t in trace.ticks if t["ego"]]
+    ax.plot(ts, v, c="k", lw=1.2, label="ego speed")
+    cmd = [(t["t_s"], t["cmd"]["speed_mps"]) for t in trace.ticks if t["cmd"]]
+    if cmd:
+        ax.plot([c[0] for c in cmd], [c[1] for c in cmd], c="#888888", lw=0.7, label="command")
+    ax.set_ylabel("speed (m/s)")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(_title(trace), fontsize=9)
+    all_t = [t["t_s"] for t in trace.ticks]
+    dt = (all_t[1] - all_t[0]) if len(all_t) > 1 else 0.05
+    trig = _spans(all_t, [t["trigger_filtered"] for t in trace.ticks], dt)
+    bars.broken_barh([(s, w) for s, w, _ in trig], (1.1, 0.8), fc="#d62728")
+    for s, w, name in _spans(all_t, [t["strategy"] for t in trace.ticks], dt):
+        bars.broken_barh([(s, w)], (0.1, 0.8), fc=STRATEGY_COLOURS.get(name, "k"))
+    from matplotlib.patches import Patch
+
+    handles = [Patch(fc="#d62728", label="trigger (filtered)")] + [
+        Patch(fc=c, label=name) for name, c in STRATEGY_COLOURS.items()
+    ]
+    bars.set_yticks([0.5, 1.5], ["strategy", "trigger"])
+    bars.set_ylim(0, 2)
+    bars.set_xlabel("sim time (s)")
+    bars.legend(handles=handles, fontsize=6, ncol=7, loc="lower center", bbox_to_anchor=(0.5, 1.0))
+    if all_t:
+        ax.set_xlim(0, all_t[-1] + dt)
+        bars.set_xlim(0, all_t[-1] + dt)
+
+
+def plot_bev(trace: TraceFile, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(12, 4.5))
+    draw_bev(ax, trace)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_speed(trace: TraceFile, path: Path) -> Path:
+    plt = _plt()
+    fig, (ax, bars) = plt.subplots(
+        2, 1, figsize=(9, 4.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+    )
+    draw_speed(ax, bars, trace)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
+    """Methods side by side: BEV on top, speed profile with trigger/strategy bars below."""
+    plt = _plt()
+    n = len(traces)
+    fig = plt.figure(figsize=(6.5 * n, 8.5))
+    gs = fig.add_gridspec(3, n, height_ratios=[3, 2, 0.8])
+    for i, tr in enumerate(traces):
+        draw_bev(fig.add_subplot(gs[0, i]), tr)
+        ax = fig.add_subplot(gs[1, i])
+        draw_speed(ax, fig.add_subplot(gs[2, i], sharex=ax), tr)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _grouped(rows: Sequence[dict[str, Any]], group_key: str | None, metrics: list[str], path: Path):
+    plt = _plt()
+    groups = sorted({r[group_key] for r in rows}, key=_level_order) if group_key else [""]
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.4))
+    axes = axes if len(metrics) > 1 else [axes]
+    w = 0.8 / max(len(methods), 1)
+    for ax, metric in zip(axes, metrics, strict=True):
+        for j, meth in enumerate(methods):
+            xs, ys = [], []
+            for gi, g in enumerate(groups):
+                for r in rows:
+                    if r["method"] == meth and (not group_key or r[group_key] == g):
+                        val = r.get(metric)
+                        if val is not None:
+                            xs.append(gi + (j - (len(methods) - 1) / 2) * w)
+                            ys.append(val)
+            ax.bar(xs, ys, w, label=meth.upper(), color=METHOD_COLOURS.get(meth))
+        ax.set_xticks(range(len(groups)), [str(g) for g in groups])
+        ax.set_title(metric)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _level_order(level: str) -> int:
+    order = ["easy", "medium", "hard"]
+    return order.index(level) if level in order else len(order)
+
+
+def plot_exp2(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    return _grouped(rows, "level", ["srate", "ttc", "ftime", "tlen", "svar"], path)
+
+
+def plot_exp3(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    return _grouped(rows, None, ["srate", "ftime", "tlen", "svar"], path)

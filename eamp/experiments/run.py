@@ -1,0 +1,184 @@
+"""``eamp run``: one episode of the whole stack over Zenoh, then metrics, trace and plots."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from eamp.experiments.methods import METHODS
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into the same clean shutdown path as Ctrl-C."""
+
+
+def _on_sigterm(*_: object) -> None:
+    raise _Terminated()
+
+
+def run_once(
+    scenario: str,
+    method_name: str,
+    seed: int,
+    *,
+    mode: str = "lockstep",
+    latency_profile: str = "paper",
+    out: Path | None = None,
+    time_limit_s: float | None = None,
+    plots: bool = True,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Start router + stack, run one episode, stop everything; returns the summary dict.
+
+    Raises MissingModelError / UnknownMethodError / ScenarioError before starting anything.
+    """
+    import asyncio
+
+    from eamp.experiments.episode import run_episode, wait_alive
+    from eamp.experiments.methods import check_latency_profile, check_models, get_method
+    from eamp.experiments.stack import Router, Stack
+    from services.world.scenarios import load_scenario
+    from shared.bus import Bus
+    from shared.settings import ZenohSettings
+
+    say = log or (lambda msg: None)
+    method = get_method(method_name)
+    check_latency_profile(latency_profile)
+    if mode not in ("lockstep", "realtime"):
+        raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
+    sc = load_scenario(scenario)
+    check_models(method)
+    out = out or Path("runs") / f"{sc.name}-{method.name}-s{seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    for old in logs.glob("*.log"):
+        old.unlink()
+    t0 = time.monotonic()
+    router = Router(logs)
+    stack = Stack(router.endpoint, method, latency_profile, log_dir=logs)
+    try:
+        stack.start()
+
+        async def episode():
+            zs = ZenohSettings(mode="client", connect=[router.endpoint], namespace=stack.namespace)
+            async with Bus(zs, service="runner") as bus:
+                up = await wait_alive(bus, stack)
+                say(f"stack up in {time.monotonic() - t0:.1f} s ({up:.1f} s waiting)")
+                return await run_episode(
+                    stack, bus, scenario, seed, mode=mode, time_limit_s=time_limit_s
+                )
+
+        result, trace = asyncio.run(episode())
+    finally:
+        stack.close()
+        router.close()
+    trace_path = trace.write_jsonl(out / "trace.jsonl")
+    result = result.model_copy(update={"trace": str(trace_path)})
+    (out / "metrics.json").write_text(json.dumps(result.model_dump(mode="json"), indent=2) + "\n")
+    summary = result.summary()
+    if plots:
+        from eamp.experiments.plots import plot_bev, plot_speed
+        from eamp.experiments.trace import load_trace
+
+        tf = load_trace(trace_path)
+        summary["plots"] = [
+            str(plot_bev(tf, out / "bev.png")),
+            str(plot_speed(tf, out / "speed.png")),
+        ]
+    summary["out"] = str(out)
+    return summary
+
+
+def _table(summary: dict[str, Any]):
+    from rich.table import Table
+
+    t = Table(
+        title=f"{summary['method'].upper()} on {summary['scenario']} (seed {summary['seed']})"
+    )
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3f}"
+        return "-" if v is None else str(v)
+
+    for key in (
+        "state",
+        "success",
+        "collision",
+        "timeout",
+        "min_ttc",
+        "ftime",
+        "tlen",
+        "svar",
+        "triggers",
+        "strategies",
+        "watchdog_stops",
+        "ticks",
+        "wall_s",
+    ):
+        t.add_row(key, fmt(summary[key]))
+    return t
+
+
+def run(
+    scenario: str = typer.Option(..., help="scenario name (eamp scenario list) or file path"),
+    method: str = typer.Option("eamp", help=f"one of {', '.join(METHODS)}"),
+    seed: int = typer.Option(0, help="scenario seed"),
+    mode: str = typer.Option("lockstep", help="lockstep (deterministic) | realtime"),
+    latency_profile: str = typer.Option(
+        "paper", help="paper (fixed model latencies: deterministic) | measured"
+    ),
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    out: Path = typer.Option(None, help="output dir (default runs/<scenario>-<method>-s<seed>)"),
+    time_limit_s: float = typer.Option(None, help="override the scenario's time limit (sim s)"),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="write bev.png and speed.png"),
+) -> None:
+    """Run one episode of the whole stack (router, world, trigger, strategy, controller as
+    separate processes over Zenoh), then print the metrics; trace and plots go to --out."""
+    from rich.console import Console
+
+    from eamp.experiments.methods import MissingModelError, UnknownMethodError
+    from eamp.experiments.stack import StackError
+    from services.world.scenarios import ScenarioError
+
+    err = Console(stderr=True)
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        summary = run_once(
+            scenario,
+            method,
+            seed,
+            mode=mode,
+            latency_profile=latency_profile,
+            out=out,
+            time_limit_s=time_limit_s,
+            plots=plots,
+            log=lambda m: err.print(f"[dim]{m}[/dim]"),
+        )
+    except (MissingModelError, UnknownMethodError, ScenarioError, ValueError) as exc:
+        err.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    except StackError as exc:
+        err.print(f"[red]stack failed:[/red] {exc}")
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted: every process of the stack was stopped[/yellow]")
+        raise typer.Exit(130) from None
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if json_out:
+        sys.stdout.write(json.dumps(summary) + "\n")
+        return
+    Console().print(_table(summary))
+    where = summary.get("plots") or []
+    typer.echo(f"trace: {summary['trace']}")
+    for p in where:
+        typer.echo(f"plot:  {p}")

@@ -1,0 +1,241 @@
+"""One namespaced EAMP stack as separate processes: router, trigger, strategy, controller.
+
+The three long-lived services stay up across episodes (they reset their per-episode state
+when a new ``episode_id`` appears); the world is one process per episode, because one world
+process runs exactly one episode. Every child is started with ``PR_SET_PDEATHSIG`` (Linux),
+so it receives SIGTERM if this process dies, even by SIGKILL, and :meth:`Stack.close` stops
+everything (SIGTERM, then SIGKILL) on normal exit, Ctrl-C or an exception.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Mapping
+from pathlib import Path
+from typing import IO
+
+from eamp.experiments.methods import Method, service_env
+from eamp.launch import stack_env, stop_all
+
+LONG_LIVED = ("trigger", "strategy", "controller")
+
+
+class StackError(RuntimeError):
+    """A process of the stack could not start or died; the message names it and its log."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def spawn(
+    args: list[str], env: Mapping[str, str], log_path: Path | None
+) -> subprocess.Popen[bytes]:
+    """Start ``args`` with ``env``; output goes to ``log_path`` (appended) or is discarded."""
+    out: IO[bytes] | int = subprocess.DEVNULL
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        out = open(log_path, "ab")  # noqa: SIM115 (closed right after Popen; the child keeps it)
+    try:
+        return subprocess.Popen(
+            args,
+            env=dict(env),
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
+    finally:
+        if not isinstance(out, int):
+            out.close()
+
+
+def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen[bytes] | None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise StackError(f"the Zenoh router exited with code {proc.returncode}")
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise StackError(f"the Zenoh router did not listen on port {port} within {timeout_s:.0f} s")
+
+
+class Router:
+    """A Zenoh router process on a free loopback port (``eamp router``)."""
+
+    def __init__(self, log_dir: Path | None = None, timeout_s: float = 30.0) -> None:
+        port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        log = None if log_dir is None else log_dir / "router.log"
+        self.proc = spawn(
+            [sys.executable, "-m", "eamp", "router", "--listen", self.endpoint], os.environ, log
+        )
+        try:
+            wait_for_port(port, timeout_s, self.proc)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        stop_all({"router": self.proc}, timeout_s=3.0)
+
+    def __enter__(self) -> Router:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Stack:
+    """Trigger, strategy and controller of one method in namespace ``namespace``.
+
+    ``extra_env`` is applied to every service (after the method's settings, so a user can
+    still override any ``EAMP_*`` variable, e.g. a checkpoint path).
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        method: Method,
+        latency_profile: str = "paper",
+        namespace: str | None = None,
+        log_dir: Path | None = None,
+        extra_env: Mapping[str, str] | None = None,
+    ) -> None:
+        self.endpoint = endpoint
+        self.namespace = namespace or f"eamp/x-{uuid.uuid4().hex[:10]}"
+        self.log_dir = log_dir
+        self.extra_env = dict(extra_env or {})
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.world: subprocess.Popen[bytes] | None = None
+        self.method = method
+        self.latency_profile = latency_profile
+        self._env = self._envs(method, latency_profile)
+
+    # --- environment ----------------------------------------------------------------------
+    def _envs(self, method: Method, latency_profile: str) -> dict[str, dict[str, str]]:
+        base = stack_env(self.endpoint, self.namespace)
+        out = {}
+        for svc, extra in service_env(method, latency_profile).items():
+            env = dict(base)
+            env.update(extra)
+            env.update(self.extra_env)
+            out[svc] = env
+        return out
+
+    def env(self, service: str) -> dict[str, str]:
+        if service == "world":
+            env = stack_env(self.endpoint, self.namespace)
+            env.update(self.extra_env)
+            return env
+        return dict(self._env[service])
+
+    def _log(self, name: str) -> Path | None:
+        return None if self.log_dir is None else self.log_dir / f"{name}.log"
+
+    # --- processes ------------------------------------------------------------------------
+    def start(self, services: tuple[str, ...] = LONG_LIVED) -> None:
+        for svc in services:
+            self.start_service(svc)
+
+    def start_service(self, svc: str) -> None:
+        old = self.procs.get(svc)
+        if old is not None and old.poll() is None:
+            return
+        self.procs[svc] = spawn(
+            [sys.executable, "-m", f"services.{svc}"], self.env(svc), self._log(svc)
+        )
+
+    def stop_service(self, svc: str, timeout_s: float = 8.0) -> None:
+        p = self.procs.pop(svc, None)
+        if p is not None:
+            stop_all({svc: p}, timeout_s)
+
+    def kill_service(self, svc: str) -> None:
+        """SIGKILL one service (fault-injection tests)."""
+        p = self.procs.get(svc)
+        if p is not None and p.poll() is None:
+            p.kill()
+            p.wait()
+
+    def set_method(self, method: Method, latency_profile: str | None = None) -> list[str]:
+        """Reconfigure for ``method``; restarts only the services whose settings change."""
+        lp = latency_profile or self.latency_profile
+        new = self._envs(method, lp)
+        changed = [s for s in LONG_LIVED if new[s] != self._env[s]]
+        self.method, self.latency_profile, self._env = method, lp, new
+        for svc in changed:
+            if svc in self.procs:
+                self.stop_service(svc)
+                self.start_service(svc)
+        return changed
+
+    def dead(self) -> dict[str, int]:
+        """Long-lived services that have exited, with their exit codes."""
+        return {s: p.returncode for s, p in self.procs.items() if p.poll() is not None}
+
+    def check_alive(self) -> None:
+        dead = self.dead()
+        if dead:
+            svc, code = next(iter(dead.items()))
+            where = f"; see {self._log(svc)}" if self._log(svc) else ""
+            raise StackError(f"the {svc} service exited with code {code}{where}")
+
+    def start_world(
+        self,
+        scenario: str,
+        seed: int,
+        episode_id: str,
+        mode: str = "lockstep",
+        time_limit_s: float | None = None,
+        wait_for: tuple[str, ...] = LONG_LIVED,
+        extra_env: Mapping[str, str] | None = None,
+    ) -> subprocess.Popen[bytes]:
+        env = self.env("world")
+        env.update(
+            {
+                "EAMP_WORLD_SCENARIO": scenario,
+                "EAMP_WORLD_SEED": str(seed),
+                "EAMP_WORLD_MODE": mode,
+                "EAMP_WORLD_EPISODE_ID": episode_id,
+                "EAMP_WORLD_WAIT_FOR": ",".join(wait_for),
+                "EAMP_WORLD_LINGER_S": "0.3",
+            }
+        )
+        if time_limit_s is not None:
+            env["EAMP_WORLD_EPISODE_TIME_LIMIT_S"] = repr(float(time_limit_s))
+        env.update(extra_env or {})
+        self.world = spawn([sys.executable, "-m", "services.world"], env, self._log("world"))
+        return self.world
+
+    def close(self, timeout_s: float = 8.0) -> None:
+        procs = dict(self.procs)
+        if self.world is not None:
+            procs["world"] = self.world
+        stop_all(procs, timeout_s)
+        self.procs.clear()
+
+    def __enter__(self) -> Stack:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
