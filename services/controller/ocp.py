@@ -387,6 +387,10 @@ class OcpSolver:
     def solve(self, params: np.ndarray, guess: np.ndarray, theta: Theta) -> OcpSolution:
         """Solve once; never raises (a CasADi error becomes a failed solution)."""
         lbx, ubx = self.var_bounds(theta)
+        if not (np.all(np.isfinite(params)) and np.all(np.isfinite(guess))):
+            # never hand NaN/inf to a solver (FATROP may not terminate on them)
+            states, inputs, slack = self.unpack(np.nan_to_num(guess))
+            return OcpSolution(False, "non_finite_input", states, inputs, slack, guess, 0.0)
         guess = np.clip(guess, lbx, ubx)
         t0 = time.perf_counter()
         try:

@@ -19,6 +19,7 @@ from services.controller.route import RouteGeometry
 from shared.messages import EgoState, TrackedObject
 
 SQRT2 = math.sqrt(2.0)
+STOP_DEADBAND_M = 0.3  # a stop point this close counts as reached
 
 
 @dataclass(frozen=True)
@@ -202,6 +203,8 @@ def build_reference(
         else:
             stop_s = s_e + v_e * v_e / (2.0 * rule.comfort_decel_mps2)
         stop_s = max(stop_s, s_e)
+        if stop_s - s_e < STOP_DEADBAND_M:  # close enough: hold here instead of creeping
+            stop_s = s_e
         limits = np.minimum(limits, stop_s)
 
     # --- speed profile -----------------------------------------------------------------

@@ -80,6 +80,8 @@ class SemanticMPC:
         self.last_solution: OcpSolution | None = None
         self.last_params: np.ndarray | None = None
         self.last_theta: Theta | None = None
+        self._last_strategy: Strategy | None = None
+        self._cold_guess: tuple[EgoState, Reference, np.ndarray] | None = None
 
     @property
     def builds(self) -> int:
@@ -92,6 +94,7 @@ class SemanticMPC:
         self.last_reference = None
         self.last_solution = None
         self.last_params = None
+        self._last_strategy = None
 
     # --- helpers -----------------------------------------------------------------------
     def geometry(self, route: Route) -> RouteGeometry:
@@ -101,10 +104,12 @@ class SemanticMPC:
             self._route_key = key
         return self._geom
 
-    def _guess(self, ego: EgoState, ref: Reference, u_prev: np.ndarray) -> np.ndarray:
+    def _guess(
+        self, ego: EgoState, ref: Reference, u_prev: np.ndarray, warm: bool = True
+    ) -> np.ndarray:
         T, dt = self.spec.horizon, self.spec.dt_s
         x0 = np.array([ego.x_m, ego.y_m, ego.yaw_rad])
-        plan = self.plan
+        plan = self.plan if warm else None
         age = None if plan is None else ego.sim_time_s - plan.sim_time_s
         if plan is not None and age is not None and 0.0 <= age <= 0.5 * T * dt:
             sol = plan.solution
@@ -201,7 +206,11 @@ class SemanticMPC:
         x0 = np.array([ego.x_m, ego.y_m, ego.yaw_rad])
         u_prev = np.array([max(ego.speed_mps, 0.0), ego.steer_rad])
         params = pack_params(self.spec, x0, u_prev, theta, stages, cfg.w_rate, ego.wheelbase_m)
-        guess = self._guess(ego, ref, u_prev)
+        # a new strategy changes the problem a lot: start from its reference, not the old plan
+        warm = strategy == self._last_strategy
+        self._last_strategy = strategy
+        guess = self._guess(ego, ref, u_prev, warm=warm)
+        self._cold_guess = None if not warm else (ego, ref, u_prev)
         return params, guess, theta, ref
 
     def make_step(
@@ -216,11 +225,18 @@ class SemanticMPC:
             params, guess, theta, ref = self.prepare(ego, objects, route, strategy)
             self.last_reference, self.last_params, self.last_theta = ref, params, theta
             sol = self.ocp.solve(params, guess, theta)
+            budget = self.time_budget_ms
+            if not sol.ok and self._cold_guess is not None and sol.status != "non_finite_input":
+                # the warm start can mislead the solver: retry once from the reference
+                if budget is None or 2.0 * sol.solve_ms < budget:
+                    cold = self._guess(*self._cold_guess, warm=False)
+                    retry = self.ocp.solve(params, cold, theta)
+                    retry.solve_ms += sol.solve_ms
+                    sol = retry
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop smoothly instead
             log.exception("controller step failed")
             return self._fallback(ego, f"error: {type(exc).__name__}: {exc}"[:200], 0.0, strategy)
-        budget = self.time_budget_ms
         if not sol.ok:
             return self._fallback(ego, f"failed: {sol.status}", sol.solve_ms, strategy)
         if budget is not None and sol.solve_ms > budget:

@@ -1,0 +1,69 @@
+"""Fallback chain: infeasible or over-budget solves give a flagged command, never an exception."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.controller.smpc import SemanticMPC
+from shared.messages import ObjectClass, ObjectList, Strategy
+from tests.controller.canned import ego_at, obj, straight_route
+
+
+def _objects(t_s: float, *objs) -> ObjectList:
+    return ObjectList(sim_time_s=t_s, tick=0, objects=list(objs))
+
+
+def test_infeasible_situation_without_a_plan_stops_smoothly(mpc: SemanticMPC):
+    mpc.reset()
+    ego = ego_at(speed_mps=4.0)
+    # a wall of static objects on top of and all around the ego: no feasible plan exists
+    wall = [
+        obj(i, x, y, cls=ObjectClass.UNKNOWN, length_m=3.0, width_m=3.0)
+        for i, (x, y) in enumerate([(0.5, 0.0), (3.0, 0.0), (3.0, 2.0), (3.0, -2.0)])
+    ]
+    cmd = mpc.make_step(ego, _objects(0.0, *wall), straight_route(), Strategy.CRUISE)
+    assert cmd.fallback == "emergency_stop"
+    assert cmd.solver_status != "ok"
+    assert cmd.speed_mps == pytest.approx(4.0 - 3.0 * 0.05)  # smooth: one tick of braking
+    assert cmd.active_strategy == Strategy.CRUISE
+
+
+def test_infeasible_after_a_good_plan_uses_the_shifted_plan(mpc: SemanticMPC):
+    mpc.reset()
+    route = straight_route()
+    ok = mpc.make_step(ego_at(speed_mps=4.0), _objects(0.0), route, None)
+    assert ok.fallback is None and ok.solver_status == "ok"
+    ego = ego_at(x_m=0.2, speed_mps=ok.speed_mps, t_s=0.05, tick=1)
+    blocker = obj(1, 0.2, 0.0, cls=ObjectClass.UNKNOWN, length_m=3.0, width_m=3.0)
+    cmd = mpc.make_step(ego, _objects(0.05, blocker), route, None)
+    assert cmd.fallback == "shifted_plan"
+    assert cmd.solver_status.startswith("failed")
+    assert cmd.tick == 1
+    # once the old plan is too old, the chain ends in an emergency stop
+    old = ego.model_copy(update={"sim_time_s": 5.0, "tick": 100})
+    cmd = mpc.make_step(old, _objects(5.0, blocker.model_copy(update={"x_m": 0.2})), route, None)
+    assert cmd.fallback == "emergency_stop"
+
+
+def test_time_budget_exceeded_is_a_fallback(mpc: SemanticMPC):
+    mpc.reset()
+    budget = mpc.time_budget_ms
+    try:
+        mpc.time_budget_ms = 1e-6  # no real solve is this fast
+        cmd = mpc.make_step(ego_at(speed_mps=3.0), _objects(0.0), straight_route(), None)
+    finally:
+        mpc.time_budget_ms = budget
+    assert cmd.solver_status == "time_budget_exceeded"
+    assert cmd.fallback == "emergency_stop"
+    assert cmd.solve_ms > 0.0
+
+
+def test_garbage_state_never_raises(mpc: SemanticMPC):
+    mpc.reset()
+    ego = ego_at(speed_mps=3.0).model_copy(update={"x_m": math.nan})
+    cmd = mpc.make_step(ego, _objects(0.0), straight_route(), None)
+    assert cmd.fallback == "emergency_stop"
+    assert cmd.solver_status != "ok"
+    assert math.isfinite(cmd.speed_mps) and math.isfinite(cmd.steer_rad)

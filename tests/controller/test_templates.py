@@ -1,0 +1,114 @@
+"""Each strategy template produces its behaviour in a canned situation (real solves)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.controller.config import load_config
+from services.controller.reference import STOP_DEADBAND_M
+from services.controller.smpc import SemanticMPC
+from shared.messages import ObjectClass, Strategy
+from tests.controller.canned import LANE_W, ego_at, obj, rollout, straight_route
+
+EGO_HL, EGO_HW = 0.8, 0.45
+
+
+@pytest.mark.parametrize("strategy", [None, *Strategy])
+def test_every_template_solves_on_a_free_road(mpc: SemanticMPC, strategy: Strategy | None):
+    r = rollout(mpc, ego_at(speed_mps=3.0), [], straight_route(), strategy, 40)
+    assert all(c.solver_status == "ok" and c.fallback is None for c in r.commands)
+    assert all(c.active_strategy == strategy for c in r.commands)
+    assert r.xy[-1, 0] > r.xy[0, 0]
+
+
+def test_cruise_reaches_nominal_speed_and_follow_is_slower(mpc: SemanticMPC):
+    route = straight_route(speed_mps=6.0)
+    cruise = rollout(mpc, ego_at(speed_mps=2.0), [], route, Strategy.CRUISE, 120)
+    follow = rollout(mpc, ego_at(speed_mps=2.0), [], route, Strategy.FOLLOW, 120)
+    assert cruise.speeds[-1] == pytest.approx(6.0, abs=0.2)
+    scale = load_config().strategies[Strategy.FOLLOW].path.speed_scale
+    assert follow.speeds[-1] == pytest.approx(6.0 * scale, abs=0.2)
+
+
+def test_follow_and_yield_keep_larger_gaps_than_cruise(mpc: SemanticMPC):
+    route = straight_route()
+    lead = [obj(1, 18.0, 0.0, vx_mps=2.5)]
+    gaps = {
+        s: rollout(mpc, ego_at(speed_mps=4.0), lead, route, s, 240).min_gap_to(1)
+        for s in (Strategy.CRUISE, Strategy.FOLLOW, Strategy.YIELD)
+    }
+    assert gaps[Strategy.FOLLOW] > gaps[Strategy.CRUISE] + 2.0
+    assert gaps[Strategy.YIELD] > gaps[Strategy.FOLLOW] + 1.0
+
+
+def test_yield_decelerates_for_a_pedestrian_entering_the_path(mpc: SemanticMPC):
+    route = straight_route()
+    ped = [obj(1, 22.0, -4.0, vy_mps=0.8, cls=ObjectClass.PEDESTRIAN)]
+    cruise = rollout(mpc, ego_at(speed_mps=5.0), ped, route, Strategy.CRUISE, 100)
+    yld = rollout(mpc, ego_at(speed_mps=5.0), ped, route, Strategy.YIELD, 100)
+    assert not yld.collided() and not cruise.collided()
+    assert yld.speeds[:60].min() < 2.5
+    assert yld.min_gap_to(1) > cruise.min_gap_to(1)
+
+
+def test_stop_halts_before_the_stop_point(mpc: SemanticMPC):
+    route = straight_route()
+    x_ped = 25.0
+    r = rollout(
+        mpc,
+        ego_at(speed_mps=5.0),
+        [obj(1, x_ped, 0.3, cls=ObjectClass.PEDESTRIAN)],
+        route,
+        Strategy.STOP,
+        200,
+    )
+    standoff = load_config().strategies[Strategy.STOP].path.stop_standoff_m
+    stop_point = x_ped - 0.25 - EGO_HL - standoff  # ego centre at the stop point
+    assert r.speeds[-1] < 0.05
+    assert r.xy[:, 0].max() <= stop_point + 0.05  # never past the stop point
+    assert r.xy[-1, 0] >= stop_point - STOP_DEADBAND_M - 0.05  # and not far short of it
+    assert abs(r.xy[:, 1]).max() < 0.05
+    assert not r.collided()
+
+
+def test_stop_without_conflict_brakes_comfortably_to_a_halt(mpc: SemanticMPC):
+    r = rollout(mpc, ego_at(speed_mps=5.0), [], straight_route(), Strategy.STOP, 120)
+    assert r.speeds[-1] < 0.05
+    assert np.diff(r.speeds).min() >= -4.0 * 0.05 - 1e-6  # within the decel limit
+
+
+def test_nudge_offsets_laterally_within_the_lane_and_passes(mpc: SemanticMPC):
+    route = straight_route()
+    box = obj(1, 25.0, 1.1, cls=ObjectClass.UNKNOWN, length_m=1.0, width_m=1.0)
+    r = rollout(mpc, ego_at(speed_mps=4.0), [box], route, Strategy.NUDGE, 220)
+    near = np.abs(r.xy[:, 0] - 25.0) < 2.0
+    assert near.any(), "the ego must reach and pass the obstacle"
+    assert r.xy[near, 1].max() < -0.5  # shifted away (obstacle is on the left)
+    assert r.xy[:, 1].min() > -(0.5 * LANE_W - EGO_HW) - 0.05  # stays in its lane
+    assert r.xy[-1, 0] > 30.0
+    assert not r.collided()
+    assert r.speeds[-1] == pytest.approx(6.0 * 0.6, abs=0.1)  # reduced speed
+
+
+def test_overtake_changes_lane_and_returns_after_passing(mpc: SemanticMPC):
+    route = straight_route(length_m=250.0)
+    lead = [obj(1, 15.0, 0.0, vx_mps=1.5)]
+    r = rollout(mpc, ego_at(speed_mps=4.0), lead, route, Strategy.OVERTAKE, 400)
+    assert not r.collided()
+    lead_x = 15.0 + 1.5 * 0.05 * np.arange(len(r.egos))
+    beside = np.abs(r.xy[:, 0] - lead_x) < 2.0
+    assert beside.any(), "the ego must pass the lead"
+    assert r.xy[beside, 1].min() > 0.8 * LANE_W  # in the adjacent lane while beside it
+    assert r.xy[-1, 0] > lead_x[-1] + 10.0
+    assert abs(r.xy[-1, 1]) < 0.3  # back in its lane
+    assert all(c.fallback is None for c in r.commands)
+
+
+def test_overtake_without_an_adjacent_lane_stays_in_the_corridor(mpc: SemanticMPC):
+    route = straight_route(left_m=0.5 * LANE_W + 0.3)
+    lead = [obj(1, 15.0, 0.0, vx_mps=1.5)]
+    r = rollout(mpc, ego_at(speed_mps=4.0), lead, route, Strategy.OVERTAKE, 200)
+    assert not r.collided()
+    assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3 - EGO_HW + 0.05
+    assert mpc.last_reference is not None and mpc.last_reference.lane_change_allowed is False
