@@ -226,13 +226,18 @@ class SemanticMPC:
             self.last_reference, self.last_params, self.last_theta = ref, params, theta
             sol = self.ocp.solve(params, guess, theta)
             budget = self.time_budget_ms
-            if not sol.ok and self._cold_guess is not None and sol.status != "non_finite_input":
+            retry_ok = (
+                not sol.ok
+                and self._cold_guess is not None
+                and sol.status != "non_finite_input"
+                and (budget is None or 2.0 * sol.solve_ms < budget)
+            )
+            if retry_ok and self._cold_guess is not None:
                 # the warm start can mislead the solver: retry once from the reference
-                if budget is None or 2.0 * sol.solve_ms < budget:
-                    cold = self._guess(*self._cold_guess, warm=False)
-                    retry = self.ocp.solve(params, cold, theta)
-                    retry.solve_ms += sol.solve_ms
-                    sol = retry
+                cold = self._guess(*self._cold_guess, warm=False)
+                retry = self.ocp.solve(params, cold, theta)
+                retry.solve_ms += sol.solve_ms
+                sol = retry
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop smoothly instead
             log.exception("controller step failed")

@@ -47,7 +47,7 @@ def test_registered_solvers_agree_on_a_simple_problem(name: str):
 
 
 def test_unknown_solver_lists_the_known_ones():
-    with pytest.raises(UnknownSolverError, match="fatrop.*ipopt"):
+    with pytest.raises(UnknownSolverError, match=r"fatrop.*ipopt"):
         OcpSolver(solver_name="nope")
 
 
