@@ -1,0 +1,153 @@
+"""sigma_t hold, latency gating (eq. 12) and the lockstep barrier bookkeeping."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.controller.lockstep import TickBook
+from services.controller.switching import SustainedActivation
+from shared.messages import (
+    EgoState,
+    LockstepAck,
+    ObjectList,
+    Strategy,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+from tests.controller.canned import straight_route
+
+
+def trig(t_s: float, filtered: bool, latency_ms: float = 0.0, eval_id: int = 0) -> TriggerEvent:
+    return TriggerEvent(
+        sim_time_s=t_s,
+        eval_id=eval_id,
+        raw=filtered,
+        filtered=filtered,
+        policy="pcset",
+        latency_ms=latency_ms,
+    )
+
+
+def dec(t_s: float, s: Strategy, latency_ms: float) -> StrategyDecision:
+    return StrategyDecision(
+        sim_time_s=t_s, strategy=s, confidence=0.9, backend="test", latency_ms=latency_ms
+    )
+
+
+def test_nominal_until_anything_happens():
+    sw = SustainedActivation(hold_s=2.0)
+    a = sw.update(10.0)
+    assert not a.sigma and a.strategy is None
+
+
+def test_previous_configuration_stays_during_inference_latency():
+    sw = SustainedActivation(hold_s=2.0)
+    sw.on_trigger(trig(1.0, True, latency_ms=300))
+    sw.on_decision(dec(1.3, Strategy.YIELD, latency_ms=1701))  # effective at 3.001
+    assert sw.update(1.2).sigma is False  # the trigger itself is not effective before 1.3
+    a = sw.update(1.3)
+    assert a.sigma and a.strategy is None and a.pending == 1  # nominal still in force
+    assert sw.update(3.0).strategy is None
+    assert sw.update(3.01).strategy == Strategy.YIELD
+
+
+def test_strategy_holds_while_triggered_and_for_the_hold_time_after():
+    sw = SustainedActivation(hold_s=2.0)
+    sw.on_trigger(trig(0.0, True))
+    sw.on_decision(dec(0.0, Strategy.STOP, latency_ms=0.0))
+    for i in range(1, 10):
+        sw.on_trigger(trig(0.3 * i, True, eval_id=i))
+    sw.on_trigger(trig(3.0, False, eval_id=10))  # filtered bit falls at 3.0
+    assert sw.update(2.9).strategy == Strategy.STOP
+    assert sw.update(4.9).strategy == Strategy.STOP  # held: 3.0 + 2.0 > 4.9
+    a = sw.update(5.0)
+    assert not a.sigma and a.strategy is None  # back to nominal
+
+
+def test_late_decision_runs_for_the_minimum_hold():
+    sw = SustainedActivation(hold_s=2.0)
+    sw.on_trigger(trig(0.0, True))
+    sw.on_trigger(trig(0.3, False))
+    sw.on_decision(dec(0.0, Strategy.OVERTAKE, latency_ms=5000))  # arrives at 5.0
+    assert sw.update(3.0).strategy is None  # the trigger's hold (0.3 + 2) expired
+    assert sw.update(5.0).strategy == Strategy.OVERTAKE
+    assert sw.update(6.9).strategy == Strategy.OVERTAKE
+    assert sw.update(7.0).strategy is None
+
+
+def test_newer_decision_replaces_the_active_one_and_order_is_by_effective_time():
+    sw = SustainedActivation(hold_s=1.0)
+    sw.on_trigger(trig(0.0, True))
+    sw.on_decision(dec(0.5, Strategy.STOP, latency_ms=1000))  # effective 1.5
+    sw.on_decision(dec(0.6, Strategy.FOLLOW, latency_ms=100))  # effective 0.7 (sent later)
+    assert sw.update(1.0).strategy == Strategy.FOLLOW
+    assert sw.update(1.5).strategy == Strategy.STOP
+
+
+def test_negative_hold_is_rejected():
+    with pytest.raises(ValueError, match="hold_s"):
+        SustainedActivation(hold_s=-1.0)
+
+
+# --- lockstep barrier -----------------------------------------------------------------------
+def _tick(k: int, ep: str = "ep1") -> WorldTick:
+    return WorldTick(sim_time_s=0.05 * k, tick=k, dt_s=0.05, mode="lockstep", episode_id=ep)
+
+
+def _ego(k: int) -> EgoState:
+    return EgoState(sim_time_s=0.05 * k, tick=k, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=1.0)
+
+
+def _ack(svc: str, k: int, published: int, ep: str = "ep1") -> LockstepAck:
+    return LockstepAck(sim_time_s=0.05 * k, service=svc, tick=k, published=published, episode_id=ep)
+
+
+def test_tick_waits_for_ego_objects_route_acks_and_counted_messages():
+    book = TickBook(upstream=["trigger", "strategy"])
+    t0 = _tick(0)
+    assert book.begin_tick(t0)
+    assert set(book.missing(t0)) == {"route", "ego", "objects", "ack:trigger", "ack:strategy"}
+    book.add_route(straight_route())
+    book.add_ego(_ego(0))
+    book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
+    book.add_ack(_ack("trigger", 0, published=1))
+    book.add_ack(_ack("strategy", 0, published=0))
+    assert book.missing(t0) == ["trigger:0/1"]  # the ack counts an event not received yet
+    book.add_trigger(trig(0.0, True))
+    assert book.missing(t0) == []
+    t1 = _tick(1)
+    assert not book.begin_tick(t1)
+    book.add_ego(_ego(1))
+    book.add_objects(ObjectList(sim_time_s=0.05, tick=1))
+    book.add_ack(_ack("trigger", 1, published=1))
+    assert book.missing(t1) == ["ack:strategy"]
+
+
+def test_empty_upstream_waits_for_world_data_only():
+    book = TickBook(upstream=[])
+    t0 = _tick(0)
+    book.begin_tick(t0)
+    book.add_route(straight_route())
+    book.add_ego(_ego(0))
+    book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
+    assert book.missing(t0) == []
+
+
+def test_new_episode_ignores_stale_inputs_of_the_previous_one():
+    book = TickBook(upstream=["trigger"])
+    book.begin_tick(_tick(0))
+    for k in range(40):
+        book.add_ego(_ego(k))
+        book.add_ack(_ack("trigger", k, published=1))
+    book.add_trigger(trig(1.0, True))
+    assert book.activation(1.0).sigma
+    # episode 2 starts; tick 0 data of episode 1 is still in the book
+    t0 = _tick(0, ep="ep2")
+    assert book.begin_tick(t0)
+    assert book.received("trigger") == 0
+    assert not book.activation(0.0).sigma
+    book.add_ack(_ack("trigger", 0, published=0, ep="ep2"))
+    assert "ack:trigger" not in book.missing(t0)
+    stale = _tick(20, ep="ep2").model_copy(update={"sim_time_s": 0.05 * 20 + 5.0})
+    assert "ego" in book.missing(stale)  # same tick number, other sim time: not this episode
