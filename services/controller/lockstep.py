@@ -53,6 +53,9 @@ class TickBook:
         # every counted input of the current episode, in arrival order
         self.triggers: list[TriggerEvent] = []
         self.decisions: list[StrategyDecision] = []
+        # what had been received when the last tick was solved (see mark_solved)
+        self._routes = 0
+        self._mark: tuple[int, int, int] | None = None
 
     # --- inputs --------------------------------------------------------------------------
     def add_ego(self, msg: EgoState) -> None:
@@ -65,6 +68,12 @@ class TickBook:
 
     def add_route(self, msg: Route) -> None:
         self.route = msg
+        self._routes += 1
+
+    def mark_solved(self) -> None:
+        """Tick solved: every counted input received so far belongs to a solved tick, so
+        whatever arrives after the episode's last solve belongs to the next episode."""
+        self._mark = (len(self.triggers), len(self.decisions), self._routes)
 
     def add_ack(self, msg: LockstepAck) -> None:
         _put(self.acks, (msg.service, msg.tick), msg)
@@ -94,12 +103,27 @@ class TickBook:
         if not new:
             return False
         self.episode_id = tick.episode_id
-        # keep inputs that already belong to the new episode (sim time not past its start)
-        horizon = tick.sim_time_s + 0.5 * tick.dt_s
-        triggers = [e for e in self.triggers if e.sim_time_s <= horizon] if prev else self.triggers
-        decisions = (
-            [d for d in self.decisions if d.sim_time_s <= horizon] if prev else self.decisions
-        )
+        if prev is not None and self._mark is not None:
+            # a long-lived controller: keep only what arrived after the previous episode's
+            # last solved tick (an old event at t=0 would otherwise look like a new one)
+            nt, nd, nr = self._mark
+            triggers, decisions = self.triggers[nt:], self.decisions[nd:]
+            if self._routes <= nr:
+                self.route = None  # the previous episode's route, maybe another scenario
+            if tick.mode == "lockstep":  # later ticks cannot have been published yet
+                for store in (self.egos, self.objects):
+                    for k in [k for k in store if k > tick.tick]:
+                        del store[k]
+        else:
+            # keep inputs that already belong to the new episode (sim time not past its start)
+            horizon = tick.sim_time_s + 0.5 * tick.dt_s
+            triggers = (
+                [e for e in self.triggers if e.sim_time_s <= horizon] if prev else self.triggers
+            )
+            decisions = (
+                [d for d in self.decisions if d.sim_time_s <= horizon] if prev else self.decisions
+            )
+        self._mark = None
         self.switching.reset()
         self.triggers, self.decisions = [], []
         for e in triggers:

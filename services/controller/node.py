@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 
 from services.controller.config import load_config
-from services.controller.lockstep import TickBook
+from services.controller.lockstep import COUNTED_TOPIC, TickBook
 from services.controller.settings import ControllerSettings
 from services.controller.smpc import SemanticMPC
 from shared.bus import Bus, Subscription
@@ -30,6 +30,15 @@ from shared.messages import (
 from shared.runtime import log_event
 
 log = logging.getLogger("eamp.controller")
+PROBE_AFTER_S = 1.0  # lockstep: after this long waiting for an upstream, check it is alive
+
+
+def _service_of(missing: str) -> str | None:
+    """Which upstream service a ``TickBook.missing`` entry waits for (None: world data)."""
+    kind, _, rest = missing.partition(":")
+    if kind == "ack":
+        return rest
+    return next((svc for svc, topic in COUNTED_TOPIC.items() if topic == kind), None)
 
 
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:
@@ -67,12 +76,30 @@ async def run_controller(
         log, "controller ready", solver=mpc.solver_name, upstream=book.upstream, hold_s=book.hold_s
     )
 
+    gone: set[str] = set()  # upstream services whose liveliness token has vanished
+
     async def wait_ready(tick: WorldTick) -> None:
-        deadline = time.monotonic() + settings.lockstep_wait_s
+        # a dead upstream (its process killed) is not waited for: the controller goes on
+        # with its last strategy; it is waited for again as soon as it acks a tick
+        t0 = time.monotonic()
+        deadline = t0 + settings.lockstep_wait_s
+        probed = t0
+        for svc in [s for s in gone if (s, tick.tick) in book.acks]:
+            gone.discard(svc)
+            log_event(log, "upstream back", service=svc, tick=tick.tick)
         while not stop.is_set():
-            missing = book.missing(tick)
+            missing = [m for m in book.missing(tick) if _service_of(m) not in gone]
             if not missing:
                 return
+            now = time.monotonic()
+            waiting_on = {s for m in missing if (s := _service_of(m)) is not None}
+            if waiting_on and now - probed >= PROBE_AFTER_S:
+                probed = now
+                alive = await bus.alive_services(timeout_s=0.5)
+                for svc in sorted(waiting_on - alive):
+                    gone.add(svc)
+                    log_event(log, "upstream gone; not waiting for it", service=svc, tick=tick.tick)
+                continue
             changed.clear()
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -98,6 +125,7 @@ async def run_controller(
                     tick = await ticks.get(timeout_s=0.0)
             if book.begin_tick(tick):
                 mpc.reset()
+                gone.clear()  # the world saw every service alive before this episode's tick 0
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
             if tick.mode == "lockstep":
                 await wait_ready(tick)
@@ -118,6 +146,7 @@ async def run_controller(
             cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
             cmd = cmd.model_copy(update={"tick": tick.tick})
             bus.publish(keys.command, cmd)
+            book.mark_solved()
             if act.strategy != last_strategy:
                 log_event(
                     log,
