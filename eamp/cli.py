@@ -33,6 +33,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("", "up", "eamp.launch:up"),
     ("", "router", "eamp.launch:router"),
     ("bench", "bus", "eamp.bench_bus:bench_bus"),
+    ("bench", "mpc", "services.controller.bench:bench_mpc"),
     ("train", "gate", "services.trigger.train:gate"),
     ("bench", "trigger", "services.trigger.bench:bench_trigger"),
     ("bench", "strategy", "services.strategy.bench:bench_strategy"),
