@@ -7,7 +7,6 @@ import io
 import json
 import random
 
-import httpx
 import pytest
 from PIL import Image
 
@@ -182,7 +181,10 @@ def test_unknown_backend_in_settings_fails_fast():
         create_app(Settings(backend="magic", bus=False))
 
 
-def test_synthetic_image_is_valid_input():
-    img = synthetic_image(0, random.Random(0))
-    assert img.size == (128, 96)
-    assert httpx  # imported for the client fixture's type
+def test_synthetic_samples_are_balanced_and_seeded():
+    from services.strategy.synthetic import synthetic_samples
+
+    a, b = synthetic_samples(12, seed=3), synthetic_samples(12, seed=3)
+    assert [s.strategy for s in a] == list(STRATEGIES) * 2
+    assert all(x.image.tobytes() == y.image.tobytes() for x, y in zip(a, b, strict=True))
+    assert synthetic_image(0, random.Random(0)).size == (128, 96)
