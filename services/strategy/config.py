@@ -29,19 +29,28 @@ class LatencyProfile(BaseModel):
     teacher_ms: float = Field(default=11569.0, ge=0.0)
 
 
+PROVIDER_URLS = {
+    "gemini": "https://generativelanguage.googleapis.com",
+    "openai": "https://api.openai.com/v1",
+}
+
+
 class TeacherSettings(BaseModel):
     """The cloud teacher proxy (``teacher`` backend)."""
 
     model_config = ConfigDict(extra="forbid")
 
     provider: Literal["gemini", "openai"] = "gemini"
-    base_url: str = "https://generativelanguage.googleapis.com"
+    base_url: str = Field(default="", description="empty: the provider's public endpoint")
     model: str = "gemini-3.0-flash"
     api_key: SecretStr = SecretStr("")
     timeout_s: float = Field(default=20.0, gt=0.0)
     retries: int = Field(default=2, ge=0, le=10)
     backoff_s: float = Field(default=0.5, ge=0.0)
     max_tokens: int = Field(default=256, ge=16)
+
+    def resolved_base_url(self) -> str:
+        return self.base_url or PROVIDER_URLS[self.provider]
 
 
 class Settings(ServiceSettings):

@@ -71,10 +71,8 @@ class TeacherBackend(Backend):
             raise BackendNotLoadedError(
                 "teacher backend needs an HTTP client (service not started)"
             )
-        if not t.base_url or not t.model:
-            raise BackendNotLoadedError(
-                "teacher needs EAMP_STRATEGY_TEACHER__BASE_URL and EAMP_STRATEGY_TEACHER__MODEL"
-            )
+        if not t.model:
+            raise BackendNotLoadedError("teacher needs a model: set EAMP_STRATEGY_TEACHER__MODEL")
         try:
             self.prompt = StrategyPrompt.load(self.ctx.settings.prompt_path)
         except PromptError as exc:
@@ -91,11 +89,11 @@ class TeacherBackend(Backend):
         if t.provider == "gemini":
             from shared.vlm.gemini import GeminiClient
 
-            self.client = GeminiClient(t.base_url, **common)
+            self.client = GeminiClient(t.resolved_base_url(), **common)
         else:
             from shared.vlm.openai_chat import OpenAIChatClient
 
-            self.client = OpenAIChatClient(t.base_url, **common)
+            self.client = OpenAIChatClient(t.resolved_base_url(), **common)
         self.provider = t.provider
         self.schema = answer_schema(t.provider)
         self.model_name = f"{t.provider}:{t.model}"
