@@ -146,6 +146,20 @@ class StudentNet(nn.Module):
             self.train(was_training)
 
 
+def predict(
+    model: StudentNet,
+    images: Sequence[Image.Image],
+    egos: Sequence[EgoState],
+    batch_size: int = 256,
+) -> list[dict[Strategy, float]]:
+    """pi_sem(. | I, x) for many samples (evaluation, Experiment 1), in input order."""
+    out: list[dict[Strategy, float]] = []
+    for i in range(0, len(images), batch_size):
+        x, e = preprocess_batch(images[i : i + batch_size], egos[i : i + batch_size], model.config)
+        out.extend(distribution(row) for row in model.predict_proba(x, e))
+    return out
+
+
 def distribution(probs: torch.Tensor) -> dict[Strategy, float]:
     """One row of probabilities as {strategy: p}."""
     return {Strategy(c): float(p) for c, p in zip(CLASSES, probs.tolist(), strict=True)}

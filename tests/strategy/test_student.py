@@ -67,3 +67,14 @@ def test_checkpoint_errors_say_what_is_wrong(tmp_path):
         st.load_checkpoint(other)
     with pytest.raises(ValueError, match="JSON"):
         st.save_checkpoint(tmp_path / "m.pt", st.StudentNet(CFG), {"bad": object()})
+
+
+def test_batched_predict_matches_single_predictions():
+    res = st.train_student(synthetic_samples(12), config=CFG, epochs=1, seed=0)
+    samples = synthetic_samples(5, seed=9)
+    batched = st.predict(res.model, [s.image for s in samples], [s.ego for s in samples], 2)
+    for s, dist in zip(samples, batched, strict=True):
+        x, e = st.preprocess(s.image, s.ego, CFG)
+        single = st.distribution(res.model.predict_proba(x[None], e[None])[0])
+        assert dist.keys() == single.keys()
+        assert all(abs(dist[k] - single[k]) < 1e-5 for k in dist)
