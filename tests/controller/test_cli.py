@@ -1,0 +1,51 @@
+"""Entry points: ``python -m services.controller --help`` and ``eamp bench mpc --json``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_service_help():
+    out = subprocess.run(
+        [sys.executable, "-m", "services.controller", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0
+    assert "--solver" in out.stdout and "EAMP_CONTROLLER_" in out.stdout
+
+
+def test_unknown_solver_is_a_clear_error(zenoh_env):
+    out = subprocess.run(
+        [sys.executable, "-m", "services.controller", "--solver", "nope"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=zenoh_env,
+    )
+    assert out.returncode == 2
+    assert "fatrop" in out.stderr and "nope" in out.stderr
+
+
+def test_bench_mpc_json_is_one_object_with_the_figures():
+    out = subprocess.run(
+        [sys.executable, "-m", "eamp", "bench", "mpc", "--json", "--solves", "12"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    for key in ("p50_ms", "p95_ms", "max_ms", "solver", "baseline_p50_ms", "speedup"):
+        assert key in data
+    assert data["solves"] == 12 and data["n_obstacles"] == 8 and data["solver_builds"] == 1
+    assert data["p50_ms"] <= data["p95_ms"] <= data["max_ms"]

@@ -1,0 +1,129 @@
+"""The controller node over real Zenoh: the test plays the world, trigger and strategy."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from shared.bus import Bus
+from shared.messages import (
+    ControlCommand,
+    EgoState,
+    LockstepAck,
+    ObjectList,
+    Strategy,
+    StrategyDecision,
+    TriggerEvent,
+    WorldTick,
+)
+from tests.controller.canned import obj, straight_route
+
+ROOT = Path(__file__).resolve().parents[2]
+DT = 0.05
+
+
+@pytest.fixture
+def controller_proc(zenoh_env):
+    env = dict(zenoh_env, EAMP_CONTROLLER_HOLD_S="1.0", EAMP_CONTROLLER_LOCKSTEP_WAIT_S="20")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.controller", "--log-level", "WARNING"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    yield proc
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+async def _wait_alive(bus: Bus, proc: subprocess.Popen, service: str) -> None:
+    deadline = time.monotonic() + 40.0
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"controller exited: {proc.stderr.read().decode()[-2000:]}")
+        if service in await bus.alive_services(timeout_s=0.5):
+            return
+        await asyncio.sleep(0.2)
+    raise AssertionError("controller never became alive")
+
+
+async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
+    keys = bus.keys
+    commands = bus.subscribe(keys.command, ControlCommand, "queue")
+    await _wait_alive(bus, controller_proc, "controller")
+    await asyncio.sleep(0.3)  # let the node's subscriptions settle
+    bus.publish(keys.route, straight_route())
+    x, speed = 0.0, 3.0
+    n_trig = n_dec = 0
+    got: list[ControlCommand] = []
+    for k in range(8):
+        t = k * DT
+        bus.publish(
+            keys.ego, EgoState(sim_time_s=t, tick=k, x_m=x, y_m=0.0, yaw_rad=0.0, speed_mps=speed)
+        )
+        bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[obj(1, 30.0, 0.0)]))
+        bus.publish(
+            keys.tick, WorldTick(sim_time_s=t, tick=k, dt_s=DT, mode="lockstep", episode_id="ep")
+        )
+        if k == 1:
+            bus.publish(
+                keys.trigger,
+                TriggerEvent(
+                    sim_time_s=t, eval_id=0, raw=True, filtered=True, policy="pcset", latency_ms=0.0
+                ),
+            )
+            n_trig += 1
+        bus.publish(
+            keys.lockstep("trigger"),
+            LockstepAck(sim_time_s=t, service="trigger", tick=k, published=n_trig, episode_id="ep"),
+        )
+        if k == 2:
+            # the strategy acks one decision it has not delivered yet: the node must wait
+            bus.publish(
+                keys.lockstep("strategy"),
+                LockstepAck(
+                    sim_time_s=t, service="strategy", tick=k, published=n_dec + 1, episode_id="ep"
+                ),
+            )
+            with pytest.raises(TimeoutError):
+                await commands.get(timeout_s=0.5)
+            bus.publish(
+                keys.decision,
+                StrategyDecision(
+                    sim_time_s=t,
+                    strategy=Strategy.STOP,
+                    confidence=0.9,
+                    backend="test",
+                    latency_ms=100.0,
+                ),
+            )  # effective at 0.2 s = tick 4
+            n_dec += 1
+        else:
+            bus.publish(
+                keys.lockstep("strategy"),
+                LockstepAck(
+                    sim_time_s=t, service="strategy", tick=k, published=n_dec, episode_id="ep"
+                ),
+            )
+        cmd = await commands.get(timeout_s=15.0)
+        assert cmd.tick == k
+        got.append(cmd)
+        x += cmd.speed_mps * DT
+        speed = cmd.speed_mps
+    assert all(c.solver_status == "ok" and c.fallback is None for c in got)
+    assert [c.active_strategy for c in got] == [None] * 4 + [Strategy.STOP] * 4
+    assert all(c.solve_ms > 0 for c in got)
+    with contextlib.suppress(TimeoutError):
+        extra = await commands.get(timeout_s=0.3)
+        raise AssertionError(f"unexpected extra command {extra}")
