@@ -190,7 +190,7 @@ def build_nlp(spec: OcpSpec, model: BicycleModel | None = None) -> Nlp:
                 dx, dy = z[0] - o[0], z[1] - o[1]
                 lx = o[2] * dx + o[3] * dy
                 ly = -o[3] * dx + o[2] * dy
-                hs.append((lx / (o[4] + m)) ** 2 + (ly / (o[5] + m)) ** 2 - 1)
+                hs.append(ca.sqrt((lx / (o[4] + m)) ** 2 + (ly / (o[5] + m)) ** 2 + 1e-9) - 1)
             add(ca.vertcat(*hs), False, obst_rows)
         f += w_s * ca.sumsqr(z[0:2] - col[0:2])
         f += w_u * ca.sumsqr(u - alpha * col[2:4])

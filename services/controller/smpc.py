@@ -75,6 +75,7 @@ class SemanticMPC:
         self.ocp = OcpSolver(self.spec, self.limits, self.solver_name, cfg.max_iter)
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
+        self._route_obj: Route | None = None
         self.plan: Plan | None = None
         self.last_reference: Reference | None = None
         self.last_solution: OcpSolution | None = None
@@ -98,10 +99,13 @@ class SemanticMPC:
 
     # --- helpers -----------------------------------------------------------------------
     def geometry(self, route: Route) -> RouteGeometry:
-        key = (route.route_id, len(route.points), route.points[0], route.points[-1])
+        if self._geom is not None and route is self._route_obj:
+            return self._geom
+        key = (route.route_id, route.lane_width_m, hash(tuple(route.points)))
         if self._geom is None or key != self._route_key:
             self._geom = RouteGeometry(route)
             self._route_key = key
+        self._route_obj = route
         return self._geom
 
     def _guess(

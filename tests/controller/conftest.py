@@ -9,4 +9,6 @@ from services.controller.smpc import SemanticMPC
 
 @pytest.fixture(scope="session")
 def mpc() -> SemanticMPC:
-    return SemanticMPC()
+    mpc = SemanticMPC()
+    mpc.time_budget_ms = None  # behaviour tests must not depend on the machine's load
+    return mpc

@@ -51,7 +51,7 @@ def test_time_budget_exceeded_is_a_fallback(mpc: SemanticMPC):
     mpc.reset()
     budget = mpc.time_budget_ms
     try:
-        mpc.time_budget_ms = 1e-6  # no real solve is this fast
+        mpc.time_budget_ms = 1e-6  # no real solve is this fast (a budget, not a timing)
         cmd = mpc.make_step(ego_at(speed_mps=3.0), _objects(0.0), straight_route(), None)
     finally:
         mpc.time_budget_ms = budget

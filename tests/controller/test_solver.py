@@ -37,6 +37,7 @@ def test_registered_solvers_agree_on_a_simple_problem(name: str):
     """Every non-jit solver of the registry solves the same step to the same first input."""
     ref = SemanticMPC()
     other = SemanticMPC(solver=name)
+    ref.time_budget_ms = other.time_budget_ms = None  # independent of the machine's load
     ego = ego_at(speed_mps=3.0)
     objs = ObjectList(sim_time_s=0.0, tick=0, objects=[obj(1, 12.0, 0.5, vx_mps=1.0)])
     a = ref.make_step(ego, objs, straight_route(), None)
