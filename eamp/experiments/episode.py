@@ -85,7 +85,7 @@ class EpisodeResult(BaseModel):
 
 def deterministic_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     """The part of a summary that must repeat exactly in lockstep (drops wall time, paths)."""
-    return {k: v for k, v in summary.items() if k not in ("wall_s", "trace")}
+    return {k: v for k, v in summary.items() if k not in ("wall_s", "trace", "out", "plots")}
 
 
 class TraceRecorder:

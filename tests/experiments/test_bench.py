@@ -1,0 +1,94 @@
+"""Experiment runner: aggregation and tables (pure), and resuming from stored results (real)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from eamp.experiments.bench import (
+    TTC_HORIZON_S,
+    aggregate,
+    markdown_table,
+    pending,
+    plan_exp2,
+    plan_exp3,
+    result_path,
+    run_experiment,
+)
+
+
+def _rec(level: str, method: str, ok: bool, ttc: float | None, ftime: float) -> dict:
+    return {
+        "task_group": level,
+        "method": method,
+        "success": ok,
+        "collision": not ok,
+        "timeout": False,
+        "min_ttc": ttc,
+        "ftime": ftime,
+        "tlen": 100.0 + ftime,
+        "svar": 1.0,
+        "triggers": 2,
+    }
+
+
+def test_aggregate_means_over_trials_and_successes() -> None:
+    rows = aggregate(
+        [
+            _rec("hard", "eamp", True, 2.0, 30.0),
+            _rec("hard", "eamp", True, None, 34.0),  # no conflict within the TTC horizon
+            _rec("hard", "rda", True, 1.0, 31.0),
+            _rec("hard", "rda", False, 0.0, 12.0),  # a collision ends early: not in ftime
+            _rec("easy", "rda", True, 1.5, 28.0),
+        ]
+    )
+    assert [(r["level"], r["method"]) for r in rows] == [
+        ("easy", "rda"),
+        ("hard", "rda"),
+        ("hard", "eamp"),
+    ]
+    eamp = rows[2]
+    assert eamp["srate"] == 1.0 and eamp["ttc"] == pytest.approx((2.0 + TTC_HORIZON_S) / 2)
+    assert eamp["ftime"] == pytest.approx(32.0)
+    rda = rows[1]
+    assert rda["srate"] == 0.5 and rda["ttc"] == pytest.approx(0.5)
+    assert rda["ftime"] == pytest.approx(31.0) and rda["collisions"] == 1
+    md = markdown_table(rows)
+    assert md.splitlines()[0].startswith("| Level | Method | SRate")
+    assert "| Hard | RDA | 50 | 0.50 |" in md
+    assert "|  | EAMP | **100** | **3.50** |" in md  # best of its level in bold
+    md3 = markdown_table(aggregate([_rec("", "ocp", True, 1.0, 38.0)], by_level=False), False)
+    assert "TTC" not in md3 and "| OCP | 100 | 38.00 |" in md3
+
+
+def test_plans_cover_the_paper_grid() -> None:
+    t2 = plan_exp2(20)
+    assert len(t2) == 240 and len({t.key for t in t2}) == 240
+    assert {t.scenario for t in t2} == {"logistics-easy", "logistics-medium", "logistics-hard"}
+    assert sum(t.trace for t in t2) == 12  # first trial of each cell: the figures
+    t3 = plan_exp3(20)
+    assert {t.method for t in t3} == {"ocp", "eamp"} and len(t3) == 40
+
+
+@pytest.mark.timeout(300)
+def test_the_runner_resumes_from_the_results_already_written(tmp_path: Path) -> None:
+    def run(trials: int) -> dict:
+        tasks = plan_exp2(trials, methods=["rda"], levels=["easy"], time_limit_s=2.0)
+        return run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False)
+
+    first = run(1)
+    assert first["episodes_run_now"] == 1 and not first["errors"]
+    (t0,) = plan_exp2(1, methods=["rda"], levels=["easy"], time_limit_s=2.0)
+    stored = result_path(tmp_path, t0).read_bytes()
+    second = run(2)
+    assert second["episodes_resumed"] == 1 and second["episodes_run_now"] == 1
+    assert result_path(tmp_path, t0).read_bytes() == stored  # not run again
+    assert second["rows"][0]["n"] == 2 and second["episodes_missing"] == 0
+    tasks = plan_exp2(2, methods=["rda"], levels=["easy"], time_limit_s=2.0)
+    assert pending(tasks, tmp_path, "paper") == []
+    assert len(pending(tasks, tmp_path, "measured")) == 2  # another profile: not the same run
+    assert json.loads((tmp_path / "rows.json").read_text()) == second["rows"]
+    assert (tmp_path / "table.md").read_text().count("| Easy | RDA |") == 1
+    assert (tmp_path / "traj-easy.png").is_file()

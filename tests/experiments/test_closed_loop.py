@@ -1,0 +1,93 @@
+"""The whole stack over Zenoh: every method closes the loop; faults do not crash it.
+
+Real processes (trigger, strategy, controller, world) on the test router; the test process is
+the passive recorder. Episodes are short (a few seconds of sim time).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+
+from eamp.experiments.methods import get_method
+from tests.experiments.helpers import episode
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _complete(res, trace) -> None:
+    """Every tick up to the end had an ego state and a command."""
+    assert res.state in ("success", "timeout", "collision"), res.reason
+    assert set(range(res.ticks)) <= set(trace.commands), "a tick without a command"
+    assert set(range(res.ticks)) <= set(trace.egos)
+
+
+async def test_every_method_runs_the_closed_loop(make_stack) -> None:
+    st = make_stack("rda")
+    seen = {}
+    for name in ("rda", "ocp", "eamp"):  # pcs: tests/experiments/test_run_cli.py
+        restarted = st.set_method(get_method(name))
+        assert set(restarted) <= {"trigger"}  # only the trigger's settings differ
+        res, trace = await episode(st, "highway-brake", 1, time_limit_s=3.0)
+        _complete(res, trace)
+        assert res.state == "timeout" and res.metrics.watchdog_stops == 0
+        assert trace.triggers, "the trigger evaluated"
+        seen[name] = {e.policy for e in trace.triggers}
+        assert res.metrics.tlen_m > 1.0  # the robot drove
+    assert seen == {"rda": {"none"}, "ocp": {"confidence"}, "eamp": {"pcset"}}
+
+
+async def test_killing_the_strategy_keeps_the_last_strategy_and_the_episode_ends(
+    make_stack,
+) -> None:
+    st = make_stack("pcs")  # PCS: a trigger pulse at t=0, a decision effective at ~2 s
+    killed: dict = {}
+
+    def during(trace) -> None:
+        if not killed and trace.decisions:
+            st.kill_service("strategy")
+            d = trace.decisions[-1]
+            killed.update(tick=max(trace.commands, default=0), decision=d)
+
+    res, trace = await episode(st, "logistics-easy", 2, time_limit_s=8.0, during=during)
+    assert killed, "no decision was made before the time limit"
+    _complete(res, trace)
+    assert res.metrics.watchdog_stops == 0  # the controller never stalled the world
+    d = killed["decision"]
+    effective_s = d.sim_time_s + d.latency_ms / 1000.0
+    after = [c for k, c in sorted(trace.commands.items()) if k > killed["tick"]]
+    assert after and after[-1].tick == res.ticks - 1
+    # the controller stays on the decided strategy for its hold (3 s) although the strategy
+    # process is gone; PCS pulses again (t ~ 5.25 s) but the dead service never answers
+    held = [c for c in after if effective_s + 0.05 <= c.sim_time_s <= effective_s + 2.9]
+    assert held and all(c.active_strategy == d.strategy for c in held)
+    assert len(trace.decisions) == 1
+    assert len({e.eval_id for e in trace.triggers if e.filtered}) >= 2  # the second pulse
+
+
+async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_stack) -> None:
+    st = make_stack("rda")
+    killed: dict = {}
+
+    def during(trace) -> None:
+        if not killed and len(trace.commands) >= 50:
+            st.kill_service("controller")
+            killed["tick"] = max(trace.commands)
+
+    res, trace = await episode(
+        st,
+        "logistics-easy",
+        0,
+        time_limit_s=5.0,
+        during=during,
+        world_env={"EAMP_WORLD_COMMAND_TIMEOUT_S": "0.2"},
+    )
+    assert killed
+    assert res.state == "timeout" and not res.metrics.collision
+    assert res.metrics.watchdog_stops > 0
+    assert max(trace.commands) <= killed["tick"] + 2  # nothing commanded after the kill
+    speeds = [e.speed_mps for k, e in sorted(trace.egos.items()) if k > killed["tick"] + 2]
+    assert speeds[0] > 0.5  # it was moving when the controller died
+    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(speeds))
+    assert speeds[-1] == pytest.approx(0.0, abs=1e-6)  # and the watchdog stopped it

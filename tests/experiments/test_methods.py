@@ -1,0 +1,47 @@
+"""The four methods are one stack with different trigger settings; missing models are named."""
+
+from __future__ import annotations
+
+import pytest
+
+from eamp.experiments.methods import (
+    METHODS,
+    MissingModelError,
+    UnknownMethodError,
+    check_models,
+    get_method,
+    service_env,
+)
+
+
+def test_methods_differ_only_in_the_trigger_policy() -> None:
+    envs = {name: service_env(m, "paper") for name, m in METHODS.items()}
+    policies = {name: e["trigger"]["EAMP_TRIGGER_POLICY"] for name, e in envs.items()}
+    assert policies == {"rda": "none", "pcs": "periodic", "ocp": "confidence", "eamp": "pcset"}
+    for svc in ("strategy", "controller"):
+        assert len({tuple(sorted(e[svc].items())) for e in envs.values()}) == 1
+    for e in envs.values():
+        assert e["trigger"]["EAMP_TRIGGER_LATENCY"] == "paper"
+        assert e["strategy"]["EAMP_STRATEGY_LATENCY_PROFILE"] == "paper"
+
+
+def test_unknown_method_and_profile_list_the_known_ones() -> None:
+    with pytest.raises(UnknownMethodError, match="rda, pcs, ocp, eamp"):
+        get_method("mpc")
+    with pytest.raises(ValueError, match="measured, paper"):
+        service_env(get_method("rda"), "fast")
+
+
+def test_a_missing_model_is_named_with_how_to_fix_it(tmp_path) -> None:
+    env = {
+        "EAMP_TRIGGER_CHECKPOINT": str(tmp_path / "no-gate.pt"),
+        "EAMP_STRATEGY_CHECKPOINT_PATH": str(tmp_path / "no-student.pt"),
+    }
+    check_models(get_method("rda"), env)  # RDA never asks a model
+    with pytest.raises(MissingModelError) as exc:
+        check_models(get_method("eamp"), env)
+    msg = str(exc.value)
+    assert "no-gate.pt" in msg and "no-student.pt" in msg and "eamp train gate" in msg
+    with pytest.raises(MissingModelError, match=r"no-student\.pt") as exc:
+        check_models(get_method("ocp"), env)
+    assert "no-gate.pt" not in str(exc.value)

@@ -1,0 +1,63 @@
+"""``eamp run`` end to end as a user runs it: separate processes, JSON out, trace, plots.
+
+Lockstep determinism is checked the way the issue states it: the same command twice gives
+identical metrics (and the same trajectory, tick by tick).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eamp.experiments.episode import deterministic_metrics
+from eamp.experiments.trace import load_trace
+
+pytestmark = pytest.mark.timeout(300)
+KEYS = {"success", "collision", "timeout", "min_ttc", "ftime", "tlen", "svar", "triggers"}
+
+
+def eamp_run(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "eamp", "run", *args],
+        env={**os.environ, **env},
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+
+
+def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -> None:
+    # PCS triggers at t=0 and the student answers at ~2 s: the decision path is exercised
+    base = ["--scenario", "logistics-medium", "--method", "pcs", "--seed", "3"]
+    base += ["--time-limit-s", "6", "--json"]
+    runs = []
+    for i, extra in enumerate((["--plots"], ["--no-plots"])):
+        p = eamp_run([*base, *extra, "--out", str(tmp_path / f"run{i}")], model_env)
+        assert p.returncode == 0, p.stderr[-3000:]
+        out = json.loads(p.stdout)  # one JSON object, nothing else on stdout
+        assert KEYS | {"strategies"} <= set(out)
+        runs.append(out)
+    a, b = runs
+    assert deterministic_metrics(a) == deterministic_metrics(b)
+    assert a["strategies"], "no strategy decision: the decision path was not exercised"
+    ta, tb = (load_trace(Path(r["trace"])) for r in runs)
+    assert [t["ego"] for t in ta.ticks] == [t["ego"] for t in tb.ticks]
+    assert [t["strategy"] for t in ta.ticks] == [t["strategy"] for t in tb.ticks]
+    assert len(ta.ticks) == a["ticks"] and ta.decisions and ta.triggers
+    for name in ("bev.png", "speed.png", "metrics.json", "trace.jsonl"):
+        assert (tmp_path / "run0" / name).stat().st_size > 0
+    assert not (tmp_path / "run1" / "bev.png").exists()
+
+
+def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
+    env = {"EAMP_STRATEGY_CHECKPOINT_PATH": str(tmp_path / "missing-student.pt")}
+    p = eamp_run(["--scenario", "logistics-easy", "--method", "ocp"], env)
+    assert p.returncode == 2
+    assert "needs a model that is not shipped" in p.stderr and "missing-student.pt" in p.stderr
+    p = eamp_run(["--scenario", "no-such-scenario", "--method", "rda"], {})
+    assert p.returncode == 2 and "no-such-scenario" in p.stderr
