@@ -34,7 +34,7 @@ class TriggerSettings(ServiceSettings):
     kinds: Annotated[list[EventKind], NoDecode] = Field(
         default_factory=lambda: list(EventKind), description="event kinds that count (compact)"
     )
-    threshold: float = Field(0.5, gt=0.0, lt=1.0, description="compact: probability threshold")
+    threshold: float = Field(0.8, gt=0.0, lt=1.0, description="compact: probability threshold")
     latency: str = Field("measured", description="latency profile: measured, paper or <ms>")
     period_s: float = Field(5.0, gt=0.0, description="periodic policy: trigger every N s")
     confidence_threshold: float = Field(0.8, ge=0.0, le=1.0, description="confidence policy C")
