@@ -7,7 +7,8 @@ Public in-process API (no bus needed; the distillation pipeline rolls out with i
   ``make_step(ego: EgoState, objects: ObjectList, route: Route,
   strategy: Strategy | None = None) -> ControlCommand`` solves one tick (None = nominal
   configuration) and never raises; ``reset()`` forgets the previous plan (new episode);
-  ``builds`` counts solver builds (1).
+  ``builds`` counts solver builds (1); ``time_budget_ms`` (None by default: deterministic).
+  A test in ``tests/controller/canned.py`` shows a closed-loop rollout.
 - ``services.controller.smpc.simulate_step(ego, cmd, dt_s, tick) -> EgoState``: the same
   bicycle model, one tick ahead (for simple closed loops).
 - ``services.controller.switching.SustainedActivation(hold_s=3.0)``: sigma_t and eq. 12;

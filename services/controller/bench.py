@@ -72,6 +72,8 @@ def run_sequence(seed: int = 0, solves: int = 500, solver: str | None = None) ->
 
     objects = [spawn(i, 0.0) for i in range(8)]
     records, solve_ms, step_ms, statuses = [], [], [], []
+    cpu_ms: list[float] = []
+    iters: list[int] = []
     for k in range(solves):
         ego = ego.model_copy(update={"tick": k, "sim_time_s": k * dt})
         name = CYCLE[(k // 50) % len(CYCLE)]
@@ -83,6 +85,9 @@ def run_sequence(seed: int = 0, solves: int = 500, solver: str | None = None) ->
         step_ms.append((time.perf_counter() - t0) * 1e3)
         solve_ms.append(cmd.solve_ms)
         statuses.append((cmd.solver_status, cmd.fallback))
+        if mpc.last_solution is not None:
+            cpu_ms.append(mpc.last_solution.cpu_ms)
+            iters.append(mpc.last_solution.iterations)
         if mpc.last_params is not None and mpc.last_theta is not None:
             records.append((mpc.last_params.copy(), mpc.last_theta))
         ego = simulate_step(ego, cmd, dt, k + 1)
@@ -100,6 +105,8 @@ def run_sequence(seed: int = 0, solves: int = 500, solver: str | None = None) ->
         "solve_ms": solve_ms,
         "step_ms": step_ms,
         "statuses": statuses,
+        "cpu_ms": cpu_ms,
+        "iters": iters,
     }
 
 
@@ -172,7 +179,7 @@ def run_baseline(mpc, records, progress_every: int = 100) -> dict:
 
     opti, X, U, _E, P = build_opti_baseline(mpc)
     T = mpc.spec.horizon
-    times, fails = [], 0
+    times, cpu, fails = [], [], 0
     prev = None
     for i, (params, _theta) in enumerate(records):
         opti.set_value(P, params)
@@ -183,13 +190,14 @@ def run_baseline(mpc, records, progress_every: int = 100) -> dict:
         else:
             opti.set_initial(X, prev[0])
             opti.set_initial(U, prev[1])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             sol = opti.solve()
             ok = True
         except RuntimeError:
             sol, ok = None, False
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
         if ok:
             prev = (sol.value(X), sol.value(U))
         else:
@@ -197,7 +205,7 @@ def run_baseline(mpc, records, progress_every: int = 100) -> dict:
             prev = None
         if i % progress_every == 0:
             _progress(f"  baseline: {i}/{len(records)} solves")
-    return {"times": times, "failures": fails}
+    return {"times": times, "cpu": cpu, "failures": fails}
 
 
 def bench_mpc(
@@ -229,6 +237,10 @@ def bench_mpc(
         "mean_ms": round(float(ms.mean()), 3),
         "step_p50_ms": round(float(np.percentile(step, 50)), 3),
         "step_p95_ms": round(float(np.percentile(step, 95)), 3),
+        "cpu_p50_ms": round(float(np.percentile(run["cpu_ms"], 50)), 3),
+        "cpu_p95_ms": round(float(np.percentile(run["cpu_ms"], 95)), 3),
+        "iters_p50": float(np.percentile(run["iters"], 50)),
+        "iters_p95": float(np.percentile(run["iters"], 95)),
         "failed_solves": sum(1 for s, _fb in run["statuses"] if s != "ok"),
         "fallbacks": fallbacks,
         "solver_builds": mpc.builds,
@@ -239,8 +251,15 @@ def bench_mpc(
         out["baseline"] = "casadi.Opti + ipopt (same problem, same parameters)"
         out["baseline_p50_ms"] = round(float(np.percentile(bt, 50)), 3)
         out["baseline_p95_ms"] = round(float(np.percentile(bt, 95)), 3)
+        out["baseline_cpu_p50_ms"] = round(float(np.percentile(base["cpu"], 50)), 3)
         out["baseline_failures"] = base["failures"]
         out["speedup"] = round(float(np.percentile(bt, 50) / np.percentile(ms, 50)), 2)
+        out["cpu_speedup"] = round(
+            float(np.percentile(base["cpu"], 50) / np.percentile(run["cpu_ms"], 50)), 2
+        )
+    out["note"] = (
+        "wall-clock figures depend on machine load; cpu_* is the solving thread's CPU time"
+    )
     if json:
         print(jsonlib.dumps(out))
         return

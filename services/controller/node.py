@@ -52,7 +52,7 @@ async def run_controller(
     keys = bus.keys
     book = TickBook(upstream=list(settings.upstream), hold_s=settings.hold_s)
     changed = asyncio.Event()
-    budget_ms = mpc.time_budget_ms
+    budget_ms = mpc.config.time_budget_ms
 
     async def pump(sub: Subscription, add: Callable[[object], None]) -> None:
         async for msg in sub:

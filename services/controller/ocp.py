@@ -312,6 +312,7 @@ class OcpSolution:
     w: np.ndarray  # raw decision vector (for warm starts)
     solve_ms: float
     iterations: int = 0
+    cpu_ms: float = 0.0  # CPU time of this thread (less sensitive to other processes' load)
 
 
 @dataclass
@@ -392,7 +393,7 @@ class OcpSolver:
             states, inputs, slack = self.unpack(np.nan_to_num(guess))
             return OcpSolution(False, "non_finite_input", states, inputs, slack, guess, 0.0)
         guess = np.clip(guess, lbx, ubx)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             res = self.solver(x0=guess, p=params, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
             stats = self.solver.stats()
@@ -403,12 +404,13 @@ class OcpSolver:
         except Exception as exc:  # CasADi raises RuntimeError on evaluation errors
             w, ok, status, iters = guess.copy(), False, f"error: {exc}"[:200], 0
         solve_ms = (time.perf_counter() - t0) * 1e3
+        cpu_ms = (time.thread_time() - c0) * 1e3
         if ok:
             ok = self._feasible(w, params, theta)
             if not ok:
                 status = "infeasible_solution"
         states, inputs, slack = self.unpack(w)
-        return OcpSolution(ok, status, states, inputs, slack, w, solve_ms, iters)
+        return OcpSolution(ok, status, states, inputs, slack, w, solve_ms, iters, cpu_ms)
 
     def _feasible(self, w: np.ndarray, params: np.ndarray, theta: Theta, tol: float = 1e-3) -> bool:
         """Check the returned point against the constraints (solvers may stop early)."""

@@ -71,7 +71,9 @@ class SemanticMPC:
             tick_dt_s=cfg.tick_dt_s,
         )
         self.solver_name = solver or cfg.solver
-        self.time_budget_ms: float | None = cfg.time_budget_ms  # None: no budget
+        # None (default): no wall-clock budget, so in-process rollouts are deterministic;
+        # the node sets ``config.time_budget_ms`` in realtime mode
+        self.time_budget_ms: float | None = None
         self.ocp = OcpSolver(self.spec, self.limits, self.solver_name, cfg.max_iter)
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
@@ -241,6 +243,8 @@ class SemanticMPC:
                 cold = self._guess(*self._cold_guess, warm=False)
                 retry = self.ocp.solve(params, cold, theta)
                 retry.solve_ms += sol.solve_ms
+                retry.cpu_ms += sol.cpu_ms
+                retry.iterations += sol.iterations
                 sol = retry
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop smoothly instead
