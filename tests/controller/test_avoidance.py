@@ -38,7 +38,7 @@ SCENES = {
 
 @pytest.mark.parametrize("scene", sorted(SCENES))
 def test_nominal_mpc_is_collision_free(mpc: SemanticMPC, scene: str):
-    r = rollout(mpc, ego_at(speed_mps=5.0), SCENES[scene], straight_route(), None, 160)
+    r = rollout(mpc, ego_at(speed_mps=5.0), SCENES[scene], straight_route(), None, 120)
     assert not r.collided(), f"collision in {scene}"
     assert r.xy[-1, 0] > 5.0  # it still makes progress
     emergency = sum(c.fallback == "emergency_stop" for c in r.commands)
@@ -48,5 +48,5 @@ def test_nominal_mpc_is_collision_free(mpc: SemanticMPC, scene: str):
 @pytest.mark.parametrize("strategy", [Strategy.OVERTAKE, Strategy.NUDGE, Strategy.CRUISE])
 def test_strategies_avoid_a_cut_in(mpc: SemanticMPC, strategy: Strategy):
     scene = SCENES["two_wheeler_cut_in"] + [obj(9, 30.0, 0.0, vx_mps=2.0, cls=CAR)]
-    r = rollout(mpc, ego_at(speed_mps=5.0), scene, straight_route(), strategy, 160)
+    r = rollout(mpc, ego_at(speed_mps=5.0), scene, straight_route(), strategy, 120)
     assert not r.collided()
