@@ -18,6 +18,7 @@ $(STAMP): pyproject.toml
 
 run: setup
 	$(VENV)/bin/eamp run --scenario logistics-hard --method eamp --seed 0 --out runs/demo
+	@echo "plots: runs/demo/bev.png runs/demo/speed.png (trace: runs/demo/trace.jsonl)"
 
 test: setup
 	$(PY) -m pytest -q
