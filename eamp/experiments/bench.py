@@ -35,7 +35,8 @@ EXP2_METHODS = ("rda", "ocp", "pcs", "eamp")
 EXP3_SCENARIO = "highway-brake"
 EXP3_METHODS = ("ocp", "eamp")
 TTC_HORIZON_S = 5.0  # services.world.metrics.TTC_HORIZON_S (kept literal: no heavy import)
-METHOD_ORDER = {"rda": 0, "ocp": 1, "pcs": 2, "eamp": 3}
+METHOD_ORDER = {"rda": 0, "ocp": 1, "pcs": 2, "eamp": 3}  # the tables' row order
+RUN_ORDER = {"eamp": 0, "ocp": 1, "pcs": 2, "rda": 3}  # run the proposed method first
 
 
 @dataclass(frozen=True)
@@ -325,7 +326,8 @@ def run_tasks(
     from eamp.experiments.stack import Router
 
     out.mkdir(parents=True, exist_ok=True)
-    todo = sorted(tasks, key=lambda t: (METHOD_ORDER.get(t.method, 9), t.group, t.seed))
+    # grouped by method (a worker restarts its trigger only when the method changes)
+    todo = sorted(tasks, key=lambda t: (RUN_ORDER.get(t.method, 9), t.group, t.seed))
     stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
     if not todo:
         return stats

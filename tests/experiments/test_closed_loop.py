@@ -10,6 +10,7 @@ import itertools
 
 import pytest
 
+from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.methods import get_method
 from tests.experiments.helpers import episode
 
@@ -25,8 +26,8 @@ def _complete(res, trace) -> None:
 
 async def test_every_method_runs_the_closed_loop(make_stack) -> None:
     st = make_stack("rda")
-    seen = {}
-    for name in ("rda", "ocp", "eamp"):  # pcs: tests/experiments/test_run_cli.py
+    seen, runs = {}, []
+    for name in ("eamp", "rda", "ocp", "eamp"):  # pcs: tests/experiments/test_run_cli.py
         restarted = st.set_method(get_method(name))
         assert set(restarted) <= {"trigger"}  # only the trigger's settings differ
         res, trace = await episode(st, "highway-brake", 1, time_limit_s=3.0)
@@ -35,7 +36,13 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
         assert trace.triggers, "the trigger evaluated"
         seen[name] = {e.policy for e in trace.triggers}
         assert res.metrics.tlen_m > 1.0  # the robot drove
+        runs.append((res, trace))
     assert seen == {"rda": {"none"}, "ocp": {"confidence"}, "eamp": {"pcset"}}
+    # the long-lived services reset per episode: EAMP again gives the same episode
+    (a, ta), (b, tb) = runs[0], runs[-1]
+    assert deterministic_metrics(a.summary()) == deterministic_metrics(b.summary())
+    assert [ta.egos[k] for k in sorted(ta.egos)] == [tb.egos[k] for k in sorted(tb.egos)]
+    assert [e.raw for e in ta.triggers] == [e.raw for e in tb.triggers]
 
 
 async def test_killing_the_strategy_keeps_the_last_strategy_and_the_episode_ends(
