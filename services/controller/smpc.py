@@ -84,7 +84,7 @@ class SemanticMPC:
         self.last_params: np.ndarray | None = None
         self.last_theta: Theta | None = None
         self._last_strategy: Strategy | None = None
-        self._cold_guess: tuple[EgoState, Reference, np.ndarray] | None = None
+        self._alt_guess: tuple[EgoState, Reference, np.ndarray, bool] | None = None
 
     @property
     def builds(self) -> int:
@@ -216,7 +216,8 @@ class SemanticMPC:
         warm = strategy == self._last_strategy
         self._last_strategy = strategy
         guess = self._guess(ego, ref, u_prev, warm=warm)
-        self._cold_guess = None if not warm else (ego, ref, u_prev)
+        # the other start (cold after warm, shifted plan after cold) for one retry
+        self._alt_guess = (ego, ref, u_prev, not warm) if (warm or self.plan) else None
         return params, guess, theta, ref
 
     def make_step(
@@ -234,14 +235,14 @@ class SemanticMPC:
             budget = self.time_budget_ms
             retry_ok = (
                 not sol.ok
-                and self._cold_guess is not None
+                and self._alt_guess is not None
                 and sol.status != "non_finite_input"
                 and (budget is None or 2.0 * sol.solve_ms < budget)
             )
-            if retry_ok and self._cold_guess is not None:
-                # the warm start can mislead the solver: retry once from the reference
-                cold = self._guess(*self._cold_guess, warm=False)
-                retry = self.ocp.solve(params, cold, theta)
+            if retry_ok and self._alt_guess is not None:
+                # one start can mislead the solver: retry once from the other one
+                e, r, u, w = self._alt_guess
+                retry = self.ocp.solve(params, self._guess(e, r, u, warm=w), theta)
                 retry.solve_ms += sol.solve_ms
                 retry.cpu_ms += sol.cpu_ms
                 retry.iterations += sol.iterations
