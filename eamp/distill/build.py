@@ -1,0 +1,399 @@
+"""``eamp dataset build``: keyframes -> teacher s* -> physical verification -> D_pv on disk.
+
+Layout under ``--out`` (default ``data/distill``)::
+
+    manifest.jsonl        one verified sample per line (train and heldout), see docs
+    rejections.jsonl      every processed seed that gave no sample, and why
+    images/<id>_f{0,1,2}.jpg   the 3-frame clip, oldest first; f2 is the front image
+    snapshots/<id>.pkl.gz      the world snapshot at the keyframe (services.world.WorldSnapshot)
+    dataset_card.json / DATASET_CARD.md   counts, seeds, teacher, verification, rejections
+
+Splits come from disjoint seed ranges: train seeds count up from ``train_seed0`` (0),
+held-out seeds from ``heldout_seed0`` (1_000_000), until each split has its quota.
+
+- train keeps a keyframe only if the teacher's s* rollout is feasible (Algorithm 2); its
+  label is s*. Otherwise the seed is recorded in ``rejections.jsonl`` with the reason.
+- heldout labels every keyframe with the *verified label* (:func:`verify.verified_label`):
+  s* when feasible, else the best feasible strategy of the outcome table (then every
+  strategy is rolled out); keyframes with no feasible strategy are rejected.
+- ``--all-strategies`` rolls out every strategy for every keyframe (both splits) and stores
+  the outcome table, best feasible strategy and per-strategy regret.
+
+Work is spread over ``--workers`` processes; each result is appended as soon as it arrives,
+so an interrupted build resumes (``--resume``) from the seeds already processed.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import pickle
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from eamp.distill.verify import VerifyConfig
+
+MANIFEST = "manifest.jsonl"
+REJECTIONS = "rejections.jsonl"
+CARD_JSON = "dataset_card.json"
+CARD_MD = "DATASET_CARD.md"
+BUILD_CONFIG = "build_config.json"
+FORMAT_VERSION = 1
+
+
+class BuildConfig(BaseModel):
+    """Everything that defines a dataset build (stored beside it; resume checks it)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    version: int = FORMAT_VERSION
+    scenario: str = "keyframes"
+    teacher: str = "privileged"
+    n_train: int = Field(default=2000, ge=0)
+    n_heldout: int = Field(default=200, ge=0)
+    train_seed0: int = Field(default=0, ge=0)
+    heldout_seed0: int = Field(default=1_000_000, ge=0)
+    all_strategies: bool = False
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
+
+
+@dataclass(frozen=True)
+class Job:
+    split: str
+    seed: int
+
+
+# --- worker side ------------------------------------------------------------------------------
+_W: dict[str, Any] = {}
+
+
+def _init_worker(config_json: str, teacher_kwargs: dict[str, Any] | None = None) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from eamp.distill.teachers import make_teacher
+    from services.controller.smpc import SemanticMPC
+
+    cfg = BuildConfig.model_validate_json(config_json)
+    _W["cfg"] = cfg
+    mpc = SemanticMPC()
+    mpc.time_budget_ms = None  # verification must not depend on the machine's load
+    _W["mpc"] = mpc
+    _W["teacher"] = make_teacher(cfg.teacher, **(teacher_kwargs or {}))
+
+
+def _sample_id(job: Job) -> str:
+    return f"{job.split}-{job.seed:07d}"
+
+
+def process(job: Job, out_dir: str) -> dict[str, Any]:
+    """One seed: keyframe, proposal, verification; writes its files, returns its record."""
+    from eamp.distill.keyframes import extract_keyframe
+    from eamp.distill.verify import best_feasible, regrets, rollout, verified_label
+    from shared.messages import STRATEGIES
+
+    cfg: BuildConfig = _W["cfg"]
+    t0 = time.perf_counter()
+    base = {"split": job.split, "seed": job.seed, "scenario": cfg.scenario}
+    try:
+        kf = extract_keyframe(job.seed, cfg.scenario)
+    except Exception as exc:  # a broken episode must not stop the build
+        return {**base, "status": "rejected", "reason": "error", "detail": repr(exc)[:300]}
+    if kf is None:
+        return {**base, "status": "rejected", "reason": "no_keyframe", "detail": ""}
+    try:
+        prop = _W["teacher"].propose(kf)
+    except Exception as exc:
+        return {**base, "status": "rejected", "reason": "teacher_error", "detail": repr(exc)[:300]}
+    mpc, vcfg = _W["mpc"], cfg.verify
+    s_star = prop.strategy.value
+    results = {s_star: rollout(kf.world, kf.snapshot, mpc, s_star, vcfg)}
+    want_all = cfg.all_strategies or (job.split == "heldout" and not results[s_star].feasible)
+    if want_all:
+        for s in STRATEGIES:
+            if s.value not in results:
+                results[s.value] = rollout(kf.world, kf.snapshot, mpc, s, vcfg)
+        results = {s.value: results[s.value] for s in STRATEGIES}
+    info = {
+        **base,
+        "variant": kf.variant,
+        "map": kf.map_kind,
+        "event": kf.event,
+        "difficulty": kf.difficulty,
+        "teacher": cfg.teacher,
+        "teacher_strategy": s_star,
+        "teacher_rule": prop.rule,
+        "teacher_latency_ms": round(prop.latency_ms, 4),
+        "verification": results[s_star].to_json(),
+    }
+    if job.split == "train":
+        label, source = (s_star, "teacher") if results[s_star].feasible else (None, "none")
+    else:
+        label, source = verified_label(s_star, results)
+    if label is None:
+        r = results[s_star]
+        return {
+            **info,
+            "status": "rejected",
+            "reason": r.reason,
+            "detail": r.detail,
+            "seconds": round(time.perf_counter() - t0, 3),
+        }
+    sid = _sample_id(job)
+    out = Path(out_dir)
+    images = []
+    for k, data in enumerate(kf.clip_jpeg):
+        rel = f"images/{sid}_f{k}.jpg"
+        (out / rel).write_bytes(data)
+        images.append(rel)
+    snap_rel = f"snapshots/{sid}.pkl.gz"
+    with gzip.open(out / snap_rel, "wb", compresslevel=5) as fh:
+        pickle.dump(kf.snapshot, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    record = {
+        **info,
+        "status": "ok",
+        "id": sid,
+        "tick": kf.tick,
+        "time_s": kf.time_s,
+        "time_to_conflict_s": kf.time_to_conflict_s,
+        "description": kf.description,
+        "label": label,
+        "label_source": source,
+        "teacher_feasible": results[s_star].feasible,
+        "front_image": images[-1],
+        "clip": images,
+        "snapshot": snap_rel,
+        "ego": kf.ego.model_dump(mode="json"),
+        "objects": kf.objects.model_dump(mode="json"),
+        "scene": kf.scene.to_json(),
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    if len(results) == len(STRATEGIES):
+        record["outcomes"] = {k: r.to_json() for k, r in results.items()}
+        record["best_feasible"] = best_feasible(results)
+        record["regret"] = regrets(results)
+    return record
+
+
+# --- driver side ------------------------------------------------------------------------------
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    out = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            if n == len(path.read_text(encoding="utf-8").splitlines()):
+                break  # a torn last line from an interrupted build: ignored (redone)
+            raise ValueError(f"{path}:{n}: not valid JSON") from None
+    return out
+
+
+def _jobs(cfg: BuildConfig, done: set[tuple[str, int]], counts: Counter) -> Iterator[Job]:
+    """Seeds in order per split, interleaved so both splits progress; skips processed ones."""
+    nxt = {"train": cfg.train_seed0, "heldout": cfg.heldout_seed0}
+    quota = {"train": cfg.n_train, "heldout": cfg.n_heldout}
+    limit = {k: nxt[k] + 20 * max(quota[k], 1) + 100 for k in nxt}
+    while True:
+        open_splits = [
+            k for k in ("heldout", "train") if counts[k] < quota[k] and nxt[k] < limit[k]
+        ]
+        if not open_splits:
+            return
+        for split in open_splits:
+            seed = nxt[split]
+            nxt[split] += 1
+            if (split, seed) in done:
+                continue
+            yield Job(split, seed)
+
+
+def build_dataset(
+    out: Path,
+    cfg: BuildConfig,
+    *,
+    workers: int = 2,
+    resume: bool = False,
+    teacher_kwargs: dict[str, Any] | None = None,
+    on_result: Callable[[dict[str, Any], Counter], None] | None = None,
+) -> dict[str, Any]:
+    """Build (or resume) the dataset in ``out``; returns the card."""
+    out = Path(out)
+    cfg_path = out / BUILD_CONFIG
+    if out.exists() and any(out.iterdir()):
+        if not resume:
+            raise FileExistsError(
+                f"{out} is not empty: pass --resume to continue it, or a new --out"
+            )
+        if cfg_path.is_file():
+            old = BuildConfig.model_validate_json(cfg_path.read_text(encoding="utf-8"))
+            if old.model_dump(exclude={"n_train", "n_heldout"}) != cfg.model_dump(
+                exclude={"n_train", "n_heldout"}
+            ):
+                raise ValueError(
+                    f"{cfg_path}: the existing build used different settings; use a new --out"
+                )
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "snapshots").mkdir(parents=True, exist_ok=True)
+    cfg_path.write_text(cfg.model_dump_json(indent=2), encoding="utf-8")
+    records = read_jsonl(out / MANIFEST)
+    rejected = read_jsonl(out / REJECTIONS)
+    done = {(r["split"], r["seed"]) for r in records + rejected}
+    counts = Counter(r["split"] for r in records)
+    t0 = time.perf_counter()
+    with (
+        open(out / MANIFEST, "a", encoding="utf-8") as man,
+        open(out / REJECTIONS, "a", encoding="utf-8") as rej,
+    ):
+
+        def handle(res: dict[str, Any]) -> None:
+            split = res["split"]
+            quota = cfg.n_train if split == "train" else cfg.n_heldout
+            if res["status"] == "ok":
+                if counts[split] >= quota:
+                    return  # an in-flight extra beyond the quota: not kept
+                counts[split] += 1
+                man.write(json.dumps(res, sort_keys=True) + "\n")
+                man.flush()
+            else:
+                rej.write(json.dumps(res, sort_keys=True) + "\n")
+                rej.flush()
+            if on_result is not None:
+                on_result(res, counts)
+
+        gen = _jobs(cfg, done, counts)
+        if workers <= 1:
+            _init_worker(cfg.model_dump_json(), teacher_kwargs)
+            for job in gen:
+                handle(process(job, str(out)))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("fork")
+            with ctx.Pool(
+                workers, initializer=_init_worker, initargs=(cfg.model_dump_json(), teacher_kwargs)
+            ) as pool:
+                # bounded window: results are handled in submission (seed) order, so the
+                # kept samples do not depend on which worker finished first
+                pending: deque[Any] = deque()
+
+                def submit() -> None:
+                    job = next(gen, None)
+                    if job is not None:
+                        pending.append(pool.apply_async(process, (job, str(out))))
+
+                for _ in range(2 * workers):
+                    submit()
+                while pending:
+                    handle(pending.popleft().get())
+                    submit()
+    _prune_orphans(out)
+    card = write_card(out, cfg, seconds=time.perf_counter() - t0)
+    return card
+
+
+def _prune_orphans(out: Path) -> None:
+    """Remove files of samples that were produced beyond a quota (not in the manifest)."""
+    keep = {r["id"] for r in read_jsonl(out / MANIFEST)}
+    for sub in ("images", "snapshots"):
+        for p in (out / sub).iterdir():
+            sid = p.name.split("_f")[0].split(".pkl")[0]
+            if sid not in keep:
+                p.unlink()
+
+
+def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dict[str, Any]:
+    records = read_jsonl(out / MANIFEST)
+    rejected = read_jsonl(out / REJECTIONS)
+    card: dict[str, Any] = {
+        "format_version": FORMAT_VERSION,
+        "scenario": cfg.scenario,
+        "teacher": cfg.teacher,
+        "verification": cfg.verify.model_dump(),
+        "all_strategies": cfg.all_strategies,
+        "label_rule": {
+            "train": "teacher s* kept only if its closed-loop rollout is feasible (Algorithm 2)",
+            "heldout": "teacher s* if feasible, else the best feasible strategy by rollout score",
+        },
+        "splits": {},
+        "build_seconds_last_run": None if seconds is None else round(seconds, 1),
+    }
+    for split, seed0 in (("train", cfg.train_seed0), ("heldout", cfg.heldout_seed0)):
+        rs = [r for r in records if r["split"] == split]
+        rj = [r for r in rejected if r["split"] == split]
+        proposals = [r for r in rs] + [r for r in rj if "teacher_strategy" in r]
+        infeasible = [r for r in proposals if not r["verification"]["feasible"]]
+        seeds = sorted(r["seed"] for r in rs + rj)
+        card["splits"][split] = {
+            "samples": len(rs),
+            "seeds_processed": len(seeds),
+            "seed_range": [seeds[0], seeds[-1]] if seeds else [seed0, seed0],
+            "per_label": dict(sorted(Counter(r["label"] for r in rs).items())),
+            "per_teacher_strategy": dict(
+                sorted(Counter(r["teacher_strategy"] for r in proposals).items())
+            ),
+            "per_map": dict(sorted(Counter(r["map"] for r in rs).items())),
+            "per_difficulty": dict(sorted(Counter(r["difficulty"] for r in rs).items())),
+            "per_event": dict(sorted(Counter(r["event"] for r in rs).items())),
+            "per_label_source": dict(sorted(Counter(r["label_source"] for r in rs).items())),
+            "proposals_verified": len(proposals),
+            "proposals_rejected": len(infeasible),
+            "proposal_rejection_rate": round(len(infeasible) / len(proposals), 4)
+            if proposals
+            else 0.0,
+            "rejection_reasons": dict(
+                sorted(Counter(r["verification"]["reason"] for r in infeasible).items())
+            ),
+            "seeds_without_sample": dict(sorted(Counter(r["reason"] for r in rj).items())),
+            "rejected_by_teacher_strategy": dict(
+                sorted(Counter(r["teacher_strategy"] for r in infeasible).items())
+            ),
+        }
+    (out / CARD_JSON).write_text(json.dumps(card, indent=2, sort_keys=True), encoding="utf-8")
+    (out / CARD_MD).write_text(card_markdown(card), encoding="utf-8")
+    return card
+
+
+def card_markdown(card: dict[str, Any]) -> str:
+    v = card["verification"]
+    lines = [
+        "# EAMP distillation dataset card",
+        "",
+        f"- scenario mix: `{card['scenario']}` (highway-like and urban-like maps)",
+        f"- teacher: `{card['teacher']}`",
+        f"- verification: SMPC closed loop for {v['horizon_s']} s, one solve every "
+        f"{v['control_every']} ticks; feasible = no collision, no road departure, min TTC >= "
+        f"{v['min_ttc_s']} s, clearance >= {v['min_clearance_m']} m, no stagnation "
+        f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)",
+        f"- all strategies rolled out: {card['all_strategies']}",
+        f"- train label: {card['label_rule']['train']}",
+        f"- held-out label: {card['label_rule']['heldout']}",
+        "",
+    ]
+    for split, s in card["splits"].items():
+        lines += [
+            f"## {split}",
+            "",
+            f"- samples: {s['samples']} (seeds {s['seed_range'][0]}..{s['seed_range'][1]}, "
+            f"{s['seeds_processed']} processed)",
+            f"- teacher proposals verified: {s['proposals_verified']}, rejected "
+            f"{s['proposals_rejected']} ({100 * s['proposal_rejection_rate']:.1f} %): "
+            f"{s['rejection_reasons']}",
+            f"- rejected proposals by strategy: {s['rejected_by_teacher_strategy']}",
+            f"- seeds without a sample: {s['seeds_without_sample']}",
+            f"- per label: {s['per_label']}",
+            f"- per map: {s['per_map']}",
+            f"- per difficulty: {s['per_difficulty']}",
+            f"- per event: {s['per_event']}",
+            f"- label source: {s['per_label_source']}",
+            "",
+        ]
+    return "\n".join(lines)

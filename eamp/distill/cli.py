@@ -1,0 +1,238 @@
+"""CLI commands of the distillation pipeline: ``eamp dataset build``, ``eamp train student``,
+``eamp bench exp1``. Heavy libraries are imported inside the commands."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import typer
+
+DEFAULT_DATA = Path("data/distill")
+
+
+def dataset_build(
+    out: Path = typer.Option(DEFAULT_DATA, "--out", help="output directory"),
+    teacher: str = typer.Option(
+        "privileged",
+        "--teacher",
+        help="privileged (ground-truth rules) or cloud (strategy "
+        "service teacher backend; EAMP_STRATEGY_TEACHER__* settings)",
+    ),
+    all_strategies: bool = typer.Option(
+        False, "--all-strategies", help="roll out every strategy and store the outcome table"
+    ),
+    workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
+    resume: bool = typer.Option(False, "--resume", help="continue an interrupted build"),
+    n_train: int = typer.Option(2000, "--n-train", min=0, help="train samples"),
+    n_heldout: int = typer.Option(200, "--n-heldout", min=0, help="held-out samples"),
+    horizon_s: float = typer.Option(8.0, "--horizon-s", min=0.5, help="verification horizon"),
+    train_seed0: int = typer.Option(0, "--train-seed0", min=0),
+    heldout_seed0: int = typer.Option(1_000_000, "--heldout-seed0", min=0),
+) -> None:
+    """Build the physically verified distillation dataset (Algorithm 2)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from eamp.distill.build import BuildConfig, build_dataset
+    from eamp.distill.teachers import TEACHERS
+    from eamp.distill.verify import VerifyConfig
+
+    err = Console(stderr=True)
+    if teacher not in TEACHERS:
+        err.print(f"[red]unknown teacher {teacher!r}; known: {', '.join(sorted(TEACHERS))}")
+        raise typer.Exit(2)
+    if heldout_seed0 < train_seed0 + 40 * max(n_train, 1) and heldout_seed0 >= train_seed0:
+        err.print("[red]--heldout-seed0 must leave room for the train seeds (disjoint ranges)")
+        raise typer.Exit(2)
+    cfg = BuildConfig(
+        teacher=teacher,
+        n_train=n_train,
+        n_heldout=n_heldout,
+        train_seed0=train_seed0,
+        heldout_seed0=heldout_seed0,
+        all_strategies=all_strategies,
+        verify=VerifyConfig(horizon_s=horizon_s),
+    )
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=err,
+    ) as bar:
+        t_train = bar.add_task("train", total=n_train, info="")
+        t_held = bar.add_task("heldout", total=n_heldout, info="")
+        stats = {"rej": 0, "seen": 0}
+
+        def on_result(res: dict, counts) -> None:
+            stats["seen"] += 1
+            stats["rej"] += res["status"] != "ok"
+            info = f"rejected {stats['rej']}/{stats['seen']}"
+            bar.update(t_train, completed=counts["train"], info=info)
+            bar.update(t_held, completed=counts["heldout"], info="")
+
+        try:
+            card = build_dataset(out, cfg, workers=workers, resume=resume, on_result=on_result)
+        except (FileExistsError, ValueError) as exc:
+            err.print(f"[red]{exc}")
+            raise typer.Exit(2) from None
+    err.print((out / "DATASET_CARD.md").read_text(encoding="utf-8"))
+    sys.stdout.write(json.dumps(card["splits"], sort_keys=True) + "\n")
+
+
+def train_student(
+    kind: str = typer.Option(..., "--kind", help="compact (torch, from scratch) or lora (PEFT)"),
+    data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        help="compact: checkpoint file (default: the strategy service's shipped checkpoint); "
+        "lora: adapter directory (default data/distill/lora-adapter)",
+    ),
+    seed: int = typer.Option(0, "--seed"),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="max epochs"),
+    lr: float | None = typer.Option(None, "--lr", help="learning rate"),
+    threads: int = typer.Option(2, "--threads", min=1, max=64, help="torch threads"),
+    model_path: Path | None = typer.Option(
+        None, "--model-path", help="lora: local Qwen3-VL directory"
+    ),
+    rank: int = typer.Option(16, "--rank", min=1, help="lora rank"),
+    alpha: int = typer.Option(32, "--alpha", min=1, help="lora alpha"),
+    limit: int | None = typer.Option(None, "--limit", min=1, help="lora: use the first N samples"),
+) -> None:
+    """Distil the verified dataset into a student (eq. 13); seeded, early-stopped."""
+    from rich.console import Console
+
+    from eamp.distill.dataset import DatasetError
+
+    err = Console(stderr=True)
+    try:
+        if kind == "compact":
+            card = _train_compact_cli(data, out, seed, epochs, lr, threads, err)
+        elif kind == "lora":
+            if model_path is None:
+                err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")
+                raise typer.Exit(2)
+            from eamp.distill.train import train_lora_student
+
+            card = train_lora_student(
+                data,
+                model_path,
+                out or (DEFAULT_DATA / "lora-adapter"),
+                epochs=epochs or 3,
+                lr=lr or 2e-4,
+                rank=rank,
+                alpha=alpha,
+                seed=seed,
+                threads=threads,
+                limit=limit,
+            )
+            err.print(
+                f"adapter saved to {card['adapter_dir']}: train loss {card['train_loss']}, "
+                f"val loss {card['val_loss']}"
+            )
+        else:
+            err.print(f"[red]unknown --kind {kind!r}; known: compact, lora")
+            raise typer.Exit(2)
+    except DatasetError as exc:
+        err.print(f"[red]{exc}")
+        raise typer.Exit(2) from None
+    sys.stdout.write(
+        json.dumps({k: v for k, v in card.items() if k != "history"}, default=str) + "\n"
+    )
+
+
+def _train_compact_cli(data, out, seed, epochs, lr, threads, err) -> dict:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from eamp.distill.train import train_compact
+    from services.strategy.config import DEFAULT_CHECKPOINT
+
+    out = out or DEFAULT_CHECKPOINT
+    max_epochs = epochs or 40
+    with Progress(
+        TextColumn("compact student"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=err,
+    ) as bar:
+        task = bar.add_task("train", total=max_epochs, info="")
+
+        def progress(stats) -> None:
+            info = f"train {stats.train_loss:.4f}"
+            if stats.val_loss is not None:
+                info += f" val {stats.val_loss:.4f} acc {stats.val_acc:.3f}"
+            bar.update(task, completed=stats.epoch + 1, info=info)
+            err.log(f"epoch {stats.epoch}: {info}")
+
+        card = train_compact(
+            data,
+            out,
+            epochs=max_epochs,
+            lr=lr or 3e-3,
+            seed=seed,
+            threads=threads,
+            progress=progress,
+        )
+    err.print(
+        f"checkpoint {out} ({out.stat().st_size / 1e6:.2f} MB): best epoch {card['best_epoch']}, "
+        f"val acc {card['final']['val_acc']}"
+    )
+    return card
+
+
+def bench_exp1(
+    data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", help="compact student (default: the shipped checkpoint)"
+    ),
+    hf_model: Path | None = typer.Option(None, "--hf-model", help="local Qwen3-VL directory"),
+    hf_adapter: Path | None = typer.Option(None, "--hf-adapter", help="PEFT LoRA adapter"),
+    out_dir: Path | None = typer.Option(
+        None, "--out-dir", help="table + Fig. 4 PNGs (default <data>/exp1)"
+    ),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object on stdout"),
+    limit: int | None = typer.Option(None, "--limit", min=1, help="first N held-out samples"),
+) -> None:
+    """Experiment 1: SAcc and latency per model on the held-out split (Table II, Fig. 4)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from rich.console import Console
+    from rich.table import Table
+
+    from eamp.distill.dataset import DatasetError
+    from eamp.distill.exp1 import markdown_table, plot_fig4, run_exp1
+
+    err = Console(stderr=True)
+    try:
+        with err.status("Experiment 1 ..."):
+            result = run_exp1(
+                data, checkpoint, hf_model=hf_model, hf_adapter=hf_adapter, limit=limit
+            )
+    except DatasetError as exc:
+        err.print(f"[red]{exc}")
+        raise typer.Exit(2) from None
+    target = out_dir or (data / "exp1")
+    target.mkdir(parents=True, exist_ok=True)
+    md = markdown_table(result)
+    (target / "exp1.md").write_text(md, encoding="utf-8")
+    (target / "exp1.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    result["table_md"] = str(target / "exp1.md")
+    result["plots"] = [str(p) for p in plot_fig4(result, target)]
+    if as_json:
+        sys.stdout.write(json.dumps(result) + "\n")
+        return
+    table = Table(title=f"Experiment 1 ({result['n_heldout']} held-out)")
+    for col in ("model", "deployment", "latency_ms", "sacc"):
+        table.add_column(col)
+    for r in result["rows"]:
+        lat = "-" if r["latency_ms"] is None else f"{r['latency_ms']:.3f}"
+        table.add_row(r["model"], r["deployment"], lat, f"{r['sacc']:.3f}")
+    Console().print(table)
+    err.print(f"table: {result['table_md']}; plots: {', '.join(result['plots'])}")

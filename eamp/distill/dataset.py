@@ -1,0 +1,111 @@
+"""Reading a built dataset: manifest records -> student samples, VLM samples, strategy inputs."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+from eamp.distill.build import CARD_JSON, MANIFEST, read_jsonl
+from shared.messages import EgoState, Strategy
+
+
+class DatasetError(ValueError):
+    """A dataset directory that is missing, empty or malformed; the message names the file."""
+
+
+def load_records(root: str | Path, split: str | None = None) -> list[dict[str, Any]]:
+    root = Path(root)
+    path = root / MANIFEST
+    if not path.is_file():
+        raise DatasetError(
+            f"{path}: no manifest (build one with `eamp dataset build --out {root}`)"
+        )
+    recs = read_jsonl(path)
+    for n, r in enumerate(recs, 1):
+        for key in ("id", "split", "label", "front_image", "ego"):
+            if key not in r:
+                raise DatasetError(f"{path}: record {n} lacks field {key!r}")
+    if split is not None:
+        recs = [r for r in recs if r["split"] == split]
+    return recs
+
+
+def load_card(root: str | Path) -> dict[str, Any]:
+    p = Path(root) / CARD_JSON
+    return json.loads(p.read_text(encoding="utf-8")) if p.is_file() else {}
+
+
+def train_val_split(
+    records: list[dict[str, Any]], val_every: int = 10
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Validation = every ``val_every``-th train record in seed order (disjoint seeds)."""
+    recs = sorted(records, key=lambda r: r["seed"])
+    val = [r for k, r in enumerate(recs) if k % val_every == val_every - 1]
+    ids = {r["id"] for r in val}
+    return [r for r in recs if r["id"] not in ids], val
+
+
+def open_image(root: Path, rel: str):
+    from PIL import Image
+
+    p = root / rel
+    try:
+        with Image.open(p) as im:
+            return im.convert("RGB")
+    except OSError as exc:
+        raise DatasetError(f"{p}: cannot read image ({exc})") from exc
+
+
+def ego_of(record: dict[str, Any]) -> EgoState:
+    return EgoState.model_validate(record["ego"])
+
+
+def student_samples(root: str | Path, records: list[dict[str, Any]]) -> list[Any]:
+    from services.strategy.student import StudentSample
+
+    root = Path(root)
+    return [
+        StudentSample(open_image(root, r["front_image"]), ego_of(r), Strategy(r["label"]))
+        for r in records
+    ]
+
+
+def strategy_input(root: str | Path, record: dict[str, Any]) -> Any:
+    """The :class:`services.strategy.backends.StrategyInput` a backend would get for it."""
+    from services.strategy.backends import StrategyInput
+    from services.strategy.images import DecodedImage
+
+    root = Path(root)
+    frames = []
+    for rel in record.get("clip") or [record["front_image"]]:
+        data = (root / rel).read_bytes()
+        frames.append(DecodedImage(open_image(root, rel), data, "image/jpeg"))
+    front = frames[-1]
+    return StrategyInput(
+        image=front,
+        ego=ego_of(record),
+        clip=tuple(reversed(frames)),  # newest first, as the service passes it
+        description=record.get("description", ""),
+    )
+
+
+def vl_samples(root: str | Path, records: list[dict[str, Any]], prompt_path: Path) -> list[Any]:
+    """LoRA samples built with the hf-lora backend's own request builder (same prompt)."""
+    from services.strategy.backends.hf_lora import vlm_request
+    from services.strategy.prompt import StrategyPrompt
+    from shared.vlm.lora import VLSample
+
+    prompt = StrategyPrompt.load(prompt_path)
+    out = []
+    for r in records:
+        images, text, system = vlm_request(prompt, strategy_input(root, r))
+        out.append(VLSample(images=images, prompt=text, answer=r["label"], system=system))
+    return out
+
+
+def jpeg_bytes(image: Any) -> bytes:
+    buf = io.BytesIO()
+    image.save(buf, format="JPEG", quality=90)
+    return buf.getvalue()

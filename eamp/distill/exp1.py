@@ -1,0 +1,264 @@
+"""Experiment 1 (paper Table II, Fig. 4): SAcc and latency of strategy models on the held-out
+split. A prediction counts only if it equals the sample's verified label (see
+:func:`eamp.distill.verify.verified_label`). Latency is the median wall time of one decision
+(batch 1, CPU, single thread for torch models), measured here and now.
+
+Rows: ``majority`` (most frequent train label), ``teacher:privileged`` (the proposals stored
+in the manifest; latency: its rule evaluation), ``compact`` (the student checkpoint through
+the same preprocessing as the strategy service), and ``hf-lora`` when a model path is given.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from eamp.distill.dataset import DatasetError, load_records, open_image, strategy_input
+from shared.messages import STRATEGIES
+
+DIFFICULTIES = ("easy", "medium", "hard")
+
+
+def _acc(pairs: list[tuple[str, str]]) -> float | None:
+    return round(sum(p == y for p, y in pairs) / len(pairs), 4) if pairs else None
+
+
+def score_row(
+    model: str,
+    deployment: str,
+    preds: list[str],
+    latencies_ms: list[float],
+    records: list[dict[str, Any]],
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    labels = [r["label"] for r in records]
+    per_diff = {
+        d: _acc(
+            [(p, r["label"]) for p, r in zip(preds, records, strict=True) if r["difficulty"] == d]
+        )
+        for d in DIFFICULTIES
+    }
+    per_strat = {
+        s.value: _acc(
+            [(p, r["label"]) for p, r in zip(preds, records, strict=True) if r["label"] == s.value]
+        )
+        for s in STRATEGIES
+    }
+    return {
+        "model": model,
+        "deployment": deployment,
+        "latency_ms": round(statistics.median(latencies_ms), 4) if latencies_ms else None,
+        "sacc": _acc(list(zip(preds, labels, strict=True))),
+        "n": len(records),
+        "per_difficulty": per_diff,
+        "per_strategy": per_strat,
+        **(extra or {}),
+    }
+
+
+def compact_predictions(
+    data: Path, records: list[dict[str, Any]], checkpoint: Path, threads: int = 1
+) -> tuple[list[str], list[float], str]:
+    import torch
+
+    from services.strategy import student as st
+
+    torch.set_num_threads(threads)
+    loaded = st.load_checkpoint(checkpoint)
+    preds, lat = [], []
+    images = [open_image(data, r["front_image"]) for r in records]
+    egos = [st.EgoState.model_validate(r["ego"]) for r in records]
+    for _ in range(3):  # warm-up (allocator, kernels)
+        x, e = st.preprocess(images[0], egos[0], loaded.config)
+        loaded.model.predict_proba(x[None], e[None])
+    for img, ego in zip(images, egos, strict=True):
+        t0 = time.perf_counter()
+        x, e = st.preprocess(img, ego, loaded.config)
+        probs = loaded.model.predict_proba(x[None], e[None])[0]
+        best = st.CLASSES[int(probs.argmax())]
+        lat.append((time.perf_counter() - t0) * 1000.0)
+        preds.append(best)
+    return preds, lat, str(loaded.meta.get("name", checkpoint.name))
+
+
+def hf_predictions(
+    data: Path,
+    records: list[dict[str, Any]],
+    model_path: Path,
+    adapter_path: Path | None,
+    prompt_path: Path,
+    max_new_tokens: int = 8,
+    threads: int = 2,
+) -> tuple[list[str], list[float], int]:
+    import torch
+
+    from services.strategy.backends.hf_lora import vlm_request
+    from services.strategy.parsing import AnswerError, parse_strategy_text
+    from services.strategy.prompt import StrategyPrompt
+    from shared.vlm.qwen import QwenVL
+
+    torch.set_num_threads(threads)
+    vlm = QwenVL.load(model_path, adapter_path=adapter_path)
+    prompt = StrategyPrompt.load(prompt_path)
+    preds, lat, unparsed = [], [], 0
+    for r in records:
+        images, text, system = vlm_request(prompt, strategy_input(data, r))
+        t0 = time.perf_counter()
+        raw = vlm.generate(images, text, system=system, max_new_tokens=max_new_tokens)
+        lat.append((time.perf_counter() - t0) * 1000.0)
+        try:
+            preds.append(parse_strategy_text(raw).strategy.value)
+        except AnswerError:
+            preds.append("<unparsed>")
+            unparsed += 1
+    return preds, lat, unparsed
+
+
+def run_exp1(
+    data: Path,
+    checkpoint: Path | None,
+    *,
+    hf_model: Path | None = None,
+    hf_adapter: Path | None = None,
+    prompt_path: Path | None = None,
+    limit: int | None = None,
+) -> dict[str, Any]:
+    from services.strategy.config import DEFAULT_CHECKPOINT, DEFAULT_PROMPT
+
+    held = load_records(data, "heldout")
+    train = load_records(data, "train")
+    if not held:
+        raise DatasetError(f"{data}: no held-out samples")
+    if limit is not None:
+        held = held[:limit]
+    rows = []
+    counts = Counter(r["label"] for r in (train or held))
+    order = {s.value: i for i, s in enumerate(STRATEGIES)}
+    majority = max(counts, key=lambda s: (counts[s], -order[s]))
+    rows.append(
+        score_row("majority", f"constant '{majority}'", [majority] * len(held), [0.0], held)
+    )
+    teacher_name = held[0].get("teacher", "privileged")
+    rows.append(
+        score_row(
+            f"teacher:{teacher_name}",
+            "privileged ground truth (sim)" if teacher_name == "privileged" else "cloud API",
+            [r["teacher_strategy"] for r in held],
+            [float(r.get("teacher_latency_ms", 0.0)) for r in held],
+            held,
+        )
+    )
+    ckpt = checkpoint or DEFAULT_CHECKPOINT
+    preds, lat, name = compact_predictions(data, held, ckpt)
+    rows.append(
+        score_row(
+            "compact",
+            "local CPU, torch 1 thread",
+            preds,
+            lat,
+            held,
+            {"checkpoint": str(ckpt), "name": name},
+        )
+    )
+    if hf_model is not None:
+        hp, hl, unparsed = hf_predictions(
+            data, held, hf_model, hf_adapter, prompt_path or DEFAULT_PROMPT
+        )
+        label = "hf-lora" if hf_adapter is not None else "hf-base"
+        rows.append(
+            score_row(
+                label,
+                f"local CPU, {hf_model.name}",
+                hp,
+                hl,
+                held,
+                {"unparsed": unparsed, "adapter": None if hf_adapter is None else str(hf_adapter)},
+            )
+        )
+    return {
+        "benchmark": "exp1",
+        "dataset": str(data),
+        "n_heldout": len(held),
+        "label_counts": dict(sorted(Counter(r["label"] for r in held).items())),
+        "difficulty_counts": dict(sorted(Counter(r["difficulty"] for r in held).items())),
+        "label_sources": dict(sorted(Counter(r["label_source"] for r in held).items())),
+        "rows": rows,
+    }
+
+
+def markdown_table(result: dict[str, Any]) -> str:
+    lines = [
+        f"Experiment 1 on {result['n_heldout']} held-out samples of `{result['dataset']}` "
+        f"(labels {result['label_counts']}; label sources {result['label_sources']})",
+        "",
+        "| model | deployment | latency_ms (median) | SAcc (%) |",
+        "|---|---|---:|---:|",
+    ]
+    for r in result["rows"]:
+        lat = "-" if r["latency_ms"] is None else f"{r['latency_ms']:.3f}"
+        lines.append(f"| {r['model']} | {r['deployment']} | {lat} | {100 * r['sacc']:.1f} |")
+    lines += ["", "Per difficulty (SAcc %, n = " + str(result["difficulty_counts"]) + ")", ""]
+    lines += ["| model | " + " | ".join(DIFFICULTIES) + " |", "|---|" + "---:|" * len(DIFFICULTIES)]
+    fmt = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['model']} | "
+            + " | ".join(fmt(r["per_difficulty"][d]) for d in DIFFICULTIES)
+            + " |"
+        )
+    names = [s.value for s in STRATEGIES]
+    lines += ["", "Per verified strategy (SAcc %, recall per label)", ""]
+    lines += ["| model | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['model']} | " + " | ".join(fmt(r["per_strategy"][s]) for s in names) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_fig4(result: dict[str, Any], out_dir: Path) -> list[Path]:
+    """The two panels of Fig. 4: SAcc per difficulty (left) and per strategy (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = result["rows"]
+    paths = []
+    for key, cats, fname, title in (
+        (
+            "per_difficulty",
+            list(DIFFICULTIES),
+            "exp1_difficulty.png",
+            "SAcc per scenario difficulty",
+        ),
+        (
+            "per_strategy",
+            [s.value for s in STRATEGIES],
+            "exp1_strategy.png",
+            "SAcc per verified strategy",
+        ),
+    ):
+        fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=120)
+        x = np.arange(len(cats))
+        w = 0.8 / max(len(rows), 1)
+        for i, r in enumerate(rows):
+            vals = [100 * (r[key][c] or 0.0) for c in cats]
+            ax.bar(x + (i - (len(rows) - 1) / 2) * w, vals, w, label=r["model"])
+        ax.set_xticks(x, cats)
+        ax.set_ylim(0, 105)
+        ax.set_ylabel("SAcc (%)")
+        ax.set_title(title)
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(axis="y", alpha=0.3)
+        fig.tight_layout()
+        p = out_dir / fname
+        fig.savefig(p)
+        plt.close(fig)
+        paths.append(p)
+    return paths

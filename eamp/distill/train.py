@@ -1,0 +1,177 @@
+"""``eamp train student --kind compact|lora``: distil D_pv into a student (eq. 13).
+
+- ``compact``: :class:`services.strategy.student.StudentNet` from scratch, NLL (cross-entropy)
+  of the verified label, seeded, validation-loss early stop (validation = every 10th train
+  sample by seed; the held-out split is never touched). Writes the checkpoint the strategy
+  service loads by default plus a JSON card beside it (``<name>.json``).
+- ``lora``: PEFT LoRA (language-model projections only, answer-token loss) on a local
+  Qwen3-VL via :func:`shared.vlm.lora.train_lora`; the samples are built with the hf-lora
+  backend's own request builder and prompt file, so training and serving prompts match.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from eamp.distill.dataset import (
+    DatasetError,
+    load_card,
+    load_records,
+    student_samples,
+    train_val_split,
+    vl_samples,
+)
+
+SHIPPED_NAME = "compact_student"
+
+
+def _manifest_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    with open(root / "manifest.jsonl", "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def train_compact(
+    data: Path,
+    out: Path,
+    *,
+    epochs: int = 40,
+    batch_size: int = 32,
+    lr: float = 3e-3,
+    patience: int = 6,
+    seed: int = 0,
+    threads: int = 2,
+    progress: Any = None,
+    config_overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train the compact student on ``data``'s train split; save checkpoint + card to ``out``."""
+    import torch
+
+    from services.strategy.student import (
+        StudentConfig,
+        evaluate,
+        save_checkpoint,
+        train_student,
+    )
+
+    records = load_records(data, "train")
+    if len(records) < 2:
+        raise DatasetError(f"{data}: needs at least 2 train samples, has {len(records)}")
+    tr, va = train_val_split(records)
+    if not va:
+        tr, va = records, []
+    t0 = time.perf_counter()
+    train_s = student_samples(data, tr)
+    val_s = student_samples(data, va) if va else None
+    config = StudentConfig(**(config_overrides or {}))
+    result = train_student(
+        train_s,
+        val_samples=val_s,
+        config=config,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        patience=patience,
+        seed=seed,
+        threads=threads,
+        progress=progress,
+    )
+    seconds = time.perf_counter() - t0
+    train_loss, train_acc = evaluate(result.model, train_s)
+    val_loss, val_acc = evaluate(result.model, val_s) if val_s else (None, None)
+    n_params = sum(p.numel() for p in result.model.parameters())
+    card = {
+        "name": f"{SHIPPED_NAME}:{_manifest_digest(data)}",
+        "kind": "compact",
+        "dataset": str(data),
+        "dataset_manifest_sha256_16": _manifest_digest(data),
+        "dataset_card": load_card(data).get("splits", {}).get("train", {}),
+        "n_train": len(tr),
+        "n_val": len(va),
+        "train_labels": dict(sorted(Counter(r["label"] for r in tr).items())),
+        "config": config.model_dump(mode="json"),
+        "params": n_params,
+        "epochs_run": len(result.history),
+        "best_epoch": result.best_epoch,
+        "best_val_loss": result.best_val_loss,
+        "final": {
+            "train_loss": train_loss,
+            "train_acc": train_acc,
+            "val_loss": val_loss,
+            "val_acc": val_acc,
+        },
+        "history": [
+            {
+                "epoch": h.epoch,
+                "train_loss": h.train_loss,
+                "val_loss": h.val_loss,
+                "val_acc": h.val_acc,
+            }
+            for h in result.history
+        ],
+        "hyper": {
+            "epochs": epochs,
+            "batch_size": batch_size,
+            "lr": lr,
+            "patience": patience,
+            "seed": seed,
+            "threads": threads,
+        },
+        "torch": torch.__version__,
+        "seconds": round(seconds, 1),
+        "command": f"eamp train student --kind compact --data {data} --out {out} --seed {seed}",
+    }
+    save_checkpoint(out, result.model, meta=card)
+    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")
+    return card
+
+
+def train_lora_student(
+    data: Path,
+    model_path: Path,
+    out: Path,
+    *,
+    prompt_path: Path | None = None,
+    epochs: int = 3,
+    lr: float = 2e-4,
+    rank: int = 16,
+    alpha: int = 32,
+    seed: int = 0,
+    threads: int = 2,
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """LoRA-distil the train split into ``model_path``; the adapter goes to ``out``."""
+    from services.strategy.config import DEFAULT_PROMPT
+    from shared.vlm.lora import train_lora
+
+    records = load_records(data, "train")
+    tr, va = train_val_split(records)
+    if limit is not None:
+        tr, va = tr[:limit], va[: max(1, limit // 5)]
+    if not tr:
+        raise DatasetError(f"{data}: no train samples")
+    prompt = prompt_path or DEFAULT_PROMPT
+    report = train_lora(
+        model_path,
+        vl_samples(data, tr, prompt),
+        out,
+        epochs=epochs,
+        lr=lr,
+        rank=rank,
+        alpha=alpha,
+        seed=seed,
+        val_samples=vl_samples(data, va, prompt) if va else None,
+        progress=progress,
+        num_threads=threads,
+    )
+    card = {"kind": "lora", "dataset": str(data), "prompt": str(prompt), **report.to_dict()}
+    (Path(out) / "distill_card.json").write_text(json.dumps(card, indent=2) + "\n")
+    return card

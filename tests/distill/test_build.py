@@ -1,0 +1,74 @@
+"""A tiny dataset build end to end: real world, real SMPC rollouts, a rejected proposal, resume.
+
+Seeds are chosen from the default build: train seed 21 is an urban hard brake where the
+privileged teacher proposes ``overtake`` into traffic (the rollout collides), seed 22 a
+static obstacle it nudges past.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import pickle
+
+from eamp.distill.build import BuildConfig, build_dataset, read_jsonl
+from eamp.distill.dataset import load_records
+from eamp.distill.verify import VerifyConfig
+
+
+def test_tiny_build_rejects_an_infeasible_proposal_and_resumes(tmp_path):
+    out = tmp_path / "ds"
+    cfg = BuildConfig(
+        n_train=1,
+        n_heldout=1,
+        train_seed0=21,
+        heldout_seed0=1_000_009,
+        verify=VerifyConfig(horizon_s=4.0),
+    )
+    seen = []
+    card = build_dataset(out, cfg, workers=1, on_result=lambda r, c: seen.append(r))
+    rejected = read_jsonl(out / "rejections.jsonl")
+    assert [(r["split"], r["seed"]) for r in rejected] == [("train", 21)]
+    rej = rejected[0]
+    assert rej["teacher_strategy"] == "overtake"
+    assert rej["verification"]["feasible"] is False
+    assert rej["reason"] in ("collision", "low_ttc", "low_clearance", "road_departure")
+    recs = load_records(out)
+    assert {(r["split"], r["seed"]) for r in recs} == {("train", 22), ("heldout", 1_000_009)}
+    for r in recs:
+        assert r["verification"]["feasible"] or r["split"] == "heldout"
+        assert r["label"] == r["teacher_strategy"] or r["label_source"] == "best_feasible"
+        assert len(r["clip"]) == 3 and r["front_image"] == r["clip"][-1]
+        assert (out / r["front_image"]).read_bytes()[:2] == b"\xff\xd8"  # JPEG
+        with gzip.open(out / r["snapshot"], "rb") as fh:
+            snap = pickle.load(fh)
+        assert snap.seed == r["seed"] and snap.tick == r["tick"]
+        assert r["ego"]["tick"] == r["tick"]
+    tr = card["splits"]["train"]
+    assert tr["samples"] == 1 and tr["proposals_rejected"] == 1
+    assert tr["proposal_rejection_rate"] == 0.5
+    assert "train" in (out / "DATASET_CARD.md").read_text()
+
+    # resume with a larger quota: processed seeds are not redone, the next one is added
+    card2 = build_dataset(out, cfg.model_copy(update={"n_train": 2}), workers=2, resume=True)
+    recs2 = load_records(out)
+    assert [r["seed"] for r in recs2 if r["split"] == "train"] == [22, 23]
+    assert len(read_jsonl(out / "rejections.jsonl")) == 1
+    assert card2["splits"]["train"]["samples"] == 2
+    lines = (out / "manifest.jsonl").read_text().splitlines()
+    assert json.loads(lines[0])["id"] == recs[0]["id"]  # earlier lines untouched
+
+
+def test_existing_output_needs_resume_and_same_settings(tmp_path):
+    import pytest
+
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "x").write_text("x")
+    cfg = BuildConfig(n_train=0, n_heldout=0)
+    with pytest.raises(FileExistsError, match="--resume"):
+        build_dataset(out, cfg, workers=1)
+    (out / "build_config.json").write_text(cfg.model_dump_json())
+    other = cfg.model_copy(update={"teacher": "cloud"})
+    with pytest.raises(ValueError, match="different settings"):
+        build_dataset(out, other, workers=1, resume=True)

@@ -1,0 +1,49 @@
+"""Experiment 1 on a tiny dataset: rows, Markdown table and the two Fig. 4 PNGs."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from eamp.distill.exp1 import markdown_table, plot_fig4, run_exp1
+from eamp.distill.train import train_compact
+
+
+def test_exp1_rows_table_and_plots(synthetic_dataset, tmp_path):
+    ckpt = tmp_path / "student.pt"
+    train_compact(synthetic_dataset, ckpt, epochs=10, patience=10, seed=0, threads=1)
+    result = run_exp1(synthetic_dataset, ckpt)
+    rows = {r["model"]: r for r in result["rows"]}
+    assert set(rows) == {"majority", "teacher:privileged", "compact"}
+    for r in rows.values():
+        assert {"model", "deployment", "latency_ms", "sacc"} <= set(r)
+        assert 0.0 <= r["sacc"] <= 1.0
+        assert set(r["per_difficulty"]) == {"easy", "medium", "hard"}
+    # the synthetic teacher says "cruise" on every 4th sample: 3 of 12 wrong unless the label
+    # is cruise (k % 3 == 1 for those k = 0, 4, 8 -> one of them is a cruise sample)
+    assert rows["teacher:privileged"]["sacc"] == round(10 / 12, 4)
+    # balanced 3 classes: the majority baseline gets one class right
+    assert rows["majority"]["sacc"] == round(4 / 12, 4)
+    assert rows["compact"]["latency_ms"] > 0
+    md = markdown_table(result)
+    assert "| compact |" in md and "SAcc" in md
+    paths = plot_fig4(result, tmp_path / "fig")
+    assert [p.name for p in paths] == ["exp1_difficulty.png", "exp1_strategy.png"]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_exp1_cli_json(synthetic_dataset, tmp_path):
+    from eamp.cli import app
+
+    ckpt = tmp_path / "student.pt"
+    train_compact(synthetic_dataset, ckpt, epochs=2, seed=0, threads=1)
+    res = CliRunner().invoke(
+        app,
+        ["bench", "exp1", "--data", str(synthetic_dataset), "--checkpoint", str(ckpt), "--json"],
+    )
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert [r["model"] for r in out["rows"]] == ["majority", "teacher:privileged", "compact"]
+    assert (synthetic_dataset / "exp1" / "exp1.md").is_file()

@@ -1,0 +1,61 @@
+"""`--kind lora` end to end on the tiny offline Qwen3-VL: loss falls, the adapter reloads with
+the same outputs, and the strategy service's hf-lora backend loads and answers with it."""
+
+from __future__ import annotations
+
+import json
+
+from eamp.distill.dataset import load_records, strategy_input
+from eamp.distill.train import train_lora_student
+
+
+def test_lora_student_trains_saves_and_serves(synthetic_dataset, tiny_qwen_dir, tmp_path):
+    from services.strategy.backends.base import BackendContext
+    from services.strategy.backends.hf_lora import HFLoraBackend, vlm_request
+    from services.strategy.config import DEFAULT_PROMPT, Settings
+    from services.strategy.prompt import StrategyPrompt
+    from shared.vlm.qwen import QwenVL
+
+    # every sample answers "stop", so a few epochs teach the tiny model to say it
+    recs = [json.loads(x) for x in (synthetic_dataset / "manifest.jsonl").read_text().splitlines()]
+    with open(synthetic_dataset / "manifest.jsonl", "w") as fh:
+        for r in recs:
+            fh.write(json.dumps({**r, "label": "stop"}) + "\n")
+
+    out = tmp_path / "adapter"
+    card = train_lora_student(
+        synthetic_dataset,
+        tiny_qwen_dir,
+        out,
+        epochs=3,
+        lr=5e-3,
+        rank=8,
+        alpha=16,
+        seed=0,
+        threads=1,
+        limit=8,
+        progress=False,
+    )
+    assert card["train_loss"][-1] < card["train_loss"][0]
+    assert (out / "adapter_config.json").is_file()
+    assert all("language_model" in m and "visual" not in m for m in card["adapted_modules"])
+
+    rec = load_records(synthetic_dataset, "heldout")[0]
+    inp = strategy_input(synthetic_dataset, rec)
+    images, text, system = vlm_request(StrategyPrompt.load(DEFAULT_PROMPT), inp)
+    a = QwenVL.load(tiny_qwen_dir, adapter_path=out).generate_ids(images, text, system, 6)
+    b = QwenVL.load(tiny_qwen_dir, adapter_path=out).generate_ids(images, text, system, 6)
+    base = QwenVL.load(tiny_qwen_dir).generate_ids(images, text, system, 6)
+    assert a == b
+    assert a != base
+
+    settings = Settings(
+        backend="hf-lora", model_path=tiny_qwen_dir, adapter_path=out, bus=False, max_new_tokens=6
+    )
+    backend = HFLoraBackend(BackendContext(settings=settings))
+    try:
+        backend.load_sync()
+        answer = backend.decide_sync(inp)
+        assert answer.strategy.value == "stop"
+    finally:
+        backend._pool.shutdown(wait=False)
