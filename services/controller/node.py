@@ -122,7 +122,7 @@ async def run_controller(
                 continue
             if tick.mode == "realtime":
                 while ticks.pending():  # use the newest tick, skip a backlog
-                    tick = await ticks.get(timeout_s=0.0)
+                    tick = await ticks.get()  # returns at once (wait_for(..., 0) would raise)
             if book.begin_tick(tick):
                 mpc.reset()
                 gone.clear()  # the world saw every service alive before this episode's tick 0
