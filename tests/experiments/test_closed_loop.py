@@ -98,3 +98,11 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
     assert speeds[0] > 0.5  # it was moving when the controller died
     assert all(b <= a + 1e-9 for a, b in itertools.pairwise(speeds))
     assert speeds[-1] == pytest.approx(0.0, abs=1e-6)  # and the watchdog stopped it
+
+
+async def test_realtime_mode_closes_the_loop_on_the_wall_clock(make_stack) -> None:
+    st = make_stack("rda", latency_profile="measured")
+    res, trace = await episode(st, "logistics-easy", 0, mode="realtime", time_limit_s=4.0)
+    assert res.state == "timeout" and res.mode == "realtime"
+    assert res.metrics.watchdog_stops < res.ticks // 2  # the controller kept up (mostly)
+    assert res.metrics.tlen_m > 3.0 and trace.commands
