@@ -118,12 +118,30 @@ def pending(tasks: Iterable[Task], out: Path, latency_profile: str) -> list[Task
     return [t for t in tasks if load_result(out, t, latency_profile) is None]
 
 
-def write_result(out: Path, task: Task, summary: dict[str, Any]) -> Path:
+def code_version() -> str:
+    """``git describe`` of the working tree (provenance of a result), or ``unknown``."""
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def write_result(out: Path, task: Task, summary: dict[str, Any], version: str = "") -> Path:
     p = result_path(out, task)
     p.parent.mkdir(parents=True, exist_ok=True)
     rec = {**summary, **{f"task_{k}": v for k, v in asdict(task).items()}}
     rec["scenario_arg"] = task.scenario
     rec["time_limit_s"] = task.time_limit_s
+    rec["code_version"] = version
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)
@@ -259,6 +277,7 @@ async def _worker(
     ns = f"eamp/bench-w{index}-{uuid.uuid4().hex[:6]}"
     log_dir = out / "logs" / f"worker{index}"
     stack: Stack | None = None
+    version = code_version()
     zs = ZenohSettings(mode="client", connect=[endpoint], namespace=ns)
     try:
         async with Bus(zs, service="bench") as bus:
@@ -288,7 +307,7 @@ async def _worker(
                         res = res.model_copy(update={"trace": str(p)})
                     summary = res.summary()
                     summary["wall_with_setup_s"] = round(time.monotonic() - t0, 2)
-                    write_result(out, task, summary)
+                    write_result(out, task, summary, version)
                     results.put(("ok", index, task, summary))
                 except Exception as exc:  # one bad episode must not stop the experiment
                     results.put(("error", index, task, f"{type(exc).__name__}: {exc}"))
