@@ -154,7 +154,7 @@ def _mean(xs: list[float]) -> float | None:
 
 
 def aggregate(records: Sequence[dict[str, Any]], by_level: bool = True) -> list[dict[str, Any]]:
-    """Rows ``{level?, method, srate, ttc, ftime, tlen, svar, n, n_success}``."""
+    """Rows ``{level?, method, srate, ttc, ftime, tlen, svar, n, n_success, n_ttc, ...}``."""
     cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in records:
         cells.setdefault((r.get("task_group", "") if by_level else "", r["method"]), []).append(r)
@@ -175,6 +175,7 @@ def aggregate(records: Sequence[dict[str, Any]], by_level: bool = True) -> list[
             svar=_mean([r["svar"] for r in ok]),
             n=len(rs),
             n_success=len(ok),
+            n_ttc=sum(1 for r in rs if r["min_ttc"] is not None),  # episodes with a finite TTC
             collisions=sum(1 for r in rs if r["collision"]),
             timeouts=sum(1 for r in rs if r["timeout"]),
             triggers=_mean([float(r["triggers"]) for r in rs]),
