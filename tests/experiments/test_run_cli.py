@@ -61,3 +61,59 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert "needs a model that is not shipped" in p.stderr and "missing-student.pt" in p.stderr
     p = eamp_run(["--scenario", "no-such-scenario", "--method", "rda"], {})
     assert p.returncode == 2 and "no-such-scenario" in p.stderr
+
+
+def _children(pid: int) -> set[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
+    return {int(x) for x in out.stdout.split()}
+
+
+def _alive(pids: set[int]) -> set[int]:
+    return {p for p in pids if Path(f"/proc/{p}").exists() and "Z" not in _state(p)}
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_no_process_outlives_eamp_run(sig: str, tmp_path: Path) -> None:
+    """Ctrl-C stops the stack cleanly; a crash (SIGKILL) takes every child with it."""
+    import signal
+    import time
+
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "eamp",
+            "run",
+            "--scenario",
+            "logistics-hard",
+            "--method",
+            "rda",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    kids: set[int] = set()
+    while len(kids) < 5 and time.monotonic() < deadline:  # router, 3 services, world
+        kids = _children(p.pid)
+        time.sleep(0.2)
+    assert len(kids) >= 5, "the stack did not come up"
+    p.send_signal(getattr(signal, sig))
+    p.wait(60)
+    deadline = time.monotonic() + 30
+    while _alive(kids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _alive(kids)
+    if sig == "SIGINT":
+        assert p.returncode == 130 and "every process of the stack was stopped" in p.stderr.read()
