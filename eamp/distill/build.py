@@ -272,8 +272,11 @@ def build_dataset(
         gen = _jobs(cfg, done, counts)
         if workers <= 1:
             _init_worker(cfg.model_dump_json(), teacher_kwargs)
-            for job in gen:
-                handle(process(job, str(out)))
+            try:
+                for job in gen:
+                    handle(process(job, str(out)))
+            finally:
+                _W.pop("teacher").close()
         else:
             import multiprocessing as mp
 

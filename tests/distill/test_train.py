@@ -36,3 +36,48 @@ def test_compact_training_is_seeded(synthetic_dataset, tmp_path):
 def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(DatasetError, match="no manifest"):
         train_compact(tmp_path / "nothing", tmp_path / "x.pt")
+
+
+def test_rebuild_command_writes_a_checkpoint_the_compact_backend_serves(
+    synthetic_dataset, tmp_path
+):
+    """The documented rebuild command (`eamp train student --kind compact ...`), end to end."""
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+    from eamp.distill.dataset import strategy_input
+    from services.strategy.backends.base import BackendContext
+    from services.strategy.backends.compact import CompactBackend
+    from services.strategy.config import Settings
+
+    out = tmp_path / "compact_student.pt"
+    res = CliRunner().invoke(
+        app,
+        [
+            "train", "student", "--kind", "compact", "--data", str(synthetic_dataset),
+            "--out", str(out), "--epochs", "3", "--threads", "1",
+        ],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert out.is_file() and out.with_suffix(".json").is_file()
+    backend = CompactBackend(BackendContext(settings=Settings(checkpoint_path=out, bus=False)))
+    try:
+        backend.load_sync()
+        rec = json.loads((synthetic_dataset / "manifest.jsonl").read_text().splitlines()[0])
+        answer = backend.decide_sync(strategy_input(synthetic_dataset, rec))
+        assert answer.probabilities is not None
+        assert abs(sum(answer.probabilities.values()) - 1.0) < 1e-4
+    finally:
+        backend._pool.shutdown(wait=False)
+
+
+def test_lora_without_model_path_is_refused(synthetic_dataset):
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    res = CliRunner().invoke(
+        app, ["train", "student", "--kind", "lora", "--data", str(synthetic_dataset)]
+    )
+    assert res.exit_code == 2
+    assert "--model-path" in res.output
