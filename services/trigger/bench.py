@@ -175,7 +175,13 @@ def run_bench(
         "episodes": len(specs),
         "evaluations": evals,
         "driving_min": round(minutes, 2),
-        "seeds": f"held-out, >= {splits.TEST_SEED0}, {per_scenario} per scenario (keyframes x2)",
+        "split": split,
+        "seeds": (
+            f"held-out, >= {splits.TEST_SEED0}"
+            if split == "test"
+            else f"val, >= {splits.VAL_SEED0}"
+        )
+        + f", {per_scenario} per scenario (keyframes x2)",
         "settings": {
             "rate_hz": settings.rate_hz,
             "k": settings.k,
