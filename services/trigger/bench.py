@@ -15,8 +15,9 @@ range (>= 1000, never used for training or validation). Figures:
   minute of driving;
 - ``on_fraction_outside_anomalies``: share of evaluations outside every window whose
   filtered bit is on (guards against a gate that is simply always on);
-- ``ms_per_clip``: wall time of one evaluation (features + model), the ``measured``
-  latency the events carry.
+- ``ms_per_clip``: wall time of one gate evaluation (features + model) measured inside the
+  gate; ``ms_per_clip_dispatch`` is the ``measured`` latency the events carry (the same
+  plus the hop to the worker thread, which grows when the machine is loaded).
 
 Edges are taken at the events' effective time (sim time + measured latency), as the world
 metrics do; ``median_delay_paper_latency_s`` repeats the delay with the paper's fixed
@@ -196,6 +197,11 @@ def run_bench(
         },
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
+    compute = list(getattr(getattr(policy, "gate", None), "compute_ms", []))
+    if compute:  # the gate's own compute time, without the worker-thread dispatch
+        out["ms_per_clip_dispatch"] = out["ms_per_clip"]
+        out["ms_per_clip"] = round(statistics.fmean(compute), 3)
+        out["ms_per_clip_p95"] = round(sorted(compute)[int(0.95 * (len(compute) - 1))], 3)
     stats = getattr(getattr(policy, "gate", None), "stats", None)
     if stats:
         out["gate_stats"] = dict(stats)

@@ -8,6 +8,8 @@ prompt plays for a VLM. Inference runs in a worker thread, off the event loop.
 from __future__ import annotations
 
 import asyncio
+import time
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -79,6 +81,7 @@ class CompactGate(GateBackend):
                 f"{list(self.cfg.kinds)}"
             )
         self.kind_index = [i for i, k in enumerate(self.cfg.kinds) if k in wanted]
+        self.compute_ms: deque[float] = deque(maxlen=100_000)
 
     @classmethod
     def from_settings(cls, s: TriggerSettings) -> CompactGate:
@@ -93,7 +96,14 @@ class CompactGate(GateBackend):
         return torch.sigmoid(logits).numpy()
 
     def judge(self, clip: Clip) -> GateResult:
-        """Blocking evaluation of one clip."""
+        """Blocking evaluation of one clip (its compute time goes to ``compute_ms``)."""
+        t0 = time.perf_counter()
+        try:
+            return self._judge(clip)
+        finally:
+            self.compute_ms.append((time.perf_counter() - t0) * 1000.0)
+
+    def _judge(self, clip: Clip) -> GateResult:
         p = self.probabilities([clip_inputs(clip)])[0]
         sel = p[self.kind_index]
         best = int(np.argmax(sel))
