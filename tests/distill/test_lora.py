@@ -59,3 +59,15 @@ def test_lora_student_trains_saves_and_serves(synthetic_dataset, tiny_qwen_dir, 
         assert answer.strategy.value == "stop"
     finally:
         backend._pool.shutdown(wait=False)
+
+    # the Experiment 1 row of the LoRA student (same code path as real weights)
+    from eamp.distill.exp1 import run_exp1
+    from eamp.distill.train import train_compact
+
+    ckpt = tmp_path / "student.pt"
+    train_compact(synthetic_dataset, ckpt, epochs=1, seed=0, threads=1)
+    result = run_exp1(synthetic_dataset, ckpt, hf_model=tiny_qwen_dir, hf_adapter=out, limit=3)
+    row = result["rows"][-1]
+    assert row["model"] == "hf-lora" and row["n"] == 3
+    assert row["sacc"] == 1.0  # every label is "stop" and the adapter learned to say it
+    assert row["latency_ms"] > 0
