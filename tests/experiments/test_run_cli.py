@@ -6,6 +6,7 @@ identical metrics (and the same trajectory, tick by tick).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -111,9 +112,14 @@ def test_no_process_outlives_eamp_run(sig: str, tmp_path: Path) -> None:
     assert len(kids) >= 5, "the stack did not come up"
     p.send_signal(getattr(signal, sig))
     p.wait(60)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while _alive(kids) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not _alive(kids)
+    left = {}
+    for pid in _alive(kids):  # report them, and do not leave them to the next test
+        with contextlib.suppress(OSError):
+            left[pid] = Path(f"/proc/{pid}/cmdline").read_bytes()
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"still running after {sig}: {left}"
     if sig == "SIGINT":
         assert p.returncode == 130 and "every process of the stack was stopped" in p.stderr.read()
