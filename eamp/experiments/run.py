@@ -141,8 +141,11 @@ def run(
     time_limit_s: float = typer.Option(None, help="override the scenario's time limit (sim s)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="write bev.png and speed.png"),
 ) -> None:
-    """Run one episode of the whole stack (router, world, trigger, strategy, controller as
-    separate processes over Zenoh), then print the metrics; trace and plots go to --out."""
+    """Run one episode of the whole stack over Zenoh (separate processes), print the metrics.
+
+    Router, world, trigger, strategy and controller run in their own namespace on a free
+    loopback port and are stopped at the end (also on Ctrl-C); trace and plots go to --out.
+    """
     from rich.console import Console
 
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
