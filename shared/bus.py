@@ -143,6 +143,7 @@ class Bus:
         self._subs: list[Subscription[Any]] = []
         self._undeclare: list[Any] = []
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.declared_at: float | None = None  # monotonic time of the last subscribe/serve
 
     async def open(self, timeout_s: float = 5.0) -> Bus:
         """Open the session, retrying while no router answers (up to ``timeout_s``)."""
@@ -206,6 +207,7 @@ class Bus:
         sub: Subscription[M] = Subscription(self._loop, key, model, self.drops, policy, depth)
         sub._zsub = self.session.declare_subscriber(key, sub._on_sample)
         self._subs.append(sub)
+        self.declared_at = time.monotonic()
         return sub
 
     # --- request/reply ------------------------------------------------------------------
@@ -246,6 +248,7 @@ class Bus:
             asyncio.run_coroutine_threadsafe(answer(query, payload), loop)
 
         self._undeclare.append(self.session.declare_queryable(key, on_query))
+        self.declared_at = time.monotonic()
 
     async def query(
         self, key: str, request: Message, reply_model: type[R], timeout_s: float = 5.0

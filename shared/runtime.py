@@ -52,6 +52,23 @@ def log_event(logger: logging.Logger, msg: str, **fields: object) -> None:
     logger.info(msg, extra={"fields": fields})
 
 
+async def _declarations_settled(
+    bus: Bus, task: asyncio.Task[None], quiet_s: float = 0.1, max_wait_s: float = 10.0
+) -> None:
+    """Wait until ``main`` has declared its subscriptions (none new for ``quiet_s``).
+
+    The liveliness token means "I am listening": peers such as the world start sending as
+    soon as they see it, so it must not appear before the subscriptions exist.
+    """
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    while not task.done() and loop.time() - start < max_wait_s:
+        await asyncio.sleep(0.02)
+        last = bus.declared_at
+        if last is not None and time.monotonic() - last >= quiet_s:
+            return
+
+
 async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
     """Run ``main`` on an open bus until it returns or a stop signal arrives."""
     log = logging.getLogger(f"eamp.{name}")
@@ -65,9 +82,10 @@ async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
     bus = Bus(zenoh, service=name)
     await bus.open()
     try:
+        task = asyncio.create_task(main(bus, stop))
+        await _declarations_settled(bus, task)
         bus.declare_alive()
         log_event(log, "started", service=name, namespace=zenoh.namespace)
-        task = asyncio.create_task(main(bus, stop))
         stopper = asyncio.create_task(stop.wait())
         done, _ = await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if task not in done:

@@ -68,3 +68,20 @@ def test_eamp_up_rejects_unknown_service() -> None:
     )
     assert out.returncode != 0
     assert "unknown service" in out.stderr and "controller" in out.stderr
+
+
+async def test_liveliness_means_listening(bus, zenoh_env) -> None:
+    """A peer that publishes as soon as the token appears is heard, however late main
+    subscribed."""
+    from shared import messages as m
+    from tests.shared.samples import ego
+
+    out = bus.subscribe(f"{bus.keys.ns}/out", m.EgoState)
+    proc = subprocess.Popen([sys.executable, "-m", "tests.shared.slow_start_peer"], env=zenoh_env)
+    try:
+        assert await _alive(bus, "slow", True, 30.0)
+        bus.publish(f"{bus.keys.ns}/in", ego(tick=1))
+        assert (await out.get(timeout_s=10.0)).tick == 1
+    finally:
+        proc.kill()
+        proc.wait()
