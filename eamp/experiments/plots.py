@@ -129,8 +129,8 @@ def draw_bev(ax: Any, trace: TraceFile) -> None:
     ax.autoscale_view()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(fontsize=7, loc="best")
-    ax.set_title(_title(trace), fontsize=9)
+    ax.legend(fontsize=6, ncol=5, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    ax.set_title(_title(trace), fontsize=9, pad=16)
 
 
 def _box(ax: Any, x: float, y: float, yaw: float, length: float, width: float, c: str) -> None:
@@ -178,7 +178,7 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
 
 def plot_bev(trace: TraceFile, path: Path) -> Path:
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(12, 4.5))
+    fig, ax = plt.subplots(figsize=(12, 3.8))
     draw_bev(ax, trace)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -202,8 +202,8 @@ def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
     """Methods side by side: BEV on top, speed profile with trigger/strategy bars below."""
     plt = _plt()
     n = len(traces)
-    fig = plt.figure(figsize=(6.5 * n, 8.5))
-    gs = fig.add_gridspec(3, n, height_ratios=[3, 2, 0.8])
+    fig = plt.figure(figsize=(6.5 * n, 7.0))
+    gs = fig.add_gridspec(3, n, height_ratios=[1.4, 2, 0.8])
     for i, tr in enumerate(traces):
         draw_bev(fig.add_subplot(gs[0, i]), tr)
         ax = fig.add_subplot(gs[1, i])
