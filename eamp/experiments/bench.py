@@ -433,13 +433,18 @@ def run_experiment(
     workers: int,
     latency_profile: str,
     show_progress: bool = True,
+    run: bool = True,
 ) -> dict[str, Any]:
-    """Run what is missing, aggregate everything planned, write table/rows/plots."""
+    """Run what is missing (unless ``run`` is False), aggregate everything planned that has
+    a result, write table/rows/plots."""
     from eamp.experiments import plots
     from eamp.experiments.trace import load_trace
 
     todo = pending(tasks, out, latency_profile)
-    stats = run_tasks(todo, out, workers, latency_profile, show_progress, title=exp)
+    stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
+    if run:
+        stats = run_tasks(todo, out, workers, latency_profile, show_progress, title=exp)
+    out.mkdir(parents=True, exist_ok=True)
     records = [r for t in tasks if (r := load_result(out, t, latency_profile)) is not None]
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
@@ -542,6 +547,9 @@ def bench_exp2(
     methods: str = typer.Option(None, help="comma-separated subset of rda,ocp,pcs,eamp"),
     levels: str = typer.Option(None, help="comma-separated subset of easy,medium,hard"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
+    report_only: bool = typer.Option(
+        False, "--report-only", help="run nothing: tables and figures from the stored results"
+    ),
 ) -> None:
     """Experiment 2 (Table III): logistics easy/medium/hard x RDA, OCP, PCS, EAMP."""
     ms = _methods(methods, EXP2_METHODS)
@@ -551,9 +559,12 @@ def bench_exp2(
         bad = sorted(set(lv) - set(LEVELS))
         if bad:
             raise ValueError(f"unknown level(s) {bad}; known: {', '.join(LEVELS)}")
-        _check(ms, latency_profile)
+        if not report_only:
+            _check(ms, latency_profile)
         tasks = plan_exp2(trials, first_seed, ms, lv)
-        return run_experiment("exp2", tasks, out, workers, latency_profile, progress)
+        return run_experiment(
+            "exp2", tasks, out, workers, latency_profile, progress, run=not report_only
+        )
 
     _print(_guard(go), json_out)
 
@@ -568,14 +579,20 @@ def bench_exp3(
     methods: str = typer.Option(None, help="comma-separated subset of ocp,eamp"),
     scenario: str = typer.Option(EXP3_SCENARIO, help="scenario name or file"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
+    report_only: bool = typer.Option(
+        False, "--report-only", help="run nothing: tables and figures from the stored results"
+    ),
 ) -> None:
     """Experiment 3 (Table IV, Fig. 7): highway-brake x OCP, EAMP."""
     ms = _methods(methods, EXP3_METHODS)
 
     def go() -> dict[str, Any]:
-        _check(ms, latency_profile)
+        if not report_only:
+            _check(ms, latency_profile)
         tasks = plan_exp3(trials, first_seed, ms, scenario)
-        return run_experiment("exp3", tasks, out, workers, latency_profile, progress)
+        return run_experiment(
+            "exp3", tasks, out, workers, latency_profile, progress, run=not report_only
+        )
 
     _print(_guard(go), json_out)
 
