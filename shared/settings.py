@@ -16,6 +16,20 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+def csv_list(v: object) -> object:
+    """A list setting from the environment: ``a,b`` or a JSON list; ``""`` is the empty list.
+
+    Use as a ``mode="before"`` field validator on an ``Annotated[list[...], NoDecode]`` field
+    (``NoDecode`` stops pydantic-settings from insisting on JSON); other values pass through.
+    """
+    if isinstance(v, str):
+        s = v.strip()
+        if s.startswith("["):
+            return json.loads(s)
+        return [p.strip() for p in s.split(",") if p.strip()]
+    return v
+
+
 class ZenohSettings(BaseModel):
     """How a process joins the bus. Defaults are safe for one machine: loopback, no multicast.
 

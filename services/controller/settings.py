@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
-from shared.settings import ServiceSettings
+from shared.settings import ServiceSettings, csv_list
 
 
 class ControllerSettings(ServiceSettings):
@@ -33,12 +32,4 @@ class ControllerSettings(ServiceSettings):
         False, description="enforce the solve time budget in lockstep (off: deterministic)"
     )
 
-    @field_validator("upstream", mode="before")
-    @classmethod
-    def _csv(cls, v: object) -> object:
-        if isinstance(v, str):
-            s = v.strip()
-            if s.startswith("["):
-                return json.loads(s)
-            return [p.strip() for p in s.split(",") if p.strip()]
-        return v
+    _csv = field_validator("upstream", mode="before")(csv_list)

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
-from shared.settings import ServiceSettings
+from shared.settings import ServiceSettings, csv_list
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_CHECKPOINT = PACKAGE_DIR / "checkpoints" / "compact_student.pt"
@@ -108,12 +108,7 @@ class Settings(ServiceSettings):
     def _lower(cls, v: str) -> str:
         return v.strip().lower()
 
-    @field_validator("preload", mode="before")
-    @classmethod
-    def _split(cls, v: object) -> object:
-        if isinstance(v, str):
-            return [p.strip() for p in v.split(",") if p.strip()]
-        return v
+    _split = field_validator("preload", mode="before")(csv_list)
 
     @field_validator("api_token")
     @classmethod

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
@@ -11,7 +10,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 
 from services.trigger.latency import LatencyProfile
 from shared.messages import EventKind
-from shared.settings import ServiceSettings
+from shared.settings import ServiceSettings, csv_list
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_PROMPT = HERE / "prompts" / "pcset.txt"
@@ -61,15 +60,7 @@ class TriggerSettings(ServiceSettings):
         LatencyProfile.parse(v)
         return v
 
-    @field_validator("kinds", mode="before")
-    @classmethod
-    def _kinds_csv(cls, v: object) -> object:
-        if isinstance(v, str):
-            s = v.strip()
-            if s.startswith("["):
-                return json.loads(s)
-            return [p.strip() for p in s.split(",") if p.strip()]
-        return v
+    _kinds_csv = field_validator("kinds", mode="before")(csv_list)
 
     @model_validator(mode="after")
     def _m_le_k(self) -> TriggerSettings:

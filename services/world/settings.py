@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
-from shared.settings import ServiceSettings
+from shared.settings import ServiceSettings, csv_list
 
 
 class WorldSettings(ServiceSettings):
@@ -46,12 +45,4 @@ class WorldSettings(ServiceSettings):
     episode_id: str = Field("", description="default: <scenario>-s<seed>")
     linger_s: float = Field(0.5, ge=0.0, description="wall time to stay up after the end status")
 
-    @field_validator("wait_for", mode="before")
-    @classmethod
-    def _csv(cls, v: object) -> object:
-        if isinstance(v, str):
-            s = v.strip()
-            if s.startswith("["):
-                return json.loads(s)
-            return [p.strip() for p in s.split(",") if p.strip()]
-        return v
+    _csv = field_validator("wait_for", mode="before")(csv_list)

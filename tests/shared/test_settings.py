@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from shared.settings import BusSettings, ZenohSettings
+from shared.settings import BusSettings, ZenohSettings, csv_list
 
 
 def test_defaults_are_loopback_without_multicast(monkeypatch) -> None:
@@ -40,3 +40,47 @@ def test_typo_in_nested_settings_is_an_error() -> None:
 def test_zenoh_config_has_multicast_off() -> None:
     conf = ZenohSettings().to_config()
     assert "false" in conf.get_json("scouting/multicast/enabled")
+
+
+@pytest.mark.parametrize(
+    ("raw", "expected"),
+    [("a, b,,c", ["a", "b", "c"]), ("", []), ("  ", []), ('["a", "b"]', ["a", "b"])],
+)
+def test_csv_list_accepts_commas_json_and_empty(raw: str, expected: list[str]) -> None:
+    assert csv_list(raw) == expected
+    assert csv_list(["x"]) == ["x"]  # non-strings pass through to the field's own validation
+
+
+@pytest.mark.parametrize(
+    ("module", "cls", "env", "field"),
+    [
+        ("services.world.settings", "WorldSettings", "EAMP_WORLD_WAIT_FOR", "wait_for"),
+        (
+            "services.controller.settings",
+            "ControllerSettings",
+            "EAMP_CONTROLLER_UPSTREAM",
+            "upstream",
+        ),
+        ("services.strategy.config", "Settings", "EAMP_STRATEGY_PRELOAD", "preload"),
+    ],
+)
+def test_list_settings_read_csv_and_json_from_env(monkeypatch, module, cls, env, field) -> None:
+    import importlib
+
+    settings_cls = getattr(importlib.import_module(module), cls)
+    monkeypatch.setenv(env, "trigger, strategy")
+    assert getattr(settings_cls(), field) == ["trigger", "strategy"]
+    monkeypatch.setenv(env, '["trigger"]')
+    assert getattr(settings_cls(), field) == ["trigger"]
+    monkeypatch.setenv(env, "")
+    assert getattr(settings_cls(), field) == []
+
+
+def test_trigger_kinds_from_env_are_validated(monkeypatch) -> None:
+    from services.trigger.settings import TriggerSettings
+
+    monkeypatch.setenv("EAMP_TRIGGER_KINDS", "cut_in,jaywalk")
+    assert [k.value for k in TriggerSettings().kinds] == ["cut_in", "jaywalk"]
+    monkeypatch.setenv("EAMP_TRIGGER_KINDS", "cut_in,flying_saucer")
+    with pytest.raises(ValidationError, match="kinds"):
+        TriggerSettings()
