@@ -187,6 +187,24 @@ class StrategyNode:
         if self._is_new_episode(ack):
             self._new_episode(ack)
         self.last_ack_tick = ack.tick
+        try:
+            now_s = await self._answer_due(ack)
+        except Exception:  # ack anyway: the controller must not wait out a lost tick
+            log.exception("lockstep tick %d failed; acking it with what was published", ack.tick)
+            now_s = ack.sim_time_s
+        self.bus.publish(
+            self.keys.lockstep("strategy"),
+            LockstepAck(
+                sim_time_s=now_s,
+                service="strategy",
+                tick=ack.tick,
+                published=self.published,
+                episode_id=ack.episode_id,
+            ),
+        )
+
+    async def _answer_due(self, ack: LockstepAck) -> float:
+        """Feed the trigger events ``ack`` counted, answer the edges due; tick k's sim time."""
         k = ack.tick
         await self._wait(lambda: self.received >= ack.published, f"{ack.published} trigger events")
         new, self.unfed = self.unfed, []
@@ -205,16 +223,7 @@ class StrategyNode:
                     log.error("edge %d not answered: no frame/ego up to tick %d", edge.eval_id, k)
                     continue
                 await self._answer(edge, got[0], got[1], now_s)
-        self.bus.publish(
-            self.keys.lockstep("strategy"),
-            LockstepAck(
-                sim_time_s=now_s,
-                service="strategy",
-                tick=k,
-                published=self.published,
-                episode_id=ack.episode_id,
-            ),
-        )
+        return now_s
 
     async def _lockstep_loop(self, sub) -> None:
         async for ack in sub:

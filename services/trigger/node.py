@@ -121,8 +121,13 @@ class TriggerNode:
                 self.settings.lockstep_wait_s,
                 self.stats["missing_inputs"],
             )
-        self._move_into_engine(k)
-        events = await self.engine.step(k, tick.sim_time_s)
+        try:
+            self._move_into_engine(k)
+            events = await self.engine.step(k, tick.sim_time_s)
+        except Exception:  # ack anyway: the chain must not wait out a failed evaluation
+            self.stats["tick_errors"] += 1
+            log.exception("tick %d: evaluation failed; acking it with what was published", k)
+            events = []
         for ev in events:
             self.bus.publish(self.bus.keys.trigger, ev)
             self.stats["evaluations"] += 1
