@@ -84,9 +84,19 @@ def test_generates_for_three_frames_deterministically(tiny: QwenVL) -> None:
 
 
 def test_generate_without_images_and_other_sizes(tiny: QwenVL) -> None:
-    assert isinstance(tiny.generate([], "Say something.", max_new_tokens=4), str)
+    from shared.vlm.qwen import build_inputs
+
+    text_only = build_inputs(tiny.tokenizer, tiny.image_processor, [], "Say something.")
+    assert "pixel_values" not in text_only and int(text_only["mm_token_type_ids"].sum()) == 0
+    assert 1 <= len(tiny.generate_ids([], "Say something.", max_new_tokens=4)) <= 4
     mixed = frames(1, (64, 64)) + frames(1, (320, 240), seed=1)
-    assert isinstance(tiny.generate(mixed, "Compare.", max_new_tokens=4), str)
+    inputs = build_inputs(tiny.tokenizer, tiny.image_processor, mixed, "Compare.")
+    grid = inputs["image_grid_thw"].tolist()
+    assert len(grid) == 2 and grid[0][1] * grid[0][2] < grid[1][1] * grid[1][2]  # one per image
+    merge = tiny.image_processor.merge_size
+    pads = sum(t * h * w for t, h, w in grid) // (merge * merge)
+    assert int(inputs["mm_token_type_ids"].sum()) == pads  # every image got its own pad block
+    assert 1 <= len(tiny.generate_ids(mixed, "Compare.", max_new_tokens=4)) <= 4
 
 
 def test_load_errors_name_the_problem(tmp_path: Path, tiny_qwen_dir: Path) -> None:
