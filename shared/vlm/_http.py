@@ -42,6 +42,61 @@ def redact(text: str, secret: str | None) -> str:
     return text
 
 
+def merge_overrides(target: dict[str, Any], overrides: dict[str, Any]) -> None:
+    """Apply per-deployment request overrides in place; a ``None`` value removes the key."""
+    for key, value in overrides.items():
+        if value is None:
+            target.pop(key, None)
+        else:
+            target[key] = value
+
+
+class RemoteClient:
+    """What the remote VLM clients share: endpoint, model, key, transport and retry policy.
+
+    The ``httpx.AsyncClient`` is handed in (never opened here), so tests aim it at a local
+    stand-in; the key is kept out of ``repr`` and of every error text.
+    """
+
+    provider = "remote VLM"
+
+    def __init__(
+        self,
+        base_url: str,
+        model: str,
+        api_key: str | None,
+        http: httpx.AsyncClient,
+        timeout_s: float,
+        retries: int,
+        backoff_s: float,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.model = model
+        self._api_key = api_key or None
+        self._http = http
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.backoff_s = float(backoff_s)
+
+    def __repr__(self) -> str:
+        key = "set" if self._api_key else "none"
+        name = type(self).__name__
+        return f"{name}(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
+
+    async def _post(self, url: str, headers: dict[str, str], payload: dict[str, Any]) -> Any:
+        return await post_json(
+            self._http,
+            url=url,
+            headers=headers,
+            payload=payload,
+            timeout_s=self.timeout_s,
+            retries=self.retries,
+            backoff_s=self.backoff_s,
+            provider=self.provider,
+            secret=self._api_key,
+        )
+
+
 def _retryable_status(status: int) -> bool:
     return status == 429 or 500 <= status <= 599
 

@@ -11,15 +11,17 @@ from typing import Any
 
 import httpx
 
-from shared.vlm._http import image_mime, post_json
+from shared.vlm._http import RemoteClient, image_mime, merge_overrides
 from shared.vlm.errors import VLMBadResponse
 
 PROVIDER = "Gemini API"
 GEMINI_BASE_URL = "https://generativelanguage.googleapis.com"
 
 
-class GeminiClient:
+class GeminiClient(RemoteClient):
     """`generate()` sends one user turn (images, then text); returns the first candidate text."""
+
+    provider = PROVIDER
 
     def __init__(
         self,
@@ -33,19 +35,9 @@ class GeminiClient:
         backoff_s: float = 0.5,
         extra_generation_config: dict[str, Any] | None = None,
     ) -> None:
-        self.base_url = base_url.rstrip("/")
-        self.model = model
-        self._api_key = api_key or None
-        self._http = http
-        self.timeout_s = float(timeout_s)
-        self.retries = int(retries)
-        self.backoff_s = float(backoff_s)
+        super().__init__(base_url, model, api_key, http, timeout_s, retries, backoff_s)
         # merged into generationConfig, e.g. {"maxOutputTokens": 256}; None removes a field
         self.extra_generation_config = dict(extra_generation_config or {})
-
-    def __repr__(self) -> str:
-        key = "set" if self._api_key else "none"
-        return f"GeminiClient(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
 
     def build_payload(
         self,
@@ -72,11 +64,7 @@ class GeminiClient:
         if response_schema is not None:
             config["responseMimeType"] = "application/json"
             config["responseSchema"] = response_schema
-        for key, value in self.extra_generation_config.items():
-            if value is None:
-                config.pop(key, None)
-            else:
-                config[key] = value
+        merge_overrides(config, self.extra_generation_config)
         payload["generationConfig"] = config
         return payload
 
@@ -93,16 +81,8 @@ class GeminiClient:
         if self._api_key:
             headers["x-goog-api-key"] = self._api_key
         url = f"{self.base_url}/v1beta/models/{self.model}:generateContent"
-        body = await post_json(
-            self._http,
-            url=url,
-            headers=headers,
-            payload=self.build_payload(prompt, images, system, response_schema),
-            timeout_s=self.timeout_s,
-            retries=self.retries,
-            backoff_s=self.backoff_s,
-            provider=PROVIDER,
-            secret=self._api_key,
+        body = await self._post(
+            url, headers, self.build_payload(prompt, images, system, response_schema)
         )
         return _first_candidate_text(body, url)
 

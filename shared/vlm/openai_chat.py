@@ -12,7 +12,7 @@ from typing import Any
 
 import httpx
 
-from shared.vlm._http import image_mime, post_json
+from shared.vlm._http import RemoteClient, image_mime, merge_overrides
 from shared.vlm.errors import VLMBadResponse
 
 PROVIDER = "OpenAI-compatible server"
@@ -23,8 +23,10 @@ def image_data_url(image: bytes) -> str:
     return f"data:{image_mime(image)};base64," + base64.b64encode(image).decode("ascii")
 
 
-class OpenAIChatClient:
+class OpenAIChatClient(RemoteClient):
     """`complete()` sends one user turn (images then text) and returns the assistant's text."""
+
+    provider = PROVIDER
 
     def __init__(
         self,
@@ -38,20 +40,10 @@ class OpenAIChatClient:
         *,
         extra_body: dict[str, Any] | None = None,
     ) -> None:
-        self.base_url = base_url.rstrip("/")
-        self.model = model
-        self._api_key = api_key or None
-        self._http = http
-        self.timeout_s = float(timeout_s)
-        self.retries = int(retries)
-        self.backoff_s = float(backoff_s)
+        super().__init__(base_url, model, api_key, http, timeout_s, retries, backoff_s)
         # merged last into every request body, e.g. {"max_completion_tokens": 256} for servers
         # that refuse `max_tokens`, or {"temperature": None} to drop a field (None removes it)
         self.extra_body = dict(extra_body or {})
-
-    def __repr__(self) -> str:
-        key = "set" if self._api_key else "none"
-        return f"OpenAIChatClient(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
 
     def build_payload(
         self,
@@ -88,11 +80,7 @@ class OpenAIChatClient:
                     "strict": json_schema.get("additionalProperties") is False,
                 },
             }
-        for key, value in self.extra_body.items():
-            if value is None:
-                payload.pop(key, None)
-            else:
-                payload[key] = value
+        merge_overrides(payload, self.extra_body)
         return payload
 
     async def complete(
@@ -109,16 +97,8 @@ class OpenAIChatClient:
         if self._api_key:
             headers["Authorization"] = f"Bearer {self._api_key}"
         url = f"{self.base_url}/chat/completions"
-        body = await post_json(
-            self._http,
-            url=url,
-            headers=headers,
-            payload=self.build_payload(prompt, images, system, json_schema, max_tokens),
-            timeout_s=self.timeout_s,
-            retries=self.retries,
-            backoff_s=self.backoff_s,
-            provider=PROVIDER,
-            secret=self._api_key,
+        body = await self._post(
+            url, headers, self.build_payload(prompt, images, system, json_schema, max_tokens)
         )
         return _first_choice_text(body, url)
 
