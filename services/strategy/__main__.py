@@ -64,7 +64,9 @@ def main(
     model_path: Path = typer.Option(None, help="hf-lora: local VLM directory."),
     adapter_path: Path = typer.Option(None, help="hf-lora: PEFT adapter directory."),
     latency_profile: str = typer.Option(None, help="measured or paper."),
-    bus: bool = typer.Option(True, "--bus/--no-bus", help="Run the Zenoh node (default on)."),
+    bus: bool = typer.Option(
+        None, "--bus/--no-bus", help="Run the Zenoh node (default on; EAMP_STRATEGY_BUS)."
+    ),
     log_level: str = typer.Option(None, help="Log level (default INFO)."),
 ) -> None:
     """Serve POST /v1/strategy and answer trigger edges on the bus.
@@ -85,13 +87,14 @@ def main(
         "adapter_path": adapter_path,
         "latency_profile": latency_profile,
         "log_level": log_level,
+        "bus": bus,  # None: EAMP_STRATEGY_BUS or the default (on)
     }
     from pydantic import ValidationError
 
     from services.strategy.engine import check_names
 
     try:
-        settings = Settings(**{k: v for k, v in overrides.items() if v is not None}, bus=bus)
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
         check_names(settings)
     except (ValidationError, KeyError, ValueError) as exc:
         typer.echo(f"strategy service: bad configuration: {exc}", err=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import signal
 import subprocess
 import sys
@@ -70,3 +71,40 @@ def test_bad_configuration_is_a_clean_error():
     assert r.returncode == 2
     assert "unknown backend 'oracle'; known: compact, hf-lora, teacher" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+async def test_bus_setting_from_the_environment_is_honoured(student_ckpt):
+    """EAMP_STRATEGY_BUS=false serves REST alone: no router is needed (with the bus the
+    process would fail to join one and exit)."""
+    port, nobody = free_port(), free_port()
+    env = dict(
+        os.environ,
+        EAMP_STRATEGY_BUS="false",
+        EAMP_STRATEGY_CHECKPOINT_PATH=str(student_ckpt),
+        EAMP_ZENOH__CONNECT=f'["tcp/127.0.0.1:{nobody}"]',
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.strategy", "--port", str(port)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
+            while True:
+                try:
+                    if (await c.get("/readyz")).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+                await asyncio.sleep(0.1)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            rc = proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait()
+    assert rc == 0, proc.stderr.read().decode()[-2000:]
