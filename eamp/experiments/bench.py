@@ -230,6 +230,18 @@ def markdown_table(rows: Sequence[dict[str, Any]], by_level: bool = True) -> str
 
 
 # --- workers --------------------------------------------------------------------------------
+_EMPTY = object()
+
+
+def _next_task(tasks: Any) -> Any:
+    import queue
+
+    try:
+        return tasks.get(timeout=0.5)
+    except queue.Empty:
+        return _EMPTY
+
+
 def _worker_main(
     index: int,
     endpoint: str,
@@ -240,12 +252,20 @@ def _worker_main(
 ) -> None:
     """Entry point of one worker process (spawned): run tasks until a None arrives."""
     import asyncio
+    import multiprocessing as mp
+    import os
+
+    from eamp.experiments.stack import die_with_parent
 
     def on_term(*_: object) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
+    die_with_parent(signal.SIGTERM)  # the bench process crashed: stop this stack too
+    parent = mp.parent_process()
+    if parent is not None and parent.pid != os.getppid():
+        return  # it died before the line above took effect
     holder: dict[str, Any] = {}
     try:
         asyncio.run(_worker(index, endpoint, Path(out), latency_profile, tasks, results, holder))
@@ -283,7 +303,10 @@ async def _worker(
     try:
         async with Bus(zs, service="bench") as bus:
             while True:
-                task: Task | None = await asyncio.to_thread(tasks.get)
+                got = await asyncio.to_thread(_next_task, tasks)
+                if got is _EMPTY:
+                    continue  # (a bounded wait, so a stop never hangs in a blocked thread)
+                task: Task | None = got
                 if task is None:
                     break
                 method = get_method(task.method)

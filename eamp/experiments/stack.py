@@ -3,7 +3,7 @@
 The three long-lived services stay up across episodes (they reset their per-episode state
 when a new ``episode_id`` appears); the world is one process per episode, because one world
 process runs exactly one episode. Every child is started with ``PR_SET_PDEATHSIG`` (Linux),
-so it receives SIGTERM if this process dies, even by SIGKILL, and :meth:`Stack.close` stops
+so it is killed if this process dies, even by SIGKILL, and :meth:`Stack.close` stops
 everything (SIGTERM, then SIGKILL) on normal exit, Ctrl-C or an exception.
 """
 
@@ -39,16 +39,27 @@ def free_port() -> int:
 
 
 def _die_with(parent: int):
-    """preexec_fn: SIGTERM this child when ``parent`` dies (also if it already has)."""
+    """preexec_fn: SIGKILL this child when ``parent`` dies (also if it already has).
+
+    SIGKILL, not SIGTERM: the parent crashed, nobody reads a clean shutdown any more, and a
+    Zenoh router can hang in ``close()`` after SIGTERM (observed), which would leave it behind.
+    """
 
     def pre_exec() -> None:  # runs in the child between fork and exec
         with contextlib.suppress(Exception):
             libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
         if os.getppid() != parent:  # the parent died between fork and prctl
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGKILL)
 
     return pre_exec
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux only)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, sig)
 
 
 def spawn(
