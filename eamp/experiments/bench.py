@@ -326,6 +326,8 @@ async def _worker(
                         time_limit_s=task.time_limit_s,
                         record=task.trace,
                     )
+                    # a service that died during the episode degraded it: do not keep it
+                    stack.check_alive()
                     if task.trace:
                         p = trace.write_jsonl(trace_path(out, task))
                         res = res.model_copy(update={"trace": str(p)})
