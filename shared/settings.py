@@ -8,9 +8,9 @@ Nothing is read at import time: settings are built at the entry point.
 from __future__ import annotations
 
 import json
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -78,3 +78,32 @@ class ServiceSettings(BaseSettings):
 
     zenoh: ZenohSettings = Field(default_factory=lambda: BusSettings().zenoh)
     log_level: str = Field(default_factory=lambda: BusSettings().log_level)
+
+
+S = TypeVar("S", bound=BaseSettings)
+
+
+class SettingsError(ValueError):
+    """A setting (option or environment variable) has a bad value; the message names it."""
+
+
+def build_settings(cls: type[S], **overrides: Any) -> S:
+    """``cls`` from the environment plus ``overrides`` (command-line options win).
+
+    A bad value raises :class:`SettingsError` naming each field and its environment variable,
+    so an entry point can print one clear line instead of a traceback.
+    """
+    try:
+        return cls(**overrides)
+    except ValidationError as exc:
+        prefix = str(cls.model_config.get("env_prefix", ""))
+        problems = []
+        for err in exc.errors(include_url=False):
+            loc = [str(p) for p in err["loc"]]
+            if not loc:  # a check across fields: its message names them
+                problems.append(err["msg"])
+                continue
+            env = ("EAMP_" if loc[0] == "zenoh" else prefix) + "__".join(loc).upper()
+            got = f" (got {err['input']!r})" if "input" in err else ""
+            problems.append(f"{'.'.join(loc)} ({env}): {err['msg']}{got}")
+        raise SettingsError(f"bad {cls.__name__}: " + "; ".join(problems)) from None

@@ -29,6 +29,7 @@ def main(
     from services.controller.ocp import UnknownSolverError
     from services.controller.settings import ControllerSettings
     from shared.runtime import run_service, setup_logging
+    from shared.settings import SettingsError, build_settings
 
     overrides = {
         k: v
@@ -42,7 +43,11 @@ def main(
         }.items()
         if v is not None
     }
-    settings = ControllerSettings(**overrides)
+    try:
+        settings = build_settings(ControllerSettings, **overrides)
+    except SettingsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     setup_logging(settings.log_level)
     try:
         mpc = build_mpc(settings)  # the solver is built before the bus opens

@@ -34,6 +34,8 @@ def main(
     from services.trigger.node import run_trigger
     from services.trigger.settings import TriggerSettings
     from shared.runtime import run_service, setup_logging
+    from shared.settings import SettingsError, build_settings
+    from shared.vlm.errors import VLMError
 
     overrides = {
         k_: v
@@ -54,13 +56,21 @@ def main(
         ).items()
         if v is not None
     }
-    settings = TriggerSettings(**overrides)
+    try:
+        settings = build_settings(TriggerSettings, **overrides)
+    except SettingsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     from services.trigger.policies import build_policy
 
     # models load before the bus session opens, so the liveliness token the world waits
     # for only appears once the trigger can actually evaluate
     setup_logging(settings.log_level)
-    policy = build_policy(settings)
+    try:
+        policy = build_policy(settings)
+    except (ValueError, VLMError) as exc:  # unknown name, missing checkpoint or model
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
     async def service(bus, stop):
         await run_trigger(bus, stop, settings, policy)

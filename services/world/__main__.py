@@ -27,6 +27,7 @@ def main(
     from services.world.scenarios import ScenarioError, load_scenario
     from services.world.settings import WorldSettings
     from shared.runtime import run_service
+    from shared.settings import SettingsError, build_settings
 
     overrides = {
         k: v
@@ -41,7 +42,11 @@ def main(
         }.items()
         if v is not None
     }
-    settings = WorldSettings(**overrides)
+    try:
+        settings = build_settings(WorldSettings, **overrides)
+    except SettingsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     try:
         load_scenario(settings.scenario)
     except ScenarioError as exc:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from shared.settings import BusSettings, ZenohSettings, csv_list
+from shared.settings import BusSettings, SettingsError, ZenohSettings, build_settings, csv_list
 
 
 def test_defaults_are_loopback_without_multicast(monkeypatch) -> None:
@@ -84,3 +84,18 @@ def test_trigger_kinds_from_env_are_validated(monkeypatch) -> None:
     monkeypatch.setenv("EAMP_TRIGGER_KINDS", "cut_in,flying_saucer")
     with pytest.raises(ValidationError, match="kinds"):
         TriggerSettings()
+
+
+def test_build_settings_names_each_bad_field_and_its_variable(monkeypatch) -> None:
+    from services.controller.settings import ControllerSettings
+
+    monkeypatch.setenv("EAMP_CONTROLLER_LOCKSTEP_WAIT_S", "soon")
+    with pytest.raises(SettingsError) as info:
+        build_settings(ControllerSettings, hold_s=-1.0)
+    msg = str(info.value)
+    assert "hold_s (EAMP_CONTROLLER_HOLD_S)" in msg and "-1.0" in msg
+    assert "lockstep_wait_s (EAMP_CONTROLLER_LOCKSTEP_WAIT_S)" in msg and "'soon'" in msg
+    monkeypatch.delenv("EAMP_CONTROLLER_LOCKSTEP_WAIT_S")
+    with pytest.raises(SettingsError, match=r"zenoh\.mode \(EAMP_ZENOH__MODE\).*'broker'"):
+        build_settings(ControllerSettings, zenoh={"mode": "broker"})
+    assert build_settings(ControllerSettings, hold_s=2.0).hold_s == 2.0

@@ -160,6 +160,26 @@ def test_service_help() -> None:
     assert out.returncode == 0 and "EAMP_TRIGGER_" in out.stdout
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--k", "1", "--m", "2"], "EAMP_TRIGGER_M (2) must be <= EAMP_TRIGGER_K (1)"),
+        (["--rate-hz", "0"], "rate_hz (EAMP_TRIGGER_RATE_HZ)"),
+        (["--policy", "foo"], "unknown policy 'foo' (EAMP_TRIGGER_POLICY); known:"),
+        (["--checkpoint", "/nonexistent/gate.pt"], "/nonexistent/gate.pt not found"),
+    ],
+)
+def test_bad_configuration_is_a_clean_error(args: list[str], message: str) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "services.trigger", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert message in out.stderr
+
+
 async def test_service_process_in_lockstep(world: World, zenoh_env) -> None:
     env = dict(zenoh_env, EAMP_TRIGGER_POLICY="periodic", EAMP_TRIGGER_PERIOD_S="0.5")
     proc = subprocess.Popen(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import subprocess
 import sys
 
@@ -223,6 +224,19 @@ def test_bad_scenario_exits_with_a_clear_error():
         timeout=60,
     )
     assert out.returncode == 2 and "unknown scenario 'nope'" in out.stderr
+
+
+def test_bad_setting_exits_with_a_clear_error():
+    out = subprocess.run(
+        [sys.executable, "-m", "services.world", "--mode", "fast"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, EAMP_WORLD_SEED="x"),
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "mode (EAMP_WORLD_MODE)" in out.stderr and "'fast'" in out.stderr
+    assert "seed (EAMP_WORLD_SEED)" in out.stderr
 
 
 async def test_stop_signal_ends_with_aborted_status(zenoh_settings, bus):
