@@ -123,6 +123,11 @@ class ClipBuilder:
     def has_frame(self) -> bool:
         return any(s.frame is not None for s in self._samples.values())
 
+    def has(self, tick: int, what: str) -> bool:
+        """Whether tick ``tick``'s ``what`` (``frame``, ``objects`` or ``ego``) is stored."""
+        s = self._samples.get(tick)
+        return s is not None and getattr(s, what) is not None
+
     def _at_or_before(self, tick: int, attr: str) -> object | None:
         best = None
         for t in sorted(self._samples):

@@ -81,17 +81,10 @@ class TriggerNode:
         log_event(log, "episode", episode_id=tick.episode_id, tick=tick.tick)
 
     def _have(self, k: int) -> bool:
-        got_frame = k in self._frames or self._frames_seen(k)
-        got_objs = k in self._objects or self._objects_seen(k)
+        clips = self.engine.clips
+        got_frame = k in self._frames or clips.has(k, "frame")
+        got_objs = k in self._objects or clips.has(k, "objects")
         return got_frame and got_objs
-
-    def _frames_seen(self, k: int) -> bool:
-        s = self.engine.clips._samples.get(k)
-        return s is not None and s.frame is not None
-
-    def _objects_seen(self, k: int) -> bool:
-        s = self.engine.clips._samples.get(k)
-        return s is not None and s.objects is not None
 
     async def _wait_inputs(self, k: int) -> bool:
         loop = asyncio.get_running_loop()

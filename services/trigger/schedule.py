@@ -2,8 +2,8 @@
 
 The schedule is driven by the sim time of the input, never the wall clock, so a lockstep
 run evaluates on the same ticks on any machine. An evaluation is due when at least
-``1 / rate_hz`` seconds have passed since the previous one (minus half a tick, so a 20 Hz
-world and a 3 Hz rate evaluate every 7th tick: 2.86 Hz, never faster than asked).
+``1 / rate_hz`` seconds have passed since the previous one (up to 1 us of float rounding), so a
+20 Hz world and a 3 Hz rate evaluate every 7th tick: 2.86 Hz, never faster than asked.
 """
 
 from __future__ import annotations

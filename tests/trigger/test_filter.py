@@ -76,6 +76,8 @@ def test_clip_has_three_frames_with_stride_and_fills_gaps() -> None:
     early = b.clip(1, 0.05)
     assert [f.tick for f in early.frames] == [0, 0, 1]  # start of episode: oldest repeated
     assert [o.tick for o in early.objects] == [0, 0, 1]
+    assert b.has(3, "frame") and b.has(3, "objects") and not b.has(3, "ego")
+    assert not b.has(4, "frame") and not b.has(4, "objects")  # the dropped tick
 
 
 def test_corrupt_jpeg_is_a_frame_error() -> None:
