@@ -544,14 +544,15 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
 def _guard(fn):
     """Clear errors for missing models / bad options; Ctrl-C stops every process cleanly."""
     from rich.console import Console
+    from rich.markup import escape
 
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
 
-    err = Console(stderr=True)
+    err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     try:
         return fn()
     except (MissingModelError, UnknownMethodError, ValueError) as exc:
-        err.print(f"[red]error:[/red] {exc}")
+        err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
         err.print("[yellow]interrupted; finished episodes are kept (rerun to resume)[/yellow]")

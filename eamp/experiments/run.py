@@ -147,12 +147,13 @@ def run(
     loopback port and are stopped at the end (also on Ctrl-C); trace and plots go to --out.
     """
     from rich.console import Console
+    from rich.markup import escape
 
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
     from services.world.scenarios import ScenarioError
 
-    err = Console(stderr=True)
+    err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         summary = run_once(
@@ -167,10 +168,10 @@ def run(
             log=lambda m: err.print(f"[dim]{m}[/dim]"),
         )
     except (MissingModelError, UnknownMethodError, ScenarioError, ValueError) as exc:
-        err.print(f"[red]error:[/red] {exc}")
+        err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
         raise typer.Exit(2) from None
     except StackError as exc:
-        err.print(f"[red]stack failed:[/red] {exc}")
+        err.print(f"[red]stack failed:[/red] {escape(str(exc))}", highlight=False)
         raise typer.Exit(1) from None
     except KeyboardInterrupt:
         err.print("[yellow]interrupted: every process of the stack was stopped[/yellow]")
