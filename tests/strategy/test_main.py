@@ -16,6 +16,30 @@ from tests.conftest import free_port
 from tests.strategy.test_node import ego, frame
 
 
+async def _wait_ready(proc: subprocess.Popen, port: int) -> None:
+    """Until the process answers /readyz with 200 (it must stay up meanwhile)."""
+    deadline = time.monotonic() + 60
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
+        while True:
+            try:
+                if (await c.get("/readyz")).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            await asyncio.sleep(0.1)
+
+
+def _stop(proc: subprocess.Popen) -> int:
+    """SIGTERM, then the exit code (killed after 20 s)."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
 def test_help():
     r = subprocess.run(
         [sys.executable, "-m", "services.strategy", "--help"],
@@ -36,28 +60,13 @@ async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
         stderr=subprocess.PIPE,
     )
     try:
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        async with httpx.AsyncClient(base_url=url, timeout=5) as c:
-            while True:
-                try:
-                    if (await c.get("/readyz")).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
-                await asyncio.sleep(0.1)
-            assert "strategy" in await bus.alive_services()
-            q = StrategyQuery(sim_time_s=1.0, image=frame(1), ego=ego(1))
-            d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
-            assert d.backend == "compact" and d.model == "test-student"
+        await _wait_ready(proc, port)
+        assert "strategy" in await bus.alive_services()
+        q = StrategyQuery(sim_time_s=1.0, image=frame(1), ego=ego(1))
+        d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+        assert d.backend == "compact" and d.model == "test-student"
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            rc = proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            rc = proc.wait()
+        rc = _stop(proc)
     assert rc == 0, proc.stderr.read().decode()[-2000:]
 
 
@@ -90,21 +99,7 @@ async def test_bus_setting_from_the_environment_is_honoured(student_ckpt):
         stderr=subprocess.PIPE,
     )
     try:
-        deadline = time.monotonic() + 60
-        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
-            while True:
-                try:
-                    if (await c.get("/readyz")).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
-                await asyncio.sleep(0.1)
+        await _wait_ready(proc, port)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            rc = proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            rc = proc.wait()
+        rc = _stop(proc)
     assert rc == 0, proc.stderr.read().decode()[-2000:]
