@@ -19,7 +19,7 @@ from typing import Any
 from services.strategy.backends import BackendNotLoadedError, StrategyInput, UnknownBackendError
 from services.strategy.config import Settings
 from services.strategy.edges import EPS_S, Edge, EdgeTracker
-from services.strategy.engine import AnswerFailedError, StrategyEngine
+from services.strategy.engine import AnswerFailedError, Outcome, StrategyEngine
 from services.strategy.images import ImageError, SizeLimits, decode_frame
 from shared.bus import Bus
 from shared.messages import (
@@ -35,6 +35,24 @@ from shared.runtime import log_event
 
 log = logging.getLogger("eamp.strategy.node")
 KEEP_TICKS = 256
+
+
+def _decision(
+    out: Outcome, sim_time_s: float, trigger_eval_id: int | None = None
+) -> StrategyDecision:
+    """The wire message of one engine outcome, stamped with its input's sim time."""
+    a = out.answer
+    return StrategyDecision(
+        sim_time_s=sim_time_s,
+        strategy=a.strategy,
+        confidence=a.confidence,
+        rationale=a.rationale,
+        backend=out.backend,
+        model=a.model,
+        latency_ms=out.latency_ms,
+        trigger_eval_id=trigger_eval_id,
+        fallback=out.fallback,
+    )
 
 
 class StrategyNode:
@@ -159,17 +177,7 @@ class StrategyNode:
             log.error("edge %d not answered: %s", edge.eval_id, exc)
             return
         a = out.answer
-        decision = StrategyDecision(
-            sim_time_s=sim_time_s,
-            strategy=a.strategy,
-            confidence=a.confidence,
-            rationale=a.rationale,
-            backend=out.backend,
-            model=a.model,
-            latency_ms=out.latency_ms,
-            trigger_eval_id=edge.eval_id,
-            fallback=out.fallback,
-        )
+        decision = _decision(out, sim_time_s, trigger_eval_id=edge.eval_id)
         self.bus.publish(self.keys.decision, decision)
         self.published += 1
         self.engine.metrics.decisions.inc()
@@ -253,17 +261,7 @@ class StrategyNode:
         clip = tuple(decode_frame(f, f"clip[{i}]", self.limits) for i, f in enumerate(q.clip))
         inp = StrategyInput(image=image, ego=q.ego, clip=clip, description=q.description)
         out = await self.engine.decide(inp, backend=q.backend, source="query")
-        a = out.answer
-        return StrategyDecision(
-            sim_time_s=q.sim_time_s,
-            strategy=a.strategy,
-            confidence=a.confidence,
-            rationale=a.rationale,
-            backend=out.backend,
-            model=a.model,
-            latency_ms=out.latency_ms,
-            fallback=out.fallback,
-        )
+        return _decision(out, q.sim_time_s)
 
     # --- entry ---------------------------------------------------------------------------
     def start(self) -> list[asyncio.Task]:
