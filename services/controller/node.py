@@ -56,7 +56,10 @@ async def run_controller(
 
     async def pump(sub: Subscription, add: Callable[[object], None]) -> None:
         async for msg in sub:
-            add(msg)
+            try:
+                add(msg)
+            except Exception:  # one bad message must not silence this input for good
+                log.exception("input on %s not recorded", sub.key)
             changed.set()
 
     feeds = [

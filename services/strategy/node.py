@@ -107,7 +107,10 @@ class StrategyNode:
 
     async def _collect(self, sub, sink: Callable[[Any], None]) -> None:
         async for msg in sub:
-            sink(msg)
+            try:
+                sink(msg)
+            except Exception:  # one bad message must not silence this input for good
+                log.exception("input on %s not recorded", sub.key)
             await self._notify()
 
     # --- inputs --------------------------------------------------------------------------

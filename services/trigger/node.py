@@ -46,7 +46,11 @@ class TriggerNode:
     # --- inputs (event loop) ------------------------------------------------------------
     async def _pump(self, sub: Subscription[Any], put: Any) -> None:
         async for msg in sub:
-            put(msg)
+            try:
+                put(msg)
+            except Exception:  # one bad message must not silence this input for good
+                self.stats["input_errors"] += 1
+                log.exception("input on %s not recorded", sub.key)
             self._changed.set()
 
     def _put_frame(self, msg: CameraFrame) -> None:
