@@ -226,26 +226,31 @@ class Bus:
 
         async def answer(query: Any, payload: bytes | None) -> None:
             try:
-                if payload is None:
-                    raise DecodeError("empty query payload")
-                req = decode(payload, request_model)
-            except DecodeError as exc:
-                self.drops.drop(key, str(exc))
-                query.reply_err(str(exc).encode())
-                query.drop()
-                return
-            try:
-                rep = await handler(req)
-                query.reply(key, encode(rep))
-            except Exception as exc:
-                log.exception("query handler on %s failed", key)
-                query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                try:
+                    if payload is None:
+                        raise DecodeError("empty query payload")
+                    req = decode(payload, request_model)
+                except DecodeError as exc:
+                    self.drops.drop(key, str(exc))
+                    query.reply_err(str(exc).encode())
+                    return
+                try:
+                    rep = await handler(req)
+                    query.reply(key, encode(rep))
+                except Exception as exc:
+                    log.exception("query handler on %s failed", key)
+                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            except Exception:  # the reply itself failed (querier gone, session closing)
+                log.warning("could not reply to a query on %s", key, exc_info=True)
             finally:
                 query.drop()
 
         def on_query(query: Any) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else None
-            asyncio.run_coroutine_threadsafe(answer(query, payload), loop)
+            try:
+                asyncio.run_coroutine_threadsafe(answer(query, payload), loop)
+            except RuntimeError:  # loop closed during shutdown: the querier times out
+                query.drop()
 
         self._undeclare.append(self.session.declare_queryable(key, on_query))
         self.declared_at = time.monotonic()
