@@ -121,7 +121,8 @@ class StrategyNode:
 
     def _on_event(self, ev: TriggerEvent) -> None:
         if self.realtime:  # react on arrival; nothing is counted, nothing kept
-            for edge in self.tracker.observe([ev]):
+            self.tracker.observe([ev])
+            for edge in self.tracker.take_all():  # (pending would otherwise grow forever)
                 self._realtime_q.put_nowait(edge)
             return
         self.unfed.append(ev)

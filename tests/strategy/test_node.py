@@ -151,6 +151,7 @@ async def test_realtime_edge_is_answered_on_arrival(bus, service):
     assert d.trigger_eval_id == 1 and d.sim_time_s == pytest.approx(20 * DT)
     await asyncio.sleep(0.5)
     assert decisions.pending() == 0
+    assert service.tracker.pending == []  # answered edges are not kept
 
 
 async def test_queryable_answers_a_strategy_query(bus, service):
