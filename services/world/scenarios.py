@@ -219,6 +219,9 @@ def _fmt_errors(path: Path, exc: ValidationError) -> str:
     for e in exc.errors():
         loc = ".".join(str(x) for x in e["loc"]) or "<root>"
         got = e.get("input")
+        if isinstance(got, dict):  # a check across fields: its message names them
+            lines.append(f"  field '{loc}': {e['msg']}")
+            continue
         got_s = repr(got)
         if len(got_s) > 60:
             got_s = got_s[:57] + "..."

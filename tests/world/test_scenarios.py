@@ -125,6 +125,7 @@ def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field
         load_scenario(p)
     msg = str(err.value)
     assert str(p) in msg and field in msg and expected in msg
+    assert "Spec(" not in msg  # no repr of a whole section instead of the offending value
 
 
 def test_yaml_and_syntax_errors(tmp_path):
