@@ -104,6 +104,8 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
                 problems.append(err["msg"])
                 continue
             env = ("EAMP_" if loc[0] == "zenoh" else prefix) + "__".join(loc).upper()
-            got = f" (got {err['input']!r})" if "input" in err else ""
+            secret = any(w in p.lower() for p in loc for w in ("key", "token", "secret"))
+            shown = "input" in err and not secret and not isinstance(err["input"], dict)
+            got = f" (got {err['input']!r})" if shown else ""  # never echo a secret
             problems.append(f"{'.'.join(loc)} ({env}): {err['msg']}{got}")
         raise SettingsError(f"bad {cls.__name__}: " + "; ".join(problems)) from None

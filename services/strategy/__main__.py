@@ -89,14 +89,13 @@ def main(
         "log_level": log_level,
         "bus": bus,  # None: EAMP_STRATEGY_BUS or the default (on)
     }
-    from pydantic import ValidationError
-
     from services.strategy.engine import check_names
+    from shared.settings import build_settings
 
     try:
-        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+        settings = build_settings(Settings, **{k: v for k, v in overrides.items() if v is not None})
         check_names(settings)
-    except (ValidationError, KeyError, ValueError) as exc:
+    except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
         typer.echo(f"strategy service: bad configuration: {exc}", err=True)
         raise typer.Exit(2) from None
     if not settings.bus:

@@ -99,3 +99,17 @@ def test_build_settings_names_each_bad_field_and_its_variable(monkeypatch) -> No
     with pytest.raises(SettingsError, match=r"zenoh\.mode \(EAMP_ZENOH__MODE\).*'broker'"):
         build_settings(ControllerSettings, zenoh={"mode": "broker"})
     assert build_settings(ControllerSettings, hold_s=2.0).hold_s == 2.0
+
+
+def test_build_settings_never_echoes_a_secret(monkeypatch) -> None:
+    from services.strategy.config import Settings
+
+    monkeypatch.setenv("EAMP_STRATEGY_TEACHER", '{"api_key": "sk-very-secret", "retries": "x"}')
+    with pytest.raises(SettingsError) as info:
+        build_settings(Settings)
+    assert "teacher.retries (EAMP_STRATEGY_TEACHER__RETRIES)" in str(info.value)
+    assert "sk-very-secret" not in str(info.value)
+    monkeypatch.setenv("EAMP_STRATEGY_TEACHER", '{"api_key": ["sk-very-secret"]}')
+    with pytest.raises(SettingsError, match=r"teacher\.api_key") as info:
+        build_settings(Settings)
+    assert "sk-very-secret" not in str(info.value)
