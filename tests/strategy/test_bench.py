@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import typer
 from typer.testing import CliRunner
 
@@ -27,8 +28,12 @@ def test_bench_strategy_json(student_ckpt):
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout.strip().splitlines()[-1])
-    for key in ("rest_p50_ms", "rest_p99_ms", "rps", "model_p50_ms", "http_overhead_ms"):
+    for key in ("rest_p50_ms", "rest_p99_ms", "rps", "model_p50_ms"):
         assert isinstance(res[key], float) and res[key] > 0, key
+    # a difference of two separately measured p50s: its sign depends on machine load, so the
+    # test checks its definition, not its value
+    overhead = res["rest_p50_ms"] - res["model_p50_ms"]
+    assert res["http_overhead_ms"] == pytest.approx(overhead, abs=0.002)
     assert res["rest_p99_ms"] >= res["rest_p50_ms"]
     assert res["student"].startswith("given:") and res["requests"] == 10
     assert res["concurrency"] == 2
