@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from services.trigger.clip import Clip
+from services.trigger.parse import parse_gate_answer
 
 log = logging.getLogger("eamp.trigger.gate")
 
@@ -48,3 +49,12 @@ class GateBackend(ABC):
             detail,
         )
         return GateResult(False, "", ok=False, error=reason)
+
+    def _from_answer(self, answer: str) -> GateResult:
+        """A VLM gate's text answer, parsed strictly; unparseable is unusable (counted as 0)."""
+        self.last_answer = answer
+        self.stats["answers"] += 1
+        parsed = parse_gate_answer(answer)
+        if parsed is None:
+            return self._unusable("unparseable", repr(answer))
+        return GateResult(parsed.bit, parsed.description)

@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING
 
 from services.trigger.backends.base import GateBackend, GateResult
 from services.trigger.clip import Clip
-from services.trigger.parse import parse_gate_answer
 from services.trigger.prompts import load_prompt
 
 if TYPE_CHECKING:
@@ -57,12 +56,7 @@ class HFVLMGate(GateBackend):
     def judge(self, clip: Clip) -> GateResult:
         images = [f.to_pil() for f in clip.frames]
         answer = self.vlm.generate(images, self.prompt, max_new_tokens=self.max_new_tokens)
-        self.last_answer = answer
-        self.stats["answers"] += 1
-        parsed = parse_gate_answer(answer)
-        if parsed is None:
-            return self._unusable("unparseable", repr(answer))
-        return GateResult(parsed.bit, parsed.description)
+        return self._from_answer(answer)
 
     async def evaluate(self, clip: Clip) -> GateResult:
         try:

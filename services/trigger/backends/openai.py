@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 from services.trigger.backends.base import GateBackend, GateResult
 from services.trigger.clip import Clip
-from services.trigger.parse import GATE_JSON_SCHEMA, parse_gate_answer
+from services.trigger.parse import GATE_JSON_SCHEMA
 from services.trigger.prompts import load_prompt
 
 if TYPE_CHECKING:
@@ -114,12 +114,7 @@ class OpenAIGate(GateBackend):
             return self._unusable("error", str(exc))
         except Exception as exc:  # a transport surprise must not stop the service
             return self._unusable("error", f"{type(exc).__name__}: {exc}")
-        self.last_answer = answer
-        self.stats["answers"] += 1
-        parsed = parse_gate_answer(answer)
-        if parsed is None:
-            return self._unusable("unparseable", repr(answer))
-        return GateResult(parsed.bit, parsed.description)
+        return self._from_answer(answer)
 
     async def aclose(self) -> None:
         if self._http is not None:
