@@ -69,6 +69,10 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     got: list[ControlCommand] = []
     for k in range(8):
         t = k * DT
+        if k == 3:  # malformed payloads on every input are dropped; the tick still completes
+            for key in (keys.ego, keys.objects, keys.trigger, keys.decision, keys.tick):
+                bus.put_raw(key, b"\x00not msgpack")
+            bus.put_raw(keys.lockstep("strategy"), b"\x81\xa4tick\xa3bad")  # {"tick": "bad"}
         bus.publish(
             keys.ego, EgoState(sim_time_s=t, tick=k, x_m=x, y_m=0.0, yaw_rad=0.0, speed_mps=speed)
         )
