@@ -49,6 +49,25 @@ def event(i: int, t: float, filtered: bool, latency_ms: float = 100.0) -> Trigge
     )
 
 
+def play_tick(bus: Bus, tick: int, episode: str, events: list[TriggerEvent], published: int) -> int:
+    """Play world and trigger for one lockstep tick; the trigger's new event count."""
+    k = bus.keys
+    bus.publish(k.camera, frame(tick))
+    bus.publish(k.ego, ego(tick))
+    t = tick * DT
+    bus.publish(
+        k.tick, WorldTick(sim_time_s=t, tick=tick, dt_s=DT, mode="lockstep", episode_id=episode)
+    )
+    for ev in events:
+        bus.publish(k.trigger, ev)
+    published += len(events)
+    ack = LockstepAck(
+        sim_time_s=t, service="trigger", tick=tick, published=published, episode_id=episode
+    )
+    bus.publish(k.lockstep("trigger"), ack)
+    return published
+
+
 @pytest.fixture
 async def service(zenoh_settings, student_ckpt):
     """A StrategyNode on its own Zenoh session, with the tiny student, paper latencies."""
@@ -86,25 +105,7 @@ async def test_lockstep_rising_edge_gives_exactly_one_decision(bus, service):
     }
     published = 0
     for tick in range(8):
-        bus.publish(k.camera, frame(tick))
-        bus.publish(k.ego, ego(tick))
-        bus.publish(
-            k.tick,
-            WorldTick(sim_time_s=tick * DT, tick=tick, dt_s=DT, mode="lockstep", episode_id="ep1"),
-        )
-        for ev in schedule.get(tick, []):
-            bus.publish(k.trigger, ev)
-            published += 1
-        bus.publish(
-            k.lockstep("trigger"),
-            LockstepAck(
-                sim_time_s=tick * DT,
-                service="trigger",
-                tick=tick,
-                published=published,
-                episode_id="ep1",
-            ),
-        )
+        published = play_tick(bus, tick, "ep1", schedule.get(tick, []), published)
         ack = await acks.get(timeout_s=10)
         assert (ack.service, ack.tick, ack.episode_id) == ("strategy", tick, "ep1")
         assert ack.published == (1 if tick >= 4 else 0), tick
@@ -204,27 +205,8 @@ async def test_each_episode_counts_its_own_decisions(bus, service, episode_ids):
     for episode in episode_ids:
         published = 0
         for tick in range(3):
-            bus.publish(k.camera, frame(tick))
-            bus.publish(k.ego, ego(tick))
-            bus.publish(
-                k.tick,
-                WorldTick(
-                    sim_time_s=tick * DT, tick=tick, dt_s=DT, mode="lockstep", episode_id=episode
-                ),
-            )
-            if tick == 1:
-                bus.publish(k.trigger, event(0, tick * DT, True, latency_ms=0.0))
-                published += 1
-            bus.publish(
-                k.lockstep("trigger"),
-                LockstepAck(
-                    sim_time_s=tick * DT,
-                    service="trigger",
-                    tick=tick,
-                    published=published,
-                    episode_id=episode,
-                ),
-            )
+            events = [event(0, tick * DT, True, latency_ms=0.0)] if tick == 1 else []
+            published = play_tick(bus, tick, episode, events, published)
             ack = await acks.get(timeout_s=10)
             assert (ack.tick, ack.published) == (tick, 1 if tick >= 1 else 0)
         d = await decisions.get(timeout_s=2)
