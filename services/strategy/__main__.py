@@ -14,8 +14,12 @@ cli = typer.Typer(add_completion=False, help=__doc__)
 log = logging.getLogger("eamp.strategy")
 
 
-async def serve_all(settings: Any, bus: Any, stop: asyncio.Event) -> None:
-    """Serve HTTP (and, with a bus, the node) until ``stop`` is set or the server exits."""
+async def serve_all(settings: Any, bus: Any, stop: asyncio.Event, sock: Any = None) -> None:
+    """Serve HTTP (and, with a bus, the node) until ``stop`` is set or the server exits.
+
+    ``sock``: a socket already bound to the HTTP address (so a busy port is reported before
+    anything starts); None binds ``settings.host:settings.port`` here.
+    """
     from services.strategy.engine import StrategyEngine
     from services.strategy.main import create_app
     from services.strategy.node import StrategyNode
@@ -28,7 +32,7 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event) -> None:
     if bus is not None:
         node = StrategyNode(bus, engine, settings)
         node_task = asyncio.create_task(node.run(stop))
-    server_task = asyncio.create_task(server.serve())
+    server_task = asyncio.create_task(server.serve(sockets=[sock] if sock is not None else None))
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait({server_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
     server.should_exit = True
@@ -38,7 +42,7 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event) -> None:
         await node_task
 
 
-def _run_without_bus(settings: Any) -> int:
+def _run_without_bus(settings: Any, sock: Any) -> int:
     from shared.runtime import setup_logging
 
     setup_logging(settings.log_level)
@@ -48,7 +52,7 @@ def _run_without_bus(settings: Any) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await serve_all(settings, None, stop)
+        await serve_all(settings, None, stop, sock)
 
     asyncio.run(amain())
     return 0
@@ -98,11 +102,22 @@ def main(
     except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
         typer.echo(f"strategy service: bad configuration: {exc}", err=True)
         raise typer.Exit(2) from None
+    from services.strategy.server import bind_socket
+
+    try:
+        sock = bind_socket(settings.host, settings.port)
+    except OSError as exc:  # port in use, address not local, ...
+        typer.echo(
+            f"strategy service: cannot listen on {settings.host}:{settings.port} "
+            f"(EAMP_STRATEGY_HOST/EAMP_STRATEGY_PORT): {exc}",
+            err=True,
+        )
+        raise typer.Exit(2) from None
     if not settings.bus:
-        raise typer.Exit(_run_without_bus(settings))
+        raise typer.Exit(_run_without_bus(settings, sock))
 
     async def service_main(b: Any, stop: asyncio.Event) -> None:
-        await serve_all(settings, b, stop)
+        await serve_all(settings, b, stop, sock)
 
     raise typer.Exit(run_service("strategy", settings.zenoh, service_main, settings.log_level))
 

@@ -103,3 +103,20 @@ async def test_bus_setting_from_the_environment_is_honoured(student_ckpt):
     finally:
         rc = _stop(proc)
     assert rc == 0, proc.stderr.read().decode()[-2000:]
+
+
+def test_busy_port_is_a_clean_error():
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = subprocess.run(
+            [sys.executable, "-m", "services.strategy", "--no-bus", "--port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in r.stderr and "EAMP_STRATEGY_PORT" in r.stderr
