@@ -32,7 +32,8 @@ def make_server(app: Any, host: str, port: int, log_level: str = "warning") -> A
 
 def bind_socket(host: str, port: int) -> socket.socket:
     """A listening-ready TCP socket (port 0: a free one; read it from getsockname())."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::" as uvicorn takes
+    sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
     return sock
