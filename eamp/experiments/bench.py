@@ -135,13 +135,35 @@ def code_version() -> str:
         return "unknown"
 
 
-def write_result(out: Path, task: Task, summary: dict[str, Any], version: str = "") -> Path:
+def model_fingerprint() -> dict[str, str | None]:
+    """sha256 (first 16 hex) of the gate and student files the services will load."""
+    import hashlib
+
+    from eamp.experiments.methods import model_paths
+
+    out: dict[str, str | None] = {}
+    for name, path in zip(("gate", "student"), model_paths(), strict=True):
+        try:
+            out[name] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        except OSError:
+            out[name] = None
+    return out
+
+
+def write_result(
+    out: Path,
+    task: Task,
+    summary: dict[str, Any],
+    version: str = "",
+    models: dict[str, str | None] | None = None,
+) -> Path:
     p = result_path(out, task)
     p.parent.mkdir(parents=True, exist_ok=True)
     rec = {**summary, **{f"task_{k}": v for k, v in asdict(task).items()}}
     rec["scenario_arg"] = task.scenario
     rec["time_limit_s"] = task.time_limit_s
     rec["code_version"] = version
+    rec["models"] = models or {}
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)
@@ -299,6 +321,7 @@ async def _worker(
     log_dir = out / "logs" / f"worker{index}"
     stack: Stack | None = None
     version = code_version()
+    models = model_fingerprint()
     zs = ZenohSettings(mode="client", connect=[endpoint], namespace=ns)
     try:
         async with Bus(zs, service="bench") as bus:
@@ -333,7 +356,7 @@ async def _worker(
                         res = res.model_copy(update={"trace": str(p)})
                     summary = res.summary()
                     summary["wall_with_setup_s"] = round(time.monotonic() - t0, 2)
-                    write_result(out, task, summary, version)
+                    write_result(out, task, summary, version, models)
                     results.put(("ok", index, task, summary))
                 except Exception as exc:  # one bad episode must not stop the experiment
                     results.put(("error", index, task, f"{type(exc).__name__}: {exc}"))
