@@ -154,7 +154,7 @@ def _train_compact_cli(data, out, seed, epochs, lr, threads, err) -> dict:
     from services.strategy.config import DEFAULT_CHECKPOINT
 
     out = out or DEFAULT_CHECKPOINT
-    max_epochs = epochs or 40
+    max_epochs = epochs or 20
     with Progress(
         TextColumn("compact student"),
         BarColumn(),

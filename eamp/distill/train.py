@@ -42,7 +42,7 @@ def train_compact(
     data: Path,
     out: Path,
     *,
-    epochs: int = 40,
+    epochs: int = 20,
     batch_size: int = 32,
     lr: float = 3e-3,
     patience: int = 6,
@@ -126,7 +126,8 @@ def train_compact(
         },
         "torch": torch.__version__,
         "seconds": round(seconds, 1),
-        "command": f"eamp train student --kind compact --data {data} --out {out} --seed {seed}",
+        "command": f"eamp train student --kind compact --data {data} --out {out} --seed {seed} "
+        f"--epochs {epochs}",
     }
     save_checkpoint(out, result.model, meta=card)
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")
