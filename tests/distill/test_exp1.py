@@ -12,7 +12,7 @@ from eamp.distill.train import train_compact
 
 def test_exp1_rows_table_and_plots(synthetic_dataset, tmp_path):
     ckpt = tmp_path / "student.pt"
-    train_compact(synthetic_dataset, ckpt, epochs=10, patience=10, seed=0, threads=1)
+    train_compact(synthetic_dataset, ckpt, epochs=3, seed=0, threads=1)
     result = run_exp1(synthetic_dataset, ckpt)
     rows = {r["model"]: r for r in result["rows"]}
     assert set(rows) == {"majority", "teacher:privileged", "compact"}
