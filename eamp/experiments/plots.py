@@ -113,7 +113,7 @@ def draw_bev(ax: Any, trace: TraceFile) -> None:
     # agent and ego boxes at each trigger edge
     by_t = {round(t["t_s"], 3): t for t in trace.ticks}
     times = sorted(by_t)
-    for te in _edges(trace):
+    for te in _edges(trace)[:6]:  # the first edges; more would hide the map
         if not times:
             break
         tk = by_t[min(times, key=lambda x: abs(x - te))]
