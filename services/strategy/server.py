@@ -33,7 +33,9 @@ def make_server(app: Any, host: str, port: int, log_level: str = "warning") -> A
 def bind_socket(host: str, port: int) -> socket.socket:
     """A listening-ready TCP socket (port 0: a free one; read it from getsockname())."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::" as uvicorn takes
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # IPPROTO_TCP explicitly: asyncio only sets TCP_NODELAY on accepted sockets whose proto is
+    # TCP, and without it Nagle + delayed ACK add ~40 ms to every response.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
     return sock

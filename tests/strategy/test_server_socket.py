@@ -1,0 +1,36 @@
+"""The pre-bound HTTP socket must be a TCP one, or asyncio skips TCP_NODELAY on accepted
+connections and Nagle + delayed ACK add ~40 ms to every response."""
+
+from __future__ import annotations
+
+import socket
+
+from services.strategy.server import bind_socket
+
+
+def test_accepted_connections_get_tcp_nodelay() -> None:
+    import asyncio
+
+    listener = bind_socket("127.0.0.1", 0)
+    assert listener.proto == socket.IPPROTO_TCP
+    port = listener.getsockname()[1]
+    seen: list[int] = []
+
+    async def main() -> None:
+        async def on_conn(reader, writer) -> None:
+            sock = writer.get_extra_info("socket")
+            seen.append(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+            writer.close()
+
+        server = await asyncio.start_server(on_conn, sock=listener)
+        _, w = await asyncio.open_connection("127.0.0.1", port)
+        for _ in range(100):
+            if seen:
+                break
+            await asyncio.sleep(0.01)
+        w.close()
+        server.close()
+        await server.wait_closed()
+
+    asyncio.run(main())
+    assert seen and seen[0] != 0
