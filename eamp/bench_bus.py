@@ -18,6 +18,7 @@ import uuid
 import numpy as np
 import typer
 
+from eamp.figures import print_figures
 from shared import messages as m
 from shared.bus import Bus
 from shared.settings import ZenohSettings
@@ -176,15 +177,4 @@ def bench_bus(
     for k, v in res.items():
         if isinstance(v, float):
             res[k] = round(v, 1) if k.endswith("_us") else v
-    if json_out:
-        typer.echo(json.dumps(res))
-        return
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title="eamp bench bus (microseconds, half round trip)")
-    table.add_column("figure")
-    table.add_column("value", justify="right")
-    for k, v in res.items():
-        table.add_row(k, str(v))
-    Console().print(table)
+    print_figures("eamp bench bus (microseconds, half round trip)", res, json_out)

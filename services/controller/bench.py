@@ -8,7 +8,6 @@ same problem. Heavy imports stay inside functions so ``eamp --help`` is fast.
 
 from __future__ import annotations
 
-import json as jsonlib
 import sys
 import time
 
@@ -260,15 +259,6 @@ def bench_mpc(
     out["note"] = (
         "wall-clock figures depend on machine load; cpu_* is the solving thread's CPU time"
     )
-    if json:
-        print(jsonlib.dumps(out))
-        return
-    from rich.console import Console
-    from rich.table import Table
+    from eamp.figures import print_figures
 
-    table = Table(title="eamp bench mpc")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    for k, v in out.items():
-        table.add_row(k, str(v))
-    Console().print(table)
+    print_figures("eamp bench mpc", out, json)

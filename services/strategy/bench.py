@@ -259,15 +259,6 @@ def bench_strategy(
 ) -> None:
     """REST latency and throughput of the compact student vs the model alone."""
     res = run_bench(n, concurrency, n_concurrent, width, height, seed, checkpoint)
-    if json_out:
-        typer.echo(json.dumps(res))
-        return
-    from rich.console import Console
-    from rich.table import Table
+    from eamp.figures import print_figures
 
-    table = Table(title="eamp bench strategy (compact backend, real HTTP server)")
-    table.add_column("figure")
-    table.add_column("value", justify="right")
-    for k, v in res.items():
-        table.add_row(k, str(v))
-    Console().print(table)
+    print_figures("eamp bench strategy (compact backend, real HTTP server)", res, json_out)
