@@ -90,11 +90,13 @@ class SettingsError(ValueError):
 def build_settings(cls: type[S], **overrides: Any) -> S:
     """``cls`` from the environment plus ``overrides`` (command-line options win).
 
+    An override that is ``None`` is an option not given: the environment or default stays.
+
     A bad value raises :class:`SettingsError` naming each field and its environment variable,
     so an entry point can print one clear line instead of a traceback.
     """
     try:
-        return cls(**overrides)
+        return cls(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         prefix = str(cls.model_config.get("env_prefix", ""))
         problems = []

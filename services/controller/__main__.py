@@ -32,16 +32,12 @@ def main(
     from shared.settings import SettingsError, build_settings
 
     overrides = {
-        k: v
-        for k, v in {
-            "solver": solver,
-            "templates": templates,
-            "upstream": upstream,
-            "hold_s": hold_s,
-            "lockstep_wait_s": lockstep_wait_s,
-            "log_level": log_level,
-        }.items()
-        if v is not None
+        "solver": solver,
+        "templates": templates,
+        "upstream": upstream,
+        "hold_s": hold_s,
+        "lockstep_wait_s": lockstep_wait_s,
+        "log_level": log_level,
     }
     try:
         settings = build_settings(ControllerSettings, **overrides)

@@ -97,7 +97,7 @@ def main(
     from shared.settings import build_settings
 
     try:
-        settings = build_settings(Settings, **{k: v for k, v in overrides.items() if v is not None})
+        settings = build_settings(Settings, **overrides)
         check_names(settings)
     except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
         typer.echo(f"strategy service: bad configuration: {exc}", err=True)

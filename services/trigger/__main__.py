@@ -37,25 +37,21 @@ def main(
     from shared.settings import SettingsError, build_settings
     from shared.vlm.errors import VLMError
 
-    overrides = {
-        k_: v
-        for k_, v in dict(
-            policy=policy,
-            backend=backend,
-            rate_hz=rate_hz,
-            k=k,
-            m=m,
-            kinds=kinds,
-            latency=latency,
-            prompt_file=prompt_file,
-            checkpoint=checkpoint,
-            hf_model_path=hf_model_path,
-            openai_base_url=openai_base_url,
-            openai_model=openai_model,
-            log_level=log_level,
-        ).items()
-        if v is not None
-    }
+    overrides = dict(
+        policy=policy,
+        backend=backend,
+        rate_hz=rate_hz,
+        k=k,
+        m=m,
+        kinds=kinds,
+        latency=latency,
+        prompt_file=prompt_file,
+        checkpoint=checkpoint,
+        hf_model_path=hf_model_path,
+        openai_base_url=openai_base_url,
+        openai_model=openai_model,
+        log_level=log_level,
+    )
     try:
         settings = build_settings(TriggerSettings, **overrides)
     except SettingsError as exc:

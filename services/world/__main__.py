@@ -30,17 +30,13 @@ def main(
     from shared.settings import SettingsError, build_settings
 
     overrides = {
-        k: v
-        for k, v in {
-            "scenario": scenario,
-            "seed": seed,
-            "mode": mode,
-            "wait_for": wait_for,
-            "command_timeout_s": command_timeout_s,
-            "episode_time_limit_s": time_limit_s,
-            "log_level": log_level,
-        }.items()
-        if v is not None
+        "scenario": scenario,
+        "seed": seed,
+        "mode": mode,
+        "wait_for": wait_for,
+        "command_timeout_s": command_timeout_s,
+        "episode_time_limit_s": time_limit_s,
+        "log_level": log_level,
     }
     try:
         settings = build_settings(WorldSettings, **overrides)

@@ -113,3 +113,11 @@ def test_build_settings_never_echoes_a_secret(monkeypatch) -> None:
     with pytest.raises(SettingsError, match=r"teacher\.api_key") as info:
         build_settings(Settings)
     assert "sk-very-secret" not in str(info.value)
+
+
+def test_an_option_not_given_leaves_the_environment_value(monkeypatch) -> None:
+    from services.controller.settings import ControllerSettings
+
+    monkeypatch.setenv("EAMP_CONTROLLER_HOLD_S", "4.5")
+    assert build_settings(ControllerSettings, hold_s=None).hold_s == 4.5
+    assert build_settings(ControllerSettings, hold_s=1.0).hold_s == 1.0
