@@ -14,6 +14,7 @@ os.environ["EAMP_ZENOH__MULTICAST"] = "false"
 
 pytest_plugins = ["tests.support.fixtures"]
 
+from eamp.launch import stack_env  # noqa: E402
 from shared.bus import Bus  # noqa: E402
 from shared.router import open_router  # noqa: E402
 from shared.settings import ZenohSettings  # noqa: E402
@@ -47,12 +48,7 @@ def zenoh_settings(router_endpoint: str) -> ZenohSettings:
 @pytest.fixture
 def zenoh_env(zenoh_settings: ZenohSettings) -> dict[str, str]:
     """Environment for a subprocess that must join the same bus and namespace."""
-    env = dict(os.environ)
-    env["EAMP_ZENOH__MODE"] = "client"
-    env["EAMP_ZENOH__CONNECT"] = f'["{zenoh_settings.connect[0]}"]'
-    env["EAMP_ZENOH__NAMESPACE"] = zenoh_settings.namespace
-    env["EAMP_ZENOH__MULTICAST"] = "false"
-    return env
+    return stack_env(zenoh_settings.connect[0], zenoh_settings.namespace)
 
 
 @pytest.fixture
