@@ -119,6 +119,7 @@ def predict_obstacles(
     return out
 
 
+LATERAL_RUN = 4.0  # metres of travel per metre of lateral shift when a reference rejoins
 MIN_RAMP_M = 1.0  # shortest in-lane shift of a nudge (the steering limits do the rest)
 
 
@@ -131,6 +132,19 @@ def _smooth_v(x: np.ndarray) -> np.ndarray:
     """:func:`_smooth` elementwise (the same operations, so the same numbers)."""
     x = np.minimum(np.maximum(x, 0.0), 1.0)
     return x * x * (3.0 - 2.0 * x)
+
+
+def _join_v(x: np.ndarray) -> np.ndarray:
+    """Weight of the path in a join: linear, so the reference leaves the ego at a bounded
+    lateral rate instead of the zero slope of a smoothstep (which lags every solve)."""
+    return np.minimum(np.maximum(x, 0.0), 1.0)
+
+
+def _blend_m(transition_m: float, lateral_m: float) -> float:
+    """Length over which a reference joins its path from the ego's lateral position: half a
+    transition, and at least ``LATERAL_RUN`` metres of travel per metre of lateral gap, so the
+    join's own slope stays at most 1 / LATERAL_RUN."""
+    return max(0.5 * transition_m, LATERAL_RUN * lateral_m)
 
 
 @dataclass
@@ -219,24 +233,34 @@ def build_reference(
             lane_ok = room >= lane_w
             shift = lane_w if lane_ok else max(min(room, lane_w), 0.0)
 
+        blend_m = _blend_m(rule.transition_m, max(abs(shift - l_e), abs(l_e)))
+
         def offset_fn(s: np.ndarray, k: np.ndarray) -> np.ndarray:
             if target is None:
-                return np.zeros(np.broadcast(s, k).shape)
-            d = s - (target.s_m + target.vs_mps * (k * dt_s))  # target.at(k dt), along
-            start = -(target.half_length_m + ext)
-            end = target.half_length_m + ext
-            tr_m = rule.transition_m
-            w = np.where(
-                d < start,
-                _smooth_v((d - start + tr_m) / tr_m),
-                np.where(d <= end, 1.0, 1.0 - _smooth_v((d - end) / tr_m)),
-            )
-            return shift * w
+                planned = np.zeros(np.broadcast(s, k).shape)
+            else:
+                d = s - (target.s_m + target.vs_mps * (k * dt_s))  # target.at(k dt), along
+                start = -(target.half_length_m + ext)
+                end = target.half_length_m + ext
+                tr_m = rule.transition_m
+                w = np.where(
+                    d < start,
+                    _smooth_v((d - start + tr_m) / tr_m),
+                    np.where(d <= end, 1.0, 1.0 - _smooth_v((d - end) / tr_m)),
+                )
+                planned = shift * w
+            # start from where the ego is: a ramp that began behind it (a late decision, or
+            # a lagging ego) would otherwise ask for a lateral jump, and the tracking cost
+            # answers a jump with a swerve that overshoots the target lane
+            return l_e + (planned - l_e) * _join_v((s - s_e) / blend_m)
 
     else:
+        blend_m = _blend_m(rule.transition_m, abs(l_e))
 
         def offset_fn(s: np.ndarray, k: np.ndarray) -> np.ndarray:
-            return np.zeros(np.broadcast(s, k).shape)
+            # back to the centreline from where the ego is (after a nudge or an overtake
+            # ends), not with a jump
+            return l_e * (1.0 - _join_v((s - s_e) / blend_m)) + np.zeros(np.broadcast(s, k).shape)
 
     # --- longitudinal rule: limits on the reference arc length per stage ----------------
     gap = rule.gap_m + rule.time_gap_s * v_e

@@ -8,7 +8,7 @@ import pytest
 from services.controller.config import load_config
 from services.controller.reference import STOP_DEADBAND_M
 from services.controller.smpc import SemanticMPC
-from shared.messages import ObjectClass, Strategy
+from shared.messages import ObjectClass, ObjectList, Strategy
 from tests.controller.canned import LANE_W, ego_at, obj, rollout, straight_route
 
 EGO_HL, EGO_HW = 0.8, 0.45
@@ -116,6 +116,35 @@ def test_overtake_changes_lane_and_returns_after_passing(mpc: SemanticMPC):
     assert r.xy[-1, 0] > lead_x[-1] + 10.0
     assert abs(r.xy[-1, 1]) < 0.3  # back in its lane
     assert all(c.fallback is None for c in r.commands)
+
+
+def test_a_late_overtake_close_behind_a_slow_platoon_changes_lane_without_swerving(
+    mpc: SemanticMPC,
+):
+    """The keyframe situation of slow traffic: the decision comes when the platoon is already
+    close, so the lane-change ramp began behind the ego. The reference must join it from
+    where the ego is; a reference that jumps sideways made the tracking cost swerve (yaw
+    ~0.8 rad), overshoot the target lane off the road and cut back into the platoon."""
+    route = straight_route(length_m=250.0)
+    platoon = [obj(i + 1, 9.0 + 7.0 * i, 0.0, vx_mps=0.6) for i in range(4)]
+    r = rollout(mpc, ego_at(speed_mps=3.5), platoon, route, Strategy.OVERTAKE, 240)
+    assert not r.collided()
+    yaw = np.array([e.yaw_rad for e in r.egos])
+    assert np.abs(yaw).max() < 0.55, "the lane change must not swerve"
+    assert r.xy[:, 1].max() < 1.5 * LANE_W - EGO_HW, "it must stay on the road"
+    assert r.xy[:, 1].max() > 0.8 * LANE_W, "it must change lane"
+    assert r.xy[-1, 0] > 9.0 + 21.0 + 0.6 * 0.05 * 240, "it must pass the whole platoon"
+
+
+def test_a_reference_starts_where_the_ego_is(mpc: SemanticMPC):
+    """Back to the centreline after a nudge: no lateral jump at the ego, a gradual return."""
+    route = straight_route()
+    mpc.make_step(ego_at(y_m=1.0, speed_mps=3.0), ObjectList(sim_time_s=0.0, tick=0), route, None)
+    ref = mpc.last_reference
+    assert ref is not None
+    assert ref.offset_m[0] == pytest.approx(1.0, abs=1e-6)
+    assert np.all(np.diff(ref.offset_m) <= 1e-9) and ref.offset_m[-1] < 0.05
+    assert np.abs(np.diff(ref.offset_m) / np.maximum(np.diff(ref.s_m), 1e-6)).max() < 0.45
 
 
 def test_overtake_without_an_adjacent_lane_stays_in_the_corridor(mpc: SemanticMPC):
