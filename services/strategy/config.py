@@ -102,6 +102,17 @@ class Settings(ServiceSettings):
     wait_timeout_s: float = Field(
         default=5.0, gt=0.0, description="lockstep: wall time to wait for a tick's inputs"
     )
+    requery_s: float = Field(
+        default=3.0,
+        ge=0.0,
+        description="while the trigger stays on, ask again after this many sim seconds (0: only "
+        "on a rising edge); a persistent anomaly otherwise keeps its first answer for good",
+    )
+    requery_on_kind: bool = Field(
+        default=True,
+        description="while the trigger stays on, ask again when its description names a "
+        "different event kind (a second anomaly)",
+    )
 
     @field_validator("backend", "fallback")
     @classmethod

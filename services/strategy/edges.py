@@ -1,17 +1,32 @@
-"""Rising-edge bookkeeping of the filtered trigger bit (pure; the node feeds it).
+"""When the strategy service is asked: edges of the filtered trigger bit (pure; the node feeds it).
 
-An edge is the first evaluation whose ``filtered`` bit is 1 after one that was 0. It becomes
-*due* at its effective time (event sim time + trigger latency) and is handed out exactly once.
+An edge is an evaluation that needs a (new) strategy decision:
+
+- ``rise``: the first evaluation whose ``filtered`` bit is 1 after one that was 0 (the paper's
+  trigger event);
+- ``kind``: while the bit stays 1, the description names a different event kind than at the
+  last edge (the anomaly changed: cargo first, then the lead brakes; a jaywalk, then a cut-in);
+  descriptions that name no kind (PCS, OCP) never make one;
+- ``refresh``: while the bit stays 1, ``requery_s`` of sim time passed since the last edge. A
+  persistent anomaly (a static obstacle, slow traffic) otherwise keeps the first answer for
+  good, although the scene it was given for has moved on.
+
+An edge becomes *due* at its effective time (event sim time + trigger latency) and is handed out
+exactly once. Everything is keyed on sim time and evaluation order, so lockstep stays
+deterministic.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Literal
 
+from services.strategy.descriptions import event_kind_of
 from shared.messages import TriggerEvent
 
 EPS_S = 1e-9
+EdgeReason = Literal["rise", "kind", "refresh"]
 
 
 @dataclass(frozen=True)
@@ -20,36 +35,65 @@ class Edge:
     event_time_s: float
     effective_s: float
     description: str
+    reason: EdgeReason = "rise"
 
 
 @dataclass
 class EdgeTracker:
-    """Feed events in any order per batch; they are applied in ``eval_id`` order."""
+    """Feed events in any order per batch; they are applied in ``eval_id`` order.
 
+    ``requery_s``: None or 0 turns the refresh rule off; ``on_kind_change`` the kind rule.
+    """
+
+    requery_s: float | None = None
+    on_kind_change: bool = False
     filtered: bool = False
     last_eval_id: int = -1
     pending: list[Edge] = field(default_factory=list)
     edges_seen: int = 0
     stale: int = 0
+    _asked_s: float = float("-inf")
+    _asked_kind: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.requery_s is not None and self.requery_s < 0:
+            raise ValueError(f"requery_s must be >= 0 or None, got {self.requery_s}")
+
+    def _reason(self, ev: TriggerEvent) -> EdgeReason | None:
+        if not ev.filtered:
+            return None
+        if not self.filtered:
+            return "rise"
+        if self.on_kind_change:
+            kind = event_kind_of(ev.description)
+            if kind is not None and kind != self._asked_kind:
+                return "kind"
+        if self.requery_s and ev.sim_time_s - self._asked_s >= self.requery_s - EPS_S:
+            return "refresh"
+        return None
 
     def observe(self, events: Iterable[TriggerEvent]) -> list[Edge]:
-        """Apply new events; return the rising edges they contain (also queued as pending)."""
+        """Apply new events; return the edges they contain (also queued as pending)."""
         new = []
         for ev in sorted(events, key=lambda e: e.eval_id):
             if ev.eval_id <= self.last_eval_id:
                 self.stale += 1  # a late or repeated evaluation cannot change the past
                 continue
             self.last_eval_id = ev.eval_id
-            if ev.filtered and not self.filtered:
+            reason = self._reason(ev)
+            if reason is not None:
                 edge = Edge(
                     ev.eval_id,
                     ev.sim_time_s,
                     ev.sim_time_s + ev.latency_ms / 1000.0,
                     ev.description,
+                    reason,
                 )
                 self.pending.append(edge)
                 new.append(edge)
                 self.edges_seen += 1
+                self._asked_s = ev.sim_time_s
+                self._asked_kind = event_kind_of(ev.description)
             self.filtered = ev.filtered
         return new
 
@@ -67,3 +111,5 @@ class EdgeTracker:
         self.filtered = False
         self.last_eval_id = -1
         self.pending.clear()
+        self._asked_s = float("-inf")
+        self._asked_kind = None

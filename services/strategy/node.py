@@ -64,7 +64,9 @@ class StrategyNode:
         self.settings = settings
         self.keys = bus.keys
         self.limits = SizeLimits(settings.image_min_px, settings.image_max_px)
-        self.tracker = EdgeTracker()
+        self.tracker = EdgeTracker(
+            requery_s=settings.requery_s or None, on_kind_change=settings.requery_on_kind
+        )
         self.frames: OrderedDict[int, CameraFrame] = OrderedDict()
         self.egos: OrderedDict[int, EgoState] = OrderedDict()
         self.objects: OrderedDict[int, ObjectList] = OrderedDict()
@@ -211,6 +213,7 @@ class StrategyNode:
             strategy=a.strategy.value,
             backend=out.backend,
             eval_id=edge.eval_id,
+            edge=edge.reason,
             sim_time_s=sim_time_s,
             latency_ms=out.latency_ms,
         )

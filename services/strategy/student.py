@@ -31,7 +31,8 @@ from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from torch import nn
 
-from shared.messages import STRATEGIES, EgoState, EventKind, ObjectClass, ObjectList, Strategy
+from services.strategy.descriptions import EVENT_KINDS, event_kind_of
+from shared.messages import STRATEGIES, EgoState, ObjectClass, ObjectList, Strategy
 
 CHECKPOINT_FORMAT = "eamp.student"
 CHECKPOINT_VERSION = 2
@@ -44,7 +45,6 @@ EGO_FEATURES: dict[str, tuple[str, float]] = {
     "steer": ("steer_rad", 0.5),
 }
 _MEAN, _STD = 0.5, 0.25
-EVENT_KINDS: tuple[str, ...] = tuple(k.value for k in EventKind)
 OBJECT_CLASSES: tuple[str, ...] = tuple(c.value for c in ObjectClass)
 # per object slot: class one-hot, confidence, x, y, vx, vy (ego frame), length, width, present
 OBJECT_FEATURES = len(OBJECT_CLASSES) + 8
@@ -96,17 +96,6 @@ def ego_array(ego: EgoState, config: StudentConfig) -> np.ndarray:
         out.append(float(getattr(ego, attr)) / scale)
     arr = np.nan_to_num(np.asarray(out, dtype=np.float32), nan=0.0, posinf=5.0, neginf=-5.0)
     return np.clip(arr, -5.0, 5.0)
-
-
-def event_kind_of(description: str) -> str | None:
-    """The event kind a trigger description starts with (``"hard_brake (p=0.93)"``,
-    ``"jaywalk: pedestrian ..."``), else the first kind named anywhere in it, else None."""
-    text = description.strip().lower()
-    for kind in EVENT_KINDS:
-        if text.startswith(kind):
-            return kind
-    named = [(text.find(k), k) for k in EVENT_KINDS if k in text]
-    return min(named)[1] if named else None
 
 
 def kind_array(description: str) -> np.ndarray:

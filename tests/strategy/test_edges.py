@@ -38,3 +38,63 @@ def test_late_and_repeated_evaluations_are_ignored_and_counted():
     assert tr.observe([ev(1, True), ev(0, False)]) == [] and tr.stale == 2
     tr.reset()
     assert [e.eval_id for e in tr.observe([ev(0, True)])] == [0]
+
+
+def evd(i: int, filtered: bool, description: str, t: float | None = None) -> TriggerEvent:
+    return ev(i, filtered, t).model_copy(update={"description": description})
+
+
+def test_without_requery_rules_only_rising_edges_count():
+    tr = EdgeTracker()
+    evs = [evd(i, True, "static_obstacle (p=0.9)" if i < 20 else "hard_brake") for i in range(40)]
+    assert [(e.eval_id, e.reason) for e in tr.observe(evs)] == [(0, "rise")]
+
+
+def test_a_new_event_kind_while_the_trigger_stays_on_is_an_edge():
+    tr = EdgeTracker(on_kind_change=True)
+    descs = ["static_obstacle (p=0.90)"] * 3 + ["", "low-confidence unknown"] + ["hard_brake"] * 2
+    descs += ["static_obstacle (p=0.80)"]
+    edges = tr.observe([evd(i, True, d) for i, d in enumerate(descs)])
+    # a description that names no kind is not a new kind; the same kind again is no edge
+    assert [(e.eval_id, e.reason) for e in edges] == [(0, "rise"), (5, "kind"), (7, "kind")]
+    assert edges[1].description == "hard_brake"
+
+
+def test_a_persistent_anomaly_is_asked_again_every_requery_s():
+    tr = EdgeTracker(requery_s=3.0)
+    edges = tr.observe([evd(i, True, "slow_traffic", t=0.5 * i) for i in range(20)])  # 0..9.5 s
+    assert [(e.event_time_s, e.reason) for e in edges] == [
+        (0.0, "rise"),
+        (3.0, "refresh"),
+        (6.0, "refresh"),
+        (9.0, "refresh"),
+    ]
+    # falling and rising again restarts the clock from the new rising edge
+    more = tr.observe([evd(20, False, "", t=10.0), evd(21, True, "jaywalk", t=10.5)])
+    assert [(e.event_time_s, e.reason) for e in more] == [(10.5, "rise")]
+    assert tr.observe([evd(22, True, "jaywalk", t=13.0)]) == []
+
+
+def test_a_kind_edge_restarts_the_refresh_clock():
+    tr = EdgeTracker(requery_s=3.0, on_kind_change=True)
+    evs = [evd(0, True, "cut_in", t=0.0), evd(1, True, "jaywalk", t=2.0)]
+    evs += [evd(2, True, "jaywalk", t=4.0), evd(3, True, "jaywalk", t=5.0)]
+    assert [(e.event_time_s, e.reason) for e in tr.observe(evs)] == [
+        (0.0, "rise"),
+        (2.0, "kind"),
+        (5.0, "refresh"),
+    ]
+
+
+def test_reset_forgets_the_asked_kind_and_time():
+    tr = EdgeTracker(requery_s=3.0, on_kind_change=True)
+    tr.observe([evd(0, True, "cut_in", t=0.0)])
+    tr.reset()
+    assert [e.reason for e in tr.observe([evd(0, True, "cut_in", t=0.0)])] == ["rise"]
+
+
+def test_a_negative_requery_interval_is_refused():
+    import pytest
+
+    with pytest.raises(ValueError, match="requery_s"):
+        EdgeTracker(requery_s=-1.0)

@@ -4,6 +4,7 @@ the lockstep acks, and the strategy/query queryable."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import random
 
 import pytest
@@ -74,14 +75,15 @@ def play_tick(bus: Bus, tick: int, episode: str, events: list[TriggerEvent], pub
     return published
 
 
-@pytest.fixture
-async def service(zenoh_settings, student_ckpt):
+@contextlib.asynccontextmanager
+async def running_node(zenoh_settings, student_ckpt, **overrides):
     """A StrategyNode on its own Zenoh session, with the tiny student, paper latencies."""
     settings = Settings(
         checkpoint_path=student_ckpt,
         latency_profile="paper",
         zenoh=zenoh_settings,
         wait_timeout_s=3.0,
+        **overrides,
     )
     engine = StrategyEngine(settings)
     await engine.start()
@@ -94,6 +96,37 @@ async def service(zenoh_settings, student_ckpt):
         stop.set()
         await task
     await engine.stop()
+
+
+@pytest.fixture
+async def service(zenoh_settings, student_ckpt):
+    async with running_node(zenoh_settings, student_ckpt, requery_s=0.0) as node:
+        yield node
+
+
+async def test_lockstep_persistent_anomaly_is_asked_again(bus, zenoh_settings, student_ckpt):
+    """The trigger stays on for 1 s with one kind, then names another: a decision on the rising
+    edge, refreshes every requery_s (0.3 s of sim time), and one for the new kind."""
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    async with running_node(zenoh_settings, student_ckpt, requery_s=0.3) as node:
+        await asyncio.sleep(0.2)
+        published = 0
+        for tick in range(26):  # one evaluation every 2 ticks (0.1 s), on from tick 2
+            evs = []
+            if tick % 2 == 0:
+                kind = "static_obstacle (p=0.9)" if tick < 16 else "hard_brake (p=0.9)"
+                ev = event(tick // 2, tick * DT, tick >= 2, latency_ms=0.0)
+                evs = [ev.model_copy(update={"description": kind})]
+            published = play_tick(bus, tick, "ep-rq", evs, published)
+            await acks.get(timeout_s=10)
+        got = [await decisions.get(timeout_s=2) for _ in range(5)]
+        await asyncio.sleep(0.3)
+        assert decisions.pending() == 0
+        # rise at 0.1 s; refresh at 0.4, 0.7; kind change at 0.8 (hard_brake); refresh at 1.1
+        assert [round(d.sim_time_s, 2) for d in got] == [0.1, 0.4, 0.7, 0.8, 1.1]
+        assert node.tracker.edges_seen == 5
 
 
 async def test_lockstep_rising_edge_gives_exactly_one_decision(bus, service):

@@ -150,3 +150,14 @@ def test_set_encoder_ignores_slot_order_and_empty_slots():
         empty = model(img[None], torch.cat([state[:n], torch.zeros_like(state[n:])])[None])
     assert torch.allclose(a, b, atol=1e-6)
     assert not torch.allclose(a, empty)  # the objects do reach the output
+
+
+def test_event_kind_of_reads_the_leading_kind_and_skips_negated_mentions():
+    from services.strategy.descriptions import event_kind_of
+
+    assert event_kind_of("hard_brake (p=0.93)") == "hard_brake"
+    assert event_kind_of("jaywalk: pedestrian crossing") == "jaywalk"
+    assert event_kind_of("low-confidence unknown object") is None
+    assert event_kind_of("no cut_in ahead, a static_obstacle in lane") == "static_obstacle"
+    assert event_kind_of("not a jaywalk") is None
+    assert event_kind_of("a cut_in, then no jaywalk") == "cut_in"
