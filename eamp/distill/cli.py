@@ -108,6 +108,14 @@ def train_student(
     epochs: int | None = typer.Option(None, "--epochs", min=1, help="max epochs"),
     lr: float | None = typer.Option(None, "--lr", help="learning rate"),
     threads: int = typer.Option(2, "--threads", min=1, max=64, help="torch threads"),
+    kind_dropout: float = typer.Option(
+        0.0,
+        "--kind-dropout",
+        min=0.0,
+        max=0.95,
+        help="compact: hide each training sample's event kind with this probability, so the "
+        "student also decides when a trigger names no kind (PCS, OCP)",
+    ),
     model_path: Path | None = typer.Option(
         None, "--model-path", help="lora: local Qwen3-VL directory"
     ),
@@ -123,7 +131,7 @@ def train_student(
     err = Console(stderr=True)
     try:
         if kind == "compact":
-            card = _train_compact_cli(data, out, seed, epochs, lr, threads, err)
+            card = _train_compact_cli(data, out, seed, epochs, lr, threads, kind_dropout, err)
         elif kind == "lora":
             if model_path is None:
                 err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")
@@ -157,7 +165,7 @@ def train_student(
     )
 
 
-def _train_compact_cli(data, out, seed, epochs, lr, threads, err) -> dict:
+def _train_compact_cli(data, out, seed, epochs, lr, threads, kind_dropout, err) -> dict:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from eamp.distill.train import train_compact
@@ -189,6 +197,7 @@ def _train_compact_cli(data, out, seed, epochs, lr, threads, err) -> dict:
             lr=lr or 3e-3,
             seed=seed,
             threads=threads,
+            kind_dropout=kind_dropout,
             progress=progress,
         )
     err.print(

@@ -48,6 +48,7 @@ def train_compact(
     patience: int = 6,
     seed: int = 0,
     threads: int = 2,
+    kind_dropout: float = 0.0,
     progress: Any = None,
     config_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
@@ -81,6 +82,7 @@ def train_compact(
         patience=patience,
         seed=seed,
         threads=threads,
+        kind_dropout=kind_dropout,
         progress=progress,
     )
     seconds = time.perf_counter() - t0
@@ -123,11 +125,12 @@ def train_compact(
             "patience": patience,
             "seed": seed,
             "threads": threads,
+            "kind_dropout": kind_dropout,
         },
         "torch": torch.__version__,
         "seconds": round(seconds, 1),
         "command": f"eamp train student --kind compact --data {data} --out {out} --seed {seed} "
-        f"--epochs {epochs}",
+        f"--epochs {epochs} --kind-dropout {kind_dropout}",
     }
     save_checkpoint(out, result.model, meta=card)
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")

@@ -151,6 +151,14 @@ def state_array(
     return np.concatenate(parts)
 
 
+def kind_slice(config: StudentConfig) -> slice | None:
+    """Where the event-kind one-hot sits in the state vector (None: not part of it)."""
+    if not config.event_kind:
+        return None
+    start = len(config.ego_features)
+    return slice(start, start + len(EVENT_KINDS))
+
+
 def state_size(config: StudentConfig) -> int:
     return (
         len(config.ego_features)
@@ -448,9 +456,14 @@ def train_student(
     seed: int = 0,
     threads: int = 1,
     max_steps: int | None = None,
+    kind_dropout: float = 0.0,
     progress: Callable[[EpochStats], None] | None = None,
 ) -> TrainResult:
     """Fit a fresh :class:`StudentNet` by NLL (eq. 13), seeded; best-val weights are kept.
+
+    ``kind_dropout``: each training sample's event kind is hidden with this probability (per
+    sample and epoch, from the seeded generator), so the student also decides when a trigger
+    names no kind (PCS, OCP) or the wrong one, instead of reading "no kind" as a calm scene.
 
     With ``val_samples`` training stops after ``patience`` epochs without a lower validation
     loss and the best epoch's weights are returned; without, the last weights are. The same
@@ -458,7 +471,10 @@ def train_student(
     """
     if not samples:
         raise ValueError("train_student needs at least one sample")
+    if not 0.0 <= kind_dropout < 1.0:
+        raise ValueError(f"kind_dropout must be in [0, 1), got {kind_dropout}")
     config = config or StudentConfig()
+    hide = kind_slice(config) if kind_dropout > 0 else None
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, threads))
     try:
@@ -479,7 +495,12 @@ def train_student(
                 idx = order[i : i + batch_size]
                 if len(idx) < 2 and len(order) >= 2:
                     continue  # batch norm needs two samples
-                loss = nn.functional.cross_entropy(model(imgs[idx], ego[idx]), labels[idx])
+                state = ego[idx]
+                if hide is not None:
+                    state = state.clone()
+                    drop = torch.rand(len(idx), generator=gen) < kind_dropout
+                    state[drop, hide] = 0.0
+                loss = nn.functional.cross_entropy(model(imgs[idx], state), labels[idx])
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

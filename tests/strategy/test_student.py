@@ -161,3 +161,45 @@ def test_event_kind_of_reads_the_leading_kind_and_skips_negated_mentions():
     assert event_kind_of("no cut_in ahead, a static_obstacle in lane") == "static_obstacle"
     assert event_kind_of("not a jaywalk") is None
     assert event_kind_of("a cut_in, then no jaywalk") == "cut_in"
+
+
+def _kind_samples(n: int) -> list:
+    """Same image; the description decides: jaywalk -> yield, cut_in -> follow, and a calm
+    description that names no kind -> cruise (as in the dataset, where only calm keyframes
+    name no kind)."""
+    image = synthetic_image(0, random.Random(0))
+    groups = [("jaywalk (p=0.9)", "yield"), ("cut_in (p=0.9)", "follow"), ("", "cruise")]
+    return [
+        st.StudentSample(
+            image, _ego(2.0), st.Strategy(groups[i % 3][1]), description=groups[i % 3][0]
+        )
+        for i in range(n)
+    ]
+
+
+def test_kind_dropout_teaches_the_student_that_no_kind_is_not_a_calm_scene():
+    """Without dropout a query that names no kind (PCS, OCP) reads as calm: cruise. Trained
+    with the kind hidden half the time, such a query gets the mix of everything that can look
+    like it, and a named kind still decides."""
+    samples = _kind_samples(36)
+    image = samples[0].image
+
+    def proba(res, description: str) -> dict:
+        img, state = st.preprocess(image, _ego(2.0), CFG, description=description)
+        p = res.model.predict_proba(img[None], state[None])[0]
+        return {c: float(p[st.CLASSES.index(c)]) for c in ("yield", "follow", "cruise")}
+
+    kw = dict(config=CFG, epochs=40, batch_size=8, seed=0)
+    plain = st.train_student(samples, **kw)
+    mixed = st.train_student(samples, kind_dropout=0.5, **kw)
+    blind = "low-confidence unknown object"
+    assert proba(plain, blind)["cruise"] > 0.8
+    assert proba(mixed, blind)["cruise"] < 0.7
+    assert proba(mixed, blind)["yield"] + proba(mixed, blind)["follow"] > 0.3
+    assert proba(mixed, "jaywalk (p=0.9)")["yield"] > 0.7
+    assert proba(mixed, "cut_in (p=0.9)")["follow"] > 0.7
+
+
+def test_kind_dropout_must_be_a_probability():
+    with pytest.raises(ValueError, match="kind_dropout"):
+        st.train_student(_kind_samples(4), config=CFG, epochs=1, kind_dropout=1.0)
