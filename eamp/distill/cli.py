@@ -109,7 +109,7 @@ def train_student(
     lr: float | None = typer.Option(None, "--lr", help="learning rate"),
     threads: int = typer.Option(2, "--threads", min=1, max=64, help="torch threads"),
     kind_dropout: float = typer.Option(
-        0.0,
+        0.5,
         "--kind-dropout",
         min=0.0,
         max=0.95,

@@ -1,8 +1,9 @@
 """A tiny dataset build end to end: real world, real SMPC rollouts, a rejected proposal, resume.
 
-Seeds are chosen from the default build: train seed 21 is an urban hard brake where the
-privileged teacher proposes ``overtake`` into traffic (the rollout collides), seed 22 a
-static obstacle it nudges past.
+Seeds are chosen from the default build: at train seed 92 the privileged teacher proposes
+``stop`` in the path of a jaywalker who keeps walking (the rollout collides); seeds 93 and 94
+verify. (Until the controller's references joined their path from the ego, seed 21, an
+overtake, was the rejected example; its lane change now verifies.)
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ def test_tiny_build_rejects_an_infeasible_proposal_and_resumes(tmp_path):
     cfg = BuildConfig(
         n_train=1,
         n_heldout=1,
-        train_seed0=21,
+        train_seed0=92,
         heldout_seed0=1_000_009,
         train_label="teacher",
         verify=VerifyConfig(horizon_s=4.0),
@@ -29,13 +30,13 @@ def test_tiny_build_rejects_an_infeasible_proposal_and_resumes(tmp_path):
     seen = []
     card = build_dataset(out, cfg, workers=1, on_result=lambda r, c: seen.append(r))
     rejected = read_jsonl(out / "rejections.jsonl")
-    assert [(r["split"], r["seed"]) for r in rejected] == [("train", 21)]
+    assert [(r["split"], r["seed"]) for r in rejected] == [("train", 92)]
     rej = rejected[0]
-    assert rej["teacher_strategy"] == "overtake"
+    assert rej["teacher_strategy"] == "stop"  # halts in the path of a jaywalker who goes on
     assert rej["verification"]["feasible"] is False
     assert rej["reason"] in ("collision", "low_ttc", "low_clearance", "road_departure")
     recs = load_records(out)
-    assert {(r["split"], r["seed"]) for r in recs} == {("train", 22), ("heldout", 1_000_009)}
+    assert {(r["split"], r["seed"]) for r in recs} == {("train", 93), ("heldout", 1_000_009)}
     for r in recs:
         assert r["verification"]["feasible"] or r["split"] == "heldout"
         assert r["label"] == r["teacher_strategy"] or r["label_source"] == "best_feasible"
@@ -53,7 +54,7 @@ def test_tiny_build_rejects_an_infeasible_proposal_and_resumes(tmp_path):
     # resume with a larger quota: processed seeds are not redone, the next one is added
     card2 = build_dataset(out, cfg.model_copy(update={"n_train": 2}), workers=2, resume=True)
     recs2 = load_records(out)
-    assert [r["seed"] for r in recs2 if r["split"] == "train"] == [22, 23]
+    assert [r["seed"] for r in recs2 if r["split"] == "train"] == [93, 94]
     assert len(read_jsonl(out / "rejections.jsonl")) == 1
     assert card2["splits"]["train"]["samples"] == 2
     lines = (out / "manifest.jsonl").read_text().splitlines()
@@ -62,13 +63,13 @@ def test_tiny_build_rejects_an_infeasible_proposal_and_resumes(tmp_path):
 
 def test_verified_train_label_relabels_a_rejected_proposal(tmp_path):
     out = tmp_path / "ds"
-    cfg = BuildConfig(n_train=1, n_heldout=0, train_seed0=21, verify=VerifyConfig(horizon_s=4.0))
+    cfg = BuildConfig(n_train=1, n_heldout=0, train_seed0=92, verify=VerifyConfig(horizon_s=4.0))
     assert cfg.train_label == "verified"
     card = build_dataset(out, cfg, workers=1)
     (rec,) = load_records(out)
-    assert rec["seed"] == 21 and rec["teacher_strategy"] == "overtake"
+    assert rec["seed"] == 92 and rec["teacher_strategy"] == "stop"
     assert rec["teacher_feasible"] is False and rec["label_source"] == "best_feasible"
-    assert rec["label"] != "overtake"
+    assert rec["label"] != "stop"
     assert rec["outcomes"][rec["label"]]["feasible"] is True
     assert rec["label"] == rec["best_feasible"]
     tr = card["splits"]["train"]
