@@ -36,7 +36,7 @@ class PathRule(Strict):
     """Psi(s, P_nom): how a strategy bends and times the nominal route.
 
     ``kind``: ``track`` follows the centreline, ``offset`` shifts laterally within the lane,
-    ``lane_change`` moves to the adjacent left lane to pass the object ahead and returns,
+    ``lane_change`` moves to an adjacent lane (``pass_side``) to pass the object ahead and returns,
     ``stop`` halts ``stop_standoff_m`` before the first conflict ahead. Every kind scales the
     nominal speed by ``speed_scale`` and keeps ``gap_m + time_gap_s * v`` to an object in its
     path ahead.
@@ -54,6 +54,11 @@ class PathRule(Strict):
     transition_m: float = Field(default=10.0, gt=0.0, description="length of a lateral ramp")
     pass_clearance_m: float = Field(
         default=4.0, ge=0.0, description="lane_change: stay out this far before/after the object"
+    )
+    pass_side: Literal["left", "either"] = Field(
+        default="left",
+        description="lane_change: 'left', or 'either': the left lane unless something in it "
+        "beside the object blocks the pass and the right lane is free there",
     )
     stop_standoff_m: float = Field(default=4.0, ge=0.0)
     comfort_decel_mps2: float = Field(default=1.5, gt=0.0)

@@ -119,6 +119,7 @@ def predict_obstacles(
     return out
 
 
+STANDING_MPS = 1.0  # slower than this along the road, an object blocks a passing lane
 LATERAL_RUN = 4.0  # metres of travel per metre of lateral shift when a reference rejoins
 MIN_RAMP_M = 1.0  # shortest in-lane shift of a nudge (the steering limits do the rest)
 
@@ -132,6 +133,30 @@ def _smooth_v(x: np.ndarray) -> np.ndarray:
     """:func:`_smooth` elementwise (the same operations, so the same numbers)."""
     x = np.minimum(np.maximum(x, 0.0), 1.0)
     return x * x * (3.0 - 2.0 * x)
+
+
+def _pass_side(
+    tracks: Sequence[Track], target: Track, l_e: float, lane_w: float, reach_m: float, ehw: float
+) -> float:
+    """+1 (left) or -1 (right) for passing ``target``: left unless a (nearly) standing object
+    in the left lane is beside it (within ``reach_m`` of it along the road) while the right
+    lane there has none. Moving traffic does not block a side: the SMPC's predictions wait for
+    it to go by. An ego already out to one side keeps that side, so the choice cannot flip
+    mid-pass."""
+    if abs(l_e) > 0.25 * lane_w:
+        return 1.0 if l_e > 0 else -1.0
+
+    def blocked(side: float) -> bool:
+        centre = side * lane_w
+        return any(
+            tr is not target
+            and abs(tr.vs_mps) < STANDING_MPS
+            and abs(tr.s_m - target.s_m) < target.half_length_m + tr.half_length_m + reach_m
+            and abs(tr.lat_m - centre) < 0.5 * lane_w + tr.half_width_m - ehw
+            for tr in tracks
+        )
+
+    return -1.0 if blocked(1.0) and not blocked(-1.0) else 1.0
 
 
 def _join_v(x: np.ndarray) -> np.ndarray:
@@ -229,9 +254,15 @@ def build_reference(
         target = min(cands, key=lambda tr: tr.s_m) if cands else None
         shift = 0.0
         if target is not None:
-            room = min(room_left(s_e), room_left(target.s_m))
+            side = 1.0
+            if rule.pass_side == "either":
+                side = _pass_side(ahead, target, l_e, lane_w, ext + rule.transition_m, ehw)
+                if side < 0 and min(room_right(s_e), room_right(target.s_m)) < lane_w:
+                    side = 1.0
+            room_fn = room_left if side > 0 else room_right
+            room = min(room_fn(s_e), room_fn(target.s_m))
             lane_ok = room >= lane_w
-            shift = lane_w if lane_ok else max(min(room, lane_w), 0.0)
+            shift = side * (lane_w if lane_ok else max(min(room, lane_w), 0.0))
 
         blend_m = _blend_m(rule.transition_m, max(abs(shift - l_e), abs(l_e)))
 

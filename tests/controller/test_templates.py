@@ -147,6 +147,33 @@ def test_a_reference_starts_where_the_ego_is(mpc: SemanticMPC):
     assert np.abs(np.diff(ref.offset_m) / np.maximum(np.diff(ref.s_m), 1e-6)).max() < 0.45
 
 
+def test_overtake_passes_on_the_right_when_a_stopped_car_blocks_the_left_lane(
+    mpc: SemanticMPC,
+):
+    """Experiment 3's deadlock: cargo in the ego lane, and the lead that braked to a stop in
+    the left lane right beside it. A left-only overtake waits behind them for good; with the
+    right lane free the pass goes right, and returns."""
+    route = straight_route(length_m=250.0, right_m=1.5 * LANE_W)
+    cargo = obj(1, 20.0, 0.2, cls=ObjectClass.UNKNOWN, length_m=1.4, width_m=1.4)
+    stopped = obj(2, 17.0, LANE_W, length_m=4.3, width_m=1.8)
+    r = rollout(mpc, ego_at(speed_mps=4.0), [cargo, stopped], route, Strategy.OVERTAKE, 300)
+    assert not r.collided()
+    beside = np.abs(r.xy[:, 0] - 20.0) < 1.0
+    assert beside.any(), "the ego must pass the cargo"
+    assert r.xy[beside, 1].max() < -0.7 * LANE_W  # in the right lane while beside it
+    assert r.xy[:, 1].min() > -1.5 * LANE_W + EGO_HW  # on the road
+    assert abs(r.xy[-1, 1]) < 0.3  # back in its lane
+
+
+def test_overtake_keeps_left_when_the_left_lane_is_free(mpc: SemanticMPC):
+    route = straight_route(length_m=250.0, right_m=1.5 * LANE_W)
+    cargo = obj(1, 20.0, 0.2, cls=ObjectClass.UNKNOWN, length_m=1.4, width_m=1.4)
+    r = rollout(mpc, ego_at(speed_mps=4.0), [cargo], route, Strategy.OVERTAKE, 200)
+    assert not r.collided()
+    beside = np.abs(r.xy[:, 0] - 20.0) < 1.0
+    assert beside.any() and r.xy[beside, 1].min() > 0.7 * LANE_W
+
+
 def test_overtake_without_an_adjacent_lane_stays_in_the_corridor(mpc: SemanticMPC):
     route = straight_route(left_m=0.5 * LANE_W + 0.3)
     lead = [obj(1, 15.0, 0.0, vx_mps=1.5)]
