@@ -119,6 +119,7 @@ def predict_obstacles(
     return out
 
 
+JOIN_TIME_S = 1.5  # a lane change's join is never shorter than this much travel
 STANDING_MPS = 1.0  # slower than this along the road, an object blocks a passing lane
 LATERAL_RUN = 4.0  # metres of travel per metre of lateral shift when a reference rejoins
 MIN_RAMP_M = 1.0  # shortest in-lane shift of a nudge (the steering limits do the rest)
@@ -141,9 +142,9 @@ def _pass_side(
     """+1 (left) or -1 (right) for passing ``target``: left unless a (nearly) standing object
     in the left lane is beside it (within ``reach_m`` of it along the road) while the right
     lane there has none. Moving traffic does not block a side: the SMPC's predictions wait for
-    it to go by. An ego already out to one side keeps that side, so the choice cannot flip
-    mid-pass."""
-    if abs(l_e) > 0.25 * lane_w:
+    it to go by. An ego already a tenth of a lane out to one side keeps that side, so the
+    choice cannot flip mid-pass."""
+    if abs(l_e) > 0.1 * lane_w:
         return 1.0 if l_e > 0 else -1.0
 
     def blocked(side: float) -> bool:
@@ -265,6 +266,11 @@ def build_reference(
             shift = side * (lane_w if lane_ok else max(min(room, lane_w), 0.0))
 
         blend_m = _blend_m(rule.transition_m, max(abs(shift - l_e), abs(l_e)))
+        if target is not None:
+            # complete where the target begins, or the gap rule keeps the ego behind it for
+            # good (a standstill after `stop`); but never shorter than JOIN_TIME_S of travel
+            room_m = target.s_m - target.half_length_m - (s_e + ehl)
+            blend_m = min(blend_m, max(room_m, v_e * JOIN_TIME_S, MIN_RAMP_M))
 
         def offset_fn(s: np.ndarray, k: np.ndarray) -> np.ndarray:
             if target is None:

@@ -4,9 +4,10 @@ An edge is an evaluation that needs a (new) strategy decision:
 
 - ``rise``: the first evaluation whose ``filtered`` bit is 1 after one that was 0 (the paper's
   trigger event);
-- ``kind``: while the bit stays 1, the description names a different event kind than at the
-  last edge (the anomaly changed: cargo first, then the lead brakes; a jaywalk, then a cut-in);
-  descriptions that name no kind (PCS, OCP) never make one;
+- ``kind``: while the bit stays 1, the description names an event kind not yet asked about
+  since the bit rose (the anomaly changed: cargo first, then the lead brakes; a jaywalk, then
+  a cut-in); a gate flickering between two kinds asks once for each, and descriptions that
+  name no kind (PCS, OCP) never make one;
 - ``refresh``: while the bit stays 1, ``requery_s`` of sim time passed since the last edge. A
   persistent anomaly (a static obstacle, slow traffic) otherwise keeps the first answer for
   good, although the scene it was given for has moved on.
@@ -53,7 +54,7 @@ class EdgeTracker:
     edges_seen: int = 0
     stale: int = 0
     _asked_s: float = float("-inf")
-    _asked_kind: str | None = None
+    _asked_kinds: set[str] = field(default_factory=set)  # since the bit last rose
 
     def __post_init__(self) -> None:
         if self.requery_s is not None and self.requery_s < 0:
@@ -63,10 +64,11 @@ class EdgeTracker:
         if not ev.filtered:
             return None
         if not self.filtered:
+            self._asked_kinds.clear()
             return "rise"
         if self.on_kind_change:
             kind = event_kind_of(ev.description)
-            if kind is not None and kind != self._asked_kind:
+            if kind is not None and kind not in self._asked_kinds:
                 return "kind"
         if self.requery_s and ev.sim_time_s - self._asked_s >= self.requery_s - EPS_S:
             return "refresh"
@@ -93,7 +95,9 @@ class EdgeTracker:
                 new.append(edge)
                 self.edges_seen += 1
                 self._asked_s = ev.sim_time_s
-                self._asked_kind = event_kind_of(ev.description)
+                kind = event_kind_of(ev.description)
+                if kind is not None:
+                    self._asked_kinds.add(kind)
             self.filtered = ev.filtered
         return new
 
@@ -112,4 +116,4 @@ class EdgeTracker:
         self.last_eval_id = -1
         self.pending.clear()
         self._asked_s = float("-inf")
-        self._asked_kind = None
+        self._asked_kinds.clear()

@@ -76,6 +76,7 @@ class StrategyNode:
         self.received = 0  # trigger events received this episode
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
+        self.superseded = 0  # realtime: edges a newer one replaced while the backend was busy
         self.episode_id: str | None = None
         self.last_ack_tick: int | None = None
         self.dt_s = 0.05
@@ -272,6 +273,9 @@ class StrategyNode:
     async def _realtime_loop(self) -> None:
         while True:
             edge = await self._realtime_q.get()
+            while not self._realtime_q.empty():  # a slow backend answers the newest edge only
+                edge = self._realtime_q.get_nowait()
+                self.superseded += 1
             got = self._inputs_at(None)
             if got is None:
                 self.skipped += 1

@@ -136,6 +136,17 @@ def test_a_late_overtake_close_behind_a_slow_platoon_changes_lane_without_swervi
     assert r.xy[-1, 0] > 9.0 + 21.0 + 0.6 * 0.05 * 240, "it must pass the whole platoon"
 
 
+@pytest.mark.parametrize("gap_m", [4.0, 5.0, 6.0])
+def test_overtake_from_a_standstill_behind_a_static_obstacle_passes(mpc: SemanticMPC, gap_m):
+    """After a stop (standoff 4 m) the refreshed decision says overtake: the lane change must
+    start from the standstill, not creep up and park because its join never clears the box."""
+    route = straight_route(length_m=250.0)
+    box = obj(1, gap_m, 0.0, cls=ObjectClass.UNKNOWN, length_m=1.4, width_m=1.4)
+    r = rollout(mpc, ego_at(speed_mps=0.0), [box], route, Strategy.OVERTAKE, 300)
+    assert not r.collided()
+    assert r.xy[-1, 0] > gap_m + 10.0, "the ego must get past the box"
+
+
 def test_a_reference_starts_where_the_ego_is(mpc: SemanticMPC):
     """Back to the centreline after a nudge: no lateral jump at the ego, a gradual return."""
     route = straight_route()

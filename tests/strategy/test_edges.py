@@ -53,10 +53,10 @@ def test_without_requery_rules_only_rising_edges_count():
 def test_a_new_event_kind_while_the_trigger_stays_on_is_an_edge():
     tr = EdgeTracker(on_kind_change=True)
     descs = ["static_obstacle (p=0.90)"] * 3 + ["", "low-confidence unknown"] + ["hard_brake"] * 2
-    descs += ["static_obstacle (p=0.80)"]
+    descs += ["static_obstacle (p=0.80)", "cut_in"]
     edges = tr.observe([evd(i, True, d) for i, d in enumerate(descs)])
-    # a description that names no kind is not a new kind; the same kind again is no edge
-    assert [(e.eval_id, e.reason) for e in edges] == [(0, "rise"), (5, "kind"), (7, "kind")]
+    # a description that names no kind is not a new kind; a kind already asked about is none
+    assert [(e.eval_id, e.reason) for e in edges] == [(0, "rise"), (5, "kind"), (8, "kind")]
     assert edges[1].description == "hard_brake"
 
 
@@ -86,11 +86,14 @@ def test_a_kind_edge_restarts_the_refresh_clock():
     ]
 
 
-def test_reset_forgets_the_asked_kind_and_time():
-    tr = EdgeTracker(requery_s=3.0, on_kind_change=True)
-    tr.observe([evd(0, True, "cut_in", t=0.0)])
-    tr.reset()
-    assert [e.reason for e in tr.observe([evd(0, True, "cut_in", t=0.0)])] == ["rise"]
+def test_a_gate_flickering_between_two_kinds_asks_once_for_each():
+    tr = EdgeTracker(on_kind_change=True)
+    descs = ["hard_brake", "slow_traffic", "hard_brake", "slow_traffic", "hard_brake"]
+    edges = tr.observe([evd(i, True, d) for i, d in enumerate(descs)])
+    assert [(e.eval_id, e.reason) for e in edges] == [(0, "rise"), (1, "kind")]
+    # a new on-phase forgets the kinds asked about in the previous one
+    more = tr.observe([evd(5, False, ""), evd(6, True, "jaywalk"), evd(7, True, "hard_brake")])
+    assert [(e.eval_id, e.reason) for e in more] == [(6, "rise"), (7, "kind")]
 
 
 def test_a_negative_requery_interval_is_refused():
