@@ -39,6 +39,7 @@ from shared.messages import (
 from shared.runtime import log_event
 
 log = logging.getLogger("eamp.world")
+REPEAT_FINAL_S = 0.1  # while lingering, the final status is published again this often
 
 
 @dataclass
@@ -198,10 +199,20 @@ class WorldNode:
             reason=status.reason,
             metrics=status.metrics.model_dump() if status.metrics else None,
         )
-        if self.settings.linger_s > 0:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), self.settings.linger_s)
+        await self._linger(stop, status)
         return status
+
+    async def _linger(self, stop: asyncio.Event, status: EpisodeStatus) -> None:
+        """Stay up ``linger_s`` and repeat the final status every ``REPEAT_FINAL_S``: once in
+        ~240 bench episodes the single final put never reached the runner under load (root
+        cause not found); a listener takes the first copy and ignores the rest."""
+        loop = asyncio.get_running_loop()
+        end = loop.time() + self.settings.linger_s
+        while not stop.is_set() and (left := end - loop.time()) > 0:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), min(REPEAT_FINAL_S, left))
+            if not stop.is_set() and loop.time() < end:
+                self.bus.publish(self.keys.episode, status)
 
     async def _lockstep(self, stop, cmds, trig, dec) -> None:
         w = self.world

@@ -178,6 +178,29 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
     assert node.counters.commands > 0
 
 
+async def test_the_final_status_is_repeated_while_the_world_lingers(zenoh_settings, bus):
+    """A listener that missed the one final put still hears it: the same status again every
+    REPEAT_FINAL_S until linger_s is over, and nothing after."""
+    settings = WorldSettings(
+        scenario="highway-brake",
+        mode="realtime",
+        wait_for=[],
+        episode_time_limit_s=0.3,
+        linger_s=0.5,
+        zenoh=zenoh_settings,
+    )
+    status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        final = await WorldNode(settings, wbus).run(asyncio.Event())
+    await asyncio.sleep(0.3)
+    got = []
+    while status.pending():
+        got.append(await status.get(1.0))
+    finals = [s for s in got if s.state != "running"]
+    assert finals and all(s == final for s in finals)
+    assert 3 <= len(finals) <= 6  # the first put + repeats at 0.1 s within 0.5 s
+
+
 def test_module_entry_point_help():
     out = subprocess.run(
         [sys.executable, "-m", "services.world", "--help"],
