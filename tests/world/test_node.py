@@ -150,15 +150,15 @@ async def test_start_timeout_aborts(zenoh_settings, bus):
     assert (await status.get(5.0)).state == "aborted"
 
 
-async def test_realtime_uses_newest_command(zenoh_settings, bus):
-    settings = WorldSettings(
-        scenario="highway-brake",
-        mode="realtime",
-        wait_for=[],
-        episode_time_limit_s=0.5,
-        linger_s=0.0,
-        zenoh=zenoh_settings,
+def _realtime(zenoh_settings, **kw) -> WorldSettings:
+    """A short realtime highway-brake episode that waits for nobody."""
+    return WorldSettings(
+        scenario="highway-brake", mode="realtime", wait_for=[], zenoh=zenoh_settings, **kw
     )
+
+
+async def test_realtime_uses_newest_command(zenoh_settings, bus):
+    settings = _realtime(zenoh_settings, episode_time_limit_s=0.5, linger_s=0.0)
     ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
         node = WorldNode(settings, wbus)
@@ -181,14 +181,7 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
 async def test_the_final_status_is_repeated_while_the_world_lingers(zenoh_settings, bus):
     """A listener that missed the one final put still hears it: the same status again every
     REPEAT_FINAL_S until linger_s is over, and nothing after."""
-    settings = WorldSettings(
-        scenario="highway-brake",
-        mode="realtime",
-        wait_for=[],
-        episode_time_limit_s=0.3,
-        linger_s=0.5,
-        zenoh=zenoh_settings,
-    )
+    settings = _realtime(zenoh_settings, episode_time_limit_s=0.3, linger_s=0.5)
     status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
         final = await WorldNode(settings, wbus).run(asyncio.Event())
