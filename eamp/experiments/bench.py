@@ -16,10 +16,11 @@ stagnation ends an episode early, which would otherwise look "fast").
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -150,12 +151,28 @@ def model_fingerprint() -> dict[str, str | None]:
     return out
 
 
+SECRET_WORDS = ("KEY", "TOKEN", "SECRET", "PASSWORD")
+
+
+def user_settings(environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The ``EAMP_*`` variables the services inherit from the bench's environment (secrets
+    left out): an ablation such as ``EAMP_STRATEGY_REQUERY_S=0`` is recorded with its
+    results instead of living only in the name of the output directory."""
+    env = os.environ if environ is None else environ
+    return {
+        k: v
+        for k, v in sorted(env.items())
+        if k.startswith("EAMP_") and not any(w in k.upper() for w in SECRET_WORDS)
+    }
+
+
 def write_result(
     out: Path,
     task: Task,
     summary: dict[str, Any],
     version: str = "",
     models: dict[str, str | None] | None = None,
+    settings: dict[str, str] | None = None,
 ) -> Path:
     p = result_path(out, task)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -164,6 +181,7 @@ def write_result(
     rec["time_limit_s"] = task.time_limit_s
     rec["code_version"] = version
     rec["models"] = models or {}
+    rec["settings"] = settings or {}
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)
@@ -322,6 +340,7 @@ async def _worker(
     stack: Stack | None = None
     version = code_version()
     models = model_fingerprint()
+    settings = user_settings()
     zs = ZenohSettings(mode="client", connect=[endpoint], namespace=ns)
     try:
         async with Bus(zs, service="bench") as bus:
@@ -356,7 +375,7 @@ async def _worker(
                         res = res.model_copy(update={"trace": str(p)})
                     summary = res.summary()
                     summary["wall_with_setup_s"] = round(time.monotonic() - t0, 2)
-                    write_result(out, task, summary, version, models)
+                    write_result(out, task, summary, version, models, settings)
                     results.put(("ok", index, task, summary))
                 except Exception as exc:  # one bad episode must not stop the experiment
                     results.put(("error", index, task, f"{type(exc).__name__}: {exc}"))

@@ -16,6 +16,7 @@ from eamp.experiments.bench import (
     plan_exp3,
     result_path,
     run_experiment,
+    user_settings,
 )
 
 
@@ -73,7 +74,21 @@ def test_plans_cover_the_paper_grid() -> None:
 
 
 @pytest.mark.timeout(300)
-def test_the_runner_resumes_from_the_results_already_written(tmp_path: Path) -> None:
+def test_results_record_the_eamp_settings_but_no_secret() -> None:
+    env = {
+        "EAMP_STRATEGY_REQUERY_S": "0",
+        "EAMP_STRATEGY_TEACHER__API_KEY": "sk-secret",
+        "EAMP_API_TOKEN": "t0k",
+        "HOME": "/root",
+    }
+    assert user_settings(env) == {"EAMP_STRATEGY_REQUERY_S": "0"}
+
+
+def test_the_runner_resumes_from_the_results_already_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("EAMP_STRATEGY_REQUERY_S", "0")  # recorded with each result
+
     def run(trials: int) -> dict:
         tasks = plan_exp2(trials, methods=["rda"], levels=["easy"], time_limit_s=2.0)
         return run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False)
@@ -82,6 +97,7 @@ def test_the_runner_resumes_from_the_results_already_written(tmp_path: Path) -> 
     assert first["episodes_run_now"] == 1 and not first["errors"]
     (t0,) = plan_exp2(1, methods=["rda"], levels=["easy"], time_limit_s=2.0)
     stored = result_path(tmp_path, t0).read_bytes()
+    assert json.loads(stored)["settings"]["EAMP_STRATEGY_REQUERY_S"] == "0"
     second = run(2)
     assert second["episodes_resumed"] == 1 and second["episodes_run_now"] == 1
     assert result_path(tmp_path, t0).read_bytes() == stored  # not run again
