@@ -101,7 +101,7 @@ def pair_geometry(
     gaps = np.maximum(e0 - a1, a0 - e1)  # (N, 4)
     clearance = gaps.max(axis=1)
     rate = axes[..., 0] * (a[:, None, 5] - ego.vx_mps) + axes[..., 1] * (a[:, None, 6] - ego.vy_mps)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t_a = (e0 - a1) / rate  # agent's max edge reaches the ego's min edge
         t_b = (e1 - a0) / rate  # agent's min edge passes the ego's max edge
     pos = rate > 1e-12
