@@ -88,6 +88,15 @@ class SettingsError(ValueError):
     """A setting (option or environment variable) has a bad value; the message names it."""
 
 
+SECRET_WORDS = ("key", "token", "secret", "password")
+
+
+def is_secret_name(name: str) -> bool:
+    """A setting (field or variable name) whose value must never be echoed or recorded."""
+    low = name.lower()
+    return any(w in low for w in SECRET_WORDS)
+
+
 def build_settings(cls: type[S], **overrides: Any) -> S:
     """``cls`` from the environment plus ``overrides`` (command-line options win).
 
@@ -107,7 +116,7 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
                 problems.append(err["msg"])
                 continue
             env = ("EAMP_" if loc[0] == "zenoh" else prefix) + "__".join(loc).upper()
-            secret = any(w in p.lower() for p in loc for w in ("key", "token", "secret"))
+            secret = any(is_secret_name(p) for p in loc)
             shown = "input" in err and not secret and not isinstance(err["input"], dict)
             got = f" (got {err['input']!r})" if shown else ""  # never echo a secret
             problems.append(f"{'.'.join(loc)} ({env}): {err['msg']}{got}")

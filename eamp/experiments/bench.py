@@ -151,19 +151,14 @@ def model_fingerprint() -> dict[str, str | None]:
     return out
 
 
-SECRET_WORDS = ("KEY", "TOKEN", "SECRET", "PASSWORD")
-
-
 def user_settings(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     """The ``EAMP_*`` variables the services inherit from the bench's environment (secrets
     left out): an ablation such as ``EAMP_STRATEGY_REQUERY_S=0`` is recorded with its
     results instead of living only in the name of the output directory."""
+    from shared.settings import is_secret_name
+
     env = os.environ if environ is None else environ
-    return {
-        k: v
-        for k, v in sorted(env.items())
-        if k.startswith("EAMP_") and not any(w in k.upper() for w in SECRET_WORDS)
-    }
+    return {k: v for k, v in sorted(env.items()) if k.startswith("EAMP_") and not is_secret_name(k)}
 
 
 def write_result(
