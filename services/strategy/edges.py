@@ -43,10 +43,10 @@ class Edge:
 class EdgeTracker:
     """Feed events in any order per batch; they are applied in ``eval_id`` order.
 
-    ``requery_s``: None or 0 turns the refresh rule off; ``on_kind_change`` the kind rule.
+    ``requery_s``: 0 turns the refresh rule off; ``on_kind_change`` the kind rule.
     """
 
-    requery_s: float | None = None
+    requery_s: float = 0.0
     on_kind_change: bool = False
     filtered: bool = False
     last_eval_id: int = -1
@@ -57,19 +57,17 @@ class EdgeTracker:
     _asked_kinds: set[str] = field(default_factory=set)  # since the bit last rose
 
     def __post_init__(self) -> None:
-        if self.requery_s is not None and self.requery_s < 0:
-            raise ValueError(f"requery_s must be >= 0 or None, got {self.requery_s}")
+        if self.requery_s < 0:
+            raise ValueError(f"requery_s must be >= 0, got {self.requery_s}")
 
-    def _reason(self, ev: TriggerEvent) -> EdgeReason | None:
+    def _reason(self, ev: TriggerEvent, kind: str | None) -> EdgeReason | None:
         if not ev.filtered:
             return None
         if not self.filtered:
             self._asked_kinds.clear()
             return "rise"
-        if self.on_kind_change:
-            kind = event_kind_of(ev.description)
-            if kind is not None and kind not in self._asked_kinds:
-                return "kind"
+        if self.on_kind_change and kind is not None and kind not in self._asked_kinds:
+            return "kind"
         if self.requery_s and ev.sim_time_s - self._asked_s >= self.requery_s - EPS_S:
             return "refresh"
         return None
@@ -82,7 +80,8 @@ class EdgeTracker:
                 self.stale += 1  # a late or repeated evaluation cannot change the past
                 continue
             self.last_eval_id = ev.eval_id
-            reason = self._reason(ev)
+            kind = event_kind_of(ev.description) if ev.filtered else None
+            reason = self._reason(ev, kind)
             if reason is not None:
                 edge = Edge(
                     ev.eval_id,
@@ -95,7 +94,6 @@ class EdgeTracker:
                 new.append(edge)
                 self.edges_seen += 1
                 self._asked_s = ev.sim_time_s
-                kind = event_kind_of(ev.description)
                 if kind is not None:
                     self._asked_kinds.add(kind)
             self.filtered = ev.filtered

@@ -65,7 +65,7 @@ class StrategyNode:
         self.keys = bus.keys
         self.limits = SizeLimits(settings.image_min_px, settings.image_max_px)
         self.tracker = EdgeTracker(
-            requery_s=settings.requery_s or None, on_kind_change=settings.requery_on_kind
+            requery_s=settings.requery_s, on_kind_change=settings.requery_on_kind
         )
         self.frames: OrderedDict[int, CameraFrame] = OrderedDict()
         self.egos: OrderedDict[int, EgoState] = OrderedDict()
