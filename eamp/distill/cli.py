@@ -104,8 +104,21 @@ def train_student(
         help="compact: checkpoint file (default: the strategy service's shipped checkpoint); "
         "lora: adapter directory (default data/distill/lora-adapter)",
     ),
-    seed: int = typer.Option(0, "--seed"),
-    epochs: int | None = typer.Option(None, "--epochs", min=1, help="max epochs"),
+    seed: int = typer.Option(0, "--seed", help="compact: member k is trained from seed + k"),
+    members: int = typer.Option(
+        5,
+        "--members",
+        min=1,
+        max=16,
+        help="compact: nets trained from successive seeds and averaged (one file); each "
+        "adds about 1.5 ms per decision",
+    ),
+    epochs: int | None = typer.Option(
+        None, "--epochs", min=1, help="max epochs (compact 200, lora 3)"
+    ),
+    patience: int = typer.Option(
+        25, "--patience", min=1, help="compact: epochs without a lower validation loss"
+    ),
     lr: float | None = typer.Option(None, "--lr", help="learning rate"),
     threads: int = typer.Option(2, "--threads", min=1, max=64, help="torch threads"),
     kind_dropout: float = typer.Option(
@@ -131,7 +144,9 @@ def train_student(
     err = Console(stderr=True)
     try:
         if kind == "compact":
-            card = _train_compact_cli(data, out, seed, epochs, lr, threads, kind_dropout, err)
+            card = _train_compact_cli(
+                data, out, seed, members, epochs, patience, lr, threads, kind_dropout, err
+            )
         elif kind == "lora":
             if model_path is None:
                 err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")
@@ -161,48 +176,56 @@ def train_student(
         err.print(f"[red]{exc}")
         raise typer.Exit(2) from None
     sys.stdout.write(
-        json.dumps({k: v for k, v in card.items() if k != "history"}, default=str) + "\n"
+        json.dumps({k: v for k, v in card.items() if k not in ("history", "members")}, default=str)
+        + "\n"
     )
 
 
-def _train_compact_cli(data, out, seed, epochs, lr, threads, kind_dropout, err) -> dict:
+def _train_compact_cli(
+    data, out, seed, members, epochs, patience, lr, threads, kind_dropout, err
+) -> dict:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from eamp.distill.train import train_compact
     from services.strategy.config import DEFAULT_CHECKPOINT
 
     out = out or DEFAULT_CHECKPOINT
-    max_epochs = epochs or 20
+    max_epochs = epochs or 200
     with Progress(
-        TextColumn("compact student"),
+        TextColumn("compact student {task.fields[member]}"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.fields[info]}"),
         TimeElapsedColumn(),
         console=err,
     ) as bar:
-        task = bar.add_task("train", total=max_epochs, info="")
+        task = bar.add_task("train", total=max_epochs, info="", member=f"1/{members}")
 
-        def progress(stats) -> None:
+        def progress(member: int, stats) -> None:
             info = f"train {stats.train_loss:.4f}"
             if stats.val_loss is not None:
                 info += f" val {stats.val_loss:.4f} acc {stats.val_acc:.3f}"
-            bar.update(task, completed=stats.epoch + 1, info=info)
-            err.log(f"epoch {stats.epoch}: {info}")
+            bar.update(
+                task, completed=stats.epoch + 1, info=info, member=f"{member + 1}/{members}"
+            )
+            err.log(f"member {member + 1}/{members} epoch {stats.epoch}: {info}")
 
         card = train_compact(
             data,
             out,
             epochs=max_epochs,
+            patience=patience,
             lr=lr or 3e-3,
             seed=seed,
+            members=members,
             threads=threads,
             kind_dropout=kind_dropout,
             progress=progress,
         )
     err.print(
-        f"checkpoint {out} ({out.stat().st_size / 1e6:.2f} MB): best epoch {card['best_epoch']}, "
-        f"val acc {card['final']['val_acc']}"
+        f"checkpoint {out} ({out.stat().st_size / 1e6:.2f} MB, {members} member(s)): best "
+        f"epochs {[m['best_epoch'] for m in card['members']]}, val loss "
+        f"{card['final']['val_loss']:.4f}, val acc {card['final']['val_acc']}"
     )
     return card
 

@@ -1,9 +1,11 @@
 """``eamp train student --kind compact|lora``: distil D_pv into a student (eq. 13).
 
-- ``compact``: :class:`services.strategy.student.StudentNet` from scratch, NLL (cross-entropy)
-  of the verified label, seeded, validation-loss early stop (validation = every 10th train
-  sample by seed; the held-out split is never touched). Writes the checkpoint the strategy
-  service loads by default plus a JSON card beside it (``<name>.json``).
+- ``compact``: ``members`` :class:`services.strategy.student.StudentNet` from scratch (seeds
+  ``seed``, ``seed + 1``, ...), each by NLL (cross-entropy) of the verified label with its own
+  validation-loss early stop (validation = every 10th train sample by seed; the held-out
+  split is never touched), saved as one :class:`~services.strategy.student.StudentEnsemble`
+  (one member: a plain net). Writes the checkpoint the strategy service loads by default
+  plus a JSON card beside it (``<name>.json``).
 - ``lora``: PEFT LoRA (language-model projections only, answer-token loss) on a local
   Qwen3-VL via :func:`shared.vlm.lora.train_lora`; the samples are built with the hf-lora
   backend's own request builder and prompt file, so training and serving prompts match.
@@ -42,26 +44,32 @@ def train_compact(
     data: Path,
     out: Path,
     *,
-    epochs: int = 20,
+    epochs: int = 200,
     batch_size: int = 32,
     lr: float = 3e-3,
-    patience: int = 6,
+    patience: int = 25,
     seed: int = 0,
+    members: int = 1,
     threads: int = 2,
     kind_dropout: float = 0.0,
     progress: Any = None,
     config_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Train the compact student on ``data``'s train split; save checkpoint + card to ``out``."""
+    """Train the compact student on ``data``'s train split; save checkpoint + card to ``out``.
+
+    ``progress(member, stats)`` is called after every epoch of every member."""
     import torch
 
     from services.strategy.student import (
         StudentConfig,
+        StudentEnsemble,
         evaluate,
         save_checkpoint,
         train_student,
     )
 
+    if members < 1:
+        raise ValueError(f"members must be >= 1, got {members}")
     records = load_records(data, "train")
     if len(records) < 2:
         raise DatasetError(f"{data}: needs at least 2 train samples, has {len(records)}")
@@ -72,23 +80,51 @@ def train_compact(
     train_s = student_samples(data, tr)
     val_s = student_samples(data, va) if va else None
     config = StudentConfig(**(config_overrides or {}))
-    result = train_student(
-        train_s,
-        val_samples=val_s,
-        config=config,
-        epochs=epochs,
-        batch_size=batch_size,
-        lr=lr,
-        patience=patience,
-        seed=seed,
-        threads=threads,
-        kind_dropout=kind_dropout,
-        progress=progress,
+    results = []
+    for m in range(members):
+        results.append(
+            train_student(
+                train_s,
+                val_samples=val_s,
+                config=config,
+                epochs=epochs,
+                batch_size=batch_size,
+                lr=lr,
+                patience=patience,
+                seed=seed + m,
+                threads=threads,
+                kind_dropout=kind_dropout,
+                progress=(lambda stats, m=m: progress(m, stats)) if progress else None,
+            )
+        )
+    model = (
+        results[0].model if members == 1 else StudentEnsemble.of([r.model for r in results])
     )
     seconds = time.perf_counter() - t0
-    train_loss, train_acc = evaluate(result.model, train_s)
-    val_loss, val_acc = evaluate(result.model, val_s) if val_s else (None, None)
-    n_params = sum(p.numel() for p in result.model.parameters())
+    train_loss, train_acc = evaluate(model, train_s)
+    val_loss, val_acc = evaluate(model, val_s) if val_s else (None, None)
+    n_params = sum(p.numel() for p in model.parameters())
+    member_cards = []
+    for m, r in enumerate(results):
+        v_loss, v_acc = evaluate(r.model, val_s) if val_s else (None, None)
+        member_cards.append(
+            {
+                "seed": seed + m,
+                "epochs_run": len(r.history),
+                "best_epoch": r.best_epoch,
+                "val_loss": v_loss,
+                "val_acc": v_acc,
+                "history": [
+                    {
+                        "epoch": h.epoch,
+                        "train_loss": h.train_loss,
+                        "val_loss": h.val_loss,
+                        "val_acc": h.val_acc,
+                    }
+                    for h in r.history
+                ],
+            }
+        )
     card = {
         "name": f"{SHIPPED_NAME}:{_manifest_digest(data)}",
         "kind": "compact",
@@ -100,39 +136,30 @@ def train_compact(
         "train_labels": dict(sorted(Counter(r["label"] for r in tr).items())),
         "config": config.model_dump(mode="json"),
         "params": n_params,
-        "epochs_run": len(result.history),
-        "best_epoch": result.best_epoch,
-        "best_val_loss": result.best_val_loss,
+        "members": member_cards,
         "final": {
             "train_loss": train_loss,
             "train_acc": train_acc,
             "val_loss": val_loss,
             "val_acc": val_acc,
         },
-        "history": [
-            {
-                "epoch": h.epoch,
-                "train_loss": h.train_loss,
-                "val_loss": h.val_loss,
-                "val_acc": h.val_acc,
-            }
-            for h in result.history
-        ],
         "hyper": {
             "epochs": epochs,
             "batch_size": batch_size,
             "lr": lr,
             "patience": patience,
             "seed": seed,
+            "members": members,
             "threads": threads,
             "kind_dropout": kind_dropout,
         },
         "torch": torch.__version__,
         "seconds": round(seconds, 1),
         "command": f"eamp train student --kind compact --data {data} --out {out} --seed {seed} "
-        f"--epochs {epochs} --kind-dropout {kind_dropout}",
+        f"--members {members} --epochs {epochs} --patience {patience} "
+        f"--kind-dropout {kind_dropout}",
     }
-    save_checkpoint(out, result.model, meta=card)
+    save_checkpoint(out, model, meta=card)
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")
     return card
 

@@ -48,6 +48,10 @@ _MEAN, _STD = 0.5, 0.25
 OBJECT_CLASSES: tuple[str, ...] = tuple(c.value for c in ObjectClass)
 # per object slot: class one-hot, confidence, x, y, vx, vy (ego frame), length, width, present
 OBJECT_FEATURES = len(OBJECT_CLASSES) + 8
+# with ``relative_features``, five more per slot (before ``present``): bumper gap, lateral
+# clearance, closing speed, lateral approach speed and longitudinal time to collision
+RELATIVE_FEATURES = 6
+TTC_CAP_S = 10.0
 AHEAD_M, BEHIND_M, SIDE_M = 45.0, 5.0, 12.0
 
 
@@ -64,7 +68,11 @@ class StudentConfig(BaseModel):
     image_width: int = Field(default=96, ge=16, le=512)
     image_height: int = Field(default=72, ge=16, le=512)
     channels: tuple[int, int, int] = (16, 32, 64)
-    grid_hw: tuple[int, int] = Field(default=(3, 4), description="spatial grid kept for the head")
+    grid_hw: tuple[int, int] = Field(
+        default=(1, 2),
+        description="spatial grid kept for the head; a coarse one (left/right halves) "
+        "overfits the 2000 training images less than a fine one",
+    )
     hidden: int = Field(default=64, ge=4)
     ego_features: tuple[str, ...] = tuple(EGO_FEATURES)
     event_kind: bool = Field(default=True, description="one-hot event kind from the description")
@@ -74,6 +82,12 @@ class StudentConfig(BaseModel):
         default="set",
         description="flat: the slots concatenated into the state MLP; set: one shared MLP per "
         "slot, max- and mean-pooled over the filled ones (order-free)",
+    )
+    relative_features: bool = Field(
+        default=True,
+        description="add per-object quantities relative to the ego (bumper gap, lateral "
+        "clearance, closing speed, approach speed, TTC): the differences the rules of the "
+        "road are written in, which a small net learns poorly from absolute numbers",
     )
     dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
 
@@ -106,10 +120,37 @@ def kind_array(description: str) -> np.ndarray:
     return out
 
 
-def object_array(objects: ObjectList | None, ego: EgoState, slots: int) -> np.ndarray:
+def object_features(config: StudentConfig) -> int:
+    """Features per object slot under ``config``."""
+    return OBJECT_FEATURES + (RELATIVE_FEATURES if config.relative_features else 0)
+
+
+def relative_features(
+    ego: EgoState, x: float, y: float, vx: float, vy: float, length: float, width: float
+) -> tuple[float, ...]:
+    """(gap, lateral clearance, closing speed, approach speed, TTC) of one object in the ego
+    frame, scaled: bumper-to-bumper gap ahead (negative: beside or behind), free lateral
+    room between the two bodies, how fast the gap closes, how fast the object moves
+    towards the ego's line, and gap / closing speed (capped; the cap when opening)."""
+    reach = (ego.length_m + length) / 2.0
+    gap = x - reach if x >= 0.0 else x + reach
+    clearance = abs(y) - (ego.width_m + width) / 2.0
+    closing = ego.speed_mps - vx
+    approach = -math.copysign(1.0, y) * vy if abs(y) > 1e-6 else 0.0
+    ttc = TTC_CAP_S
+    if gap > 0.0 and closing > 0.1:
+        ttc = min(TTC_CAP_S, gap / closing)
+    return gap / 2.5, clearance / 1.0, closing / 2.0, approach / 1.0, ttc / TTC_CAP_S, width
+
+
+def object_array(
+    objects: ObjectList | None, ego: EgoState, slots: int, relative: bool = False
+) -> np.ndarray:
     """The ``slots`` nearest objects within the window ahead, ego frame (x forward, y left),
-    nearest first, zero-padded; a slot's last feature says whether it is filled."""
-    out = np.zeros((slots, OBJECT_FEATURES), dtype=np.float32)
+    nearest first, zero-padded; a slot's last feature says whether it is filled. With
+    ``relative``, :func:`relative_features` come before that flag."""
+    width = OBJECT_FEATURES + (RELATIVE_FEATURES if relative else 0)
+    out = np.zeros((slots, width), dtype=np.float32)
     if objects is None or slots == 0:
         return out.reshape(-1)
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
@@ -125,7 +166,7 @@ def object_array(objects: ObjectList | None, ego: EgoState, slots: int) -> np.nd
     n_cls = len(OBJECT_CLASSES)
     for i, (_, _, o, x, y, vx, vy) in enumerate(rows[:slots]):
         out[i, OBJECT_CLASSES.index(o.cls.value)] = 1.0
-        out[i, n_cls:] = (
+        row = [
             o.confidence,
             x / 20.0,
             y / 4.0,
@@ -133,8 +174,10 @@ def object_array(objects: ObjectList | None, ego: EgoState, slots: int) -> np.nd
             vy / 3.0,
             o.length_m / 5.0,
             o.width_m / 3.0,
-            1.0,
-        )
+        ]
+        if relative:
+            row.extend(relative_features(ego, x, y, vx, vy, o.length_m, o.width_m))
+        out[i, n_cls:] = (*row, 1.0)
     out = np.nan_to_num(out, nan=0.0, posinf=5.0, neginf=-5.0)
     return np.clip(out, -5.0, 5.0).reshape(-1)
 
@@ -147,7 +190,7 @@ def state_array(
     if config.event_kind:
         parts.append(kind_array(description))
     if config.object_slots:
-        parts.append(object_array(objects, ego, config.object_slots))
+        parts.append(object_array(objects, ego, config.object_slots, config.relative_features))
     return np.concatenate(parts)
 
 
@@ -163,7 +206,7 @@ def state_size(config: StudentConfig) -> int:
     return (
         len(config.ego_features)
         + (len(EVENT_KINDS) if config.event_kind else 0)
-        + config.object_slots * OBJECT_FEATURES
+        + config.object_slots * object_features(config)
     )
 
 
@@ -236,9 +279,10 @@ class StudentNet(nn.Module):
         n_state = state_size(self.config)
         if self.set_objects:
             oh = sh // 2
-            self.n_flat = n_state - self.config.object_slots * OBJECT_FEATURES
+            n_obj = object_features(self.config)
+            self.n_flat = n_state - self.config.object_slots * n_obj
             self.per_object = nn.Sequential(
-                nn.Linear(OBJECT_FEATURES, oh),
+                nn.Linear(n_obj, oh),
                 nn.ReLU(inplace=True),
                 nn.Linear(oh, oh),
                 nn.ReLU(inplace=True),
@@ -283,8 +327,51 @@ class StudentNet(nn.Module):
             self.train(was_training)
 
 
+class StudentEnsemble(nn.Module):
+    """Members trained from different seeds on the same data; pi_sem is their mean.
+
+    ``forward`` returns log(mean of the members' probabilities), so it drops in wherever a
+    :class:`StudentNet`'s logits go (softmax, cross-entropy, argmax). A few members average
+    out what a single small net learns by chance from 2000 samples."""
+
+    def __init__(self, config: StudentConfig, members: int) -> None:
+        super().__init__()
+        if members < 1:
+            raise ValueError(f"an ensemble needs at least one member, got {members}")
+        self.config = config
+        self.members = nn.ModuleList(StudentNet(config) for _ in range(members))
+
+    @classmethod
+    def of(cls, nets: Sequence[StudentNet]) -> StudentEnsemble:
+        """An ensemble holding ``nets`` (same config) as they are."""
+        if not nets:
+            raise ValueError("an ensemble needs at least one member")
+        configs = {n.config for n in nets}
+        if len(configs) != 1:
+            raise ValueError("ensemble members must share one StudentConfig")
+        ens = cls(nets[0].config, len(nets))
+        ens.members = nn.ModuleList(nets)
+        return ens
+
+    def forward(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        logp = torch.stack([torch.log_softmax(m(images, ego), dim=1) for m in self.members])
+        return torch.logsumexp(logp, dim=0) - math.log(len(self.members))
+
+    @torch.inference_mode()
+    def predict_proba(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        was_training = self.training
+        self.eval()
+        try:
+            return torch.softmax(self(images, ego), dim=1)
+        finally:
+            self.train(was_training)
+
+
+Student = StudentNet | StudentEnsemble
+
+
 def predict(
-    model: StudentNet,
+    model: Student,
     images: Sequence[Image.Image],
     egos: Sequence[EgoState],
     batch_size: int = 256,
@@ -318,16 +405,17 @@ def distribution(probs: torch.Tensor) -> dict[Strategy, float]:
 # --- checkpoints ---------------------------------------------------------------------------
 @dataclass
 class LoadedStudent:
-    model: StudentNet
+    model: Student
     config: StudentConfig
     meta: dict[str, Any]
     path: Path
 
 
 def save_checkpoint(
-    path: str | Path, model: StudentNet, meta: dict[str, Any] | None = None
+    path: str | Path, model: Student, meta: dict[str, Any] | None = None
 ) -> Path:
-    """Write config, class order, weights and JSON-serialisable ``meta`` to one file."""
+    """Write config, class order, member count, weights and JSON-serialisable ``meta`` to
+    one file (a :class:`StudentNet` is stored as one member)."""
     meta = dict(meta or {})
     try:
         json.dumps(meta)
@@ -340,6 +428,7 @@ def save_checkpoint(
         "format_version": CHECKPOINT_VERSION,
         "config": model.config.model_dump(mode="json"),
         "classes": list(CLASSES),
+        "members": len(model.members) if isinstance(model, StudentEnsemble) else 1,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta_json": json.dumps(meta, sort_keys=True),
     }
@@ -371,10 +460,16 @@ def load_checkpoint(path: str | Path) -> LoadedStudent:
             f"this code has {list(CLASSES)}"
         )
     try:
-        config = StudentConfig.model_validate(payload["config"])
-    except (ValidationError, KeyError) as exc:
+        raw = dict(payload["config"])
+        # written before these fields existed: they had the then fixed values
+        raw.setdefault("relative_features", False)
+        config = StudentConfig.model_validate(raw)
+    except (ValidationError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad student config ({exc})") from exc
-    model = StudentNet(config)
+    members = payload.get("members", 1)
+    if not isinstance(members, int) or members < 1:
+        raise CheckpointError(f"{path}: bad member count {members!r}")
+    model: Student = StudentNet(config) if members == 1 else StudentEnsemble(config, members)
     try:
         model.load_state_dict(payload["state_dict"])
     except (RuntimeError, KeyError) as exc:
@@ -424,7 +519,7 @@ def _tensors(samples: Sequence[StudentSample], config: StudentConfig):
 
 
 def evaluate(
-    model: StudentNet, samples: Sequence[StudentSample], batch_size: int = 256
+    model: Student, samples: Sequence[StudentSample], batch_size: int = 256
 ) -> tuple[float, float]:
     """(mean NLL, accuracy) of ``model`` on ``samples``."""
     imgs, ego, labels = _tensors(samples, model.config)
@@ -457,6 +552,7 @@ def train_student(
     threads: int = 1,
     max_steps: int | None = None,
     kind_dropout: float = 0.0,
+    cosine: bool = False,
     progress: Callable[[EpochStats], None] | None = None,
 ) -> TrainResult:
     """Fit a fresh :class:`StudentNet` by NLL (eq. 13), seeded; best-val weights are kept.
@@ -468,6 +564,8 @@ def train_student(
     With ``val_samples`` training stops after ``patience`` epochs without a lower validation
     loss and the best epoch's weights are returned; without, the last weights are. The same
     samples and seed give the same weights (single-threaded CPU).
+
+    ``cosine``: the learning rate decays from ``lr`` to 0 over ``epochs`` (cosine annealing).
     """
     if not samples:
         raise ValueError("train_student needs at least one sample")
@@ -484,6 +582,7 @@ def train_student(
         imgs, ego, labels = _tensors(samples, config)
         val = _tensors(val_samples, config) if val_samples else None
         opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs) if cosine else None
         result = TrainResult(model=model)
         best_state: dict[str, torch.Tensor] | None = None
         bad_epochs, steps = 0, 0
@@ -508,6 +607,8 @@ def train_student(
                 steps += 1
                 if max_steps is not None and steps >= max_steps:
                     break
+            if sched is not None:
+                sched.step()
             stats = EpochStats(epoch, total / len(labels), None, None)
             if val is not None:
                 stats.val_loss, stats.val_acc = _evaluate_tensors(model, *val, 256)

@@ -15,7 +15,7 @@ def test_compact_student_learns_a_tiny_set(synthetic_dataset, tmp_path):
 
     out = tmp_path / "student.pt"
     card = train_compact(synthetic_dataset, out, epochs=12, lr=3e-3, patience=12, seed=0, threads=1)
-    hist = card["history"]
+    hist = card["members"][0]["history"]
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
     # 3 balanced classes: chance is 1/3
     assert card["final"]["train_acc"] > 0.6
@@ -23,14 +23,29 @@ def test_compact_student_learns_a_tiny_set(synthetic_dataset, tmp_path):
     loaded = load_checkpoint(out)
     assert loaded.meta["name"] == card["name"]
     side = json.loads(out.with_suffix(".json").read_text())
-    assert side["best_epoch"] == card["best_epoch"] and side["params"] > 0
+    assert side["members"] == card["members"] and side["params"] > 0
     assert out.stat().st_size < 5_000_000
 
 
 def test_compact_training_is_seeded(synthetic_dataset, tmp_path):
     a = train_compact(synthetic_dataset, tmp_path / "a.pt", epochs=2, seed=3, threads=1)
     b = train_compact(synthetic_dataset, tmp_path / "b.pt", epochs=2, seed=3, threads=1)
-    assert a["history"] == b["history"]
+    assert a["members"] == b["members"]
+
+
+def test_members_are_trained_from_successive_seeds_and_saved_as_one_ensemble(
+    synthetic_dataset, tmp_path
+):
+    from services.strategy.student import StudentEnsemble, load_checkpoint
+
+    one = train_compact(synthetic_dataset, tmp_path / "one.pt", epochs=2, seed=4, threads=1)
+    out = tmp_path / "two.pt"
+    two = train_compact(synthetic_dataset, out, epochs=2, seed=3, members=2, threads=1)
+    assert [m["seed"] for m in two["members"]] == [3, 4]
+    assert two["members"][1]["history"] == one["members"][0]["history"]
+    loaded = load_checkpoint(out)
+    assert isinstance(loaded.model, StudentEnsemble) and len(loaded.model.members) == 2
+    assert "--members 2" in two["command"]
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path):
@@ -55,7 +70,7 @@ def test_rebuild_command_writes_a_checkpoint_the_compact_backend_serves(
         app,
         [
             "train", "student", "--kind", "compact", "--data", str(synthetic_dataset),
-            "--out", str(out), "--epochs", "3", "--threads", "1",
+            "--out", str(out), "--epochs", "3", "--threads", "1", "--members", "2",
         ],
     )  # fmt: skip
     assert res.exit_code == 0, res.output

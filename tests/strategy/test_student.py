@@ -22,7 +22,7 @@ def test_preprocess_shapes_and_scaling():
     img = synthetic_image(1, random.Random(0), (100, 80))
     x, e = st.preprocess(img, _ego(5.0), CFG)
     assert x.shape == (3, 32, 48) and x.dtype == torch.float32
-    n = 3 + len(st.EVENT_KINDS) + CFG.object_slots * st.OBJECT_FEATURES
+    n = 3 + len(st.EVENT_KINDS) + CFG.object_slots * st.object_features(CFG)
     assert e.shape == (n,) == (st.state_size(CFG),)
     assert e[:3].tolist() == pytest.approx([0.5, 0.0, 0.0])
     assert not e[3:].any()  # no description, no objects: empty kind and slots
@@ -80,6 +80,58 @@ def test_objects_are_in_the_ego_frame_nearest_first_within_the_window():
     assert second[st.OBJECT_CLASSES.index("pedestrian")] == 1.0
     assert second[nc + 1] == pytest.approx(1.0) and second[-1] == 1.0
     assert not third.any()  # only two objects inside the window: the last slot is empty
+
+
+def test_relative_features_are_the_gap_clearance_closing_approach_and_ttc():
+    ego = EgoState(sim_time_s=0, tick=0, x_m=0, y_m=0, yaw_rad=0, speed_mps=6.0)
+    # ego 1.6 x 0.9 m (defaults); object 4 x 2 m, 10 m ahead, 3 m to the left, moving at
+    # 2 m/s forward and 1 m/s towards the ego's line (to the right)
+    gap, clear, closing, approach, ttc, width = st.relative_features(
+        ego, 10.0, 3.0, 2.0, -1.0, 4.0, 2.0
+    )
+    assert gap * 2.5 == pytest.approx(10.0 - (1.6 + 4.0) / 2)  # bumper to bumper
+    assert clear * 1.0 == pytest.approx(3.0 - (0.9 + 2.0) / 2)
+    assert closing * 2.0 == pytest.approx(4.0)
+    assert approach == pytest.approx(1.0)
+    assert ttc * st.TTC_CAP_S == pytest.approx(7.2 / 4.0)
+    assert width == 2.0
+    # pulling away: TTC is the cap; behind: a negative gap
+    assert st.relative_features(ego, 10.0, 0.0, 9.0, 0.0, 4.0, 2.0)[4] == 1.0
+    assert st.relative_features(ego, -6.0, 0.0, 9.0, 0.0, 4.0, 2.0)[0] < 0.0
+    # in the state vector they sit before each slot's "present" flag
+    objs = ObjectList(sim_time_s=0, tick=0, objects=[_obj(1, 10, 3, vx=2.0)])
+    row = st.object_array(objs, ego, 1, relative=True)
+    assert row.shape == (st.OBJECT_FEATURES + st.RELATIVE_FEATURES,)
+    assert row[-1] == 1.0 and row[-2 - st.RELATIVE_FEATURES] == pytest.approx(2.0 / 3)  # width/3
+    assert row[-1 - st.RELATIVE_FEATURES] == pytest.approx(7.2 / 2.5)  # then the gap
+
+
+def test_ensemble_is_the_mean_of_its_members_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    nets = [st.StudentNet(CFG).eval() for _ in range(3)]
+    ens = st.StudentEnsemble.of(nets)
+    x, e = st.preprocess(synthetic_image(2, random.Random(1)), _ego(), CFG)
+    mean = torch.stack([n.predict_proba(x[None], e[None]) for n in nets]).mean(0)
+    assert torch.allclose(ens.predict_proba(x[None], e[None]), mean, atol=1e-6)
+    path = st.save_checkpoint(tmp_path / "ens.pt", ens, {"name": "ens"})
+    loaded = st.load_checkpoint(path)
+    assert isinstance(loaded.model, st.StudentEnsemble) and len(loaded.model.members) == 3
+    assert torch.allclose(loaded.model.predict_proba(x[None], e[None]), mean, atol=1e-6)
+    other = st.StudentNet(st.StudentConfig(image_width=32, image_height=32))
+    with pytest.raises(ValueError, match="share one StudentConfig"):
+        st.StudentEnsemble.of([nets[0], other])
+
+
+def test_checkpoints_written_before_relative_features_still_load(tmp_path):
+    old_cfg = st.StudentConfig(
+        image_width=48, image_height=32, channels=(8, 16, 16), hidden=16, relative_features=False
+    )
+    path = st.save_checkpoint(tmp_path / "old.pt", st.StudentNet(old_cfg), {})
+    payload = torch.load(path, weights_only=True)
+    del payload["config"]["relative_features"], payload["members"]
+    torch.save(payload, path)
+    loaded = st.load_checkpoint(path)
+    assert loaded.config == old_cfg and isinstance(loaded.model, st.StudentNet)
 
 
 def test_ego_features_are_clipped():
@@ -142,7 +194,7 @@ def test_set_encoder_ignores_slot_order_and_empty_slots():
     ego = EgoState(sim_time_s=0, tick=0, x_m=0, y_m=0, yaw_rad=0, speed_mps=3)
     objs = ObjectList(sim_time_s=0, tick=0, objects=[_obj(1, 8, 0), _obj(2, 15, 3.5, vx=2)])
     state = torch.from_numpy(st.state_array(ego, CFG, objs, "cut_in"))
-    n = len(state) - CFG.object_slots * st.OBJECT_FEATURES
+    n = len(state) - CFG.object_slots * st.object_features(CFG)
     slots = state[n:].reshape(CFG.object_slots, -1)
     swapped = torch.cat([state[:n], slots[[1, 0, *range(2, CFG.object_slots)]].reshape(-1)])
     with torch.no_grad():
