@@ -205,9 +205,7 @@ def _train_compact_cli(
             info = f"train {stats.train_loss:.4f}"
             if stats.val_loss is not None:
                 info += f" val {stats.val_loss:.4f} acc {stats.val_acc:.3f}"
-            bar.update(
-                task, completed=stats.epoch + 1, info=info, member=f"{member + 1}/{members}"
-            )
+            bar.update(task, completed=stats.epoch + 1, info=info, member=f"{member + 1}/{members}")
             err.log(f"member {member + 1}/{members} epoch {stats.epoch}: {info}")
 
         card = train_compact(

@@ -411,9 +411,7 @@ class LoadedStudent:
     path: Path
 
 
-def save_checkpoint(
-    path: str | Path, model: Student, meta: dict[str, Any] | None = None
-) -> Path:
+def save_checkpoint(path: str | Path, model: Student, meta: dict[str, Any] | None = None) -> Path:
     """Write config, class order, member count, weights and JSON-serialisable ``meta`` to
     one file (a :class:`StudentNet` is stored as one member)."""
     meta = dict(meta or {})
