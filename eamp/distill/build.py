@@ -50,7 +50,7 @@ REJECTIONS = "rejections.jsonl"
 CARD_JSON = "dataset_card.json"
 CARD_MD = "DATASET_CARD.md"
 BUILD_CONFIG = "build_config.json"
-FORMAT_VERSION = 2  # 2: late keyframes (refresh edges), cut-in memory in the teacher
+FORMAT_VERSION = 1
 
 
 class BuildConfig(BaseModel):

@@ -3,11 +3,8 @@
 One episode = one scenario seed. The ego approaches with the scripted driver of the trigger
 service (pure pursuit, car following, lane change around standing objects: cheap, and the
 SMPC is kept for the verification rollouts). The keyframe is taken when the trigger would
-fire, or where the strategy service asks again while the anomaly lasts: ``delay_s`` (drawn
-per episode) after the first anomaly onset, in half the episodes early (0.4-1.5 s: the
-trigger's rising edge), in the other half later (1.5-6 s: the refresh edges every 3 s, when
-a cut-in has become a lead, a braking car has stopped, a pedestrian is half across); calm
-variants (no anomaly) take it at a drawn time instead. At the keyframe we keep the front image, the
+fire: ``delay_s`` (drawn per episode) after the first anomaly onset; calm variants (no
+anomaly) take it at a drawn time instead. At the keyframe we keep the front image, the
 3-frame clip (``clip_stride_ticks`` apart, oldest first), the ego state, the tracked objects,
 the privileged scene summary and a full world snapshot.
 
@@ -31,8 +28,6 @@ SCENARIO = "keyframes"
 CLIP_STRIDE_TICKS = 3
 CLIP_LEN = 3
 DELAY_S = (0.4, 1.5)
-LATE_DELAY_S = (1.5, 6.0)
-LATE_SHARE = 0.5
 CALM_TIME_S = (2.5, 8.0)
 MAX_TIME_S = 18.0
 IMAGE_W, IMAGE_H = 320, 240
@@ -95,8 +90,7 @@ def extract_keyframe(seed: int, scenario: str = SCENARIO) -> Keyframe | None:
 
     world = World.from_scenario(scenario, seed)
     rng = np.random.default_rng([seed, 0xD157])
-    late = bool(rng.uniform() < LATE_SHARE)
-    delay_s = float(rng.uniform(*(LATE_DELAY_S if late else DELAY_S)))
+    delay_s = float(rng.uniform(*DELAY_S))
     calm_at_s = float(rng.uniform(*CALM_TIME_S))
     driver = ScriptedDriver(world.route())
     target_tick: int | None = None

@@ -35,7 +35,6 @@ class AgentRel:
     length_m: float
     lane_offset: int | None  # agent lane index minus ego lane index (None: off the lanes)
     in_path: bool  # laterally overlapping the ego corridor now
-    since_event_end_s: float | None = None  # since this agent's scripted anomaly ended
 
 
 @dataclass(frozen=True)
@@ -92,7 +91,6 @@ def read_scene(world: Any) -> Scene:
     room_left = road.drivable_left_m - lane_left_edge
     room_right = lane_right_edge - road.drivable_right_m
     half_corridor = ego.width_m / 2.0
-    ended = {x.agent_name: x.end_s for x in world.anomalies if x.end_s is not None}
     agents = []
     for a in world.agents:
         ds = a.s_m - s0
@@ -120,9 +118,6 @@ def read_scene(world: Any) -> Scene:
                 length_m=a.length_m,
                 lane_offset=None if (alane is None or ego_lane is None) else alane.index - ego_lane,
                 in_path=abs(dd) < half_corridor + half_w + 0.2,
-                since_event_end_s=(
-                    round(world.time_s - ended[a.name], 3) if a.name in ended else None
-                ),
             )
         )
     onset = [x for x in world.anomalies if x.onset_s is not None]

@@ -15,9 +15,8 @@ Rules of the privileged teacher, first match wins (gaps are bumper to bumper, in
    corridor: ``stop`` if gap < 12 m, else ``yield``;
 2. an unknown static obstacle in the corridor within 35 m: ``nudge`` if it is at most 1.0 m
    wide; else ``overtake`` if the left lane looks free; else ``stop``;
-3. a two-wheeler or car cutting into the ego lane, or that finished cutting in less than
-   3 s ago, within 20 m: ``yield`` if gap < 6 m, else ``follow`` (after that it is a lead
-   like any other, and rules 4-6 decide);
+3. a two-wheeler or car cutting into the ego lane within 20 m: ``yield`` if gap < 6 m, else
+   ``follow``;
 4. a lead braking hard or stopped in the corridor within 35 m: ``overtake`` if the left
    lane looks free; else ``stop`` if gap < 8 m; else ``follow``;
 5. slow traffic in the corridor within 35 m: ``overtake`` if the left lane looks free, else
@@ -85,7 +84,6 @@ PED_STOP_GAP_M = 12.0
 NUDGE_MAX_WIDTH_M = 1.0
 CUT_RANGE_M = 20.0
 CUT_YIELD_GAP_M = 6.0
-CUT_MEMORY_S = 3.0
 BRAKE_STOP_GAP_M = 8.0
 FOLLOW_RANGE_M = 20.0
 LEFT_FREE_BEHIND_M = 3.0
@@ -134,7 +132,6 @@ def rule_strategy(scene: Scene) -> tuple[Strategy, str]:
         for a in scene.agents
         if a.behaviour == "cut_in"
         and a.phase in CUT_PHASES
-        and (a.since_event_end_s is None or a.since_event_end_s < CUT_MEMORY_S)
         and -1.0 < a.gap_m < CUT_RANGE_M
         and (a.in_path or a.lane_offset in (1, -1))
     ]

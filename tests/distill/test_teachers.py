@@ -101,20 +101,6 @@ def test_hard_brake_cut_in_and_slow_traffic():
     assert rule_strategy(scene(slow, left_lane=None))[0] == Strategy.FOLLOW
 
 
-def test_a_finished_cut_in_becomes_a_lead_after_a_few_seconds():
-    """A cut-in is an event, not a state: once the vehicle has been in the lane for
-    CUT_MEMORY_S it is judged like any other lead (here: slow traffic behind it)."""
-    from eamp.distill.teachers import CUT_MEMORY_S
-
-    cut = agent("c", cls="two_wheeler", behaviour="cut_in", phase="cut", gap_m=4.0)
-    slow = agent("s", behaviour="slow_traffic", phase="slow", speed_mps=1.0, gap_m=12.0)
-    just = replace(cut, since_event_end_s=CUT_MEMORY_S - 1.0)
-    assert rule_strategy(scene(just, slow))[0] == Strategy.YIELD
-    old = replace(cut, since_event_end_s=CUT_MEMORY_S + 1.0)
-    assert rule_strategy(scene(old, slow))[0] == Strategy.OVERTAKE
-    assert rule_strategy(scene(old))[0] == Strategy.FOLLOW  # a lead within 20 m
-
-
 def test_the_teacher_is_deliberately_blind_behind():
     """Traffic closing in from more than 3 m behind is missed (a documented imperfection)."""
     behind = agent("l", lane_offset=1, dd_m=3.5, in_path=False, ds_m=-6.0, speed_mps=6.0)
