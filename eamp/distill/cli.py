@@ -111,7 +111,7 @@ def train_student(
         min=1,
         max=16,
         help="compact: nets trained from successive seeds and averaged (one file); each "
-        "adds about 1.5 ms per decision",
+        "adds about 1 ms per decision on one CPU thread",
     ),
     epochs: int | None = typer.Option(
         None, "--epochs", min=1, help="max epochs (compact 200, lora 3)"

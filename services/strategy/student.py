@@ -252,7 +252,21 @@ def preprocess_batch(
 
 
 # --- model ---------------------------------------------------------------------------------
-class StudentNet(nn.Module):
+class _Distribution(nn.Module):
+    """``forward`` gives logits (or log-probabilities); ``predict_proba`` their softmax."""
+
+    @torch.inference_mode()
+    def predict_proba(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """pi_sem(s | I, x) for a batch, in eval mode."""
+        was_training = self.training
+        self.eval()
+        try:
+            return torch.softmax(self(images, ego), dim=1)
+        finally:
+            self.train(was_training)
+
+
+class StudentNet(_Distribution):
     """Three strided conv blocks, a coarse spatial grid (keeps *where* things are), and an
     MLP over the state vector (ego, event kind, objects)."""
 
@@ -316,18 +330,8 @@ class StudentNet(nn.Module):
         pooled_mean = enc.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
         return torch.cat([flat, pooled_max, pooled_mean], dim=1)
 
-    @torch.inference_mode()
-    def predict_proba(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-        """pi_sem(s | I, x) for a batch, in eval mode."""
-        was_training = self.training
-        self.eval()
-        try:
-            return torch.softmax(self(images, ego), dim=1)
-        finally:
-            self.train(was_training)
 
-
-class StudentEnsemble(nn.Module):
+class StudentEnsemble(_Distribution):
     """Members trained from different seeds on the same data; pi_sem is their mean.
 
     ``forward`` returns log(mean of the members' probabilities), so it drops in wherever a
@@ -356,15 +360,6 @@ class StudentEnsemble(nn.Module):
     def forward(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         logp = torch.stack([torch.log_softmax(m(images, ego), dim=1) for m in self.members])
         return torch.logsumexp(logp, dim=0) - math.log(len(self.members))
-
-    @torch.inference_mode()
-    def predict_proba(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-        was_training = self.training
-        self.eval()
-        try:
-            return torch.softmax(self(images, ego), dim=1)
-        finally:
-            self.train(was_training)
 
 
 Student = StudentNet | StudentEnsemble
