@@ -13,6 +13,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,19 @@ def _acc(pairs: list[tuple[str, str]]) -> float | None:
     return round(sum(p == y for p, y in pairs) / len(pairs), 4) if pairs else None
 
 
+LABEL_SOURCES = ("teacher", "best_feasible")
+
+
+def _acc_by(
+    preds: list[str], records: list[dict[str, Any]], key: str, values: Sequence[str]
+) -> dict[str, float | None]:
+    """SAcc over the records whose ``key`` has each of ``values`` (None where there are none)."""
+    return {
+        v: _acc([(p, r["label"]) for p, r in zip(preds, records, strict=True) if r.get(key) == v])
+        for v in values
+    }
+
+
 def score_row(
     model: str,
     deployment: str,
@@ -41,27 +55,18 @@ def score_row(
     records: list[dict[str, Any]],
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """One Table II row; ``per_label_source`` tells apart the labels that are the teacher's
+    verified proposal from those that are the best feasible strategy after it failed."""
     labels = [r["label"] for r in records]
-    per_diff = {
-        d: _acc(
-            [(p, r["label"]) for p, r in zip(preds, records, strict=True) if r["difficulty"] == d]
-        )
-        for d in DIFFICULTIES
-    }
-    per_strat = {
-        s.value: _acc(
-            [(p, r["label"]) for p, r in zip(preds, records, strict=True) if r["label"] == s.value]
-        )
-        for s in STRATEGIES
-    }
     return {
         "model": model,
         "deployment": deployment,
         "latency_ms": round(statistics.median(latencies_ms), 4) if latencies_ms else None,
         "sacc": _acc(list(zip(preds, labels, strict=True))),
         "n": len(records),
-        "per_difficulty": per_diff,
-        "per_strategy": per_strat,
+        "per_difficulty": _acc_by(preds, records, "difficulty", DIFFICULTIES),
+        "per_strategy": _acc_by(preds, records, "label", [s.value for s in STRATEGIES]),
+        "per_label_source": _acc_by(preds, records, "label_source", LABEL_SOURCES),
         **(extra or {}),
     }
 
@@ -250,6 +255,16 @@ def markdown_table(result: dict[str, Any]) -> str:
         lines.append(
             f"| {r['model']} | " + " | ".join(fmt(r["per_strategy"][s]) for s in names) + " |"
         )
+    lines += [
+        "",
+        "Per label source (SAcc %; teacher: its proposal verified; best_feasible: the best "
+        "feasible strategy after it failed)",
+        "",
+    ]
+    lines += ["| model | " + " | ".join(LABEL_SOURCES) + " |", "|---|" + "---:|" * 2]
+    for r in result["rows"]:
+        cells = [fmt(r.get("per_label_source", {}).get(k)) for k in LABEL_SOURCES]
+        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -52,3 +52,22 @@ def test_bench_exp1_cli_json(synthetic_dataset, tmp_path):
         "compact:no-kind",
     ]
     assert (synthetic_dataset / "exp1" / "exp1.md").is_file()
+
+
+def test_rows_tell_teacher_labels_from_best_feasible_ones():
+    from eamp.distill.exp1 import score_row
+
+    recs = [
+        {"label": "yield", "difficulty": "hard", "label_source": "teacher"},
+        {"label": "cruise", "difficulty": "easy", "label_source": "teacher"},
+        {"label": "overtake", "difficulty": "medium", "label_source": "best_feasible"},
+        {"label": "cruise", "difficulty": "medium", "label_source": "best_feasible"},
+    ]
+    row = score_row("m", "d", ["yield", "cruise", "stop", "cruise"], [1.0], recs)
+    assert row["sacc"] == 0.75
+    assert row["per_label_source"] == {"teacher": 1.0, "best_feasible": 0.5}
+    assert row["per_difficulty"] == {"easy": 1.0, "medium": 0.5, "hard": 1.0}
+    assert row["per_strategy"]["overtake"] == 0.0 and row["per_strategy"]["nudge"] is None
+    md = markdown_table({"n_heldout": 4, "dataset": "x", "label_counts": {}, "label_sources": {},
+                         "difficulty_counts": {}, "rows": [row]})  # fmt: skip
+    assert "| m | 100.0 | 50.0 |" in md
