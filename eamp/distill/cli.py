@@ -223,9 +223,13 @@ def _train_compact_cli(
     err.print(
         f"checkpoint {out} ({out.stat().st_size / 1e6:.2f} MB, {members} member(s)): best "
         f"epochs {[m['best_epoch'] for m in card['members']]}, val loss "
-        f"{card['final']['val_loss']:.4f}, val acc {card['final']['val_acc']}"
+        f"{_fmt(card['final']['val_loss'])}, val acc {_fmt(card['final']['val_acc'])}"
     )
     return card
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f}"
 
 
 def bench_exp1(

@@ -97,7 +97,7 @@ def train_compact(
                 progress=(lambda stats, m=m: progress(m, stats)) if progress else None,
             )
         )
-    model = results[0].model if members == 1 else StudentEnsemble.of([r.model for r in results])
+    model = results[0].model if members == 1 else StudentEnsemble([r.model for r in results])
     seconds = time.perf_counter() - t0
     train_loss, train_acc = evaluate(model, train_s)
     val_loss, val_acc = evaluate(model, val_s) if val_s else (None, None)

@@ -35,7 +35,8 @@ from services.strategy.descriptions import EVENT_KINDS, event_kind_of
 from shared.messages import STRATEGIES, EgoState, ObjectClass, ObjectList, Strategy
 
 CHECKPOINT_FORMAT = "eamp.student"
-CHECKPOINT_VERSION = 2
+CHECKPOINT_VERSION = 3  # 3: member count (ensembles) and relative object features
+READABLE_VERSIONS = (2, 3)
 CLASSES: tuple[str, ...] = tuple(s.value for s in STRATEGIES)
 
 # name -> (EgoState attribute, scale): features are attribute / scale, clipped to +-5.
@@ -48,8 +49,8 @@ _MEAN, _STD = 0.5, 0.25
 OBJECT_CLASSES: tuple[str, ...] = tuple(c.value for c in ObjectClass)
 # per object slot: class one-hot, confidence, x, y, vx, vy (ego frame), length, width, present
 OBJECT_FEATURES = len(OBJECT_CLASSES) + 8
-# with ``relative_features``, five more per slot (before ``present``): bumper gap, lateral
-# clearance, closing speed, lateral approach speed and longitudinal time to collision
+# with ``relative_features``, six more per slot (before ``present``): bumper gap, lateral
+# clearance, closing speed, lateral approach speed, longitudinal time to collision, width
 RELATIVE_FEATURES = 6
 TTC_CAP_S = 10.0
 AHEAD_M, BEHIND_M, SIDE_M = 45.0, 5.0, 12.0
@@ -128,18 +129,25 @@ def object_features(config: StudentConfig) -> int:
 def relative_features(
     ego: EgoState, x: float, y: float, vx: float, vy: float, length: float, width: float
 ) -> tuple[float, ...]:
-    """(gap, lateral clearance, closing speed, approach speed, TTC) of one object in the ego
-    frame, scaled: bumper-to-bumper gap ahead (negative: beside or behind), free lateral
-    room between the two bodies, how fast the gap closes, how fast the object moves
-    towards the ego's line, and gap / closing speed (capped; the cap when opening)."""
+    """(gap, lateral clearance, closing speed, approach speed, TTC, width) of one object in
+    the ego frame, scaled:
+
+    - the longitudinal bumper-to-bumper gap: positive ahead, negative behind, 0 while the
+      two bodies overlap lengthwise (beside); /2.5 m, so it resolves the near field finely
+      (it clips at 12.5 m; ``x / 20`` in the slot carries farther distances);
+    - the free lateral room between the two bodies (negative: they overlap sideways);
+    - how fast that gap closes (ahead: ego faster; behind: the object faster);
+    - how fast the object moves towards the ego's line;
+    - |gap| / closing speed (capped; the cap when the gap opens or the bodies overlap);
+    - the width, unscaled (the teacher's 1 m nudge rule sits in a narrow band of it)."""
     reach = (ego.length_m + length) / 2.0
-    gap = x - reach if x >= 0.0 else x + reach
+    gap = x - reach if x >= reach else (x + reach if x <= -reach else 0.0)
     clearance = abs(y) - (ego.width_m + width) / 2.0
-    closing = ego.speed_mps - vx
+    closing = (ego.speed_mps - vx) if x >= 0.0 else (vx - ego.speed_mps)
     approach = -math.copysign(1.0, y) * vy if abs(y) > 1e-6 else 0.0
     ttc = TTC_CAP_S
-    if gap > 0.0 and closing > 0.1:
-        ttc = min(TTC_CAP_S, gap / closing)
+    if gap != 0.0 and closing > 0.1:
+        ttc = min(TTC_CAP_S, abs(gap) / closing)
     return gap / 2.5, clearance / 1.0, closing / 2.0, approach / 1.0, ttc / TTC_CAP_S, width
 
 
@@ -338,24 +346,22 @@ class StudentEnsemble(_Distribution):
     :class:`StudentNet`'s logits go (softmax, cross-entropy, argmax). A few members average
     out what a single small net learns by chance from 2000 samples."""
 
-    def __init__(self, config: StudentConfig, members: int) -> None:
+    def __init__(self, nets: Sequence[StudentNet]) -> None:
+        """An ensemble holding ``nets`` (one shared config) as they are."""
         super().__init__()
-        if members < 1:
-            raise ValueError(f"an ensemble needs at least one member, got {members}")
-        self.config = config
-        self.members = nn.ModuleList(StudentNet(config) for _ in range(members))
-
-    @classmethod
-    def of(cls, nets: Sequence[StudentNet]) -> StudentEnsemble:
-        """An ensemble holding ``nets`` (same config) as they are."""
         if not nets:
             raise ValueError("an ensemble needs at least one member")
-        configs = {n.config for n in nets}
-        if len(configs) != 1:
+        if len({n.config for n in nets}) != 1:
             raise ValueError("ensemble members must share one StudentConfig")
-        ens = cls(nets[0].config, len(nets))
-        ens.members = nn.ModuleList(nets)
-        return ens
+        self.config = nets[0].config
+        self.members = nn.ModuleList(nets)
+
+    @classmethod
+    def fresh(cls, config: StudentConfig, members: int) -> StudentEnsemble:
+        """``members`` untrained nets (to load weights into)."""
+        if members < 1:
+            raise ValueError(f"an ensemble needs at least one member, got {members}")
+        return cls([StudentNet(config) for _ in range(members)])
 
     def forward(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         logp = torch.stack([torch.log_softmax(m(images, ego), dim=1) for m in self.members])
@@ -408,7 +414,10 @@ class LoadedStudent:
 
 def save_checkpoint(path: str | Path, model: Student, meta: dict[str, Any] | None = None) -> Path:
     """Write config, class order, member count, weights and JSON-serialisable ``meta`` to
-    one file (a :class:`StudentNet` is stored as one member)."""
+    one file (a :class:`StudentNet` is stored as one member, and so is a one-member
+    ensemble: it is that net)."""
+    if isinstance(model, StudentEnsemble) and len(model.members) == 1:
+        model = model.members[0]
     meta = dict(meta or {})
     try:
         json.dumps(meta)
@@ -442,10 +451,10 @@ def load_checkpoint(path: str | Path) -> LoadedStudent:
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({exc})") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not an EAMP student checkpoint")
-    if payload.get("format_version") != CHECKPOINT_VERSION:
+    if payload.get("format_version") not in READABLE_VERSIONS:
         raise CheckpointError(
             f"{path}: checkpoint format {payload.get('format_version')}, this code reads "
-            f"{CHECKPOINT_VERSION}"
+            f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
     if tuple(payload.get("classes", ())) != CLASSES:
         raise CheckpointError(
@@ -454,15 +463,15 @@ def load_checkpoint(path: str | Path) -> LoadedStudent:
         )
     try:
         raw = dict(payload["config"])
-        # written before these fields existed: they had the then fixed values
-        raw.setdefault("relative_features", False)
+        if payload["format_version"] == 2:  # before relative features existed
+            raw.setdefault("relative_features", False)
         config = StudentConfig.model_validate(raw)
     except (ValidationError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad student config ({exc})") from exc
     members = payload.get("members", 1)
     if not isinstance(members, int) or members < 1:
         raise CheckpointError(f"{path}: bad member count {members!r}")
-    model: Student = StudentNet(config) if members == 1 else StudentEnsemble(config, members)
+    model: Student = StudentNet(config) if members == 1 else StudentEnsemble.fresh(config, members)
     try:
         model.load_state_dict(payload["state_dict"])
     except (RuntimeError, KeyError) as exc:
@@ -545,7 +554,6 @@ def train_student(
     threads: int = 1,
     max_steps: int | None = None,
     kind_dropout: float = 0.0,
-    cosine: bool = False,
     progress: Callable[[EpochStats], None] | None = None,
 ) -> TrainResult:
     """Fit a fresh :class:`StudentNet` by NLL (eq. 13), seeded; best-val weights are kept.
@@ -557,8 +565,6 @@ def train_student(
     With ``val_samples`` training stops after ``patience`` epochs without a lower validation
     loss and the best epoch's weights are returned; without, the last weights are. The same
     samples and seed give the same weights (single-threaded CPU).
-
-    ``cosine``: the learning rate decays from ``lr`` to 0 over ``epochs`` (cosine annealing).
     """
     if not samples:
         raise ValueError("train_student needs at least one sample")
@@ -575,7 +581,6 @@ def train_student(
         imgs, ego, labels = _tensors(samples, config)
         val = _tensors(val_samples, config) if val_samples else None
         opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs) if cosine else None
         result = TrainResult(model=model)
         best_state: dict[str, torch.Tensor] | None = None
         bad_epochs, steps = 0, 0
@@ -600,8 +605,6 @@ def train_student(
                 steps += 1
                 if max_steps is not None and steps >= max_steps:
                     break
-            if sched is not None:
-                sched.step()
             stats = EpochStats(epoch, total / len(labels), None, None)
             if val is not None:
                 stats.val_loss, stats.val_acc = _evaluate_tensors(model, *val, 256)

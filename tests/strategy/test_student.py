@@ -95,9 +95,17 @@ def test_relative_features_are_the_gap_clearance_closing_approach_and_ttc():
     assert approach == pytest.approx(1.0)
     assert ttc * st.TTC_CAP_S == pytest.approx(7.2 / 4.0)
     assert width == 2.0
-    # pulling away: TTC is the cap; behind: a negative gap
+    # pulling away: TTC is the cap
     assert st.relative_features(ego, 10.0, 0.0, 9.0, 0.0, 4.0, 2.0)[4] == 1.0
-    assert st.relative_features(ego, -6.0, 0.0, 9.0, 0.0, 4.0, 2.0)[0] < 0.0
+    # behind, catching up at 3 m/s: a negative gap, closing 3 m/s, TTC |gap| / 3
+    gap, _, closing, _, ttc, _ = st.relative_features(ego, -6.0, 3.5, 9.0, 0.0, 4.0, 2.0)
+    assert gap * 2.5 == pytest.approx(-6.0 + 2.8) and closing * 2.0 == pytest.approx(3.0)
+    assert ttc * st.TTC_CAP_S == pytest.approx(3.2 / 3.0)
+    # beside (the bodies overlap lengthwise, on either side of the ego's centre): gap 0, no
+    # TTC, so a car just passed never looks like one about to be hit
+    for x in (1.0, -0.01, -2.0):
+        beside = st.relative_features(ego, x, 3.5, 2.0, 0.0, 4.0, 2.0)
+        assert beside[0] == 0.0 and beside[4] == 1.0, x
     # in the state vector they sit before each slot's "present" flag
     objs = ObjectList(sim_time_s=0, tick=0, objects=[_obj(1, 10, 3, vx=2.0)])
     row = st.object_array(objs, ego, 1, relative=True)
@@ -109,7 +117,7 @@ def test_relative_features_are_the_gap_clearance_closing_approach_and_ttc():
 def test_ensemble_is_the_mean_of_its_members_and_round_trips(tmp_path):
     torch.manual_seed(0)
     nets = [st.StudentNet(CFG).eval() for _ in range(3)]
-    ens = st.StudentEnsemble.of(nets)
+    ens = st.StudentEnsemble(nets)
     x, e = st.preprocess(synthetic_image(2, random.Random(1)), _ego(), CFG)
     mean = torch.stack([n.predict_proba(x[None], e[None]) for n in nets]).mean(0)
     assert torch.allclose(ens.predict_proba(x[None], e[None]), mean, atol=1e-6)
@@ -119,7 +127,14 @@ def test_ensemble_is_the_mean_of_its_members_and_round_trips(tmp_path):
     assert torch.allclose(loaded.model.predict_proba(x[None], e[None]), mean, atol=1e-6)
     other = st.StudentNet(st.StudentConfig(image_width=32, image_height=32))
     with pytest.raises(ValueError, match="share one StudentConfig"):
-        st.StudentEnsemble.of([nets[0], other])
+        st.StudentEnsemble([nets[0], other])
+    # a one-member ensemble is saved as the net it is, and loads back as that net
+    one = st.save_checkpoint(tmp_path / "one.pt", st.StudentEnsemble(nets[:1]), {})
+    single = st.load_checkpoint(one).model
+    assert isinstance(single, st.StudentNet)
+    assert torch.allclose(
+        single.predict_proba(x[None], e[None]), nets[0].predict_proba(x[None], e[None])
+    )
 
 
 def test_checkpoints_written_before_relative_features_still_load(tmp_path):
@@ -129,9 +144,14 @@ def test_checkpoints_written_before_relative_features_still_load(tmp_path):
     path = st.save_checkpoint(tmp_path / "old.pt", st.StudentNet(old_cfg), {})
     payload = torch.load(path, weights_only=True)
     del payload["config"]["relative_features"], payload["members"]
+    payload["format_version"] = 2
     torch.save(payload, path)
     loaded = st.load_checkpoint(path)
     assert loaded.config == old_cfg and isinstance(loaded.model, st.StudentNet)
+    payload["format_version"] = 9
+    torch.save(payload, path)
+    with pytest.raises(st.CheckpointError, match="checkpoint format 9, this code reads 2, 3"):
+        st.load_checkpoint(path)
 
 
 def test_ego_features_are_clipped():
