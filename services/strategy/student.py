@@ -132,22 +132,24 @@ def relative_features(
     """(gap, lateral clearance, closing speed, approach speed, TTC, width) of one object in
     the ego frame, scaled:
 
-    - the longitudinal bumper-to-bumper gap: positive ahead, negative behind, 0 while the
-      two bodies overlap lengthwise (beside); /2.5 m, so it resolves the near field finely
-      (it clips at 12.5 m; ``x / 20`` in the slot carries farther distances);
+    - the bumper-to-bumper gap ahead, ``x - (ego length + length) / 2``: positive when the
+      object is wholly ahead, negative once the bodies overlap lengthwise or it is behind
+      (one continuous value; /2.5 m, so it resolves the near field finely and clips at
+      12.5 m; ``x / 20`` in the slot carries farther distances);
     - the free lateral room between the two bodies (negative: they overlap sideways);
-    - how fast that gap closes (ahead: ego faster; behind: the object faster);
+    - how fast the gap ahead closes (ego speed minus the object's);
     - how fast the object moves towards the ego's line;
-    - |gap| / closing speed (capped; the cap when the gap opens or the bodies overlap);
+    - gap / closing speed for an object wholly ahead (capped; the cap when the gap opens,
+      the bodies overlap or the object is behind);
     - the width, unscaled (the teacher's 1 m nudge rule sits in a narrow band of it)."""
     reach = (ego.length_m + length) / 2.0
-    gap = x - reach if x >= reach else (x + reach if x <= -reach else 0.0)
+    gap = x - reach
     clearance = abs(y) - (ego.width_m + width) / 2.0
-    closing = (ego.speed_mps - vx) if x >= 0.0 else (vx - ego.speed_mps)
+    closing = ego.speed_mps - vx
     approach = -math.copysign(1.0, y) * vy if abs(y) > 1e-6 else 0.0
     ttc = TTC_CAP_S
-    if gap != 0.0 and closing > 0.1:
-        ttc = min(TTC_CAP_S, abs(gap) / closing)
+    if gap > 0.0 and closing > 0.1:
+        ttc = min(TTC_CAP_S, gap / closing)
     return gap / 2.5, clearance / 1.0, closing / 2.0, approach / 1.0, ttc / TTC_CAP_S, width
 
 

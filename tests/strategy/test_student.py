@@ -97,15 +97,12 @@ def test_relative_features_are_the_gap_clearance_closing_approach_and_ttc():
     assert width == 2.0
     # pulling away: TTC is the cap
     assert st.relative_features(ego, 10.0, 0.0, 9.0, 0.0, 4.0, 2.0)[4] == 1.0
-    # behind, catching up at 3 m/s: a negative gap, closing 3 m/s, TTC |gap| / 3
-    gap, _, closing, _, ttc, _ = st.relative_features(ego, -6.0, 3.5, 9.0, 0.0, 4.0, 2.0)
-    assert gap * 2.5 == pytest.approx(-6.0 + 2.8) and closing * 2.0 == pytest.approx(3.0)
-    assert ttc * st.TTC_CAP_S == pytest.approx(3.2 / 3.0)
-    # beside (the bodies overlap lengthwise, on either side of the ego's centre): gap 0, no
-    # TTC, so a car just passed never looks like one about to be hit
-    for x in (1.0, -0.01, -2.0):
+    # one continuous gap: negative once the bodies overlap lengthwise, on either side of
+    # the ego's centre, and behind; no TTC then, so a car just passed never looks like one
+    # about to be hit
+    for x in (1.0, -0.01, -2.0, -6.0):
         beside = st.relative_features(ego, x, 3.5, 2.0, 0.0, 4.0, 2.0)
-        assert beside[0] == 0.0 and beside[4] == 1.0, x
+        assert beside[0] * 2.5 == pytest.approx(x - 2.8) and beside[4] == 1.0, x
     # in the state vector they sit before each slot's "present" flag
     objs = ObjectList(sim_time_s=0, tick=0, objects=[_obj(1, 10, 3, vx=2.0)])
     row = st.object_array(objs, ego, 1, relative=True)
