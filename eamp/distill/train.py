@@ -97,21 +97,21 @@ def train_compact(
                 progress=(lambda stats, m=m: progress(m, stats)) if progress else None,
             )
         )
-    model = results[0].model if members == 1 else StudentEnsemble([r.model for r in results])
+    model = StudentEnsemble([r.model for r in results])  # one member is saved as its net
     seconds = time.perf_counter() - t0
     train_loss, train_acc = evaluate(model, train_s)
     val_loss, val_acc = evaluate(model, val_s) if val_s else (None, None)
     n_params = sum(p.numel() for p in model.parameters())
     member_cards = []
     for m, r in enumerate(results):
-        v_loss, v_acc = evaluate(r.model, val_s) if val_s else (None, None)
+        best = r.history[r.best_epoch]  # its weights are the ones kept
         member_cards.append(
             {
                 "seed": seed + m,
                 "epochs_run": len(r.history),
                 "best_epoch": r.best_epoch,
-                "val_loss": v_loss,
-                "val_acc": v_acc,
+                "val_loss": best.val_loss,
+                "val_acc": best.val_acc,
                 "history": [
                     {
                         "epoch": h.epoch,
