@@ -87,8 +87,9 @@ class StudentConfig(BaseModel):
     relative_features: bool = Field(
         default=True,
         description="add per-object quantities relative to the ego (bumper gap, lateral "
-        "clearance, closing speed, approach speed, TTC): the differences the rules of the "
-        "road are written in, which a small net learns poorly from absolute numbers",
+        "clearance, closing speed, approach speed, TTC, fine-scaled width): the differences "
+        "the rules of the road are written in, which a small net learns poorly from "
+        "absolute numbers",
     )
     dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
 
@@ -121,9 +122,10 @@ def kind_array(description: str) -> np.ndarray:
     return out
 
 
-def object_features(config: StudentConfig) -> int:
-    """Features per object slot under ``config``."""
-    return OBJECT_FEATURES + (RELATIVE_FEATURES if config.relative_features else 0)
+def object_features(config: StudentConfig | bool) -> int:
+    """Features per object slot under ``config`` (or with relative features on/off)."""
+    relative = config if isinstance(config, bool) else config.relative_features
+    return OBJECT_FEATURES + (RELATIVE_FEATURES if relative else 0)
 
 
 def relative_features(
@@ -159,8 +161,7 @@ def object_array(
     """The ``slots`` nearest objects within the window ahead, ego frame (x forward, y left),
     nearest first, zero-padded; a slot's last feature says whether it is filled. With
     ``relative``, :func:`relative_features` come before that flag."""
-    width = OBJECT_FEATURES + (RELATIVE_FEATURES if relative else 0)
-    out = np.zeros((slots, width), dtype=np.float32)
+    out = np.zeros((slots, object_features(relative)), dtype=np.float32)
     if objects is None or slots == 0:
         return out.reshape(-1)
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
