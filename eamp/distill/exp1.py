@@ -228,6 +228,19 @@ def run_exp1(
     }
 
 
+def _breakdown(
+    rows: list[dict[str, Any]], title: str, field: str, columns: Sequence[str]
+) -> list[str]:
+    """A titled table of one per-X accuracy field, a row per model ("-": no samples)."""
+    fmt = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+    lines = ["", title, "", "| model | " + " | ".join(columns) + " |"]
+    lines.append("|---|" + "---:|" * len(columns))
+    for r in rows:
+        cells = [fmt(r.get(field, {}).get(c)) for c in columns]
+        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown_table(result: dict[str, Any]) -> str:
     lines = [
         f"Experiment 1 on {result['n_heldout']} held-out samples of `{result['dataset']}` "
@@ -239,32 +252,21 @@ def markdown_table(result: dict[str, Any]) -> str:
     for r in result["rows"]:
         lat = "-" if r["latency_ms"] is None else f"{r['latency_ms']:.3f}"
         lines.append(f"| {r['model']} | {r['deployment']} | {lat} | {100 * r['sacc']:.1f} |")
-    lines += ["", "Per difficulty (SAcc %, n = " + str(result["difficulty_counts"]) + ")", ""]
-    lines += ["| model | " + " | ".join(DIFFICULTIES) + " |", "|---|" + "---:|" * len(DIFFICULTIES)]
-    fmt = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
-    for r in result["rows"]:
-        lines.append(
-            f"| {r['model']} | "
-            + " | ".join(fmt(r["per_difficulty"][d]) for d in DIFFICULTIES)
-            + " |"
-        )
     names = [s.value for s in STRATEGIES]
-    lines += ["", "Per verified strategy (SAcc %, recall per label)", ""]
-    lines += ["| model | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
-    for r in result["rows"]:
-        lines.append(
-            f"| {r['model']} | " + " | ".join(fmt(r["per_strategy"][s]) for s in names) + " |"
-        )
-    lines += [
-        "",
+    sources = (
         "Per label source (SAcc %; teacher: its proposal verified; best_feasible: the best "
-        "feasible strategy after it failed)",
-        "",
-    ]
-    lines += ["| model | " + " | ".join(LABEL_SOURCES) + " |", "|---|" + "---:|" * 2]
-    for r in result["rows"]:
-        cells = [fmt(r.get("per_label_source", {}).get(k)) for k in LABEL_SOURCES]
-        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+        "feasible strategy after it failed)"
+    )
+    for title, field, columns in (
+        (
+            f"Per difficulty (SAcc %, n = {result['difficulty_counts']})",
+            "per_difficulty",
+            DIFFICULTIES,
+        ),
+        ("Per verified strategy (SAcc %, recall per label)", "per_strategy", names),
+        (sources, "per_label_source", LABEL_SOURCES),
+    ):
+        lines += _breakdown(result["rows"], title, field, columns)
     return "\n".join(lines) + "\n"
 
 
