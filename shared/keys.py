@@ -53,6 +53,11 @@ class Keys:
     def strategy_query(self) -> str:
         return f"{self.ns}/strategy/query"
 
+    @property
+    def camera_query(self) -> str:
+        """The world's queryable for camera frames rendered on request (camera mode query)."""
+        return f"{self.ns}/world/camera"
+
     def lockstep(self, service: str = "*") -> str:
         return f"{self.ns}/lockstep/{service}"
 

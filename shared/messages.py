@@ -10,7 +10,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class Strategy(StrEnum):
@@ -142,6 +142,12 @@ class WorldTick(Message):
     dt_s: float = Field(gt=0.0)
     mode: Literal["lockstep", "realtime"]
     episode_id: str = ""
+    camera: Literal["stream", "query", "off"] = Field(
+        default="stream",
+        description="how this tick's camera frame is had: published on the camera topic "
+        "before this tick (stream), rendered on request by the world's camera queryable "
+        "(query), or not at all (off)",
+    )
 
 
 class TriggerEvent(Message):
@@ -242,6 +248,31 @@ class StrategyQuery(Message):
     backend: str | None = None
 
 
+class CameraRequest(Message):
+    """Request body of the world's ``world/camera`` queryable: the frames of recent ticks."""
+
+    SCHEMA: ClassVar[str] = "eamp.CameraRequest"
+    ticks: list[int] = Field(min_length=1, max_length=16)
+    episode_id: str = Field(default="", description="empty: the world's current episode")
+
+    @field_validator("ticks")
+    @classmethod
+    def _non_negative(cls, v: list[int]) -> list[int]:
+        if any(t < 0 for t in v):
+            raise ValueError(f"ticks must be >= 0, got {v}")
+        return v
+
+
+class CameraFrames(Message):
+    """Reply of the ``world/camera`` queryable: the requested frames the world still holds
+    (its recent history), oldest first; a tick it no longer holds or has not reached yet
+    is left out."""
+
+    SCHEMA: ClassVar[str] = "eamp.CameraFrames"
+    episode_id: str
+    frames: list[CameraFrame]
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     CameraFrame,
     EgoState,
@@ -254,4 +285,6 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     EpisodeStatus,
     LockstepAck,
     StrategyQuery,
+    CameraRequest,
+    CameraFrames,
 )

@@ -39,7 +39,7 @@ class Method(BaseModel):
     @property
     def needs_camera(self) -> bool:
         """Someone reads camera frames: the gate, or the student when an edge is answered.
-        RDA never triggers, so its world skips rendering (same simulation, less CPU)."""
+        RDA never triggers, so its world renders nothing (same simulation, less CPU)."""
         return self.trigger_policy != "none"
 
     @property

@@ -240,9 +240,11 @@ class Stack:
                 "EAMP_WORLD_EPISODE_ID": episode_id,
                 "EAMP_WORLD_WAIT_FOR": ",".join(wait_for),
                 "EAMP_WORLD_LINGER_S": "0.3",
-                "EAMP_WORLD_CAMERA": "true" if self.method.needs_camera else "false",
             }
         )
+        # frames on request (the gate's clip ticks, the student's tick): the same frames as a
+        # streamed camera at a fraction of the rendering; a user's EAMP_WORLD_CAMERA wins
+        env.setdefault("EAMP_WORLD_CAMERA", "query" if self.method.needs_camera else "off")
         if time_limit_s is not None:
             env["EAMP_WORLD_EPISODE_TIME_LIMIT_S"] = repr(float(time_limit_s))
         env.update(extra_env or {})

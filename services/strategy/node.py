@@ -5,7 +5,8 @@ Lockstep (see the team protocol): on the trigger's ack for tick k, wait until al
 events it counted have arrived, apply them to the :class:`EdgeTracker`, answer every edge that is
 due at tick k's sim time with tick k's frame and ego state, then ack tick k with the number of
 decisions published this episode. Realtime: an edge is answered when its event arrives, with the
-newest frame and ego state.
+newest frame and ego state. When the world's ticks say ``camera="query"`` no frame is streamed:
+the frame of the tick an edge is answered at is asked for on the world's camera queryable.
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ from services.strategy.config import Settings
 from services.strategy.edges import EPS_S, Edge, EdgeTracker
 from services.strategy.engine import AnswerFailedError, Outcome, StrategyEngine
 from services.strategy.images import ImageError, SizeLimits, decode_frame
-from shared.bus import Bus
+from shared.bus import Bus, QueryError
 from shared.messages import (
     CameraFrame,
+    CameraFrames,
+    CameraRequest,
     EgoState,
     LockstepAck,
     ObjectList,
@@ -72,6 +75,8 @@ class StrategyNode:
         self.objects: OrderedDict[int, ObjectList] = OrderedDict()
         self.tick_times: OrderedDict[int, float] = OrderedDict()
         self.world_mode: str | None = None
+        self.camera = "stream"  # the newest tick's camera mode
+        self.frames_queried = 0
         self.unfed: list[TriggerEvent] = []  # arrived, not yet given to the tracker
         self.received = 0  # trigger events received this episode
         self.published = 0  # decisions this episode
@@ -129,6 +134,7 @@ class StrategyNode:
     def _on_tick(self, t: WorldTick) -> None:
         self._keep(self.tick_times, t.tick, t.sim_time_s)
         self.world_mode = t.mode
+        self.camera = t.camera
         self.dt_s = t.dt_s
 
     def _on_event(self, ev: TriggerEvent) -> None:
@@ -177,6 +183,23 @@ class StrategyNode:
             older = [k for k in self.objects if k <= tick]
             got = self.objects[max(older)] if older else None
         return got
+
+    async def _fetch_frame(self, tick: int, sim_time_s: float) -> None:
+        """Camera mode query: ask the world for tick ``tick``'s frame (it is answered from
+        the scene the world kept, so it is the frame a streamed camera gives)."""
+        if self.camera != "query" or tick in self.frames:
+            return
+        req = CameraRequest(sim_time_s=sim_time_s, ticks=[tick], episode_id=self.episode_id or "")
+        try:
+            got = await self.bus.query(
+                self.keys.camera_query, req, CameraFrames, self.settings.wait_timeout_s
+            )
+        except QueryError as exc:
+            log.error("camera frame of tick %d not had: %s", tick, exc)
+            return
+        for f in got.frames:
+            self._keep(self.frames, f.tick, f)
+            self.frames_queried += 1
 
     # --- answering -----------------------------------------------------------------------
     def _inputs_at(self, tick: int | None) -> tuple[CameraFrame, EgoState] | None:
@@ -249,6 +272,7 @@ class StrategyNode:
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
         if due:
+            await self._fetch_frame(k, now_s)
             await self._wait(
                 lambda: self._tick_inputs(k, now_s) is not None, f"frame/ego/objects of tick {k}"
             )
@@ -276,6 +300,9 @@ class StrategyNode:
             while not self._realtime_q.empty():  # a slow backend answers the newest edge only
                 edge = self._realtime_q.get_nowait()
                 self.superseded += 1
+            if self.tick_times:  # camera mode query: the newest tick's frame
+                newest = next(reversed(self.tick_times))
+                await self._fetch_frame(newest, self.tick_times[newest])
             got = self._inputs_at(None)
             if got is None:
                 self.skipped += 1

@@ -186,12 +186,17 @@ class ClipBuilder:
                     return v
         return best
 
+    def targets(self, tick: int) -> list[int]:
+        """The ticks whose samples the clip ending at ``tick`` is made of, oldest first
+        (before tick 0 the oldest sample fills in)."""
+        return [tick - self.stride_ticks * i for i in reversed(range(self.length))]
+
     def clip(self, tick: int, sim_time_s: float) -> Clip | None:
         """The clip ending at ``tick``; None before any sample. ``frames`` is empty until
         a frame has arrived (policies without a gate still see the objects)."""
         if not self._samples:
             return None
-        targets = [tick - self.stride_ticks * i for i in reversed(range(self.length))]
+        targets = self.targets(tick)
         frames = tuple(self._at_or_before(t, "frame") for t in targets) if self.has_frame() else ()
         objects = tuple(self._at_or_before(t, "objects") for t in targets)
         egos = tuple(self._at_or_before(t, "ego") for t in targets)

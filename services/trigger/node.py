@@ -10,7 +10,9 @@ payload; the node goes on with the frames it has.
 Cost per tick (lockstep runs ~1000 ticks an episode): inputs are stored straight from the
 bus callbacks; a JPEG is decoded only when an evaluation's clip uses it (about 9 of every 20
 frames at 3 Hz with stride 3); a policy that never looks at pixels (none, periodic,
-confidence) does not subscribe to the camera and waits only for the objects.
+confidence) does not subscribe to the camera and waits only for the objects. When the tick
+says ``camera="query"`` nothing is streamed: the frames of an evaluation's clip are asked
+for on the world's camera queryable (about 3 of every 7 ticks).
 """
 
 from __future__ import annotations
@@ -27,8 +29,16 @@ from services.trigger.clip import Frame, FrameError, decode_frame
 from services.trigger.engine import TriggerEngine
 from services.trigger.policies import Policy, build_policy
 from services.trigger.settings import TriggerSettings
-from shared.bus import Bus, Subscription
-from shared.messages import CameraFrame, EgoState, LockstepAck, ObjectList, WorldTick
+from shared.bus import Bus, QueryError, Subscription
+from shared.messages import (
+    CameraFrame,
+    CameraFrames,
+    CameraRequest,
+    EgoState,
+    LockstepAck,
+    ObjectList,
+    WorldTick,
+)
 from shared.runtime import log_event
 
 log = logging.getLogger("eamp.trigger")
@@ -81,7 +91,7 @@ class TriggerNode:
         same clip an eager decode on arrival would give.
         """
         eng = self.engine
-        if not eng.policy.needs_frames or not copy.copy(eng.schedule).due(sim_time_s):
+        if not self._evaluates(sim_time_s):
             return
         while True:
             clip = eng.clips.clip(k, sim_time_s)
@@ -121,10 +131,13 @@ class TriggerNode:
         self._episode = tick.episode_id
         log_event(log, "episode", episode_id=tick.episode_id, tick=tick.tick)
 
-    def _have(self, k: int) -> bool:
+    def _have(self, k: int, camera: str = "stream") -> bool:
         clips = self.engine.clips
         got_frame = (
-            not self.engine.policy.needs_frames or k in self._frames or clips.has(k, "frame")
+            not self.engine.policy.needs_frames
+            or camera != "stream"  # query: asked for when needed (_fetch_frames); off: none
+            or k in self._frames
+            or clips.has(k, "frame")
         )
         got_objs = k in self._objects or clips.has(k, "objects")
         # the ego state too: the gate sees the objects in the ego frame, and the world's
@@ -132,10 +145,10 @@ class TriggerNode:
         got_ego = k in self._egos or clips.has(k, "ego")
         return got_frame and got_objs and got_ego
 
-    async def _wait_inputs(self, k: int) -> bool:
+    async def _wait_inputs(self, k: int, camera: str = "stream") -> bool:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.settings.lockstep_wait_s
-        while not self._have(k):
+        while not self._have(k, camera):
             remaining = deadline - loop.time()
             if remaining <= 0:
                 return False
@@ -144,6 +157,41 @@ class TriggerNode:
                 await asyncio.wait_for(self._changed.wait(), remaining)
         return True
 
+    def _evaluates(self, sim_time_s: float) -> bool:
+        """Whether the engine's step at ``sim_time_s`` evaluates a gate that reads pixels."""
+        eng = self.engine
+        return eng.policy.needs_frames and copy.copy(eng.schedule).due(sim_time_s)
+
+    async def _fetch_frames(self, tick: WorldTick) -> None:
+        """Camera mode query: ask the world for the frames of this evaluation's clip that
+        are not here yet (3 of every 7 ticks at 3 Hz, stride 3, instead of all of them).
+
+        The world still holds them (it waits for this tick's command), so the clip is the
+        one a streamed camera gives. If the query fails the clip is built from the frames
+        that are here, as with dropped frames."""
+        if tick.camera != "query" or not self._evaluates(tick.sim_time_s):
+            return
+        clips = self.engine.clips
+        want = [
+            t
+            for t in clips.targets(tick.tick)
+            if t >= 0 and t not in self._frames and not clips.has(t, "frame")
+        ]
+        if not want:
+            return
+        req = CameraRequest(sim_time_s=tick.sim_time_s, ticks=want, episode_id=tick.episode_id)
+        try:
+            got = await self.bus.query(
+                self.bus.keys.camera_query, req, CameraFrames, self.settings.lockstep_wait_s
+            )
+        except QueryError as exc:
+            self.stats["camera_query_errors"] += 1
+            log.warning("tick %d: camera frames %s not had: %s", tick.tick, want, exc)
+            return
+        self.stats["frames_queried"] += len(got.frames)
+        for frame in got.frames:
+            self._put_frame(frame)
+
     # --- ticks --------------------------------------------------------------------------
     async def handle_tick(self, tick: WorldTick) -> None:
         if self._new_episode(tick):
@@ -151,7 +199,7 @@ class TriggerNode:
         self._last_tick = tick.tick
         self.stats["ticks"] += 1
         k = tick.tick
-        if tick.mode == "lockstep" and not await self._wait_inputs(k):
+        if tick.mode == "lockstep" and not await self._wait_inputs(k, tick.camera):
             self.stats["missing_inputs"] += 1
             log.warning(
                 "tick %d: frame/objects not received within %.1f s; evaluating on what "
@@ -161,6 +209,7 @@ class TriggerNode:
                 self.stats["missing_inputs"],
             )
         try:
+            await self._fetch_frames(tick)
             self._move_into_engine(k)
             self._decode_clip(k, tick.sim_time_s)
             events = await self.engine.step(k, tick.sim_time_s)

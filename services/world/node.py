@@ -6,7 +6,10 @@ the LOCKSTEP / realtime protocol of docs/protocol.md:
 - start: wait until the liveliness tokens of ``settings.wait_for`` are visible, publish the
   route and the first ``EpisodeStatus(state="running")``;
 - tick k: publish camera frame, ego state, objects (all ``tick=k``), then ``WorldTick(k)``;
-  the route again every ``route_period_s`` of sim time (before the tick's sensors);
+  the route again every ``route_period_s`` of sim time (before the tick's sensors). With
+  ``camera="query"`` the frame is not rendered: the tick's scene is kept and the
+  ``world/camera`` queryable renders the frames a participant asks for (the gate's clip ticks,
+  the student's tick), which is most of a tick's rendering saved;
 - lockstep: wait for ``ControlCommand(tick=k)``; a stale (other tick) or malformed (undecodable
   or non-finite) command is ignored and counted; on a wall-clock timeout the robot's watchdog
   brakes (speed 0, steering held) for that tick and the event is counted;
@@ -24,12 +27,17 @@ import contextlib
 import logging
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
+from services.world.render import SceneState
 from services.world.settings import WorldSettings
 from services.world.sim import World
 from shared.bus import Bus, Subscription
 from shared.messages import (
+    CameraFrame,
+    CameraFrames,
+    CameraRequest,
     ControlCommand,
     EpisodeStatus,
     StrategyDecision,
@@ -48,6 +56,7 @@ class Counters:
     stale: int = 0
     malformed: int = 0
     watchdog: int = 0
+    frames_served: int = 0  # camera mode query
 
 
 class WorldNode:
@@ -70,6 +79,7 @@ class WorldNode:
         self.final: EpisodeStatus | None = None
         self._last_route_s = -math.inf
         self._cmd_drops_seen = 0
+        self._scenes: OrderedDict[int, SceneState] = OrderedDict()  # camera mode query
 
     # --- helpers ------------------------------------------------------------------------
     def _status(self, metrics: bool = False) -> EpisodeStatus:
@@ -99,9 +109,13 @@ class WorldNode:
         if w.time_s - self._last_route_s >= s.route_period_s - 1e-9:
             self.bus.publish(k.route, w.route())
             self._last_route_s = w.time_s
-        if s.camera:  # rendering has no effect on the simulation (own RNG, no state)
-            frame = w.camera_frame(s.camera_width, s.camera_height, s.jpeg_quality)
-            self.bus.publish(k.camera, frame)
+        # rendering has no effect on the simulation (own RNG, no state)
+        if s.camera == "stream":
+            self.bus.publish(k.camera, self._frame(None))
+        elif s.camera == "query":  # kept; rendered only if somebody asks (_serve_camera)
+            self._scenes[w.tick] = w.camera_scene()
+            while len(self._scenes) > s.camera_history_ticks:
+                self._scenes.popitem(last=False)
         self.bus.publish(k.ego, w.ego_state())
         self.bus.publish(k.objects, w.perceive())
         self.bus.publish(
@@ -112,8 +126,25 @@ class WorldNode:
                 dt_s=w.dt_s,
                 mode=s.mode,
                 episode_id=self.episode_id,
+                camera=s.camera,
             ),
         )
+
+    def _frame(self, scene: SceneState | None) -> CameraFrame:
+        s = self.settings
+        return self.world.camera_frame(s.camera_width, s.camera_height, s.jpeg_quality, scene)
+
+    async def _serve_camera(self, req: CameraRequest) -> CameraFrames:
+        """The frames of the requested ticks still kept, oldest first (camera mode query).
+
+        A request for another episode is refused: its ticks are not this world's."""
+        if req.episode_id and req.episode_id != self.episode_id:
+            raise ValueError(
+                f"episode {req.episode_id!r} requested, this world runs {self.episode_id!r}"
+            )
+        frames = [self._frame(self._scenes[t]) for t in sorted(set(req.ticks)) if t in self._scenes]
+        self.counters.frames_served += len(frames)
+        return CameraFrames(sim_time_s=self.world.time_s, episode_id=self.episode_id, frames=frames)
 
     async def _drain(self, trig: Subscription, dec: Subscription) -> None:
         # __anext__ returns at once while messages are pending (no wait)
@@ -163,6 +194,8 @@ class WorldNode:
         cmds = bus.subscribe(k.command, ControlCommand, "queue")
         trig = bus.subscribe(k.trigger, TriggerEvent, "queue")
         dec = bus.subscribe(k.decision, StrategyDecision, "queue")
+        if self.settings.camera == "query":
+            bus.serve(k.camera_query, CameraRequest, self._serve_camera)
         if not await self._wait_for_services(stop):
             status = self._status().model_copy(
                 update={"state": "aborted", "reason": "start timeout: services not alive"}
@@ -198,6 +231,8 @@ class WorldNode:
             state=status.state,
             reason=status.reason,
             metrics=status.metrics.model_dump() if status.metrics else None,
+            camera=self.settings.camera,
+            frames_served=self.counters.frames_served,
         )
         await self._linger(stop, status)
         return status

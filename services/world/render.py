@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import itertools
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -118,6 +119,21 @@ def parts(cls: ObjectClass, L: float, W: float, H: float, colour: tuple[int, int
             (0.0, 0.86 * H, 0.45 * L, 0.45 * W, 0.14 * H, (225, 185, 150)),
         ]
     return [(0.0, 0.0, L, W, H, colour)]
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """The dynamic inputs of one camera image: the camera pose and the agents' poses.
+
+    Everything else the image shows (map texture, scenery, agent shapes and colours) is
+    fixed for an episode, so a kept SceneState renders the same bytes later: the world's
+    camera queryable renders past ticks from these.
+    """
+
+    tick: int
+    time_s: float
+    camera: tuple[float, float, float]  # x, y, yaw of the camera
+    agents: tuple[np.ndarray, np.ndarray, np.ndarray]  # x, y, yaw of every agent
 
 
 class Renderer:
@@ -257,9 +273,17 @@ class Renderer:
         fwd = self.world.limits.length_m / 2 - 0.2
         return (e.x_m + fwd * math.cos(e.yaw_rad), e.y_m + fwd * math.sin(e.yaw_rad), e.yaw_rad)
 
-    def camera(self, w: int = 320, h: int = 240) -> np.ndarray:
+    def scene(self) -> SceneState:
+        """What the camera image of this tick depends on, copied (so it can be kept)."""
+        w = self.world
+        x, y, yaw, _, _ = w._poses() if w.n else (np.empty(0),) * 5
+        return SceneState(w.tick, w.time_s, self.camera_pose(), (x.copy(), y.copy(), yaw.copy()))
+
+    def camera(self, w: int = 320, h: int = 240, scene: SceneState | None = None) -> np.ndarray:
+        """The camera image of ``scene`` (default: the world now); a pure function of it."""
+        scene = scene or self.scene()
         f, cx, cy, v0, gx, gy, sky_img, fwd, left, up = self._ray_table(w, h)
-        camx, camy, yaw = self.camera_pose()
+        camx, camy, yaw = scene.camera
         c, s = math.cos(yaw), math.sin(yaw)
         k = 1.0 / TEX_RES_M
         col = gx * np.float32(c * k) - gy * np.float32(s * k) + np.float32((camx - self.x0) * k)
@@ -273,7 +297,7 @@ class Renderer:
         out = np.empty((h, w, 3), dtype=np.uint8)
         out[:v0] = sky_img
         np.take(self.tex_flat, ri, axis=0, out=out[v0:].reshape(-1, 3))
-        self._draw_agents(out, f, cx, cy, camx, camy, yaw, fwd, left, up)
+        self._draw_agents(out, scene.agents, f, cx, cy, camx, camy, yaw, fwd, left, up)
         return out
 
     def _part_table(self):
@@ -293,13 +317,13 @@ class Renderer:
             self._parts = (arr[:, 0].astype(int), arr[:, 1:], np.array(cols).reshape(-1, 3))
         return self._parts
 
-    def _draw_agents(self, img, f, cx, cy, camx, camy, yaw, fwd, left, up) -> None:
+    def _draw_agents(self, img, agents, f, cx, cy, camx, camy, yaw, fwd, left, up) -> None:
         """Agents (class parts) and scenery blocks as shaded 3D boxes, far to near."""
         world = self.world
         c, s = math.cos(yaw), math.sin(yaw)
         blocks = []  # (bx, by, byaw, L, W, H, z0, colour, radius) per source
         if world.n:
-            x, y, ayaw, _, _ = world._poses()
+            x, y, ayaw = agents
             pa, geo, pcol = self._part_table()
             dx, z0, L, W, H = geo.T
             pyaw = ayaw[pa]

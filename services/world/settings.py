@@ -41,13 +41,30 @@ class WorldSettings(ServiceSettings):
     camera_width: int = Field(320, ge=64)
     camera_height: int = Field(240, ge=48)
     jpeg_quality: int = Field(80, ge=10, le=100)
-    camera: bool = Field(
-        True,
-        description="publish the camera frame every tick; off only when no participant ever "
-        "reads one (RDA: no trigger gate, no strategy query), rendering is half the world's tick",
+    camera: Literal["stream", "query", "off"] = Field(
+        "stream",
+        description="stream: render and publish the frame every tick; query: render only the "
+        "frames asked for on the world/camera queryable (from the kept scene of that tick: "
+        "the same bytes), the tick says so; off: no camera (RDA: nobody reads frames). "
+        "true/false mean stream/off",
+    )
+    camera_history_ticks: int = Field(
+        64, ge=1, description="query mode: how many recent ticks' frames can still be asked for"
     )
     route_period_s: float = Field(1.0, gt=0.0, description="re-publish the route every ... sim s")
     episode_id: str = Field("", description="default: <scenario>-s<seed>")
     linger_s: float = Field(0.5, ge=0.0, description="wall time to stay up after the end status")
 
     _csv = field_validator("wait_for", mode="before")(csv_list)
+
+    @field_validator("camera", mode="before")
+    @classmethod
+    def _camera_bool(cls, v: object) -> object:
+        """The old boolean setting (EAMP_WORLD_CAMERA=true/false) keeps its meaning."""
+        if isinstance(v, bool):
+            return "stream" if v else "off"
+        if isinstance(v, str) and v.strip().lower() in ("true", "1", "yes", "on"):
+            return "stream"
+        if isinstance(v, str) and v.strip().lower() in ("false", "0", "no"):
+            return "off"
+        return v

@@ -14,7 +14,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -30,6 +30,9 @@ from services.world.perception import (
 from services.world.road import RoadMap, astar
 from services.world.scenarios import Instance, Scenario, instantiate, load_scenario
 from shared import messages as m
+
+if TYPE_CHECKING:  # the renderer (PIL) is imported on first use
+    from services.world.render import SceneState
 
 DT_S = 0.05
 CLASS_CODES = {c: k for k, c in enumerate(m.ObjectClass)}
@@ -746,16 +749,28 @@ class World:
         """Front pinhole camera image (H, W, 3) uint8."""
         return self._get_renderer().camera(width, height)
 
-    def camera_frame(self, width: int = 320, height: int = 240, quality: int = 80) -> m.CameraFrame:
-        """The camera image as a JPEG CameraFrame message of this tick."""
+    def camera_scene(self) -> SceneState:
+        """This tick's camera inputs, kept to render the frame later (camera queryable)."""
+        return self._get_renderer().scene()
+
+    def camera_frame(
+        self,
+        width: int = 320,
+        height: int = 240,
+        quality: int = 80,
+        scene: SceneState | None = None,
+    ) -> m.CameraFrame:
+        """The camera image as a JPEG CameraFrame message of this tick, or of the tick
+        ``scene`` was taken at (the same bytes as rendering it then)."""
         r = self._get_renderer()
+        scene = scene or r.scene()
         return m.CameraFrame(
-            sim_time_s=self._st.time_s,
-            tick=self._st.tick,
+            sim_time_s=scene.time_s,
+            tick=scene.tick,
             encoding="jpeg",
             width=width,
             height=height,
-            data=r.jpeg(r.camera(width, height), quality),
+            data=r.jpeg(r.camera(width, height, scene), quality),
             fov_deg=r.fov_deg,
             camera_height_m=r.cam_height_m,
         )

@@ -27,10 +27,13 @@ def _complete(res, trace) -> None:
 async def test_every_method_runs_the_closed_loop(make_stack) -> None:
     st = make_stack("rda")
     seen, runs = {}, []
-    for name in ("eamp", "rda", "ocp", "eamp"):  # pcs: tests/experiments/test_run_cli.py
+    # pcs: tests/experiments/test_run_cli.py; the last EAMP run streams the camera (the stack
+    # asks for frames on request otherwise): the same frames, so the same episode
+    for i, name in enumerate(("eamp", "rda", "ocp", "eamp")):
         restarted = st.set_method(get_method(name))
         assert set(restarted) <= {"trigger"}  # only the trigger's settings differ
-        res, trace = await episode(st, "highway-brake", 1, time_limit_s=3.0)
+        env = {"EAMP_WORLD_CAMERA": "stream"} if i == 3 else None
+        res, trace = await episode(st, "highway-brake", 1, time_limit_s=3.0, world_env=env)
         _complete(res, trace)
         assert res.state == "timeout" and res.metrics.watchdog_stops == 0
         assert trace.triggers, "the trigger evaluated"
@@ -38,7 +41,11 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
         assert res.metrics.tlen_m > 1.0  # the robot drove
         runs.append((res, trace))
     assert seen == {"rda": {"none"}, "ocp": {"confidence"}, "eamp": {"pcset"}}
-    # the long-lived services reset per episode: EAMP again gives the same episode
+    # the long-lived services reset per episode, and the camera mode changes nothing: EAMP
+    # again gives the same episode
+    assert {t.camera for t in runs[0][1].ticks.values()} == {"query"}
+    assert {t.camera for t in runs[1][1].ticks.values()} == {"off"}  # RDA: nobody reads one
+    assert {t.camera for t in runs[-1][1].ticks.values()} == {"stream"}
     (a, ta), (b, tb) = runs[0], runs[-1]
     assert deterministic_metrics(a.summary()) == deterministic_metrics(b.summary())
     assert [ta.egos[k] for k in sorted(ta.egos)] == [tb.egos[k] for k in sorted(tb.egos)]

@@ -89,4 +89,6 @@ def samples() -> list[m.Message]:
         ),
         m.LockstepAck(sim_time_s=0.15, service="trigger", tick=3, published=1),
         m.StrategyQuery(sim_time_s=0.15, image=camera(), ego=ego(), description="cut-in"),
+        m.CameraRequest(sim_time_s=0.15, ticks=[1, 2, 3], episode_id="ep"),
+        m.CameraFrames(sim_time_s=0.15, episode_id="ep", frames=[camera(2), camera(3)]),
     ]

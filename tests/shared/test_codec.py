@@ -19,6 +19,12 @@ def test_every_message_type_has_a_sample() -> None:
     assert {type(s) for s in samples()} == set(m.MESSAGE_TYPES)
 
 
+@pytest.mark.parametrize("ticks", [[], [-1], list(range(17))])
+def test_a_camera_request_names_what_is_wrong(ticks: list[int]) -> None:
+    with pytest.raises(ValueError, match="ticks"):
+        m.CameraRequest(sim_time_s=0.0, ticks=ticks)
+
+
 def test_bytes_travel_as_msgpack_bin_not_base64() -> None:
     frame = samples()[0]
     raw = msgpack.unpackb(encode(frame), raw=False)

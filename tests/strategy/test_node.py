@@ -18,6 +18,8 @@ from shared.bus import Bus, QueryError
 from shared.messages import (
     STRATEGIES,
     CameraFrame,
+    CameraFrames,
+    CameraRequest,
     EgoState,
     LockstepAck,
     ObjectList,
@@ -55,15 +57,27 @@ def event(i: int, t: float, filtered: bool, latency_ms: float = 100.0) -> Trigge
     )
 
 
-def play_tick(bus: Bus, tick: int, episode: str, events: list[TriggerEvent], published: int) -> int:
-    """Play world and trigger for one lockstep tick; the trigger's new event count."""
+def play_tick(
+    bus: Bus,
+    tick: int,
+    episode: str,
+    events: list[TriggerEvent],
+    published: int,
+    camera: str = "stream",
+) -> int:
+    """Play world and trigger for one lockstep tick; the trigger's new event count.
+    ``camera="query"``: no frame is published (the test serves them on request)."""
     k = bus.keys
-    bus.publish(k.camera, frame(tick))
+    if camera == "stream":
+        bus.publish(k.camera, frame(tick))
     bus.publish(k.ego, ego(tick))
     bus.publish(k.objects, objects(tick))
     t = tick * DT
     bus.publish(
-        k.tick, WorldTick(sim_time_s=t, tick=tick, dt_s=DT, mode="lockstep", episode_id=episode)
+        k.tick,
+        WorldTick(
+            sim_time_s=t, tick=tick, dt_s=DT, mode="lockstep", episode_id=episode, camera=camera
+        ),
     )
     for ev in events:
         bus.publish(k.trigger, ev)
@@ -154,6 +168,33 @@ async def test_lockstep_rising_edge_gives_exactly_one_decision(bus, service):
     await asyncio.sleep(0.3)
     assert decisions.pending() == 0  # exactly one
     assert service.engine.current == d.strategy
+
+
+async def test_lockstep_camera_query_asks_for_the_edge_tick_frame_only(bus, service):
+    """Frames on request: the edge at tick 4 is answered with tick 4's frame, asked for once,
+    and the decision is the one the streamed frame gives."""
+    k = bus.keys
+    asked: list[list[int]] = []
+
+    async def serve(req: CameraRequest) -> CameraFrames:
+        asked.append(req.ticks)
+        return CameraFrames(sim_time_s=0.0, episode_id=req.episode_id, frames=[frame(4)])
+
+    bus.serve(k.camera_query, CameraRequest, serve)
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    await asyncio.sleep(0.3)
+    got = {}
+    for camera in ("stream", "query"):
+        published = 0
+        for tick in range(6):
+            evs = [event(1, 0.1, True)] if tick == 2 else []
+            published = play_tick(bus, tick, f"ep-{camera}", evs, published, camera=camera)
+            assert (await acks.get(timeout_s=10)).tick == tick
+        got[camera] = await decisions.get(timeout_s=2)
+    assert asked == [[4]] and service.frames_queried == 1
+    same = ("strategy", "confidence", "sim_time_s", "trigger_eval_id")
+    assert [getattr(got["query"], f) for f in same] == [getattr(got["stream"], f) for f in same]
 
 
 async def test_lockstep_waits_for_late_trigger_events(bus, service):

@@ -17,7 +17,15 @@ from services.trigger.node import TriggerNode
 from services.trigger.policies import build_policy
 from services.trigger.settings import TriggerSettings
 from shared.bus import Bus
-from shared.messages import LockstepAck, ObjectClass, TriggerEvent, WorldTick
+from shared.messages import (
+    CameraFrame,
+    CameraFrames,
+    CameraRequest,
+    LockstepAck,
+    ObjectClass,
+    TriggerEvent,
+    WorldTick,
+)
 from tests.support.standins import Reply
 from tests.trigger.helpers import DT_S, ego, jpeg_frame, obj, objects
 
@@ -202,3 +210,108 @@ async def test_service_process_in_lockstep(world: World, zenoh_env) -> None:
     assert proc.returncode == 0
     fired = [round(e.sim_time_s / DT_S) for e in world.got if e.filtered]
     assert fired == [0, 14] and len(world.got) == 3  # evaluations at ticks 0, 7, 14
+
+
+class QueryWorld(World):
+    """The world side in camera mode query: no frame is published, the queryable serves
+    the frames of the ticks asked for (all ticks so far are kept)."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__(bus)
+        self.asked: list[list[int]] = []
+        self.kept: dict[int, CameraFrame] = {}
+        bus.serve(self.keys.camera_query, CameraRequest, self._serve)
+
+    async def _serve(self, req: CameraRequest) -> CameraFrames:
+        self.asked.append(req.ticks)
+        frames = [self.kept[t] for t in sorted(req.ticks) if t in self.kept]
+        return CameraFrames(sim_time_s=0.0, episode_id=req.episode_id, frames=frames)
+
+    async def tick(self, k: int, episode: str = "ep1", frame=True, objs=None, camera="query"):
+        self.kept[k] = jpeg_frame(k, shade=k)
+        self.bus.publish(self.keys.ego, ego(k))
+        self.bus.publish(self.keys.objects, objs if objs is not None else objects(k, obj(1)))
+        self.bus.publish(
+            self.keys.tick,
+            WorldTick(
+                sim_time_s=k * DT_S,
+                tick=k,
+                dt_s=DT_S,
+                mode="lockstep",
+                episode_id=episode,
+                camera=camera,
+            ),
+        )
+        ack = await self.acks.get(10.0)
+        while len(self.got) < ack.published + self._base:
+            self.got.append(await self.events.get(10.0))
+        return ack
+
+
+async def test_camera_query_mode_gives_the_gate_the_streamed_clips(
+    bus: Bus, zenoh_settings, openai_standin
+) -> None:
+    """The same 16 ticks streamed and with frames on request: the gate sees the same
+    images, and only the frames of the evaluated clips are asked for."""
+    seen = {}
+    for mode in ("stream", "query"):
+        openai_standin.reset()
+        openai_standin.push(*[Reply.answer("0")] * 3)
+        world = World(bus) if mode == "stream" else QueryWorld(bus)
+        node, task, stop, nbus = await start_node(
+            zenoh_settings,
+            policy="pcset",
+            backend="openai",
+            openai_base_url=openai_standin.base_url,
+            rate_hz=3.0,
+            lockstep_wait_s=2.0,
+        )
+        try:
+            for k in range(16):
+                await world.tick(k, episode=f"ep-{mode}")
+        finally:
+            await stop_node(task, stop, nbus)
+        seen[mode] = [r.images for r in openai_standin.requests]
+        assert node.stats["missing_inputs"] == 0 and node.stats.get("tick_errors", 0) == 0
+        world.acks.close()
+        world.events.close()
+    assert len(seen["stream"]) == 3 and seen["query"] == seen["stream"]  # evals at 0, 7, 14
+    assert world.asked == [[0], [1, 4, 7], [8, 11, 14]]
+    assert node.stats["frames_queried"] == 7
+
+
+async def test_camera_query_failure_evaluates_on_the_frames_it_has(
+    world: World, zenoh_settings, openai_standin
+) -> None:
+    """No queryable answers: every tick is still acked and the failure counted; with no
+    frame at all the gate has nothing to evaluate, so the next tick asks again."""
+    openai_standin.push(*[Reply.answer("0")] * 3)
+    node, task, stop, nbus = await start_node(
+        zenoh_settings,
+        policy="pcset",
+        backend="openai",
+        openai_base_url=openai_standin.base_url,
+        rate_hz=3.0,
+        lockstep_wait_s=0.3,
+    )
+    try:
+        for k in range(2):
+            world.bus.publish(world.keys.ego, ego(k))
+            world.bus.publish(world.keys.objects, objects(k, obj(1)))
+            world.bus.publish(
+                world.keys.tick,
+                WorldTick(
+                    sim_time_s=k * DT_S,
+                    tick=k,
+                    dt_s=DT_S,
+                    mode="lockstep",
+                    episode_id="ep",
+                    camera="query",
+                ),
+            )
+            ack = await world.acks.get(10.0)
+            assert ack.tick == k
+    finally:
+        await stop_node(task, stop, nbus)
+    assert node.stats["camera_query_errors"] == 2 and node.stats.get("tick_errors", 0) == 0
+    assert openai_standin.requests == []

@@ -11,9 +11,11 @@ import pytest
 
 from services.world.node import WorldNode
 from services.world.settings import WorldSettings
-from shared.bus import Bus
+from shared.bus import Bus, QueryError
 from shared.messages import (
     CameraFrame,
+    CameraFrames,
+    CameraRequest,
     ControlCommand,
     EgoState,
     EpisodeStatus,
@@ -277,42 +279,80 @@ async def test_stop_signal_ends_with_aborted_status(zenoh_settings, bus):
     assert final.state == "aborted" and final.metrics is not None and final.tick == 0
 
 
-async def _short_episode(zenoh_settings, bus, camera: bool) -> tuple[list, list, int]:
-    """10 lockstep ticks of logistics-hard with fixed commands; (egos, objects, frames)."""
+async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
+    """11 lockstep ticks of logistics-hard with fixed commands: what was published, and
+    (camera "query") the replies to ``ask(tick) -> [CameraRequest]`` sent before each
+    command."""
     settings = WorldSettings(
         scenario="logistics-hard",
         seed=3,
         wait_for=[],
-        episode_time_limit_s=0.5,
+        episode_time_limit_s=0.55,  # ticks 0..10, then it ends
         linger_s=0.0,
         camera=camera,
+        camera_history_ticks=8,
         zenoh=zenoh_settings,
     )
     k = bus.keys
     ticks, egos, objs, cams = _sensor_subscriptions(bus)
     await asyncio.sleep(0.3)
+    out: dict = {"egos": [], "objects": [], "modes": set(), "replies": []}
     async with Bus(zenoh_settings, service="world") as wbus:
-        task = asyncio.create_task(WorldNode(settings, wbus).run(asyncio.Event()))
-        got_e, got_o = [], []
+        node = WorldNode(settings, wbus)
+        task = asyncio.create_task(node.run(asyncio.Event()))
         while True:
             try:
                 t = await ticks.get(10.0)
             except TimeoutError:
                 break
-            got_e.append((await egos.get(5.0)).model_dump())
-            got_o.append((await objs.get(5.0)).model_dump())
+            out["modes"].add(t.camera)
+            out["egos"].append((await egos.get(5.0)).model_dump())
+            out["objects"].append((await objs.get(5.0)).model_dump())
+            for req in ask(t) if ask else []:
+                try:
+                    out["replies"].append(
+                        await bus.query(k.camera_query, req, CameraFrames, timeout_s=5.0)
+                    )
+                except QueryError as exc:
+                    out["replies"].append(exc)
             bus.publish(k.command, cmd(t.tick, speed=2.0, steer=0.05))
             if t.tick >= 10:
                 break
         await asyncio.wait_for(task, 10.0)
     await asyncio.sleep(0.2)
+    out["frames"] = []
+    while cams.pending():
+        out["frames"].append(await cams.get(1.0))
     for s in (ticks, egos, objs, cams):
         s.close()
-    return got_e, got_o, cams.received
+    out["served"] = node.counters.frames_served
+    return out
 
 
-async def test_camera_off_publishes_no_frames_and_the_same_simulation(zenoh_settings, bus):
-    on_e, on_o, on_frames = await _short_episode(zenoh_settings, bus, camera=True)
-    off_e, off_o, off_frames = await _short_episode(zenoh_settings, bus, camera=False)
-    assert on_frames == len(on_e) >= 10 and off_frames == 0
-    assert off_e == on_e and off_o == on_o  # rendering never feeds back into the world
+async def test_camera_modes_publish_or_serve_the_same_frames_and_simulation(zenoh_settings, bus):
+    def ask(t: WorldTick) -> list[CameraRequest]:
+        if t.tick == 10:  # history 8: ticks 3..10 are kept; 2 is gone, 11 not reached
+            return [
+                CameraRequest(sim_time_s=t.sim_time_s, ticks=[10, 2, 5, 5, 11, 3]),
+                CameraRequest(sim_time_s=t.sim_time_s, ticks=[4], episode_id="another"),
+            ]
+        return [CameraRequest(sim_time_s=t.sim_time_s, ticks=[t.tick])] if t.tick == 0 else []
+
+    stream = await _short_episode(zenoh_settings, bus, "stream")
+    query = await _short_episode(zenoh_settings, bus, "query", ask)
+    off = await _short_episode(zenoh_settings, bus, "off")
+    assert stream["modes"] == {"stream"} and query["modes"] == {"query"}
+    assert off["modes"] == {"off"}
+    assert len(stream["frames"]) == len(stream["egos"]) >= 11
+    assert query["frames"] == [] and off["frames"] == []  # nothing on the camera topic
+    # rendering never feeds back into the world, whatever the mode
+    assert query["egos"] == stream["egos"] == off["egos"]
+    assert query["objects"] == stream["objects"] == off["objects"]
+    first, kept, other = query["replies"]
+    streamed = {f.tick: f for f in stream["frames"]}
+    assert [f.tick for f in first.frames] == [0] and first.frames[0] == streamed[0]
+    # kept ticks only, once each, oldest first, byte for byte the streamed frames
+    assert [f.tick for f in kept.frames] == [3, 5, 10]
+    assert all(f == streamed[f.tick] for f in kept.frames)
+    assert isinstance(other, QueryError) and "another" in str(other)
+    assert query["served"] == 4
