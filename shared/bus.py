@@ -193,11 +193,17 @@ class Bus:
             await asyncio.to_thread(session.close)
 
     # --- pub/sub ------------------------------------------------------------------------
-    def publish(self, key: str, msg: Message) -> None:
-        """Encode and put; non-blocking (Zenoh queues the write)."""
+    def publish(self, key: str, msg: Message, must_arrive: bool = False) -> None:
+        """Encode and put; non-blocking (Zenoh queues the write). Zenoh drops a sample a
+        congested link cannot take; ``must_arrive`` (rare, vital messages such as an
+        episode's final status) makes every hop wait for room instead. A key keeps the
+        choice of its first publish."""
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key)
+            import zenoh
+
+            cc = zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DEFAULT
+            pub = self.session.declare_publisher(key, congestion_control=cc)
             self._publishers[key] = pub
         pub.put(encode(msg))
 
@@ -227,6 +233,12 @@ class Bus:
         self._subs.append(sub)
         self.declared_at = time.monotonic()
         return sub
+
+    def unsubscribe(self, sub: Subscription[Any]) -> None:
+        """Undeclare ``sub`` now (its iterator ends); ``close`` does this for the rest."""
+        sub.close()
+        with contextlib.suppress(ValueError):
+            self._subs.remove(sub)
 
     # --- request/reply ------------------------------------------------------------------
     def serve(

@@ -252,7 +252,7 @@ class CameraRequest(Message):
     """Request body of the world's ``world/camera`` queryable: the frames of recent ticks."""
 
     SCHEMA: ClassVar[str] = "eamp.CameraRequest"
-    ticks: list[int] = Field(min_length=1, max_length=16)
+    ticks: list[int] = Field(min_length=1, max_length=8)
     episode_id: str = Field(default="", description="empty: the world's current episode")
 
     @field_validator("ticks")

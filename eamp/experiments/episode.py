@@ -113,9 +113,10 @@ class TraceRecorder:
         if not full:  # metrics only: the world's final status carries them
             feeds = feeds[-1:]
         self.full = full
+        self._subs = [bus.subscribe(key, model, "queue", BIG) for key, model, _ in feeds]
         self._tasks = [
-            asyncio.create_task(self._pump(bus.subscribe(key, model, "queue", BIG), sink))
-            for key, model, sink in feeds
+            asyncio.create_task(self._pump(sub, sink))
+            for sub, (_, _, sink) in zip(self._subs, feeds, strict=True)
         ]
 
     async def _pump(self, sub: Any, sink: Callable[[Any], None]) -> None:
@@ -152,9 +153,15 @@ class TraceRecorder:
                 await asyncio.wait_for(self._changed.wait(), 0.1)
 
     async def close(self) -> None:
+        """Stop and undeclare the subscriptions: a long-lived runner (a bench worker) would
+        otherwise keep receiving, decoding and buffering every later episode's messages,
+        and under load the router drops what a congested subscriber cannot take, the
+        final status among them."""
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        for sub in self._subs:
+            self.bus.unsubscribe(sub)
 
 
 async def wait_alive(

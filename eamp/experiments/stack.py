@@ -29,6 +29,17 @@ LONG_LIVED = ("trigger", "strategy", "controller")
 OLD_WORLD_GRACE_S = 15.0  # a finished episode's world that is still up after this is killed
 
 
+def camera_mode(method: Method, asked: str | None = None) -> str:
+    """The world's camera mode for ``method``: frames on request (the gate's clip ticks, the
+    student's tick; the same frames as streaming at a fraction of the rendering), none for
+    a method nobody reads frames for. ``asked`` (the user's EAMP_WORLD_CAMERA) may choose
+    ``stream`` or ``query``; a method that reads frames never runs with the camera off."""
+    a = (asked or "").strip().lower()
+    if method.needs_camera:
+        return a if a in ("stream", "query") else "query"
+    return a if a in ("stream", "query") else "off"
+
+
 class StackError(RuntimeError):
     """A process of the stack could not start or died; the message names it and its log."""
 
@@ -242,9 +253,7 @@ class Stack:
                 "EAMP_WORLD_LINGER_S": "0.3",
             }
         )
-        # frames on request (the gate's clip ticks, the student's tick): the same frames as a
-        # streamed camera at a fraction of the rendering; a user's EAMP_WORLD_CAMERA wins
-        env.setdefault("EAMP_WORLD_CAMERA", "query" if self.method.needs_camera else "off")
+        env["EAMP_WORLD_CAMERA"] = camera_mode(self.method, env.get("EAMP_WORLD_CAMERA"))
         if time_limit_s is not None:
             env["EAMP_WORLD_EPISODE_TIME_LIMIT_S"] = repr(float(time_limit_s))
         env.update(extra_env or {})

@@ -75,8 +75,11 @@ class StrategyNode:
         self.objects: OrderedDict[int, ObjectList] = OrderedDict()
         self.tick_times: OrderedDict[int, float] = OrderedDict()
         self.world_mode: str | None = None
-        self.camera = "stream"  # the newest tick's camera mode
+        self.camera = "stream"  # the newest tick's camera mode and episode
+        self.world_episode = ""
         self.frames_queried = 0
+        self.camera_query_errors = 0
+        self._queried: set[int] = set()  # ticks whose frame was asked for (not streamed)
         self.unfed: list[TriggerEvent] = []  # arrived, not yet given to the tracker
         self.received = 0  # trigger events received this episode
         self.published = 0  # decisions this episode
@@ -135,6 +138,7 @@ class StrategyNode:
         self._keep(self.tick_times, t.tick, t.sim_time_s)
         self.world_mode = t.mode
         self.camera = t.camera
+        self.world_episode = t.episode_id
         self.dt_s = t.dt_s
 
     def _on_event(self, ev: TriggerEvent) -> None:
@@ -162,6 +166,9 @@ class StrategyNode:
         for store in (self.frames, self.egos, self.objects, self.tick_times):
             for t in [t for t in store if t > ack.tick]:
                 del store[t]
+        for t in self._queried:  # asked for in the last episode: never this one's (streamed
+            self.frames.pop(t, None)  # frames of this episode arrive before its ack)
+        self._queried.clear()
         self.published = 0
         self.tracker.reset()
 
@@ -184,22 +191,29 @@ class StrategyNode:
             got = self.objects[max(older)] if older else None
         return got
 
-    async def _fetch_frame(self, tick: int, sim_time_s: float) -> None:
+    async def _fetch_frame(self, tick: int, sim_time_s: float) -> bool:
         """Camera mode query: ask the world for tick ``tick``'s frame (it is answered from
-        the scene the world kept, so it is the frame a streamed camera gives)."""
+        the scene the world kept, so it is the frame a streamed camera gives). False when
+        it could not be had (counted): then nothing is waited for."""
         if self.camera != "query" or tick in self.frames:
-            return
-        req = CameraRequest(sim_time_s=sim_time_s, ticks=[tick], episode_id=self.episode_id or "")
+            return True
+        ep = self.world_episode
+        req = CameraRequest(sim_time_s=sim_time_s, ticks=[tick], episode_id=ep)
         try:
             got = await self.bus.query(
                 self.keys.camera_query, req, CameraFrames, self.settings.wait_timeout_s
             )
-        except QueryError as exc:
+            if got.episode_id != ep or tick not in {f.tick for f in got.frames}:
+                raise QueryError(f"the reply of episode {got.episode_id!r} has no tick {tick}")
+        except Exception as exc:  # QueryError, or the session closing: never fatal
+            self.camera_query_errors += 1
             log.error("camera frame of tick %d not had: %s", tick, exc)
-            return
+            return False
         for f in got.frames:
             self._keep(self.frames, f.tick, f)
+            self._queried.add(f.tick)
             self.frames_queried += 1
+        return True
 
     # --- answering -----------------------------------------------------------------------
     def _inputs_at(self, tick: int | None) -> tuple[CameraFrame, EgoState] | None:
@@ -271,11 +285,11 @@ class StrategyNode:
         await self._wait(lambda: k in self.tick_times, f"WorldTick {k}")
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
-        if due:
-            await self._fetch_frame(k, now_s)
+        if due and await self._fetch_frame(k, now_s):
             await self._wait(
                 lambda: self._tick_inputs(k, now_s) is not None, f"frame/ego/objects of tick {k}"
             )
+        if due:
             got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:
                 if got is None:

@@ -169,6 +169,10 @@ class TriggerNode:
         The world still holds them (it waits for this tick's command), so the clip is the
         one a streamed camera gives. If the query fails the clip is built from the frames
         that are here, as with dropped frames."""
+        if tick.camera == "off" and self.engine.policy.needs_frames:
+            if not self.stats["camera_off_ticks"]:
+                log.warning("the world has no camera (camera=off): the gate sees no frames")
+            self.stats["camera_off_ticks"] += 1
         if tick.camera != "query" or not self._evaluates(tick.sim_time_s):
             return
         clips = self.engine.clips
@@ -188,6 +192,17 @@ class TriggerNode:
             self.stats["camera_query_errors"] += 1
             log.warning("tick %d: camera frames %s not had: %s", tick.tick, want, exc)
             return
+        missing = set(want) - {f.tick for f in got.frames}
+        if got.episode_id != tick.episode_id or missing:
+            self.stats["camera_query_errors"] += 1
+            log.warning(
+                "tick %d: the camera reply (episode %r) lacks ticks %s",
+                tick.tick,
+                got.episode_id,
+                sorted(missing) if missing else want,
+            )
+            if got.episode_id != tick.episode_id:
+                return
         self.stats["frames_queried"] += len(got.frames)
         for frame in got.frames:
             self._put_frame(frame)

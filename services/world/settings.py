@@ -49,7 +49,10 @@ class WorldSettings(ServiceSettings):
         "true/false mean stream/off",
     )
     camera_history_ticks: int = Field(
-        64, ge=1, description="query mode: how many recent ticks' frames can still be asked for"
+        64,
+        ge=16,
+        description="query mode: how many recent ticks' frames can still be asked for (a gate "
+        "clip spans 7)",
     )
     route_period_s: float = Field(1.0, gt=0.0, description="re-publish the route every ... sim s")
     episode_id: str = Field("", description="default: <scenario>-s<seed>")

@@ -33,7 +33,9 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
         restarted = st.set_method(get_method(name))
         assert set(restarted) <= {"trigger"}  # only the trigger's settings differ
         env = {"EAMP_WORLD_CAMERA": "stream"} if i == 3 else None
-        res, trace = await episode(st, "highway-brake", 1, time_limit_s=3.0, world_env=env)
+        # EAMP on the easy level's jaywalker: the gate fires and the student answers
+        where = ("logistics-easy", 2, 8.0) if name == "eamp" else ("highway-brake", 1, 3.0)
+        res, trace = await episode(st, where[0], where[1], time_limit_s=where[2], world_env=env)
         _complete(res, trace)
         assert res.state == "timeout" and res.metrics.watchdog_stops == 0
         assert trace.triggers, "the trigger evaluated"
@@ -49,7 +51,15 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
     (a, ta), (b, tb) = runs[0], runs[-1]
     assert deterministic_metrics(a.summary()) == deterministic_metrics(b.summary())
     assert [ta.egos[k] for k in sorted(ta.egos)] == [tb.egos[k] for k in sorted(tb.egos)]
-    assert [e.raw for e in ta.triggers] == [e.raw for e in tb.triggers]
+    # the gate's answers (with its probability in the description) and the decisions: the
+    # frames it and the student saw were the same
+    assert any(e.raw for e in ta.triggers) and ta.decisions, "nothing to compare"
+    assert [(e.raw, e.description) for e in ta.triggers] == [
+        (e.raw, e.description) for e in tb.triggers
+    ]
+    assert [(d.strategy, d.confidence) for d in ta.decisions] == [
+        (d.strategy, d.confidence) for d in tb.decisions
+    ]
 
 
 async def test_killing_the_strategy_keeps_the_last_strategy_and_the_episode_ends(

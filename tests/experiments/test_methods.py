@@ -45,3 +45,15 @@ def test_a_missing_model_is_named_with_how_to_fix_it(tmp_path) -> None:
     with pytest.raises(MissingModelError, match=r"no-student\.pt") as exc:
         check_models(get_method("ocp"), env)
     assert "no-gate.pt" not in str(exc.value)
+
+
+def test_the_camera_is_on_request_and_never_off_for_a_method_that_reads_frames() -> None:
+    from eamp.experiments.stack import camera_mode
+
+    for name in ("pcs", "ocp", "eamp"):
+        m = get_method(name)
+        assert camera_mode(m) == "query"
+        assert camera_mode(m, "stream") == "stream" and camera_mode(m, " Query ") == "query"
+        assert camera_mode(m, "off") == camera_mode(m, "false") == "query"
+    rda = get_method("rda")
+    assert camera_mode(rda) == "off" and camera_mode(rda, "stream") == "stream"

@@ -140,3 +140,33 @@ async def test_callback_subscription_gets_every_message_in_order_on_the_loop(zen
         assert all(on_loop) and len(on_loop) == 8
         assert sub.received == 8 and sub.pending() == 0 and sub.last.tick == 7
         assert sub_bus.drops.counts[key] == 1
+
+
+async def test_unsubscribe_stops_delivery_and_ends_the_iterator(zenoh_settings):
+    async with Bus(zenoh_settings, "a") as a, Bus(zenoh_settings, "b") as b:
+        gone = a.subscribe(a.keys.ego, m.EgoState, "queue")
+        kept = a.subscribe(a.keys.ego, m.EgoState, "queue")
+        await asyncio.sleep(0.3)
+        b.publish(b.keys.ego, ego(1))
+        assert (await gone.get(5.0)).tick == 1 and (await kept.get(5.0)).tick == 1
+        a.unsubscribe(gone)
+        assert gone not in a._subs and kept in a._subs
+        b.publish(b.keys.ego, ego(2))
+        assert (await kept.get(5.0)).tick == 2
+        await asyncio.sleep(0.2)
+        assert gone.received == 1 and gone.pending() == 0
+        with pytest.raises(StopAsyncIteration):
+            await gone.__anext__()
+
+
+async def test_a_closed_recorder_leaves_no_subscription_behind(zenoh_settings):
+    """A bench worker records one episode after another on one bus."""
+    from eamp.experiments.episode import TraceRecorder
+
+    async with Bus(zenoh_settings, "runner") as bus:
+        before = list(bus._subs)
+        for full in (True, False):
+            rec = TraceRecorder(bus, "ep", full=full)
+            assert len(bus._subs) == len(before) + (8 if full else 1)
+            await rec.close()
+            assert bus._subs == before

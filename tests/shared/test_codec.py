@@ -19,7 +19,7 @@ def test_every_message_type_has_a_sample() -> None:
     assert {type(s) for s in samples()} == set(m.MESSAGE_TYPES)
 
 
-@pytest.mark.parametrize("ticks", [[], [-1], list(range(17))])
+@pytest.mark.parametrize("ticks", [[], [-1], list(range(9))])
 def test_a_camera_request_names_what_is_wrong(ticks: list[int]) -> None:
     with pytest.raises(ValueError, match="ticks"):
         m.CameraRequest(sim_time_s=0.0, ticks=ticks)

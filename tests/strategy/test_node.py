@@ -197,6 +197,24 @@ async def test_lockstep_camera_query_asks_for_the_edge_tick_frame_only(bus, serv
     assert [getattr(got["query"], f) for f in same] == [getattr(got["stream"], f) for f in same]
 
 
+async def test_lockstep_camera_query_without_a_world_skips_the_edge_and_acks(bus, service):
+    """Nobody serves frames: the edge is not answered (no frame at all), counted, and every
+    tick is still acked without waiting for a frame that cannot come."""
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    await asyncio.sleep(0.3)
+    published = 0
+    for tick in range(6):
+        evs = [event(1, 0.1, True)] if tick == 2 else []
+        published = play_tick(bus, tick, "ep-nocam", evs, published, camera="query")
+        ack = await acks.get(timeout_s=10)
+        assert ack.tick == tick and ack.published == 0
+    await asyncio.sleep(0.3)
+    assert decisions.pending() == 0
+    assert service.camera_query_errors == 1 and service.skipped == 1
+
+
 async def test_lockstep_waits_for_late_trigger_events(bus, service):
     """The ack counts 1 event that arrives after it: the node waits for it before acking."""
     k = bus.keys

@@ -280,17 +280,17 @@ async def test_stop_signal_ends_with_aborted_status(zenoh_settings, bus):
 
 
 async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
-    """11 lockstep ticks of logistics-hard with fixed commands: what was published, and
+    """21 lockstep ticks of logistics-hard with fixed commands: what was published, and
     (camera "query") the replies to ``ask(tick) -> [CameraRequest]`` sent before each
     command."""
     settings = WorldSettings(
         scenario="logistics-hard",
         seed=3,
         wait_for=[],
-        episode_time_limit_s=0.55,  # ticks 0..10, then it ends
+        episode_time_limit_s=1.05,  # ticks 0..20, then it ends
         linger_s=0.0,
         camera=camera,
-        camera_history_ticks=8,
+        camera_history_ticks=16,
         zenoh=zenoh_settings,
     )
     k = bus.keys
@@ -316,7 +316,7 @@ async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
                 except QueryError as exc:
                     out["replies"].append(exc)
             bus.publish(k.command, cmd(t.tick, speed=2.0, steer=0.05))
-            if t.tick >= 10:
+            if t.tick >= 20:
                 break
         await asyncio.wait_for(task, 10.0)
     await asyncio.sleep(0.2)
@@ -331,9 +331,9 @@ async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
 
 async def test_camera_modes_publish_or_serve_the_same_frames_and_simulation(zenoh_settings, bus):
     def ask(t: WorldTick) -> list[CameraRequest]:
-        if t.tick == 10:  # history 8: ticks 3..10 are kept; 2 is gone, 11 not reached
+        if t.tick == 20:  # history 16: ticks 5..20 are kept; 2, 3 are gone, 21 not reached
             return [
-                CameraRequest(sim_time_s=t.sim_time_s, ticks=[10, 2, 5, 5, 11, 3]),
+                CameraRequest(sim_time_s=t.sim_time_s, ticks=[20, 2, 5, 5, 21, 3, 12]),
                 CameraRequest(sim_time_s=t.sim_time_s, ticks=[4], episode_id="another"),
             ]
         return [CameraRequest(sim_time_s=t.sim_time_s, ticks=[t.tick])] if t.tick == 0 else []
@@ -343,7 +343,7 @@ async def test_camera_modes_publish_or_serve_the_same_frames_and_simulation(zeno
     off = await _short_episode(zenoh_settings, bus, "off")
     assert stream["modes"] == {"stream"} and query["modes"] == {"query"}
     assert off["modes"] == {"off"}
-    assert len(stream["frames"]) == len(stream["egos"]) >= 11
+    assert len(stream["frames"]) == len(stream["egos"]) == 21
     assert query["frames"] == [] and off["frames"] == []  # nothing on the camera topic
     # rendering never feeds back into the world, whatever the mode
     assert query["egos"] == stream["egos"] == off["egos"]
@@ -352,7 +352,7 @@ async def test_camera_modes_publish_or_serve_the_same_frames_and_simulation(zeno
     streamed = {f.tick: f for f in stream["frames"]}
     assert [f.tick for f in first.frames] == [0] and first.frames[0] == streamed[0]
     # kept ticks only, once each, oldest first, byte for byte the streamed frames
-    assert [f.tick for f in kept.frames] == [3, 5, 10]
+    assert [f.tick for f in kept.frames] == [5, 12, 20]
     assert all(f == streamed[f.tick] for f in kept.frames)
     assert isinstance(other, QueryError) and "another" in str(other)
     assert query["served"] == 4
