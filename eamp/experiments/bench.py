@@ -95,8 +95,48 @@ def trace_path(out: Path, task: Task) -> Path:
     return out / "traces" / f"{task.key}.jsonl"
 
 
-def load_result(out: Path, task: Task, latency_profile: str) -> dict[str, Any] | None:
-    """The stored result of ``task`` if it is complete and was run the same way."""
+@dataclass(frozen=True)
+class Provenance:
+    """What a stored result must have been produced with to be resumed: the model files
+    the method loads and the ``EAMP_*`` settings (bus addressing and log levels aside)."""
+
+    models: dict[str, str | None]
+    settings: dict[str, str]
+
+    @classmethod
+    def now(cls) -> Provenance:
+        return cls(model_fingerprint(), user_settings())
+
+    def differs(self, rec: dict[str, Any], method: str) -> str | None:
+        """Why ``rec`` was produced otherwise, or None."""
+        from eamp.experiments.methods import get_method
+
+        m = get_method(method)
+        used = [n for n, yes in (("gate", m.needs_gate), ("student", m.needs_student)) if yes]
+        stored = rec.get("models") or {}
+        for name in used:
+            if stored.get(name) != self.models.get(name):
+                return f"{name} {stored.get(name)} (now {self.models.get(name)})"
+        old, new = _relevant(rec.get("settings") or {}), _relevant(self.settings)
+        if old != new:
+            keys = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+            return ", ".join(f"{k}={old.get(k)!r} (now {new.get(k)!r})" for k in keys)
+        return None
+
+
+def _relevant(settings: Mapping[str, str]) -> dict[str, str]:
+    return {
+        k: v
+        for k, v in settings.items()
+        if not k.startswith("EAMP_ZENOH__") and not k.endswith("LOG_LEVEL")
+    }
+
+
+def load_result(
+    out: Path, task: Task, latency_profile: str, same_as: Provenance | None = None
+) -> dict[str, Any] | None:
+    """The stored result of ``task`` if it is complete and was run the same way (with
+    ``same_as``: also with the same models and settings)."""
     p = result_path(out, task)
     try:
         rec = json.loads(p.read_text())
@@ -112,11 +152,27 @@ def load_result(out: Path, task: Task, latency_profile: str) -> dict[str, Any] |
         and rec.get("time_limit_s") == task.time_limit_s
         and (not task.trace or trace_path(out, task).is_file())
     )
+    if ok and same_as is not None and same_as.differs(rec, task.method):
+        return None
     return rec if ok else None
 
 
-def pending(tasks: Iterable[Task], out: Path, latency_profile: str) -> list[Task]:
-    return [t for t in tasks if load_result(out, t, latency_profile) is None]
+def pending(
+    tasks: Iterable[Task], out: Path, latency_profile: str, same_as: Provenance | None = None
+) -> list[Task]:
+    return [t for t in tasks if load_result(out, t, latency_profile, same_as) is None]
+
+
+def stale(tasks: Iterable[Task], out: Path, latency_profile: str, same_as: Provenance) -> dict:
+    """Stored results that would resume but for their models or settings: task key ->
+    why (they are run again and overwritten)."""
+    out_ = {}
+    for t in tasks:
+        rec = load_result(out, t, latency_profile)
+        why = same_as.differs(rec, t.method) if rec is not None else None
+        if why:
+            out_[t.key] = why
+    return out_
 
 
 def code_version() -> str:
@@ -502,12 +558,22 @@ def run_experiment(
     from eamp.experiments import plots
     from eamp.experiments.trace import load_trace
 
-    todo = pending(tasks, out, latency_profile)
+    # a stored result resumes only if it was produced with this run's models and settings;
+    # the others are run again (a report alone takes every stored result)
+    same_as = Provenance.now() if run else None
+    redo = stale(tasks, out, latency_profile, same_as) if same_as else {}
+    if redo:
+        k, why = next(iter(redo.items()))
+        sys.stderr.write(
+            f"{len(redo)} stored result(s) in {out} were produced with other models or "
+            f"settings and are run again (e.g. {k}: {why}); give an ablation its own --out\n"
+        )
+    todo = pending(tasks, out, latency_profile, same_as)
     stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
     if run:
         stats = run_tasks(todo, out, workers, latency_profile, show_progress, title=exp)
     out.mkdir(parents=True, exist_ok=True)
-    records = [r for t in tasks if (r := load_result(out, t, latency_profile)) is not None]
+    records = [r for t in tasks if (r := load_result(out, t, latency_profile, same_as)) is not None]
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
     md = markdown_table(rows, by_level=by_level)
@@ -536,6 +602,7 @@ def run_experiment(
         "episodes_planned": len(tasks),
         "episodes_run_now": stats["ran"],
         "episodes_resumed": len(tasks) - len(todo),
+        "episodes_stale": len(redo),
         "episodes_missing": len(tasks) - len(records),
         "errors": stats["errors"],
         "wall_s": round(stats.get("wall_s", 0.0), 1),

@@ -108,3 +108,33 @@ def test_the_runner_resumes_from_the_results_already_written(
     assert json.loads((tmp_path / "rows.json").read_text()) == second["rows"]
     assert (tmp_path / "table.md").read_text().count("| Easy | RDA |") == 1
     assert (tmp_path / "traj-easy.png").is_file()
+    # other settings: the stored results are run again, not mixed in
+    monkeypatch.setenv("EAMP_STRATEGY_REQUERY_S", "1.5")
+    third = run(1)
+    assert third["episodes_stale"] == 1 and third["episodes_run_now"] == 1
+    assert (
+        json.loads(result_path(tmp_path, t0).read_text())["settings"]["EAMP_STRATEGY_REQUERY_S"]
+        == "1.5"
+    )
+
+
+def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
+    from eamp.experiments.bench import Provenance
+
+    now = Provenance(
+        {"gate": "g1", "student": "s1"},
+        {
+            "EAMP_STRATEGY_REQUERY_S": "0",
+            "EAMP_ZENOH__CONNECT": "a",
+            "EAMP_WORLD_LOG_LEVEL": "info",
+        },
+    )
+    same = {"models": {"gate": "g1", "student": "s1"}, "settings": {"EAMP_STRATEGY_REQUERY_S": "0"}}
+    assert now.differs(same, "eamp") is None  # bus address and log level do not matter
+    other_student = {**same, "models": {"gate": "g1", "student": "s0"}}
+    assert "student s0 (now s1)" in now.differs(other_student, "pcs")
+    assert now.differs(other_student, "rda") is None  # RDA loads no model
+    other_gate = {**same, "models": {"gate": "g0", "student": "s1"}}
+    assert now.differs(other_gate, "ocp") is None and "gate" in now.differs(other_gate, "eamp")
+    ablation = {**same, "settings": {}}
+    assert now.differs(ablation, "rda") == "EAMP_STRATEGY_REQUERY_S=None (now '0')"
