@@ -133,6 +133,7 @@ class Subscription(Generic[M]):
                 self._zsub.undeclare()
             except Exception:  # session already closed
                 pass
+            self._zsub = None
         if self._waiter is not None and not self._waiter.done():
             self._waiter.set_result(None)
 
@@ -193,17 +194,12 @@ class Bus:
             await asyncio.to_thread(session.close)
 
     # --- pub/sub ------------------------------------------------------------------------
-    def publish(self, key: str, msg: Message, must_arrive: bool = False) -> None:
-        """Encode and put; non-blocking (Zenoh queues the write). Zenoh drops a sample a
-        congested link cannot take; ``must_arrive`` (rare, vital messages such as an
-        episode's final status) makes every hop wait for room instead. A key keeps the
-        choice of its first publish."""
+    def publish(self, key: str, msg: Message) -> None:
+        """Encode and put; non-blocking (Zenoh queues the write, and drops a sample a
+        congested link cannot take: a reader must keep up)."""
         pub = self._publishers.get(key)
         if pub is None:
-            import zenoh
-
-            cc = zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DEFAULT
-            pub = self.session.declare_publisher(key, congestion_control=cc)
+            pub = self.session.declare_publisher(key)
             self._publishers[key] = pub
         pub.put(encode(msg))
 

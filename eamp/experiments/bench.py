@@ -124,11 +124,31 @@ class Provenance:
         return None
 
 
+# settings that cannot change a result: bus addressing, logging, threads and caches; model
+# paths (their file hashes are compared instead, per method); what the stack sets itself
+_NEUTRAL_SUFFIXES = ("LOG_LEVEL", "TORCH_THREADS", "THREADS", "JIT_CACHE_DIR")
+_NEUTRAL_KEYS = {
+    "EAMP_TRIGGER_CHECKPOINT",
+    "EAMP_STRATEGY_CHECKPOINT_PATH",
+    "EAMP_TRIGGER_POLICY",
+    "EAMP_WORLD_SCENARIO",
+    "EAMP_WORLD_SEED",
+    "EAMP_WORLD_MODE",
+    "EAMP_WORLD_EPISODE_ID",
+    "EAMP_WORLD_WAIT_FOR",
+    "EAMP_WORLD_LINGER_S",
+    "EAMP_WORLD_EPISODE_TIME_LIMIT_S",
+    "EAMP_WORLD_CAMERA",  # frames are the same in every mode
+}
+
+
 def _relevant(settings: Mapping[str, str]) -> dict[str, str]:
     return {
         k: v
         for k, v in settings.items()
-        if not k.startswith("EAMP_ZENOH__") and not k.endswith("LOG_LEVEL")
+        if not k.startswith("EAMP_ZENOH__")
+        and not k.endswith(_NEUTRAL_SUFFIXES)
+        and k not in _NEUTRAL_KEYS
     }
 
 
@@ -559,14 +579,16 @@ def run_experiment(
     from eamp.experiments.trace import load_trace
 
     # a stored result resumes only if it was produced with this run's models and settings;
-    # the others are run again (a report alone takes every stored result)
-    same_as = Provenance.now() if run else None
-    redo = stale(tasks, out, latency_profile, same_as) if same_as else {}
+    # the others are run again (a report alone takes every stored result, and says so)
+    now = Provenance.now()
+    same_as = now if run else None
+    redo = stale(tasks, out, latency_profile, now)
     if redo:
         k, why = next(iter(redo.items()))
+        what = "are run again" if run else "are in this report anyway (--report-only)"
         sys.stderr.write(
             f"{len(redo)} stored result(s) in {out} were produced with other models or "
-            f"settings and are run again (e.g. {k}: {why}); give an ablation its own --out\n"
+            f"settings and {what} (e.g. {k}: {why}); give an ablation its own --out\n"
         )
     todo = pending(tasks, out, latency_profile, same_as)
     stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
@@ -636,7 +658,8 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
     c.print(t)
     c.print(
         f"{report['episodes_run_now']} episodes run now, {report['episodes_resumed']} resumed, "
-        f"{report['episodes_missing']} missing, {len(report['errors'])} errors; "
+        f"{report['episodes_stale']} stale, {report['episodes_missing']} missing, "
+        f"{len(report['errors'])} errors; "
         f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
         f"{report['ms_per_tick']} ms per tick"
     )

@@ -232,8 +232,8 @@ async def run_episode(
             if time.monotonic() - t0 > wall_timeout_s:
                 raise StackError(f"episode {episode_id} did not end within {wall_timeout_s:.0f} s")
         await rec.settle(final.tick - 1)
-        # the world lingers (EAMP_WORLD_LINGER_S) and exits on its own; it publishes nothing
-        # after its final status, so the next episode need not wait for it (Stack reaps it)
+        # the world lingers (EAMP_WORLD_LINGER_S), repeating only its final status, and exits
+        # on its own, so the next episode need not wait for it (Stack reaps it)
     finally:
         await rec.close()
     wall = time.monotonic() - t0

@@ -35,9 +35,11 @@ def camera_mode(method: Method, asked: str | None = None) -> str:
     a method nobody reads frames for. ``asked`` (the user's EAMP_WORLD_CAMERA) may choose
     ``stream`` or ``query``; a method that reads frames never runs with the camera off."""
     a = (asked or "").strip().lower()
-    if method.needs_camera:
-        return a if a in ("stream", "query") else "query"
-    return a if a in ("stream", "query") else "off"
+    a = {"true": "stream", "1": "stream", "yes": "stream", "on": "stream"}.get(a, a)
+    a = {"false": "off", "0": "off", "no": "off"}.get(a, a)
+    if a == "off" or not a:
+        return "query" if method.needs_camera else "off"
+    return a  # stream, query, or a typo the world refuses naming EAMP_WORLD_CAMERA
 
 
 class StackError(RuntimeError):

@@ -191,13 +191,13 @@ class StrategyNode:
             got = self.objects[max(older)] if older else None
         return got
 
-    async def _fetch_frame(self, tick: int, sim_time_s: float) -> bool:
+    async def _fetch_frame(self, tick: int, sim_time_s: float, episode: str | None = None) -> bool:
         """Camera mode query: ask the world for tick ``tick``'s frame (it is answered from
         the scene the world kept, so it is the frame a streamed camera gives). False when
         it could not be had (counted): then nothing is waited for."""
         if self.camera != "query" or tick in self.frames:
             return True
-        ep = self.world_episode
+        ep = self.world_episode if episode is None else episode
         req = CameraRequest(sim_time_s=sim_time_s, ticks=[tick], episode_id=ep)
         try:
             got = await self.bus.query(
@@ -285,7 +285,7 @@ class StrategyNode:
         await self._wait(lambda: k in self.tick_times, f"WorldTick {k}")
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
-        if due and await self._fetch_frame(k, now_s):
+        if due and await self._fetch_frame(k, now_s, ack.episode_id):
             await self._wait(
                 lambda: self._tick_inputs(k, now_s) is not None, f"frame/ego/objects of tick {k}"
             )

@@ -200,7 +200,7 @@ class WorldNode:
             status = self._status().model_copy(
                 update={"state": "aborted", "reason": "start timeout: services not alive"}
             )
-            bus.publish(k.episode, status, must_arrive=True)
+            bus.publish(k.episode, status)
             self.final = status
             return status
         log_event(
@@ -211,7 +211,7 @@ class WorldNode:
             scenario=self.world.scenario.name,
             seed=self.world.seed,
         )
-        bus.publish(k.episode, self._status(), must_arrive=True)
+        bus.publish(k.episode, self._status())
         if self.settings.mode == "lockstep":
             await self._lockstep(stop, cmds, trig, dec)
         else:
@@ -223,7 +223,7 @@ class WorldNode:
             status = status.model_copy(
                 update={"state": "aborted", "reason": "stopped: " + status.reason}
             )
-        bus.publish(k.episode, status, must_arrive=True)
+        bus.publish(k.episode, status)
         self.final = status
         log_event(
             log,
@@ -247,7 +247,7 @@ class WorldNode:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), min(REPEAT_FINAL_S, left))
             if not stop.is_set() and loop.time() < end:
-                self.bus.publish(self.keys.episode, status, must_arrive=True)
+                self.bus.publish(self.keys.episode, status)
 
     async def _lockstep(self, stop, cmds, trig, dec) -> None:
         w = self.world

@@ -138,3 +138,15 @@ def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
     assert now.differs(other_gate, "ocp") is None and "gate" in now.differs(other_gate, "eamp")
     ablation = {**same, "settings": {}}
     assert now.differs(ablation, "rda") == "EAMP_STRATEGY_REQUERY_S=None (now '0')"
+    # a model path is compared by its file's hash (above), knobs the stack sets are its own
+    neutral = {
+        **same,
+        "settings": {
+            "EAMP_STRATEGY_REQUERY_S": "0",
+            "EAMP_TRIGGER_CHECKPOINT": "/elsewhere/gate.pt",
+            "EAMP_STRATEGY_TORCH_THREADS": "4",
+            "EAMP_WORLD_CAMERA": "stream",
+            "EAMP_TRIGGER_POLICY": "none",
+        },
+    }
+    assert now.differs(neutral, "rda") is None

@@ -55,5 +55,7 @@ def test_the_camera_is_on_request_and_never_off_for_a_method_that_reads_frames()
         assert camera_mode(m) == "query"
         assert camera_mode(m, "stream") == "stream" and camera_mode(m, " Query ") == "query"
         assert camera_mode(m, "off") == camera_mode(m, "false") == "query"
+        assert camera_mode(m, "true") == "stream" and camera_mode(m, "streem") == "streem"
     rda = get_method("rda")
     assert camera_mode(rda) == "off" and camera_mode(rda, "stream") == "stream"
+    assert camera_mode(rda, "true") == "stream" and camera_mode(rda, "false") == "off"

@@ -150,7 +150,7 @@ async def test_unsubscribe_stops_delivery_and_ends_the_iterator(zenoh_settings):
         b.publish(b.keys.ego, ego(1))
         assert (await gone.get(5.0)).tick == 1 and (await kept.get(5.0)).tick == 1
         a.unsubscribe(gone)
-        assert gone not in a._subs and kept in a._subs
+        assert gone not in a._subs and kept in a._subs and gone._zsub is None
         b.publish(b.keys.ego, ego(2))
         assert (await kept.get(5.0)).tick == 2
         await asyncio.sleep(0.2)
@@ -160,13 +160,20 @@ async def test_unsubscribe_stops_delivery_and_ends_the_iterator(zenoh_settings):
 
 
 async def test_a_closed_recorder_leaves_no_subscription_behind(zenoh_settings):
-    """A bench worker records one episode after another on one bus."""
+    """A bench worker records one episode after another on one bus: once an episode's
+    recorder is closed, the router routes that episode's topics to nobody."""
     from eamp.experiments.episode import TraceRecorder
 
-    async with Bus(zenoh_settings, "runner") as bus:
+    async with Bus(zenoh_settings, "runner") as bus, Bus(zenoh_settings, "world") as world:
+        pub = world.session.declare_publisher(world.keys.tick)
         before = list(bus._subs)
         for full in (True, False):
             rec = TraceRecorder(bus, "ep", full=full)
             assert len(bus._subs) == len(before) + (8 if full else 1)
+            await asyncio.sleep(0.3)
+            assert pub.matching_status.matching == full  # the full trace reads ticks
             await rec.close()
             assert bus._subs == before
+            await asyncio.sleep(0.3)
+            assert not pub.matching_status.matching
+        pub.undeclare()
