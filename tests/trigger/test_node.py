@@ -216,11 +216,12 @@ class QueryWorld(World):
     """The world side in camera mode query: no frame is published, the queryable serves
     the frames of the ticks asked for (all ticks so far are kept)."""
 
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: Bus, serve: bool = True) -> None:
         super().__init__(bus)
         self.asked: list[list[int]] = []
         self.kept: dict[int, CameraFrame] = {}
-        bus.serve(self.keys.camera_query, CameraRequest, self._serve)
+        if serve:  # (else: a world whose camera queryable never answers)
+            bus.serve(self.keys.camera_query, CameraRequest, self._serve)
 
     async def _serve(self, req: CameraRequest) -> CameraFrames:
         self.asked.append(req.ticks)
@@ -248,6 +249,18 @@ class QueryWorld(World):
         return ack
 
 
+async def start_gate(zenoh_settings, standin, wait_s: float):
+    """A PC-SET trigger at 3 Hz whose gate is the OpenAI stand-in (it records the images)."""
+    return await start_node(
+        zenoh_settings,
+        policy="pcset",
+        backend="openai",
+        openai_base_url=standin.base_url,
+        rate_hz=3.0,
+        lockstep_wait_s=wait_s,
+    )
+
+
 async def test_camera_query_mode_gives_the_gate_the_streamed_clips(
     bus: Bus, zenoh_settings, openai_standin
 ) -> None:
@@ -258,14 +271,7 @@ async def test_camera_query_mode_gives_the_gate_the_streamed_clips(
         openai_standin.reset()
         openai_standin.push(*[Reply.answer("0")] * 3)
         world = World(bus) if mode == "stream" else QueryWorld(bus)
-        node, task, stop, nbus = await start_node(
-            zenoh_settings,
-            policy="pcset",
-            backend="openai",
-            openai_base_url=openai_standin.base_url,
-            rate_hz=3.0,
-            lockstep_wait_s=2.0,
-        )
+        node, task, stop, nbus = await start_gate(zenoh_settings, openai_standin, 2.0)
         try:
             for k in range(16):
                 await world.tick(k, episode=f"ep-{mode}")
@@ -281,36 +287,16 @@ async def test_camera_query_mode_gives_the_gate_the_streamed_clips(
 
 
 async def test_camera_query_failure_evaluates_on_the_frames_it_has(
-    world: World, zenoh_settings, openai_standin
+    bus: Bus, zenoh_settings, openai_standin
 ) -> None:
     """No queryable answers: every tick is still acked and the failure counted; with no
     frame at all the gate has nothing to evaluate, so the next tick asks again."""
     openai_standin.push(*[Reply.answer("0")] * 3)
-    node, task, stop, nbus = await start_node(
-        zenoh_settings,
-        policy="pcset",
-        backend="openai",
-        openai_base_url=openai_standin.base_url,
-        rate_hz=3.0,
-        lockstep_wait_s=0.3,
-    )
+    world = QueryWorld(bus, serve=False)
+    node, task, stop, nbus = await start_gate(zenoh_settings, openai_standin, 0.3)
     try:
         for k in range(2):
-            world.bus.publish(world.keys.ego, ego(k))
-            world.bus.publish(world.keys.objects, objects(k, obj(1)))
-            world.bus.publish(
-                world.keys.tick,
-                WorldTick(
-                    sim_time_s=k * DT_S,
-                    tick=k,
-                    dt_s=DT_S,
-                    mode="lockstep",
-                    episode_id="ep",
-                    camera="query",
-                ),
-            )
-            ack = await world.acks.get(10.0)
-            assert ack.tick == k
+            assert (await world.tick(k, episode="ep")).tick == k
     finally:
         await stop_node(task, stop, nbus)
     assert node.stats["camera_query_errors"] == 2 and node.stats.get("tick_errors", 0) == 0
