@@ -156,7 +156,7 @@ def load_result(
     out: Path, task: Task, latency_profile: str, same_as: Provenance | None = None
 ) -> dict[str, Any] | None:
     """The stored result of ``task`` if it is complete and was run the same way (with
-    ``same_as``: also with the same models and settings)."""
+    ``same_as``: also with the same models and settings: resumable)."""
     p = result_path(out, task)
     try:
         rec = json.loads(p.read_text())
@@ -177,22 +177,8 @@ def load_result(
     return rec if ok else None
 
 
-def pending(
-    tasks: Iterable[Task], out: Path, latency_profile: str, same_as: Provenance | None = None
-) -> list[Task]:
-    return [t for t in tasks if load_result(out, t, latency_profile, same_as) is None]
-
-
-def stale(tasks: Iterable[Task], out: Path, latency_profile: str, same_as: Provenance) -> dict:
-    """Stored results that would resume but for their models or settings: task key ->
-    why (they are run again and overwritten)."""
-    out_ = {}
-    for t in tasks:
-        rec = load_result(out, t, latency_profile)
-        why = same_as.differs(rec, t.method) if rec is not None else None
-        if why:
-            out_[t.key] = why
-    return out_
+def pending(tasks: Iterable[Task], out: Path, latency_profile: str) -> list[Task]:
+    return [t for t in tasks if load_result(out, t, latency_profile) is None]
 
 
 def code_version() -> str:
@@ -582,7 +568,12 @@ def run_experiment(
     # the others are run again (a report alone takes every stored result, and says so)
     now = Provenance.now()
     same_as = now if run else None
-    redo = stale(tasks, out, latency_profile, now)
+    stored = {t: load_result(out, t, latency_profile) for t in tasks}
+    redo = {  # stale: task key -> why
+        t.key: why
+        for t, rec in stored.items()
+        if rec is not None and (why := now.differs(rec, t.method))
+    }
     if redo:
         k, why = next(iter(redo.items()))
         what = "are run again" if run else "are in this report anyway (--report-only)"
@@ -590,7 +581,7 @@ def run_experiment(
             f"{len(redo)} stored result(s) in {out} were produced with other models or "
             f"settings and {what} (e.g. {k}: {why}); give an ablation its own --out\n"
         )
-    todo = pending(tasks, out, latency_profile, same_as)
+    todo = [t for t, rec in stored.items() if rec is None or (run and t.key in redo)]
     stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
     if run:
         stats = run_tasks(todo, out, workers, latency_profile, show_progress, title=exp)

@@ -34,9 +34,9 @@ def camera_mode(method: Method, asked: str | None = None) -> str:
     student's tick; the same frames as streaming at a fraction of the rendering), none for
     a method nobody reads frames for. ``asked`` (the user's EAMP_WORLD_CAMERA) may choose
     ``stream`` or ``query``; a method that reads frames never runs with the camera off."""
-    a = (asked or "").strip().lower()
-    a = {"true": "stream", "1": "stream", "yes": "stream", "on": "stream"}.get(a, a)
-    a = {"false": "off", "0": "off", "no": "off"}.get(a, a)
+    from services.world.settings import camera_alias
+
+    a = str(camera_alias((asked or "").strip().lower()))
     if a == "off" or not a:
         return "query" if method.needs_camera else "off"
     return a  # stream, query, or a typo the world refuses naming EAMP_WORLD_CAMERA

@@ -9,6 +9,19 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 
 from shared.settings import ServiceSettings, csv_list
 
+_CAMERA_ALIASES = {"true": "stream", "1": "stream", "yes": "stream", "on": "stream"}
+_CAMERA_ALIASES |= {"false": "off", "0": "off", "no": "off"}
+
+
+def camera_alias(v: object) -> object:
+    """The old boolean camera setting (EAMP_WORLD_CAMERA=true/false) keeps its meaning:
+    stream/off; anything else is returned as it is."""
+    if isinstance(v, bool):
+        return "stream" if v else "off"
+    if isinstance(v, str):
+        return _CAMERA_ALIASES.get(v.strip().lower(), v)
+    return v
+
 
 class WorldSettings(ServiceSettings):
     """Which scenario and seed, lockstep or realtime, whom to wait for, how long to wait."""
@@ -60,14 +73,4 @@ class WorldSettings(ServiceSettings):
 
     _csv = field_validator("wait_for", mode="before")(csv_list)
 
-    @field_validator("camera", mode="before")
-    @classmethod
-    def _camera_bool(cls, v: object) -> object:
-        """The old boolean setting (EAMP_WORLD_CAMERA=true/false) keeps its meaning."""
-        if isinstance(v, bool):
-            return "stream" if v else "off"
-        if isinstance(v, str) and v.strip().lower() in ("true", "1", "yes", "on"):
-            return "stream"
-        if isinstance(v, str) and v.strip().lower() in ("false", "0", "no"):
-            return "off"
-        return v
+    _camera = field_validator("camera", mode="before")(camera_alias)
