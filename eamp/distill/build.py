@@ -31,6 +31,7 @@ so an interrupted build resumes (``--resume``) from the seeds already processed.
 from __future__ import annotations
 
 import gzip
+import hashlib
 import json
 import os
 import pickle
@@ -41,8 +42,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from eamp.distill.onpolicy import OnPolicyConfig
 from eamp.distill.verify import VerifyConfig
 
 MANIFEST = "manifest.jsonl"
@@ -72,6 +74,28 @@ class BuildConfig(BaseModel):
         "teacher: s* only if feasible (strict Algorithm 2)",
     )
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
+    keyframes: Literal["scripted", "onpolicy"] = Field(
+        default="scripted",
+        description="scripted: the scripted driver, at the trigger's first firing; onpolicy: "
+        "EAMP's loop driven by a student, at one of its later questions (DAgger)",
+    )
+    student: str | None = Field(default=None, description="onpolicy: the student checkpoint")
+    student_sha256_16: str | None = Field(default=None, description="onpolicy: its digest")
+    onpolicy: OnPolicyConfig = Field(default_factory=OnPolicyConfig)
+
+    @model_validator(mode="after")
+    def _student_for_onpolicy(self) -> BuildConfig:
+        if self.keyframes == "onpolicy" and not self.student:
+            raise ValueError("keyframes=onpolicy needs a student checkpoint (student)")
+        return self
+
+
+def file_digest(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -95,6 +119,12 @@ def _init_worker(config_json: str, teacher_kwargs: dict[str, Any] | None = None)
     mpc.time_budget_ms = None  # verification must not depend on the machine's load
     _W["mpc"] = mpc
     _W["teacher"] = make_teacher(cfg.teacher, **(teacher_kwargs or {}))
+    if cfg.keyframes == "onpolicy":
+        from eamp.distill.onpolicy import StudentPolicy, make_trigger
+
+        assert cfg.student is not None
+        _W["student"] = StudentPolicy(cfg.student)
+        _W["trigger"] = make_trigger(cfg.onpolicy)
 
 
 def _sample_id(job: Job) -> str:
@@ -104,6 +134,7 @@ def _sample_id(job: Job) -> str:
 def process(job: Job, out_dir: str) -> dict[str, Any]:
     """One seed: keyframe, proposal, verification; writes its files, returns its record."""
     from eamp.distill.keyframes import extract_keyframe
+    from eamp.distill.onpolicy import extract_onpolicy_keyframe
     from eamp.distill.verify import best_feasible, regrets, rollout, verified_label
     from shared.messages import STRATEGIES
 
@@ -111,7 +142,12 @@ def process(job: Job, out_dir: str) -> dict[str, Any]:
     t0 = time.perf_counter()
     base = {"split": job.split, "seed": job.seed, "scenario": cfg.scenario}
     try:
-        kf = extract_keyframe(job.seed, cfg.scenario)
+        if cfg.keyframes == "onpolicy":
+            kf = extract_onpolicy_keyframe(
+                job.seed, cfg.scenario, _W["student"], _W["trigger"], _W["mpc"], cfg.onpolicy
+            )
+        else:
+            kf = extract_keyframe(job.seed, cfg.scenario)
     except Exception as exc:  # a broken episode must not stop the build
         return {**base, "status": "rejected", "reason": "error", "detail": repr(exc)[:300]}
     if kf is None:
@@ -140,6 +176,8 @@ def process(job: Job, out_dir: str) -> dict[str, Any]:
         "teacher_strategy": s_star,
         "teacher_rule": prop.rule,
         "teacher_latency_ms": round(prop.latency_ms, 4),
+        "keyframes": cfg.keyframes,
+        "query_index": kf.query_index,
         "verification": results[s_star].to_json(),
     }
     if relabel:
@@ -239,6 +277,16 @@ def build_dataset(
     """Build (or resume) the dataset in ``out``; returns the card."""
     out = Path(out)
     cfg_path = out / BUILD_CONFIG
+    if cfg.keyframes == "onpolicy":
+        assert cfg.student is not None
+        if not Path(cfg.student).is_file():
+            raise ValueError(f"{cfg.student}: no student checkpoint")
+        actual = file_digest(cfg.student)
+        if cfg.student_sha256_16 not in (None, actual):
+            raise ValueError(
+                f"{cfg.student}: sha256 {actual}, the configuration says {cfg.student_sha256_16}"
+            )
+        cfg = cfg.model_copy(update={"student_sha256_16": actual})
     if out.exists() and any(out.iterdir()):
         if not resume:
             raise FileExistsError(
@@ -248,9 +296,8 @@ def build_dataset(
             raw = json.loads(cfg_path.read_text(encoding="utf-8"))
             raw.setdefault("train_label", "teacher")  # builds before the option were strict
             old = BuildConfig.model_validate(raw)
-            if old.model_dump(exclude={"n_train", "n_heldout"}) != cfg.model_dump(
-                exclude={"n_train", "n_heldout"}
-            ):
+            same = {"n_train", "n_heldout", "student"}  # the student counts by its digest
+            if old.model_dump(exclude=same) != cfg.model_dump(exclude=same):
                 raise ValueError(
                     f"{cfg_path}: the existing build used different settings; use a new --out"
                 )
@@ -335,6 +382,11 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         "teacher": cfg.teacher,
         "verification": cfg.verify.model_dump(),
         "all_strategies": cfg.all_strategies,
+        "keyframes": cfg.keyframes,
+        "student": None
+        if cfg.keyframes == "scripted"
+        else {"path": cfg.student, "sha256_16": cfg.student_sha256_16},
+        "onpolicy": None if cfg.keyframes == "scripted" else cfg.onpolicy.model_dump(),
         "label_rule": {
             "train": "teacher s* kept only if its closed-loop rollout is feasible (Algorithm 2)"
             if cfg.train_label == "teacher"
@@ -392,6 +444,13 @@ def card_markdown(card: dict[str, Any]) -> str:
         f"{v['min_ttc_s']} s, clearance >= {v['min_clearance_m']} m, no stagnation "
         f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)",
         f"- all strategies rolled out: {card['all_strategies']}",
+        f"- keyframes: {card.get('keyframes', 'scripted')}"
+        + (
+            f" (DAgger: EAMP's loop driven by student {card['student']['sha256_16']}, "
+            f"keyframe = one of its questions 1..{card['onpolicy']['max_query']})"
+            if card.get("student")
+            else " (scripted driver, the trigger's first firing)"
+        ),
         f"- train label: {card['label_rule']['train']}",
         f"- held-out label: {card['label_rule']['heldout']}",
         "",

@@ -35,8 +35,21 @@ def dataset_build(
     n_train: int = typer.Option(2000, "--n-train", min=0, help="train samples"),
     n_heldout: int = typer.Option(200, "--n-heldout", min=0, help="held-out samples"),
     horizon_s: float = typer.Option(8.0, "--horizon-s", min=0.5, help="verification horizon"),
-    train_seed0: int = typer.Option(0, "--train-seed0", min=0),
-    heldout_seed0: int = typer.Option(1_000_000, "--heldout-seed0", min=0),
+    train_seed0: int | None = typer.Option(
+        None, "--train-seed0", min=0, help="first train seed (scripted 0, onpolicy 2000000)"
+    ),
+    heldout_seed0: int | None = typer.Option(
+        None, "--heldout-seed0", min=0, help="first held-out seed (scripted 1e6, onpolicy 3e6)"
+    ),
+    keyframes: str = typer.Option(
+        "scripted",
+        "--keyframes",
+        help="scripted: the scripted driver at the trigger's first firing; onpolicy: EAMP's "
+        "loop driven by --student, at one of its later questions (DAgger)",
+    ),
+    student: Path | None = typer.Option(
+        None, "--student", help="onpolicy: student checkpoint (default: the shipped one)"
+    ),
 ) -> None:
     """Build the physically verified distillation dataset (Algorithm 2)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -54,6 +67,21 @@ def dataset_build(
     if train_label not in ("verified", "teacher"):
         err.print(f"[red]--train-label must be verified or teacher, not {train_label!r}")
         raise typer.Exit(2)
+    if keyframes not in ("scripted", "onpolicy"):
+        err.print(f"[red]--keyframes must be scripted or onpolicy, not {keyframes!r}")
+        raise typer.Exit(2)
+    onpolicy = keyframes == "onpolicy"
+    if train_seed0 is None:
+        train_seed0 = 2_000_000 if onpolicy else 0
+    if heldout_seed0 is None:
+        heldout_seed0 = 3_000_000 if onpolicy else 1_000_000
+    if onpolicy:
+        from services.strategy.config import DEFAULT_CHECKPOINT
+
+        student = student or DEFAULT_CHECKPOINT
+    elif student is not None:
+        err.print("[red]--student is only used with --keyframes onpolicy")
+        raise typer.Exit(2)
     if heldout_seed0 < train_seed0 + 40 * max(n_train, 1) and heldout_seed0 >= train_seed0:
         err.print("[red]--heldout-seed0 must leave room for the train seeds (disjoint ranges)")
         raise typer.Exit(2)
@@ -66,6 +94,8 @@ def dataset_build(
         all_strategies=all_strategies,
         train_label=train_label,
         verify=VerifyConfig(horizon_s=horizon_s),
+        keyframes=keyframes,
+        student=None if student is None else str(student),
     )
     with Progress(
         TextColumn("{task.description}"),
@@ -95,9 +125,60 @@ def dataset_build(
     sys.stdout.write(json.dumps(card["splits"], sort_keys=True) + "\n")
 
 
+def dataset_outcomes(
+    data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),
+    split: str = typer.Option("train", "--split", help="train, heldout or all"),
+    workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
+) -> None:
+    """Roll out every strategy for samples that lack the outcome table (resumable); the
+    `near-best` training label needs it."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from eamp.distill.dataset import DatasetError, load_records
+    from eamp.distill.outcomes import fill_outcomes
+
+    err = Console(stderr=True)
+    if split not in ("train", "heldout", "all"):
+        err.print(f"[red]--split must be train, heldout or all, not {split!r}")
+        raise typer.Exit(2)
+    try:
+        load_records(data)
+        with Progress(BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
+            task = bar.add_task("outcomes", total=None)
+
+            def on_batch(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
+
+            res = fill_outcomes(
+                data, split=None if split == "all" else split, workers=workers, on_batch=on_batch
+            )
+    except (DatasetError, ValueError) as exc:
+        err.print(f"[red]{exc}")
+        raise typer.Exit(2) from None
+    sys.stdout.write(json.dumps(res) + "\n")
+
+
 def train_student(
     kind: str = typer.Option(..., "--kind", help="compact (torch, from scratch) or lora (PEFT)"),
     data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),
+    extra_data: list[Path] = typer.Option(
+        [],
+        "--extra-data",
+        help="compact: more datasets whose train splits are added (repeatable), e.g. "
+        "on-policy keyframes (`eamp dataset build --keyframes onpolicy`)",
+    ),
+    label: str = typer.Option(
+        "verified",
+        "--label",
+        help="compact: training label. verified: the stored label (what held-out SAcc is "
+        "scored against); near-best: s* only if within --margin-m of the best feasible "
+        "strategy, else the best (needs `eamp dataset outcomes`)",
+    ),
+    margin_m: float = typer.Option(
+        3.0, "--margin-m", min=0.0, help="near-best: allowed regret of s* in metres of progress"
+    ),
     out: Path | None = typer.Option(
         None,
         "--out",
@@ -145,9 +226,24 @@ def train_student(
     try:
         if kind == "compact":
             card = _train_compact_cli(
-                data, out, seed, members, epochs, patience, lr, threads, kind_dropout, err
+                data,
+                out,
+                err,
+                epochs=epochs or 200,
+                patience=patience,
+                lr=lr or 3e-3,
+                seed=seed,
+                members=members,
+                threads=threads,
+                kind_dropout=kind_dropout,
+                extra_data=extra_data,
+                label_rule=label,
+                margin_m=margin_m,
             )
         elif kind == "lora":
+            if extra_data or label != "verified":
+                err.print("[red]--extra-data and --label are for --kind compact")
+                raise typer.Exit(2)
             if model_path is None:
                 err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")
                 raise typer.Exit(2)
@@ -181,16 +277,15 @@ def train_student(
     )
 
 
-def _train_compact_cli(
-    data, out, seed, members, epochs, patience, lr, threads, kind_dropout, err
-) -> dict:
+def _train_compact_cli(data: Path, out: Path | None, err, **opts) -> dict:
+    """``train_compact`` with a progress bar; ``opts`` are its keyword arguments."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from eamp.distill.train import train_compact
     from services.strategy.config import DEFAULT_CHECKPOINT
 
     out = out or DEFAULT_CHECKPOINT
-    max_epochs = epochs or 200
+    members = opts["members"]
     with Progress(
         TextColumn("compact student {task.fields[member]}"),
         BarColumn(),
@@ -199,7 +294,7 @@ def _train_compact_cli(
         TimeElapsedColumn(),
         console=err,
     ) as bar:
-        task = bar.add_task("train", total=max_epochs, info="", member=f"1/{members}")
+        task = bar.add_task("train", total=opts["epochs"], info="", member=f"1/{members}")
 
         def progress(member: int, stats) -> None:
             info = f"train {stats.train_loss:.4f}"
@@ -208,18 +303,7 @@ def _train_compact_cli(
             bar.update(task, completed=stats.epoch + 1, info=info, member=f"{member + 1}/{members}")
             err.log(f"member {member + 1}/{members} epoch {stats.epoch}: {info}")
 
-        card = train_compact(
-            data,
-            out,
-            epochs=max_epochs,
-            patience=patience,
-            lr=lr or 3e-3,
-            seed=seed,
-            members=members,
-            threads=threads,
-            kind_dropout=kind_dropout,
-            progress=progress,
-        )
+        card = train_compact(data, out, progress=progress, **opts)
     err.print(
         f"checkpoint {out} ({out.stat().st_size / 1e6:.2f} MB, {members} member(s)): best "
         f"epochs {[m['best_epoch'] for m in card['members']]}, val loss "

@@ -47,6 +47,39 @@ def train_val_split(
     return [r for r in recs if r["id"] not in ids], val
 
 
+LABEL_RULES = ("verified", "near-best")
+
+
+def relabel(
+    root: str | Path, records: list[dict[str, Any]], rule: str, margin_m: float = 3.0
+) -> list[dict[str, Any]]:
+    """The records with their training label under ``rule``.
+
+    ``verified``: the stored label (the held-out rule). ``near-best``: the teacher's s* only
+    if feasible and within ``margin_m`` metres of the best feasible score, else the best
+    feasible strategy (:func:`eamp.distill.verify.near_best_label`); needs the outcome table.
+    """
+    from eamp.distill.verify import RolloutResult, near_best_label
+
+    if rule not in LABEL_RULES:
+        raise DatasetError(f"unknown label rule {rule!r}; known: {', '.join(LABEL_RULES)}")
+    if rule == "verified":
+        return records
+    out = []
+    for r in records:
+        if "outcomes" not in r:
+            raise DatasetError(
+                f"{Path(root) / MANIFEST}: sample {r['id']} has no outcome table; the near-best "
+                f"label needs one (`eamp dataset outcomes --data {root}`)"
+            )
+        table = {k: RolloutResult(**v) for k, v in r["outcomes"].items()}
+        label, source = near_best_label(r["teacher_strategy"], table, margin_m)
+        if label is None:  # cannot happen for a stored sample: its label was feasible
+            raise DatasetError(f"{Path(root) / MANIFEST}: sample {r['id']}: nothing feasible")
+        out.append({**r, "label": label, "label_source": source})
+    return out
+
+
 def open_image(root: Path, rel: str):
     from PIL import Image
 

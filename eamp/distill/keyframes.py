@@ -63,6 +63,7 @@ class Keyframe:
     clip_jpeg: list[bytes]  # oldest first, the last one is the front image
     snapshot: Any
     world: Any  # the live world (restored for rollouts); not stored
+    query_index: int | None = None  # on-policy keyframes: which of the loop's queries
 
 
 def difficulty_of(scene: Scene) -> tuple[str, float | None]:
@@ -79,8 +80,9 @@ def difficulty_of(scene: Scene) -> tuple[str, float | None]:
     return grade, round(t_c, 3)
 
 
-def _jpeg(world: Any) -> bytes:
-    return world.camera_frame(IMAGE_W, IMAGE_H, JPEG_QUALITY).data
+def jpeg_frame(world: Any, scene: Any = None) -> bytes:
+    """The dataset's camera frame of this tick (or of a kept ``scene``)."""
+    return world.camera_frame(IMAGE_W, IMAGE_H, JPEG_QUALITY, scene=scene).data
 
 
 def extract_keyframe(seed: int, scenario: str = SCENARIO) -> Keyframe | None:
@@ -111,7 +113,7 @@ def extract_keyframe(seed: int, scenario: str = SCENARIO) -> Keyframe | None:
                 target_tick - span <= world.tick
                 and (target_tick - world.tick) % CLIP_STRIDE_TICKS == 0
             ):
-                frames[world.tick] = _jpeg(world)
+                frames[world.tick] = jpeg_frame(world)
             if world.tick == target_tick:
                 break
         ego = world.ego_state()
@@ -120,6 +122,21 @@ def extract_keyframe(seed: int, scenario: str = SCENARIO) -> Keyframe | None:
     if target_tick is None or world.tick != target_tick or world.done:
         return None
     clip = [frames[t] for t in sorted(frames)]
+    return keyframe_here(world, scenario, seed, clip)
+
+
+def keyframe_here(
+    world: Any,
+    scenario: str,
+    seed: int,
+    clip: list[bytes],
+    query_index: int | None = None,
+    description: str | None = None,
+) -> Keyframe:
+    """The keyframe of ``world``'s current tick; ``clip`` ends with this tick's frame (a
+    short clip is padded with its oldest frame). ``description``: the trigger's, if one
+    asked (default: the ground-truth anomaly kind's)."""
+    clip = list(clip)
     while len(clip) < CLIP_LEN:
         clip.insert(0, clip[0])
     scene = read_scene(world)
@@ -135,7 +152,7 @@ def extract_keyframe(seed: int, scenario: str = SCENARIO) -> Keyframe | None:
         event=event,
         difficulty=grade,
         time_to_conflict_s=t_c,
-        description=DESCRIPTIONS.get(event, ""),
+        description=DESCRIPTIONS.get(event, "") if description is None else description,
         ego=world.ego_state(),
         objects=world.perceive(),
         scene=scene,
@@ -143,4 +160,5 @@ def extract_keyframe(seed: int, scenario: str = SCENARIO) -> Keyframe | None:
         clip_jpeg=clip,
         snapshot=world.snapshot(),
         world=world,
+        query_index=query_index,
     )

@@ -17,13 +17,16 @@ import hashlib
 import json
 import time
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from eamp.distill.build import MANIFEST, file_digest
 from eamp.distill.dataset import (
     DatasetError,
     load_card,
     load_records,
+    relabel,
     student_samples,
     train_val_split,
     vl_samples,
@@ -33,11 +36,7 @@ SHIPPED_NAME = "compact_student"
 
 
 def _manifest_digest(root: Path) -> str:
-    h = hashlib.sha256()
-    with open(root / "manifest.jsonl", "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+    return file_digest(Path(root) / MANIFEST)
 
 
 def train_compact(
@@ -54,9 +53,16 @@ def train_compact(
     kind_dropout: float = 0.0,
     progress: Any = None,
     config_overrides: dict[str, Any] | None = None,
+    extra_data: Sequence[Path] = (),
+    label_rule: str = "verified",
+    margin_m: float = 3.0,
 ) -> dict[str, Any]:
-    """Train the compact student on ``data``'s train split; save checkpoint + card to ``out``.
+    """Train the compact student on ``data``'s train split (plus the train splits of
+    ``extra_data``, e.g. on-policy keyframes); save checkpoint + card to ``out``.
 
+    Validation is every 10th train sample by seed of each dataset. ``label_rule``:
+    ``verified`` (the stored label, which held-out SAcc is measured against) or
+    ``near-best`` (:func:`eamp.distill.dataset.relabel`, needs outcome tables).
     ``progress(member, stats)`` is called after every epoch of every member."""
     import torch
 
@@ -70,15 +76,26 @@ def train_compact(
 
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
-    records = load_records(data, "train")
-    if len(records) < 2:
-        raise DatasetError(f"{data}: needs at least 2 train samples, has {len(records)}")
-    tr, va = train_val_split(records)
-    if not va:
-        tr, va = records, []
+    roots = [Path(data), *map(Path, extra_data)]
+    if len(set(roots)) != len(roots):
+        raise DatasetError(f"a dataset is given twice: {', '.join(map(str, roots))}")
+    tr, va, train_s, val_s_list = [], [], [], []
+    relabelled = 0
     t0 = time.perf_counter()
-    train_s = student_samples(data, tr)
-    val_s = student_samples(data, va) if va else None
+    for root in roots:
+        stored = load_records(root, "train")
+        records = relabel(root, stored, label_rule, margin_m)
+        relabelled += sum(a["label"] != b["label"] for a, b in zip(stored, records, strict=True))
+        if len(records) < 2:
+            raise DatasetError(f"{root}: needs at least 2 train samples, has {len(records)}")
+        r_tr, r_va = train_val_split(records)
+        if not r_va:
+            r_tr, r_va = records, []
+        tr += r_tr
+        va += r_va
+        train_s += student_samples(root, r_tr)
+        val_s_list += student_samples(root, r_va)
+    val_s = val_s_list or None
     config = StudentConfig(**(config_overrides or {}))
     results = []
     for m in range(members):
@@ -123,15 +140,31 @@ def train_compact(
                 ],
             }
         )
+    digest = _manifest_digest(data)
+    if extra_data:
+        combined = "+".join(_manifest_digest(r) for r in roots)
+        digest = hashlib.sha256(combined.encode()).hexdigest()[:16]
     card = {
-        "name": f"{SHIPPED_NAME}:{_manifest_digest(data)}",
+        "name": f"{SHIPPED_NAME}:{digest}",
         "kind": "compact",
         "dataset": str(data),
         "dataset_manifest_sha256_16": _manifest_digest(data),
         "dataset_card": load_card(data).get("splits", {}).get("train", {}),
+        "extra_datasets": [
+            {
+                "dataset": str(r),
+                "manifest_sha256_16": _manifest_digest(r),
+                "keyframes": load_card(r).get("keyframes", "scripted"),
+                "dataset_card": load_card(r).get("splits", {}).get("train", {}),
+            }
+            for r in roots[1:]
+        ],
         "n_train": len(tr),
         "n_val": len(va),
         "train_labels": dict(sorted(Counter(r["label"] for r in tr).items())),
+        "label_rule": label_rule,
+        "margin_m": margin_m if label_rule == "near-best" else None,
+        "relabelled": relabelled,
         "config": config.model_dump(mode="json"),
         "params": n_params,
         "members": member_cards,
@@ -153,9 +186,11 @@ def train_compact(
         },
         "torch": torch.__version__,
         "seconds": round(seconds, 1),
-        "command": f"eamp train student --kind compact --data {data} --out {out} --seed {seed} "
-        f"--members {members} --epochs {epochs} --patience {patience} "
-        f"--kind-dropout {kind_dropout}",
+        "command": f"eamp train student --kind compact --data {data} "
+        + "".join(f"--extra-data {r} " for r in roots[1:])
+        + (f"--label near-best --margin-m {margin_m} " if label_rule == "near-best" else "")
+        + f"--out {out} --seed {seed} --members {members} --epochs {epochs} "
+        f"--patience {patience} --kind-dropout {kind_dropout}",
     }
     save_checkpoint(out, model, meta=card)
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")

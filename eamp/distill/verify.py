@@ -175,3 +175,24 @@ def verified_label(teacher: str, results: dict[str, RolloutResult]) -> tuple[str
         return teacher, "teacher"
     best = best_feasible(results)
     return best, "best_feasible" if best is not None else "none"
+
+
+def near_best_label(
+    teacher: str, results: dict[str, RolloutResult], margin_m: float
+) -> tuple[str | None, str]:
+    """A stricter training label: the teacher's s* only if it is feasible *and* within
+    ``margin_m`` of the best feasible score, else the best feasible strategy.
+
+    Algorithm 2 keeps any feasible s*; over an 8 s horizon that includes crawling behind a
+    slow platoon when overtaking was feasible and 15 m ahead. Needs the full outcome table.
+    """
+    missing = [s.value for s in STRATEGIES if s.value not in results]
+    if missing:
+        raise ValueError(f"near-best label needs every strategy rolled out; missing {missing}")
+    best = best_feasible(results)
+    if best is None:
+        return None, "none"
+    r = results[teacher]
+    if r.feasible and results[best].score - r.score <= margin_m:
+        return teacher, "teacher"
+    return best, "best_feasible"

@@ -98,3 +98,22 @@ def test_existing_output_needs_resume_and_same_settings(tmp_path):
     (out / "build_config.json").write_text(json.dumps(legacy))
     with pytest.raises(ValueError, match="different settings"):
         build_dataset(out, cfg, workers=1, resume=True)
+
+
+def test_outcomes_filled_later_equal_the_builds_own(tmp_path):
+    from eamp.distill.outcomes import fill_outcomes
+
+    base = dict(n_train=1, n_heldout=0, train_seed0=93, verify=VerifyConfig(horizon_s=4.0))
+    later, full = tmp_path / "later", tmp_path / "full"
+    build_dataset(later, BuildConfig(**base), workers=1)
+    build_dataset(full, BuildConfig(**base, all_strategies=True), workers=1)
+    (rec,) = load_records(later)
+    assert "outcomes" not in rec  # s* verified: nothing else was rolled out
+    assert fill_outcomes(later, workers=1) == {"filled": 1, "already": 0, "records": 1}
+    (filled,) = load_records(later)
+    (stored,) = load_records(full)
+    assert filled["outcomes"] == stored["outcomes"]
+    for key in ("best_feasible", "regret"):
+        assert filled[key] == stored[key]
+    assert filled["outcomes"][filled["teacher_strategy"]] == rec["verification"]
+    assert fill_outcomes(later, workers=1)["filled"] == 0  # resumable: nothing left to do

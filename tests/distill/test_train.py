@@ -96,3 +96,57 @@ def test_lora_without_model_path_is_refused(synthetic_dataset):
     )
     assert res.exit_code == 2
     assert "--model-path" in res.output
+
+
+def test_extra_datasets_add_their_train_splits(synthetic_dataset, tmp_path):
+    from tests.distill.conftest import _write_dataset
+
+    extra = _write_dataset(tmp_path / "onpolicy", 20, 4, seed=1)
+    base = train_compact(synthetic_dataset, tmp_path / "a.pt", epochs=1, seed=0, threads=1)
+    both = train_compact(
+        synthetic_dataset, tmp_path / "b.pt", epochs=1, seed=0, threads=1, extra_data=[extra]
+    )
+    assert both["n_train"] + both["n_val"] == base["n_train"] + base["n_val"] + 20
+    assert both["n_val"] == base["n_val"] + 2  # every 10th of each dataset
+    assert both["name"] != base["name"]  # the checkpoint names both datasets' digest
+    assert [d["dataset"] for d in both["extra_datasets"]] == [str(extra)]
+    assert f"--extra-data {extra}" in both["command"]
+    with pytest.raises(DatasetError, match="twice"):
+        train_compact(synthetic_dataset, tmp_path / "c.pt", extra_data=[synthetic_dataset])
+
+
+def test_near_best_labels_replace_a_feasible_but_distant_teacher(synthetic_dataset, tmp_path):
+    from eamp.distill.dataset import load_records, relabel
+
+    recs = load_records(synthetic_dataset, "train")
+    with pytest.raises(DatasetError, match="eamp dataset outcomes"):
+        relabel(synthetic_dataset, recs, "near-best")
+    with pytest.raises(DatasetError, match="unknown label rule"):
+        relabel(synthetic_dataset, recs, "best")
+    assert relabel(synthetic_dataset, recs, "verified") is recs
+
+    def outcome(strategy: str, feasible: bool, score: float) -> dict:
+        return {
+            "strategy": strategy,
+            "feasible": feasible,
+            "reason": "ok" if feasible else "collision",
+            "progress_m": score,
+            "min_ttc_s": None,
+            "min_clearance_m": None,
+            "score": score,
+            "final_speed_mps": 1.0,
+            "solver_failures": 0,
+            "detail": "",
+        }
+
+    scores = {"cruise": 10.0, "follow": 6.0, "yield": 4.0, "nudge": 9.0, "overtake": 11.0}
+    for r in recs:
+        r["outcomes"] = {s: outcome(s, True, v) for s, v in scores.items()}
+        r["outcomes"]["stop"] = outcome("stop", True, 0.0)
+    out = relabel(synthetic_dataset, recs, "near-best", margin_m=3.0)
+    for before, after in zip(recs, out, strict=True):
+        if scores.get(before["teacher_strategy"], 0.0) >= 8.0:
+            assert after["label"] == before["teacher_strategy"]
+        else:
+            assert (after["label"], after["label_source"]) == ("overtake", "best_feasible")
+    assert any(a["label"] != b["label"] for a, b in zip(recs, out, strict=True))

@@ -42,3 +42,27 @@ def test_verified_label_keeps_a_feasible_teacher_and_replaces_an_infeasible_one(
     assert verified_label("stop", table()) == ("stop", "teacher")
     assert verified_label("cruise", table()) == ("overtake", "best_feasible")
     assert verified_label("cruise", {"cruise": res("cruise", False, 3.0)}) == (None, "none")
+
+
+def full_table() -> dict[str, RolloutResult]:
+    t = table()
+    t["yield"] = res("yield", True, 18.5)
+    t["nudge"] = res("nudge", False, 25.0)
+    return t
+
+
+def test_near_best_keeps_s_star_only_within_the_margin_of_the_best():
+    import pytest
+
+    from eamp.distill.verify import near_best_label
+
+    t = full_table()
+    assert near_best_label("overtake", t, 3.0) == ("overtake", "teacher")
+    assert near_best_label("yield", t, 3.0) == ("yield", "teacher")  # 1.5 m behind the best
+    assert near_best_label("follow", t, 3.0) == ("overtake", "best_feasible")  # 8 m behind
+    assert near_best_label("follow", t, 8.0) == ("follow", "teacher")
+    assert near_best_label("cruise", t, 100.0) == ("overtake", "best_feasible")  # infeasible
+    none = {k: res(k, False, 1.0) for k in t}
+    assert near_best_label("stop", none, 3.0) == (None, "none")
+    with pytest.raises(ValueError, match="every strategy"):
+        near_best_label("stop", table(), 3.0)  # two strategies were not rolled out

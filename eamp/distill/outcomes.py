@@ -1,0 +1,115 @@
+"""``eamp dataset outcomes``: roll out every strategy for samples of a built dataset that lack
+the outcome table, from their stored snapshots (what ``--all-strategies`` does at build time).
+
+The table gives each sample's best feasible strategy and each strategy's regret, which the
+``near-best`` training label needs (:func:`eamp.distill.verify.near_best_label`). Rollouts use
+the build's own verification settings (``build_config.json``), so a table filled in later
+equals the one the build would have stored. The manifest is rewritten atomically after every
+batch, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import pickle
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from eamp.distill.build import BUILD_CONFIG, MANIFEST, BuildConfig, read_jsonl
+
+_W: dict[str, Any] = {}
+
+
+def _init(verify_json: str) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from eamp.distill.verify import VerifyConfig
+    from services.controller.smpc import SemanticMPC
+
+    mpc = SemanticMPC()
+    mpc.time_budget_ms = None  # as at build time: results must not depend on the load
+    _W["mpc"] = mpc
+    _W["verify"] = VerifyConfig.model_validate_json(verify_json)
+
+
+def outcome_table(root: str, record: dict[str, Any]) -> dict[str, Any]:
+    """The outcome fields of one record: every strategy rolled out from its snapshot."""
+    from eamp.distill.verify import RolloutResult, best_feasible, regrets, rollout
+    from services.world import World
+    from shared.messages import STRATEGIES
+
+    with gzip.open(Path(root) / record["snapshot"], "rb") as fh:
+        snapshot = pickle.load(fh)
+    world = World.from_scenario(record["scenario"], record["seed"])
+    known = {record["teacher_strategy"]: RolloutResult(**record["verification"])}
+    results = {
+        s.value: known.get(s.value) or rollout(world, snapshot, _W["mpc"], s, _W["verify"])
+        for s in STRATEGIES
+    }
+    return {
+        "outcomes": {k: r.to_json() for k, r in results.items()},
+        "best_feasible": best_feasible(results),
+        "regret": regrets(results),
+    }
+
+
+def _job(args: tuple[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
+    root, record = args
+    return record["id"], outcome_table(root, record)
+
+
+def fill_outcomes(
+    root: Path,
+    *,
+    split: str | None = "train",
+    workers: int = 2,
+    batch: int = 100,
+    on_batch: Callable[[int, int], None] | None = None,
+) -> dict[str, int]:
+    """Add the outcome table to every record of ``split`` (None: all) that lacks one."""
+    root = Path(root)
+    cfg_path = root / BUILD_CONFIG
+    if not cfg_path.is_file():
+        raise ValueError(f"{cfg_path}: missing (not a dataset built by `eamp dataset build`)")
+    raw = json.loads(cfg_path.read_text(encoding="utf-8"))
+    raw.setdefault("train_label", "teacher")
+    verify_json = BuildConfig.model_validate(raw).verify.model_dump_json()
+    records = read_jsonl(root / MANIFEST)
+    todo = [r for r in records if "outcomes" not in r and (split is None or r["split"] == split)]
+    total = len(todo)
+    done = 0
+    if on_batch is not None:
+        on_batch(done, total)
+    pool = None
+    if workers > 1 and total:
+        import multiprocessing as mp
+
+        pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=(verify_json,))
+    else:
+        _init(verify_json)
+    try:
+        by_id = {r["id"]: r for r in records}
+        for i in range(0, total, batch):
+            chunk = [(str(root), r) for r in todo[i : i + batch]]
+            results = pool.map(_job, chunk, chunksize=4) if pool else [_job(a) for a in chunk]
+            for sid, fields in results:
+                by_id[sid].update(fields)
+            _write_manifest(root, records)
+            done += len(chunk)
+            if on_batch is not None:
+                on_batch(done, total)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return {"filled": done, "already": len(records) - total, "records": len(records)}
+
+
+def _write_manifest(root: Path, records: list[dict[str, Any]]) -> None:
+    tmp = root / (MANIFEST + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        for r in records:
+            fh.write(json.dumps(r, sort_keys=True) + "\n")
+    tmp.replace(root / MANIFEST)

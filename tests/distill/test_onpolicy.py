@@ -1,0 +1,125 @@
+"""On-policy keyframes (DAgger): EAMP's loop in process (real gate, edges, switching law and
+SMPC) driven by the shipped student, keyframe at one of its later questions; labelled and
+verified like a scripted keyframe. Seed 2000001 (an urban crosswalk) reaches its question."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from pydantic import ValidationError
+
+from eamp.distill.build import BuildConfig, build_dataset, file_digest
+from eamp.distill.dataset import load_records
+from eamp.distill.onpolicy import (
+    OnPolicyConfig,
+    StudentPolicy,
+    extract_onpolicy_keyframe,
+    make_trigger,
+)
+from eamp.distill.verify import VerifyConfig
+from services.strategy.config import DEFAULT_CHECKPOINT
+
+SEED = 2_000_001
+
+
+@pytest.fixture(scope="module")
+def loop_parts():
+    from services.controller.smpc import SemanticMPC
+
+    mpc = SemanticMPC()
+    mpc.time_budget_ms = None
+    cfg = OnPolicyConfig()
+    return StudentPolicy(str(DEFAULT_CHECKPOINT)), make_trigger(cfg), mpc, cfg
+
+
+def test_keyframe_is_a_later_question_of_the_loop_and_repeats(loop_parts):
+    policy, trigger, mpc, cfg = loop_parts
+    kf = extract_onpolicy_keyframe(SEED, "keyframes", policy, trigger, mpc, cfg)
+    assert kf is not None
+    assert 1 <= kf.query_index <= cfg.max_query
+    # the gate asked: its description names a kind and a probability, as in the loop
+    assert "(p=" in kf.description
+    anomaly = [a for a in kf.world.anomalies if a.onset_s is not None]
+    assert anomaly and kf.time_s > min(a.onset_s for a in anomaly) + cfg.requery_s
+    assert len(kf.clip_jpeg) == 3 and kf.front_jpeg == kf.clip_jpeg[-1]
+    assert len(set(kf.clip_jpeg)) > 1  # three different ticks, not one frame repeated
+    assert kf.snapshot.tick == kf.tick == kf.ego.tick
+
+    again = extract_onpolicy_keyframe(SEED, "keyframes", policy, trigger, mpc, cfg)
+    assert again is not None
+    assert (again.tick, again.query_index, again.description) == (
+        kf.tick,
+        kf.query_index,
+        kf.description,
+    )
+    assert again.front_jpeg == kf.front_jpeg
+
+
+def test_the_student_steers_which_states_are_visited(loop_parts):
+    """A student that always answers one strategy reaches other states than the shipped one."""
+    _, trigger, mpc, cfg = loop_parts
+
+    class Always(StudentPolicy):
+        def __init__(self, answer: str) -> None:
+            self.answer = answer
+
+        def decide(self, front_jpeg, world, description):
+            from shared.messages import Strategy
+
+            return Strategy(self.answer)
+
+    stop = extract_onpolicy_keyframe(SEED, "keyframes", Always("stop"), trigger, mpc, cfg)
+    cruise = extract_onpolicy_keyframe(SEED, "keyframes", Always("cruise"), trigger, mpc, cfg)
+    assert stop is not None and cruise is not None
+    # the first answer is in force for >= 1.3 s before question j >= 1: the ego differs
+    assert (stop.tick, stop.ego) != (cruise.tick, cruise.ego)
+    assert stop.ego.speed_mps < cruise.ego.speed_mps
+
+
+def test_onpolicy_build_records_its_student_and_refuses_another(tmp_path):
+    out = tmp_path / "op"
+    cfg = BuildConfig(
+        n_train=1,
+        n_heldout=0,
+        train_seed0=SEED,
+        keyframes="onpolicy",
+        student=str(DEFAULT_CHECKPOINT),
+        verify=VerifyConfig(horizon_s=4.0),
+    )
+    card = build_dataset(out, cfg, workers=1)
+    (rec,) = load_records(out)
+    assert rec["keyframes"] == "onpolicy" and rec["query_index"] >= 1
+    assert rec["seed"] == SEED and rec["description"].endswith(")")
+    assert rec["label"] == rec["teacher_strategy"] or rec["label_source"] == "best_feasible"
+    assert card["keyframes"] == "onpolicy"
+    assert card["student"]["sha256_16"] == file_digest(DEFAULT_CHECKPOINT)
+    assert "DAgger" in (out / "DATASET_CARD.md").read_text()
+
+    # another student file: its digest differs from the stored one's
+    other_student = tmp_path / "other.pt"
+    other_student.write_bytes(DEFAULT_CHECKPOINT.read_bytes() + b"\0")
+    other = cfg.model_copy(update={"student": str(other_student), "n_train": 2})
+    with pytest.raises(ValueError, match="different settings"):
+        build_dataset(out, other, workers=1, resume=True)
+    wrong = cfg.model_copy(update={"student_sha256_16": "0" * 16})
+    with pytest.raises(ValueError, match="the configuration says"):
+        build_dataset(out, wrong, workers=1, resume=True)
+
+
+def test_onpolicy_needs_a_student():
+    with pytest.raises(ValidationError, match="student"):
+        BuildConfig(keyframes="onpolicy")
+
+
+def test_scripted_build_config_from_before_onpolicy_still_resumes(tmp_path):
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "x").write_text("x")
+    cfg = BuildConfig(n_train=0, n_heldout=0)
+    legacy = json.loads(cfg.model_dump_json())
+    for key in ("keyframes", "student", "student_sha256_16", "onpolicy"):
+        del legacy[key]
+    (out / "build_config.json").write_text(json.dumps(legacy))
+    card = build_dataset(out, cfg, workers=1, resume=True)
+    assert card["keyframes"] == "scripted" and card["student"] is None
