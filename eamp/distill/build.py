@@ -38,6 +38,7 @@ import pickle
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -52,6 +53,7 @@ REJECTIONS = "rejections.jsonl"
 CARD_JSON = "dataset_card.json"
 CARD_MD = "DATASET_CARD.md"
 BUILD_CONFIG = "build_config.json"
+LOCK = ".writing.lock"
 FORMAT_VERSION = 1
 
 
@@ -81,13 +83,43 @@ class BuildConfig(BaseModel):
     )
     student: str | None = Field(default=None, description="onpolicy: the student checkpoint")
     student_sha256_16: str | None = Field(default=None, description="onpolicy: its digest")
+    gate: str | None = Field(default=None, description="onpolicy: gate (default: shipped)")
+    gate_sha256_16: str | None = Field(default=None, description="onpolicy: its digest")
     onpolicy: OnPolicyConfig = Field(default_factory=OnPolicyConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _onpolicy_seeds(cls, data: Any) -> Any:
+        """On-policy builds default to their own seed ranges, disjoint from scripted ones."""
+        if isinstance(data, dict) and data.get("keyframes") == "onpolicy":
+            data = {"train_seed0": 2_000_000, "heldout_seed0": 3_000_000, **data}
+        return data
 
     @model_validator(mode="after")
     def _student_for_onpolicy(self) -> BuildConfig:
         if self.keyframes == "onpolicy" and not self.student:
             raise ValueError("keyframes=onpolicy needs a student checkpoint (student)")
         return self
+
+    def pinned(self) -> BuildConfig:
+        """With the on-policy student's and gate's digests filled in (checked if given)."""
+        if self.keyframes != "onpolicy":
+            return self
+        from services.trigger.settings import DEFAULT_CHECKPOINT as GATE
+
+        update = {}
+        for what, path, given in (
+            ("student", self.student, self.student_sha256_16),
+            ("gate", self.gate or str(GATE), self.gate_sha256_16),
+        ):
+            assert path is not None
+            if not Path(path).is_file():
+                raise ValueError(f"{path}: no {what} checkpoint")
+            actual = file_digest(path)
+            if given not in (None, actual):
+                raise ValueError(f"{path}: sha256 {actual}, the configuration says {given}")
+            update[f"{what}_sha256_16"] = actual
+        return self.model_copy(update=update)
 
 
 def file_digest(path: str | Path) -> str:
@@ -96,6 +128,28 @@ def file_digest(path: str | Path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()[:16]
+
+
+@contextmanager
+def dataset_lock(root: Path) -> Iterator[None]:
+    """One writer per dataset directory (a build, or ``eamp dataset outcomes``, which
+    rewrites the manifest): a second one is refused instead of losing records."""
+    import fcntl
+
+    root.mkdir(parents=True, exist_ok=True)
+    fh = open(root / LOCK, "w")  # noqa: SIM115 (held until the context ends)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise ValueError(
+            f"{root}: another `eamp dataset build` or `eamp dataset outcomes` is writing to it"
+        ) from None
+    try:
+        yield
+    finally:
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        fh.close()
 
 
 @dataclass(frozen=True)
@@ -124,7 +178,7 @@ def _init_worker(config_json: str, teacher_kwargs: dict[str, Any] | None = None)
 
         assert cfg.student is not None
         _W["student"] = StudentPolicy(cfg.student)
-        _W["trigger"] = make_trigger(cfg.onpolicy)
+        _W["trigger"] = make_trigger(cfg.onpolicy, cfg.gate)
 
 
 def _sample_id(job: Job) -> str:
@@ -276,18 +330,21 @@ def build_dataset(
 ) -> dict[str, Any]:
     """Build (or resume) the dataset in ``out``; returns the card."""
     out = Path(out)
+    cfg = cfg.pinned()
+    with dataset_lock(out):
+        return _build_locked(out, cfg, workers, resume, teacher_kwargs, on_result)
+
+
+def _build_locked(
+    out: Path,
+    cfg: BuildConfig,
+    workers: int,
+    resume: bool,
+    teacher_kwargs: dict[str, Any] | None,
+    on_result: Callable[[dict[str, Any], Counter], None] | None,
+) -> dict[str, Any]:
     cfg_path = out / BUILD_CONFIG
-    if cfg.keyframes == "onpolicy":
-        assert cfg.student is not None
-        if not Path(cfg.student).is_file():
-            raise ValueError(f"{cfg.student}: no student checkpoint")
-        actual = file_digest(cfg.student)
-        if cfg.student_sha256_16 not in (None, actual):
-            raise ValueError(
-                f"{cfg.student}: sha256 {actual}, the configuration says {cfg.student_sha256_16}"
-            )
-        cfg = cfg.model_copy(update={"student_sha256_16": actual})
-    if out.exists() and any(out.iterdir()):
+    if any(p.name != LOCK for p in out.iterdir()):
         if not resume:
             raise FileExistsError(
                 f"{out} is not empty: pass --resume to continue it, or a new --out"
@@ -296,7 +353,7 @@ def build_dataset(
             raw = json.loads(cfg_path.read_text(encoding="utf-8"))
             raw.setdefault("train_label", "teacher")  # builds before the option were strict
             old = BuildConfig.model_validate(raw)
-            same = {"n_train", "n_heldout", "student"}  # the student counts by its digest
+            same = {"n_train", "n_heldout", "student", "gate"}  # models count by their digest
             if old.model_dump(exclude=same) != cfg.model_dump(exclude=same):
                 raise ValueError(
                     f"{cfg_path}: the existing build used different settings; use a new --out"
@@ -386,6 +443,9 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         "student": None
         if cfg.keyframes == "scripted"
         else {"path": cfg.student, "sha256_16": cfg.student_sha256_16},
+        "gate": None
+        if cfg.keyframes == "scripted"
+        else {"path": cfg.gate or "(shipped)", "sha256_16": cfg.gate_sha256_16},
         "onpolicy": None if cfg.keyframes == "scripted" else cfg.onpolicy.model_dump(),
         "label_rule": {
             "train": "teacher s* kept only if its closed-loop rollout is feasible (Algorithm 2)"
@@ -446,7 +506,8 @@ def card_markdown(card: dict[str, Any]) -> str:
         f"- all strategies rolled out: {card['all_strategies']}",
         f"- keyframes: {card.get('keyframes', 'scripted')}"
         + (
-            f" (DAgger: EAMP's loop driven by student {card['student']['sha256_16']}, "
+            f" (DAgger: EAMP's loop driven by student {card['student']['sha256_16']} and gate "
+            f"{(card.get('gate') or {}).get('sha256_16')}, "
             f"keyframe = one of its questions 1..{card['onpolicy']['max_query']})"
             if card.get("student")
             else " (scripted driver, the trigger's first firing)"

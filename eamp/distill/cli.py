@@ -176,6 +176,9 @@ def train_student(
         "scored against); near-best: s* only if within --margin-m of the best feasible "
         "strategy, else the best (needs `eamp dataset outcomes`)",
     ),
+    extra_label: str | None = typer.Option(
+        None, "--extra-label", help="compact: training label of --extra-data (default: --label)"
+    ),
     margin_m: float = typer.Option(
         3.0, "--margin-m", min=0.0, help="near-best: allowed regret of s* in metres of progress"
     ),
@@ -220,9 +223,13 @@ def train_student(
     """Distil the verified dataset into a student (eq. 13); seeded, early-stopped."""
     from rich.console import Console
 
-    from eamp.distill.dataset import DatasetError
+    from eamp.distill.dataset import LABEL_RULES, DatasetError
 
     err = Console(stderr=True)
+    for name, value in (("--label", label), ("--extra-label", extra_label or label)):
+        if value not in LABEL_RULES:
+            err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
+            raise typer.Exit(2)
     try:
         if kind == "compact":
             card = _train_compact_cli(
@@ -238,10 +245,11 @@ def train_student(
                 kind_dropout=kind_dropout,
                 extra_data=extra_data,
                 label_rule=label,
+                extra_label_rule=extra_label,
                 margin_m=margin_m,
             )
         elif kind == "lora":
-            if extra_data or label != "verified":
+            if extra_data or label != "verified" or extra_label:
                 err.print("[red]--extra-data and --label are for --kind compact")
                 raise typer.Exit(2)
             if model_path is None:

@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import io
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eamp.distill.keyframes import (
     CLIP_LEN,
@@ -37,7 +38,7 @@ from eamp.distill.keyframes import (
     jpeg_frame,
     keyframe_here,
 )
-from shared.messages import Strategy
+from shared.messages import EventKind, Strategy
 
 
 class OnPolicyConfig(BaseModel):
@@ -47,11 +48,24 @@ class OnPolicyConfig(BaseModel):
 
     requery_s: float = Field(default=3.0, ge=0.0, description="the strategy service's requery_s")
     student_latency_s: float = Field(default=1.701, ge=0.0, description="the paper's student")
-    trigger_latency: str = Field(default="paper", description="trigger latency profile")
+    trigger_latency: str = Field(
+        default="paper", description="trigger latency: paper (333 ms) or fixed milliseconds"
+    )
     hold_s: float = Field(default=3.0, ge=0.0, description="the controller's hold_s")
     max_query: int = Field(default=3, ge=1, le=10, description="keyframe = question 1..max_query")
     control_every: int = Field(default=1, ge=1, le=10, description="world ticks per SMPC solve")
     max_time_s: float = Field(default=40.0, gt=0.0, description="episode cut-off")
+
+    @field_validator("trigger_latency")
+    @classmethod
+    def _fixed_latency(cls, v: str) -> str:
+        """A measured latency would make the visited states depend on the machine."""
+        if v != "paper":
+            try:
+                float(v)
+            except ValueError:
+                raise ValueError(f"must be 'paper' or milliseconds, not {v!r}") from None
+        return v
 
 
 class StudentPolicy:
@@ -82,14 +96,37 @@ class StudentPolicy:
         return Strategy(self._st.CLASSES[int(probs.argmax())])
 
 
-def make_trigger(config: OnPolicyConfig) -> Any:
-    """EAMP's trigger engine (PC-SET, the shipped compact gate), built once per worker."""
+def make_trigger(config: OnPolicyConfig, gate: str | None = None) -> Any:
+    """EAMP's trigger engine (PC-SET, compact gate), built once per worker.
+
+    Every setting that decides which states are visited is given here, so no
+    ``EAMP_TRIGGER_*`` variable of the user's shell changes the dataset; the gate
+    checkpoint (default: the shipped one) is recorded by its digest in the build config.
+    """
     from services.trigger.engine import TriggerEngine
     from services.trigger.policies import build_policy
-    from services.trigger.settings import TriggerSettings
+    from services.trigger.settings import DEFAULT_CHECKPOINT, TriggerSettings
 
-    s = TriggerSettings(policy="pcset", backend="compact", latency=config.trigger_latency)
+    fields = TriggerSettings.model_fields
+    pinned = {
+        name: fields[name].default
+        for name in ("rate_hz", "clip_stride_ticks", "k", "m", "threshold", "torch_threads")
+    }
+    s = TriggerSettings(
+        policy="pcset",
+        backend="compact",
+        latency=config.trigger_latency,
+        checkpoint=Path(gate) if gate else DEFAULT_CHECKPOINT,
+        kinds=list(EventKind),
+        **pinned,
+    )
     return TriggerEngine(build_policy(s), s.latency_profile(), s.rate_hz, s.clip_stride_ticks)
+
+
+def clip_ticks(tick: int, kept: list[int], stride: int = CLIP_STRIDE_TICKS) -> list[int]:
+    """The clip's ticks among those kept: k - 2*stride, k - stride, k (oldest first; fewer
+    early in an episode, padded later)."""
+    return [t for t in kept if t <= tick and (tick - t) % stride == 0][-CLIP_LEN:]
 
 
 def extract_onpolicy_keyframe(
@@ -142,10 +179,9 @@ def extract_onpolicy_keyframe(
                 edges.observe([ev])
             for edge in edges.due(t):
                 if asked >= 1:
+                    kept = dict(scenes)
                     clip = [
-                        jpeg_frame(world, sc)
-                        for tk, sc in scenes
-                        if (world.tick - tk) % CLIP_STRIDE_TICKS == 0
+                        jpeg_frame(world, kept[tk]) for tk in clip_ticks(world.tick, list(kept))
                     ]
                     found = keyframe_here(
                         world, scenario, seed, clip, query_index=asked, description=edge.description

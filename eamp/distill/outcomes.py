@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from eamp.distill.build import BUILD_CONFIG, MANIFEST, BuildConfig, read_jsonl
+from eamp.distill.build import BUILD_CONFIG, MANIFEST, BuildConfig, dataset_lock, read_jsonl
 
 _W: dict[str, Any] = {}
 
@@ -68,8 +68,22 @@ def fill_outcomes(
     batch: int = 100,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> dict[str, int]:
-    """Add the outcome table to every record of ``split`` (None: all) that lacks one."""
+    """Add the outcome table to every record of ``split`` (None: all) that lacks one.
+
+    Holds the dataset's writer lock, so it cannot run beside a build of the same directory.
+    The dataset card is not rewritten: its counts do not change."""
     root = Path(root)
+    with dataset_lock(root):
+        return _fill_locked(root, split, workers, batch, on_batch)
+
+
+def _fill_locked(
+    root: Path,
+    split: str | None,
+    workers: int,
+    batch: int,
+    on_batch: Callable[[int, int], None] | None,
+) -> dict[str, int]:
     cfg_path = root / BUILD_CONFIG
     if not cfg_path.is_file():
         raise ValueError(f"{cfg_path}: missing (not a dataset built by `eamp dataset build`)")
@@ -77,7 +91,8 @@ def fill_outcomes(
     raw.setdefault("train_label", "teacher")
     verify_json = BuildConfig.model_validate(raw).verify.model_dump_json()
     records = read_jsonl(root / MANIFEST)
-    todo = [r for r in records if "outcomes" not in r and (split is None or r["split"] == split)]
+    chosen = [r for r in records if split is None or r["split"] == split]
+    todo = [r for r in chosen if "outcomes" not in r]
     total = len(todo)
     done = 0
     if on_batch is not None:
@@ -104,7 +119,7 @@ def fill_outcomes(
         if pool is not None:
             pool.close()
             pool.join()
-    return {"filled": done, "already": len(records) - total, "records": len(records)}
+    return {"filled": done, "already": len(chosen) - total, "records": len(records)}
 
 
 def _write_manifest(root: Path, records: list[dict[str, Any]]) -> None:
@@ -112,4 +127,6 @@ def _write_manifest(root: Path, records: list[dict[str, Any]]) -> None:
     with open(tmp, "w", encoding="utf-8") as fh:
         for r in records:
             fh.write(json.dumps(r, sort_keys=True) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
     tmp.replace(root / MANIFEST)

@@ -56,13 +56,16 @@ def train_compact(
     extra_data: Sequence[Path] = (),
     label_rule: str = "verified",
     margin_m: float = 3.0,
+    extra_label_rule: str | None = None,
 ) -> dict[str, Any]:
     """Train the compact student on ``data``'s train split (plus the train splits of
     ``extra_data``, e.g. on-policy keyframes); save checkpoint + card to ``out``.
 
     Validation is every 10th train sample by seed of each dataset. ``label_rule``:
     ``verified`` (the stored label, which held-out SAcc is measured against) or
-    ``near-best`` (:func:`eamp.distill.dataset.relabel`, needs outcome tables).
+    ``near-best`` (:func:`eamp.distill.dataset.relabel`, needs outcome tables) for ``data``;
+    ``extra_label_rule`` for ``extra_data`` (default: the same). The validation samples get
+    the same rules, so early stopping follows the training labels.
     ``progress(member, stats)`` is called after every epoch of every member."""
     import torch
 
@@ -77,14 +80,15 @@ def train_compact(
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     roots = [Path(data), *map(Path, extra_data)]
-    if len(set(roots)) != len(roots):
+    if len({r.resolve() for r in roots}) != len(roots):
         raise DatasetError(f"a dataset is given twice: {', '.join(map(str, roots))}")
     tr, va, train_s, val_s_list = [], [], [], []
     relabelled = 0
     t0 = time.perf_counter()
-    for root in roots:
+    rules = [label_rule] + [extra_label_rule or label_rule] * len(extra_data)
+    for root, rule in zip(roots, rules, strict=True):
         stored = load_records(root, "train")
-        records = relabel(root, stored, label_rule, margin_m)
+        records = relabel(root, stored, rule, margin_m)
         relabelled += sum(a["label"] != b["label"] for a, b in zip(stored, records, strict=True))
         if len(records) < 2:
             raise DatasetError(f"{root}: needs at least 2 train samples, has {len(records)}")
@@ -141,9 +145,9 @@ def train_compact(
             }
         )
     digest = _manifest_digest(data)
-    if extra_data:
-        combined = "+".join(_manifest_digest(r) for r in roots)
-        digest = hashlib.sha256(combined.encode()).hexdigest()[:16]
+    if extra_data or set(rules) != {"verified"}:  # the name tells the training data apart
+        combined = "+".join(f"{_manifest_digest(r)}:{k}" for r, k in zip(roots, rules, strict=True))
+        digest = hashlib.sha256(f"{combined}|{margin_m}".encode()).hexdigest()[:16]
     card = {
         "name": f"{SHIPPED_NAME}:{digest}",
         "kind": "compact",
@@ -163,7 +167,8 @@ def train_compact(
         "n_val": len(va),
         "train_labels": dict(sorted(Counter(r["label"] for r in tr).items())),
         "label_rule": label_rule,
-        "margin_m": margin_m if label_rule == "near-best" else None,
+        "extra_label_rule": rules[1] if extra_data else None,
+        "margin_m": margin_m if "near-best" in rules else None,
         "relabelled": relabelled,
         "config": config.model_dump(mode="json"),
         "params": n_params,
@@ -188,7 +193,9 @@ def train_compact(
         "seconds": round(seconds, 1),
         "command": f"eamp train student --kind compact --data {data} "
         + "".join(f"--extra-data {r} " for r in roots[1:])
-        + (f"--label near-best --margin-m {margin_m} " if label_rule == "near-best" else "")
+        + (f"--label {label_rule} " if label_rule != "verified" else "")
+        + (f"--extra-label {rules[1]} " if extra_data and rules[1] != label_rule else "")
+        + (f"--margin-m {margin_m} " if "near-best" in rules else "")
         + f"--out {out} --seed {seed} --members {members} --epochs {epochs} "
         f"--patience {patience} --kind-dropout {kind_dropout}",
     }

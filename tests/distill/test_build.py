@@ -117,3 +117,19 @@ def test_outcomes_filled_later_equal_the_builds_own(tmp_path):
         assert filled[key] == stored[key]
     assert filled["outcomes"][filled["teacher_strategy"]] == rec["verification"]
     assert fill_outcomes(later, workers=1)["filled"] == 0  # resumable: nothing left to do
+
+
+def test_a_second_writer_is_refused(tmp_path):
+    import pytest
+
+    from eamp.distill.build import dataset_lock
+    from eamp.distill.outcomes import fill_outcomes
+
+    out = tmp_path / "ds"
+    with dataset_lock(out):
+        with pytest.raises(ValueError, match="writing to it"):
+            build_dataset(out, BuildConfig(n_train=0, n_heldout=0), workers=1)
+        with pytest.raises(ValueError, match="writing to it"):
+            fill_outcomes(out, workers=1)
+    card = build_dataset(out, BuildConfig(n_train=0, n_heldout=0), workers=1)  # lock released
+    assert card["splits"]["train"]["samples"] == 0

@@ -14,6 +14,7 @@ from eamp.distill.dataset import load_records
 from eamp.distill.onpolicy import (
     OnPolicyConfig,
     StudentPolicy,
+    clip_ticks,
     extract_onpolicy_keyframe,
     make_trigger,
 )
@@ -96,6 +97,13 @@ def test_onpolicy_build_records_its_student_and_refuses_another(tmp_path):
     assert card["student"]["sha256_16"] == file_digest(DEFAULT_CHECKPOINT)
     assert "DAgger" in (out / "DATASET_CARD.md").read_text()
 
+    # the same student under another path resumes (models count by their digest)
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes(DEFAULT_CHECKPOINT.read_bytes())
+    same = cfg.model_copy(update={"student": str(copy)})
+    card2 = build_dataset(out, same, workers=1, resume=True)
+    assert card2["splits"]["train"]["samples"] == 1
+
     # another student file: its digest differs from the stored one's
     other_student = tmp_path / "other.pt"
     other_student.write_bytes(DEFAULT_CHECKPOINT.read_bytes() + b"\0")
@@ -123,3 +131,27 @@ def test_scripted_build_config_from_before_onpolicy_still_resumes(tmp_path):
     (out / "build_config.json").write_text(json.dumps(legacy))
     card = build_dataset(out, cfg, workers=1, resume=True)
     assert card["keyframes"] == "scripted" and card["student"] is None
+
+
+def test_clip_is_k_minus_6_k_minus_3_k_oldest_first():
+    assert clip_ticks(20, list(range(14, 21))) == [14, 17, 20]
+    assert clip_ticks(20, list(range(10, 22))) == [14, 17, 20]  # newer ticks are not used
+    assert clip_ticks(4, [0, 1, 2, 3, 4]) == [1, 4]  # early in an episode: padded later
+
+
+def test_the_users_trigger_settings_do_not_change_the_loop(monkeypatch):
+    monkeypatch.setenv("EAMP_TRIGGER_K", "1")
+    monkeypatch.setenv("EAMP_TRIGGER_M", "1")
+    monkeypatch.setenv("EAMP_TRIGGER_LATENCY", "measured")
+    trigger = make_trigger(OnPolicyConfig())
+    assert (trigger.policy.filter.k, trigger.policy.filter.m) == (3, 2)
+    assert trigger.latency.latency_ms(999.0) == pytest.approx(333.0)
+    with pytest.raises(ValidationError, match="milliseconds"):
+        OnPolicyConfig(trigger_latency="measured")
+
+
+def test_onpolicy_builds_default_to_their_own_seeds():
+    cfg = BuildConfig(keyframes="onpolicy", student="x.pt")
+    assert (cfg.train_seed0, cfg.heldout_seed0) == (2_000_000, 3_000_000)
+    assert BuildConfig(keyframes="onpolicy", student="x.pt", train_seed0=5).train_seed0 == 5
+    assert BuildConfig().train_seed0 == 0

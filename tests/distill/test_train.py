@@ -113,6 +113,15 @@ def test_extra_datasets_add_their_train_splits(synthetic_dataset, tmp_path):
     assert f"--extra-data {extra}" in both["command"]
     with pytest.raises(DatasetError, match="twice"):
         train_compact(synthetic_dataset, tmp_path / "c.pt", extra_data=[synthetic_dataset])
+    # the extra label rule applies to the extra datasets only: only those need outcome tables
+    with pytest.raises(DatasetError, match=r"onpolicy/manifest\.jsonl"):
+        train_compact(
+            synthetic_dataset,
+            tmp_path / "d.pt",
+            epochs=1,
+            extra_data=[extra],
+            extra_label_rule="near-best",
+        )
 
 
 def test_near_best_labels_replace_a_feasible_but_distant_teacher(synthetic_dataset, tmp_path):
