@@ -135,6 +135,11 @@ class StrategyNode:
 
     # --- inputs --------------------------------------------------------------------------
     def _on_tick(self, t: WorldTick) -> None:
+        if t.mode == "realtime" and self._world_restarted(t):
+            # lockstep does this at the first ack of an episode; realtime has no acks
+            log_event(log, "new episode", episode_id=t.episode_id, previous=self.world_episode)
+            self._forget_after(t.tick)
+            self.tracker.reset()
         self._keep(self.tick_times, t.tick, t.sim_time_s)
         self.world_mode = t.mode
         self.camera = t.camera
@@ -163,14 +168,24 @@ class StrategyNode:
         start_s = ack.sim_time_s + EPS_S
         self.unfed = [e for e in self.unfed if e.sim_time_s <= start_s]
         self.received = len(self.unfed)
+        self._forget_after(ack.tick)
+        self.published = 0
+        self.tracker.reset()
+
+    def _world_restarted(self, t: WorldTick) -> bool:
+        if self.world_episode and t.episode_id != self.world_episode:
+            return True
+        return bool(self.tick_times) and t.tick < next(reversed(self.tick_times))
+
+    def _forget_after(self, tick: int) -> None:
+        """Drop what a previous episode left: inputs of later ticks (their frames would be
+        taken as the newest) and every frame asked for in it."""
         for store in (self.frames, self.egos, self.objects, self.tick_times):
-            for t in [t for t in store if t > ack.tick]:
+            for t in [t for t in store if t > tick]:
                 del store[t]
         for t in self._queried:  # asked for in the last episode: never this one's (streamed
             self.frames.pop(t, None)  # frames of this episode arrive before its ack)
         self._queried.clear()
-        self.published = 0
-        self.tracker.reset()
 
     def _tick_inputs(self, k: int, now_s: float) -> tuple[CameraFrame, EgoState] | None:
         """Tick k's frame and ego state (and objects), if all arrived with tick k's sim time."""

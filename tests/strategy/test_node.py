@@ -255,6 +255,37 @@ async def test_realtime_edge_is_answered_on_arrival(bus, service):
     assert service.tracker.pending == []  # answered edges are not kept
 
 
+async def test_realtime_new_episode_forgets_the_last_ones_inputs_and_trigger_state(bus, service):
+    """The last episode reached tick 500 with the trigger on; the new one starts at tick 10.
+    Its first edge is a rise and is answered with tick 10's frame, not tick 500's."""
+    k = bus.keys
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    await asyncio.sleep(0.3)
+
+    def world(tick: int, episode: str) -> None:
+        bus.publish(
+            k.tick,
+            WorldTick(
+                sim_time_s=tick * DT, tick=tick, dt_s=DT, mode="realtime", episode_id=episode
+            ),
+        )
+        bus.publish(k.camera, frame(tick))
+        bus.publish(k.ego, ego(tick))
+        bus.publish(k.objects, objects(tick))
+
+    world(500, "ep-a")
+    await asyncio.sleep(0.2)
+    bus.publish(k.trigger, event(0, 25.0, True))
+    first = await decisions.get(timeout_s=10)
+    assert first.sim_time_s == pytest.approx(500 * DT)
+    world(10, "ep-b")
+    await asyncio.sleep(0.2)
+    assert 500 not in service.frames and 500 not in service.egos
+    bus.publish(k.trigger, event(0, 0.5, True))  # the trigger restarted too: a rise
+    d = await decisions.get(timeout_s=10)
+    assert d.trigger_eval_id == 0 and d.sim_time_s == pytest.approx(10 * DT)
+
+
 async def test_queryable_answers_a_strategy_query(bus, service):
     q = StrategyQuery(sim_time_s=2.5, image=frame(3), ego=ego(3), description="cut-in")
     d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
