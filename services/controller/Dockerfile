@@ -17,6 +17,7 @@ COPY services services
 COPY eamp eamp
 RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --no-cache-dir --extra-index-url "$TORCH_INDEX_URL" '.[controller]'; \
     else pip install --no-cache-dir '.[controller]'; fi
-RUN python -m services.controller --build-solver && chmod -R a+rwX /app/.jit-cache
+# the cache belongs to the user the service runs as (it may compile another solver later)
+RUN python -m services.controller --build-solver && chown -R nobody:nogroup /app/.jit-cache
 USER nobody
 ENTRYPOINT ["python", "-m", "services.controller"]

@@ -90,3 +90,12 @@ def test_strategy_port_matches_the_published_port() -> None:
     port = cmd[cmd.index("--port") + 1]
     assert f"{port}:{port}" in svc["ports"]
     assert StrategySettings.model_fields["port"].default == int(port)
+
+
+@pytest.mark.parametrize("name", sorted(SETTINGS))
+def test_images_run_unprivileged_and_write_nothing_world_writable(name: str) -> None:
+    text = (ROOT / "services" / name / "Dockerfile").read_text()
+    users = re.findall(r"^USER\s+(\S+)", text, re.M)
+    assert users and users[-1] not in ("root", "0"), f"{name}: runs as root"
+    world_writable = r"chmod\s+(-R\s+)?([ao]\+[rwxXst]*w|[0-7]*[2367](\s|$))"
+    assert not re.search(world_writable, text, re.M), f"{name}: makes files world-writable"
