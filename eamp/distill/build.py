@@ -131,20 +131,25 @@ def file_digest(path: str | Path) -> str:
 
 
 @contextmanager
-def dataset_lock(root: Path) -> Iterator[None]:
+def dataset_lock(root: Path, create: bool = True) -> Iterator[None]:
     """One writer per dataset directory (a build, or ``eamp dataset outcomes``, which
     rewrites the manifest): a second one is refused instead of losing records."""
     import fcntl
 
-    root.mkdir(parents=True, exist_ok=True)
+    if create:
+        root.mkdir(parents=True, exist_ok=True)
+    elif not root.is_dir():
+        raise ValueError(f"{root}: no such dataset directory")
     fh = open(root / LOCK, "w")  # noqa: SIM115 (held until the context ends)
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    except OSError as exc:
         fh.close()
-        raise ValueError(
-            f"{root}: another `eamp dataset build` or `eamp dataset outcomes` is writing to it"
-        ) from None
+        if isinstance(exc, BlockingIOError):
+            raise ValueError(
+                f"{root}: another `eamp dataset build` or `eamp dataset outcomes` is writing to it"
+            ) from None
+        raise
     try:
         yield
     finally:
@@ -352,6 +357,9 @@ def _build_locked(
         if cfg_path.is_file():
             raw = json.loads(cfg_path.read_text(encoding="utf-8"))
             raw.setdefault("train_label", "teacher")  # builds before the option were strict
+            if raw.get("keyframes") == "onpolicy" and "gate_sha256_16" not in raw:
+                # on-policy builds from before the gate was recorded used the shipped gate
+                raw["gate_sha256_16"] = cfg.gate_sha256_16 if cfg.gate is None else None
             old = BuildConfig.model_validate(raw)
             same = {"n_train", "n_heldout", "student", "gate"}  # models count by their digest
             if old.model_dump(exclude=same) != cfg.model_dump(exclude=same):

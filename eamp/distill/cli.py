@@ -226,6 +226,9 @@ def train_student(
     from eamp.distill.dataset import LABEL_RULES, DatasetError
 
     err = Console(stderr=True)
+    if extra_label is not None and not extra_data:
+        err.print("[red]--extra-label needs --extra-data")
+        raise typer.Exit(2)
     for name, value in (("--label", label), ("--extra-label", extra_label or label)):
         if value not in LABEL_RULES:
             err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
@@ -250,7 +253,7 @@ def train_student(
             )
         elif kind == "lora":
             if extra_data or label != "verified" or extra_label:
-                err.print("[red]--extra-data and --label are for --kind compact")
+                err.print("[red]--extra-data, --label and --extra-label are for --kind compact")
                 raise typer.Exit(2)
             if model_path is None:
                 err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")

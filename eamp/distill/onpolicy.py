@@ -60,11 +60,13 @@ class OnPolicyConfig(BaseModel):
     @classmethod
     def _fixed_latency(cls, v: str) -> str:
         """A measured latency would make the visited states depend on the machine."""
-        if v != "paper":
-            try:
-                float(v)
-            except ValueError:
-                raise ValueError(f"must be 'paper' or milliseconds, not {v!r}") from None
+        import math
+
+        from services.trigger.latency import LatencyProfile
+
+        profile = LatencyProfile.parse(v)  # raises ValueError with the accepted forms
+        if profile.fixed_ms is None or not math.isfinite(profile.fixed_ms):
+            raise ValueError(f"must be 'paper' or a finite number of milliseconds, not {v!r}")
         return v
 
 

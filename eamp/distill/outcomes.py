@@ -73,7 +73,7 @@ def fill_outcomes(
     Holds the dataset's writer lock, so it cannot run beside a build of the same directory.
     The dataset card is not rewritten: its counts do not change."""
     root = Path(root)
-    with dataset_lock(root):
+    with dataset_lock(root, create=False):
         return _fill_locked(root, split, workers, batch, on_batch)
 
 

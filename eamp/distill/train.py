@@ -147,7 +147,9 @@ def train_compact(
     digest = _manifest_digest(data)
     if extra_data or set(rules) != {"verified"}:  # the name tells the training data apart
         combined = "+".join(f"{_manifest_digest(r)}:{k}" for r, k in zip(roots, rules, strict=True))
-        digest = hashlib.sha256(f"{combined}|{margin_m}".encode()).hexdigest()[:16]
+        if "near-best" in rules:
+            combined += f"|{margin_m}"
+        digest = hashlib.sha256(combined.encode()).hexdigest()[:16]
     card = {
         "name": f"{SHIPPED_NAME}:{digest}",
         "kind": "compact",

@@ -85,6 +85,8 @@ class StrategyNode:
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
         self.superseded = 0  # realtime: edges a newer one replaced while the backend was busy
+        self.dropped_at_restart = 0  # realtime: edges and events of an episode that ended
+        self._last_end_s: float | None = None  # realtime: sim time the last episode reached
         self.episode_id: str | None = None
         self.last_ack_tick: int | None = None
         self.dt_s = 0.05
@@ -135,19 +137,26 @@ class StrategyNode:
 
     # --- inputs --------------------------------------------------------------------------
     def _on_tick(self, t: WorldTick) -> None:
-        if t.mode == "realtime" and self._world_restarted(t):
+        self.world_mode = t.mode
+        if self.realtime and self._world_restarted(t):
             # lockstep does this at the first ack of an episode; realtime has no acks
             log_event(log, "new episode", episode_id=t.episode_id, previous=self.world_episode)
+            self._last_end_s = self._newest_tick_s() if self.tick_times else None
             self._forget_after(t.tick)
             self.tracker.reset()
+            while not self._realtime_q.empty():  # edges of the last episode: never answered
+                self._realtime_q.get_nowait()
+                self.dropped_at_restart += 1
         self._keep(self.tick_times, t.tick, t.sim_time_s)
-        self.world_mode = t.mode
         self.camera = t.camera
         self.world_episode = t.episode_id
         self.dt_s = t.dt_s
 
     def _on_event(self, ev: TriggerEvent) -> None:
         if self.realtime:  # react on arrival; nothing is counted, nothing kept
+            if self._from_last_episode(ev):
+                self.dropped_at_restart += 1
+                return
             self.tracker.observe([ev])
             for edge in self.tracker.take_all():  # (pending would otherwise grow forever)
                 self._realtime_q.put_nowait(edge)
@@ -171,6 +180,21 @@ class StrategyNode:
         self._forget_after(ack.tick)
         self.published = 0
         self.tracker.reset()
+
+    def _newest_tick_s(self) -> float:
+        return self.tick_times[next(reversed(self.tick_times))]
+
+    def _from_last_episode(self, ev: TriggerEvent) -> bool:
+        """Realtime, after a restart: an event later than every tick of the new episode (but
+        not than the last one's end) was computed in the last episode and arrived late. The
+        trigger numbers each episode's events from 0, so it would pass as a new one."""
+        if self._last_end_s is None or not self.tick_times:
+            return False
+        newest = self._newest_tick_s()
+        if newest >= self._last_end_s:
+            self._last_end_s = None  # the new episode is past the old one's end
+            return False
+        return ev.sim_time_s > newest + 2 * self.dt_s
 
     def _world_restarted(self, t: WorldTick) -> bool:
         if self.world_episode and t.episode_id != self.world_episode:
@@ -224,6 +248,8 @@ class StrategyNode:
             self.camera_query_errors += 1
             log.error("camera frame of tick %d not had: %s", tick, exc)
             return False
+        if episode is None and self.world_episode != ep:  # realtime: the world restarted
+            return False  # meanwhile; this frame would pass for the newest of the new one
         for f in got.frames:
             self._keep(self.frames, f.tick, f)
             self._queried.add(f.tick)

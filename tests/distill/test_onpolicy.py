@@ -110,6 +110,12 @@ def test_onpolicy_build_records_its_student_and_refuses_another(tmp_path):
     other = cfg.model_copy(update={"student": str(other_student), "n_train": 2})
     with pytest.raises(ValueError, match="different settings"):
         build_dataset(out, other, workers=1, resume=True)
+    # a build from before the gate was recorded used the shipped gate: it resumes
+    stored = json.loads((out / "build_config.json").read_text())
+    del stored["gate"], stored["gate_sha256_16"]
+    (out / "build_config.json").write_text(json.dumps(stored))
+    assert build_dataset(out, cfg, workers=1, resume=True)["splits"]["train"]["samples"] == 1
+
     wrong = cfg.model_copy(update={"student_sha256_16": "0" * 16})
     with pytest.raises(ValueError, match="the configuration says"):
         build_dataset(out, wrong, workers=1, resume=True)
@@ -148,6 +154,10 @@ def test_the_users_trigger_settings_do_not_change_the_loop(monkeypatch):
     assert trigger.latency.latency_ms(999.0) == pytest.approx(333.0)
     with pytest.raises(ValidationError, match="milliseconds"):
         OnPolicyConfig(trigger_latency="measured")
+    for bad in ("-5", "inf", "soon"):
+        with pytest.raises(ValidationError):
+            OnPolicyConfig(trigger_latency=bad)
+    assert OnPolicyConfig(trigger_latency="250ms").trigger_latency == "250ms"
 
 
 def test_onpolicy_builds_default_to_their_own_seeds():

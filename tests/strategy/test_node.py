@@ -281,6 +281,9 @@ async def test_realtime_new_episode_forgets_the_last_ones_inputs_and_trigger_sta
     world(10, "ep-b")
     await asyncio.sleep(0.2)
     assert 500 not in service.frames and 500 not in service.egos
+    bus.publish(k.trigger, event(7, 24.8, True))  # the last episode's, arriving late
+    await asyncio.sleep(0.2)
+    assert service.dropped_at_restart == 1
     bus.publish(k.trigger, event(0, 0.5, True))  # the trigger restarted too: a rise
     d = await decisions.get(timeout_s=10)
     assert d.trigger_eval_id == 0 and d.sim_time_s == pytest.approx(10 * DT)
