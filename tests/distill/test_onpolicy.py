@@ -165,3 +165,28 @@ def test_onpolicy_builds_default_to_their_own_seeds():
     assert (cfg.train_seed0, cfg.heldout_seed0) == (2_000_000, 3_000_000)
     assert BuildConfig(keyframes="onpolicy", student="x.pt", train_seed0=5).train_seed0 == 5
     assert BuildConfig().train_seed0 == 0
+
+
+def test_the_documented_commands_build_fill_and_refuse(tmp_path):
+    """`eamp dataset build --keyframes onpolicy`, then `eamp dataset outcomes`, from the CLI."""
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    out = tmp_path / "op"
+    run = CliRunner().invoke
+    args = ["dataset", "build", "--out", str(out), "--keyframes", "onpolicy", "--n-train", "1"]
+    args += ["--n-heldout", "0", "--train-seed0", str(SEED), "--horizon-s", "4", "--workers", "1"]
+    res = run(app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout.strip().splitlines()[-1])["train"]["samples"] == 1
+    res = run(app, ["dataset", "outcomes", "--data", str(out), "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout.strip().splitlines()[-1])["filled"] in (0, 1)
+    (rec,) = load_records(out)
+    assert len(rec["outcomes"]) == 6 and rec["best_feasible"] in rec["outcomes"]
+    res = run(app, ["dataset", "build", "--out", str(out), "--student", "x.pt"])
+    assert res.exit_code == 2 and "onpolicy" in res.output
+    bad = ["train", "student", "--kind", "compact", "--data", str(out), "--extra-label", "x"]
+    res = run(app, bad)
+    assert res.exit_code == 2 and "--extra-data" in res.output
