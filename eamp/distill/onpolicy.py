@@ -199,8 +199,6 @@ def extract_onpolicy_keyframe(
                 last = strategy
             k += 1
             world.step(cmd.speed_mps, cmd.steer_rad)
-        if found is not None:  # restored to the question's tick for verification
-            found.world.restore(found.snapshot)
-        return found
+        return found  # (its world ran on; every rollout restores the snapshot first)
 
     return asyncio.run(run())

@@ -144,9 +144,10 @@ def train_compact(
                 ],
             }
         )
-    digest = _manifest_digest(data)
+    digests = [_manifest_digest(r) for r in roots]
+    digest = digests[0]
     if extra_data or set(rules) != {"verified"}:  # the name tells the training data apart
-        combined = "+".join(f"{_manifest_digest(r)}:{k}" for r, k in zip(roots, rules, strict=True))
+        combined = "+".join(f"{d}:{k}" for d, k in zip(digests, rules, strict=True))
         if "near-best" in rules:
             combined += f"|{margin_m}"
         digest = hashlib.sha256(combined.encode()).hexdigest()[:16]
@@ -154,16 +155,16 @@ def train_compact(
         "name": f"{SHIPPED_NAME}:{digest}",
         "kind": "compact",
         "dataset": str(data),
-        "dataset_manifest_sha256_16": _manifest_digest(data),
+        "dataset_manifest_sha256_16": digests[0],
         "dataset_card": load_card(data).get("splits", {}).get("train", {}),
         "extra_datasets": [
             {
                 "dataset": str(r),
-                "manifest_sha256_16": _manifest_digest(r),
+                "manifest_sha256_16": d,
                 "keyframes": load_card(r).get("keyframes", "scripted"),
                 "dataset_card": load_card(r).get("splits", {}).get("train", {}),
             }
-            for r in roots[1:]
+            for r, d in zip(roots[1:], digests[1:], strict=True)
         ],
         "n_train": len(tr),
         "n_val": len(va),
