@@ -95,7 +95,9 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
     killed: dict = {}
 
     def during(trace) -> None:
-        if not killed and len(trace.commands) >= 50:
+        # early (1 s in, of 6 s): the runner sees commands some ticks late (once about 50),
+        # and the kill must leave the world ticks to miss the controller in
+        if not killed and len(trace.commands) >= 20:
             st.kill_service("controller")
             killed["tick"] = max(trace.commands)
 
@@ -103,9 +105,9 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
         st,
         "logistics-easy",
         0,
-        time_limit_s=5.0,
+        time_limit_s=6.0,
         during=during,
-        world_env={"EAMP_WORLD_COMMAND_TIMEOUT_S": "0.2"},
+        world_env={"EAMP_WORLD_COMMAND_TIMEOUT_S": "0.1"},
     )
     assert killed
     assert res.state == "timeout" and not res.metrics.collision
