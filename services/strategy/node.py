@@ -181,8 +181,12 @@ class StrategyNode:
         self.published = 0
         self.tracker.reset()
 
+    def _newest_tick(self) -> int:
+        """The last tick a WorldTick announced (``tick_times`` is kept in arrival order)."""
+        return next(reversed(self.tick_times))
+
     def _newest_tick_s(self) -> float:
-        return self.tick_times[next(reversed(self.tick_times))]
+        return self.tick_times[self._newest_tick()]
 
     def _from_last_episode(self, ev: TriggerEvent) -> bool:
         """Realtime, after a restart: an event later than every tick of the new episode (but
@@ -199,7 +203,7 @@ class StrategyNode:
     def _world_restarted(self, t: WorldTick) -> bool:
         if self.world_episode and t.episode_id != self.world_episode:
             return True
-        return bool(self.tick_times) and t.tick < next(reversed(self.tick_times))
+        return bool(self.tick_times) and t.tick < self._newest_tick()
 
     def _forget_after(self, tick: int) -> None:
         """Drop what a previous episode left: inputs of later ticks (their frames would be
@@ -356,7 +360,7 @@ class StrategyNode:
                 edge = self._realtime_q.get_nowait()
                 self.superseded += 1
             if self.tick_times:  # camera mode query: the newest tick's frame
-                newest = next(reversed(self.tick_times))
+                newest = self._newest_tick()
                 await self._fetch_frame(newest, self.tick_times[newest])
             got = self._inputs_at(None)
             if got is None:
