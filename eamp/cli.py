@@ -27,6 +27,11 @@ bench_app = typer.Typer(
 )
 app.add_typer(bench_app, name="bench")
 
+GROUP_HELP = {
+    "train": "Train the project's models: the trigger's gate and the strategy students.",
+    "dataset": "Build the physically verified distillation dataset and its outcome tables.",
+}
+
 # (group or "" for top level, command name, "module:function"). A group whose name matches a
 # typer.Typer object ("module:app") is mounted as a sub-application.
 COMMANDS: list[tuple[str, str, str]] = [
@@ -84,7 +89,7 @@ for group, name, target in COMMANDS:
         app.add_typer(obj, name=name)
         continue
     if group and group not in _groups:
-        _groups[group] = typer.Typer(no_args_is_help=True)
+        _groups[group] = typer.Typer(no_args_is_help=True, help=GROUP_HELP.get(group))
         app.add_typer(_groups[group], name=group)
     (_groups[group] if group else app).command(name)(obj)
 

@@ -50,11 +50,17 @@ def stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 8.0) 
 
 
 def up(
-    endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Router endpoint to listen on."),
+    endpoint: str = typer.Option(
+        "tcp/127.0.0.1:7447", help="Router endpoint: started there, or joined with --no-router."
+    ),
     service: list[str] = typer.Option(
         None, "--service", "-s", help="Only these services (default: all that exist)."
     ),
-    no_router: bool = typer.Option(False, help="Join an existing router instead of starting one."),
+    no_router: bool = typer.Option(
+        False,
+        "--no-router",
+        help="Join an existing router at --endpoint instead of starting one there.",
+    ),
 ) -> None:
     """Start the router and the services as local processes; Ctrl-C stops them all."""
     names = service or available_services()
@@ -62,6 +68,9 @@ def up(
     if unknown:
         raise typer.BadParameter(f"unknown service(s) {unknown}; known: {list(SERVICES)}")
     env = stack_env(endpoint)
+    # the world's first tick waits for the services started here (as docker-compose sets it),
+    # unless the caller chose otherwise
+    env.setdefault("EAMP_WORLD_WAIT_FOR", ",".join(n for n in names if n != "world"))
     procs: dict[str, subprocess.Popen[bytes]] = {}
     stopping = False
 
@@ -81,10 +90,16 @@ def up(
         code = 0
         while not stopping:
             for name, p in procs.items():
-                if p.poll() is not None:
+                if p.poll() is None:
+                    continue
+                stopping = True
+                if name == "world" and p.returncode == 0:
+                    # the world runs one episode and exits: the stack's work is done
+                    typer.echo("eamp up: the world finished its episode; stopping", err=True)
+                else:
                     typer.echo(f"eamp up: {name} exited with code {p.returncode}", err=True)
                     code = 1
-                    stopping = True
+                break
             time.sleep(0.2)
     finally:
         stop_all(procs)

@@ -191,7 +191,7 @@ class ControlCommand(Message):
 
 
 class EpisodeMetrics(Record):
-    """End-of-episode metrics; see docs/metrics.md for the definitions."""
+    """End-of-episode metrics; see docs/world.md (section Metrics) for the definitions."""
 
     success: bool
     collision: bool

@@ -59,6 +59,43 @@ async def test_eamp_up_starts_router_and_services_and_stops_on_ctrl_c() -> None:
         proc.wait()
 
 
+def test_eamp_up_waits_for_its_services_and_ends_well_with_the_episode() -> None:
+    """The world's first tick waits for the controller started beside it, and the world
+    ending its one episode ends ``eamp up`` with exit code 0 (not as a crash)."""
+    import os
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {
+        **os.environ,
+        "EAMP_ZENOH__NAMESPACE": f"eamp/up-{uuid.uuid4().hex[:6]}",
+        "EAMP_WORLD_SCENARIO": "highway-brake",
+        "EAMP_WORLD_EPISODE_TIME_LIMIT_S": "1.0",
+        "EAMP_WORLD_LINGER_S": "0",
+    }
+    env.pop("EAMP_WORLD_WAIT_FOR", None)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "eamp",
+            "up",
+            "--endpoint",
+            endpoint,
+            "-s",
+            "world",
+            "-s",
+            "controller",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "the world finished its episode" in out.stderr
+    assert "start timeout" not in out.stderr
+
+
 def test_eamp_up_rejects_unknown_service() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "eamp", "up", "-s", "planner", "--no-router"],

@@ -44,6 +44,7 @@ def run_once(
     from eamp.experiments.methods import check_latency_profile, check_models, get_method
     from eamp.experiments.stack import Router, Stack
     from services.world.scenarios import load_scenario
+    from services.world.sim import World
     from shared.bus import Bus
     from shared.settings import ZenohSettings
 
@@ -53,6 +54,9 @@ def run_once(
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
     sc = load_scenario(scenario)
+    World.from_scenario(sc, seed)  # a draw the simulator cannot build fails here, by name
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise ValueError(f"--time-limit-s must be > 0 sim seconds, got {time_limit_s}")
     check_models(method)
     out = out or Path("runs") / f"{sc.name}-{method.name}-s{seed}"
     out.mkdir(parents=True, exist_ok=True)

@@ -41,6 +41,40 @@ def check_range(v: Any) -> Any:
     return v
 
 
+def _lowest(v: Any) -> float | None:
+    """The lower end of a number or range, or None when it is not numeric (pydantic's type
+    check then reports it)."""
+    lo = v[0] if isinstance(v, tuple | list) else v
+    return float(lo) if isinstance(lo, int | float) and not isinstance(lo, bool) else None
+
+
+def check_nonneg_range(v: Any) -> Any:
+    """A magnitude (a speed, distance, time or deceleration): a negative one is a typo, and
+    the simulator would otherwise run it with a meaning nobody wrote down."""
+    check_range(v)
+    lo = _lowest(v)
+    if lo is not None and lo < 0:
+        raise ValueError(f"must be >= 0, got {list(v) if isinstance(v, tuple | list) else v}")
+    return v
+
+
+def check_positive_range(v: Any) -> Any:
+    """A size (a length or width): it must be > 0."""
+    check_range(v)
+    lo = _lowest(v)
+    if lo is not None and lo <= 0:
+        raise ValueError(f"must be > 0, got {list(v) if isinstance(v, tuple | list) else v}")
+    return v
+
+
+def range_low(r: Range) -> float:
+    return float(r[0]) if isinstance(r, tuple | list) else float(r)
+
+
+def range_high(r: Range) -> float:
+    return float(r[1]) if isinstance(r, tuple | list) else float(r)
+
+
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -65,7 +99,9 @@ class TriggerSpec(Strict):
     at_s_m: float | None = None
     latest_s: Range | None = None
 
-    _v = field_validator("distance_m", "tta_s", "time_s", "latest_s", mode="before")(check_range)
+    _v = field_validator("distance_m", "tta_s", "time_s", "latest_s", mode="before")(
+        check_nonneg_range
+    )
 
 
 @dataclass
@@ -145,9 +181,13 @@ class IdmParams(Strict):
     desired_speed_mps: Range = 4.0
     time_headway_s: Range = 1.5
     min_gap_m: Range = 2.0
-    max_accel_mps2: float = 1.5
-    comfort_decel_mps2: float = 2.0
-    delta: float = 4.0
+    max_accel_mps2: float = Field(1.5, gt=0.0)
+    comfort_decel_mps2: float = Field(2.0, gt=0.0)
+    delta: float = Field(4.0, gt=0.0)
+
+    _v = field_validator("desired_speed_mps", "time_headway_s", "min_gap_m", mode="before")(
+        check_nonneg_range
+    )
 
 
 def idm_accel(
@@ -301,7 +341,7 @@ class HardBrakeConfig(BehaviourConfig):
     decel_mps2: Range = (5.0, 7.0)
     resume_after_s: Range | None = None
 
-    _v = field_validator("decel_mps2", "resume_after_s", mode="before")(check_range)
+    _v = field_validator("decel_mps2", "resume_after_s", mode="before")(check_nonneg_range)
 
 
 @register
@@ -359,7 +399,7 @@ class CutInConfig(BehaviourConfig):
 
     _v = field_validator(
         "duration_s", "min_lead_m", "brake_after_mps2", "brake_after_s", mode="before"
-    )(check_range)
+    )(check_nonneg_range)
 
 
 @register
@@ -419,6 +459,8 @@ class WalkConfig(BehaviourConfig):
     walk_speed_mps: Range = (1.0, 1.5)
     direction: Literal[1, -1] = 1
 
+    _v = field_validator("walk_speed_mps", mode="before")(check_nonneg_range)
+
 
 @register
 class Walk(Behaviour):
@@ -450,7 +492,9 @@ class CrossConfig(BehaviourConfig):
     pause_s: Range = 0.0
     pause_at_d_m: float | None = None
 
-    _v = field_validator("walk_speed_mps", "cross_speed_mps", "pause_s", mode="before")(check_range)
+    _v = field_validator("walk_speed_mps", "cross_speed_mps", "pause_s", mode="before")(
+        check_nonneg_range
+    )
 
 
 class _Cross(Behaviour):
@@ -571,7 +615,7 @@ class SlowTrafficConfig(BehaviourConfig):
     stop_go_amplitude: Range = (0.3, 0.7)
     stop_go_period_s: Range = (6.0, 10.0)
 
-    _v = field_validator("stop_go_amplitude", "stop_go_period_s", mode="before")(check_range)
+    _v = field_validator("stop_go_amplitude", "stop_go_period_s", mode="before")(check_nonneg_range)
 
 
 @register

@@ -463,9 +463,9 @@ class Renderer:
         if show_route:
             pts = [px(p.x_m, p.y_m) for p in world._route.points]
             dr.line(pts, fill=(60, 200, 255), width=max(1, int(px_per_m * 0.15)))
-        if world.n:
-            from services.world.geometry import box_corners
+        from services.world.geometry import box_corners
 
+        if world.n:
             x, y, yaw, _, _ = world._poses()
             corners = box_corners(x, y, yaw, world.length, world.width)
             for k in range(world.n):

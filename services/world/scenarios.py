@@ -25,7 +25,11 @@ from services.world.behaviours import (
     Strict,
     behaviour_config,
     build_behaviour,
+    check_nonneg_range,
+    check_positive_range,
     check_range,
+    range_high,
+    range_low,
     sample,
 )
 from services.world.dynamics import EgoLimits
@@ -56,8 +60,9 @@ class MapSpec(Strict):
     traffic_speed_limit_mps: float = Field(6.0, gt=0.0)
     segment_m: float = Field(20.0, gt=1.0)
 
-    _v = field_validator("length_m", "lane_width_m", "sidewalk_width_m", "bend_deg", mode="before")(
-        check_range
+    _v = field_validator("bend_deg", mode="before")(check_range)
+    _pos = field_validator("length_m", "lane_width_m", "sidewalk_width_m", mode="before")(
+        check_positive_range
     )
 
     @property
@@ -68,7 +73,7 @@ class MapSpec(Strict):
     @classmethod
     def _cw(cls, v: Any) -> Any:
         for r in v or []:
-            check_range(r)
+            check_nonneg_range(r)
         return v
 
 
@@ -81,7 +86,8 @@ class EgoSpec(Strict):
     speed_limit_mps: float = Field(4.5, gt=0.0)
     limits: EgoLimits = Field(default_factory=EgoLimits)
 
-    _v = field_validator("start_s_m", "route_length_m", "speed_mps", mode="before")(check_range)
+    _v = field_validator("start_s_m", "speed_mps", mode="before")(check_nonneg_range)
+    _pos = field_validator("route_length_m", mode="before")(check_positive_range)
 
 
 class AgentSpec(Strict):
@@ -101,17 +107,9 @@ class AgentSpec(Strict):
     height_m: Range | None = None
     behaviour: BehaviourConfig
 
-    _v = field_validator(
-        "s_m",
-        "s_from_ego_m",
-        "offset_m",
-        "speed_mps",
-        "spacing_m",
-        "length_m",
-        "width_m",
-        "height_m",
-        mode="before",
-    )(check_range)
+    _v = field_validator("s_from_ego_m", "offset_m", mode="before")(check_range)  # signed
+    _nonneg = field_validator("s_m", "speed_mps", "spacing_m", mode="before")(check_nonneg_range)
+    _pos = field_validator("length_m", "width_m", "height_m", mode="before")(check_positive_range)
 
     @field_validator("behaviour", mode="before")
     @classmethod
@@ -151,15 +149,35 @@ class Layout(Strict):
     @model_validator(mode="after")
     def _indices(self) -> Layout:
         n = self.map.lanes_forward + self.map.lanes_backward
+        fwd = f"a forward lane (0..{self.map.lanes_forward - 1})"
         if self.ego.lane >= self.map.lanes_forward:
+            raise ValueError(f"ego.lane {self.ego.lane} must be {fwd}")
+        if self.ego.goal_lane is not None and not 0 <= self.ego.goal_lane < self.map.lanes_forward:
+            raise ValueError(f"ego.goal_lane {self.ego.goal_lane} must be {fwd}")
+        shortest = range_low(self.map.length_m)
+        if range_high(self.ego.start_s_m) + 2.0 > shortest:
             raise ValueError(
-                f"ego.lane {self.ego.lane} must be a forward lane (0..{self.map.lanes_forward - 1})"
+                f"ego.start_s_m {self.ego.start_s_m} must end at least 2 m before the end of the "
+                f"map (map.length_m {self.map.length_m})"
             )
         for k, a in enumerate(self.agents):
             if a.lane is not None and a.lane >= n:
                 raise ValueError(f"agents[{k}] ({a.name}).lane {a.lane} >= number of lanes {n}")
             if a.sidewalk is not None and not self.map.has_sidewalks:
                 raise ValueError(f"agents[{k}] ({a.name}) is on a sidewalk but the map has none")
+            # agents may start behind the map's start or its end and drive in; one that is
+            # beyond the end in every draw is a typo
+            nearest = (
+                range_low(a.s_m)
+                if a.s_m is not None
+                else range_low(self.ego.start_s_m) + range_low(a.s_from_ego_m or 0.0)
+            )
+            if nearest > range_high(self.map.length_m):
+                field = "s_m" if a.s_m is not None else "s_from_ego_m"
+                raise ValueError(
+                    f"agents[{k}] ({a.name}).{field} {getattr(a, field)} puts it beyond the end "
+                    f"of the map (map.length_m {self.map.length_m}) in every draw"
+                )
         return self
 
 
@@ -201,10 +219,11 @@ def list_scenarios() -> list[str]:
 
 def _resolve(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
-    if p.suffix in SUFFIXES or p.exists():
-        if not p.exists():
-            raise ScenarioError(f"{p}: scenario file not found")
+    if p.is_file():
         return p
+    if p.suffix in SUFFIXES or len(p.parts) > 1:  # meant as a path (a folder of that name is not)
+        what = "is a folder, not a scenario file" if p.is_dir() else "scenario file not found"
+        raise ScenarioError(f"{p}: {what}")
     for suf in SUFFIXES:
         cand = SCENARIO_DIR / f"{name_or_path}{suf}"
         if cand.exists():
@@ -356,6 +375,7 @@ def instantiate(scenario: Scenario, seed: int) -> Instance:
             if spec.s_m is not None
             else start + sample(rng, spec.s_from_ego_m)
         )
+        along = 0.0  # the distance of member n from the first: the sum of the n spacings
         for n in range(count):
             if spec.lane is not None:
                 lane = road.lanes[spec.lane]
@@ -365,7 +385,9 @@ def instantiate(scenario: Scenario, seed: int) -> Instance:
                 walk = next(w for w in road.sidewalks if w.side == spec.sidewalk)
                 d = walk.centre_d_m + sample(rng, spec.offset_m)
                 direction = int(getattr(spec.behaviour, "direction", 1))
-            s0 = base_s + n * sample(rng, spec.spacing_m) * direction
+            step = sample(rng, spec.spacing_m)  # drawn for every member: the stream stays put
+            along += step if n > 0 else 0.0
+            s0 = base_s + along * direction
             L, W, H = CLASS_SIZE[spec.cls]
 
             def jitter(r: Range | None, dflt: float) -> float:

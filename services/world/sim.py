@@ -28,7 +28,13 @@ from services.world.perception import (
     visibility,
 )
 from services.world.road import RoadMap, astar
-from services.world.scenarios import Instance, Scenario, instantiate, load_scenario
+from services.world.scenarios import (
+    Instance,
+    Scenario,
+    ScenarioError,
+    instantiate,
+    load_scenario,
+)
 from shared import messages as m
 
 if TYPE_CHECKING:  # the renderer (PIL) is imported on first use
@@ -213,9 +219,24 @@ class World:
 
     # --- construction -------------------------------------------------------------------
     @classmethod
-    def from_scenario(cls, name_or_path: str | Path, seed: int) -> World:
-        """Load (and validate) a scenario and draw it with ``seed``."""
-        return cls(instantiate(load_scenario(name_or_path), int(seed)))
+    def from_scenario(cls, name_or_path: str | Path | Scenario, seed: int) -> World:
+        """Load (and validate) a scenario and draw it with ``seed``.
+
+        A draw the field checks could not foresee (say, a route that the map cannot hold for
+        this seed) raises ScenarioError naming the file and the seed, not a traceback from deep
+        inside the simulator.
+        """
+        sc = name_or_path if isinstance(name_or_path, Scenario) else load_scenario(name_or_path)
+        try:
+            return cls(instantiate(sc, int(seed)))
+        except ScenarioError:
+            raise
+        except Exception as exc:  # any failure of the draw is the file's
+            where = sc.source or sc.name
+            raise ScenarioError(
+                f"{where}: seed {seed} draws a world the simulator cannot build: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
 
     def _build_route(self, inst: Instance) -> m.Route:
         road = self.road

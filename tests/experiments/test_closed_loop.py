@@ -106,8 +106,7 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
         "logistics-easy",
         0,
         time_limit_s=6.0,
-        during=during,
-        world_env={"EAMP_WORLD_COMMAND_TIMEOUT_S": "0.1"},
+        during=during,  # the default command timeout (60 s): the world sees the token go
     )
     assert killed
     assert res.state == "timeout" and not res.metrics.collision

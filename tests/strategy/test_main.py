@@ -69,7 +69,7 @@ async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
         assert "strategy" in await bus.alive_services()
         q = StrategyQuery(sim_time_s=1.0, image=frame(1), ego=ego(1))
         d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
-        assert d.backend == "compact" and d.model == "test-student"
+        assert d.backend == "compact" and d.model.startswith("test-student@")
     finally:
         rc = _stop(proc)
     assert rc == 0, proc.stderr.read().decode()[-2000:]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import hashlib
 import io
 import json
 import random
@@ -40,7 +41,9 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
         assert r.status_code == 200, r.text
         out = r.json()
         assert out["backend"] == out["requested_backend"] == "compact"
-        assert out["model"] == "test-student" and out["fallback"] is None
+        sha = hashlib.sha256(student_ckpt.read_bytes()).hexdigest()[:16]
+        assert out["model"] == f"test-student@{sha}"  # the card's name and the file's digest
+        assert out["fallback"] is None
         assert out["latency_ms"] == out["compute_ms"] > 0  # measured profile
         # the service's answer is the argmax of the very same checkpoint run directly
         loaded = st.load_checkpoint(student_ckpt)

@@ -96,7 +96,7 @@ def test_failing_teacher_retries_then_falls_back_to_the_student(serve, teacher, 
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["backend"] == "compact" and out["requested_backend"] == "teacher"
-    assert out["model"] == "test-student" and "HTTP 500" in out["fallback"]
+    assert out["model"].startswith("test-student@") and "HTTP 500" in out["fallback"]
     assert out["latency_ms"] == 11569.0 + 1701.0  # paper profile: both backends were asked
     assert len(server.requests) == 2  # one try + one bounded retry
     assert 'eamp_strategy_fallbacks_total{from_backend="teacher",to="compact"} 1.0' in metrics

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from services.world.autopilot import PurePursuit
@@ -117,6 +119,21 @@ def test_valid_minimal_file(tmp_path):
             "speed",
         ),
         (GOOD.replace("lane = 0", "lane = 7"), "lane 7", "number of lanes"),
+        # magnitudes and sizes have a sign
+        (GOOD.replace("s_m = 30", "s_m = 30\nspeed_mps = -3"), "agents.0.speed_mps", ">= 0"),
+        (GOOD.replace("s_m = 30", "s_m = 30\nspacing_m = [-2, 5]"), "spacing_m", ">= 0"),
+        (GOOD.replace("s_m = 30", "s_m = 30\nwidth_m = 0"), "agents.0.width_m", "> 0"),
+        (GOOD.replace('kind = "urban"', 'kind = "urban"\nlength_m = -50'), "map.length_m", "> 0"),
+        (
+            GOOD.replace('{ kind = "idm" }', '{ kind = "idm", idm = { desired_speed_mps = -4 } }'),
+            "agents.0.behaviour",
+            ">= 0",
+        ),
+        # checks across fields: the ego's goal lane, its start and an agent beyond the map
+        (GOOD + "[ego]\ngoal_lane = 5\n", "ego.goal_lane 5", "forward lane"),
+        (GOOD + "[ego]\nstart_s_m = 500\n", "ego.start_s_m 500", "before the end of the map"),
+        (GOOD.replace("s_m = 30", "s_m = 400"), "s_m 400", "beyond the end of the map"),
+        (GOOD.replace("s_m = 30", "s_from_ego_m = 400"), "s_from_ego_m 400", "beyond the end"),
     ],
 )
 def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field, expected):
@@ -169,3 +186,30 @@ def test_yaml_scenario_equals_its_toml_twin(tmp_path):
         wy.step(3.0, 0.0)
         wt.step(3.0, 0.0)
     assert wy.state_digest() == wt.state_digest()
+
+
+def test_group_members_are_spaced_one_after_another(tmp_path):
+    """``spacing_m`` is the distance between consecutive members, drawn per gap, so members
+    never swap order or overlap (it was once the n-th draw times n)."""
+    text = GOOD.replace("s_m = 30", "s_m = 20\ncount = 5\nspacing_m = [6.5, 8.0]")
+    sc = load_scenario(write(tmp_path, text))
+    for seed in range(20):
+        s = [a.s_m for a in instantiate(sc, seed).agents]
+        assert len(s) == 5 and s[0] == 20.0
+        gaps = [b - a for a, b in itertools.pairwise(s)]
+        assert all(6.5 <= g <= 8.0 for g in gaps), (seed, gaps)
+
+
+def test_a_folder_named_like_a_shipped_scenario_does_not_shadow_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "highway-brake").mkdir()
+    assert load_scenario("highway-brake").name == "highway-brake"
+    with pytest.raises(ScenarioError, match="is a folder"):
+        load_scenario(str(tmp_path / "highway-brake"))
+
+
+def test_a_scenario_without_agents_draws_and_renders(tmp_path):
+    text = 'name = "empty"\n[map]\nkind = "highway"\nlanes_backward = 0\n'
+    w = World.from_scenario(write(tmp_path, text), 0)
+    assert w.n == 0
+    assert w.render_bev(px_per_m=2.0).ndim == 3

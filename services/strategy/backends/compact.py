@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 
 from services.strategy.backends import register
 from services.strategy.backends.base import (
@@ -39,7 +41,10 @@ class CompactBackend(ThreadedBackend):
                 "or set EAMP_STRATEGY_CHECKPOINT_PATH"
             ) from exc
         meta = self.loaded_student.meta
-        self.model_name = str(meta.get("name", f"student:{path.name}"))
+        # the card's name says what it was trained on; the file digest tells two students
+        # trained on the same data apart (the README names students by it)
+        sha = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+        self.model_name = f"{meta.get('name', f'student:{Path(path).name}')}@{sha}"
         self._student = student
 
     def decide_sync(self, inp: StrategyInput) -> BackendAnswer:
