@@ -40,6 +40,7 @@ def run_once(
     """
     import asyncio
 
+    from eamp.experiments.bench import code_version, model_fingerprint
     from eamp.experiments.episode import run_episode, wait_alive
     from eamp.experiments.methods import check_latency_profile, check_models, get_method
     from eamp.experiments.stack import Router, Stack
@@ -84,7 +85,17 @@ def run_once(
         router.close()
     trace_path = trace.write_jsonl(out / "trace.jsonl")
     result = result.model_copy(update={"trace": str(trace_path)})
-    (out / "metrics.json").write_text(json.dumps(result.model_dump(mode="json"), indent=2) + "\n")
+    record = {
+        **result.model_dump(mode="json"),
+        # what produced it: the scenario file (a copy may keep a shipped scenario's name),
+        # the code and the model files the method loaded
+        "provenance": {
+            "scenario_source": sc.source,
+            "code_version": code_version(),
+            "models": model_fingerprint(),
+        },
+    }
+    (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")
     summary = result.summary()
     if plots:
         from eamp.experiments.plots import plot_bev, plot_speed

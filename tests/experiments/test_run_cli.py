@@ -53,6 +53,9 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     for name in ("bev.png", "speed.png", "metrics.json", "trace.jsonl"):
         assert (tmp_path / "run0" / name).stat().st_size > 0
     assert not (tmp_path / "run1" / "bev.png").exists()
+    prov = json.loads((tmp_path / "run0" / "metrics.json").read_text())["provenance"]
+    assert Path(prov["scenario_source"]).name == f"{a['scenario']}.toml"
+    assert prov["code_version"] and set(prov["models"]) == {"gate", "student"}
 
 
 def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
@@ -62,6 +65,13 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert "needs a model that is not shipped" in p.stderr and "missing-student.pt" in p.stderr
     p = eamp_run(["--scenario", "no-such-scenario", "--method", "rda"], {})
     assert p.returncode == 2 and "no-such-scenario" in p.stderr
+    p = eamp_run(["--scenario", "logistics-easy", "--method", "rda", "--time-limit-s", "-5"], {})
+    assert p.returncode == 2 and "--time-limit-s must be > 0" in p.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "b"\n[map]\nkind = "urban"\n[ego]\ngoal_lane = 4\n')
+    p = eamp_run(["--scenario", str(bad), "--method", "rda"], {})
+    assert p.returncode == 2 and str(bad) in p.stderr and "ego.goal_lane 4" in p.stderr
+    assert "Traceback" not in p.stderr
 
 
 def _children(pid: int) -> set[int]:
