@@ -219,7 +219,7 @@ def list_scenarios() -> list[str]:
 
 def _resolve(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
-    if p.is_file():
+    if p.exists() and not p.is_dir():  # a file (or a pipe such as /dev/stdin)
         return p
     if p.suffix in SUFFIXES or len(p.parts) > 1:  # meant as a path (a folder of that name is not)
         what = "is a folder, not a scenario file" if p.is_dir() else "scenario file not found"
