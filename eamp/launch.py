@@ -68,9 +68,10 @@ def up(
     if unknown:
         raise typer.BadParameter(f"unknown service(s) {unknown}; known: {list(SERVICES)}")
     env = stack_env(endpoint)
-    # the world's first tick waits for the services started here (as docker-compose sets it),
-    # unless the caller chose otherwise
-    env.setdefault("EAMP_WORLD_WAIT_FOR", ",".join(n for n in names if n != "world"))
+    # the world's first tick waits for a controller (its own or yours, which declares the
+    # token 'controller') and for the other services started here, as docker-compose sets it
+    waited = ["controller", *(n for n in names if n not in ("world", "controller"))]
+    env.setdefault("EAMP_WORLD_WAIT_FOR", ",".join(waited))
     procs: dict[str, subprocess.Popen[bytes]] = {}
     stopping = False
 

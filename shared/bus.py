@@ -34,6 +34,26 @@ log = logging.getLogger("eamp.bus")
 Policy = Literal["latest", "queue"]
 
 
+class AliveWatch:
+    """The services whose liveliness token is up now, and those seen up at least once (so a
+    service that has not appeared yet is not mistaken for one that died)."""
+
+    def __init__(self) -> None:
+        self.alive: set[str] = set()
+        self.seen: set[str] = set()
+
+    def update(self, name: str, up: bool) -> None:
+        if up:
+            self.alive.add(name)
+            self.seen.add(name)
+        else:
+            self.alive.discard(name)
+
+    def gone(self, name: str) -> bool:
+        """Seen up once and not up now: its session ended or died."""
+        return name in self.seen and name not in self.alive
+
+
 class BusUnavailableError(RuntimeError):
     """The Zenoh session could not be opened (no router reachable, bad endpoint)."""
 
@@ -312,6 +332,24 @@ class Bus:
         """Announce ``{ns}/alive/{service}``; it vanishes when the session ends or dies."""
         name = service or self.service
         self._undeclare.append(self.session.liveliness().declare_token(self.keys.alive(name)))
+
+    def watch_alive(self) -> AliveWatch:
+        """Follow the liveliness tokens of the namespace as they come and go (a subscriber with
+        history, so no poll can time out and report a live service as gone)."""
+        import zenoh
+
+        watch = AliveWatch()
+
+        def on_sample(sample: Any) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            watch.update(name, sample.kind == zenoh.SampleKind.PUT)
+
+        self._undeclare.append(
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive("*"), on_sample, history=True
+            )
+        )
+        return watch
 
     async def alive_services(self, timeout_s: float = 1.0) -> set[str]:
         """The services whose liveliness token is visible now."""

@@ -96,6 +96,29 @@ def test_eamp_up_waits_for_its_services_and_ends_well_with_the_episode() -> None
     assert "start timeout" not in out.stderr
 
 
+def test_eamp_up_world_alone_waits_for_a_controller_and_fails_without_one() -> None:
+    """``eamp up -s world`` (you bring the controller) still makes the world wait for one; when
+    none comes the world aborts with status 3 and ``eamp up`` reports a failure."""
+    import os
+
+    env = {
+        **os.environ,
+        "EAMP_ZENOH__NAMESPACE": f"eamp/up-{uuid.uuid4().hex[:6]}",
+        "EAMP_WORLD_START_TIMEOUT_S": "2",
+    }
+    env.pop("EAMP_WORLD_WAIT_FOR", None)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = subprocess.run(
+        [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "world"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 1, out.stderr[-2000:]
+    assert "world exited with code 3" in out.stderr and "start timeout" in out.stderr
+
+
 def test_eamp_up_rejects_unknown_service() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "eamp", "up", "-s", "planner", "--no-router"],

@@ -45,10 +45,16 @@ def main(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
 
-    async def service(bus, stop):
-        await run_world(settings, bus, stop)
+    final = {}
 
-    raise typer.Exit(run_service("world", settings.zenoh, service, settings.log_level))
+    async def service(bus, stop):
+        final["status"] = await run_world(settings, bus, stop)
+
+    code = run_service("world", settings.zenoh, service, settings.log_level)
+    status = final.get("status")
+    if code == 0 and status is not None and status.reason.startswith("start timeout"):
+        code = 3  # no episode was run: the services it waits for never came
+    raise typer.Exit(code)
 
 
 if __name__ == "__main__":

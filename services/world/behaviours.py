@@ -54,7 +54,7 @@ def check_nonneg_range(v: Any) -> Any:
     check_range(v)
     lo = _lowest(v)
     if lo is not None and lo < 0:
-        raise ValueError(f"must be >= 0, got {list(v) if isinstance(v, tuple | list) else v}")
+        raise ValueError("must be >= 0")
     return v
 
 
@@ -63,7 +63,7 @@ def check_positive_range(v: Any) -> Any:
     check_range(v)
     lo = _lowest(v)
     if lo is not None and lo <= 0:
-        raise ValueError(f"must be > 0, got {list(v) if isinstance(v, tuple | list) else v}")
+        raise ValueError("must be > 0")
     return v
 
 
@@ -99,7 +99,7 @@ class TriggerSpec(Strict):
     at_s_m: float | None = None
     latest_s: Range | None = None
 
-    _v = field_validator("distance_m", "tta_s", "time_s", "latest_s", mode="before")(
+    _v = field_validator("distance_m", "tta_s", "time_s", "latest_s", mode="after")(
         check_nonneg_range
     )
 
@@ -185,7 +185,7 @@ class IdmParams(Strict):
     comfort_decel_mps2: float = Field(2.0, gt=0.0)
     delta: float = Field(4.0, gt=0.0)
 
-    _v = field_validator("desired_speed_mps", "time_headway_s", "min_gap_m", mode="before")(
+    _v = field_validator("desired_speed_mps", "time_headway_s", "min_gap_m", mode="after")(
         check_nonneg_range
     )
 
@@ -341,7 +341,7 @@ class HardBrakeConfig(BehaviourConfig):
     decel_mps2: Range = (5.0, 7.0)
     resume_after_s: Range | None = None
 
-    _v = field_validator("decel_mps2", "resume_after_s", mode="before")(check_nonneg_range)
+    _v = field_validator("decel_mps2", "resume_after_s", mode="after")(check_nonneg_range)
 
 
 @register
@@ -397,9 +397,9 @@ class CutInConfig(BehaviourConfig):
     brake_after_mps2: Range = 0.0
     brake_after_s: Range = 1.5
 
-    _v = field_validator(
-        "duration_s", "min_lead_m", "brake_after_mps2", "brake_after_s", mode="before"
-    )(check_nonneg_range)
+    _v = field_validator("min_lead_m", mode="before")(check_range)  # < 0: cut in alongside
+    _nonneg = field_validator("brake_after_mps2", "brake_after_s", mode="after")(check_nonneg_range)
+    _pos = field_validator("duration_s", mode="after")(check_positive_range)  # divides
 
 
 @register
@@ -459,7 +459,7 @@ class WalkConfig(BehaviourConfig):
     walk_speed_mps: Range = (1.0, 1.5)
     direction: Literal[1, -1] = 1
 
-    _v = field_validator("walk_speed_mps", mode="before")(check_nonneg_range)
+    _v = field_validator("walk_speed_mps", mode="after")(check_nonneg_range)
 
 
 @register
@@ -492,7 +492,7 @@ class CrossConfig(BehaviourConfig):
     pause_s: Range = 0.0
     pause_at_d_m: float | None = None
 
-    _v = field_validator("walk_speed_mps", "cross_speed_mps", "pause_s", mode="before")(
+    _v = field_validator("walk_speed_mps", "cross_speed_mps", "pause_s", mode="after")(
         check_nonneg_range
     )
 
@@ -615,7 +615,8 @@ class SlowTrafficConfig(BehaviourConfig):
     stop_go_amplitude: Range = (0.3, 0.7)
     stop_go_period_s: Range = (6.0, 10.0)
 
-    _v = field_validator("stop_go_amplitude", "stop_go_period_s", mode="before")(check_nonneg_range)
+    _v = field_validator("stop_go_amplitude", mode="after")(check_nonneg_range)
+    _pos = field_validator("stop_go_period_s", mode="after")(check_positive_range)  # divides
 
 
 @register

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from services.world.render import SceneState
 from services.world.settings import WorldSettings
 from services.world.sim import World
-from shared.bus import Bus, Subscription
+from shared.bus import AliveWatch, Bus, Subscription
 from shared.messages import (
     CameraFrame,
     CameraFrames,
@@ -48,12 +48,10 @@ from shared.runtime import log_event
 
 log = logging.getLogger("eamp.world")
 REPEAT_FINAL_S = 0.1  # while lingering, the final status is published again this often
-# lockstep: after a tick has waited this long for its command, ask whether the controller's
-# liveliness token is still there; once it is gone, a tick waits only GONE_WAIT_S (a killed
-# controller stops the robot in about the episode's sim time, not command_timeout_s per tick)
-PROBE_AFTER_S = 1.0
+# lockstep: once the controller's liveliness token has gone (its process died), a tick waits
+# only this long for a command, so a dead controller stops the robot in about the episode's
+# sim time instead of command_timeout_s per tick; a restarted one declares it again
 GONE_WAIT_S = 0.05
-REPROBE_S = 2.0  # while it is gone, look again this often (it may be restarted)
 
 
 @dataclass
@@ -86,8 +84,8 @@ class WorldNode:
         self._last_route_s = -math.inf
         self._cmd_drops_seen = 0
         self._scenes: OrderedDict[int, SceneState] = OrderedDict()  # camera mode query
-        self._controller_gone = False
-        self._next_probe = -math.inf
+        self._alive: AliveWatch | None = None  # liveliness of the services, when waited for
+        self._was_gone = False
 
     # --- helpers ------------------------------------------------------------------------
     def _status(self, metrics: bool = False) -> EpisodeStatus:
@@ -204,6 +202,8 @@ class WorldNode:
         dec = bus.subscribe(k.decision, StrategyDecision, "queue")
         if self.settings.camera == "query":
             bus.serve(k.camera_query, CameraRequest, self._serve_camera)
+        if "controller" in self.settings.wait_for:
+            self._alive = bus.watch_alive()
         if not await self._wait_for_services(stop):
             status = self._status().model_copy(
                 update={"state": "aborted", "reason": "start timeout: services not alive"}
@@ -257,30 +257,22 @@ class WorldNode:
             if not stop.is_set() and loop.time() < end:
                 self.bus.publish(self.keys.episode, status)
 
-    async def _controller_alive(self) -> bool:
-        """Whether the controller's liveliness token is visible (True when the world was not
-        told to wait for one: then it cannot know who commands it)."""
-        if "controller" not in self.settings.wait_for:
-            return True
-        alive = "controller" in await self.bus.alive_services(timeout_s=0.5)
-        if alive == self._controller_gone:
-            self._controller_gone = not alive
-            log_event(
-                log, "controller gone" if not alive else "controller back", tick=self.world.tick
-            )
-        return alive
+    def _controller_gone(self) -> bool:
+        """The controller's token was up and is gone now (never when the world was not told
+        to wait for a controller: then it cannot know who commands it)."""
+        gone = self._alive is not None and self._alive.gone("controller")
+        if gone != self._was_gone:
+            self._was_gone = gone
+            log_event(log, "controller gone" if gone else "controller back", tick=self.world.tick)
+        return gone
 
     async def _lockstep(self, stop, cmds, trig, dec) -> None:
         w = self.world
         while not w.done and not stop.is_set():
             self._publish_tick()
             k = w.tick
-            t0 = time.monotonic()
-            if self._controller_gone and t0 >= self._next_probe:
-                self._next_probe = t0 + REPROBE_S
-                await self._controller_alive()
-            wait_s = GONE_WAIT_S if self._controller_gone else self.settings.command_timeout_s
-            deadline, probe_at = t0 + wait_s, t0 + PROBE_AFTER_S
+            wait_s = GONE_WAIT_S if self._controller_gone() else self.settings.command_timeout_s
+            deadline = time.monotonic() + wait_s
             cmd: ControlCommand | None = None
             while cmd is None:
                 left = deadline - time.monotonic()
@@ -290,11 +282,8 @@ class WorldNode:
                     got = await cmds.get(timeout_s=min(left, 0.25))
                 except TimeoutError:
                     self._count_drops()
-                    if not self._controller_gone and time.monotonic() >= probe_at:
-                        probe_at = math.inf
-                        if not await self._controller_alive():
-                            self._next_probe = time.monotonic() + REPROBE_S
-                            break  # brake now: nobody is left to command this tick
+                    if self._controller_gone():
+                        break  # brake now: nobody is left to command this tick
                     continue
                 self._count_drops()
                 if got.tick != k:
@@ -309,9 +298,6 @@ class WorldNode:
             if cmd is None:
                 self._watchdog()
             else:
-                if self._controller_gone:
-                    self._controller_gone = False
-                    log_event(log, "controller back", tick=k)
                 self.counters.commands += 1
                 w.step(cmd.speed_mps, cmd.steer_rad)
             await asyncio.sleep(0)

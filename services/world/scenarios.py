@@ -61,7 +61,7 @@ class MapSpec(Strict):
     segment_m: float = Field(20.0, gt=1.0)
 
     _v = field_validator("bend_deg", mode="before")(check_range)
-    _pos = field_validator("length_m", "lane_width_m", "sidewalk_width_m", mode="before")(
+    _pos = field_validator("length_m", "lane_width_m", "sidewalk_width_m", mode="after")(
         check_positive_range
     )
 
@@ -86,8 +86,8 @@ class EgoSpec(Strict):
     speed_limit_mps: float = Field(4.5, gt=0.0)
     limits: EgoLimits = Field(default_factory=EgoLimits)
 
-    _v = field_validator("start_s_m", "speed_mps", mode="before")(check_nonneg_range)
-    _pos = field_validator("route_length_m", mode="before")(check_positive_range)
+    _v = field_validator("start_s_m", "speed_mps", mode="after")(check_nonneg_range)
+    _pos = field_validator("route_length_m", mode="after")(check_positive_range)
 
 
 class AgentSpec(Strict):
@@ -107,9 +107,10 @@ class AgentSpec(Strict):
     height_m: Range | None = None
     behaviour: BehaviourConfig
 
-    _v = field_validator("s_from_ego_m", "offset_m", mode="before")(check_range)  # signed
-    _nonneg = field_validator("s_m", "speed_mps", "spacing_m", mode="before")(check_nonneg_range)
-    _pos = field_validator("length_m", "width_m", "height_m", mode="before")(check_positive_range)
+    # signed: an agent may start behind the map's start and drive in
+    _v = field_validator("s_m", "s_from_ego_m", "offset_m", mode="before")(check_range)
+    _nonneg = field_validator("speed_mps", "spacing_m", mode="after")(check_nonneg_range)
+    _pos = field_validator("length_m", "width_m", "height_m", mode="after")(check_positive_range)
 
     @field_validator("behaviour", mode="before")
     @classmethod
@@ -165,18 +166,22 @@ class Layout(Strict):
                 raise ValueError(f"agents[{k}] ({a.name}).lane {a.lane} >= number of lanes {n}")
             if a.sidewalk is not None and not self.map.has_sidewalks:
                 raise ValueError(f"agents[{k}] ({a.name}) is on a sidewalk but the map has none")
-            # agents may start behind the map's start or its end and drive in; one that is
-            # beyond the end in every draw is a typo
+            # agents may start behind the map's start, or an oncoming one beyond its end, and
+            # drive in; one that travels forwards from beyond the end in every draw never does
+            oncoming = (a.lane is not None and a.lane >= self.map.lanes_forward) or (
+                a.sidewalk is not None and getattr(a.behaviour, "direction", 1) < 0
+            )
             nearest = (
                 range_low(a.s_m)
                 if a.s_m is not None
                 else range_low(self.ego.start_s_m) + range_low(a.s_from_ego_m or 0.0)
             )
-            if nearest > range_high(self.map.length_m):
+            if not oncoming and nearest > range_high(self.map.length_m):
                 field = "s_m" if a.s_m is not None else "s_from_ego_m"
                 raise ValueError(
                     f"agents[{k}] ({a.name}).{field} {getattr(a, field)} puts it beyond the end "
-                    f"of the map (map.length_m {self.map.length_m}) in every draw"
+                    f"of the map (map.length_m {self.map.length_m}) in every draw, travelling "
+                    "away from it"
                 )
         return self
 

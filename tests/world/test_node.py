@@ -137,6 +137,41 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
     assert "stale=1" in final.reason and "malformed=2" in final.reason
 
 
+async def test_a_controller_whose_token_goes_is_braked_for_at_once(zenoh_settings, bus):
+    """With the default 60 s command timeout, a controller that answers slowly (1.5 s) is
+    waited for, and one whose session ends is not: the world brakes every tick from then on
+    instead of waiting a minute per tick."""
+    settings = WorldSettings(
+        scenario="logistics-easy",
+        seed=0,
+        wait_for=["controller"],
+        start_timeout_s=20.0,
+        episode_time_limit_s=1.0,  # 20 ticks
+        linger_s=0.0,
+        zenoh=zenoh_settings,
+    )
+    assert settings.command_timeout_s == 60.0
+    ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
+    status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        node = WorldNode(settings, wbus)
+        task = asyncio.create_task(node.run(asyncio.Event()))
+        async with Bus(zenoh_settings, service="controller") as ctl:
+            ctl.declare_alive()
+            for k in range(5):
+                tick = await ticks.get(10.0)
+                assert tick.tick == k
+                if k == 2:
+                    await asyncio.sleep(1.5)  # slow, but alive: no watchdog
+                ctl.publish(ctl.keys.command, cmd(k))
+            await ticks.get(10.0)  # tick 5 is out; the controller's session ends unanswered
+        final = await final_status(status, timeout_s=30.0)
+        await asyncio.wait_for(task, 10.0)
+    assert final.state == "timeout" and final.tick == 20
+    assert node.counters.commands == 5
+    assert final.metrics is not None and final.metrics.watchdog_stops == 15
+
+
 async def test_start_timeout_aborts(zenoh_settings, bus):
     settings = WorldSettings(
         scenario="logistics-easy",

@@ -134,6 +134,17 @@ def test_valid_minimal_file(tmp_path):
         (GOOD + "[ego]\nstart_s_m = 500\n", "ego.start_s_m 500", "before the end of the map"),
         (GOOD.replace("s_m = 30", "s_m = 400"), "s_m 400", "beyond the end of the map"),
         (GOOD.replace("s_m = 30", "s_from_ego_m = 400"), "s_from_ego_m 400", "beyond the end"),
+        # zero where the behaviour divides by it
+        (
+            GOOD.replace('{ kind = "idm" }', '{ kind = "cut_in", duration_s = 0 }'),
+            "agents.0.behaviour",
+            "> 0",
+        ),
+        (
+            GOOD.replace('{ kind = "idm" }', '{ kind = "slow_traffic", stop_go_period_s = 0 }'),
+            "agents.0.behaviour",
+            "> 0",
+        ),
     ],
 )
 def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field, expected):
@@ -213,3 +224,23 @@ def test_a_scenario_without_agents_draws_and_renders(tmp_path):
     w = World.from_scenario(write(tmp_path, text), 0)
     assert w.n == 0
     assert w.render_bev(px_per_m=2.0).ndim == 3
+
+
+def test_signs_are_checked_after_type_coercion_and_oncoming_agents_may_drive_in(tmp_path):
+    y = write(
+        tmp_path,
+        "name: y\nmap: {kind: urban}\nagents:\n"
+        "  - {name: a, cls: car, lane: 0, s_m: 30, speed_mps: '-3', behaviour: {kind: idm}}\n",
+        ".yaml",
+    )
+    with pytest.raises(ScenarioError, match=r"agents\.0\.speed_mps.*>= 0"):
+        load_scenario(y)
+    # an oncoming car beyond the end of a 150 m map drives onto it; so may one behind the start
+    ok = GOOD.replace("lane = 0\ns_m = 30", "lane = 1\ns_m = [160, 170]")
+    ok += '[[agents]]\nname = "b"\ncls = "car"\nlane = 0\ns_m = -10\nbehaviour = { kind = "idm" }\n'
+    w = World.from_scenario(write(tmp_path, ok), 0)
+    assert sorted(round(a.s_m) for a in w.instance.agents)[0] == -10
+    for _ in range(120):
+        w.step(0.0, 0.0)
+    a = next(t for t in w.agents if t.name == "a")
+    assert a.s_m < w.road.length_m  # the oncoming car is on the map after 6 s
