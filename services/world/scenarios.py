@@ -238,19 +238,40 @@ def _resolve(name_or_path: str | Path) -> Path:
     )
 
 
+# pydantic reports a Range that is neither form once per member of the union
+_RANGE_TAGS = ("float", "tuple[float, float]")
+
+
+def _range_field(loc: tuple[Any, ...]) -> tuple[Any, ...] | None:
+    """The field's location when ``loc`` points into one member of the Range union."""
+    for i, part in enumerate(loc):
+        if part in _RANGE_TAGS:
+            return loc[:i]
+    return None
+
+
 def _fmt_errors(path: Path, exc: ValidationError) -> str:
-    lines = [f"{path}: invalid scenario ({exc.error_count()} error(s))"]
+    lines: list[str] = []
+    seen_ranges: set[tuple[Any, ...]] = set()
     for e in exc.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "<root>"
+        loc_t, msg = tuple(e["loc"]), e["msg"]
+        field = _range_field(loc_t)
+        if field is not None:
+            if field in seen_ranges:
+                continue  # one line per field, not one per member of the union
+            seen_ranges.add(field)
+            loc_t, msg = field, "expected a number or a [lo, hi] pair of numbers"
+        loc = ".".join(str(x) for x in loc_t)
+        where = f"field '{loc}'" if loc else "scenario"
         got = e.get("input")
         if isinstance(got, dict):  # a check across fields: its message names them
-            lines.append(f"  field '{loc}': {e['msg']}")
+            lines.append(f"  {where}: {msg}")
             continue
         got_s = repr(got)
         if len(got_s) > 60:
             got_s = got_s[:57] + "..."
-        lines.append(f"  field '{loc}': {e['msg']} (got {got_s})")
-    return "\n".join(lines)
+        lines.append(f"  {where}: {msg} (got {got_s})")
+    return "\n".join([f"{path}: invalid scenario ({len(lines)} error(s))", *lines])
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:

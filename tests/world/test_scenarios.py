@@ -156,6 +156,24 @@ def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field
     assert "Spec(" not in msg  # no repr of a whole section instead of the offending value
 
 
+def test_a_value_that_is_neither_a_number_nor_a_range_is_one_error(tmp_path):
+    """pydantic reports it once per member of the union; the user made one mistake."""
+    p = write(tmp_path, GOOD.replace("s_m = 30", 's_m = 30\nspeed_mps = "fast"'))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(p)
+    msg = str(err.value)
+    assert "(1 error(s))" in msg and msg.count("speed_mps") == 1
+    assert "field 'agents.0.speed_mps': expected a number or a [lo, hi] pair" in msg
+    assert "tuple[" not in msg
+
+
+def test_a_whole_file_check_says_scenario_not_a_placeholder(tmp_path):
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(write(tmp_path, 'name = "bare"\n'))
+    assert "  scenario: " in str(err.value) and "missing 'map'" in str(err.value)
+    assert "<root>" not in str(err.value)
+
+
 def test_yaml_and_syntax_errors(tmp_path):
     y = write(tmp_path, "name: y\nmap:\n  kind: highway\n  lanes_forward: 0\n", ".yaml")
     with pytest.raises(ScenarioError, match=r"map\.lanes_forward"):
