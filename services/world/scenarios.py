@@ -176,6 +176,8 @@ class Layout(Strict):
                 if a.s_m is not None
                 else range_low(self.ego.start_s_m) + range_low(a.s_from_ego_m or 0.0)
             )
+            if getattr(a.behaviour, "kind", "") == "crosswalk_cross":
+                self._check_on_a_crosswalk(k, a)
             if not oncoming and nearest > range_high(self.map.length_m):
                 field = "s_m" if a.s_m is not None else "s_from_ego_m"
                 raise ValueError(
@@ -184,6 +186,30 @@ class Layout(Strict):
                     "away from it"
                 )
         return self
+
+    def _check_on_a_crosswalk(self, k: int, a: AgentSpec) -> None:
+        """A crosswalk crossing needs a crosswalk its position range can meet (the two are
+        drawn independently, so a range that never meets one is a mistake in the file)."""
+        if not self.map.crosswalks_s_m:
+            raise ValueError(
+                f"agents[{k}] ({a.name}) crosses at a crosswalk but map.crosswalks_s_m is empty"
+            )
+        half = self.map.crosswalk_width_m / 2
+        if a.s_m is not None:
+            field, value = "s_m", a.s_m
+            lo, hi = range_low(a.s_m), range_high(a.s_m)
+        else:  # relative to the ego's start
+            field, value, start = "s_from_ego_m", a.s_from_ego_m or 0.0, self.ego.start_s_m
+            lo = range_low(start) + range_low(value)
+            hi = range_high(start) + range_high(value)
+        if not any(
+            lo <= range_high(c) + half and range_low(c) - half <= hi
+            for c in self.map.crosswalks_s_m
+        ):
+            raise ValueError(
+                f"agents[{k}] ({a.name}).{field} {value} never meets a crosswalk "
+                f"(map.crosswalks_s_m {self.map.crosswalks_s_m})"
+            )
 
 
 class Scenario(Strict):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 
 import pytest
 
@@ -165,6 +166,46 @@ def test_a_value_that_is_neither_a_number_nor_a_range_is_one_error(tmp_path):
     assert "(1 error(s))" in msg and msg.count("speed_mps") == 1
     assert "field 'agents.0.speed_mps': expected a number or a [lo, hi] pair" in msg
     assert "tuple[" not in msg
+
+
+CROSSING = """
+name = "c"
+[map]
+kind = "urban"
+length_m = 100
+crosswalks_s_m = [[40, 48]]
+[[agents]]
+name = "ped"
+cls = "pedestrian"
+sidewalk = "right"
+s_m = S
+behaviour = { kind = "crosswalk_cross" }
+"""
+
+
+@pytest.mark.parametrize("s_m", ["[44, 52]", "49", "[20, 38.6]"])
+def test_a_crosswalk_crossing_whose_range_meets_a_crosswalk_loads(tmp_path, s_m):
+    load_scenario(write(tmp_path, CROSSING.replace("S\n", s_m + "\n")))
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        (CROSSING.replace("S\n", "70\n"), "agents[0] (ped).s_m 70.0 never meets a crosswalk"),
+        (
+            CROSSING.replace("s_m = S\n", "s_from_ego_m = 60\n"),
+            "s_from_ego_m 60.0 never meets a crosswalk",
+        ),
+        (
+            CROSSING.replace("S\n", "44\n").replace("[[40, 48]]", "[]"),
+            "map.crosswalks_s_m is empty",
+        ),
+    ],
+)
+def test_a_crosswalk_crossing_away_from_every_crosswalk_is_an_error(tmp_path, text, expected):
+    p = write(tmp_path, text)
+    with pytest.raises(ScenarioError, match=re.escape(expected)):
+        load_scenario(p)
 
 
 def test_a_whole_file_check_says_scenario_not_a_placeholder(tmp_path):
