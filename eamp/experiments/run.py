@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import sys
 import time
@@ -20,6 +21,14 @@ class _Terminated(KeyboardInterrupt):
 
 def _on_sigterm(*_: object) -> None:
     raise _Terminated()
+
+
+def _read_if_pipe(scenario: str) -> str | None:
+    """The text of a scenario given as a pipe or device (e.g. /dev/stdin), else None."""
+    p = Path(scenario)
+    if p.exists() and not p.is_dir() and not p.is_file():
+        return p.read_text()
+    return None
 
 
 def run_once(
@@ -44,7 +53,7 @@ def run_once(
     from eamp.experiments.episode import run_episode, wait_alive
     from eamp.experiments.methods import check_latency_profile, check_models, get_method
     from eamp.experiments.stack import Router, Stack
-    from services.world.scenarios import load_scenario
+    from services.world.scenarios import load_scenario, parse_scenario
     from services.world.sim import World
     from shared.bus import Bus
     from shared.settings import ZenohSettings
@@ -54,13 +63,18 @@ def run_once(
     check_latency_profile(latency_profile)
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
-    sc = load_scenario(scenario)
+    piped = _read_if_pipe(scenario)
+    sc = parse_scenario(piped, Path(scenario)) if piped is not None else load_scenario(scenario)
     World.from_scenario(sc, seed)  # a draw the simulator cannot build fails here, by name
     if time_limit_s is not None and not time_limit_s > 0:
         raise ValueError(f"--time-limit-s must be > 0 sim seconds, got {time_limit_s}")
     check_models(method)
     out = out or Path("runs") / f"{sc.name}-{method.name}-s{seed}"
     out.mkdir(parents=True, exist_ok=True)
+    if piped is not None:  # the world reads the file itself, and a pipe can be read only once
+        safe = re.fullmatch(r"[\w.-]+", sc.name) is not None
+        scenario = str(out / f"{sc.name if safe else 'scenario'}.yaml")  # the stem is its name
+        Path(scenario).write_text(piped)
     logs = out / "logs"
     for old in logs.glob("*.log"):
         old.unlink()

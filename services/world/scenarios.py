@@ -303,11 +303,17 @@ def _fmt_errors(path: Path, exc: ValidationError) -> str:
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load and validate a scenario by shipped name or file path (raises ScenarioError)."""
     path = _resolve(name_or_path)
+    return parse_scenario(path.read_text(), path)
+
+
+def parse_scenario(text: str, path: Path) -> Scenario:
+    """Validate a scenario's text; ``path`` names it in errors and picks TOML or YAML (a pipe,
+    read once, is parsed here so that its text can be kept)."""
     try:
-        text = path.read_text()
         data = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        raise ScenarioError(f"{path}: not valid {path.suffix[1:].upper()}: {exc}") from exc
+        fmt = "TOML" if path.suffix == ".toml" else "YAML (a file not named .toml is read as YAML)"
+        raise ScenarioError(f"{path}: not valid {fmt}: {exc}") from exc
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: expected a table of fields at the top level")
     data.setdefault("name", path.stem)

@@ -74,6 +74,25 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert "Traceback" not in p.stderr
 
 
+def test_a_scenario_piped_on_stdin_runs_and_is_kept_beside_the_metrics(tmp_path: Path) -> None:
+    """The world reads the scenario itself, and a pipe can be read only once."""
+    text = "name: piped\nmap: {kind: urban, length_m: 60}\nego: {route_length_m: 40}\n"
+    args = ["--scenario", "/dev/stdin", "--method", "rda", "--time-limit-s", "2", "--no-plots"]
+    p = subprocess.run(
+        [sys.executable, "-m", "eamp", "run", *args, "--json", "--out", str(tmp_path)],
+        input=text,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads(p.stdout)["scenario"] == "piped"
+    kept = tmp_path / "piped.yaml"
+    assert kept.read_text() == text
+    prov = json.loads((tmp_path / "metrics.json").read_text())["provenance"]
+    assert prov["scenario_source"] == "/dev/stdin"
+
+
 def _children(pid: int) -> set[int]:
     out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
     return {int(x) for x in out.stdout.split()}
