@@ -269,9 +269,11 @@ class WorldNode:
     async def _lockstep(self, stop, cmds, trig, dec) -> None:
         w = self.world
         while not w.done and not stop.is_set():
+            # decided before the tick goes out: a controller whose token appears after this
+            # publish may have subscribed after it too, and must not cost a full timeout
+            wait_s = GONE_WAIT_S if self._controller_gone() else self.settings.command_timeout_s
             self._publish_tick()
             k = w.tick
-            wait_s = GONE_WAIT_S if self._controller_gone() else self.settings.command_timeout_s
             deadline = time.monotonic() + wait_s
             cmd: ControlCommand | None = None
             while cmd is None:
