@@ -23,12 +23,20 @@ def _on_sigterm(*_: object) -> None:
     raise _Terminated()
 
 
-def _read_if_pipe(scenario: str) -> str | None:
-    """The text of a scenario given as a pipe or device (e.g. /dev/stdin), else None."""
+def _read_if_special(scenario: str) -> str | None:
+    """The text of a scenario given as a pipe or device (/dev/stdin, /proc/self/fd/N), else
+    None: the world process reads the file again, and has neither our stdin nor the pipe."""
     p = Path(scenario)
-    if p.exists() and not p.is_dir() and not p.is_file():
+    if not p.exists() or p.is_dir():
+        return None
+    if not p.is_file() or p.absolute().parts[1:2] in (("dev",), ("proc",)):
         return p.read_text()
     return None
+
+
+def _safe_name(name: str) -> str:
+    """``name`` if it can be a file or folder name, else ``scenario`` (no path escapes)."""
+    return name if re.fullmatch(r"[\w][\w.-]*", name) else "scenario"
 
 
 def run_once(
@@ -63,18 +71,22 @@ def run_once(
     check_latency_profile(latency_profile)
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
-    piped = _read_if_pipe(scenario)
+    piped = _read_if_special(scenario)
     sc = parse_scenario(piped, Path(scenario)) if piped is not None else load_scenario(scenario)
     World.from_scenario(sc, seed)  # a draw the simulator cannot build fails here, by name
     if time_limit_s is not None and not time_limit_s > 0:
         raise ValueError(f"--time-limit-s must be > 0 sim seconds, got {time_limit_s}")
     check_models(method)
-    out = out or Path("runs") / f"{sc.name}-{method.name}-s{seed}"
+    out = out or Path("runs") / f"{_safe_name(sc.name)}-{method.name}-s{seed}"
     out.mkdir(parents=True, exist_ok=True)
-    if piped is not None:  # the world reads the file itself, and a pipe can be read only once
-        safe = re.fullmatch(r"[\w.-]+", sc.name) is not None
-        scenario = str(out / f"{sc.name if safe else 'scenario'}.yaml")  # the stem is its name
-        Path(scenario).write_text(piped)
+    kept: Path | None = None
+    if piped is not None:  # kept beside the metrics: the world reads this copy
+        # read as it was parsed (TOML only if so named); a file without a name field is named
+        # by its stem, and an unsafe name is always written in the file
+        suffix = ".toml" if Path(scenario).suffix == ".toml" else ".yaml"
+        kept = out / f"{_safe_name(sc.name)}{suffix}"
+        kept.write_text(piped)
+        scenario = str(kept)
     logs = out / "logs"
     for old in logs.glob("*.log"):
         old.unlink()
@@ -105,6 +117,7 @@ def run_once(
         # the code and the model files the method loaded
         "provenance": {
             "scenario_source": sc.source,
+            "scenario_copy": str(kept) if kept is not None else None,
             "code_version": code_version(),
             "models": model_fingerprint(),
         },

@@ -36,7 +36,11 @@ def check_range(v: Any) -> Any:
     if isinstance(v, tuple | list):
         if len(v) != 2:
             raise ValueError("expected a number or a [lo, hi] pair")
-        if float(v[0]) > float(v[1]):
+        try:
+            lo, hi = float(v[0]), float(v[1])
+        except (TypeError, ValueError):
+            raise ValueError("expected a number or a [lo, hi] pair of numbers") from None
+        if lo > hi:
             raise ValueError(f"range [lo, hi] needs lo <= hi, got {list(v)}")
     return v
 
@@ -567,7 +571,8 @@ class Jaywalk(_Cross):
 
 @register
 class CrosswalkCross(_Cross):
-    """Crossing at an unsignalised crosswalk (the agent is placed on one in the scenario)."""
+    """Crossing at an unsignalised crosswalk: as ``jaywalk``; the scenario places the agent
+    (its position range must meet a crosswalk's, docs/scenarios.md)."""
 
     kind = "crosswalk_cross"
 

@@ -270,7 +270,8 @@ class WorldNode:
         w = self.world
         while not w.done and not stop.is_set():
             # decided before the tick goes out: a controller whose token appears after this
-            # publish may have subscribed after it too, and must not cost a full timeout
+            # publish may have subscribed after it too, and must not cost a full timeout (one
+            # that did get it but answers after 0.05 s has that tick braked: the safe side)
             wait_s = GONE_WAIT_S if self._controller_gone() else self.settings.command_timeout_s
             self._publish_tick()
             k = w.tick

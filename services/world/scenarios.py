@@ -199,9 +199,11 @@ class Layout(Strict):
             field, value = "s_m", a.s_m
             lo, hi = range_low(a.s_m), range_high(a.s_m)
         else:  # relative to the ego's start
-            field, value, start = "s_from_ego_m", a.s_from_ego_m or 0.0, self.ego.start_s_m
-            lo = range_low(start) + range_low(value)
-            hi = range_high(start) + range_high(value)
+            field, start = "s_from_ego_m", self.ego.start_s_m
+            lo = range_low(start) + range_low(a.s_from_ego_m or 0.0)
+            hi = range_high(start) + range_high(a.s_from_ego_m or 0.0)
+            at = f"{lo:g}" if lo == hi else f"{lo:g}-{hi:g}"
+            value = f"{a.s_from_ego_m} (s {at} with ego.start_s_m {start})"
         if not any(
             lo <= range_high(c) + half and range_low(c) - half <= hi
             for c in self.map.crosswalks_s_m
@@ -281,7 +283,7 @@ def _fmt_errors(path: Path, exc: ValidationError) -> str:
     seen_ranges: set[tuple[Any, ...]] = set()
     for e in exc.errors():
         loc_t, msg = tuple(e["loc"]), e["msg"]
-        field = _range_field(loc_t)
+        field = _range_field(loc_t) if e["type"] != "extra_forbidden" else None
         if field is not None:
             if field in seen_ranges:
                 continue  # one line per field, not one per member of the union
@@ -315,7 +317,8 @@ def parse_scenario(text: str, path: Path) -> Scenario:
         fmt = "TOML" if path.suffix == ".toml" else "YAML (a file not named .toml is read as YAML)"
         raise ScenarioError(f"{path}: not valid {fmt}: {exc}") from exc
     if not isinstance(data, dict):
-        raise ScenarioError(f"{path}: expected a table of fields at the top level")
+        hint = "" if path.suffix == ".toml" else " (a file not named .toml is read as YAML)"
+        raise ScenarioError(f"{path}: expected a table of fields at the top level{hint}")
     data.setdefault("name", path.stem)
     try:
         sc = Scenario.model_validate(data)

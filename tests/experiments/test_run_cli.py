@@ -74,23 +74,30 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert "Traceback" not in p.stderr
 
 
-def test_a_scenario_piped_on_stdin_runs_and_is_kept_beside_the_metrics(tmp_path: Path) -> None:
-    """The world reads the scenario itself, and a pipe can be read only once."""
+@pytest.mark.parametrize("stdin", ["pipe", "file"])
+def test_a_scenario_on_stdin_runs_and_is_kept_beside_the_metrics(
+    stdin: str, tmp_path: Path
+) -> None:
+    """The world reads the scenario itself, and has neither a pipe nor our stdin."""
     text = "name: piped\nmap: {kind: urban, length_m: 60}\nego: {route_length_m: 40}\n"
+    src = tmp_path / "given.yaml"
+    src.write_text(text)
+    out = tmp_path / "out"
     args = ["--scenario", "/dev/stdin", "--method", "rda", "--time-limit-s", "2", "--no-plots"]
-    p = subprocess.run(
-        [sys.executable, "-m", "eamp", "run", *args, "--json", "--out", str(tmp_path)],
-        input=text,
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
+    with src.open() as f:
+        p = subprocess.run(
+            [sys.executable, "-m", "eamp", "run", *args, "--json", "--out", str(out)],
+            **({"input": text} if stdin == "pipe" else {"stdin": f}),
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(p.stdout)["scenario"] == "piped"
-    kept = tmp_path / "piped.yaml"
+    kept = out / "piped.yaml"
     assert kept.read_text() == text
-    prov = json.loads((tmp_path / "metrics.json").read_text())["provenance"]
-    assert prov["scenario_source"] == "/dev/stdin"
+    prov = json.loads((out / "metrics.json").read_text())["provenance"]
+    assert prov["scenario_source"] == "/dev/stdin" and prov["scenario_copy"] == str(kept)
 
 
 def _children(pid: int) -> set[int]:

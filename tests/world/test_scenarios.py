@@ -194,7 +194,7 @@ def test_a_crosswalk_crossing_whose_range_meets_a_crosswalk_loads(tmp_path, s_m)
         (CROSSING.replace("S\n", "70\n"), "agents[0] (ped).s_m 70.0 never meets a crosswalk"),
         (
             CROSSING.replace("s_m = S\n", "s_from_ego_m = 60\n"),
-            "s_from_ego_m 60.0 never meets a crosswalk",
+            "s_from_ego_m 60.0 (s 65 with ego.start_s_m 5.0) never meets a crosswalk",
         ),
         (
             CROSSING.replace("S\n", "44\n").replace("[[40, 48]]", "[]"),
@@ -206,6 +206,48 @@ def test_a_crosswalk_crossing_away_from_every_crosswalk_is_an_error(tmp_path, te
     p = write(tmp_path, text)
     with pytest.raises(ScenarioError, match=re.escape(expected)):
         load_scenario(p)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field"),
+    [
+        ("s_m = 30", "s_m = [[1, 2], 3]", "agents.0.s_m"),
+        ('kind = "urban"', 'kind = "urban"\ncrosswalks_s_m = [40, "x"]', "map.crosswalks_s_m"),
+        ('{ kind = "idm" }', '{ kind = "hard_brake", decel_mps2 = "fast" }', "decel_mps2"),
+    ],
+)
+def test_a_bad_range_anywhere_names_its_field(tmp_path, old, new, field):
+    """In a list, in a behaviour or nested: one line, no crash, no type names."""
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(write(tmp_path, GOOD.replace(old, new)))
+    msg = str(err.value)
+    assert field in msg and "number or a [lo, hi] pair" in msg and "tuple[" not in msg
+
+
+def test_the_crosswalk_check_applies_to_every_variant(tmp_path):
+    text = """
+name = "v"
+[[variants]]
+name = "ok"
+map = { kind = "urban", length_m = 100, crosswalks_s_m = [50] }
+[[variants.agents]]
+name = "ped"
+cls = "pedestrian"
+sidewalk = "right"
+s_m = 50
+behaviour = { kind = "crosswalk_cross" }
+[[variants]]
+name = "off"
+map = { kind = "urban", length_m = 100, crosswalks_s_m = [50] }
+[[variants.agents]]
+name = "ped2"
+cls = "pedestrian"
+sidewalk = "right"
+s_m = 80
+behaviour = { kind = "crosswalk_cross" }
+"""
+    with pytest.raises(ScenarioError, match=re.escape("variants.1") + ".*(?s:.*)ped2"):
+        load_scenario(write(tmp_path, text))
 
 
 def test_a_whole_file_check_says_scenario_not_a_placeholder(tmp_path):
