@@ -224,30 +224,24 @@ def test_a_bad_range_anywhere_names_its_field(tmp_path, old, new, field):
     assert field in msg and "number or a [lo, hi] pair" in msg and "tuple[" not in msg
 
 
-def test_the_crosswalk_check_applies_to_every_variant(tmp_path):
-    text = """
-name = "v"
+VARIANT = """
 [[variants]]
-name = "ok"
-map = { kind = "urban", length_m = 100, crosswalks_s_m = [50] }
+name = "{name}"
+map = {{ kind = "urban", length_m = 100, crosswalks_s_m = [50] }}
 [[variants.agents]]
-name = "ped"
+name = "{name}-ped"
 cls = "pedestrian"
 sidewalk = "right"
-s_m = 50
-behaviour = { kind = "crosswalk_cross" }
-[[variants]]
-name = "off"
-map = { kind = "urban", length_m = 100, crosswalks_s_m = [50] }
-[[variants.agents]]
-name = "ped2"
-cls = "pedestrian"
-sidewalk = "right"
-s_m = 80
-behaviour = { kind = "crosswalk_cross" }
+s_m = {s}
+behaviour = {{ kind = "crosswalk_cross" }}
 """
-    with pytest.raises(ScenarioError, match=re.escape("variants.1") + ".*(?s:.*)ped2"):
+
+
+def test_the_crosswalk_check_applies_to_every_variant(tmp_path):
+    text = 'name = "v"\n' + VARIANT.format(name="ok", s=50) + VARIANT.format(name="off", s=80)
+    with pytest.raises(ScenarioError, match=re.escape("variants.1") + "(?s:.*)off-ped"):
         load_scenario(write(tmp_path, text))
+    load_scenario(write(tmp_path, 'name = "v"\n' + VARIANT.format(name="ok", s=50)))
 
 
 def test_a_whole_file_check_says_scenario_not_a_placeholder(tmp_path):
