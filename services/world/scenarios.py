@@ -250,19 +250,29 @@ def list_scenarios() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.iterdir() if p.suffix in SUFFIXES)
 
 
-def _resolve(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
-    if p.exists() and not p.is_dir():  # a file (or a pipe such as /dev/stdin)
-        return p
-    if p.suffix in SUFFIXES or len(p.parts) > 1:  # meant as a path (a folder of that name is not)
-        what = "is a folder, not a scenario file" if p.is_dir() else "scenario file not found"
-        raise ScenarioError(f"{p}: {what}")
+def _shipped(name: str) -> Path | None:
     for suf in SUFFIXES:
-        cand = SCENARIO_DIR / f"{name_or_path}{suf}"
+        cand = SCENARIO_DIR / f"{name}{suf}"
         if cand.exists():
             return cand
+    return None
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    """A bare shipped name wins over a stray local file of that name (``./NAME`` is the
+    file); anything else that exists and is not a folder is a file, or a pipe (/dev/stdin)."""
+    p = Path(name_or_path)
+    raw = str(name_or_path)
+    bare = "/" not in raw and p.suffix not in SUFFIXES
+    if bare and (shipped := _shipped(raw)) is not None:
+        return shipped
+    if p.exists() and not p.is_dir():
+        return p
+    if not bare:  # meant as a path (a folder of that name is not one)
+        what = "is a folder, not a scenario file" if p.is_dir() else "scenario file not found"
+        raise ScenarioError(f"{p}: {what}")
     raise ScenarioError(
-        f"unknown scenario {str(name_or_path)!r}; known: {list_scenarios()} (or give a file path)"
+        f"unknown scenario {raw!r}; known: {list_scenarios()} (or give a file path)"
     )
 
 

@@ -314,6 +314,16 @@ def test_a_folder_named_like_a_shipped_scenario_does_not_shadow_it(tmp_path, mon
         load_scenario(str(tmp_path / "highway-brake"))
 
 
+def test_a_stray_file_named_like_a_shipped_scenario_does_not_shadow_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "highway-brake").write_text(GOOD)  # read as YAML, so it would not even load
+    assert load_scenario("highway-brake").name == "highway-brake"
+    (tmp_path / "mine").write_text("name: mine\nmap: {kind: urban}\n")
+    assert load_scenario("mine").name == "mine"  # a bare name that is not shipped: the file
+    with pytest.raises(ScenarioError, match=r"not valid YAML|expected a table"):
+        load_scenario("./highway-brake")  # the file, named as a path
+
+
 def test_a_scenario_without_agents_draws_and_renders(tmp_path):
     text = 'name = "empty"\n[map]\nkind = "highway"\nlanes_backward = 0\n'
     w = World.from_scenario(write(tmp_path, text), 0)
