@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -30,6 +31,20 @@ def load_records(root: str | Path, split: str | None = None) -> list[dict[str, A
     if split is not None:
         recs = [r for r in recs if r["split"] == split]
     return recs
+
+
+# wall-time fields of a record: two builds of the same data differ only in these
+VOLATILE_FIELDS = ("seconds", "teacher_latency_ms")
+
+
+def content_digest(root: str | Path) -> str:
+    """sha256 (16 hex) of the manifest's records without their wall times: the same for
+    every build of the same data, which the manifest file's own digest is not."""
+    h = hashlib.sha256()
+    for r in read_jsonl(Path(root) / MANIFEST):
+        kept = {k: v for k, v in r.items() if k not in VOLATILE_FIELDS}
+        h.update(json.dumps(kept, sort_keys=True).encode() + b"\n")
+    return h.hexdigest()[:16]
 
 
 def load_card(root: str | Path) -> dict[str, Any]:

@@ -21,9 +21,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from eamp.distill.build import MANIFEST, file_digest
 from eamp.distill.dataset import (
     DatasetError,
+    content_digest,
     load_card,
     load_records,
     relabel,
@@ -33,10 +33,6 @@ from eamp.distill.dataset import (
 )
 
 SHIPPED_NAME = "compact_student"
-
-
-def _manifest_digest(root: Path) -> str:
-    return file_digest(Path(root) / MANIFEST)
 
 
 def train_compact(
@@ -144,7 +140,7 @@ def train_compact(
                 ],
             }
         )
-    digests = [_manifest_digest(r) for r in roots]
+    digests = [content_digest(r) for r in roots]
     digest = digests[0]
     if extra_data or set(rules) != {"verified"}:  # the name tells the training data apart
         combined = "+".join(f"{d}:{k}" for d, k in zip(digests, rules, strict=True))
@@ -155,12 +151,12 @@ def train_compact(
         "name": f"{SHIPPED_NAME}:{digest}",
         "kind": "compact",
         "dataset": str(data),
-        "dataset_manifest_sha256_16": digests[0],
+        "dataset_content_sha256_16": digests[0],
         "dataset_card": load_card(data).get("splits", {}).get("train", {}),
         "extra_datasets": [
             {
                 "dataset": str(r),
-                "manifest_sha256_16": d,
+                "content_sha256_16": d,
                 "keyframes": load_card(r).get("keyframes", "scripted"),
                 "dataset_card": load_card(r).get("splits", {}).get("train", {}),
             }

@@ -159,3 +159,26 @@ def test_near_best_labels_replace_a_feasible_but_distant_teacher(synthetic_datas
         else:
             assert (after["label"], after["label_source"]) == ("overtake", "best_feasible")
     assert any(a["label"] != b["label"] for a, b in zip(recs, out, strict=True))
+
+
+def test_two_builds_of_the_same_data_give_the_student_the_same_name(synthetic_dataset, tmp_path):
+    """The name carries the data's digest without wall times: a rebuild changes only those."""
+    import shutil
+
+    from eamp.distill.build import MANIFEST, file_digest
+    from eamp.distill.dataset import content_digest
+
+    rebuilt = tmp_path / "rebuilt"
+    shutil.copytree(synthetic_dataset, rebuilt)
+    recs = [json.loads(x) for x in (rebuilt / MANIFEST).read_text().splitlines()]
+    for k, r in enumerate(recs):
+        r["seconds"], r["teacher_latency_ms"] = 1.0 + k, 0.5 + k
+    (rebuilt / MANIFEST).write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert file_digest(rebuilt / MANIFEST) != file_digest(synthetic_dataset / MANIFEST)
+    assert content_digest(rebuilt) == content_digest(synthetic_dataset)
+    a = train_compact(synthetic_dataset, tmp_path / "a.pt", epochs=1, seed=0, threads=1)
+    b = train_compact(rebuilt, tmp_path / "b.pt", epochs=1, seed=0, threads=1)
+    assert a["name"] == b["name"] and a["members"] == b["members"]
+    recs[0]["label"] = "stop" if recs[0]["label"] != "stop" else "cruise"  # the data changes
+    (rebuilt / MANIFEST).write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert content_digest(rebuilt) != content_digest(synthetic_dataset)
