@@ -321,14 +321,16 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 def parse_scenario(text: str, path: Path) -> Scenario:
     """Validate a scenario's text; ``path`` names it in errors and picks TOML or YAML (a pipe,
     read once, is parsed here so that its text can be kept)."""
+    is_toml = path.suffix == ".toml"
+    as_yaml = "" if is_toml else " (a file not named .toml is read as YAML)"
     try:
-        data = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
+        data = tomllib.loads(text) if is_toml else yaml.safe_load(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        fmt = "TOML" if path.suffix == ".toml" else "YAML (a file not named .toml is read as YAML)"
-        raise ScenarioError(f"{path}: not valid {fmt}: {exc}") from exc
+        raise ScenarioError(
+            f"{path}: not valid {'TOML' if is_toml else 'YAML'}{as_yaml}: {exc}"
+        ) from exc
     if not isinstance(data, dict):
-        hint = "" if path.suffix == ".toml" else " (a file not named .toml is read as YAML)"
-        raise ScenarioError(f"{path}: expected a table of fields at the top level{hint}")
+        raise ScenarioError(f"{path}: expected a table of fields at the top level{as_yaml}")
     data.setdefault("name", path.stem)
     try:
         sc = Scenario.model_validate(data)
