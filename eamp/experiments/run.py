@@ -23,6 +23,13 @@ def _on_sigterm(*_: object) -> None:
     raise _Terminated()
 
 
+def _on_sigint(*_: object) -> None:
+    """Ctrl-C raised where it lands. asyncio.run's own handler cancels the episode task
+    instead, and Python 3.11's wait_for can swallow that cancellation (the episode then runs
+    on to its end and exits 0)."""
+    raise KeyboardInterrupt()
+
+
 def _read_if_special(scenario: str) -> str | None:
     """The text of a scenario given as a pipe or device (/dev/stdin, /proc/self/fd/N), else
     None: the world process reads the file again, and has neither our stdin nor the pipe."""
@@ -197,6 +204,7 @@ def run(
 
     err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     old = signal.signal(signal.SIGTERM, _on_sigterm)
+    old_int = signal.signal(signal.SIGINT, _on_sigint)
     try:
         summary = run_once(
             scenario,
@@ -220,6 +228,7 @@ def run(
         raise typer.Exit(130) from None
     finally:
         signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
         return

@@ -8,7 +8,7 @@ import pytest
 
 from services.world.behaviours import BEHAVIOURS, idm_accel
 from shared.messages import EventKind
-from tests.world.helpers import make_world
+from tests.world.helpers import make_world, urban_map
 
 
 def test_idm_free_road_and_equilibrium():
@@ -172,7 +172,8 @@ def _cross_case(kind):
                 "s_m": 60.0,
                 "behaviour": {"kind": kind, "cross_speed_mps": 2.0, "trigger": TIME_TRIGGER},
             }
-        ]
+        ],
+        map_=urban_map(crosswalks_s_m=[60.0]),  # a crosswalk crossing needs one
     )
     d0 = w.agents[0].d_m
     run_until(w, lambda w: w.time_s >= 1.95)
