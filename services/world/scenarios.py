@@ -171,11 +171,7 @@ class Layout(Strict):
             oncoming = (a.lane is not None and a.lane >= self.map.lanes_forward) or (
                 a.sidewalk is not None and getattr(a.behaviour, "direction", 1) < 0
             )
-            nearest = (
-                range_low(a.s_m)
-                if a.s_m is not None
-                else range_low(self.ego.start_s_m) + range_low(a.s_from_ego_m or 0.0)
-            )
+            nearest, _ = self._s_span(a)
             if getattr(a.behaviour, "kind", "") == "crosswalk_cross":
                 self._check_on_a_crosswalk(k, a)
             if not oncoming and nearest > range_high(self.map.length_m):
@@ -187,6 +183,14 @@ class Layout(Strict):
                 )
         return self
 
+    def _s_span(self, a: AgentSpec) -> tuple[float, float]:
+        """The lowest and highest s an agent can be drawn at (``s_from_ego_m`` counts from
+        the ego's start)."""
+        if a.s_m is not None:
+            return range_low(a.s_m), range_high(a.s_m)
+        rel, start = a.s_from_ego_m or 0.0, self.ego.start_s_m
+        return range_low(start) + range_low(rel), range_high(start) + range_high(rel)
+
     def _check_on_a_crosswalk(self, k: int, a: AgentSpec) -> None:
         """A crosswalk crossing needs a crosswalk its position range can meet (the two are
         drawn independently, so a range that never meets one is a mistake in the file)."""
@@ -195,15 +199,13 @@ class Layout(Strict):
                 f"agents[{k}] ({a.name}) crosses at a crosswalk but map.crosswalks_s_m is empty"
             )
         half = self.map.crosswalk_width_m / 2
+        lo, hi = self._s_span(a)
         if a.s_m is not None:
             field, value = "s_m", a.s_m
-            lo, hi = range_low(a.s_m), range_high(a.s_m)
-        else:  # relative to the ego's start
-            field, start = "s_from_ego_m", self.ego.start_s_m
-            lo = range_low(start) + range_low(a.s_from_ego_m or 0.0)
-            hi = range_high(start) + range_high(a.s_from_ego_m or 0.0)
+        else:
             at = f"{lo:g}" if lo == hi else f"{lo:g}-{hi:g}"
-            value = f"{a.s_from_ego_m} (s {at} with ego.start_s_m {start})"
+            field = "s_from_ego_m"
+            value = f"{a.s_from_ego_m} (s {at} with ego.start_s_m {self.ego.start_s_m})"
         if not any(
             lo <= range_high(c) + half and range_low(c) - half <= hi
             for c in self.map.crosswalks_s_m
