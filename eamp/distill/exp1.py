@@ -99,11 +99,11 @@ def compact_predictions(
     img0, ego0, obj0, desc0 = inputs[0]
     for _ in range(3):  # warm-up (allocator, kernels)
         x, e = st.preprocess(img0, ego0, loaded.config, objects=obj0, description=desc0)
-        loaded.model.predict_proba(x[None], e[None])
+        loaded.inference.predict_proba(x[None], e[None])
     for img, ego, objects, description in inputs:
         t0 = time.perf_counter()
         x, e = st.preprocess(img, ego, loaded.config, objects=objects, description=description)
-        probs = loaded.model.predict_proba(x[None], e[None])[0]
+        probs = loaded.inference.predict_proba(x[None], e[None])[0]
         best = st.CLASSES[int(probs.argmax())]
         lat.append((time.perf_counter() - t0) * 1000.0)
         preds.append(best)

@@ -94,7 +94,7 @@ class StudentPolicy:
             objects=world.perceive(),
             description=description,
         )
-        probs = self.loaded.model.predict_proba(x[None], e[None])[0]
+        probs = self.loaded.inference.predict_proba(x[None], e[None])[0]
         return Strategy(self._st.CLASSES[int(probs.argmax())])
 
 

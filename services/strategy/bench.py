@@ -231,13 +231,13 @@ def run_bench(
         c0 = time.process_time()
         t0 = time.perf_counter()
         x, e = st.preprocess(image, ego, loaded.config, objects=objects, description=desc)
-        loaded.model.predict_proba(x[None], e[None])
+        loaded.inference.predict_proba(x[None], e[None])
         t1 = time.perf_counter()
         if i >= 30:
             cpu_model += time.process_time() - c0
         img2 = decode_image(base64.b64decode(payload["image_b64"]), "bench").image
         x, e = st.preprocess(img2, ego, loaded.config, objects=objects, description=desc)
-        loaded.model.predict_proba(x[None], e[None])
+        loaded.inference.predict_proba(x[None], e[None])
         t2 = time.perf_counter()
         if i >= 30:
             model_ms.append((t1 - t0) * 1e3)

@@ -22,6 +22,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
 
@@ -413,6 +414,14 @@ class LoadedStudent:
     config: StudentConfig
     meta: dict[str, Any]
     path: Path
+
+    @cached_property
+    def inference(self) -> nn.Module:
+        """The same student as one network (:mod:`services.strategy.fused`), 4-5 times
+        faster on one thread: what serving, Experiment 1 and on-policy builds run."""
+        from services.strategy.fused import fuse  # (fused builds on this module)
+
+        return fuse(self.model)
 
 
 def save_checkpoint(path: str | Path, model: Student, meta: dict[str, Any] | None = None) -> Path:

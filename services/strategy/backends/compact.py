@@ -57,7 +57,7 @@ class CompactBackend(ThreadedBackend):
             objects=inp.objects,
             description=inp.description,
         )
-        probs = loaded.model.predict_proba(img[None], ego[None])[0]
+        probs = loaded.inference.predict_proba(img[None], ego[None])[0]
         dist = st.distribution(probs)
         if not all(math.isfinite(p) for p in dist.values()):
             raise BackendError("student produced non-finite probabilities")
