@@ -335,7 +335,7 @@ def bench_exp1(
     hf_model: Path | None = typer.Option(None, "--hf-model", help="local Qwen3-VL directory"),
     hf_adapter: Path | None = typer.Option(None, "--hf-adapter", help="PEFT LoRA adapter"),
     out_dir: Path | None = typer.Option(
-        None, "--out-dir", help="table + Fig. 4 PNGs (default <data>/exp1)"
+        None, "--out", "--out-dir", help="table + Fig. 4 PNGs (default <data>/exp1)"
     ),
     as_json: bool = typer.Option(False, "--json", help="one JSON object on stdout"),
     limit: int | None = typer.Option(None, "--limit", min=1, help="first N held-out samples"),

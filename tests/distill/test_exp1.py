@@ -52,6 +52,13 @@ def test_bench_exp1_cli_json(synthetic_dataset, tmp_path):
         "compact:no-kind",
     ]
     assert (synthetic_dataset / "exp1" / "exp1.md").is_file()
+    # --out names the folder, as for the other commands (--out-dir is kept)
+    for flag in ("--out", "--out-dir"):
+        where = tmp_path / flag.strip("-")
+        args = ["bench", "exp1", "--data", str(synthetic_dataset), "--checkpoint", str(ckpt)]
+        res = CliRunner().invoke(app, [*args, "--limit", "4", flag, str(where)])
+        assert res.exit_code == 0, res.output
+        assert (where / "exp1.md").is_file() and (where / "exp1_strategy.png").is_file()
 
 
 def test_rows_tell_teacher_labels_from_best_feasible_ones():
