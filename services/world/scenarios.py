@@ -278,29 +278,60 @@ def _resolve(name_or_path: str | Path) -> Path:
     )
 
 
-# pydantic reports a Range that is neither form once per member of the union
+# pydantic reports a value that fits no member of a union once per member, with the
+# member's type tag (``float``, ``str-enum[EventKind]``) in the location
 _RANGE_TAGS = ("float", "tuple[float, float]")
 
 
-def _range_field(loc: tuple[Any, ...]) -> tuple[Any, ...] | None:
-    """The field's location when ``loc`` points into one member of the Range union."""
+def _is_tag(part: Any) -> bool:
+    return isinstance(part, str) and (part in _RANGE_TAGS or "[" in part)
+
+
+def _union_field(loc: tuple[Any, ...]) -> tuple[tuple[Any, ...], Any] | None:
+    """(the field's location, the member's tag) when ``loc`` points into a union member."""
     for i, part in enumerate(loc):
-        if part in _RANGE_TAGS:
-            return loc[:i]
+        if _is_tag(part):
+            return loc[:i], part
     return None
 
 
+def _expected_items(text: str) -> list[str]:
+    """``"'a', 'b' or 'c'"`` -> ``["'a'", "'b'", "'c'"]`` (pydantic's ``expected``)."""
+    return [x for part in text.split(", ") for x in part.split(" or ") if x]
+
+
+def _merged(errors: list[dict[str, Any]], tags: set[Any]) -> str:
+    """One message for a value that fits no member of a union."""
+    if tags <= set(_RANGE_TAGS):
+        return "expected a number or a [lo, hi] pair of numbers"
+    expected = [e.get("ctx", {}).get("expected") for e in errors]
+    if all(isinstance(x, str) for x in expected):
+        items = [i for x in expected for i in _expected_items(x)]
+        return "Input should be " + (
+            items[0] if len(items) == 1 else ", ".join(items[:-1]) + " or " + items[-1]
+        )
+    return "; or ".join(dict.fromkeys(e["msg"] for e in errors))
+
+
 def _fmt_errors(path: Path, exc: ValidationError) -> str:
-    lines: list[str] = []
-    seen_ranges: set[tuple[Any, ...]] = set()
+    # first pass: the errors of one union field are merged into its first one's place
+    order: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
+    unions: dict[tuple[Any, ...], tuple[list[dict[str, Any]], set[Any]]] = {}
     for e in exc.errors():
-        loc_t, msg = tuple(e["loc"]), e["msg"]
-        field = _range_field(loc_t) if e["type"] != "extra_forbidden" else None
-        if field is not None:
-            if field in seen_ranges:
-                continue  # one line per field, not one per member of the union
-            seen_ranges.add(field)
-            loc_t, msg = field, "expected a number or a [lo, hi] pair of numbers"
+        loc_t = tuple(e["loc"])
+        hit = _union_field(loc_t) if e["type"] != "extra_forbidden" else None
+        if hit is None:
+            order.append((loc_t, e))
+            continue
+        field, tag = hit
+        if field not in unions:
+            unions[field] = ([], set())
+            order.append((field, {"union": field, "input": e.get("input")}))
+        unions[field][0].append(e)
+        unions[field][1].add(tag)
+    lines: list[str] = []
+    for loc_t, e in order:
+        msg = _merged(*unions[e["union"]]) if "union" in e else e["msg"]
         loc = ".".join(str(x) for x in loc_t)
         where = f"field '{loc}'" if loc else "scenario"
         got = e.get("input")

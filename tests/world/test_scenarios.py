@@ -168,6 +168,19 @@ def test_a_value_that_is_neither_a_number_nor_a_range_is_one_error(tmp_path):
     assert "tuple[" not in msg
 
 
+def test_a_value_that_fits_no_member_of_another_union_is_one_error_too(tmp_path):
+    """``event`` is an event kind or "none": one line listing both, without type tags."""
+    p = write(tmp_path, GOOD.replace('{ kind = "idm" }', '{ kind = "idm", event = "bogus" }'))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(p)
+    msg = str(err.value)
+    assert "(1 error(s))" in msg
+    line = next(x for x in msg.splitlines() if "event" in x)
+    assert line.startswith("  field 'agents.0.behaviour.event': Input should be 'jaywalk'")
+    assert line.endswith(" or 'none' (got 'bogus')")
+    assert "str-enum" not in msg and "literal[" not in msg
+
+
 CROSSING = """
 name = "c"
 [map]
