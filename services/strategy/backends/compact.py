@@ -40,6 +40,7 @@ class CompactBackend(ThreadedBackend):
                 f"no student is loaded: {exc}. Train one (`eamp train student --kind compact`) "
                 "or set EAMP_STRATEGY_CHECKPOINT_PATH"
             ) from exc
+        _ = self.loaded_student.inference  # built now, not on the first question
         meta = self.loaded_student.meta
         # the card's name says what it was trained on; the file digest tells two students
         # trained on the same data apart (the README names students by it)
