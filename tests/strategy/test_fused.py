@@ -10,7 +10,8 @@ import torch
 from services.strategy import student as st
 from services.strategy.fused import fuse
 from services.strategy.synthetic import synthetic_image
-from shared.messages import EgoState, ObjectClass, ObjectList, TrackedObject
+from shared.messages import EgoState, ObjectList
+from tests.trigger.helpers import obj
 
 CFG = st.StudentConfig(image_width=48, image_height=32, channels=(8, 16, 16), hidden=16)
 
@@ -24,18 +25,7 @@ def _inputs(config: st.StudentConfig, n: int = 6) -> tuple[torch.Tensor, torch.T
             sim_time_s=0,
             tick=0,
             objects=[
-                TrackedObject(
-                    id=j,
-                    cls=ObjectClass.CAR,
-                    x_m=6.0 + 5 * j + i,
-                    y_m=1.5 * (j - 1),
-                    yaw_rad=0.0,
-                    vx_mps=1.0,
-                    vy_mps=0.0,
-                    length_m=4.0,
-                    width_m=1.8,
-                    confidence=0.9,
-                )
+                obj(j, 0.9, x_m=6.0 + 5 * j + i).model_copy(update={"y_m": 1.5 * (j - 1)})
                 for j in range(i % 4)  # 0 to 3 objects: empty and partly filled slots
             ],
         )
