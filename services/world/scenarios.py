@@ -315,23 +315,23 @@ def _merged(errors: list[dict[str, Any]], tags: set[Any]) -> str:
 
 def _fmt_errors(path: Path, exc: ValidationError) -> str:
     # first pass: the errors of one union field are merged into its first one's place
-    order: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
+    order: list[tuple[tuple[Any, ...], dict[str, Any], bool]] = []  # (loc, error, a union's)
     unions: dict[tuple[Any, ...], tuple[list[dict[str, Any]], set[Any]]] = {}
     for e in exc.errors():
         loc_t = tuple(e["loc"])
         hit = _union_field(loc_t) if e["type"] != "extra_forbidden" else None
         if hit is None:
-            order.append((loc_t, e))
+            order.append((loc_t, e, False))
             continue
         field, tag = hit
         if field not in unions:
             unions[field] = ([], set())
-            order.append((field, {"union": field, "input": e.get("input")}))
+            order.append((field, e, True))
         unions[field][0].append(e)
         unions[field][1].add(tag)
     lines: list[str] = []
-    for loc_t, e in order:
-        msg = _merged(*unions[e["union"]]) if "union" in e else e["msg"]
+    for loc_t, e, is_union in order:
+        msg = _merged(*unions[loc_t]) if is_union else e["msg"]
         loc = ".".join(str(x) for x in loc_t)
         where = f"field '{loc}'" if loc else "scenario"
         got = e.get("input")
