@@ -77,9 +77,10 @@ def compact_predictions(
     checkpoint: Path,
     threads: int = 1,
     with_description: bool = True,
-) -> tuple[list[str], list[float], str]:
-    """The student's answers; ``with_description=False`` withholds the trigger description
-    (hence the event kind), as a PCS or OCP query, which names no kind, would."""
+) -> tuple[list[str], list[float], dict[str, str]]:
+    """The student's answers, latencies and identity; ``with_description=False`` withholds
+    the trigger description (hence the event kind), as a PCS or OCP query, which names no
+    kind, would."""
     import torch
 
     from services.strategy import student as st
@@ -107,7 +108,12 @@ def compact_predictions(
         best = st.CLASSES[int(probs.argmax())]
         lat.append((time.perf_counter() - t0) * 1000.0)
         preds.append(best)
-    return preds, lat, str(loaded.meta.get("name", checkpoint.name))
+    ident = {
+        "checkpoint": str(checkpoint),
+        "name": str(loaded.meta.get("name", checkpoint.name)),
+        "weights_sha256_16": loaded.weights_digest,
+    }
+    return preds, lat, ident
 
 
 def hf_predictions(
@@ -178,7 +184,7 @@ def run_exp1(
         )
     )
     ckpt = checkpoint or DEFAULT_CHECKPOINT
-    preds, lat, name = compact_predictions(data, held, ckpt)
+    preds, lat, ident = compact_predictions(data, held, ckpt)
     rows.append(
         score_row(
             "compact",
@@ -186,12 +192,12 @@ def run_exp1(
             preds,
             lat,
             held,
-            {"checkpoint": str(ckpt), "name": name},
+            ident,
         )
     )
     # the keyframe description names the ground-truth event kind; in the loop the compact
     # gate names its own guess, and PCS/OCP name none: this row shows what the kind is worth
-    preds, lat, name = compact_predictions(data, held, ckpt, with_description=False)
+    preds, lat, ident = compact_predictions(data, held, ckpt, with_description=False)
     rows.append(
         score_row(
             "compact:no-kind",
@@ -199,7 +205,7 @@ def run_exp1(
             preds,
             lat,
             held,
-            {"checkpoint": str(ckpt), "name": name},
+            ident,
         )
     )
     if hf_model is not None:

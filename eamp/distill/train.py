@@ -71,6 +71,7 @@ def train_compact(
         evaluate,
         save_checkpoint,
         train_student,
+        weights_digest,
     )
 
     if members < 1:
@@ -171,6 +172,7 @@ def train_compact(
         "relabelled": relabelled,
         "config": config.model_dump(mode="json"),
         "params": n_params,
+        "weights_sha256_16": weights_digest(model),
         "members": member_cards,
         "final": {
             "train_loss": train_loss,

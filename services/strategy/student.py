@@ -18,6 +18,7 @@ can never disagree about the input preprocessing:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -416,6 +417,11 @@ class LoadedStudent:
     path: Path
 
     @cached_property
+    def weights_digest(self) -> str:
+        """See :func:`weights_digest`."""
+        return weights_digest(self.model)
+
+    @cached_property
     def inference(self) -> nn.Module:
         """The same student as one network (:mod:`services.strategy.fused`), 4-5 times
         faster on one thread: what serving, Experiment 1 and on-policy builds run."""
@@ -424,12 +430,31 @@ class LoadedStudent:
         return fuse(self.model)
 
 
+def _stored(model: Student) -> Student:
+    """What a checkpoint holds: a one-member ensemble is stored as its net."""
+    if isinstance(model, StudentEnsemble) and len(model.members) == 1:
+        return model.members[0]
+    return model
+
+
+def weights_digest(model: Student) -> str:
+    """sha256 (first 16 hex) of the stored weights: tensor names, dtypes, shapes and values.
+
+    The file's digest also covers the card (wall times, ``--out``), so two identical
+    trainings differ there; they share this one, which is how a rebuild is checked."""
+    h = hashlib.sha256()
+    for name, t in sorted(_stored(model).state_dict().items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}\n".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def save_checkpoint(path: str | Path, model: Student, meta: dict[str, Any] | None = None) -> Path:
     """Write config, class order, member count, weights and JSON-serialisable ``meta`` to
     one file (a :class:`StudentNet` is stored as one member, and so is a one-member
     ensemble: it is that net)."""
-    if isinstance(model, StudentEnsemble) and len(model.members) == 1:
-        model = model.members[0]
+    model = _stored(model)
     meta = dict(meta or {})
     try:
         json.dumps(meta)

@@ -47,6 +47,8 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
         assert out["latency_ms"] == out["compute_ms"] > 0  # measured profile
         # the service's answer is the argmax of the very same checkpoint run directly
         loaded = st.load_checkpoint(student_ckpt)
+        (compact,) = [b for b in ready.json()["backends"] if b["name"] == "compact"]
+        assert compact["weights_sha256_16"] == loaded.weights_digest
         img = decode_image(decode_b64(req["image_b64"], "x"), "x").image
         x, e = st.preprocess(img, EgoState(**req["ego"]), loaded.config)
         probs = st.distribution(loaded.model.predict_proba(x[None], e[None])[0])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 from pathlib import Path
+from typing import Any
 
 from services.strategy.backends import register
 from services.strategy.backends.base import (
@@ -47,6 +48,12 @@ class CompactBackend(ThreadedBackend):
         sha = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
         self.model_name = f"{meta.get('name', f'student:{Path(path).name}')}@{sha}"
         self._student = student
+
+    def status(self) -> dict[str, Any]:
+        out = super().status()
+        if self.loaded:  # (a rebuilt student is compared by this, not by the file digest)
+            out["weights_sha256_16"] = self.loaded_student.weights_digest
+        return out
 
     def decide_sync(self, inp: StrategyInput) -> BackendAnswer:
         st = self._student
