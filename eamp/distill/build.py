@@ -525,6 +525,9 @@ def card_markdown(card: dict[str, Any]) -> str:
         "",
     ]
     for split, s in card["splits"].items():
+        if not s["seeds_processed"]:  # e.g. an extra on-policy round built with --n-heldout 0
+            lines += [f"## {split}", "", "- none (0 samples asked for, no seeds processed)", ""]
+            continue
         lines += [
             f"## {split}",
             "",

@@ -76,6 +76,9 @@ def test_verified_train_label_relabels_a_rejected_proposal(tmp_path):
     assert tr["samples"] == 1 and tr["proposals_rejected"] == 1
     assert tr["per_label_source"] == {"best_feasible": 1}
     assert "best feasible" in card["label_rule"]["train"]
+    md = (out / "DATASET_CARD.md").read_text()
+    assert "## heldout\n\n- none (0 samples asked for" in md  # no made-up seed range
+    assert "- samples: 1 (seeds 92..92, 1 processed)" in md
 
 
 def test_existing_output_needs_resume_and_same_settings(tmp_path):
