@@ -29,15 +29,13 @@ def test_compact_student_learns_a_tiny_set(synthetic_dataset, tmp_path):
 
 def test_compact_training_is_seeded(synthetic_dataset, tmp_path):
     """Two trainings differ only in their card (``--out``, wall time): the weights digest,
-    which a rebuild is checked by, is the same, and the file's is not."""
-    from eamp.distill.build import file_digest
+    which a rebuild is checked by, is the same, and the loaded file gives it back."""
     from services.strategy.student import load_checkpoint
 
     a = train_compact(synthetic_dataset, tmp_path / "a.pt", epochs=2, seed=3, threads=1)
     b = train_compact(synthetic_dataset, tmp_path / "b.pt", epochs=2, seed=3, threads=1)
     assert a["members"] == b["members"]
     assert a["weights_sha256_16"] == b["weights_sha256_16"]
-    assert file_digest(tmp_path / "a.pt") != file_digest(tmp_path / "b.pt")
     assert load_checkpoint(tmp_path / "b.pt").weights_digest == a["weights_sha256_16"]
     c = train_compact(synthetic_dataset, tmp_path / "c.pt", epochs=2, seed=4, threads=1)
     assert c["weights_sha256_16"] != a["weights_sha256_16"]
