@@ -119,6 +119,20 @@ def predict_obstacles(
     return out
 
 
+def clear_of_obstacles(xy: np.ndarray, obstacles: np.ndarray) -> bool:
+    """Whether the positions ``xy[k]`` (k = 1.., at the prediction grid's times) stay outside
+    every predicted ellipse of :func:`predict_obstacles` (the SMPC's hard bound: outside it
+    the boxes do not touch). Row 0, the ego as it is now, is not judged: nothing can move it."""
+    k = min(len(xy), len(obstacles))
+    if k < 2:
+        return True
+    o = obstacles[1:k]
+    d = xy[1:k, None, :] - o[..., 0:2]
+    lx = o[..., 2] * d[..., 0] + o[..., 3] * d[..., 1]
+    ly = -o[..., 3] * d[..., 0] + o[..., 2] * d[..., 1]
+    return bool(np.all((lx / o[..., 4]) ** 2 + (ly / o[..., 5]) ** 2 >= 1.0))
+
+
 JOIN_TIME_S = 1.5  # a lane change's join is never shorter than this much travel
 STANDING_MPS = 1.0  # slower than this along the road, an object blocks a passing lane
 LATERAL_RUN = 4.0  # metres of travel per metre of lateral shift when a reference rejoins

@@ -4,7 +4,8 @@ This is the in-process API (no bus): the node calls it each tick, and the distil
 pipeline calls it to roll out closed loops with the world simulator. The solver is built once
 in ``__init__``; a strategy only selects a template (theta = Gamma(s), Psi(s, P_nom)), i.e.
 different parameter values. Fallback chain: a failed or over-budget solve uses the shifted
-previous plan, and without a usable plan a smooth emergency stop.
+previous plan while it stays clear of the current predictions, and otherwise a smooth
+emergency stop.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from services.controller.ocp import (
 from services.controller.reference import (
     Reference,
     build_reference,
+    clear_of_obstacles,
     predict_obstacles,
     route_tracks,
 )
@@ -83,6 +85,7 @@ class SemanticMPC:
         self.last_solution: OcpSolution | None = None
         self.last_params: np.ndarray | None = None
         self.last_theta: Theta | None = None
+        self.last_obstacles: np.ndarray | None = None
         self._last_strategy: Strategy | None = None
         self._alt_guess: tuple[EgoState, Reference, np.ndarray, bool] | None = None
 
@@ -97,6 +100,7 @@ class SemanticMPC:
         self.last_reference = None
         self.last_solution = None
         self.last_params = None
+        self.last_obstacles = None
         self._last_strategy = None
 
     # --- helpers -----------------------------------------------------------------------
@@ -138,13 +142,32 @@ class SemanticMPC:
         states[0] = x0
         return self.ocp.pack_guess(states, ref.u_ref[:T], u_prev)
 
+    def _shifted_xy(self, ego: EgoState, plan: Plan, age: float) -> np.ndarray:
+        """The old plan's positions from now on, at the prediction grid's times, moved to
+        start at the ego (the command follows its inputs from where the ego is)."""
+        sol, dt = plan.solution, self.spec.dt_s
+        grid = np.arange(len(sol.states)) * dt
+        tq = age + grid[grid <= grid[-1] - age]
+        xy = np.stack([np.interp(tq, grid, sol.states[:, i]) for i in range(2)], axis=1)
+        return xy + (np.array([ego.x_m, ego.y_m]) - xy[0])
+
     def _fallback(
-        self, ego: EgoState, status: str, solve_ms: float, strategy: Strategy | None
+        self,
+        ego: EgoState,
+        status: str,
+        solve_ms: float,
+        strategy: Strategy | None,
+        obstacles: np.ndarray | None = None,
     ) -> ControlCommand:
         plan = self.plan
         if plan is not None:
             age = ego.sim_time_s - plan.sim_time_s
-            if 0.0 <= age <= self.config.plan_max_age_s:
+            # the old plan did not see the objects since: it is only driven while it stays
+            # clear of their current predictions (when there are none, as after an error,
+            # it is driven as before)
+            if 0.0 <= age <= self.config.plan_max_age_s and (
+                obstacles is None or clear_of_obstacles(self._shifted_xy(ego, plan, age), obstacles)
+            ):
                 i = min(int(age / self.spec.dt_s), self.spec.horizon - 1)
                 v, steer = plan.solution.inputs[i]
                 return self._command(ego, v, steer, strategy, solve_ms, status, FALLBACK_SHIFTED)
@@ -206,6 +229,7 @@ class SemanticMPC:
         obstacles = predict_obstacles(
             ego, objects.objects, self.spec.n_obstacles, self.spec.horizon, self.spec.dt_s
         )
+        self.last_obstacles = obstacles  # (what a fallback checks the old plan against)
         stages = StageData(
             p_ref=ref.p_ref,
             u_ref=ref.u_ref,
@@ -235,6 +259,7 @@ class SemanticMPC:
     ) -> ControlCommand:
         """Solve once and return the command for this tick (the plan's first input)."""
         try:
+            self.last_obstacles = None
             params, guess, theta, ref = self.prepare(ego, objects, route, strategy)
             self.last_reference, self.last_params, self.last_theta = ref, params, theta
             sol = self.ocp.solve(params, guess, theta)
@@ -256,11 +281,16 @@ class SemanticMPC:
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop smoothly instead
             log.exception("controller step failed")
-            return self._fallback(ego, f"error: {type(exc).__name__}: {exc}"[:200], 0.0, strategy)
+            status = f"error: {type(exc).__name__}: {exc}"[:200]
+            return self._fallback(ego, status, 0.0, strategy, self.last_obstacles)
         if not sol.ok:
-            return self._fallback(ego, f"failed: {sol.status}", sol.solve_ms, strategy)
+            return self._fallback(
+                ego, f"failed: {sol.status}", sol.solve_ms, strategy, self.last_obstacles
+            )
         if budget is not None and sol.solve_ms > budget:
-            return self._fallback(ego, "time_budget_exceeded", sol.solve_ms, strategy)
+            return self._fallback(
+                ego, "time_budget_exceeded", sol.solve_ms, strategy, self.last_obstacles
+            )
         self.plan = Plan(ego.sim_time_s, sol)
         v, steer = sol.inputs[0]
         return self._command(ego, v, steer, strategy, sol.solve_ms, "ok", None)
