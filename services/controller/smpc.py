@@ -51,6 +51,14 @@ class Plan:
     solution: OcpSolution
 
 
+def shifted_states(sol: OcpSolution, age_s: float, dt_s: float, x0: np.ndarray) -> np.ndarray:
+    """A plan's states ``age_s`` later on its own grid (held at its end), moved to start at
+    ``x0``: the warm start and the shifted-plan fallback both read the old plan this way."""
+    grid = np.arange(len(sol.states)) * dt_s
+    states = np.stack([np.interp(age_s + grid, grid, sol.states[:, i]) for i in range(3)], axis=1)
+    return states + (x0 - states[0])
+
+
 def theta_of(template: Template) -> Theta:
     t = template.theta
     return Theta(t.w_s, t.w_u, t.lambda_eps, t.d_min_m, t.alpha_u)
@@ -123,14 +131,10 @@ class SemanticMPC:
         age = None if plan is None else ego.sim_time_s - plan.sim_time_s
         if plan is not None and age is not None and 0.0 <= age <= 0.5 * T * dt:
             sol = plan.solution
-            tq = age + np.arange(T + 1) * dt
-            grid = np.arange(T + 1) * dt
-            states = np.stack([np.interp(tq, grid, sol.states[:, i]) for i in range(3)], axis=1)
+            tq = age + np.arange(T) * dt
             ugrid = np.arange(T) * dt
-            inputs = np.stack(
-                [np.interp(tq[:T], ugrid, sol.inputs[:, i]) for i in range(2)], axis=1
-            )
-            states += x0 - states[0]  # re-anchor on the measured state
+            inputs = np.stack([np.interp(tq, ugrid, sol.inputs[:, i]) for i in range(2)], axis=1)
+            states = shifted_states(sol, age, dt, x0)  # re-anchored on the measured state
             states[0] = x0
             return self.ocp.pack_guess(states, inputs, u_prev)
         # cold start: the reference itself, heading along the path
@@ -143,13 +147,12 @@ class SemanticMPC:
         return self.ocp.pack_guess(states, ref.u_ref[:T], u_prev)
 
     def _shifted_xy(self, ego: EgoState, plan: Plan, age: float) -> np.ndarray:
-        """The old plan's positions from now on, at the prediction grid's times, moved to
-        start at the ego (the command follows its inputs from where the ego is)."""
-        sol, dt = plan.solution, self.spec.dt_s
-        grid = np.arange(len(sol.states)) * dt
-        tq = age + grid[grid <= grid[-1] - age]
-        xy = np.stack([np.interp(tq, grid, sol.states[:, i]) for i in range(2)], axis=1)
-        return xy + (np.array([ego.x_m, ego.y_m]) - xy[0])
+        """The old plan's positions from now on, at the prediction grid's times, started at
+        the ego (the command follows its inputs from where the ego is), up to its end."""
+        dt = self.spec.dt_s
+        states = shifted_states(plan.solution, age, dt, np.array([ego.x_m, ego.y_m, ego.yaw_rad]))
+        grid = np.arange(len(states)) * dt
+        return states[grid <= grid[-1] - age, :2]
 
     def _fallback(
         self,
