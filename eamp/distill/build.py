@@ -438,6 +438,17 @@ def _prune_orphans(out: Path) -> None:
                 p.unlink()
 
 
+def _student_card(cfg: BuildConfig) -> dict[str, Any]:
+    """The driving student by path, file digest and weights digest (the file's digest also
+    covers its training card, so a rebuilt student is recognised by its weights)."""
+    out: dict[str, Any] = {"path": cfg.student, "sha256_16": cfg.student_sha256_16}
+    if cfg.student and Path(cfg.student).is_file():
+        from services.strategy.student import load_checkpoint
+
+        out["weights_sha256_16"] = load_checkpoint(cfg.student).weights_digest
+    return out
+
+
 def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dict[str, Any]:
     records = read_jsonl(out / MANIFEST)
     rejected = read_jsonl(out / REJECTIONS)
@@ -448,9 +459,7 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         "verification": cfg.verify.model_dump(),
         "all_strategies": cfg.all_strategies,
         "keyframes": cfg.keyframes,
-        "student": None
-        if cfg.keyframes == "scripted"
-        else {"path": cfg.student, "sha256_16": cfg.student_sha256_16},
+        "student": None if cfg.keyframes == "scripted" else _student_card(cfg),
         "gate": None
         if cfg.keyframes == "scripted"
         else {"path": cfg.gate or "(shipped)", "sha256_16": cfg.gate_sha256_16},
@@ -514,7 +523,13 @@ def card_markdown(card: dict[str, Any]) -> str:
         f"- all strategies rolled out: {card['all_strategies']}",
         f"- keyframes: {card.get('keyframes', 'scripted')}"
         + (
-            f" (DAgger: EAMP's loop driven by student {card['student']['sha256_16']} and gate "
+            f" (DAgger: EAMP's loop driven by student {card['student']['sha256_16']}"
+            + (
+                f" (weights {card['student']['weights_sha256_16']})"
+                if card["student"].get("weights_sha256_16")
+                else ""
+            )
+            + " and gate "
             f"{(card.get('gate') or {}).get('sha256_16')}, "
             f"keyframe = one of its questions 1..{card['onpolicy']['max_query']})"
             if card.get("student")

@@ -20,6 +20,7 @@ from eamp.distill.onpolicy import (
 )
 from eamp.distill.verify import VerifyConfig
 from services.strategy.config import DEFAULT_CHECKPOINT
+from services.strategy.student import load_checkpoint
 
 SEED = 2_000_001
 
@@ -95,7 +96,10 @@ def test_onpolicy_build_records_its_student_and_refuses_another(tmp_path):
     assert rec["label"] == rec["teacher_strategy"] or rec["label_source"] == "best_feasible"
     assert card["keyframes"] == "onpolicy"
     assert card["student"]["sha256_16"] == file_digest(DEFAULT_CHECKPOINT)
-    assert "DAgger" in (out / "DATASET_CARD.md").read_text()
+    weights = load_checkpoint(DEFAULT_CHECKPOINT).weights_digest
+    assert card["student"]["weights_sha256_16"] == weights
+    text = (out / "DATASET_CARD.md").read_text()
+    assert "DAgger" in text and f"(weights {weights})" in text
 
     # the same student under another path resumes (models count by their digest)
     copy = tmp_path / "copy.pt"
