@@ -51,6 +51,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("", "run", "eamp.experiments.run:run"),
     ("bench", "exp2", "eamp.experiments.bench:bench_exp2"),
     ("bench", "exp3", "eamp.experiments.bench:bench_exp3"),
+    ("bench", "compare", "eamp.experiments.compare:bench_compare"),
 ]
 
 

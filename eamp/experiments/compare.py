@@ -1,0 +1,189 @@
+"""``eamp bench compare A B``: two experiment result directories, episode by episode.
+
+Lockstep episodes are deterministic, so a change that should not alter behaviour (a refactor,
+a faster solver build, a new transport) must leave every episode's outcome identical, and a
+change that should (a new student) is judged by which seeds moved. This reads the
+``episodes/*.json`` files that ``eamp bench exp2`` / ``exp3`` write and says which.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import typer
+
+# what an episode's result is (the metrics and what drove them); the rest is provenance
+OUTCOME_KEYS = (
+    "state",
+    "min_ttc",
+    "ftime",
+    "tlen",
+    "svar",
+    "min_distance",
+    "triggers",
+    "strategies",
+    "ticks",
+)
+# what it was run under: episodes run under different conditions are not compared
+CONDITION_KEYS = ("scenario_arg", "method", "seed", "mode", "latency_profile", "time_limit_s")
+REQUIRED = ("task_group", "success", *OUTCOME_KEYS, *CONDITION_KEYS)
+
+
+def load_episodes(out: Path) -> dict[str, dict[str, Any]]:
+    """``{episode key: result}`` from ``out/episodes``; a bad file is an error naming it."""
+    folder = out / "episodes"
+    if not folder.is_dir():
+        raise ValueError(f"{out}: no episodes/ folder (not the --out of eamp bench exp2/exp3)")
+    found: dict[str, dict[str, Any]] = {}
+    for p in sorted(folder.glob("*.json")):
+        try:
+            rec = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{p}: not a readable JSON episode result ({exc})") from None
+        missing = [k for k in REQUIRED if not isinstance(rec, dict) or k not in rec]
+        if missing:
+            raise ValueError(f"{p}: not an episode result (missing {', '.join(missing)})")
+        found[p.stem] = rec
+    return found
+
+
+def _same(a: Any, b: Any, rtol: float) -> bool:
+    if isinstance(a, float) and isinstance(b, float) and rtol > 0:
+        return math.isclose(a, b, rel_tol=rtol, abs_tol=0.0)
+    return a == b
+
+
+def compare_episodes(
+    a: dict[str, dict[str, Any]], b: dict[str, dict[str, Any]], rtol: float = 0.0
+) -> dict[str, Any]:
+    """Pure: which common episodes are identical, changed or not comparable, which exist on
+    one side only, and each (level, method) cell's successes on the common episodes.
+
+    ``rtol`` > 0 lets floats differ by that relative amount (e.g. across machines whose
+    maths libraries round differently); the default asks for identity."""
+    common = sorted(a.keys() & b.keys())
+    changed: list[dict[str, Any]] = []
+    incomparable: list[dict[str, Any]] = []
+    cells: dict[tuple[str, str], dict[str, Any]] = {}
+    for key in common:
+        ra, rb = a[key], b[key]
+        cond = {k: [ra[k], rb[k]] for k in CONDITION_KEYS if ra[k] != rb[k]}
+        if cond:
+            incomparable.append({"episode": key, "conditions": cond})
+            continue
+        diff = {k: [ra[k], rb[k]] for k in OUTCOME_KEYS if not _same(ra[k], rb[k], rtol)}
+        cell = cells.setdefault(
+            (ra["task_group"], ra["method"]),
+            {"level": ra["task_group"], "method": ra["method"], "n": 0, "changed": 0},
+        )
+        cell["n"] += 1
+        cell["success_a"] = cell.get("success_a", 0) + bool(ra["success"])
+        cell["success_b"] = cell.get("success_b", 0) + bool(rb["success"])
+        if diff:
+            cell["changed"] += 1
+            changed.append({"episode": key, "fields": diff})
+    return {
+        "episodes_a": len(a),
+        "episodes_b": len(b),
+        "common": len(common),
+        "identical": len(common) - len(changed) - len(incomparable),
+        "changed": changed,
+        "incomparable": incomparable,
+        "only_a": sorted(a.keys() - b.keys()),
+        "only_b": sorted(b.keys() - a.keys()),
+        "cells": [cells[k] for k in sorted(cells)],
+        "rtol": rtol,
+    }
+
+
+def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
+    """The distinct code versions and model digests a directory's results came from."""
+    codes = sorted({str(r.get("code_version", "")) for r in episodes.values()})
+    models = sorted({json.dumps(r.get("models") or {}, sort_keys=True) for r in episodes.values()})
+    return {"code_version": codes, "models": [json.loads(m) for m in models]}
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    if isinstance(v, dict):
+        return ",".join(f"{k}:{n}" for k, n in sorted(v.items()))
+    return str(v)
+
+
+def _print(report: dict[str, Any], a: Path, b: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    c.print(
+        f"A = {a} ({report['episodes_a']} episodes), B = {b} ({report['episodes_b']}); "
+        f"{report['common']} in both: [bold]{report['identical']} identical[/bold], "
+        f"{len(report['changed'])} changed, {len(report['incomparable'])} run under other "
+        f"conditions; {len(report['only_a'])} only in A, {len(report['only_b'])} only in B"
+    )
+    for side in ("a", "b"):
+        p = report[f"provenance_{side}"]
+        c.print(f"{side.upper()}: code {', '.join(p['code_version'])}; models {p['models']}")
+    if report["changed"]:
+        t = Table(title="changed episodes (A -> B)")
+        for col in ("episode", "field", "A", "B"):
+            t.add_column(col)
+        for ch in report["changed"]:
+            for i, (k, (va, vb)) in enumerate(ch["fields"].items()):
+                t.add_row(ch["episode"] if i == 0 else "", k, _fmt(va), _fmt(vb))
+        c.print(t)
+        t = Table(title="successes on the common episodes, per cell")
+        for col in ("level", "method", "n", "changed", "success A", "success B"):
+            t.add_column(col, justify="left" if col in ("level", "method") else "right")
+        for cell in report["cells"]:
+            if cell["changed"]:
+                t.add_row(
+                    cell["level"] or "-",
+                    cell["method"],
+                    str(cell["n"]),
+                    str(cell["changed"]),
+                    str(cell["success_a"]),
+                    str(cell["success_b"]),
+                )
+        c.print(t)
+    for item in report["incomparable"]:
+        c.print(f"not compared: {item['episode']} {item['conditions']}")
+    for side in ("only_a", "only_b"):
+        if report[side]:
+            c.print(f"{side.replace('_', ' in ').upper()}: {', '.join(report[side])}")
+
+
+def bench_compare(
+    a: Path = typer.Argument(..., help="--out of one eamp bench exp2/exp3 run"),
+    b: Path = typer.Argument(..., help="--out of the other"),
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    rtol: float = typer.Option(
+        0.0, min=0.0, help="relative tolerance for float metrics (default: identical)"
+    ),
+    fail_on_change: bool = typer.Option(
+        False,
+        "--fail-on-change",
+        help="exit 1 if a common episode changed or ran under other conditions",
+    ),
+) -> None:
+    """Compare two experiment result directories episode by episode (lockstep runs are
+    deterministic: did a change alter any outcome, and which seeds moved?)."""
+    try:
+        ea, eb = load_episodes(a), load_episodes(b)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    report = compare_episodes(ea, eb, rtol)
+    report["provenance_a"], report["provenance_b"] = provenance(ea), provenance(eb)
+    report["a"], report["b"] = str(a), str(b)
+    if json_out:
+        sys.stdout.write(json.dumps(report) + "\n")
+    else:
+        _print(report, a, b)
+    if fail_on_change and (report["changed"] or report["incomparable"]):
+        raise typer.Exit(1)
