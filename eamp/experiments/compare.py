@@ -30,6 +30,7 @@ OUTCOME_KEYS = (
 )
 # what it was run under: episodes run under different conditions are not compared
 CONDITION_KEYS = ("scenario_arg", "method", "seed", "mode", "latency_profile", "time_limit_s")
+SHOW = 8  # episodes named per one-side-only list on the terminal
 REQUIRED = ("task_group", "success", *OUTCOME_KEYS, *CONDITION_KEYS)
 
 
@@ -51,6 +52,12 @@ def load_episodes(out: Path) -> dict[str, dict[str, Any]]:
     return found
 
 
+def _order(key: str) -> tuple[str, int]:
+    """Episode keys in seed order (``hard-eamp-s2`` before ``hard-eamp-s10``)."""
+    stem, _, seed = key.rpartition("-s")
+    return (stem, int(seed)) if seed.isdigit() else (key, -1)
+
+
 def _same(a: Any, b: Any, rtol: float) -> bool:
     if isinstance(a, float) and isinstance(b, float) and rtol > 0:
         return math.isclose(a, b, rel_tol=rtol, abs_tol=0.0)
@@ -65,7 +72,7 @@ def compare_episodes(
 
     ``rtol`` > 0 lets floats differ by that relative amount (e.g. across machines whose
     maths libraries round differently); the default asks for identity."""
-    common = sorted(a.keys() & b.keys())
+    common = sorted(a.keys() & b.keys(), key=_order)
     changed: list[dict[str, Any]] = []
     incomparable: list[dict[str, Any]] = []
     cells: dict[tuple[str, str], dict[str, Any]] = {}
@@ -93,8 +100,8 @@ def compare_episodes(
         "identical": len(common) - len(changed) - len(incomparable),
         "changed": changed,
         "incomparable": incomparable,
-        "only_a": sorted(a.keys() - b.keys()),
-        "only_b": sorted(b.keys() - a.keys()),
+        "only_a": sorted(a.keys() - b.keys(), key=_order),
+        "only_b": sorted(b.keys() - a.keys(), key=_order),
         "cells": [cells[k] for k in sorted(cells)],
         "rtol": rtol,
     }
@@ -135,7 +142,10 @@ def _print(report: dict[str, Any], a: Path, b: Path) -> None:
             t.add_column(col)
         for ch in report["changed"]:
             for i, (k, (va, vb)) in enumerate(ch["fields"].items()):
-                t.add_row(ch["episode"] if i == 0 else "", k, _fmt(va), _fmt(vb))
+                sa, sb = _fmt(va), _fmt(vb)
+                if sa == sb:  # a difference below the shown digits: show them all
+                    sa, sb = repr(va), repr(vb)
+                t.add_row(ch["episode"] if i == 0 else "", k, sa, sb)
         c.print(t)
         t = Table(title="successes on the common episodes, per cell")
         for col in ("level", "method", "n", "changed", "success A", "success B"):
@@ -154,8 +164,10 @@ def _print(report: dict[str, Any], a: Path, b: Path) -> None:
     for item in report["incomparable"]:
         c.print(f"not compared: {item['episode']} {item['conditions']}")
     for side in ("only_a", "only_b"):
-        if report[side]:
-            c.print(f"{side.replace('_', ' in ').upper()}: {', '.join(report[side])}")
+        names = report[side]
+        if names:
+            more = f" ... ({len(names) - SHOW} more; --json lists all)" if len(names) > SHOW else ""
+            c.print(f"only in {side[-1].upper()}: {', '.join(names[:SHOW])}{more}")
 
 
 def bench_compare(
