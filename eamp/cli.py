@@ -43,6 +43,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("train", "student", "eamp.distill.cli:train_student"),
     ("dataset", "build", "eamp.distill.cli:dataset_build"),
     ("dataset", "outcomes", "eamp.distill.cli:dataset_outcomes"),
+    ("dataset", "reverify", "eamp.distill.cli:dataset_reverify"),
     ("bench", "exp1", "eamp.distill.cli:bench_exp1"),
     ("bench", "trigger", "services.trigger.bench:bench_trigger"),
     ("bench", "strategy", "services.strategy.bench:bench_strategy"),

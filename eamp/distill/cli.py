@@ -160,6 +160,81 @@ def dataset_outcomes(
     sys.stdout.write(json.dumps(res) + "\n")
 
 
+def dataset_reverify(
+    data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),
+    split: str = typer.Option("heldout", "--split", help="train, heldout or all"),
+    event: str = typer.Option(None, "--event", help="only samples of this event (cut_in, ...)"),
+    limit: int = typer.Option(None, "--limit", min=1, help="the first N samples by seed"),
+    control_every: int = typer.Option(
+        None, "--control-every", min=1, max=10, help="world ticks per SMPC solve (stored: 3)"
+    ),
+    horizon_s: float = typer.Option(None, "--horizon-s", min=0.5, help="rollout length"),
+    min_ttc_s: float = typer.Option(None, "--min-ttc-s", min=0.0, help="safety margin: TTC"),
+    min_clearance_m: float = typer.Option(
+        None, "--min-clearance-m", min=0.0, help="safety margin: clearance"
+    ),
+    margin_m: float = typer.Option(3.0, "--margin-m", min=0.0, help="near-best label margin"),
+    workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+) -> None:
+    """The labels the dataset would get under other verification settings, against the
+    ones it has (read only: every strategy rolled out again from the stored snapshots)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from eamp.distill.reverify import _stored_verify, reverify
+
+    err = Console(stderr=True)
+    if split not in ("train", "heldout", "all"):
+        err.print(f"[red]--split must be train, heldout or all, not {split!r}")
+        raise typer.Exit(2)
+    try:
+        stored = _stored_verify(data)
+        given = {
+            "control_every": control_every,
+            "horizon_s": horizon_s,
+            "min_ttc_s": min_ttc_s,
+            "min_clearance_m": min_clearance_m,
+        }
+        verify = stored.model_copy(update={k: v for k, v in given.items() if v is not None})
+        with Progress(BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
+            task = bar.add_task("reverify", total=None)
+            report = reverify(
+                data,
+                verify,
+                split=None if split == "all" else split,
+                event=event,
+                limit=limit,
+                workers=workers,
+                margin_m=margin_m,
+                on_done=lambda done, total: bar.update(task, completed=done, total=total),
+            )
+    except ValueError as exc:
+        err.print(f"[red]{exc}")
+        raise typer.Exit(2) from None
+    if json_out:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    out = Console()
+    changed = {k: v for k, v in report["verify"].items() if report["stored_verify"][k] != v}
+    out.print(
+        f"{report['dataset']} ({report['split']}, event {report['event'] or 'any'}): "
+        f"verification {changed or 'as stored'}"
+    )
+    out.print(
+        f"{report['samples']} samples: label unchanged {report['label_same']} "
+        f"({100 * report['label_agreement']:.1f} %); teacher verdict flipped "
+        f"{report['teacher_verdict_flips']}; near-best label unchanged "
+        f"{report['near_best_same']} of {report['near_best_samples']}"
+    )
+    for what in ("label_changes", "teacher_verdict_changes"):
+        for k, v in report[what].items():
+            out.print(f"  {what.split('_')[0]} {k}: {v}")
+    for ev, c in report["per_event"].items():
+        out.print(f"  {ev}: {c['label_same']} / {c['samples']} unchanged")
+
+
 def train_student(
     kind: str = typer.Option(..., "--kind", help="compact (torch, from scratch) or lora (PEFT)"),
     data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),

@@ -34,8 +34,9 @@ def _init(verify_json: str) -> None:
     _W["verify"] = VerifyConfig.model_validate_json(verify_json)
 
 
-def outcome_table(root: str, record: dict[str, Any]) -> dict[str, Any]:
-    """The outcome fields of one record: every strategy rolled out from its snapshot."""
+def outcome_table(root: str, record: dict[str, Any], reuse: bool = True) -> dict[str, Any]:
+    """The outcome fields of one record: every strategy rolled out from its snapshot (with
+    ``reuse``, the teacher's stored verification stands in for its strategy's rollout)."""
     from eamp.distill.verify import RolloutResult, best_feasible, regrets, rollout
     from services.world import World
     from shared.messages import STRATEGIES
@@ -43,7 +44,7 @@ def outcome_table(root: str, record: dict[str, Any]) -> dict[str, Any]:
     with gzip.open(Path(root) / record["snapshot"], "rb") as fh:
         snapshot = pickle.load(fh)
     world = World.from_scenario(record["scenario"], record["seed"])
-    known = {record["teacher_strategy"]: RolloutResult(**record["verification"])}
+    known = {record["teacher_strategy"]: RolloutResult(**record["verification"])} if reuse else {}
     results = {
         s.value: known.get(s.value) or rollout(world, snapshot, _W["mpc"], s, _W["verify"])
         for s in STRATEGIES
