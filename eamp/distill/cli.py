@@ -35,6 +35,9 @@ def dataset_build(
     n_train: int = typer.Option(2000, "--n-train", min=0, help="train samples"),
     n_heldout: int = typer.Option(200, "--n-heldout", min=0, help="held-out samples"),
     horizon_s: float = typer.Option(8.0, "--horizon-s", min=0.5, help="verification horizon"),
+    control_every: int = typer.Option(
+        3, "--control-every", min=1, max=10, help="verification: world ticks per SMPC solve"
+    ),
     train_seed0: int | None = typer.Option(
         None, "--train-seed0", min=0, help="first train seed (scripted 0, onpolicy 2000000)"
     ),
@@ -93,7 +96,7 @@ def dataset_build(
         heldout_seed0=heldout_seed0,
         all_strategies=all_strategies,
         train_label=train_label,
-        verify=VerifyConfig(horizon_s=horizon_s),
+        verify=VerifyConfig(horizon_s=horizon_s, control_every=control_every),
         keyframes=keyframes,
         student=None if student is None else str(student),
     )
