@@ -33,6 +33,7 @@ from __future__ import annotations
 import gzip
 import hashlib
 import json
+import logging
 import os
 import pickle
 import time
@@ -55,6 +56,8 @@ CARD_MD = "DATASET_CARD.md"
 BUILD_CONFIG = "build_config.json"
 LOCK = ".writing.lock"
 FORMAT_VERSION = 1
+
+log = logging.getLogger(__name__)
 
 
 class BuildConfig(BaseModel):
@@ -120,6 +123,16 @@ class BuildConfig(BaseModel):
                 raise ValueError(f"{path}: sha256 {actual}, the configuration says {given}")
             update[f"{what}_sha256_16"] = actual
         return self.model_copy(update=update)
+
+
+def read_build_config(root: str | Path) -> BuildConfig:
+    """The settings an existing dataset was built with (``build_config.json``)."""
+    cfg_path = Path(root) / BUILD_CONFIG
+    if not cfg_path.is_file():
+        raise ValueError(f"{cfg_path}: missing (not a dataset built by `eamp dataset build`)")
+    raw = json.loads(cfg_path.read_text(encoding="utf-8"))
+    raw.setdefault("train_label", "teacher")  # builds before the option were strict
+    return BuildConfig.model_validate(raw)
 
 
 def file_digest(path: str | Path) -> str:
@@ -442,10 +455,16 @@ def _student_card(cfg: BuildConfig) -> dict[str, Any]:
     """The driving student by path, file digest and weights digest (the file's digest also
     covers its training card, so a rebuilt student is recognised by its weights)."""
     out: dict[str, Any] = {"path": cfg.student, "sha256_16": cfg.student_sha256_16}
-    if cfg.student and Path(cfg.student).is_file():
+    # only while the file is still the one the build pinned (it may have been replaced since)
+    if cfg.student and Path(cfg.student).is_file() and file_digest(cfg.student) == (
+        cfg.student_sha256_16
+    ):
         from services.strategy.student import load_checkpoint
 
-        out["weights_sha256_16"] = load_checkpoint(cfg.student).weights_digest
+        try:
+            out["weights_sha256_16"] = load_checkpoint(cfg.student).weights_digest
+        except Exception as exc:  # the card must not fail a finished build
+            log.warning("%s: no weights digest for the card (%s)", cfg.student, exc)
     return out
 
 

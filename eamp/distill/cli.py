@@ -166,15 +166,25 @@ def dataset_outcomes(
 def dataset_reverify(
     data: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset directory"),
     split: str = typer.Option("heldout", "--split", help="train, heldout or all"),
-    event: str = typer.Option(None, "--event", help="only samples of this event (cut_in, ...)"),
-    limit: int = typer.Option(None, "--limit", min=1, help="the first N samples by seed"),
-    control_every: int = typer.Option(
-        None, "--control-every", min=1, max=10, help="world ticks per SMPC solve (stored: 3)"
+    event: str | None = typer.Option(None, "--event", help="only samples of this event"),
+    limit: int | None = typer.Option(
+        None, "--limit", min=1, help="the first N samples (by split, then seed)"
     ),
-    horizon_s: float = typer.Option(None, "--horizon-s", min=0.5, help="rollout length"),
-    min_ttc_s: float = typer.Option(None, "--min-ttc-s", min=0.0, help="safety margin: TTC"),
-    min_clearance_m: float = typer.Option(
-        None, "--min-clearance-m", min=0.0, help="safety margin: clearance"
+    control_every: int | None = typer.Option(
+        None,
+        "--control-every",
+        min=1,
+        max=10,
+        help="world ticks per SMPC solve (default: as in build_config.json)",
+    ),
+    horizon_s: float | None = typer.Option(
+        None, "--horizon-s", min=0.5, help="rollout length (default: as built)"
+    ),
+    min_ttc_s: float | None = typer.Option(
+        None, "--min-ttc-s", min=0.0, help="safety margin: TTC (default: as built)"
+    ),
+    min_clearance_m: float | None = typer.Option(
+        None, "--min-clearance-m", min=0.0, help="safety margin: clearance (default: as built)"
     ),
     margin_m: float = typer.Option(3.0, "--margin-m", min=0.0, help="near-best label margin"),
     workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
@@ -184,28 +194,27 @@ def dataset_reverify(
     ones it has (read only: every strategy rolled out again from the stored snapshots)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from rich.console import Console
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
-    from eamp.distill.reverify import _stored_verify, reverify
+    from eamp.distill.reverify import reverify
 
-    err = Console(stderr=True)
+    err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     if split not in ("train", "heldout", "all"):
-        err.print(f"[red]--split must be train, heldout or all, not {split!r}")
+        err.print(f"[red]--split must be train, heldout or all, not {escape(repr(split))}")
         raise typer.Exit(2)
+    given = {
+        "control_every": control_every,
+        "horizon_s": horizon_s,
+        "min_ttc_s": min_ttc_s,
+        "min_clearance_m": min_clearance_m,
+    }
     try:
-        stored = _stored_verify(data)
-        given = {
-            "control_every": control_every,
-            "horizon_s": horizon_s,
-            "min_ttc_s": min_ttc_s,
-            "min_clearance_m": min_clearance_m,
-        }
-        verify = stored.model_copy(update={k: v for k, v in given.items() if v is not None})
         with Progress(BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
             task = bar.add_task("reverify", total=None)
             report = reverify(
                 data,
-                verify,
+                {k: v for k, v in given.items() if v is not None},
                 split=None if split == "all" else split,
                 event=event,
                 limit=limit,
@@ -213,9 +222,12 @@ def dataset_reverify(
                 margin_m=margin_m,
                 on_done=lambda done, total: bar.update(task, completed=done, total=total),
             )
-    except ValueError as exc:
-        err.print(f"[red]{exc}")
+    except ValueError as exc:  # DatasetError and pydantic's ValidationError included
+        err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
         raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted (nothing was written)[/yellow]")
+        raise typer.Exit(130) from None
     if json_out:
         sys.stdout.write(json.dumps(report) + "\n")
         return
@@ -223,13 +235,14 @@ def dataset_reverify(
     changed = {k: v for k, v in report["verify"].items() if report["stored_verify"][k] != v}
     out.print(
         f"{report['dataset']} ({report['split']}, event {report['event'] or 'any'}): "
-        f"verification {changed or 'as stored'}"
+        f"verification {changed or 'as stored'}",
+        highlight=False,
     )
     out.print(
         f"{report['samples']} samples: label unchanged {report['label_same']} "
-        f"({100 * report['label_agreement']:.1f} %); teacher verdict flipped "
-        f"{report['teacher_verdict_flips']}; near-best label unchanged "
-        f"{report['near_best_same']} of {report['near_best_samples']}"
+        f"({100 * report['label_agreement']:.1f} %), {report['dropped']} a rebuild would "
+        f"drop; teacher verdict flipped {report['teacher_verdict_flips']}; near-best label "
+        f"unchanged {report['near_best_same']} of {report['near_best_samples']}"
     )
     for what in ("label_changes", "teacher_verdict_changes"):
         for k, v in report[what].items():

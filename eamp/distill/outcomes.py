@@ -18,12 +18,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from eamp.distill.build import BUILD_CONFIG, MANIFEST, BuildConfig, dataset_lock, read_jsonl
+from eamp.distill.build import MANIFEST, dataset_lock, read_build_config, read_jsonl
 
 _W: dict[str, Any] = {}
 
 
-def _init(verify_json: str) -> None:
+def init_worker(verify_json: str) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from eamp.distill.verify import VerifyConfig
     from services.controller.smpc import SemanticMPC
@@ -41,8 +41,12 @@ def outcome_table(root: str, record: dict[str, Any], reuse: bool = True) -> dict
     from services.world import World
     from shared.messages import STRATEGIES
 
-    with gzip.open(Path(root) / record["snapshot"], "rb") as fh:
-        snapshot = pickle.load(fh)
+    path = Path(root) / record["snapshot"]
+    try:
+        with gzip.open(path, "rb") as fh:
+            snapshot = pickle.load(fh)
+    except (OSError, EOFError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"{path}: cannot read the snapshot of {record['id']} ({exc})") from None
     world = World.from_scenario(record["scenario"], record["seed"])
     known = {record["teacher_strategy"]: RolloutResult(**record["verification"])} if reuse else {}
     results = {
@@ -85,12 +89,7 @@ def _fill_locked(
     batch: int,
     on_batch: Callable[[int, int], None] | None,
 ) -> dict[str, int]:
-    cfg_path = root / BUILD_CONFIG
-    if not cfg_path.is_file():
-        raise ValueError(f"{cfg_path}: missing (not a dataset built by `eamp dataset build`)")
-    raw = json.loads(cfg_path.read_text(encoding="utf-8"))
-    raw.setdefault("train_label", "teacher")
-    verify_json = BuildConfig.model_validate(raw).verify.model_dump_json()
+    verify_json = read_build_config(root).verify.model_dump_json()
     records = read_jsonl(root / MANIFEST)
     chosen = [r for r in records if split is None or r["split"] == split]
     todo = [r for r in chosen if "outcomes" not in r]
@@ -102,9 +101,11 @@ def _fill_locked(
     if workers > 1 and total:
         import multiprocessing as mp
 
-        pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=(verify_json,))
+        pool = mp.get_context("fork").Pool(
+            workers, initializer=init_worker, initargs=(verify_json,)
+        )
     else:
-        _init(verify_json)
+        init_worker(verify_json)
     try:
         by_id = {r["id"]: r for r in records}
         for i in range(0, total, batch):

@@ -9,23 +9,14 @@ change, and how: what a rebuild with those settings would change, at a fraction 
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from eamp.distill.build import BUILD_CONFIG, MANIFEST, BuildConfig, read_jsonl
+from eamp.distill.build import read_build_config
+from eamp.distill.dataset import load_records
 from eamp.distill.verify import RolloutResult, VerifyConfig, near_best_label, verified_label
-
-
-def _stored_verify(root: Path) -> VerifyConfig:
-    cfg_path = root / BUILD_CONFIG
-    if not cfg_path.is_file():
-        raise ValueError(f"{cfg_path}: missing (not a dataset built by `eamp dataset build`)")
-    raw = json.loads(cfg_path.read_text(encoding="utf-8"))
-    raw.setdefault("train_label", "teacher")
-    return BuildConfig.model_validate(raw).verify
 
 
 def select(
@@ -34,7 +25,7 @@ def select(
     event: str | None = None,
     limit: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Records of ``split`` (None: all) and ``event``, in seed order, the first ``limit``."""
+    """Records of ``split`` (None: all) and ``event`` by split, then seed; the first ``limit``."""
     chosen = [
         r
         for r in records
@@ -48,9 +39,14 @@ def compare_labels(
     records: Sequence[dict[str, Any]],
     new_tables: dict[str, dict[str, RolloutResult]],
     margin_m: float = 3.0,
+    train_label: str = "verified",
 ) -> dict[str, Any]:
-    """Pure: stored labels against the labels of the new outcome tables."""
-    n = same = teacher_flips = 0
+    """Pure: stored labels against the labels of the new outcome tables.
+
+    A sample a rebuild would not keep is counted as ``dropped``, not as a changed label:
+    nothing feasible, or (``train_label="teacher"``, train split) the teacher's s* no longer
+    feasible."""
+    n = same = dropped = teacher_flips = 0
     nb_n = nb_same = 0
     changes: Counter[str] = Counter()
     teacher_changes: Counter[str] = Counter()
@@ -58,19 +54,25 @@ def compare_labels(
     for r in records:
         new = new_tables[r["id"]]
         teacher = r["teacher_strategy"]
-        label, _ = verified_label(teacher, new)
+        if train_label == "teacher" and r["split"] == "train":
+            label = teacher if new[teacher].feasible else None
+        else:
+            label = verified_label(teacher, new)[0]
         n += 1
         ok = label == r["label"]
         same += ok
-        if not ok:
+        if label is None:
+            dropped += 1
+        elif not ok:
             changes[f"{r['label']} -> {label}"] += 1
         cell = by_event.setdefault(r["event"], [0, 0])
         cell[0] += 1
         cell[1] += ok
         if new[teacher].feasible != bool(r["teacher_feasible"]):
             teacher_flips += 1
-            verdict = "feasible" if new[teacher].feasible else new[teacher].reason
-            teacher_changes[f"{teacher}: {r['verification']['reason']} -> {verdict}"] += 1
+            teacher_changes[
+                f"{teacher}: {r['verification']['reason']} -> {new[teacher].reason}"
+            ] += 1
         if "outcomes" in r:  # the near-best training label needs both tables
             old = {k: RolloutResult(**v) for k, v in r["outcomes"].items()}
             nb_n += 1
@@ -83,6 +85,7 @@ def compare_labels(
         "label_same": same,
         "label_agreement": round(same / n, 4) if n else None,
         "label_changes": dict(changes.most_common()),
+        "dropped": dropped,
         "teacher_verdict_flips": teacher_flips,
         "teacher_verdict_changes": dict(teacher_changes.most_common()),
         "near_best_samples": nb_n,
@@ -103,7 +106,7 @@ def _job(args: tuple[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
 
 def reverify(
     root: Path,
-    verify: VerifyConfig,
+    changes: dict[str, Any] | None = None,
     *,
     split: str | None = "heldout",
     event: str | None = None,
@@ -112,41 +115,49 @@ def reverify(
     margin_m: float = 3.0,
     on_done: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Roll out every strategy of the selected samples under ``verify``; compare labels."""
-    from eamp.distill.outcomes import _init
+    """Roll out every strategy of the selected samples under the build's verification
+    settings with ``changes`` (validated); compare the labels with the stored ones."""
+    import multiprocessing as mp
+
+    from eamp.distill.outcomes import init_worker
 
     root = Path(root)
-    stored = _stored_verify(root)
-    chosen = select(read_jsonl(root / MANIFEST), split, event, limit)
+    build = read_build_config(root)
+    verify = VerifyConfig.model_validate({**build.verify.model_dump(), **(changes or {})})
+    records = load_records(root)
+    chosen = select(records, split, event, limit)
     if not chosen:
-        raise ValueError(f"{root}: no samples for split={split!r}, event={event!r}")
+        events = sorted({r["event"] for r in records})
+        raise ValueError(
+            f"{root}: no samples for split={split!r}, event={event!r} "
+            f"(events in this dataset: {', '.join(events)})"
+        )
     verify_json = verify.model_dump_json()
-    tables: dict[str, dict[str, RolloutResult]] = {}
     jobs = [(str(root), r) for r in chosen]
-    pool = None
-    if workers > 1:
-        import multiprocessing as mp
+    tables: dict[str, dict[str, RolloutResult]] = {}
 
-        pool = mp.get_context("fork").Pool(workers, initializer=_init, initargs=(verify_json,))
-        results = pool.imap(_job, jobs, chunksize=2)
-    else:
-        _init(verify_json)
-        results = map(_job, jobs)
-    try:
+    def collect(results: Any) -> None:
         for sid, outcomes in results:
             tables[sid] = {k: RolloutResult(**v) for k, v in outcomes.items()}
             if on_done is not None:
                 on_done(len(tables), len(jobs))
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
-    report = compare_labels(chosen, tables, margin_m)
+
+    if workers > 1:
+        # the context manager terminates the workers on an error or Ctrl-C
+        with mp.get_context("fork").Pool(
+            workers, initializer=init_worker, initargs=(verify_json,)
+        ) as pool:
+            collect(pool.imap(_job, jobs, chunksize=2))
+    else:
+        init_worker(verify_json)
+        collect(map(_job, jobs))
+    report = compare_labels(chosen, tables, margin_m, build.train_label)
     report.update(
         dataset=str(root),
         split=split or "all",
         event=event,
-        stored_verify=stored.model_dump(),
+        train_label=build.train_label,
+        stored_verify=build.verify.model_dump(),
         verify=verify.model_dump(),
     )
     return report

@@ -16,22 +16,26 @@ from typing import Any
 
 import typer
 
-# what an episode's result is (the metrics and what drove them); the rest is provenance
-OUTCOME_KEYS = (
-    "state",
-    "min_ttc",
-    "ftime",
-    "tlen",
-    "svar",
-    "min_distance",
-    "triggers",
-    "strategies",
-    "ticks",
-)
 # what it was run under: episodes run under different conditions are not compared
 CONDITION_KEYS = ("scenario_arg", "method", "seed", "mode", "latency_profile", "time_limit_s")
+# what a stored result carries besides the episode's outcome
+PROVENANCE_KEYS = ("scenario", "code_version", "models", "settings", "wall_with_setup_s")
 SHOW = 8  # episodes named per one-side-only list on the terminal
-REQUIRED = ("task_group", "success", *OUTCOME_KEYS, *CONDITION_KEYS)
+REQUIRED = ("task_group", "success", "state", *CONDITION_KEYS)
+
+
+def outcome(rec: dict[str, Any]) -> dict[str, Any]:
+    """Everything of a result that must repeat exactly in lockstep (the metrics, reason,
+    trigger delays, watchdog stops, ticks ...): the episode summary less wall time, paths,
+    conditions and provenance, so a metric added later is compared without a change here."""
+    from eamp.experiments.episode import deterministic_metrics  # (imports the bus: lazily)
+
+    skip = {*CONDITION_KEYS, *PROVENANCE_KEYS}
+    return {
+        k: v
+        for k, v in deterministic_metrics(rec).items()
+        if k not in skip and not k.startswith("task_")
+    }
 
 
 def load_episodes(out: Path) -> dict[str, dict[str, Any]]:
@@ -43,7 +47,7 @@ def load_episodes(out: Path) -> dict[str, dict[str, Any]]:
     for p in sorted(folder.glob("*.json")):
         try:
             rec = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{p}: not a readable JSON episode result ({exc})") from None
         missing = [k for k in REQUIRED if not isinstance(rec, dict) or k not in rec]
         if missing:
@@ -82,7 +86,12 @@ def compare_episodes(
         if cond:
             incomparable.append({"episode": key, "conditions": cond})
             continue
-        diff = {k: [ra[k], rb[k]] for k in OUTCOME_KEYS if not _same(ra[k], rb[k], rtol)}
+        oa, ob = outcome(ra), outcome(rb)
+        diff = {
+            k: [oa.get(k), ob.get(k)]
+            for k in sorted(oa.keys() | ob.keys())
+            if not _same(oa.get(k), ob.get(k), rtol)
+        }
         cell = cells.setdefault(
             (ra["task_group"], ra["method"]),
             {"level": ra["task_group"], "method": ra["method"], "n": 0, "changed": 0},
@@ -108,10 +117,20 @@ def compare_episodes(
 
 
 def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
-    """The distinct code versions and model digests a directory's results came from."""
-    codes = sorted({str(r.get("code_version", "")) for r in episodes.values()})
-    models = sorted({json.dumps(r.get("models") or {}, sort_keys=True) for r in episodes.values()})
-    return {"code_version": codes, "models": [json.loads(m) for m in models]}
+    """The distinct code versions, model digests, ``EAMP_*`` settings that matter (as the
+    bench's resume check sees them) and modes a directory's results came from."""
+    from eamp.experiments.bench import _relevant
+
+    def distinct(values: Any) -> list[Any]:
+        return [json.loads(v) for v in sorted({json.dumps(x, sort_keys=True) for x in values})]
+
+    recs = list(episodes.values())
+    return {
+        "code_version": distinct(str(r.get("code_version", "")) for r in recs),
+        "models": distinct(r.get("models") or {} for r in recs),
+        "settings": distinct(_relevant(r.get("settings") or {}) for r in recs),
+        "mode": distinct(r["mode"] for r in recs),
+    }
 
 
 def _fmt(v: Any) -> str:
@@ -135,7 +154,13 @@ def _print(report: dict[str, Any], a: Path, b: Path) -> None:
     )
     for side in ("a", "b"):
         p = report[f"provenance_{side}"]
-        c.print(f"{side.upper()}: code {', '.join(p['code_version'])}; models {p['models']}")
+        c.print(
+            f"{side.upper()}: code {', '.join(p['code_version'])}; models {p['models']}; "
+            f"settings {p['settings']}",
+            highlight=False,
+        )
+        if p["mode"] != ["lockstep"]:
+            c.print(f"[yellow]{side.upper()} has {p['mode']} episodes: only lockstep repeats")
     if report["changed"]:
         t = Table(title="changed episodes (A -> B)")
         for col in ("episode", "field", "A", "B"):
@@ -180,7 +205,10 @@ def bench_compare(
     fail_on_change: bool = typer.Option(
         False,
         "--fail-on-change",
-        help="exit 1 if a common episode changed or ran under other conditions",
+        help="exit 1 if an episode changed, ran under other conditions or is on one side only",
+    ),
+    allow_missing: bool = typer.Option(
+        False, "--allow-missing", help="with --fail-on-change: episodes on one side only pass"
     ),
 ) -> None:
     """Compare two experiment result directories episode by episode (lockstep runs are
@@ -197,5 +225,6 @@ def bench_compare(
         sys.stdout.write(json.dumps(report) + "\n")
     else:
         _print(report, a, b)
-    if fail_on_change and (report["changed"] or report["incomparable"]):
+    missing = not allow_missing and (report["only_a"] or report["only_b"])
+    if fail_on_change and (report["changed"] or report["incomparable"] or missing):
         raise typer.Exit(1)

@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 from eamp.cli import app
 from eamp.distill.build import BuildConfig, build_dataset
 from eamp.distill.dataset import load_records
-from eamp.distill.reverify import reverify
-from eamp.distill.verify import VerifyConfig
+from eamp.distill.reverify import compare_labels, reverify, select
+from eamp.distill.verify import RolloutResult, VerifyConfig
 
 runner = CliRunner()
 
@@ -27,7 +27,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory):
 
 def test_as_stored_every_label_and_verdict_is_reproduced(tiny) -> None:
     out, cfg = tiny
-    rep = reverify(out, cfg.verify, split="train", workers=1)
+    rep = reverify(out, split="train", workers=1)
     assert rep["samples"] == 2 and rep["label_same"] == 2 and rep["label_changes"] == {}
     assert rep["teacher_verdict_flips"] == 0
     assert rep["near_best_samples"] == 1 and rep["near_best_same"] == 1  # seed 92's table
@@ -62,7 +62,10 @@ def test_a_larger_margin_flips_the_verdict_it_should(tiny) -> None:
     assert rep["verify"] == strict.model_dump()
     flip = f"{kept['teacher_strategy']}: ok -> low_clearance"
     assert rep["teacher_verdict_changes"].get(flip) == 1
-    assert rep["label_same"] + sum(rep["label_changes"].values()) == rep["samples"] == 2
+    # its teacher label is no longer feasible: it changes or a rebuild would drop it
+    teacher = kept["teacher_strategy"]
+    assert rep["label_same"] <= 1
+    assert rep["dropped"] >= 1 or any(k.startswith(f"{teacher} -> ") for k in rep["label_changes"])
 
 
 def test_bad_input_is_named(tiny, tmp_path) -> None:
@@ -75,3 +78,70 @@ def test_bad_input_is_named(tiny, tmp_path) -> None:
         app, ["dataset", "reverify", "--data", str(out), "--split", "train", "--event", "nope"]
     )
     assert res.exit_code == 2 and "no samples" in res.output
+
+
+def _table(feasible: dict[str, float | None]) -> dict[str, RolloutResult]:
+    """Rollouts with a score, or None for infeasible (low TTC)."""
+    return {
+        s: RolloutResult(
+            strategy=s,
+            feasible=score is not None,
+            reason="ok" if score is not None else "low_ttc",
+            progress_m=score or 0.0,
+            min_ttc_s=None,
+            min_clearance_m=None,
+            score=score or 0.0,
+            final_speed_mps=0.0,
+            solver_failures=0,
+        )
+        for s, score in feasible.items()
+    }
+
+
+def _rec(rid: str, split: str, teacher: str, label: str, feasible: bool) -> dict:
+    reason = "ok" if feasible else "low_ttc"
+    return {
+        "id": rid,
+        "split": split,
+        "seed": int(rid[1:]),
+        "event": "slow_traffic",
+        "teacher_strategy": teacher,
+        "label": label,
+        "teacher_feasible": feasible,
+        "verification": {"reason": reason},
+    }
+
+
+def test_compare_labels_counts_changes_flips_and_drops() -> None:
+    six = ("cruise", "follow", "yield", "nudge", "overtake", "stop")
+    overtake_ok = _table({s: (20.0 if s == "overtake" else 5.0) for s in six})
+    nothing_ok = _table({s: None for s in six})
+    records = [
+        _rec("h1", "heldout", "overtake", "cruise", False),  # overtake now verifies
+        _rec("h2", "heldout", "cruise", "cruise", True),  # nothing verifies now: dropped
+        _rec("t3", "train", "cruise", "cruise", True),  # cruise still verifies
+    ]
+    tables = {"h1": overtake_ok, "h2": nothing_ok, "t3": overtake_ok}
+    rep = compare_labels(records, tables)
+    assert rep["samples"] == 3 and rep["label_same"] == 1
+    assert rep["label_changes"] == {"cruise -> overtake": 1} and rep["dropped"] == 1
+    assert rep["teacher_verdict_changes"] == {
+        "overtake: low_ttc -> ok": 1,
+        "cruise: ok -> low_ttc": 1,
+    }
+    assert rep["per_event"] == {"slow_traffic": {"samples": 3, "label_same": 1}}
+    # a strict (teacher-label) build would drop a train sample whose s* fails, not relabel it
+    strict = compare_labels(
+        [_rec("t4", "train", "follow", "follow", True)],
+        {"t4": _table({s: (None if s == "follow" else 9.0) for s in six})},
+        train_label="teacher",
+    )
+    assert strict["dropped"] == 1 and strict["label_changes"] == {}
+
+
+def test_select_filters_and_orders_by_split_then_seed() -> None:
+    recs = [_rec(f"x{i}", sp, "cruise", "cruise", True) for i, sp in ((5, "train"), (2, "train"))]
+    recs.append(_rec("x1", "heldout", "cruise", "cruise", True))
+    assert [r["id"] for r in select(recs, None)] == ["x1", "x2", "x5"]
+    assert [r["id"] for r in select(recs, "train", limit=1)] == ["x2"]
+    assert select(recs, "train", event="jaywalk") == []

@@ -64,7 +64,16 @@ def test_a_changed_outcome_is_named_and_fails_on_change(real_run: Path, tmp_path
     assert res.exit_code == 1 and "easy-rda-s0" in res.output
     # a tolerance larger than the change accepts the float, not the state
     loose = compare_episodes(load_episodes(real_run), load_episodes(b), rtol=0.5)
-    assert set(loose["changed"][0]["fields"]) == {"state"}
+    assert set(loose["changed"][0]["fields"]) == {"state", "success"}
+
+
+def test_every_metric_counts_not_a_chosen_few(real_run: Path, tmp_path: Path) -> None:
+    b = tmp_path / "b"
+    shutil.copytree(real_run, b)
+    before = next(iter(load_episodes(real_run).values()))
+    _edit(b, watchdog_stops=before["watchdog_stops"] + 1, wall_s=before["wall_s"] + 9.0)
+    (ch,) = compare_episodes(load_episodes(real_run), load_episodes(b))["changed"]
+    assert set(ch["fields"]) == {"watchdog_stops"}  # wall time is not an outcome
 
 
 def test_other_conditions_are_not_compared(real_run: Path, tmp_path: Path) -> None:
@@ -82,6 +91,16 @@ def test_episodes_on_one_side_only_are_listed(real_run: Path, tmp_path: Path) ->
     (empty / "episodes").mkdir(parents=True)
     rep = compare_episodes(load_episodes(real_run), load_episodes(empty))
     assert rep["common"] == 0 and rep["only_a"] == ["easy-rda-s0"] and rep["only_b"] == []
+    strict = ["bench", "compare", str(real_run), str(empty), "--fail-on-change"]
+    assert runner.invoke(app, strict).exit_code == 1  # nothing compared is no pass
+    assert runner.invoke(app, [*strict, "--allow-missing"]).exit_code == 0
+
+
+def test_episodes_are_listed_in_seed_order() -> None:
+    keys = ["hard-eamp-s10", "hard-eamp-s2", "easy-rda-s1"]
+    recs = {k: {} for k in keys}
+    rep = compare_episodes(recs, {})
+    assert rep["only_a"] == ["easy-rda-s1", "hard-eamp-s2", "hard-eamp-s10"]
 
 
 def test_bad_directories_and_files_are_named(real_run: Path, tmp_path: Path) -> None:
@@ -94,4 +113,4 @@ def test_bad_directories_and_files_are_named(real_run: Path, tmp_path: Path) -> 
     assert res.exit_code == 2 and "easy-rda-s1.json" in res.output
     (b / "episodes" / "easy-rda-s1.json").write_text('{"state": "success"}')
     res = runner.invoke(app, ["bench", "compare", str(real_run), str(b)])
-    assert res.exit_code == 2 and "missing" in res.output and "ftime" in res.output
+    assert res.exit_code == 2 and "missing" in res.output and "task_group" in res.output
