@@ -456,8 +456,10 @@ def _student_card(cfg: BuildConfig) -> dict[str, Any]:
     covers its training card, so a rebuilt student is recognised by its weights)."""
     out: dict[str, Any] = {"path": cfg.student, "sha256_16": cfg.student_sha256_16}
     # only while the file is still the one the build pinned (it may have been replaced since)
-    if cfg.student and Path(cfg.student).is_file() and file_digest(cfg.student) == (
-        cfg.student_sha256_16
+    if (
+        cfg.student
+        and Path(cfg.student).is_file()
+        and file_digest(cfg.student) == (cfg.student_sha256_16)
     ):
         from services.strategy.student import load_checkpoint
 
