@@ -372,6 +372,9 @@ def _worker_main(
         stack = holder.get("stack")
         if stack is not None:
             stack.close()
+        # its stack is gone: a SIGTERM now (the bench ending while this process flushes its
+        # queue) just ends it, instead of a KeyboardInterrupt traceback from the flush
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 async def _worker(
