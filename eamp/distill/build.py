@@ -456,17 +456,14 @@ def _student_card(cfg: BuildConfig) -> dict[str, Any]:
     covers its training card, so a rebuilt student is recognised by its weights)."""
     out: dict[str, Any] = {"path": cfg.student, "sha256_16": cfg.student_sha256_16}
     # only while the file is still the one the build pinned (it may have been replaced since)
-    if (
-        cfg.student
-        and Path(cfg.student).is_file()
-        and file_digest(cfg.student) == (cfg.student_sha256_16)
-    ):
+    path = cfg.student
+    if path and Path(path).is_file() and file_digest(path) == cfg.student_sha256_16:
         from services.strategy.student import load_checkpoint
 
         try:
-            out["weights_sha256_16"] = load_checkpoint(cfg.student).weights_digest
+            out["weights_sha256_16"] = load_checkpoint(path).weights_digest
         except Exception as exc:  # the card must not fail a finished build
-            log.warning("%s: no weights digest for the card (%s)", cfg.student, exc)
+            log.warning("%s: no weights digest for the card (%s)", path, exc)
     return out
 
 
