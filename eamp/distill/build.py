@@ -368,12 +368,12 @@ def _build_locked(
                 f"{out} is not empty: pass --resume to continue it, or a new --out"
             )
         if cfg_path.is_file():
-            raw = json.loads(cfg_path.read_text(encoding="utf-8"))
-            raw.setdefault("train_label", "teacher")  # builds before the option were strict
-            if raw.get("keyframes") == "onpolicy" and "gate_sha256_16" not in raw:
+            old = read_build_config(out)
+            if old.keyframes == "onpolicy" and old.gate_sha256_16 is None:
                 # on-policy builds from before the gate was recorded used the shipped gate
-                raw["gate_sha256_16"] = cfg.gate_sha256_16 if cfg.gate is None else None
-            old = BuildConfig.model_validate(raw)
+                # (a build records it since, always: pinned() fills it in)
+                gate = cfg.gate_sha256_16 if cfg.gate is None else None
+                old = old.model_copy(update={"gate_sha256_16": gate})
             same = {"n_train", "n_heldout", "student", "gate"}  # models count by their digest
             if old.model_dump(exclude=same) != cfg.model_dump(exclude=same):
                 raise ValueError(

@@ -92,13 +92,21 @@ def compare_episodes(
             for k in sorted(oa.keys() | ob.keys())
             if not _same(oa.get(k), ob.get(k), rtol)
         }
+        level, method = ra["task_group"], ra["method"]
         cell = cells.setdefault(
-            (ra["task_group"], ra["method"]),
-            {"level": ra["task_group"], "method": ra["method"], "n": 0, "changed": 0},
+            (level, method),
+            {
+                "level": level,
+                "method": method,
+                "n": 0,
+                "changed": 0,
+                "success_a": 0,
+                "success_b": 0,
+            },
         )
         cell["n"] += 1
-        cell["success_a"] = cell.get("success_a", 0) + bool(ra["success"])
-        cell["success_b"] = cell.get("success_b", 0) + bool(rb["success"])
+        cell["success_a"] += bool(ra["success"])
+        cell["success_b"] += bool(rb["success"])
         if diff:
             cell["changed"] += 1
             changed.append({"episode": key, "fields": diff})
