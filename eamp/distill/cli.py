@@ -36,7 +36,12 @@ def dataset_build(
     n_heldout: int = typer.Option(200, "--n-heldout", min=0, help="held-out samples"),
     horizon_s: float = typer.Option(8.0, "--horizon-s", min=0.5, help="verification horizon"),
     control_every: int = typer.Option(
-        3, "--control-every", min=1, max=10, help="verification: world ticks per SMPC solve"
+        1,
+        "--control-every",
+        min=1,
+        max=10,
+        help="verification: world ticks per SMPC solve (1 = the deployed 20 Hz; 3 = the 6.7 Hz "
+        "that labelled the datasets before the c1 student)",
     ),
     train_seed0: int | None = typer.Option(
         None, "--train-seed0", min=0, help="first train seed (scripted 0, onpolicy 2000000)"

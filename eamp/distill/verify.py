@@ -19,7 +19,9 @@ penalised for coming close (min TTC over front/crossing agents, constant velocit
 clearance). Regret of a strategy = best feasible score - its score (infeasible: None).
 
 The controller runs every ``control_every`` world ticks (zero-order hold between solves);
-its solver is built once per worker and reset (plan forgotten) before each rollout.
+its solver is built once per worker and reset (plan forgotten) before each rollout. The
+default (1) solves at the deployed 20 Hz: at 6.7 Hz (3) some overtakes the deployed
+controller completes are rejected, and their samples are labelled ``cruise``.
 """
 
 from __future__ import annotations
@@ -40,7 +42,9 @@ class VerifyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     horizon_s: float = Field(default=8.0, gt=0.0, description="closed-loop rollout length")
-    control_every: int = Field(default=3, ge=1, le=10, description="world ticks per SMPC solve")
+    control_every: int = Field(
+        default=1, ge=1, le=10, description="world ticks per SMPC solve (1 = as deployed, 20 Hz)"
+    )
     min_ttc_s: float = Field(default=1.5, ge=0.0, description="safety margin: min TTC")
     min_clearance_m: float = Field(default=0.3, ge=0.0, description="safety margin: clearance")
     stagnation_window_s: float = Field(default=3.0, gt=0.0)
