@@ -534,8 +534,13 @@ def card_markdown(card: dict[str, Any]) -> str:
         "",
         f"- scenario mix: `{card['scenario']}` (highway-like and urban-like maps)",
         f"- teacher: `{card['teacher']}`",
-        f"- verification: SMPC closed loop for {v['horizon_s']} s, one solve every "
-        f"{v['control_every']} ticks; feasible = no collision, no road departure, min TTC >= "
+        f"- verification: SMPC closed loop for {v['horizon_s']} s, "
+        + (
+            "one solve per world tick"
+            if v["control_every"] == 1
+            else f"one solve every {v['control_every']} world ticks"
+        )
+        + "; feasible = no collision, no road departure, min TTC >= "
         f"{v['min_ttc_s']} s, clearance >= {v['min_clearance_m']} m, no stagnation "
         f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)",
         f"- all strategies rolled out: {card['all_strategies']}",

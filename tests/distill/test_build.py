@@ -79,6 +79,8 @@ def test_verified_train_label_relabels_a_rejected_proposal(tmp_path):
     md = (out / "DATASET_CARD.md").read_text()
     assert "## heldout\n\n- none (0 samples asked for" in md  # no made-up seed range
     assert "- samples: 1 (seeds 92..92, 1 processed)" in md
+    assert "one solve per world tick" in md  # the default verifies at the deployed rate
+    assert card["verification"]["control_every"] == 1
 
 
 def test_existing_output_needs_resume_and_same_settings(tmp_path):
