@@ -490,6 +490,7 @@ def run_tasks(
     procs = []
     console = Console(stderr=True)
     t0 = time.monotonic()
+    done_workers = 0
     try:
         for i in range(workers):
             p = ctx.Process(
@@ -498,7 +499,6 @@ def run_tasks(
             )
             p.start()
             procs.append(p)
-        done_workers = 0
         with Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -531,6 +531,11 @@ def run_tasks(
                     console.print(f"[red]episode {task.key} failed:[/red] {payload}")
                 bar.update(pid, advance=1, last=last)
     finally:
+        if done_workers >= workers:
+            # every worker said "done" from inside its event loop; let the loops shut down
+            # (a SIGTERM there ends asyncio.run with a "loop stopped" traceback)
+            for p in procs:
+                p.join(10)
         for p in procs:
             if p.is_alive():
                 p.terminate()  # SIGTERM: the worker stops its stack
@@ -723,7 +728,9 @@ def bench_exp3(
     out: Path = typer.Option(Path("runs/exp3"), help="results directory (resumable)"),
     latency_profile: str = typer.Option("paper", help="paper | measured"),
     first_seed: int = typer.Option(0, help="seed of the first trial"),
-    methods: str = typer.Option(None, help="comma-separated subset of ocp,eamp"),
+    methods: str = typer.Option(
+        None, help="comma-separated, of rda,ocp,pcs,eamp (default: ocp,eamp as in Table IV)"
+    ),
     scenario: str = typer.Option(EXP3_SCENARIO, help="scenario name or file"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
     report_only: bool = typer.Option(
