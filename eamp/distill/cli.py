@@ -41,7 +41,7 @@ def dataset_build(
         min=1,
         max=10,
         help="verification: world ticks per SMPC solve (1 = the deployed 20 Hz; 3 = the 6.7 Hz "
-        "that labelled the datasets before the c1 student)",
+        "default of the datasets built before 2026-12-18)",
     ),
     train_seed0: int | None = typer.Option(
         None, "--train-seed0", min=0, help="first train seed (scripted 0, onpolicy 2000000)"
