@@ -272,8 +272,11 @@ def train_student(
         "scored against); near-best: s* only if within --margin-m of the best feasible "
         "strategy, else the best (needs `eamp dataset outcomes`)",
     ),
-    extra_label: str | None = typer.Option(
-        None, "--extra-label", help="compact: training label of --extra-data (default: --label)"
+    extra_label: list[str] = typer.Option(
+        [],
+        "--extra-label",
+        help="compact: training label of --extra-data (default: --label); once for all, or "
+        "once per --extra-data in the same order",
     ),
     margin_m: float = typer.Option(
         3.0, "--margin-m", min=0.0, help="near-best: allowed regret of s* in metres of progress"
@@ -322,10 +325,16 @@ def train_student(
     from eamp.distill.dataset import LABEL_RULES, DatasetError
 
     err = Console(stderr=True)
-    if extra_label is not None and not extra_data:
+    if extra_label and not extra_data:
         err.print("[red]--extra-label needs --extra-data")
         raise typer.Exit(2)
-    for name, value in (("--label", label), ("--extra-label", extra_label or label)):
+    if len(extra_label) not in (0, 1, len(extra_data)):
+        err.print(
+            f"[red]--extra-label: give it once (for all) or once per --extra-data "
+            f"({len(extra_data)}), not {len(extra_label)} times"
+        )
+        raise typer.Exit(2)
+    for name, value in (("--label", label), *(("--extra-label", v) for v in extra_label)):
         if value not in LABEL_RULES:
             err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
             raise typer.Exit(2)
@@ -344,7 +353,7 @@ def train_student(
                 kind_dropout=kind_dropout,
                 extra_data=extra_data,
                 label_rule=label,
-                extra_label_rule=extra_label,
+                extra_label_rule=extra_label or None,
                 margin_m=margin_m,
             )
         elif kind == "lora":

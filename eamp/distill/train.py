@@ -35,6 +35,30 @@ from eamp.distill.dataset import (
 SHIPPED_NAME = "compact_student"
 
 
+def extra_rules(given: str | Sequence[str] | None, label_rule: str, n: int) -> list[str]:
+    """The label rule of each of ``n`` extra datasets: ``given`` once for all, or one each."""
+    if given is None:
+        return [label_rule] * n
+    if isinstance(given, str):
+        return [given] * n
+    given = list(given)
+    if len(given) == 1:
+        return given * n
+    if len(given) != n:
+        raise ValueError(
+            f"give one extra label rule for all {n} extra datasets or one for each, "
+            f"not {len(given)}"
+        )
+    return given
+
+
+def _extra_label_args(label_rule: str, rules: Sequence[str]) -> list[str]:
+    """The fewest ``--extra-label`` options that give ``rules`` back (for the card)."""
+    if len(set(rules)) > 1:
+        return list(rules)
+    return [rules[0]] if rules and rules[0] != label_rule else []
+
+
 def train_compact(
     data: Path,
     out: Path,
@@ -52,7 +76,7 @@ def train_compact(
     extra_data: Sequence[Path] = (),
     label_rule: str = "verified",
     margin_m: float = 3.0,
-    extra_label_rule: str | None = None,
+    extra_label_rule: str | Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Train the compact student on ``data``'s train split (plus the train splits of
     ``extra_data``, e.g. on-policy keyframes); save checkpoint + card to ``out``.
@@ -60,7 +84,9 @@ def train_compact(
     Validation is every 10th train sample by seed of each dataset. ``label_rule``:
     ``verified`` (the stored label, which held-out SAcc is measured against) or
     ``near-best`` (:func:`eamp.distill.dataset.relabel`, needs outcome tables) for ``data``;
-    ``extra_label_rule`` for ``extra_data`` (default: the same). The validation samples get
+    ``extra_label_rule`` for ``extra_data``: one rule for all, or one per dataset in order
+    (default: ``label_rule``), since on-policy sets may have outcome tables where a second
+    scripted build has none. The validation samples get
     the same rules, so early stopping follows the training labels.
     ``progress(member, stats)`` is called after every epoch of every member."""
     import torch
@@ -82,7 +108,7 @@ def train_compact(
     tr, va, train_s, val_s_list = [], [], [], []
     relabelled = 0
     t0 = time.perf_counter()
-    rules = [label_rule] + [extra_label_rule or label_rule] * len(extra_data)
+    rules = [label_rule, *extra_rules(extra_label_rule, label_rule, len(extra_data))]
     for root, rule in zip(roots, rules, strict=True):
         stored = load_records(root, "train")
         records = relabel(root, stored, rule, margin_m)
@@ -167,7 +193,8 @@ def train_compact(
         "n_val": len(va),
         "train_labels": dict(sorted(Counter(r["label"] for r in tr).items())),
         "label_rule": label_rule,
-        "extra_label_rule": rules[1] if extra_data else None,
+        "extra_label_rule": rules[1] if extra_data and len(set(rules[1:])) == 1 else None,
+        "extra_label_rules": rules[1:],
         "margin_m": margin_m if "near-best" in rules else None,
         "relabelled": relabelled,
         "config": config.model_dump(mode="json"),
@@ -195,7 +222,7 @@ def train_compact(
         "command": f"eamp train student --kind compact --data {data} "
         + "".join(f"--extra-data {r} " for r in roots[1:])
         + (f"--label {label_rule} " if label_rule != "verified" else "")
-        + (f"--extra-label {rules[1]} " if extra_data and rules[1] != label_rule else "")
+        + "".join(f"--extra-label {r} " for r in _extra_label_args(label_rule, rules[1:]))
         + (f"--margin-m {margin_m} " if "near-best" in rules else "")
         + f"--out {out} --seed {seed} --members {members} --epochs {epochs} "
         f"--patience {patience} --kind-dropout {kind_dropout}",

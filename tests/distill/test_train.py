@@ -130,6 +130,37 @@ def test_extra_datasets_add_their_train_splits(synthetic_dataset, tmp_path):
             extra_data=[extra],
             extra_label_rule="near-best",
         )
+    # one rule per extra dataset, in order: only the second one needs outcome tables here
+    second = _write_dataset(tmp_path / "second", 20, 4, seed=2)
+    with pytest.raises(DatasetError, match=r"second/manifest\.jsonl"):
+        train_compact(
+            synthetic_dataset,
+            tmp_path / "e.pt",
+            epochs=1,
+            extra_data=[extra, second],
+            extra_label_rule=["verified", "near-best"],
+        )
+    three = train_compact(
+        synthetic_dataset,
+        tmp_path / "f.pt",
+        epochs=1,
+        threads=1,
+        extra_data=[extra, second],
+        extra_label_rule=["verified", "verified"],
+    )
+    assert three["extra_label_rules"] == ["verified", "verified"]
+    assert three["n_train"] + three["n_val"] == base["n_train"] + base["n_val"] + 40
+
+
+def test_extra_label_rules_are_one_for_all_or_one_each():
+    from eamp.distill.train import extra_rules
+
+    assert extra_rules(None, "verified", 2) == ["verified", "verified"]
+    assert extra_rules("near-best", "verified", 2) == ["near-best", "near-best"]
+    assert extra_rules(["near-best"], "verified", 3) == ["near-best"] * 3
+    assert extra_rules(["verified", "near-best"], "verified", 2) == ["verified", "near-best"]
+    with pytest.raises(ValueError, match="one for each"):
+        extra_rules(["verified", "near-best"], "verified", 3)
 
 
 def test_near_best_labels_replace_a_feasible_but_distant_teacher(synthetic_dataset, tmp_path):
@@ -190,3 +221,16 @@ def test_two_builds_of_the_same_data_give_the_student_the_same_name(synthetic_da
     recs[0]["label"] = "stop" if recs[0]["label"] != "stop" else "cruise"  # the data changes
     (rebuilt / MANIFEST).write_text("".join(json.dumps(r) + "\n" for r in recs))
     assert content_digest(rebuilt) != content_digest(synthetic_dataset)
+
+
+def test_extra_label_count_must_match_the_extra_datasets(synthetic_dataset):
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    args = ["train", "student", "--kind", "compact", "--data", str(synthetic_dataset)]
+    args += ["--extra-data", "a", "--extra-data", "b"]
+    args += ["--extra-label", "verified"] * 3
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2
+    assert "once per --extra-data (2), not 3 times" in res.output
