@@ -138,3 +138,18 @@ def test_a_second_writer_is_refused(tmp_path):
             fill_outcomes(out, workers=1)
     card = build_dataset(out, BuildConfig(n_train=0, n_heldout=0), workers=1)  # lock released
     assert card["splits"]["train"]["samples"] == 0
+
+
+def test_build_cli_defaults_are_the_verify_config_defaults():
+    """The CLI repeats VerifyConfig's defaults as literals (it imports nothing heavy at
+    start-up); this keeps the two from drifting apart."""
+    import typer
+
+    from eamp.cli import app
+    from eamp.distill.verify import VerifyConfig
+
+    build = typer.main.get_command(app).commands["dataset"].commands["build"]
+    defaults = {p.name: p.default for p in build.params}
+    model = VerifyConfig()
+    assert defaults["horizon_s"] == model.horizon_s
+    assert defaults["control_every"] == model.control_every
