@@ -35,6 +35,17 @@ def _acc(pairs: list[tuple[str, str]]) -> float | None:
 
 
 LABEL_SOURCES = ("teacher", "best_feasible")
+EVENTS = ("jaywalk", "cut_in", "hard_brake", "static_obstacle", "slow_traffic", "none")
+
+
+def confusion(preds: list[str], labels: list[str]) -> dict[str, dict[str, int]]:
+    """label -> prediction -> count, over every strategy (zeros kept: a fixed shape for
+    machines); where the errors go, which SAcc alone does not say."""
+    names = [s.value for s in STRATEGIES]
+    out = {y: dict.fromkeys(names, 0) for y in names}
+    for p, y in zip(preds, labels, strict=True):
+        out[y][p] += 1
+    return out
 
 
 def _acc_by(
@@ -67,6 +78,8 @@ def score_row(
         "per_difficulty": _acc_by(preds, records, "difficulty", DIFFICULTIES),
         "per_strategy": _acc_by(preds, records, "label", [s.value for s in STRATEGIES]),
         "per_label_source": _acc_by(preds, records, "label_source", LABEL_SOURCES),
+        "per_event": _acc_by(preds, records, "event", EVENTS),
+        "confusion": confusion(preds, labels),
         **(extra or {}),
     }
 
@@ -271,9 +284,24 @@ def markdown_table(result: dict[str, Any]) -> str:
         ),
         ("Per verified strategy (SAcc %, recall per label)", "per_strategy", names),
         (sources, "per_label_source", LABEL_SOURCES),
+        ("Per event of the keyframe (SAcc %)", "per_event", EVENTS),
     ):
         lines += _breakdown(result["rows"], title, field, columns)
+    for r in result["rows"]:
+        if r["model"].startswith("compact") and "confusion" in r:
+            lines += _confusion_table(r)
     return "\n".join(lines) + "\n"
+
+
+def _confusion_table(row: dict[str, Any]) -> list[str]:
+    names = [s.value for s in STRATEGIES]
+    lines = ["", f"Confusion of `{row['model']}` (rows: verified label; columns: answer)", ""]
+    lines.append("| label | " + " | ".join(names) + " |")
+    lines.append("|---|" + "---:|" * len(names))
+    for y in names:
+        cells = [str(row["confusion"][y][p]) for p in names]
+        lines.append(f"| {y} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_fig4(result: dict[str, Any], out_dir: Path) -> list[Path]:

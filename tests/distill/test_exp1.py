@@ -65,9 +65,14 @@ def test_rows_tell_teacher_labels_from_best_feasible_ones():
     from eamp.distill.exp1 import score_row
 
     recs = [
-        {"label": "yield", "difficulty": "hard", "label_source": "teacher"},
-        {"label": "cruise", "difficulty": "easy", "label_source": "teacher"},
-        {"label": "overtake", "difficulty": "medium", "label_source": "best_feasible"},
+        {"label": "yield", "difficulty": "hard", "label_source": "teacher", "event": "jaywalk"},
+        {"label": "cruise", "difficulty": "easy", "label_source": "teacher", "event": "none"},
+        {
+            "label": "overtake",
+            "difficulty": "medium",
+            "label_source": "best_feasible",
+            "event": "static_obstacle",
+        },
         {"label": "cruise", "difficulty": "medium", "label_source": "best_feasible"},
     ]
     row = score_row("m", "d", ["yield", "cruise", "stop", "cruise"], [1.0], recs)
@@ -75,6 +80,15 @@ def test_rows_tell_teacher_labels_from_best_feasible_ones():
     assert row["per_label_source"] == {"teacher": 1.0, "best_feasible": 0.5}
     assert row["per_difficulty"] == {"easy": 1.0, "medium": 0.5, "hard": 1.0}
     assert row["per_strategy"]["overtake"] == 0.0 and row["per_strategy"]["nudge"] is None
+    assert row["confusion"]["overtake"]["stop"] == 1 and row["confusion"]["cruise"]["cruise"] == 2
+    assert sum(sum(c.values()) for c in row["confusion"].values()) == 4
+    assert row["per_event"]["jaywalk"] == 1.0 and row["per_event"]["static_obstacle"] == 0.0
+    assert row["per_event"]["none"] == 1.0 and row["per_event"]["cut_in"] is None
     md = markdown_table({"n_heldout": 4, "dataset": "x", "label_counts": {}, "label_sources": {},
                          "difficulty_counts": {}, "rows": [row]})  # fmt: skip
     assert "| m | 100.0 | 50.0 |" in md
+    assert "Confusion" not in md  # only the compact rows get one
+    compact = {**row, "model": "compact"}
+    md = markdown_table({"n_heldout": 4, "dataset": "x", "label_counts": {}, "label_sources": {},
+                         "difficulty_counts": {}, "rows": [compact]})  # fmt: skip
+    assert "| overtake | 0 | 0 | 0 | 0 | 0 | 1 |" in md  # one overtake answered stop
