@@ -86,8 +86,8 @@ def train_compact(
     ``near-best`` (:func:`eamp.distill.dataset.relabel`, needs outcome tables) for ``data``;
     ``extra_label_rule`` for ``extra_data``: one rule for all, or one per dataset in order
     (default: ``label_rule``), since on-policy sets may have outcome tables where a second
-    scripted build has none. The validation samples get
-    the same rules, so early stopping follows the training labels.
+    scripted build has none. The validation samples get the same rules, so early stopping
+    follows the training labels.
     ``progress(member, stats)`` is called after every epoch of every member."""
     import torch
 
