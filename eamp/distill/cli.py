@@ -323,17 +323,17 @@ def train_student(
     from rich.console import Console
 
     from eamp.distill.dataset import LABEL_RULES, DatasetError
+    from eamp.distill.train import extra_rules
 
     err = Console(stderr=True)
     if extra_label and not extra_data:
         err.print("[red]--extra-label needs --extra-data")
         raise typer.Exit(2)
-    if len(extra_label) not in (0, 1, len(extra_data)):
-        err.print(
-            f"[red]--extra-label: give it once (for all) or once per --extra-data "
-            f"({len(extra_data)}), not {len(extra_label)} times"
-        )
-        raise typer.Exit(2)
+    try:
+        extra_rules(extra_label or None, label, len(extra_data))
+    except ValueError as exc:
+        err.print(f"[red]--extra-label: {exc}")
+        raise typer.Exit(2) from None
     for name, value in (("--label", label), *(("--extra-label", v) for v in extra_label)):
         if value not in LABEL_RULES:
             err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")

@@ -45,10 +45,7 @@ def extra_rules(given: str | Sequence[str] | None, label_rule: str, n: int) -> l
     if len(given) == 1:
         return given * n
     if len(given) != n:
-        raise ValueError(
-            f"give one extra label rule for all {n} extra datasets or one for each, "
-            f"not {len(given)}"
-        )
+        raise ValueError(f"once for all {n} extra datasets or once each, not {len(given)} times")
     return given
 
 

@@ -159,7 +159,7 @@ def test_extra_label_rules_are_one_for_all_or_one_each():
     assert extra_rules("near-best", "verified", 2) == ["near-best", "near-best"]
     assert extra_rules(["near-best"], "verified", 3) == ["near-best"] * 3
     assert extra_rules(["verified", "near-best"], "verified", 2) == ["verified", "near-best"]
-    with pytest.raises(ValueError, match="one for each"):
+    with pytest.raises(ValueError, match="once each, not 2 times"):
         extra_rules(["verified", "near-best"], "verified", 3)
 
 
@@ -233,4 +233,4 @@ def test_extra_label_count_must_match_the_extra_datasets(synthetic_dataset):
     args += ["--extra-label", "verified"] * 3
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 2
-    assert "once per --extra-data (2), not 3 times" in res.output
+    assert "--extra-label: once for all 2 extra datasets or once each, not 3 times" in res.output
