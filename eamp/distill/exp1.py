@@ -25,7 +25,7 @@ from eamp.distill.dataset import (
     open_image,
     strategy_input,
 )
-from shared.messages import STRATEGIES
+from shared.messages import STRATEGIES, EventKind
 
 DIFFICULTIES = ("easy", "medium", "hard")
 
@@ -35,7 +35,7 @@ def _acc(pairs: list[tuple[str, str]]) -> float | None:
 
 
 LABEL_SOURCES = ("teacher", "best_feasible")
-EVENTS = ("jaywalk", "cut_in", "hard_brake", "static_obstacle", "slow_traffic", "none")
+EVENTS = (*(k.value for k in EventKind), "none")  # a calm keyframe's event is "none"
 
 
 def confusion(preds: list[str], labels: list[str]) -> dict[str, dict[str, int]]:
