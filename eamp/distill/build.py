@@ -273,7 +273,11 @@ def process(job: Job, out_dir: str) -> dict[str, Any]:
         (out / rel).write_bytes(data)
         images.append(rel)
     snap_rel = f"snapshots/{sid}.pkl.gz"
-    with gzip.open(out / snap_rel, "wb", compresslevel=5) as fh:
+    # mtime=0: gzip would store the time of writing, so equal states gave unequal files
+    with (
+        open(out / snap_rel, "wb") as raw,
+        gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=5, mtime=0) as fh,
+    ):
         pickle.dump(kf.snapshot, fh, protocol=pickle.HIGHEST_PROTOCOL)
     record = {
         **info,
@@ -491,7 +495,7 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         "splits": {},
         "build_seconds_last_run": None if seconds is None else round(seconds, 1),
     }
-    for split, seed0 in (("train", cfg.train_seed0), ("heldout", cfg.heldout_seed0)):
+    for split in ("train", "heldout"):
         rs = [r for r in records if r["split"] == split]
         rj = [r for r in rejected if r["split"] == split]
         proposals = [r for r in rs] + [r for r in rj if "teacher_strategy" in r]
@@ -500,7 +504,7 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         card["splits"][split] = {
             "samples": len(rs),
             "seeds_processed": len(seeds),
-            "seed_range": [seeds[0], seeds[-1]] if seeds else [seed0, seed0],
+            "seed_range": [seeds[0], seeds[-1]] if seeds else None,
             "per_label": dict(sorted(Counter(r["label"] for r in rs).items())),
             "per_teacher_strategy": dict(
                 sorted(Counter(r["teacher_strategy"] for r in proposals).items())

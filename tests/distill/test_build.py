@@ -122,6 +122,12 @@ def test_outcomes_filled_later_equal_the_builds_own(tmp_path):
         assert filled[key] == stored[key]
     assert filled["outcomes"][filled["teacher_strategy"]] == rec["verification"]
     assert fill_outcomes(later, workers=1)["filled"] == 0  # resumable: nothing left to do
+    # two builds of one keyframe store the same bytes, snapshot included (in one process: a
+    # pickled set's order follows the process's string hashing, docs/distillation.md)
+    for rel in [rec["snapshot"], *rec["clip"]]:
+        assert (later / rel).read_bytes() == (full / rel).read_bytes(), rel
+    card = json.loads((later / "dataset_card.json").read_text())
+    assert card["splits"]["heldout"]["seed_range"] is None  # none asked for, none processed
 
 
 def test_a_second_writer_is_refused(tmp_path):
