@@ -94,7 +94,9 @@ class ControllerConfig(Strict):
     )
     w_rate: float = Field(default=0.5, ge=0.0, description="input rate smoothing weight")
     road_margin_m: float = Field(default=0.1, ge=0.0)
-    emergency_decel_mps2: float = Field(default=3.0, gt=0.0)
+    emergency_decel_mps2: float = Field(
+        default=6.0, gt=0.0, description="braking of the last fallback: the vehicle's full brake"
+    )
     plan_max_age_s: float = Field(default=1.5, gt=0.0, description="shifted plan fallback age")
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
     nominal: Template

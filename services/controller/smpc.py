@@ -4,8 +4,8 @@ This is the in-process API (no bus): the node calls it each tick, and the distil
 pipeline calls it to roll out closed loops with the world simulator. The solver is built once
 in ``__init__``; a strategy only selects a template (theta = Gamma(s), Psi(s, P_nom)), i.e.
 different parameter values. Fallback chain: a failed or over-budget solve uses the shifted
-previous plan while it stays clear of the current predictions, and otherwise a smooth
-emergency stop.
+previous plan while it stays clear of the current predictions, and otherwise an emergency
+stop at the vehicle's full brake.
 """
 
 from __future__ import annotations
@@ -282,7 +282,7 @@ class SemanticMPC:
                 retry.iterations += sol.iterations
                 sol = retry
             self.last_solution = sol
-        except Exception as exc:  # the loop never raises: stop smoothly instead
+        except Exception as exc:  # the loop never raises: stop instead
             log.exception("controller step failed")
             status = f"error: {type(exc).__name__}: {exc}"[:200]
             return self._fallback(ego, status, 0.0, strategy, self.last_obstacles)

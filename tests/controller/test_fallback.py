@@ -6,7 +6,9 @@ import math
 
 import pytest
 
+from services.controller.config import load_config
 from services.controller.smpc import SemanticMPC
+from services.world.dynamics import EgoLimits
 from shared.messages import ObjectClass, ObjectList, Strategy
 from tests.controller.canned import ego_at, obj, straight_route
 
@@ -15,7 +17,7 @@ def _objects(t_s: float, *objs) -> ObjectList:
     return ObjectList(sim_time_s=t_s, tick=0, objects=list(objs))
 
 
-def test_infeasible_situation_without_a_plan_stops_smoothly(mpc: SemanticMPC):
+def test_infeasible_situation_without_a_plan_brakes_at_the_configured_limit(mpc: SemanticMPC):
     mpc.reset()
     ego = ego_at(speed_mps=4.0)
     # a wall of static objects on top of and all around the ego: no feasible plan exists
@@ -26,7 +28,8 @@ def test_infeasible_situation_without_a_plan_stops_smoothly(mpc: SemanticMPC):
     cmd = mpc.make_step(ego, _objects(0.0, *wall), straight_route(), Strategy.CRUISE)
     assert cmd.fallback == "emergency_stop"
     assert cmd.solver_status != "ok"
-    assert cmd.speed_mps == pytest.approx(4.0 - 3.0 * 0.05)  # smooth: one tick of braking
+    decel = mpc.config.emergency_decel_mps2
+    assert cmd.speed_mps == pytest.approx(4.0 - decel * mpc.config.tick_dt_s)  # one tick of it
     assert cmd.active_strategy == Strategy.CRUISE
 
 
@@ -69,7 +72,8 @@ def test_a_failed_solve_does_not_drive_the_old_plan_into_an_object_it_did_not_se
     cmd = mpc.make_step(ego, _objects(0.05, blocker), route, None)
     assert cmd.solver_status.startswith("failed")
     assert cmd.fallback == "emergency_stop"
-    assert cmd.speed_mps == pytest.approx(ego.speed_mps - 3.0 * 0.05)
+    decel = mpc.config.emergency_decel_mps2
+    assert cmd.speed_mps == pytest.approx(ego.speed_mps - decel * mpc.config.tick_dt_s)
 
 
 def test_time_budget_exceeded_is_a_fallback(mpc: SemanticMPC):
@@ -105,3 +109,8 @@ def test_clear_of_obstacles_judges_the_future_rows_against_the_ellipses():
     assert clear_of_obstacles(np.array([[0.0, 0.0], [4.0, 1.5]]), obstacles)
     assert not clear_of_obstacles(np.array([[0.0, 0.0], [0.0, 0.0], [5.0, 0.9]]), obstacles)
     assert clear_of_obstacles(np.array([[5.0, 0.0], [8.0, 0.0]]), obstacles)  # now: not judged
+
+
+def test_the_shipped_emergency_stop_brakes_at_the_simulated_vehicles_limit():
+    # softer, it hit a jaywalker (logistics-hard seed 26, OCP; docs/controller.md)
+    assert load_config().emergency_decel_mps2 == EgoLimits().max_brake_mps2
