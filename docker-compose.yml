@@ -45,6 +45,9 @@ services:
 
   controller:
     build: { context: ., dockerfile: services/controller/Dockerfile }
+    # realtime (as the world above): waits for no lockstep upstream. For a lockstep run give the
+    # world --mode lockstep and drop this, so the controller waits for trigger and strategy
+    # each tick as `eamp up` and `eamp run` do (otherwise runs are not deterministic)
     command: ["--upstream", ""]
     environment:
       <<: *bus

@@ -8,10 +8,11 @@ Nothing is read at import time: settings are built at the entry point.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from typing import Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -79,6 +80,20 @@ class ServiceSettings(BaseSettings):
 
     zenoh: ZenohSettings = Field(default_factory=lambda: BusSettings().zenoh)
     log_level: str = Field(default_factory=lambda: BusSettings().log_level)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _bus_only_from_eamp_zenoh(cls, data: Any) -> Any:
+        # pydantic-settings would read EAMP_<SERVICE>_ZENOH__X as a whole new zenoh block,
+        # silently dropping EAMP_ZENOH__* (the namespace among them): refuse it instead
+        prefix = str(cls.model_config.get("env_prefix", "")).upper()
+        stray = sorted(k for k in os.environ if k.upper().startswith(f"{prefix}ZENOH"))
+        if prefix != "EAMP_" and stray:
+            raise ValueError(
+                f"{', '.join(stray)}: the bus is set by EAMP_ZENOH__* only, one block for "
+                "every service (docs/protocol.md)"
+            )
+        return data
 
 
 S = TypeVar("S", bound=BaseSettings)

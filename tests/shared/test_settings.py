@@ -138,3 +138,14 @@ def test_settings_or_exit_prints_one_line_and_exits_2(monkeypatch, capsys) -> No
     err = capsys.readouterr().err
     assert err.startswith("error: bad BusSettings") and "EAMP_ZENOH__MODE" in err
     assert err.count("\n") == 1
+
+
+def test_a_service_prefixed_bus_variable_is_refused_not_silently_used(monkeypatch) -> None:
+    from services.controller.settings import ControllerSettings
+
+    monkeypatch.setenv("EAMP_ZENOH__NAMESPACE", "eamp/robot7")
+    assert build_settings(ControllerSettings).zenoh.namespace == "eamp/robot7"
+    # it would have replaced the whole block, namespace included
+    monkeypatch.setenv("EAMP_CONTROLLER_ZENOH__CONNECT", '["tcp/127.0.0.1:7448"]')
+    with pytest.raises(SettingsError, match=r"EAMP_CONTROLLER_ZENOH__CONNECT.*EAMP_ZENOH__"):
+        build_settings(ControllerSettings)
