@@ -95,7 +95,7 @@ class BuildConfig(BaseModel):
     def _onpolicy_seeds(cls, data: Any) -> Any:
         """On-policy builds default to their own seed ranges, disjoint from scripted ones."""
         if isinstance(data, dict) and data.get("keyframes") == "onpolicy":
-            data = {"train_seed0": 2_000_000, "heldout_seed0": 3_000_000, **data}
+            data = {"train_seed0": 2_000_000, "heldout_seed0": 4_000_000, **data}
         return data
 
     @model_validator(mode="after")

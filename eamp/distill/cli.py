@@ -47,7 +47,7 @@ def dataset_build(
         None, "--train-seed0", min=0, help="first train seed (scripted 0, onpolicy 2000000)"
     ),
     heldout_seed0: int | None = typer.Option(
-        None, "--heldout-seed0", min=0, help="first held-out seed (scripted 1e6, onpolicy 3e6)"
+        None, "--heldout-seed0", min=0, help="first held-out seed (scripted 1e6, onpolicy 4e6)"
     ),
     keyframes: str = typer.Option(
         "scripted",
@@ -82,7 +82,7 @@ def dataset_build(
     if train_seed0 is None:
         train_seed0 = 2_000_000 if onpolicy else 0
     if heldout_seed0 is None:
-        heldout_seed0 = 3_000_000 if onpolicy else 1_000_000
+        heldout_seed0 = 4_000_000 if onpolicy else 1_000_000
     if onpolicy:
         from services.strategy.config import DEFAULT_CHECKPOINT
 

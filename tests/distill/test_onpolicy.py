@@ -166,7 +166,7 @@ def test_the_users_trigger_settings_do_not_change_the_loop(monkeypatch):
 
 def test_onpolicy_builds_default_to_their_own_seeds():
     cfg = BuildConfig(keyframes="onpolicy", student="x.pt")
-    assert (cfg.train_seed0, cfg.heldout_seed0) == (2_000_000, 3_000_000)
+    assert (cfg.train_seed0, cfg.heldout_seed0) == (2_000_000, 4_000_000)
     assert BuildConfig(keyframes="onpolicy", student="x.pt", train_seed0=5).train_seed0 == 5
     assert BuildConfig().train_seed0 == 0
 
