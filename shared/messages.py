@@ -206,6 +206,9 @@ class EpisodeMetrics(Record):
     trigger_delays_s: dict[str, float | None] = Field(default_factory=dict)
     strategies: dict[str, int] = Field(default_factory=dict)
     watchdog_stops: int = 0
+    road_departures: int = Field(
+        default=0, ge=0, description="times the ego's footprint left the drivable road"
+    )
 
 
 class EpisodeStatus(Message):

@@ -276,6 +276,10 @@ def aggregate(records: Sequence[dict[str, Any]], by_level: bool = True) -> list[
             collisions=sum(1 for r in rs if r["collision"]),
             timeouts=sum(1 for r in rs if r["timeout"]),
             triggers=_mean([float(r["triggers"]) for r in rs]),
+            # None when a stored result predates the metric (not a count of zero)
+            road_departures=None
+            if any("road_departures" not in r for r in rs)
+            else sum(r["road_departures"] for r in rs),
         )
         rows.append(row)
     return rows
@@ -300,7 +304,7 @@ def markdown_table(rows: Sequence[dict[str, Any]], by_level: bool = True) -> str
     ]
     if not by_level:
         cols = [c for c in cols if c[0] != "ttc"]
-    head = (["Level"] if by_level else []) + ["Method"] + [c[1] for c in cols] + ["n"]
+    head = (["Level"] if by_level else []) + ["Method"] + [c[1] for c in cols] + ["Off-road", "n"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
@@ -321,7 +325,7 @@ def markdown_table(rows: Sequence[dict[str, Any]], by_level: bool = True) -> str
                     continue
                 s = fmt(r[key])
                 cells.append(f"**{s}**" if len(rs) > 1 and s == best.get(key) else s)
-            cells.append(str(r["n"]))
+            cells += [_fmt(r.get("road_departures")), str(r["n"])]  # a count: never bold
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -77,6 +77,7 @@ class EpisodeResult(BaseModel):
             "trigger_delays": m.trigger_delays_s,
             "false_triggers_per_min": m.false_triggers_per_min,
             "watchdog_stops": m.watchdog_stops,
+            "road_departures": m.road_departures,
             "ticks": self.ticks,
             "wall_s": round(self.wall_s, 2),
             "trace": self.trace,

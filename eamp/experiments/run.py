@@ -170,6 +170,7 @@ def _table(summary: dict[str, Any]):
         "triggers",
         "strategies",
         "watchdog_stops",
+        "road_departures",
         "ticks",
         "wall_s",
     ):

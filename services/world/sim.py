@@ -864,4 +864,5 @@ class World:
             trigger_delays_s=mx.trigger_delays(onsets, samples, end),
             strategies=mx.strategy_counts(d.strategy.value for d in decisions),
             watchdog_stops=watchdog_stops,
+            road_departures=len(st.departures),
         )

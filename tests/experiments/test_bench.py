@@ -20,8 +20,10 @@ from eamp.experiments.bench import (
 )
 
 
-def _rec(level: str, method: str, ok: bool, ttc: float | None, ftime: float) -> dict:
-    return {
+def _rec(
+    level: str, method: str, ok: bool, ttc: float | None, ftime: float, dep: int | None = 0
+) -> dict:
+    rec = {
         "task_group": level,
         "method": method,
         "success": ok,
@@ -33,6 +35,9 @@ def _rec(level: str, method: str, ok: bool, ttc: float | None, ftime: float) -> 
         "svar": 1.0,
         "triggers": 2,
     }
+    if dep is not None:  # None: a result stored before the metric existed
+        rec["road_departures"] = dep
+    return rec
 
 
 def test_aggregate_means_over_trials_and_successes() -> None:
@@ -41,8 +46,8 @@ def test_aggregate_means_over_trials_and_successes() -> None:
             _rec("hard", "eamp", True, 2.0, 30.0),
             _rec("hard", "eamp", True, None, 34.0),  # no conflict within the TTC horizon
             _rec("hard", "rda", True, 1.0, 31.0),
-            _rec("hard", "rda", False, 0.0, 12.0),  # a collision ends early: not in ftime
-            _rec("easy", "rda", True, 1.5, 28.0),
+            _rec("hard", "rda", False, 0.0, 12.0, dep=2),  # a collision ends early: not in ftime
+            _rec("easy", "rda", True, 1.5, 28.0, dep=None),
         ]
     )
     assert [(r["level"], r["method"]) for r in rows] == [
@@ -56,9 +61,13 @@ def test_aggregate_means_over_trials_and_successes() -> None:
     rda = rows[1]
     assert rda["srate"] == 0.5 and rda["ttc"] == pytest.approx(0.5)
     assert rda["ftime"] == pytest.approx(31.0) and rda["collisions"] == 1
+    assert rda["road_departures"] == 2 and eamp["road_departures"] == 0
+    assert rows[0]["road_departures"] is None  # unknown, not zero
     md = markdown_table(rows)
     assert md.splitlines()[0].startswith("| Level | Method | SRate")
-    assert "| Hard | RDA | 50 | 0.50 |" in md
+    assert md.splitlines()[0].endswith("| Off-road | n |")
+    assert "| Hard | RDA | 50 | 0.50 |" in md and "| **1.00** | 2 | 2 |" in md
+    assert "| Easy | RDA | 100 | 1.50 | 28.00 | 128.00 | 1.00 | - | 1 |" in md
     assert "|  | EAMP | **100** | **3.50** |" in md  # best of its level in bold
     md3 = markdown_table(aggregate([_rec("", "ocp", True, 1.0, 38.0)], by_level=False), False)
     assert "TTC" not in md3 and "| OCP | 100 | 38.00 |" in md3

@@ -97,6 +97,7 @@ def test_road_departure_recorded():
     deps = w.road_departures
     assert deps and deps[0].side == "right"
     assert w.outcome.state == "running"
+    assert w.metrics().road_departures == len(deps)  # reported with the episode's metrics
 
 
 def test_success_and_metrics():
