@@ -38,6 +38,7 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
         res, trace = await episode(st, where[0], where[1], time_limit_s=where[2], world_env=env)
         _complete(res, trace)
         assert res.state == "timeout" and res.metrics.watchdog_stops == 0
+        assert res.metrics.road_departures == 0  # the controller kept the robot on the road
         assert trace.triggers, "the trigger evaluated"
         seen[name] = {e.policy for e in trace.triggers}
         assert res.metrics.tlen_m > 1.0  # the robot drove
