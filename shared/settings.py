@@ -87,7 +87,10 @@ class ServiceSettings(BaseSettings):
         # pydantic-settings would read EAMP_<SERVICE>_ZENOH__X as a whole new zenoh block,
         # silently dropping EAMP_ZENOH__* (the namespace among them): refuse it instead
         prefix = str(cls.model_config.get("env_prefix", "")).upper()
-        stray = sorted(k for k in os.environ if k.upper().startswith(f"{prefix}ZENOH"))
+        block = f"{prefix}ZENOH"
+        stray = sorted(
+            k for k in os.environ if k.upper() == block or k.upper().startswith(f"{block}__")
+        )
         if prefix != "EAMP_" and stray:
             raise ValueError(
                 f"{', '.join(stray)}: the bus is set by EAMP_ZENOH__* only, one block for "

@@ -379,9 +379,15 @@ def _build_locked(
                 gate = cfg.gate_sha256_16 if cfg.gate is None else None
                 old = old.model_copy(update={"gate_sha256_16": gate})
             same = {"n_train", "n_heldout", "student", "gate"}  # models count by their digest
-            if old.model_dump(exclude=same) != cfg.model_dump(exclude=same):
+            if old.n_heldout == cfg.n_heldout == 0:
+                same.add("heldout_seed0")  # no held-out split either time: its seeds are moot
+            a, b = old.model_dump(exclude=same), cfg.model_dump(exclude=same)
+            if a != b:
+                diff = [k for k in a if a[k] != b.get(k)]
+                keys = ", ".join(f"{k} {a[k]!r}, now {b.get(k)!r}" for k in diff)
                 raise ValueError(
-                    f"{cfg_path}: the existing build used different settings; use a new --out"
+                    f"{cfg_path}: the existing build used different settings ({keys}); "
+                    "use a new --out"
                 )
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "snapshots").mkdir(parents=True, exist_ok=True)

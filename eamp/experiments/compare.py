@@ -80,6 +80,7 @@ def compare_episodes(
     changed: list[dict[str, Any]] = []
     incomparable: list[dict[str, Any]] = []
     cells: dict[tuple[str, str], dict[str, Any]] = {}
+    one_side: set[str] = set()  # fields only one side has (a metric added since): not compared
     for key in common:
         ra, rb = a[key], b[key]
         cond = {k: [ra[k], rb[k]] for k in CONDITION_KEYS if ra[k] != rb[k]}
@@ -87,11 +88,9 @@ def compare_episodes(
             incomparable.append({"episode": key, "conditions": cond})
             continue
         oa, ob = outcome(ra), outcome(rb)
-        diff = {
-            k: [oa.get(k), ob.get(k)]
-            for k in sorted(oa.keys() | ob.keys())
-            if not _same(oa.get(k), ob.get(k), rtol)
-        }
+        one_side |= oa.keys() ^ ob.keys()
+        both = sorted(oa.keys() & ob.keys())
+        diff = {k: [oa[k], ob[k]] for k in both if not _same(oa[k], ob[k], rtol)}
         level, method = ra["task_group"], ra["method"]
         cell = cells.setdefault(
             (level, method),
@@ -120,6 +119,7 @@ def compare_episodes(
         "only_a": sorted(a.keys() - b.keys(), key=_order),
         "only_b": sorted(b.keys() - a.keys(), key=_order),
         "cells": [cells[k] for k in sorted(cells)],
+        "fields_not_compared": sorted(one_side),
         "rtol": rtol,
     }
 
@@ -196,6 +196,11 @@ def _print(report: dict[str, Any], a: Path, b: Path) -> None:
         c.print(t)
     for item in report["incomparable"]:
         c.print(f"not compared: {item['episode']} {item['conditions']}")
+    if report["fields_not_compared"]:
+        c.print(
+            f"[yellow]not compared (only one side's results have them): "
+            f"{', '.join(report['fields_not_compared'])}"
+        )
     for side in ("only_a", "only_b"):
         names = report[side]
         if names:

@@ -185,16 +185,26 @@ def test_overtake_keeps_left_when_the_left_lane_is_free(mpc: SemanticMPC):
     assert beside.any() and r.xy[beside, 1].min() > 0.7 * LANE_W
 
 
+def _overtake_without_an_adjacent_lane(mpc: SemanticMPC):
+    route = straight_route(left_m=0.5 * LANE_W + 0.3)
+    lead = [obj(1, 15.0, 0.0, vx_mps=1.5)]
+    return rollout(mpc, ego_at(speed_mps=4.0), lead, route, Strategy.OVERTAKE, 200)
+
+
+def test_overtake_without_an_adjacent_lane_keeps_its_lane(mpc: SemanticMPC):
+    r = _overtake_without_an_adjacent_lane(mpc)
+    assert not r.collided()
+    assert mpc.last_reference is not None and mpc.last_reference.lane_change_allowed is False
+    assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3  # its centre stays on the road
+
+
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason="known defect (docs/controller.md): the corridor widened to include the ego ratchets "
     "outwards 5 cm a tick while an obstacle presses the plan to the edge; the ego's edge ends "
     "5.3 cm off the road here (2.0 cm, inside the 5 cm allowance, with the 3 m/s² stop before)",
 )
 def test_overtake_without_an_adjacent_lane_stays_in_the_corridor(mpc: SemanticMPC):
-    route = straight_route(left_m=0.5 * LANE_W + 0.3)
-    lead = [obj(1, 15.0, 0.0, vx_mps=1.5)]
-    r = rollout(mpc, ego_at(speed_mps=4.0), lead, route, Strategy.OVERTAKE, 200)
-    assert not r.collided()
+    r = _overtake_without_an_adjacent_lane(mpc)
     assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3 - EGO_HW + 0.05
-    assert mpc.last_reference is not None and mpc.last_reference.lane_change_allowed is False

@@ -94,8 +94,11 @@ def test_existing_output_needs_resume_and_same_settings(tmp_path):
         build_dataset(out, cfg, workers=1)
     (out / "build_config.json").write_text(cfg.model_dump_json())
     other = cfg.model_copy(update={"teacher": "cloud"})
-    with pytest.raises(ValueError, match="different settings"):
+    with pytest.raises(ValueError, match="different settings \\(teacher 'privileged', now 'cloud'"):
         build_dataset(out, other, workers=1, resume=True)
+    # without a held-out split, before and now, its first seed does not matter
+    moved = cfg.model_copy(update={"heldout_seed0": cfg.heldout_seed0 + 5})
+    assert build_dataset(out, moved, workers=1, resume=True)["splits"]["heldout"]["samples"] == 0
 
     # a build made before --train-label existed used the strict rule: not resumable as verified
     legacy = json.loads(cfg.model_dump_json())
@@ -126,6 +129,7 @@ def test_outcomes_filled_later_equal_the_builds_own(tmp_path):
     # pickled set's order follows the process's string hashing, docs/distillation.md)
     for rel in [rec["snapshot"], *rec["clip"]]:
         assert (later / rel).read_bytes() == (full / rel).read_bytes(), rel
+    assert (later / rec["snapshot"]).read_bytes()[4:8] == bytes(4)  # gzip's time stamp: none
     card = json.loads((later / "dataset_card.json").read_text())
     assert card["splits"]["heldout"]["seed_range"] is None  # none asked for, none processed
 

@@ -48,6 +48,7 @@ def test_aggregate_means_over_trials_and_successes() -> None:
             _rec("hard", "rda", True, 1.0, 31.0),
             _rec("hard", "rda", False, 0.0, 12.0, dep=2),  # a collision ends early: not in ftime
             _rec("easy", "rda", True, 1.5, 28.0, dep=None),
+            _rec("easy", "rda", True, 1.5, 28.0, dep=1),  # a cell of old and new results
         ]
     )
     assert [(r["level"], r["method"]) for r in rows] == [
@@ -62,12 +63,12 @@ def test_aggregate_means_over_trials_and_successes() -> None:
     assert rda["srate"] == 0.5 and rda["ttc"] == pytest.approx(0.5)
     assert rda["ftime"] == pytest.approx(31.0) and rda["collisions"] == 1
     assert rda["road_departures"] == 2 and eamp["road_departures"] == 0
-    assert rows[0]["road_departures"] is None  # unknown, not zero
+    assert rows[0]["road_departures"] is None  # unknown (one result lacks it), not 1
     md = markdown_table(rows)
     assert md.splitlines()[0].startswith("| Level | Method | SRate")
     assert md.splitlines()[0].endswith("| Off-road | n |")
     assert "| Hard | RDA | 50 | 0.50 |" in md and "| **1.00** | 2 | 2 |" in md
-    assert "| Easy | RDA | 100 | 1.50 | 28.00 | 128.00 | 1.00 | - | 1 |" in md
+    assert "| Easy | RDA | 100 | 1.50 | 28.00 | 128.00 | 1.00 | - | 2 |" in md
     assert "|  | EAMP | **100** | **3.50** |" in md  # best of its level in bold
     md3 = markdown_table(aggregate([_rec("", "ocp", True, 1.0, 38.0)], by_level=False), False)
     assert "TTC" not in md3 and "| OCP | 100 | 38.00 |" in md3

@@ -76,6 +76,23 @@ def test_every_metric_counts_not_a_chosen_few(real_run: Path, tmp_path: Path) ->
     assert set(ch["fields"]) == {"watchdog_stops"}  # wall time is not an outcome
 
 
+def test_a_metric_only_one_side_has_is_named_not_counted_as_a_change(
+    real_run: Path, tmp_path: Path
+) -> None:
+    b = tmp_path / "b"
+    shutil.copytree(real_run, b)
+    (task,) = plan_exp2(1, methods=["rda"], levels=["easy"], time_limit_s=2.0)
+    p = result_path(b, task)
+    rec = json.loads(p.read_text())
+    del rec["road_departures"]  # as stored before the metric existed
+    p.write_text(json.dumps(rec))
+    report = compare_episodes(load_episodes(real_run), load_episodes(b))
+    assert report["identical"] == 1 and not report["changed"]
+    assert report["fields_not_compared"] == ["road_departures"]
+    res = runner.invoke(app, ["bench", "compare", str(real_run), str(b), "--fail-on-change"])
+    assert res.exit_code == 0 and "road_departures" in res.output
+
+
 def test_other_conditions_are_not_compared(real_run: Path, tmp_path: Path) -> None:
     b = tmp_path / "b"
     shutil.copytree(real_run, b)
