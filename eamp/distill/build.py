@@ -383,8 +383,8 @@ def _build_locked(
                 same.add("heldout_seed0")  # no held-out split either time: its seeds are moot
             a, b = old.model_dump(exclude=same), cfg.model_dump(exclude=same)
             if a != b:
-                diff = [k for k in a if a[k] != b.get(k)]
-                keys = ", ".join(f"{k} {a[k]!r}, now {b.get(k)!r}" for k in diff)
+                diff = [k for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k)]
+                keys = ", ".join(f"{k} {a.get(k)!r}, now {b.get(k)!r}" for k in diff)
                 raise ValueError(
                     f"{cfg_path}: the existing build used different settings ({keys}); "
                     "use a new --out"

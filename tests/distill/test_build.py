@@ -104,7 +104,8 @@ def test_existing_output_needs_resume_and_same_settings(tmp_path):
     legacy = json.loads(cfg.model_dump_json())
     del legacy["train_label"]
     (out / "build_config.json").write_text(json.dumps(legacy))
-    with pytest.raises(ValueError, match="different settings"):
+    legacy_msg = r"different settings \(train_label 'teacher', now 'verified'"  # read as teacher
+    with pytest.raises(ValueError, match=legacy_msg):
         build_dataset(out, cfg, workers=1, resume=True)
 
 
