@@ -20,6 +20,11 @@ from shared.messages import EgoState, TrackedObject
 
 SQRT2 = math.sqrt(2.0)
 STOP_DEADBAND_M = 0.3  # a stop point this close counts as reached
+# The corridor widened to hold an ego that is at or past its edge: a margin at the ego for
+# the solver's tolerance, then the bound closes in at a rate the steering can follow, so no
+# plan ends further out than the ego is (a flat widening let each tick's plan creep outwards).
+EDGE_MARGIN_M = 0.01
+EDGE_RETURN_MPS = 0.1
 
 
 @dataclass(frozen=True)
@@ -365,9 +370,11 @@ def build_reference(
     left = geom.left_m(s_ref) - ehw - road_margin_m
     right = geom.right_m(s_ref) - ehw - road_margin_m
     offset = np.minimum(np.maximum(offset, -right), left)  # np.clip, without its overhead
-    # never make the current position infeasible: widen the corridor to include it
-    left = np.maximum(left, l_e + 0.05)
-    right = np.maximum(right, -l_e + 0.05)
+    # never make the current position infeasible: widen the corridor to include it, closing
+    # in along the horizon so the plan leads back inside instead of further out
+    hold = EDGE_MARGIN_M - EDGE_RETURN_MPS * dt_s * np.arange(horizon + 1)
+    left = np.maximum(left, l_e + hold)
+    right = np.maximum(right, -l_e + hold)
     centre, normal = geom.centre_normal(s_ref)
     p_ref = centre + offset[:, None] * normal
     steer_ref = np.arctan(ego.wheelbase_m * geom.curvature(s_ref))

@@ -198,13 +198,6 @@ def test_overtake_without_an_adjacent_lane_keeps_its_lane(mpc: SemanticMPC):
     assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3  # its centre stays on the road
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="known defect (docs/controller.md): the corridor widened to include the ego ratchets "
-    "outwards 5 cm a tick while an obstacle presses the plan to the edge; the ego's edge ends "
-    "5.3 cm off the road here (2.0 cm, inside the 5 cm allowance, with the 3 m/s² stop before)",
-)
 def test_overtake_without_an_adjacent_lane_stays_in_the_corridor(mpc: SemanticMPC):
     r = _overtake_without_an_adjacent_lane(mpc)
     assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3 - EGO_HW + 0.05
