@@ -21,10 +21,13 @@ from shared.messages import EgoState, TrackedObject
 SQRT2 = math.sqrt(2.0)
 STOP_DEADBAND_M = 0.3  # a stop point this close counts as reached
 # The corridor widened to hold an ego that is at or past its edge: a margin at the ego for
-# the solver's tolerance, then the bound closes in at a rate the steering can follow, so no
-# plan ends further out than the ego is (a flat widening let each tick's plan creep outwards).
+# the solver's tolerance, plus what its outward lateral speed carries it for EDGE_HOLD_S,
+# then a bound that closes in at a lateral speed the steering can follow. So no plan leads
+# further out than the ego's own motion (a flat widening let each tick's plan creep outwards,
+# and could not hold an ego heading outwards: that solve failed).
 EDGE_MARGIN_M = 0.01
 EDGE_RETURN_MPS = 0.1
+EDGE_HOLD_S = 0.3
 
 
 @dataclass(frozen=True)
@@ -372,10 +375,13 @@ def build_reference(
     offset = np.minimum(np.maximum(offset, -right), left)  # np.clip, without its overhead
     # never make the current position infeasible: widen the corridor to include it, closing
     # in along the horizon so the plan leads back inside instead of further out
-    hold = EDGE_MARGIN_M - EDGE_RETURN_MPS * dt_s * np.arange(horizon + 1)
-    left = np.maximum(left, l_e + hold)
-    right = np.maximum(right, -l_e + hold)
     centre, normal = geom.centre_normal(s_ref)
+    t_k = dt_s * np.arange(horizon + 1)
+    v_lat = v_e * (math.cos(ego.yaw_rad) * normal[0, 0] + math.sin(ego.yaw_rad) * normal[0, 1])
+    closing = EDGE_MARGIN_M - EDGE_RETURN_MPS * np.maximum(t_k - EDGE_HOLD_S, 0.0)
+    drift = np.minimum(t_k, EDGE_HOLD_S)  # what a lateral speed carries it before it turns
+    left = np.maximum(left, l_e + closing + max(v_lat, 0.0) * drift)
+    right = np.maximum(right, -l_e + closing + max(-v_lat, 0.0) * drift)
     p_ref = centre + offset[:, None] * normal
     steer_ref = np.arctan(ego.wheelbase_m * geom.curvature(s_ref))
     u_ref = np.stack([v_ref, steer_ref], axis=1)
