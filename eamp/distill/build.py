@@ -48,6 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eamp.distill.onpolicy import OnPolicyConfig
 from eamp.distill.verify import VerifyConfig
+from eamp.provenance import code_version
 
 MANIFEST = "manifest.jsonl"
 REJECTIONS = "rejections.jsonl"
@@ -89,6 +90,11 @@ class BuildConfig(BaseModel):
     gate: str | None = Field(default=None, description="onpolicy: gate (default: shipped)")
     gate_sha256_16: str | None = Field(default=None, description="onpolicy: its digest")
     onpolicy: OnPolicyConfig = Field(default_factory=OnPolicyConfig)
+    controller_sha256_16: str | None = Field(
+        default=None,
+        description="digest of the configuration of the SMPC that verifies (the packaged "
+        "templates.toml); filled in when built, so a resume under another one is refused",
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -105,12 +111,21 @@ class BuildConfig(BaseModel):
         return self
 
     def pinned(self) -> BuildConfig:
-        """With the on-policy student's and gate's digests filled in (checked if given)."""
+        """With the verification controller's digest and the on-policy student's and gate's
+        filled in (checked if given)."""
+        from services.controller.config import config_digest, load_config
+
+        controller = config_digest(load_config())
+        if self.controller_sha256_16 not in (None, controller):
+            raise ValueError(
+                f"controller config digest {controller}, the configuration says "
+                f"{self.controller_sha256_16}"
+            )
+        update: dict[str, str] = {"controller_sha256_16": controller}
         if self.keyframes != "onpolicy":
-            return self
+            return self.model_copy(update=update)
         from services.trigger.settings import DEFAULT_CHECKPOINT as GATE
 
-        update = {}
         for what, path, given in (
             ("student", self.student, self.student_sha256_16),
             ("gate", self.gate or str(GATE), self.gate_sha256_16),
@@ -123,6 +138,19 @@ class BuildConfig(BaseModel):
                 raise ValueError(f"{path}: sha256 {actual}, the configuration says {given}")
             update[f"{what}_sha256_16"] = actual
         return self.model_copy(update=update)
+
+
+def check_controller(cfg: BuildConfig, root: str | Path) -> None:
+    """Refuse to add rollouts to a dataset that another controller configuration verified
+    (a dataset from before the digest was recorded is taken as it is)."""
+    from services.controller.config import config_digest, load_config
+
+    now = config_digest(load_config())
+    if cfg.controller_sha256_16 not in (None, now):
+        raise ValueError(
+            f"{Path(root) / BUILD_CONFIG}: verified under controller config "
+            f"{cfg.controller_sha256_16}, the packaged one is now {now}; rebuild the dataset"
+        )
 
 
 def read_build_config(root: str | Path) -> BuildConfig:
@@ -378,6 +406,11 @@ def _build_locked(
                 # (a build records it since, always: pinned() fills it in)
                 gate = cfg.gate_sha256_16 if cfg.gate is None else None
                 old = old.model_copy(update={"gate_sha256_16": gate})
+            if old.controller_sha256_16 is None:
+                # built before the controller's digest was recorded: not known, so not
+                # compared, and the resumed build does not claim one for the old samples
+                log.warning("%s records no controller config digest: not checked", cfg_path)
+                cfg = cfg.model_copy(update={"controller_sha256_16": None})
             same = {"n_train", "n_heldout", "student", "gate"}  # models count by their digest
             if old.n_heldout == cfg.n_heldout == 0:
                 same.add("heldout_seed0")  # no held-out split either time: its seeds are moot
@@ -492,6 +525,8 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         if cfg.keyframes == "scripted"
         else {"path": cfg.gate or "(shipped)", "sha256_16": cfg.gate_sha256_16},
         "onpolicy": None if cfg.keyframes == "scripted" else cfg.onpolicy.model_dump(),
+        "controller_sha256_16": cfg.controller_sha256_16,
+        "code_version": code_version(),
         "label_rule": {
             "train": "teacher s* kept only if its closed-loop rollout is feasible (Algorithm 2)"
             if cfg.train_label == "teacher"
@@ -553,6 +588,8 @@ def card_markdown(card: dict[str, Any]) -> str:
         + "; feasible = no collision, no road departure, min TTC >= "
         f"{v['min_ttc_s']} s, clearance >= {v['min_clearance_m']} m, no stagnation "
         f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)",
+        f"- controller config: `{card.get('controller_sha256_16')}` (digest; code "
+        f"`{card.get('code_version', 'unknown')}`)",
         f"- all strategies rolled out: {card['all_strategies']}",
         f"- keyframes: {card.get('keyframes', 'scripted')}"
         + (

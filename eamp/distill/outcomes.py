@@ -18,7 +18,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from eamp.distill.build import MANIFEST, dataset_lock, read_build_config, read_jsonl
+from eamp.distill.build import (
+    MANIFEST,
+    check_controller,
+    dataset_lock,
+    read_build_config,
+    read_jsonl,
+)
 
 _W: dict[str, Any] = {}
 
@@ -89,7 +95,9 @@ def _fill_locked(
     batch: int,
     on_batch: Callable[[int, int], None] | None,
 ) -> dict[str, int]:
-    verify_json = read_build_config(root).verify.model_dump_json()
+    cfg = read_build_config(root)
+    check_controller(cfg, root)
+    verify_json = cfg.verify.model_dump_json()
     records = read_jsonl(root / MANIFEST)
     chosen = [r for r in records if split is None or r["split"] == split]
     todo = [r for r in chosen if "outcomes" not in r]

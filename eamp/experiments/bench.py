@@ -27,6 +27,8 @@ from typing import Any
 
 import typer
 
+from eamp.provenance import code_version
+
 LEVELS: dict[str, str] = {
     "easy": "logistics-easy",
     "medium": "logistics-medium",
@@ -102,10 +104,11 @@ class Provenance:
 
     models: dict[str, str | None]
     settings: dict[str, str]
+    controller: str | None = None  # digest of the controller's configuration
 
     @classmethod
     def now(cls) -> Provenance:
-        return cls(model_fingerprint(), user_settings())
+        return cls(model_fingerprint(), user_settings(), controller_fingerprint())
 
     def differs(self, rec: dict[str, Any], method: str) -> str | None:
         """Why ``rec`` was produced otherwise, or None."""
@@ -117,6 +120,8 @@ class Provenance:
         for name in used:
             if stored.get(name) != self.models.get(name):
                 return f"{name} {stored.get(name)} (now {self.models.get(name)})"
+        if rec.get("controller_config") != self.controller:
+            return f"controller config {rec.get('controller_config')} (now {self.controller})"
         old, new = _relevant(rec.get("settings") or {}), _relevant(self.settings)
         if old != new:
             keys = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
@@ -181,23 +186,6 @@ def pending(tasks: Iterable[Task], out: Path, latency_profile: str) -> list[Task
     return [t for t in tasks if load_result(out, t, latency_profile) is None]
 
 
-def code_version() -> str:
-    """``git describe`` of the working tree (provenance of a result), or ``unknown``."""
-    import subprocess
-
-    try:
-        out = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def model_fingerprint() -> dict[str, str | None]:
     """sha256 (first 16 hex) of the gate and student files the services will load."""
     import hashlib
@@ -211,6 +199,20 @@ def model_fingerprint() -> dict[str, str | None]:
         except OSError:
             out[name] = None
     return out
+
+
+def controller_fingerprint(environ: Mapping[str, str] | None = None) -> str | None:
+    """Digest of the configuration the controller will load (``EAMP_CONTROLLER_TEMPLATES``
+    or the packaged ``templates.toml``): an edited copy under the same path counts as
+    different. None if it cannot be loaded (the controller then refuses to start, and says
+    why)."""
+    from services.controller.config import ConfigError, config_digest, load_config
+
+    env = os.environ if environ is None else environ
+    try:
+        return config_digest(load_config(env.get("EAMP_CONTROLLER_TEMPLATES") or None))
+    except ConfigError:
+        return None
 
 
 def user_settings(environ: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -230,6 +232,7 @@ def write_result(
     version: str = "",
     models: dict[str, str | None] | None = None,
     settings: dict[str, str] | None = None,
+    controller: str | None = None,
 ) -> Path:
     p = result_path(out, task)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -239,6 +242,7 @@ def write_result(
     rec["code_version"] = version
     rec["models"] = models or {}
     rec["settings"] = settings or {}
+    rec["controller_config"] = controller
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)
@@ -405,6 +409,7 @@ async def _worker(
     version = code_version()
     models = model_fingerprint()
     settings = user_settings()
+    controller = controller_fingerprint()
     zs = ZenohSettings(mode="client", connect=[endpoint], namespace=ns)
     try:
         async with Bus(zs, service="bench") as bus:
@@ -439,7 +444,7 @@ async def _worker(
                         res = res.model_copy(update={"trace": str(p)})
                     summary = res.summary()
                     summary["wall_with_setup_s"] = round(time.monotonic() - t0, 2)
-                    write_result(out, task, summary, version, models, settings)
+                    write_result(out, task, summary, version, models, settings, controller)
                     results.put(("ok", index, task, summary))
                 except Exception as exc:  # one bad episode must not stop the experiment
                     results.put(("error", index, task, f"{type(exc).__name__}: {exc}"))

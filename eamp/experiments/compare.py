@@ -19,7 +19,14 @@ import typer
 # what it was run under: episodes run under different conditions are not compared
 CONDITION_KEYS = ("scenario_arg", "method", "seed", "mode", "latency_profile", "time_limit_s")
 # what a stored result carries besides the episode's outcome
-PROVENANCE_KEYS = ("scenario", "code_version", "models", "settings", "wall_with_setup_s")
+PROVENANCE_KEYS = (
+    "scenario",
+    "code_version",
+    "models",
+    "settings",
+    "controller_config",
+    "wall_with_setup_s",
+)
 SHOW = 8  # episodes named per one-side-only list on the terminal
 REQUIRED = ("task_group", "success", "state", *CONDITION_KEYS)
 
@@ -137,6 +144,7 @@ def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
         "code_version": distinct(str(r.get("code_version", "")) for r in recs),
         "models": distinct(r.get("models") or {} for r in recs),
         "settings": distinct(_relevant(r.get("settings") or {}) for r in recs),
+        "controller_config": distinct(r.get("controller_config") for r in recs),
         "mode": distinct(r["mode"] for r in recs),
     }
 
@@ -164,7 +172,7 @@ def _print(report: dict[str, Any], a: Path, b: Path) -> None:
         p = report[f"provenance_{side}"]
         c.print(
             f"{side.upper()}: code {', '.join(p['code_version'])}; models {p['models']}; "
-            f"settings {p['settings']}",
+            f"controller config {p['controller_config']}; settings {p['settings']}",
             highlight=False,
         )
         if p["mode"] != ["lockstep"]:

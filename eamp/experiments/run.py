@@ -64,7 +64,7 @@ def run_once(
     """
     import asyncio
 
-    from eamp.experiments.bench import code_version, model_fingerprint
+    from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
     from eamp.experiments.episode import run_episode, wait_alive
     from eamp.experiments.methods import check_latency_profile, check_models, get_method
     from eamp.experiments.stack import Router, Stack
@@ -127,6 +127,7 @@ def run_once(
             "scenario_copy": str(kept) if kept is not None else None,
             "code_version": code_version(),
             "models": model_fingerprint(),
+            "controller_config": controller_fingerprint(),
         },
     }
     (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")

@@ -7,6 +7,8 @@ forbids unknown keys, so a typo in the file is an error that names the field.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import tomllib
 from pathlib import Path
 from typing import Literal
@@ -112,6 +114,13 @@ class ControllerConfig(Strict):
     def template(self, strategy: Strategy | None) -> Template:
         """Gamma/Psi lookup: the nominal template when no strategy is active."""
         return self.nominal if strategy is None else self.strategies[Strategy(strategy)]
+
+
+def config_digest(config: ControllerConfig) -> str:
+    """sha256 (first 16 hex) of the validated configuration, not of the file: what a dataset
+    or a result records, so an edited copy of ``templates.toml`` under the same path shows."""
+    blob = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 class ConfigError(ValueError):

@@ -164,3 +164,34 @@ def test_build_cli_defaults_are_the_verify_config_defaults():
     model = VerifyConfig()
     assert defaults["horizon_s"] == model.horizon_s
     assert defaults["control_every"] == model.control_every
+
+
+def test_a_build_records_its_controller_and_refuses_another(tmp_path, caplog):
+    import pytest
+
+    from eamp.distill.build import read_build_config
+    from eamp.distill.outcomes import fill_outcomes
+    from services.controller.config import config_digest, load_config
+
+    out = tmp_path / "ds"
+    cfg = BuildConfig(n_train=0, n_heldout=0)
+    card = build_dataset(out, cfg, workers=1)
+    shipped = config_digest(load_config())
+    assert read_build_config(out).controller_sha256_16 == shipped
+    assert card["controller_sha256_16"] == shipped and card["code_version"]
+    assert f"controller config: `{shipped}`" in (out / "DATASET_CARD.md").read_text()
+    # verified under another controller configuration: neither resumed nor filled in
+    stored = json.loads((out / "build_config.json").read_text())
+    (out / "build_config.json").write_text(json.dumps({**stored, "controller_sha256_16": "0" * 16}))
+    with pytest.raises(ValueError, match=f"controller_sha256_16 '{'0' * 16}', now '{shipped}'"):
+        build_dataset(out, cfg, workers=1, resume=True)
+    with pytest.raises(ValueError, match=f"controller config {'0' * 16}, the packaged one"):
+        fill_outcomes(out, workers=1)
+    with pytest.raises(ValueError, match="the configuration says"):
+        BuildConfig(controller_sha256_16="1" * 16).pinned()
+    # from before the digest was recorded: resumes with a warning, and claims none after
+    (out / "build_config.json").write_text(json.dumps({**stored, "controller_sha256_16": None}))
+    card = build_dataset(out, cfg, workers=1, resume=True)
+    assert card["controller_sha256_16"] is None
+    assert read_build_config(out).controller_sha256_16 is None
+    assert "records no controller config digest" in caplog.text

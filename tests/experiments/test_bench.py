@@ -10,6 +10,7 @@ import pytest
 from eamp.experiments.bench import (
     TTC_HORIZON_S,
     aggregate,
+    controller_fingerprint,
     markdown_table,
     pending,
     plan_exp2,
@@ -108,6 +109,7 @@ def test_the_runner_resumes_from_the_results_already_written(
     (t0,) = plan_exp2(1, methods=["rda"], levels=["easy"], time_limit_s=2.0)
     stored = result_path(tmp_path, t0).read_bytes()
     assert json.loads(stored)["settings"]["EAMP_STRATEGY_REQUERY_S"] == "0"
+    assert json.loads(stored)["controller_config"] == controller_fingerprint()
     second = run(2)
     assert second["episodes_resumed"] == 1 and second["episodes_run_now"] == 1
     assert result_path(tmp_path, t0).read_bytes() == stored  # not run again
@@ -160,3 +162,27 @@ def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
         },
     }
     assert now.differs(neutral, "rda") is None
+
+
+def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path) -> None:
+    from eamp.experiments.bench import Provenance
+    from services.controller.config import DEFAULT_TEMPLATES
+
+    shipped = controller_fingerprint({})
+    edited = tmp_path / "templates.toml"
+    edited.write_text(
+        DEFAULT_TEMPLATES.read_text(encoding="utf-8").replace(
+            "emergency_decel_mps2 = 6.0", "emergency_decel_mps2 = 3.0"
+        ),
+        encoding="utf-8",
+    )
+    other = controller_fingerprint({"EAMP_CONTROLLER_TEMPLATES": str(edited)})
+    assert shipped is not None and other is not None and other != shipped
+    assert controller_fingerprint({"EAMP_CONTROLLER_TEMPLATES": str(tmp_path / "no.toml")}) is None
+    now = Provenance({"gate": "g", "student": "s"}, {}, shipped)
+    rec = {"models": {"gate": "g", "student": "s"}, "settings": {}, "controller_config": shipped}
+    assert now.differs(rec, "rda") is None
+    assert now.differs({**rec, "controller_config": other}, "rda") == (
+        f"controller config {other} (now {shipped})"
+    )
+    assert "controller config None" in now.differs({**rec, "controller_config": None}, "rda")

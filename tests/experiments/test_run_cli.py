@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from eamp.experiments.bench import controller_fingerprint
 from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.trace import load_trace
 
@@ -56,6 +57,7 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     prov = json.loads((tmp_path / "run0" / "metrics.json").read_text())["provenance"]
     assert Path(prov["scenario_source"]).name == f"{a['scenario']}.toml"
     assert prov["code_version"] and set(prov["models"]) == {"gate", "student"}
+    assert prov["controller_config"] == controller_fingerprint()
 
 
 def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
