@@ -20,14 +20,16 @@ from shared.messages import EgoState, TrackedObject
 
 SQRT2 = math.sqrt(2.0)
 STOP_DEADBAND_M = 0.3  # a stop point this close counts as reached
-# The corridor widened to hold an ego that is at or past its edge: a margin at the ego for
-# the solver's tolerance, plus what its outward lateral speed carries it for EDGE_HOLD_S,
-# then a bound that closes in at a lateral speed the steering can follow. So no plan leads
-# further out than the ego's own motion (a flat widening let each tick's plan creep outwards,
-# and could not hold an ego heading outwards: that solve failed).
+# The corridor widened to hold an ego at or past its edge (widen_for_ego): a margin at the
+# ego for the solver's tolerance, plus where its motion carries it for EDGE_HOLD_S, then a
+# bound closing in at EDGE_RETURN_SLOPE m per m travelled (at most EDGE_RETURN_MPS). So no
+# plan leads further out than the ego's own motion (a flat 5 cm widening let each tick's
+# plan creep outwards, and could not hold an ego heading outwards: that solve failed).
 EDGE_MARGIN_M = 0.01
+EDGE_ZONE_M = 0.05  # this close to the bound (or past it) the ego's drift is held too
+EDGE_HOLD_S = 0.45
+EDGE_RETURN_SLOPE = 0.03
 EDGE_RETURN_MPS = 0.1
-EDGE_HOLD_S = 0.3
 
 
 @dataclass(frozen=True)
@@ -215,6 +217,40 @@ class Reference:
     ego_lat_m: float
 
 
+def widen_for_ego(
+    left: np.ndarray,
+    right: np.ndarray,
+    l_e: float,
+    ego: EgoState,
+    normal: np.ndarray,
+    dt_s: float,
+    accel_mps2: float,
+    steer_rate_radps: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The corridor widened, stage by stage, just enough to hold the ego's own motion: its
+    position, plus (within ``EDGE_ZONE_M`` of the bound) where its lateral speed and steering
+    carry it for ``EDGE_HOLD_S`` at up to full acceleration, then a bound closing in at a
+    lateral speed the ego can reach at its speed (none when stopped)."""
+    v_e = max(ego.speed_mps, 0.0)
+    v_d = v_e + accel_mps2 * EDGE_HOLD_S  # the fastest it can be going within the hold
+    # heading relative to the road, plus the turn its steering adds while it is steered back
+    # at the rate limit (+ to the left)
+    sin_rel = math.cos(ego.yaw_rad) * normal[0] + math.sin(ego.yaw_rad) * normal[1]
+    rel = math.asin(max(-1.0, min(1.0, sin_rel)))
+    d = ego.steer_rad
+    turn = v_d * math.tan(d) * abs(d) / (2.0 * steer_rate_radps * ego.wheelbase_m)
+    t_k = dt_s * np.arange(len(left))
+    held = np.minimum(t_k, EDGE_HOLD_S)
+    drift = v_d * math.sin(rel + turn) * held
+    rate = min(EDGE_RETURN_MPS, EDGE_RETURN_SLOPE * v_e)
+    closing = EDGE_MARGIN_M - rate * np.maximum(t_k - EDGE_HOLD_S, 0.0)
+    # the drift only where the ego is already at the edge: inside, its room is the road's
+    at_left, at_right = l_e + EDGE_ZONE_M >= left[0], -l_e + EDGE_ZONE_M >= right[0]
+    left = np.maximum(left, l_e + closing + (np.maximum(drift, 0.0) if at_left else 0.0))
+    right = np.maximum(right, -l_e + closing + (np.maximum(-drift, 0.0) if at_right else 0.0))
+    return left, right
+
+
 def build_reference(
     geom: RouteGeometry,
     ego: EgoState,
@@ -225,6 +261,7 @@ def build_reference(
     dt_s: float,
     speed_max_mps: float,
     accel_mps2: float,
+    steer_rate_radps: float = 0.8,
     road_margin_m: float = 0.1,
     ego_sl: tuple[float, float] | None = None,
 ) -> Reference:
@@ -376,12 +413,9 @@ def build_reference(
     # never make the current position infeasible: widen the corridor to include it, closing
     # in along the horizon so the plan leads back inside instead of further out
     centre, normal = geom.centre_normal(s_ref)
-    t_k = dt_s * np.arange(horizon + 1)
-    v_lat = v_e * (math.cos(ego.yaw_rad) * normal[0, 0] + math.sin(ego.yaw_rad) * normal[0, 1])
-    closing = EDGE_MARGIN_M - EDGE_RETURN_MPS * np.maximum(t_k - EDGE_HOLD_S, 0.0)
-    drift = np.minimum(t_k, EDGE_HOLD_S)  # what a lateral speed carries it before it turns
-    left = np.maximum(left, l_e + closing + max(v_lat, 0.0) * drift)
-    right = np.maximum(right, -l_e + closing + max(-v_lat, 0.0) * drift)
+    left, right = widen_for_ego(
+        left, right, l_e, ego, normal[0], dt_s, accel_mps2, steer_rate_radps
+    )
     p_ref = centre + offset[:, None] * normal
     steer_ref = np.arctan(ego.wheelbase_m * geom.curvature(s_ref))
     u_ref = np.stack([v_ref, steer_ref], axis=1)

@@ -226,6 +226,7 @@ class SemanticMPC:
             dt_s=self.spec.dt_s,
             speed_max_mps=self.limits.speed_max_mps,
             accel_mps2=self.limits.accel_mps2,
+            steer_rate_radps=self.limits.steer_rate_radps,
             road_margin_m=cfg.road_margin_m,
             ego_sl=(float(s_m[0]), float(lat_m[0])),
         )

@@ -200,32 +200,46 @@ def test_overtake_without_an_adjacent_lane_keeps_its_lane(mpc: SemanticMPC):
 
 def test_overtake_without_an_adjacent_lane_stays_in_the_corridor(mpc: SemanticMPC):
     r = _overtake_without_an_adjacent_lane(mpc)
-    assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3 - EGO_HW + 0.05
+    assert r.xy[:, 1].max() < 0.5 * LANE_W + 0.3 - EGO_HW - 0.1 + 0.011  # bound + margin
 
 
-@pytest.mark.parametrize("yaw_out", [0.0, 0.1])
+@pytest.mark.parametrize(
+    ("speed", "yaw_out", "steer_out"),
+    [
+        (0.0, 0.0, 0.0),
+        (0.0, 0.1, 0.1),
+        (3.0, 0.0, 0.0),
+        (3.0, 0.1, 0.0),
+        (3.0, 0.1, 0.1),
+        (6.0, 0.05, 0.1),
+    ],
+)
 @pytest.mark.parametrize("y_m", [1.55, 1.65, -0.10, -0.20])
 def test_a_corridor_widened_for_the_ego_holds_it_then_closes_in(
-    mpc: SemanticMPC, y_m: float, yaw_out: float
+    mpc: SemanticMPC, y_m: float, speed: float, yaw_out: float, steer_out: float
 ):
-    """Ego past the margin-shrunk bound (1.50 m left, 0.0 m right here), heading along the
-    road or outwards: the solve succeeds (a flat 5 cm widening failed heading out), the bound
-    holds no more than the ego's position and drift, and closes in to the road's own bound."""
+    """Ego past the margin-shrunk bound (1.50 m left, 0.0 m right here), stopped or moving,
+    heading and steering along the road or outwards: the solve succeeds (a flat 5 cm widening
+    failed heading out, a bound closing in regardless of speed failed a stopped ego), and a
+    moving ego's plan and bound end inside where it starts; a stopped one may hold."""
     route = straight_route(left_m=0.5 * LANE_W + 0.3, right_m=EGO_HW + 0.1)
-    speed, yaw = 3.0, yaw_out if y_m > 0 else -yaw_out
+    sign = 1.0 if y_m > 0 else -1.0
+    ego = ego_at(y_m=y_m, speed_mps=speed, yaw_rad=sign * yaw_out)
     mpc.reset()
     cmd = mpc.make_step(
-        ego_at(y_m=y_m, speed_mps=speed, yaw_rad=yaw),
+        ego.model_copy(update={"steer_rad": sign * steer_out}),
         ObjectList(sim_time_s=0.0, tick=0),
         route,
         None,
     )
-    ref = mpc.last_reference
-    assert ref is not None
+    ref, sol = mpc.last_reference, mpc.last_solution
+    assert ref is not None and sol is not None
     assert cmd.fallback is None, cmd.solver_status
     side, edge = (ref.left_m, y_m) if y_m > 0 else (ref.right_m, -y_m)
-    drift = speed * np.sin(yaw_out) * 0.3
-    assert side[0] >= edge  # its own position stays feasible
-    assert side.max() <= edge + 0.01 + drift + 1e-9  # no room further out than it drifts
-    assert side[-1] == pytest.approx(1.5 if y_m > 0 else 0.0, abs=1e-6)  # closed in
+    lat_end = sign * sol.states[-1, 1]
+    assert side[-1] >= (1.5 if y_m > 0 else 0.0) - 1e-9  # never narrower than the road's
+    if speed > 0.0:
+        assert side[-1] < edge and lat_end < edge  # closes in, and the plan leads back inside
+    else:
+        assert lat_end <= edge + 0.02  # stopped: it may hold where it is
     mpc.reset()
