@@ -146,7 +146,9 @@ def check_controller(cfg: BuildConfig, root: str | Path) -> None:
     from services.controller.config import config_digest, load_config
 
     now = config_digest(load_config())
-    if cfg.controller_sha256_16 not in (None, now):
+    if cfg.controller_sha256_16 is None:
+        log.warning("%s records no controller config digest: not checked", root)
+    elif cfg.controller_sha256_16 != now:
         raise ValueError(
             f"{Path(root) / BUILD_CONFIG}: verified under controller config "
             f"{cfg.controller_sha256_16}, the packaged one is now {now}; rebuild the dataset"
@@ -510,9 +512,22 @@ def _student_card(cfg: BuildConfig) -> dict[str, Any]:
     return out
 
 
+def _code_versions(out: Path) -> list[str]:
+    """Every code version that wrote to the dataset, oldest first (a resume may be run by
+    newer code; a card from before versions were recorded counts as ``unknown``)."""
+    try:
+        old = json.loads((out / CARD_JSON).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        old = None
+    seen = [] if old is None else list(old.get("code_versions") or ["unknown"])
+    now = code_version()
+    return seen if now in seen else [*seen, now]
+
+
 def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dict[str, Any]:
     records = read_jsonl(out / MANIFEST)
     rejected = read_jsonl(out / REJECTIONS)
+    versions = _code_versions(out)
     card: dict[str, Any] = {
         "format_version": FORMAT_VERSION,
         "scenario": cfg.scenario,
@@ -526,7 +541,8 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
         else {"path": cfg.gate or "(shipped)", "sha256_16": cfg.gate_sha256_16},
         "onpolicy": None if cfg.keyframes == "scripted" else cfg.onpolicy.model_dump(),
         "controller_sha256_16": cfg.controller_sha256_16,
-        "code_version": code_version(),
+        "code_version": versions[-1],
+        "code_versions": versions,
         "label_rule": {
             "train": "teacher s* kept only if its closed-loop rollout is feasible (Algorithm 2)"
             if cfg.train_label == "teacher"
@@ -588,8 +604,8 @@ def card_markdown(card: dict[str, Any]) -> str:
         + "; feasible = no collision, no road departure, min TTC >= "
         f"{v['min_ttc_s']} s, clearance >= {v['min_clearance_m']} m, no stagnation "
         f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)",
-        f"- controller config: `{card.get('controller_sha256_16')}` (digest; code "
-        f"`{card.get('code_version', 'unknown')}`)",
+        f"- controller config: `{card.get('controller_sha256_16')}` (digest); code: "
+        + ", ".join(f"`{v}`" for v in card.get("code_versions") or ["unknown"]),
         f"- all strategies rolled out: {card['all_strategies']}",
         f"- keyframes: {card.get('keyframes', 'scripted')}"
         + (

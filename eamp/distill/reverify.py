@@ -120,6 +120,7 @@ def reverify(
     import multiprocessing as mp
 
     from eamp.distill.outcomes import init_worker
+    from services.controller.config import config_digest, load_config
 
     root = Path(root)
     build = read_build_config(root)
@@ -159,5 +160,8 @@ def reverify(
         train_label=build.train_label,
         stored_verify=build.verify.model_dump(),
         verify=verify.model_dump(),
+        # the rollouts here use the installed controller: a label can change with it too
+        stored_controller_sha256_16=build.controller_sha256_16,
+        controller_sha256_16=config_digest(load_config()),
     )
     return report

@@ -130,7 +130,8 @@ class Provenance:
 
 
 # settings that cannot change a result: bus addressing, logging, threads and caches; model
-# paths (their file hashes are compared instead, per method); what the stack sets itself
+# and controller config paths (their contents are compared instead); what the stack sets
+# itself
 _NEUTRAL_SUFFIXES = ("LOG_LEVEL", "TORCH_THREADS", "THREADS", "JIT_CACHE_DIR")
 _NEUTRAL_KEYS = {
     "EAMP_TRIGGER_CHECKPOINT",
@@ -144,6 +145,7 @@ _NEUTRAL_KEYS = {
     "EAMP_WORLD_LINGER_S",
     "EAMP_WORLD_EPISODE_TIME_LIMIT_S",
     "EAMP_WORLD_CAMERA",  # frames are the same in every mode
+    "EAMP_CONTROLLER_TEMPLATES",  # its content is compared instead (controller_config)
 }
 
 

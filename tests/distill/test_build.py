@@ -178,7 +178,9 @@ def test_a_build_records_its_controller_and_refuses_another(tmp_path, caplog):
     card = build_dataset(out, cfg, workers=1)
     shipped = config_digest(load_config())
     assert read_build_config(out).controller_sha256_16 == shipped
-    assert card["controller_sha256_16"] == shipped and card["code_version"]
+    assert card["controller_sha256_16"] == shipped and card["code_versions"] == [
+        card["code_version"]
+    ]
     assert f"controller config: `{shipped}`" in (out / "DATASET_CARD.md").read_text()
     # verified under another controller configuration: neither resumed nor filled in
     stored = json.loads((out / "build_config.json").read_text())
@@ -191,7 +193,14 @@ def test_a_build_records_its_controller_and_refuses_another(tmp_path, caplog):
         BuildConfig(controller_sha256_16="1" * 16).pinned()
     # from before the digest was recorded: resumes with a warning, and claims none after
     (out / "build_config.json").write_text(json.dumps({**stored, "controller_sha256_16": None}))
+    old_card = json.loads((out / "dataset_card.json").read_text())
+    del old_card["code_versions"]  # and a card from before the code versions were kept
+    (out / "dataset_card.json").write_text(json.dumps(old_card))
     card = build_dataset(out, cfg, workers=1, resume=True)
     assert card["controller_sha256_16"] is None
     assert read_build_config(out).controller_sha256_16 is None
+    assert "records no controller config digest" in caplog.text
+    assert card["code_versions"] == ["unknown", card["code_version"]]
+    caplog.clear()
+    assert fill_outcomes(out, workers=1)["records"] == 0
     assert "records no controller config digest" in caplog.text

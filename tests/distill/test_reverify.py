@@ -32,6 +32,7 @@ def test_as_stored_every_label_and_verdict_is_reproduced(tiny) -> None:
     assert rep["teacher_verdict_flips"] == 0
     assert rep["near_best_samples"] == 1 and rep["near_best_same"] == 1  # seed 92's table
     assert rep["stored_verify"] == rep["verify"] == cfg.verify.model_dump()
+    assert rep["stored_controller_sha256_16"] == rep["controller_sha256_16"] is not None
 
 
 def test_a_larger_margin_flips_the_verdict_it_should(tiny) -> None:
