@@ -113,9 +113,9 @@ class BuildConfig(BaseModel):
     def pinned(self) -> BuildConfig:
         """With the verification controller's digest and the on-policy student's and gate's
         filled in (checked if given)."""
-        from services.controller.config import config_digest, load_config
+        from services.controller.config import loaded_digest
 
-        controller = config_digest(load_config())
+        controller = loaded_digest()
         if self.controller_sha256_16 not in (None, controller):
             raise ValueError(
                 f"controller config digest {controller}, the configuration says "
@@ -143,9 +143,9 @@ class BuildConfig(BaseModel):
 def check_controller(cfg: BuildConfig, root: str | Path) -> None:
     """Refuse to add rollouts to a dataset that another controller configuration verified
     (a dataset from before the digest was recorded is taken as it is)."""
-    from services.controller.config import config_digest, load_config
+    from services.controller.config import loaded_digest
 
-    now = config_digest(load_config())
+    now = loaded_digest()
     if cfg.controller_sha256_16 is None:
         log.warning("%s records no controller config digest: not checked", root)
     elif cfg.controller_sha256_16 != now:

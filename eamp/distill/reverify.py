@@ -120,7 +120,7 @@ def reverify(
     import multiprocessing as mp
 
     from eamp.distill.outcomes import init_worker
-    from services.controller.config import config_digest, load_config
+    from services.controller.config import loaded_digest
 
     root = Path(root)
     build = read_build_config(root)
@@ -162,6 +162,6 @@ def reverify(
         verify=verify.model_dump(),
         # the rollouts here use the installed controller: a label can change with it too
         stored_controller_sha256_16=build.controller_sha256_16,
-        controller_sha256_16=config_digest(load_config()),
+        controller_sha256_16=loaded_digest(),
     )
     return report

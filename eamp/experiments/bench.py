@@ -208,11 +208,11 @@ def controller_fingerprint(environ: Mapping[str, str] | None = None) -> str | No
     or the packaged ``templates.toml``): an edited copy under the same path counts as
     different. None if it cannot be loaded (the controller then refuses to start, and says
     why)."""
-    from services.controller.config import ConfigError, config_digest, load_config
+    from services.controller.config import ConfigError, loaded_digest
 
     env = os.environ if environ is None else environ
     try:
-        return config_digest(load_config(env.get("EAMP_CONTROLLER_TEMPLATES") or None))
+        return loaded_digest(env.get("EAMP_CONTROLLER_TEMPLATES") or None)
     except ConfigError:
         return None
 

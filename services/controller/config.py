@@ -123,6 +123,12 @@ def config_digest(config: ControllerConfig) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def loaded_digest(path: str | Path | None = None) -> str:
+    """:func:`config_digest` of the configuration the controller loads from ``path`` (default:
+    the packaged ``templates.toml``): what datasets, resumes and bench results compare."""
+    return config_digest(load_config(path))
+
+
 class ConfigError(ValueError):
     """A controller config file is missing, not TOML, or invalid; the message names it."""
 
