@@ -603,7 +603,13 @@ def card_markdown(card: dict[str, Any]) -> str:
         )
         + "; feasible = no collision, no road departure, min TTC >= "
         f"{v['min_ttc_s']} s, clearance >= {v['min_clearance_m']} m, no stagnation "
-        f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)",
+        f"(< {v['stagnation_min_m']} m in the last {v['stagnation_window_s']} s)"
+        + (
+            "; the strategy holds for the whole rollout"
+            if v.get("release_after_event_s") is None
+            else f"; the nominal template takes over {v['release_after_event_s']} s after the "
+            "scene's anomalies end"
+        ),
         f"- controller config: `{card.get('controller_sha256_16')}` (digest); code: "
         + ", ".join(f"`{v}`" for v in card.get("code_versions") or ["unknown"]),
         f"- all strategies rolled out: {card['all_strategies']}",

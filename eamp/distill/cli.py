@@ -43,6 +43,13 @@ def dataset_build(
         help="verification: world ticks per SMPC solve (1 = the deployed 20 Hz; 3 = the 6.7 Hz "
         "default of the datasets built before 2026-12-18)",
     ),
+    release_after_event_s: float | None = typer.Option(
+        None,
+        "--release-after-event-s",
+        min=0.0,
+        help="verification: nominal template this long after the scene's anomalies end (the "
+        "deployed hold is 3 s); default: hold the strategy for the whole horizon",
+    ),
     train_seed0: int | None = typer.Option(
         None, "--train-seed0", min=0, help="first train seed (scripted 0, onpolicy 2000000)"
     ),
@@ -101,7 +108,11 @@ def dataset_build(
         heldout_seed0=heldout_seed0,
         all_strategies=all_strategies,
         train_label=train_label,
-        verify=VerifyConfig(horizon_s=horizon_s, control_every=control_every),
+        verify=VerifyConfig(
+            horizon_s=horizon_s,
+            control_every=control_every,
+            release_after_event_s=release_after_event_s,
+        ),
         keyframes=keyframes,
         student=None if student is None else str(student),
     )
@@ -191,6 +202,12 @@ def dataset_reverify(
     min_clearance_m: float | None = typer.Option(
         None, "--min-clearance-m", min=0.0, help="safety margin: clearance (default: as built)"
     ),
+    release_after_event_s: float | None = typer.Option(
+        None,
+        "--release-after-event-s",
+        min=0.0,
+        help="nominal template this long after the anomalies end (default: as built)",
+    ),
     margin_m: float = typer.Option(3.0, "--margin-m", min=0.0, help="near-best label margin"),
     workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
@@ -213,6 +230,7 @@ def dataset_reverify(
         "horizon_s": horizon_s,
         "min_ttc_s": min_ttc_s,
         "min_clearance_m": min_clearance_m,
+        "release_after_event_s": release_after_event_s,
     }
     try:
         with Progress(BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:

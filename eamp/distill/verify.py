@@ -12,6 +12,14 @@ A rollout is **feasible** when, within the horizon,
 - it does not stagnate: in the last ``stagnation_window_s`` of the horizon the ego advances
   at least ``stagnation_min_m`` along the road, unless it reached its goal.
 
+By default the rollout holds ``s`` for the whole horizon, as every dataset so far was built.
+The deployed switching does not: it returns to the nominal template ``hold_s`` (3 s) after
+the trigger goes off. With ``release_after_event_s`` the rollout does the same from the
+ground truth: ``s`` stays in force while a scripted anomaly that has begun is still active
+and for that long after the last one ended (at least that long after the keyframe), then
+the nominal template drives the rest (see :func:`released`). A ``stop`` that waits out a
+crossing then counts as what it is in the loop, not as stagnation.
+
 Each rollout is also **scored** (higher is better), to rank feasible strategies:
 ``score = progress_m - ttc_weight * max(0, ttc_ref_s - min_ttc_s)
 - clearance_weight * max(0, clearance_ref_m - min_clearance_m)``: progress along the road,
@@ -27,6 +35,7 @@ controller completes are rejected, and their samples are labelled ``cruise``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -53,6 +62,32 @@ class VerifyConfig(BaseModel):
     ttc_weight: float = Field(default=3.0, ge=0.0)
     clearance_ref_m: float = Field(default=0.5, ge=0.0)
     clearance_weight: float = Field(default=6.0, ge=0.0)
+    release_after_event_s: float | None = Field(
+        default=None,
+        ge=0.0,
+        description="None: hold the strategy for the whole horizon (every dataset so far); "
+        "a number: nominal template this long after the anomalies end (the deployed hold: 3)",
+    )
+
+
+def released(
+    anomalies: Sequence[Any], start_s: float, now_s: float, release_s: float | None
+) -> bool:
+    """Pure: has the strategy decided at ``start_s`` given way to the nominal template by
+    ``now_s``? Never with ``release_s`` None; otherwise once no anomaly that has begun is
+    active and ``release_s`` has passed since the last one ended (and since ``start_s``: a
+    decision runs for at least the hold, as in the deployed switching). ``anomalies``: the
+    world's ``AnomalyRecord``s (``onset_s``/``end_s`` None until they happen)."""
+    if release_s is None:
+        return False
+    quiet_from = start_s
+    for a in anomalies:
+        if a.onset_s is None or a.onset_s > now_s:
+            continue
+        if a.end_s is None or a.end_s > now_s:
+            return False
+        quiet_from = max(quiet_from, a.end_s)
+    return now_s - quiet_from >= release_s - 1e-9
 
 
 @dataclass(frozen=True)
@@ -67,9 +102,13 @@ class RolloutResult:
     final_speed_mps: float
     solver_failures: int
     detail: str = ""
+    released_s: float | None = None  # when the nominal template took over (None: never)
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        if out["released_s"] is None:  # held throughout: the records of every build so far
+            del out["released_s"]
+        return out
 
 
 def rollout(
@@ -91,9 +130,17 @@ def rollout(
     min_clear: float | None = None
     failures = 0
     cmd = None
+    start_s = world.time_s
+    in_force: Strategy | None = strategy
+    released_s: float | None = None
     for k in range(n_ticks):
         if k % config.control_every == 0:
-            cmd = mpc.make_step(world.ego_state(), world.perceive(), route, strategy)
+            now_s = world.time_s
+            if in_force is not None and released(
+                world.anomalies, start_s, now_s, config.release_after_event_s
+            ):
+                in_force, released_s = None, round(now_s - start_s, 4)
+            cmd = mpc.make_step(world.ego_state(), world.perceive(), route, in_force)
             if cmd.fallback is not None:
                 failures += 1
             if world.n:
@@ -148,6 +195,7 @@ def rollout(
         final_speed_mps=round(world.ego_state().speed_mps, 4),
         solver_failures=failures,
         detail=detail,
+        released_s=released_s,
     )
 
 

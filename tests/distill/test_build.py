@@ -80,7 +80,9 @@ def test_verified_train_label_relabels_a_rejected_proposal(tmp_path):
     assert "## heldout\n\n- none (0 samples asked for" in md  # no made-up seed range
     assert "- samples: 1 (seeds 92..92, 1 processed)" in md
     assert "one solve per world tick" in md  # the default verifies at the deployed rate
+    assert "the strategy holds for the whole rollout" in md
     assert card["verification"]["control_every"] == 1
+    assert "released_s" not in rec["verification"]  # the records of the builds before
 
 
 def test_existing_output_needs_resume_and_same_settings(tmp_path):
@@ -164,6 +166,7 @@ def test_build_cli_defaults_are_the_verify_config_defaults():
     model = VerifyConfig()
     assert defaults["horizon_s"] == model.horizon_s
     assert defaults["control_every"] == model.control_every
+    assert defaults["release_after_event_s"] == model.release_after_event_s
 
 
 def test_a_build_records_its_controller_and_refuses_another(tmp_path, caplog):

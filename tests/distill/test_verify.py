@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from eamp.distill.verify import RolloutResult, best_feasible, regrets, verified_label
 
 
@@ -66,3 +68,46 @@ def test_near_best_keeps_s_star_only_within_the_margin_of_the_best():
     assert near_best_label("stop", none, 3.0) == (None, "none")
     with pytest.raises(ValueError, match="every strategy"):
         near_best_label("stop", table(), 3.0)  # two strategies were not rolled out
+
+
+class _Anomaly:
+    def __init__(self, onset_s: float | None, end_s: float | None) -> None:
+        self.onset_s, self.end_s = onset_s, end_s
+
+
+def test_a_strategy_is_released_only_after_every_begun_anomaly_ended_and_the_hold():
+    from eamp.distill.verify import released
+
+    crossing = _Anomaly(onset_s=2.0, end_s=6.0)
+    later = _Anomaly(onset_s=None, end_s=None)  # not begun: does not hold the strategy
+    assert not released([crossing, later], 1.0, 20.0, None)  # the built datasets: never
+    assert not released([crossing], 1.0, 5.0, 3.0)  # still crossing
+    assert not released([crossing], 1.0, 8.9, 3.0)  # ended 2.9 s ago
+    assert released([crossing, later], 1.0, 9.0, 3.0)
+    assert not released([_Anomaly(2.0, None)], 1.0, 30.0, 3.0)  # never ends: held
+    # nothing happening: the decision still runs for the hold after it was taken
+    assert not released([], 4.0, 6.5, 3.0)
+    assert released([], 4.0, 7.0, 3.0)
+
+
+def test_a_stop_that_waits_out_a_crossing_verifies_once_released():
+    """Held-out jaywalk seed 1000044: held for 8 s, the teacher's ``stop`` stagnates; with the
+    deployed hold after the crossing ends, the nominal template drives on and it verifies."""
+    from eamp.distill.keyframes import extract_keyframe
+    from eamp.distill.outcomes import _W, init_worker
+    from eamp.distill.verify import VerifyConfig, rollout
+
+    init_worker(VerifyConfig().model_dump_json())
+    kf = extract_keyframe(1_000_044)
+    assert kf is not None and kf.event == "jaywalk"
+    held = rollout(kf.world, kf.snapshot, _W["mpc"], "stop", VerifyConfig())
+    freed = rollout(
+        kf.world, kf.snapshot, _W["mpc"], "stop", VerifyConfig(release_after_event_s=3.0)
+    )
+    assert (held.reason, held.released_s) == ("stagnation", None)
+    assert "released_s" not in held.to_json()  # the records of every build so far
+    assert freed.feasible and freed.released_s is not None
+    assert freed.progress_m > held.progress_m
+    (crossing,) = [a for a in kf.world.anomalies if a.kind.value == "jaywalk"]  # freed's world
+    assert crossing.end_s is not None
+    assert freed.released_s == pytest.approx(crossing.end_s + 3.0 - kf.time_s, abs=0.051)
