@@ -62,7 +62,8 @@ def up(
         help="Join an existing router at --endpoint instead of starting one there.",
     ),
 ) -> None:
-    """Start the router and the services as local processes; Ctrl-C stops them all."""
+    """Start the router and the services as local processes; all stop when the world's
+    episode ends (exit 0), when one of them exits (exit 1), or on Ctrl-C."""
     names = service or available_services()
     unknown = sorted(set(names) - set(SERVICES))
     if unknown:

@@ -288,7 +288,9 @@ def bench_mpc(
         )
     out["note"] = (
         "wall-clock figures depend on machine load; cpu_* is the thread's CPU time;"
-        " speedup = baseline opti.solve() p50 / our whole make_step p50"
+        " speedup = baseline opti.solve() p50 / our whole make_step p50;"
+        " solver_builds counts the nlpsol objects made in this process (1 also when the"
+        " compiled code came from the disk cache; strategy switches must not add any)"
     )
     from eamp.figures import print_figures
 

@@ -25,7 +25,9 @@ def list_cmd() -> None:
 def show_cmd(
     name: str = typer.Argument(..., help="scenario name or file path"),
     seed: int = typer.Option(0, help="seed of the draw"),
-    out: Path = typer.Option(None, help="BEV PNG path (default: <name>-s<seed>.png)"),
+    out: Path = typer.Option(
+        None, help="BEV PNG path (default: runs/scenarios/<name>-s<seed>.png)"
+    ),
     at_s: float = typer.Option(0.0, help="advance the world this many sim seconds first"),
     camera: Path = typer.Option(None, help="also write the front camera image here"),
     px_per_m: float = typer.Option(6.0, help="BEV resolution"),
@@ -69,7 +71,8 @@ def show_cmd(
             f"  anomaly {r.kind.value:<16} agent #{r.agent_id} {r.agent_name} "
             f"onset={r.onset_s} end={r.end_s}"
         )
-    out = out or Path(f"{Path(name).stem}-s{seed}.png")
+    out = out or Path("runs", "scenarios", f"{Path(name).stem}-s{seed}.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(world.render_bev(px_per_m=px_per_m)).save(out)
     typer.echo(f"  BEV written to {out}")
     if camera is not None:

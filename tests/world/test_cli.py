@@ -45,6 +45,14 @@ def test_scenario_show_writes_bev_png(tmp_path):
     assert Image.open(cam).size == (640, 480)
 
 
+def test_scenario_show_writes_under_runs_by_default(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # not into the working tree's root
+    res = runner.invoke(app, ["show", "logistics-easy", "--seed", "3"])
+    assert res.exit_code == 0, res.output
+    assert Image.open(tmp_path / "runs" / "scenarios" / "logistics-easy-s3.png").size[0] > 300
+    assert [p.name for p in tmp_path.iterdir()] == ["runs"]
+
+
 def test_scenario_show_bad_name():
     res = runner.invoke(app, ["show", "nope"])
     assert res.exit_code == 2
