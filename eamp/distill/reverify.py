@@ -51,6 +51,7 @@ def compare_labels(
     changes: Counter[str] = Counter()
     teacher_changes: Counter[str] = Counter()
     by_event: dict[str, list[int]] = {}
+    changed: list[dict[str, Any]] = []
     for r in records:
         new = new_tables[r["id"]]
         teacher = r["teacher_strategy"]
@@ -65,6 +66,8 @@ def compare_labels(
             dropped += 1
         elif not ok:
             changes[f"{r['label']} -> {label}"] += 1
+        if not ok:
+            changed.append({"id": r["id"], "event": r["event"], "old": r["label"], "new": label})
         cell = by_event.setdefault(r["event"], [0, 0])
         cell[0] += 1
         cell[1] += ok
@@ -85,6 +88,7 @@ def compare_labels(
         "label_same": same,
         "label_agreement": round(same / n, 4) if n else None,
         "label_changes": dict(changes.most_common()),
+        "changed": changed,  # sample by sample (new None: dropped), to rescore a model
         "dropped": dropped,
         "teacher_verdict_flips": teacher_flips,
         "teacher_verdict_changes": dict(teacher_changes.most_common()),

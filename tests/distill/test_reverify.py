@@ -131,6 +131,10 @@ def test_compare_labels_counts_changes_flips_and_drops() -> None:
         "cruise: ok -> low_ttc": 1,
     }
     assert rep["per_event"] == {"slow_traffic": {"samples": 3, "label_same": 1}}
+    assert rep["changed"] == [
+        {"id": "h1", "event": "slow_traffic", "old": "cruise", "new": "overtake"},
+        {"id": "h2", "event": "slow_traffic", "old": "cruise", "new": None},
+    ]
     # a strict (teacher-label) build would drop a train sample whose s* fails, not relabel it
     strict = compare_labels(
         [_rec("t4", "train", "follow", "follow", True)],
