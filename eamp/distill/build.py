@@ -608,7 +608,7 @@ def card_markdown(card: dict[str, Any]) -> str:
             "; the strategy holds for the whole rollout"
             if v.get("release_after_event_s") is None
             else f"; the nominal template takes over {v['release_after_event_s']} s after the "
-            "scene's anomalies end"
+            "scene's anomalies end (and no earlier than that after the keyframe)"
         ),
         f"- controller config: `{card.get('controller_sha256_16')}` (digest); code: "
         + ", ".join(f"`{v}`" for v in card.get("code_versions") or ["unknown"]),

@@ -85,6 +85,9 @@ def dataset_build(
     if keyframes not in ("scripted", "onpolicy"):
         err.print(f"[red]--keyframes must be scripted or onpolicy, not {keyframes!r}")
         raise typer.Exit(2)
+    if release_after_event_s is not None and release_after_event_s <= 0:
+        err.print("[red]--release-after-event-s must be > 0 (leave it out to hold s throughout)")
+        raise typer.Exit(2)
     onpolicy = keyframes == "onpolicy"
     if train_seed0 is None:
         train_seed0 = 2_000_000 if onpolicy else 0
@@ -224,6 +227,9 @@ def dataset_reverify(
     err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     if split not in ("train", "heldout", "all"):
         err.print(f"[red]--split must be train, heldout or all, not {escape(repr(split))}")
+        raise typer.Exit(2)
+    if release_after_event_s is not None and release_after_event_s <= 0:
+        err.print("[red]--release-after-event-s must be > 0 (leave it out: as built)")
         raise typer.Exit(2)
     given = {
         "control_every": control_every,

@@ -64,7 +64,7 @@ class VerifyConfig(BaseModel):
     clearance_weight: float = Field(default=6.0, ge=0.0)
     release_after_event_s: float | None = Field(
         default=None,
-        ge=0.0,
+        gt=0.0,
         description="None: hold the strategy for the whole horizon (every dataset so far); "
         "a number: nominal template this long after the anomalies end (the deployed hold: 3)",
     )
@@ -102,7 +102,7 @@ class RolloutResult:
     final_speed_mps: float
     solver_failures: int
     detail: str = ""
-    released_s: float | None = None  # when the nominal template took over (None: never)
+    released_s: float | None = None  # s after the keyframe the nominal template took over
 
     def to_json(self) -> dict[str, Any]:
         out = asdict(self)

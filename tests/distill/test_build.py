@@ -207,3 +207,15 @@ def test_a_build_records_its_controller_and_refuses_another(tmp_path, caplog):
     caplog.clear()
     assert fill_outcomes(out, workers=1)["records"] == 0
     assert "records no controller config digest" in caplog.text
+
+
+def test_a_release_of_zero_is_refused_by_build_and_reverify(tmp_path):
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    for cmd in (["build", "--out", str(tmp_path / "ds")], ["reverify"]):
+        res = CliRunner().invoke(app, ["dataset", *cmd, "--release-after-event-s", "0"])
+        assert res.exit_code == 2, res.output
+        assert "--release-after-event-s must be > 0" in res.output
+    assert not (tmp_path / "ds").exists()
