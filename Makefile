@@ -6,7 +6,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export EAMP_ZENOH__MULTICAST := false
 
-.PHONY: setup solver run test lint format bench clean
+.PHONY: setup solver run test test-quick lint format bench clean
 
 setup: $(STAMP)
 
@@ -26,6 +26,9 @@ run: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+test-quick: setup  # the same without the whole-stack episodes marked slow (CI runs `make test`)
+	$(PY) -m pytest -q -m "not slow"
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -84,7 +84,6 @@ def test_plans_cover_the_paper_grid() -> None:
     assert {t.method for t in t3} == {"ocp", "eamp"} and len(t3) == 40
 
 
-@pytest.mark.timeout(300)
 def test_results_record_the_eamp_settings_but_no_secret() -> None:
     env = {
         "EAMP_STRATEGY_REQUERY_S": "0",
@@ -95,6 +94,8 @@ def test_results_record_the_eamp_settings_but_no_secret() -> None:
     assert user_settings(env) == {"EAMP_STRATEGY_REQUERY_S": "0"}
 
 
+@pytest.mark.timeout(300)
+@pytest.mark.slow
 def test_the_runner_resumes_from_the_results_already_written(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

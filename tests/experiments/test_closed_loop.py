@@ -14,7 +14,7 @@ from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.methods import get_method
 from tests.experiments.helpers import episode
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 
 def _complete(res, trace) -> None:

@@ -33,6 +33,7 @@ def eamp_run(args: list[str], env: dict[str, str]) -> subprocess.CompletedProces
     )
 
 
+@pytest.mark.slow
 def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -> None:
     # PCS triggers at t=0 and the student answers at ~2 s: the decision path is exercised
     base = ["--scenario", "logistics-medium", "--method", "pcs", "--seed", "3"]
@@ -76,6 +77,7 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert "Traceback" not in p.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stdin", ["pipe", "file"])
 def test_a_scenario_on_stdin_runs_and_is_kept_beside_the_metrics(
     stdin: str, tmp_path: Path
