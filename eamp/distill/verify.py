@@ -18,7 +18,8 @@ the trigger goes off. With ``release_after_event_s`` the rollout does the same f
 ground truth: ``s`` stays in force while a scripted anomaly that has begun is still active
 and for that long after the last one ended (at least that long after the keyframe), then
 the nominal template drives the rest (see :func:`released`). A ``stop`` that waits out a
-crossing then counts as what it is in the loop, not as stagnation.
+crossing is then not counted as stagnation. It releases earlier than the loop would: the
+ground truth leads the trigger, and s applies at the keyframe, not after the latency.
 
 Each rollout is also **scored** (higher is better), to rank feasible strategies:
 ``score = progress_m - ttc_weight * max(0, ttc_ref_s - min_ttc_s)
