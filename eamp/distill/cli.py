@@ -13,6 +13,13 @@ import typer
 DEFAULT_DATA = Path("data/distill")
 
 
+def _positive_or_unset(value: float | None) -> float | None:
+    """A release of 0 s would be no hold at all, which no deployed trigger policy does."""
+    if value is not None and value <= 0:
+        raise typer.BadParameter("must be > 0 s; leave it out to hold s for the whole rollout")
+    return value
+
+
 def dataset_build(
     out: Path = typer.Option(DEFAULT_DATA, "--out", help="output directory"),
     teacher: str = typer.Option(
@@ -46,7 +53,7 @@ def dataset_build(
     release_after_event_s: float | None = typer.Option(
         None,
         "--release-after-event-s",
-        min=0.0,
+        callback=_positive_or_unset,
         help="verification: nominal template this long after the scene's anomalies end (the "
         "deployed hold is 3 s); default: hold the strategy for the whole horizon",
     ),
@@ -84,9 +91,6 @@ def dataset_build(
         raise typer.Exit(2)
     if keyframes not in ("scripted", "onpolicy"):
         err.print(f"[red]--keyframes must be scripted or onpolicy, not {keyframes!r}")
-        raise typer.Exit(2)
-    if release_after_event_s is not None and release_after_event_s <= 0:
-        err.print("[red]--release-after-event-s must be > 0 (leave it out to hold s throughout)")
         raise typer.Exit(2)
     onpolicy = keyframes == "onpolicy"
     if train_seed0 is None:
@@ -208,7 +212,7 @@ def dataset_reverify(
     release_after_event_s: float | None = typer.Option(
         None,
         "--release-after-event-s",
-        min=0.0,
+        callback=_positive_or_unset,
         help="nominal template this long after the anomalies end (default: as built)",
     ),
     margin_m: float = typer.Option(3.0, "--margin-m", min=0.0, help="near-best label margin"),
@@ -227,9 +231,6 @@ def dataset_reverify(
     err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     if split not in ("train", "heldout", "all"):
         err.print(f"[red]--split must be train, heldout or all, not {escape(repr(split))}")
-        raise typer.Exit(2)
-    if release_after_event_s is not None and release_after_event_s <= 0:
-        err.print("[red]--release-after-event-s must be > 0 (leave it out: as built)")
         raise typer.Exit(2)
     given = {
         "control_every": control_every,

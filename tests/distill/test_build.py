@@ -217,5 +217,6 @@ def test_a_release_of_zero_is_refused_by_build_and_reverify(tmp_path):
     for cmd in (["build", "--out", str(tmp_path / "ds")], ["reverify"]):
         res = CliRunner().invoke(app, ["dataset", *cmd, "--release-after-event-s", "0"])
         assert res.exit_code == 2, res.output
-        assert "--release-after-event-s must be > 0" in res.output
+        text = " ".join(res.output.replace("│", " ").split())  # rich boxes and wraps it
+        assert "Invalid value for '--release-after-event-s': must be > 0 s" in text
     assert not (tmp_path / "ds").exists()
