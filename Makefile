@@ -6,7 +6,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export EAMP_ZENOH__MULTICAST := false
 
-.PHONY: setup solver run test test-quick lint format bench clean
+.PHONY: setup solver run test test-quick lint format student clean
 
 setup: $(STAMP)
 
@@ -37,6 +37,21 @@ lint: setup
 format: setup
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
+
+# The six commands of the README that rebuild the shipped student from empty data/ folders
+# (about 90 min on 2 cores); the last one overwrites services/strategy/checkpoints/.
+EAMP := $(VENV)/bin/eamp
+student: setup
+	$(EAMP) dataset build --out data/distill --workers 2
+	$(EAMP) train student --kind compact --data data/distill --seed 0 --members 5 --out data/distill/student-base.pt
+	$(EAMP) dataset build --out data/onpolicy --keyframes onpolicy --student data/distill/student-base.pt \
+	    --n-train 500 --n-heldout 0 --train-seed0 2300000 --workers 2
+	$(EAMP) dataset outcomes --data data/onpolicy --split train --workers 2
+	$(EAMP) dataset build --out data/distill-more --n-train 2000 --n-heldout 0 --train-seed0 3000000 --workers 2
+	$(EAMP) train student --kind compact --data data/distill --extra-data data/distill-more \
+	    --extra-data data/onpolicy --extra-label verified --extra-label near-best \
+	    --seed 0 --members 5
+	$(EAMP) bench exp1 --data data/distill
 
 clean:
 	rm -rf $(VENV) .pytest_cache runs

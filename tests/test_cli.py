@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+from pathlib import Path
 
+import typer
 from typer.testing import CliRunner
 
 from eamp import __version__
@@ -36,3 +39,34 @@ def test_python_dash_m_eamp() -> None:
 def test_protocol_doc_matches_messages() -> None:
     text = DOC.read_text()
     assert render(text) == text, "docs/protocol.md is stale: run python -m eamp.protocol_doc"
+
+
+def _commands(text: str, prefix: str) -> list[list[str]]:
+    """The ``eamp`` command lines of a shell text, continuations joined, comments cut."""
+    joined = re.sub(r"\\\n\s*", " ", text)
+    lines = (line.split("#")[0].split() for line in joined.splitlines())
+    return [["eamp", *words[1:]] for words in lines if words and words[0] == prefix]
+
+
+def test_make_student_runs_the_readme_chain_and_each_command_parses() -> None:
+    """The README's six commands, ``make student`` and the CLI must not drift apart."""
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    block = readme.split("`make student` runs them", 1)[1].split("```bash", 1)[1]
+    documented = _commands(block.split("```", 1)[0], "eamp")
+    dry = subprocess.run(
+        ["make", "-n", "-s", "student", "VENV=.venv"], cwd=root, capture_output=True, text=True
+    )
+    assert dry.returncode == 0, dry.stderr
+    assert _commands(dry.stdout, ".venv/bin/eamp") == documented
+    assert len(documented) == 7
+    group = typer.main.get_command(app)
+    for words in documented:
+        args, cmd, ctx = words[1:], group, None
+        while hasattr(cmd, "get_command"):  # a group (typer vendors its own click)
+            name = args.pop(0)
+            ctx = cmd.make_context(name, [], parent=ctx, resilient_parsing=True)
+            cmd = cmd.get_command(ctx, name)
+            assert cmd is not None, f"no command {name!r} in {' '.join(words)}"
+        # raises on an unknown option or a bad value
+        cmd.make_context(words[-1], args, parent=ctx, resilient_parsing=False)
