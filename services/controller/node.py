@@ -80,6 +80,9 @@ async def run_controller(
     )
 
     gone: set[str] = set()  # upstream services whose liveliness token has vanished
+    # followed, not polled: a poll under load can time out and call a live service gone,
+    # after which the episode would race it (and the same seed give other metrics)
+    watch = bus.watch_alive()
 
     async def wait_ready(tick: WorldTick) -> None:
         # a dead upstream (its process killed) is not waited for: the controller goes on
@@ -98,8 +101,7 @@ async def run_controller(
             waiting_on = {s for m in missing if (s := _service_of(m)) is not None}
             if waiting_on and now - probed >= PROBE_AFTER_S:
                 probed = now
-                alive = await bus.alive_services(timeout_s=0.5)
-                for svc in sorted(waiting_on - alive):
+                for svc in sorted(waiting_on - watch.alive):
                     gone.add(svc)
                     log_event(log, "upstream gone; not waiting for it", service=svc, tick=tick.tick)
                 continue
