@@ -240,11 +240,16 @@ class LockstepAck(Message):
 
 
 class StrategyQuery(Message):
-    """Request body of the ``strategy/query`` queryable and of ``POST /v1/strategy``."""
+    """Request body of the ``strategy/query`` queryable. ``POST /v1/strategy`` takes the same
+    fields as JSON, with base64 images (``services.strategy.schemas.StrategyRequest``)."""
 
     SCHEMA: ClassVar[str] = "eamp.StrategyQuery"
     image: CameraFrame
-    clip: list[CameraFrame] = Field(default_factory=list, max_length=3)
+    clip: list[CameraFrame] = Field(
+        default_factory=list,
+        max_length=3,
+        description="newest first, each the size of image; VLM backends see it instead",
+    )
     ego: EgoState
     description: str = ""
     objects: ObjectList | None = None

@@ -22,7 +22,7 @@ from services.strategy.backends import BackendNotLoadedError, StrategyInput, Unk
 from services.strategy.config import Settings
 from services.strategy.edges import EPS_S, Edge, EdgeTracker
 from services.strategy.engine import AnswerFailedError, Outcome, StrategyEngine
-from services.strategy.images import ImageError, SizeLimits, decode_frame
+from services.strategy.images import ImageError, SizeLimits, check_clip, decode_frame
 from shared.bus import Bus, QueryError
 from shared.messages import (
     CameraFrame,
@@ -376,6 +376,7 @@ class StrategyNode:
     async def _query(self, q: StrategyQuery) -> StrategyDecision:
         image = decode_frame(q.image, "image", self.limits)
         clip = tuple(decode_frame(f, f"clip[{i}]", self.limits) for i, f in enumerate(q.clip))
+        check_clip(image, list(clip), "clip")  # as REST does: one camera's frames
         inp = StrategyInput(
             image=image, ego=q.ego, clip=clip, description=q.description, objects=q.objects
         )

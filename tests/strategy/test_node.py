@@ -296,6 +296,13 @@ async def test_queryable_answers_a_strategy_query(bus, service):
     bad = StrategyQuery(sim_time_s=0, image=frame(3), ego=ego(3), backend="oracle")
     with pytest.raises(QueryError, match="unknown backend 'oracle'"):
         await bus.query(bus.keys.strategy_query, bad, StrategyDecision, timeout_s=10)
+    small = encode_jpeg(synthetic_image(0, random.Random(0)).resize((64, 48)))
+    other = CameraFrame(sim_time_s=0, tick=2, encoding="jpeg", width=64, height=48, data=small)
+    mixed = StrategyQuery(sim_time_s=0, image=frame(3), clip=[frame(3), other], ego=ego(3))
+    with pytest.raises(QueryError, match=r"clip\[1\]: wrong size 64x48"):
+        await bus.query(bus.keys.strategy_query, mixed, StrategyDecision, timeout_s=10)
+    d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+    assert d.sim_time_s == 2.5  # and it still answers
 
 
 async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
