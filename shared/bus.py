@@ -172,6 +172,7 @@ class Bus:
         self._undeclare: list[Any] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self.declared_at: float | None = None  # monotonic time of the last subscribe/serve
+        self.alive_holds: list[asyncio.Event] = []  # see hold_alive
 
     async def open(self, timeout_s: float = 5.0) -> Bus:
         """Open the session, retrying while no router answers (up to ``timeout_s``)."""
@@ -332,6 +333,14 @@ class Bus:
         """Announce ``{ns}/alive/{service}``; it vanishes when the session ends or dies."""
         name = service or self.service
         self._undeclare.append(self.session.liveliness().declare_token(self.keys.alive(name)))
+
+    def hold_alive(self) -> asyncio.Event:
+        """Keep this service's token back (``shared.runtime.serve`` declares it) until the
+        returned event is set: for a service that must load its models before it can answer,
+        since the world starts an episode as soon as it sees the tokens."""
+        ev = asyncio.Event()
+        self.alive_holds.append(ev)
+        return ev
 
     def watch_alive(self) -> AliveWatch:
         """Follow the liveliness tokens of the namespace as they come and go (a subscriber with

@@ -69,6 +69,16 @@ async def _declarations_settled(
             return
 
 
+async def _holds_released(bus: Bus, task: asyncio.Task[None]) -> None:
+    """Wait for every ``bus.hold_alive()`` event (or for ``main`` to end)."""
+    for hold in bus.alive_holds:
+        waiter = asyncio.ensure_future(hold.wait())
+        await asyncio.wait({waiter, task}, return_when=asyncio.FIRST_COMPLETED)
+        waiter.cancel()
+        if task.done():
+            return
+
+
 async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
     """Run ``main`` on an open bus until it returns or a stop signal arrives."""
     log = logging.getLogger(f"eamp.{name}")
@@ -84,6 +94,7 @@ async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
     try:
         task = asyncio.create_task(main(bus, stop))
         await _declarations_settled(bus, task)
+        await _holds_released(bus, task)
         bus.declare_alive()
         log_event(log, "started", service=name, namespace=zenoh.namespace)
         stopper = asyncio.create_task(stop.wait())

@@ -145,3 +145,22 @@ async def test_liveliness_means_listening(bus, zenoh_env) -> None:
     finally:
         proc.kill()
         proc.wait()
+
+
+async def test_a_held_token_appears_once_the_service_has_loaded(bus, zenoh_env) -> None:
+    """The strategy service holds its token while its backends load (bus.hold_alive): a peer
+    that starts on the token is answered by a loaded service."""
+    from shared import messages as m
+    from tests.shared.samples import ego
+
+    out = bus.subscribe(f"{bus.keys.ns}/out", m.EgoState)
+    cmd = [sys.executable, "-m", "tests.shared.slow_start_peer", "--hold"]
+    proc = subprocess.Popen(cmd, env=zenoh_env)
+    try:
+        assert await _alive(bus, "slow", True, 30.0)
+        bus.publish(f"{bus.keys.ns}/in", ego(tick=1))
+        echo = await out.get(timeout_s=10.0)
+        assert echo.tick == 1 and echo.speed_mps == 1.0, "the token came before the load"
+    finally:
+        proc.kill()
+        proc.wait()

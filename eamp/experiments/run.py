@@ -52,7 +52,7 @@ def run_once(
     seed: int,
     *,
     mode: str = "lockstep",
-    latency_profile: str = "paper",
+    latency_profile: str | None = None,
     out: Path | None = None,
     time_limit_s: float | None = None,
     plots: bool = True,
@@ -60,6 +60,8 @@ def run_once(
 ) -> dict[str, Any]:
     """Start router + stack, run one episode, stop everything; returns the summary dict.
 
+    ``latency_profile`` None: ``paper`` in lockstep (the paper's fixed latencies), ``measured``
+    in realtime, where a decision takes effect when the model has answered.
     Raises MissingModelError / UnknownMethodError / ScenarioError before starting anything.
     """
     import asyncio
@@ -75,9 +77,11 @@ def run_once(
 
     say = log or (lambda msg: None)
     method = get_method(method_name)
-    check_latency_profile(latency_profile)
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
+    if latency_profile is None:
+        latency_profile = "paper" if mode == "lockstep" else "measured"
+    check_latency_profile(latency_profile)
     piped = _read_if_special(scenario)
     sc = parse_scenario(piped, Path(scenario)) if piped is not None else load_scenario(scenario)
     World.from_scenario(sc, seed)  # a draw the simulator cannot build fails here, by name
@@ -185,7 +189,9 @@ def run(
     seed: int = typer.Option(0, help="scenario seed"),
     mode: str = typer.Option("lockstep", help="lockstep (deterministic) | realtime"),
     latency_profile: str = typer.Option(
-        "paper", help="paper (fixed model latencies: deterministic) | measured"
+        None,
+        help="paper (fixed model latencies: deterministic) | measured; default: paper in "
+        "lockstep, measured in realtime",
     ),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     out: Path = typer.Option(None, help="output dir (default runs/<scenario>-<method>-s<seed>)"),

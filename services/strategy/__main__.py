@@ -28,16 +28,25 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event, sock: Any = No
     engine = StrategyEngine(settings)
     app = create_app(settings, engine)
     server = make_server(app, settings.host, settings.port, settings.log_level)
-    node_task = None
+    node_task = loaded_task = None
     if bus is not None:
         node = StrategyNode(bus, engine, settings)
         node_task = asyncio.create_task(node.run(stop))
+        loaded = bus.hold_alive()  # the world must not start while the backends load
+
+        async def release_when_loaded() -> None:
+            await engine.wait_started()
+            loaded.set()
+
+        loaded_task = asyncio.create_task(release_when_loaded())
     server_task = asyncio.create_task(server.serve(sockets=[sock] if sock is not None else None))
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait({server_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
     server.should_exit = True
     stop.set()
     await server_task
+    if loaded_task is not None:
+        loaded_task.cancel()
     if node_task is not None:
         await node_task
 

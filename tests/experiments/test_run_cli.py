@@ -163,3 +163,18 @@ def test_no_process_outlives_eamp_run(sig: str, tmp_path: Path) -> None:
     assert not left, f"still running after {sig}: {left}"
     if sig == "SIGINT":
         assert p.returncode == 130 and "every process of the stack was stopped" in p.stderr.read()
+
+
+@pytest.mark.slow
+def test_realtime_uses_the_measured_latencies_unless_told_otherwise(model_env, tmp_path) -> None:
+    """In realtime a decision takes effect when the model answers (DESIGN, Time); the
+    paper's fixed latencies are the lockstep default only."""
+    base = ["--scenario", "logistics-easy", "--method", "pcs", "--mode", "realtime"]
+    base += ["--time-limit-s", "6", "--no-plots", "--json", "--out", str(tmp_path)]
+    p = eamp_run(base, model_env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout)
+    assert out["mode"] == "realtime" and out["latency_profile"] == "measured"
+    decisions = load_trace(Path(out["trace"])).decisions
+    assert decisions, "no decision: the strategy path was not exercised"
+    assert all(d["latency_ms"] < 1701.0 for d in decisions)  # the model's own time
