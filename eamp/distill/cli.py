@@ -14,7 +14,8 @@ DEFAULT_DATA = Path("data/distill")
 
 
 def _positive_or_unset(value: float | None) -> float | None:
-    """A release of 0 s would be no hold at all, which no deployed trigger policy does."""
+    """``--release-after-event-s``: unset (hold s for the whole rollout) or > 0 s; one check
+    for ``dataset build`` and ``dataset reverify``."""
     if value is not None and value <= 0:
         raise typer.BadParameter("must be > 0 s; leave it out to hold s for the whole rollout")
     return value

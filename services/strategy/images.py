@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import binascii
 import io
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from PIL import Image, UnidentifiedImageError
@@ -109,7 +110,7 @@ def decode_frame(frame: CameraFrame, field: str, limits: SizeLimits = SizeLimits
     return out
 
 
-def check_clip(front: DecodedImage, clip: list[DecodedImage], field: str = "clip") -> None:
+def check_clip(front: DecodedImage, clip: Sequence[DecodedImage], field: str = "clip") -> None:
     """Clip frames must match the front image's size (they are one camera's frames)."""
     for i, frame in enumerate(clip):
         if frame.size != front.size:

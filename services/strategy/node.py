@@ -376,7 +376,7 @@ class StrategyNode:
     async def _query(self, q: StrategyQuery) -> StrategyDecision:
         image = decode_frame(q.image, "image", self.limits)
         clip = tuple(decode_frame(f, f"clip[{i}]", self.limits) for i, f in enumerate(q.clip))
-        check_clip(image, list(clip), "clip")  # as REST does: one camera's frames
+        check_clip(image, clip, "clip")  # as REST does: one camera's frames
         inp = StrategyInput(
             image=image, ego=q.ego, clip=clip, description=q.description, objects=q.objects
         )
