@@ -351,17 +351,20 @@ def _next_task(tasks: Any) -> Any:
 
 def _worker_main(
     index: int,
+    cpu: int | None,
     endpoint: str,
     out: str,
     latency_profile: str,
     tasks: Any,
     results: Any,
 ) -> None:
-    """Entry point of one worker process (spawned): run tasks until a None arrives."""
+    """Entry point of one worker process (spawned): run tasks until a None arrives. With a
+    ``cpu``, the worker and the stack it starts stay on that CPU."""
     import asyncio
     import multiprocessing as mp
     import os
 
+    from eamp.experiments.affinity import available_cpus, pin_process
     from eamp.experiments.stack import die_with_parent
 
     def on_term(*_: object) -> None:
@@ -373,7 +376,8 @@ def _worker_main(
     parent = mp.parent_process()
     if parent is not None and parent.pid != os.getppid():
         return  # it died before the line above took effect
-    holder: dict[str, Any] = {}
+    cpus = pin_process(cpu) if cpu is not None else available_cpus()
+    holder: dict[str, Any] = {"cpus": cpus}
     try:
         asyncio.run(_worker(index, endpoint, Path(out), latency_profile, tasks, results, holder))
     except KeyboardInterrupt:
@@ -456,7 +460,7 @@ async def _worker(
     finally:
         if stack is not None:
             stack.close()
-        results.put(("done", index, None, None))
+        results.put(("done", index, None, {"cpus": holder.get("cpus", [])}))
 
 
 def run_tasks(
@@ -466,8 +470,10 @@ def run_tasks(
     latency_profile: str = "paper",
     show_progress: bool = True,
     title: str = "episodes",
+    pin: bool | None = None,
 ) -> dict[str, Any]:
-    """Run ``tasks`` on ``workers`` parallel stacks; returns timing and error figures."""
+    """Run ``tasks`` on ``workers`` parallel stacks; returns timing and error figures, and
+    the CPUs each worker ran on (``pin``: see :func:`~eamp.experiments.affinity.plan_cpus`)."""
     import multiprocessing as mp
     import queue
 
@@ -481,6 +487,7 @@ def run_tasks(
         TimeRemainingColumn,
     )
 
+    from eamp.experiments.affinity import available_cpus, plan_cpus
     from eamp.experiments.stack import Router
 
     out.mkdir(parents=True, exist_ok=True)
@@ -490,6 +497,8 @@ def run_tasks(
     if not todo:
         return stats
     workers = max(1, min(workers, len(todo)))
+    plan = plan_cpus(workers, available_cpus(), pin)
+    stats["worker_cpus"] = {}
     ctx = mp.get_context("spawn")
     q_tasks: Any = ctx.Queue()
     q_results: Any = ctx.Queue()
@@ -506,7 +515,15 @@ def run_tasks(
         for i in range(workers):
             p = ctx.Process(
                 target=_worker_main,
-                args=(i, router.endpoint, str(out), latency_profile, q_tasks, q_results),
+                args=(
+                    i,
+                    None if plan is None else plan[i],
+                    router.endpoint,
+                    str(out),
+                    latency_profile,
+                    q_tasks,
+                    q_results,
+                ),
             )
             p.start()
             procs.append(p)
@@ -523,13 +540,14 @@ def run_tasks(
             pid = bar.add_task(title, total=len(todo), last="")
             while done_workers < workers:
                 try:
-                    kind, _idx, task, payload = q_results.get(timeout=1.0)
+                    kind, idx, task, payload = q_results.get(timeout=1.0)
                 except queue.Empty:
                     if all(not p.is_alive() for p in procs):
                         break
                     continue
                 if kind == "done":
                     done_workers += 1
+                    stats["worker_cpus"][idx] = payload["cpus"]
                     continue
                 if kind == "ok":
                     stats["ran"] += 1
@@ -577,9 +595,11 @@ def run_experiment(
     latency_profile: str,
     show_progress: bool = True,
     run: bool = True,
+    pin: bool | None = None,
 ) -> dict[str, Any]:
     """Run what is missing (unless ``run`` is False), aggregate everything planned that has
-    a result, write table/rows/plots."""
+    a result, write table/rows/plots. ``pin``: whether each worker's stack keeps to one CPU
+    (None: when there are as many workers as CPUs)."""
     from eamp.experiments import plots
     from eamp.experiments.trace import load_trace
 
@@ -603,7 +623,7 @@ def run_experiment(
     todo = [t for t, rec in stored.items() if rec is None or (run and t.key in redo)]
     stats: dict[str, Any] = {"ran": 0, "errors": [], "episode_wall_s": [], "ticks": []}
     if run:
-        stats = run_tasks(todo, out, workers, latency_profile, show_progress, title=exp)
+        stats = run_tasks(todo, out, workers, latency_profile, show_progress, exp, pin)
     out.mkdir(parents=True, exist_ok=True)
     records = [r for t in tasks if (r := load_result(out, t, latency_profile, same_as)) is not None]
     by_level = exp == "exp2"
@@ -640,6 +660,8 @@ def run_experiment(
         "wall_s": round(stats.get("wall_s", 0.0), 1),
         "episode_wall_mean_s": round(sum(walls) / len(walls), 2) if walls else None,
         "ms_per_tick": round(1000 * sum(walls) / sum(ticks), 2) if ticks else None,
+        # the CPUs each worker (and its stack) could run on, read back in the worker
+        "worker_cpus": [cpus for _, cpus in sorted(stats.get("worker_cpus", {}).items())],
         "table_md": str(out / "table.md"),
         "figures": figures,
         "out": str(out),
@@ -673,6 +695,9 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
         f"{report['ms_per_tick']} ms per tick"
     )
+    if any(len(cpus) == 1 for cpus in report["worker_cpus"]):
+        where = ", ".join(f"worker {i}: CPU {c[0]}" for i, c in enumerate(report["worker_cpus"]))
+        c.print(f"pinned ({where})")
     c.print(f"table: {report['table_md']}")
     for f in report["figures"]:
         c.print(f"figure: {f}")
@@ -713,6 +738,13 @@ def bench_exp2(
     report_only: bool = typer.Option(
         False, "--report-only", help="run nothing: tables and figures from the stored results"
     ),
+    pin: bool | None = typer.Option(
+        None,
+        "--pin/--no-pin",
+        help="keep each worker's stack on its own CPU (default: when --workers equals the "
+        "CPUs available; results are the same either way)",
+        show_default=False,
+    ),
 ) -> None:
     """Experiment 2 (Table III): logistics easy/medium/hard x RDA, OCP, PCS, EAMP."""
     ms = _methods(methods, EXP2_METHODS)
@@ -726,7 +758,7 @@ def bench_exp2(
             _check(ms, latency_profile)
         tasks = plan_exp2(trials, first_seed, ms, lv)
         return run_experiment(
-            "exp2", tasks, out, workers, latency_profile, progress, run=not report_only
+            "exp2", tasks, out, workers, latency_profile, progress, not report_only, pin
         )
 
     _print(_guard(go), json_out)
@@ -747,6 +779,13 @@ def bench_exp3(
     report_only: bool = typer.Option(
         False, "--report-only", help="run nothing: tables and figures from the stored results"
     ),
+    pin: bool | None = typer.Option(
+        None,
+        "--pin/--no-pin",
+        help="keep each worker's stack on its own CPU (default: when --workers equals the "
+        "CPUs available; results are the same either way)",
+        show_default=False,
+    ),
 ) -> None:
     """Experiment 3 (Table IV, Fig. 7): highway-brake x OCP, EAMP."""
     ms = _methods(methods, EXP3_METHODS)
@@ -756,7 +795,7 @@ def bench_exp3(
             _check(ms, latency_profile)
         tasks = plan_exp3(trials, first_seed, ms, scenario)
         return run_experiment(
-            "exp3", tasks, out, workers, latency_profile, progress, run=not report_only
+            "exp3", tasks, out, workers, latency_profile, progress, not report_only, pin
         )
 
     _print(_guard(go), json_out)
