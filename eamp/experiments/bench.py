@@ -376,7 +376,11 @@ def _worker_main(
     parent = mp.parent_process()
     if parent is not None and parent.pid != os.getppid():
         return  # it died before the line above took effect
-    cpus = pin_process(cpu) if cpu is not None else available_cpus()
+    try:
+        cpus = pin_process(cpu) if cpu is not None else available_cpus()
+    except OSError as exc:  # e.g. a CPU the container's cpuset does not allow: run unpinned
+        sys.stderr.write(f"worker {index}: not pinned to CPU {cpu} ({exc}); running unpinned\n")
+        cpus = available_cpus()
     holder: dict[str, Any] = {"cpus": cpus}
     try:
         asyncio.run(_worker(index, endpoint, Path(out), latency_profile, tasks, results, holder))
