@@ -729,6 +729,17 @@ def _methods(csv: str | None, default: Sequence[str]) -> list[str]:
     return [m.strip().lower() for m in csv.split(",") if m.strip()] if csv else list(default)
 
 
+def _pin_option() -> Any:
+    """The ``--pin/--no-pin`` option that both experiments take."""
+    return typer.Option(
+        None,
+        "--pin/--no-pin",
+        help="keep each worker's stack on its own CPU (default: when --workers equals the "
+        "CPUs available; results are the same either way)",
+        show_default=False,
+    )
+
+
 def bench_exp2(
     trials: int = typer.Option(20, min=1, help="trials (seeds) per level and method"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
@@ -742,13 +753,7 @@ def bench_exp2(
     report_only: bool = typer.Option(
         False, "--report-only", help="run nothing: tables and figures from the stored results"
     ),
-    pin: bool | None = typer.Option(
-        None,
-        "--pin/--no-pin",
-        help="keep each worker's stack on its own CPU (default: when --workers equals the "
-        "CPUs available; results are the same either way)",
-        show_default=False,
-    ),
+    pin: bool | None = _pin_option(),
 ) -> None:
     """Experiment 2 (Table III): logistics easy/medium/hard x RDA, OCP, PCS, EAMP."""
     ms = _methods(methods, EXP2_METHODS)
@@ -783,13 +788,7 @@ def bench_exp3(
     report_only: bool = typer.Option(
         False, "--report-only", help="run nothing: tables and figures from the stored results"
     ),
-    pin: bool | None = typer.Option(
-        None,
-        "--pin/--no-pin",
-        help="keep each worker's stack on its own CPU (default: when --workers equals the "
-        "CPUs available; results are the same either way)",
-        show_default=False,
-    ),
+    pin: bool | None = _pin_option(),
 ) -> None:
     """Experiment 3 (Table IV, Fig. 7): highway-brake x OCP, EAMP."""
     ms = _methods(methods, EXP3_METHODS)
