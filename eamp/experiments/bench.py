@@ -502,6 +502,7 @@ def run_tasks(
         return stats
     workers = max(1, min(workers, len(todo)))
     plan = plan_cpus(workers, available_cpus(), pin)
+    stats["pinned"] = plan is not None
     stats["worker_cpus"] = {}
     ctx = mp.get_context("spawn")
     q_tasks: Any = ctx.Queue()
@@ -664,6 +665,7 @@ def run_experiment(
         "wall_s": round(stats.get("wall_s", 0.0), 1),
         "episode_wall_mean_s": round(sum(walls) / len(walls), 2) if walls else None,
         "ms_per_tick": round(1000 * sum(walls) / sum(ticks), 2) if ticks else None,
+        "pinned": stats.get("pinned", False),
         # the CPUs each worker (and its stack) could run on, read back in the worker
         "worker_cpus": [cpus for _, cpus in sorted(stats.get("worker_cpus", {}).items())],
         "table_md": str(out / "table.md"),
@@ -699,8 +701,9 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
         f"{report['ms_per_tick']} ms per tick"
     )
-    if any(len(cpus) == 1 for cpus in report["worker_cpus"]):
-        where = ", ".join(f"worker {i}: CPU {c[0]}" for i, c in enumerate(report["worker_cpus"]))
+    if report["pinned"]:  # what each worker read back, so a failed pin shows
+        cpus = report["worker_cpus"]
+        where = ", ".join(f"worker {i}: CPU {','.join(map(str, c))}" for i, c in enumerate(cpus))
         c.print(f"pinned ({where})")
     c.print(f"table: {report['table_md']}")
     for f in report["figures"]:

@@ -43,13 +43,13 @@ def test_pinned_workers_keep_to_their_cpu_and_give_the_unpinned_results(tmp_path
     pinned = run_experiment(
         "exp2", tasks, tmp_path / "pinned", 2, "paper", show_progress=False, pin=True
     )
-    assert pinned["episodes_run_now"] == 2 and not pinned["errors"]
+    assert pinned["episodes_run_now"] == 2 and not pinned["errors"] and pinned["pinned"]
     # read back inside each worker after pinning, not the plan echoed
     assert pinned["worker_cpus"] == [[c] for c in plan_cpus(2, cpus, pin=True)]
     free = run_experiment(
         "exp2", tasks, tmp_path / "free", 2, "paper", show_progress=False, pin=False
     )
-    assert free["episodes_run_now"] == 2 and not free["errors"]
+    assert free["episodes_run_now"] == 2 and not free["errors"] and not free["pinned"]
     assert free["worker_cpus"] == [cpus, cpus]
     rep = compare_episodes(load_episodes(tmp_path / "pinned"), load_episodes(tmp_path / "free"))
     assert (rep["common"], rep["identical"], rep["changed"]) == (2, 2, [])
