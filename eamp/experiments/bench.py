@@ -381,9 +381,11 @@ def _worker_main(
     except OSError as exc:  # e.g. a CPU the container's cpuset does not allow: run unpinned
         sys.stderr.write(f"worker {index}: not pinned to CPU {cpu} ({exc}); running unpinned\n")
         cpus = available_cpus()
-    holder: dict[str, Any] = {"cpus": cpus}
+    holder: dict[str, Any] = {}
     try:
-        asyncio.run(_worker(index, endpoint, Path(out), latency_profile, tasks, results, holder))
+        asyncio.run(
+            _worker(index, endpoint, Path(out), latency_profile, tasks, results, holder, cpus)
+        )
     except KeyboardInterrupt:
         pass
     finally:
@@ -403,6 +405,7 @@ async def _worker(
     tasks: Any,
     results: Any,
     holder: dict[str, Any],
+    cpus: list[int],
 ) -> None:
     import asyncio
     import uuid
@@ -464,7 +467,7 @@ async def _worker(
     finally:
         if stack is not None:
             stack.close()
-        results.put(("done", index, None, {"cpus": holder.get("cpus", [])}))
+        results.put(("done", index, None, {"cpus": cpus}))  # where it ran, read back
 
 
 def run_tasks(
