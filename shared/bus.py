@@ -263,10 +263,12 @@ class Bus:
         key: str,
         request_model: type[M],
         handler: Callable[[M], Awaitable[Message]],
-    ) -> None:
-        """Answer queries on ``key`` with ``handler`` run on the event loop.
+    ) -> Any:
+        """Answer queries on ``key`` with ``handler`` run on the event loop; returns the
+        queryable, for :meth:`unserve` (``close`` undeclares the rest).
 
-        A request that does not decode gets an error reply naming the problem.
+        A request that does not decode gets an error reply naming the problem, as does one
+        the handler refuses by raising ``ValueError`` (logged as a warning, not a failure).
         """
         loop = self._loop
         assert loop is not None, "open the bus first"
@@ -284,6 +286,9 @@ class Bus:
                 try:
                     rep = await handler(req)
                     query.reply(key, encode(rep))
+                except ValueError as exc:  # the request's fault (say, an unknown scenario)
+                    log.warning("query on %s refused: %s", key, exc)
+                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
                 except Exception as exc:
                     log.exception("query handler on %s failed", key)
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
@@ -299,8 +304,18 @@ class Bus:
             except RuntimeError:  # loop closed during shutdown: the querier times out
                 query.drop()
 
-        self._undeclare.append(self.session.declare_queryable(key, on_query))
+        queryable = self.session.declare_queryable(key, on_query)
+        self._undeclare.append(queryable)
         self.declared_at = time.monotonic()
+        return queryable
+
+    def unserve(self, queryable: Any) -> None:
+        """Undeclare a queryable of :meth:`serve` now (a world that serves many episodes
+        declares its camera queryable per episode)."""
+        with contextlib.suppress(ValueError):
+            self._undeclare.remove(queryable)
+        with contextlib.suppress(Exception):
+            queryable.undeclare()
 
     async def query(
         self, key: str, request: Message, reply_model: type[R], timeout_s: float = 5.0

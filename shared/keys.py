@@ -58,6 +58,11 @@ class Keys:
         """The world's queryable for camera frames rendered on request (camera mode query)."""
         return f"{self.ns}/world/camera"
 
+    @property
+    def episode_query(self) -> str:
+        """The queryable of a world that serves episodes on request (``EAMP_WORLD_SERVE``)."""
+        return f"{self.ns}/world/episode"
+
     def lockstep(self, service: str = "*") -> str:
         return f"{self.ns}/lockstep/{service}"
 

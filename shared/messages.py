@@ -281,6 +281,28 @@ class CameraFrames(Message):
     frames: list[CameraFrame]
 
 
+class EpisodeRequest(Message):
+    """Request body of the ``world/episode`` queryable of a world that serves episodes
+    (``EAMP_WORLD_SERVE``): run this episode next. The reply is the episode's first
+    ``EpisodeStatus`` (``state="running"``, ``reason="accepted"``); the rest of the episode
+    is on the usual topics."""
+
+    SCHEMA: ClassVar[str] = "eamp.EpisodeRequest"
+    scenario: str = Field(min_length=1, description="shipped scenario name or file path")
+    seed: int = Field(ge=0)
+    episode_id: str = Field(min_length=1)
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    time_limit_s: float | None = Field(
+        default=None, gt=0.0, description="override the scenario's time limit (sim s)"
+    )
+    camera: Literal["stream", "query", "off"] | None = Field(
+        default=None, description="the world's camera mode for this episode; None: its setting"
+    )
+    wait_for: list[str] | None = Field(
+        default=None, description="services whose tokens must be visible first; None: setting"
+    )
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     CameraFrame,
     EgoState,
@@ -295,4 +317,5 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     StrategyQuery,
     CameraRequest,
     CameraFrames,
+    EpisodeRequest,
 )

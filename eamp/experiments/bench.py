@@ -437,7 +437,9 @@ async def _worker(
                 try:
                     t0 = time.monotonic()
                     if stack is None:
-                        stack = Stack(endpoint, method, latency_profile, ns, log_dir)
+                        stack = Stack(
+                            endpoint, method, latency_profile, ns, log_dir, world_server=True
+                        )
                         holder["stack"] = stack
                         stack.start()
                     else:

@@ -211,11 +211,17 @@ async def run_episode(
     episode_id = new_episode_id(scenario, seed, stack.method.name)
     rec = TraceRecorder(bus, episode_id, full=record)
     t0 = time.monotonic()
+    if stack.world_server and world_env:
+        raise ValueError("world_env needs a world process per episode (Stack world_server off)")
     try:
-        await wait_alive(bus, stack)
-        world = stack.start_world(
-            scenario, seed, episode_id, mode, time_limit_s, extra_env=world_env
-        )
+        await wait_alive(bus, stack, stack.services)
+        if stack.world_server:
+            await stack.request_episode(bus, scenario, seed, episode_id, mode, time_limit_s)
+            world = stack.procs["world"]
+        else:
+            world = stack.start_world(
+                scenario, seed, episode_id, mode, time_limit_s, extra_env=world_env
+            )
         final = None
         while final is None:
             final = await rec.wait_final(0.05)

@@ -1,8 +1,11 @@
 """One namespaced EAMP stack as separate processes: router, trigger, strategy, controller.
 
 The three long-lived services stay up across episodes (they reset their per-episode state
-when a new ``episode_id`` appears); the world is one process per episode, because one world
-process runs exactly one episode. Every child is started with ``PR_SET_PDEATHSIG`` (Linux),
+when a new ``episode_id`` appears). The world is one process per episode (``eamp run``: the
+plain ``python -m services.world`` any replacement can copy), or, with ``world_server``
+(``eamp bench``), one long-lived world that runs each episode on request
+(``EAMP_WORLD_SERVE``, services/world/server.py), so a hundred episodes in a row do not pay a
+hundred process start-ups. Every child is started with ``PR_SET_PDEATHSIG`` (Linux),
 so it is killed if this process dies, even by SIGKILL, and :meth:`Stack.close` stops
 everything (SIGTERM, then SIGKILL) on normal exit, Ctrl-C or an exception.
 """
@@ -24,6 +27,8 @@ from typing import IO
 
 from eamp.experiments.methods import Method, service_env
 from eamp.launch import stack_env, stop_all
+from shared.bus import Bus, QueryError
+from shared.messages import EpisodeRequest, EpisodeStatus
 
 LONG_LIVED = ("trigger", "strategy", "controller")
 OLD_WORLD_GRACE_S = 15.0  # a finished episode's world that is still up after this is killed
@@ -141,7 +146,9 @@ class Stack:
     """Trigger, strategy and controller of one method in namespace ``namespace``.
 
     ``extra_env`` is applied to every service (after the method's settings, so a user can
-    still override any ``EAMP_*`` variable, e.g. a checkpoint path).
+    still override any ``EAMP_*`` variable, e.g. a checkpoint path). ``world_server``: the
+    world runs as a fourth long-lived service that takes episodes on request
+    (:meth:`request_episode`) instead of one process per episode (:meth:`start_world`).
     """
 
     def __init__(
@@ -152,8 +159,10 @@ class Stack:
         namespace: str | None = None,
         log_dir: Path | None = None,
         extra_env: Mapping[str, str] | None = None,
+        world_server: bool = False,
     ) -> None:
         self.endpoint = endpoint
+        self.world_server = world_server
         self.namespace = namespace or f"eamp/x-{uuid.uuid4().hex[:10]}"
         self.log_dir = log_dir
         self.extra_env = dict(extra_env or {})
@@ -180,15 +189,23 @@ class Stack:
         if service == "world":
             env = stack_env(self.endpoint, self.namespace)
             env.update(self.extra_env)
+            if self.world_server:
+                env["EAMP_WORLD_SERVE"] = "true"
+                env.setdefault("EAMP_WORLD_LINGER_S", "0.3")
             return env
         return dict(self._env[service])
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        """The long-lived services of this stack (the world too when it serves episodes)."""
+        return (*LONG_LIVED, "world") if self.world_server else LONG_LIVED
 
     def _log(self, name: str) -> Path | None:
         return None if self.log_dir is None else self.log_dir / f"{name}.log"
 
     # --- processes ------------------------------------------------------------------------
-    def start(self, services: tuple[str, ...] = LONG_LIVED) -> None:
-        for svc in services:
+    def start(self, services: tuple[str, ...] | None = None) -> None:
+        for svc in self.services if services is None else services:
             self.start_service(svc)
 
     def start_service(self, svc: str) -> None:
@@ -262,6 +279,37 @@ class Stack:
         self._retire_world()
         self.world = spawn([sys.executable, "-m", "services.world"], env, self._log("world"))
         return self.world
+
+    async def request_episode(
+        self,
+        bus: Bus,
+        scenario: str,
+        seed: int,
+        episode_id: str,
+        mode: str = "lockstep",
+        time_limit_s: float | None = None,
+        wait_for: tuple[str, ...] = LONG_LIVED,
+        timeout_s: float = 30.0,
+    ) -> EpisodeStatus:
+        """Ask the serving world (``world_server``) to run one episode; returns its
+        ``accepted`` status. The episode's settings are those :meth:`start_world` would give
+        a world process of its own, so either way runs the same episode."""
+        camera = camera_mode(self.method, self.env("world").get("EAMP_WORLD_CAMERA"))
+        req = EpisodeRequest(
+            sim_time_s=0.0,
+            scenario=scenario,
+            seed=seed,
+            episode_id=episode_id,
+            mode=mode,
+            time_limit_s=time_limit_s,
+            camera=camera,
+            wait_for=list(wait_for),
+        )
+        try:
+            return await bus.query(bus.keys.episode_query, req, EpisodeStatus, timeout_s)
+        except QueryError as exc:
+            where = f" (log: {self._log('world')})" if self.log_dir is not None else ""
+            raise StackError(f"the world did not take episode {episode_id}: {exc}{where}") from exc
 
     def _retire_world(self, grace_s: float = OLD_WORLD_GRACE_S) -> None:
         """Let the previous episode's world finish its linger (publishing nothing more)

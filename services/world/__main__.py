@@ -20,6 +20,9 @@ def main(
     ),
     time_limit_s: float = typer.Option(None, help="override the episode time limit, sim s"),
     log_level: str = typer.Option(None, help="log level"),
+    serve: bool = typer.Option(
+        None, "--serve/--no-serve", help="run episodes on request (world/episode) until stopped"
+    ),
 ) -> None:
     """World service. Every option also reads EAMP_WORLD_<NAME> (e.g. EAMP_WORLD_SCENARIO,
     EAMP_WORLD_WAIT_FOR='controller,trigger', EAMP_WORLD_START_TIMEOUT_S)."""
@@ -37,8 +40,16 @@ def main(
         "command_timeout_s": command_timeout_s,
         "episode_time_limit_s": time_limit_s,
         "log_level": log_level,
+        "serve": serve,
     }
     settings = settings_or_exit(WorldSettings, **overrides)
+    if settings.serve:  # episodes come as requests; each names its scenario
+        from services.world.server import serve_episodes
+
+        async def serving(bus, stop):
+            await serve_episodes(settings, bus, stop)
+
+        raise typer.Exit(run_service("world", settings.zenoh, serving, settings.log_level))
     try:
         load_scenario(settings.scenario)
     except ScenarioError as exc:

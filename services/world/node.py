@@ -66,7 +66,13 @@ class Counters:
 class WorldNode:
     """One episode of ``world`` on ``bus``; counters are public for tests and logs."""
 
-    def __init__(self, settings: WorldSettings, bus: Bus, world: World | None = None) -> None:
+    def __init__(
+        self,
+        settings: WorldSettings,
+        bus: Bus,
+        world: World | None = None,
+        alive: AliveWatch | None = None,
+    ) -> None:
         self.settings = settings
         self.bus = bus
         self.keys = bus.keys
@@ -82,13 +88,16 @@ class WorldNode:
         self.decisions: list[StrategyDecision] = []
         self.final: EpisodeStatus | None = None
         self._last_route_s = -math.inf
-        self._cmd_drops_seen = 0
+        # a world that serves many episodes shares one drop counter across them
+        self._cmd_drops_seen = bus.drops.counts.get(self.keys.command, 0)
         self._scenes: OrderedDict[int, SceneState] = OrderedDict()  # camera mode query
+        self._alive_shared = alive  # a serving world's one watch, else declared in run
         self._alive: AliveWatch | None = None  # liveliness of the services, when waited for
         self._was_gone = False
 
     # --- helpers ------------------------------------------------------------------------
-    def _status(self, metrics: bool = False) -> EpisodeStatus:
+    def status(self, metrics: bool = False) -> EpisodeStatus:
+        """The episode's status now; with ``metrics``, the final one's metrics and counters."""
         w = self.world
         out = w.outcome
         c = self.counters
@@ -200,12 +209,23 @@ class WorldNode:
         cmds = bus.subscribe(k.command, ControlCommand, "queue")
         trig = bus.subscribe(k.trigger, TriggerEvent, "queue")
         dec = bus.subscribe(k.decision, StrategyDecision, "queue")
+        camera = None
         if self.settings.camera == "query":
-            bus.serve(k.camera_query, CameraRequest, self._serve_camera)
+            camera = bus.serve(k.camera_query, CameraRequest, self._serve_camera)
         if "controller" in self.settings.wait_for:
-            self._alive = bus.watch_alive()
+            self._alive = self._alive_shared or bus.watch_alive()
+        try:
+            return await self._run(stop, cmds, trig, dec)
+        finally:  # a world that serves episodes must not keep hearing this one's topics
+            for sub in (cmds, trig, dec):
+                bus.unsubscribe(sub)
+            if camera is not None:
+                bus.unserve(camera)
+
+    async def _run(self, stop, cmds, trig, dec) -> EpisodeStatus:
+        bus, k = self.bus, self.keys
         if not await self._wait_for_services(stop):
-            status = self._status().model_copy(
+            status = self.status().model_copy(
                 update={"state": "aborted", "reason": "start timeout: services not alive"}
             )
             bus.publish(k.episode, status)
@@ -219,14 +239,14 @@ class WorldNode:
             scenario=self.world.scenario.name,
             seed=self.world.seed,
         )
-        bus.publish(k.episode, self._status())
+        bus.publish(k.episode, self.status())
         if self.settings.mode == "lockstep":
             await self._lockstep(stop, cmds, trig, dec)
         else:
             await self._realtime(stop, cmds, trig, dec)
         await self._drain(trig, dec)
         self._count_drops()
-        status = self._status(metrics=True)
+        status = self.status(metrics=True)
         if not self.world.done:  # stopped from outside before the episode ended
             status = status.model_copy(
                 update={"state": "aborted", "reason": "stopped: " + status.reason}

@@ -70,6 +70,13 @@ class WorldSettings(ServiceSettings):
     route_period_s: float = Field(1.0, gt=0.0, description="re-publish the route every ... sim s")
     episode_id: str = Field("", description="default: <scenario>-s<seed>")
     linger_s: float = Field(0.5, ge=0.0, description="wall time to stay up after the end status")
+    serve: bool = Field(
+        False,
+        description="run episode after episode on request (the world/episode queryable, "
+        "docs/protocol.md) until stopped, instead of the one episode of these settings; "
+        "a request's fields override scenario, seed, mode, episode_id, the time limit, "
+        "camera and wait_for",
+    )
 
     _csv = field_validator("wait_for", mode="before")(csv_list)
 

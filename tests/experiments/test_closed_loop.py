@@ -63,6 +63,36 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
     ]
 
 
+async def test_a_serving_world_runs_the_episode_a_world_process_runs(make_stack) -> None:
+    """The bench's world serves episode after episode (EAMP_WORLD_SERVE): EAMP on the easy
+    level's jaywalker, another scenario in between, the jaywalker again, all in one world
+    process, give the episode a world process of its own gives."""
+    st = make_stack("eamp", world_server=True)
+    runs = []
+    for where in (
+        ("logistics-easy", 2, 8.0),
+        ("highway-brake", 1, 3.0),
+        ("logistics-easy", 2, 8.0),
+    ):
+        res, trace = await episode(st, where[0], where[1], time_limit_s=where[2])
+        _complete(res, trace)
+        assert res.state == "timeout" and res.metrics.watchdog_stops == 0
+        runs.append((res, trace, st.procs["world"].pid))
+    assert len({pid for *_, pid in runs}) == 1, "one world process served every episode"
+    st.stop_service("world")
+    st.world_server = False  # the same stack, now with a world process per episode
+    runs.append((*await episode(st, "logistics-easy", 2, time_limit_s=8.0), None))
+    assert "world" not in st.procs and st.world is not None
+    a, ta, _ = runs[0]
+    assert a.scenario == "logistics-easy" and ta.decisions, "nothing to compare"
+    for res, trace, _ in (runs[2], runs[3]):
+        assert deterministic_metrics(res.summary()) == deterministic_metrics(a.summary())
+        assert [trace.egos[k] for k in sorted(trace.egos)] == [ta.egos[k] for k in sorted(ta.egos)]
+        assert [(d.strategy, d.confidence) for d in trace.decisions] == [
+            (d.strategy, d.confidence) for d in ta.decisions
+        ]
+
+
 async def test_killing_the_strategy_keeps_the_last_strategy_and_the_episode_ends(
     make_stack,
 ) -> None:

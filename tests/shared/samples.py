@@ -91,4 +91,13 @@ def samples() -> list[m.Message]:
         m.StrategyQuery(sim_time_s=0.15, image=camera(), ego=ego(), description="cut-in"),
         m.CameraRequest(sim_time_s=0.15, ticks=[1, 2, 3], episode_id="ep"),
         m.CameraFrames(sim_time_s=0.15, episode_id="ep", frames=[camera(2), camera(3)]),
+        m.EpisodeRequest(
+            sim_time_s=0.0,
+            scenario="highway-brake",
+            seed=3,
+            episode_id="ep",
+            time_limit_s=5.0,
+            camera="query",
+            wait_for=["controller", "trigger"],
+        ),
     ]
