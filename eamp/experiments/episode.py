@@ -1,7 +1,8 @@
 """Run one episode on a running :class:`~eamp.experiments.stack.Stack` and record its trace.
 
 The runner is a passive listener on the bus (never a lockstep participant): it subscribes to
-every topic before the world starts, starts the world process, waits for the world's final
+every topic before the world starts, starts the world process (or, with a serving world,
+asks it for the episode), waits for the world's final
 ``EpisodeStatus`` (watching that the processes stay alive and a wall-clock limit), then waits
 briefly for the last in-flight messages and returns the metrics with the :class:`Trace`.
 """

@@ -189,9 +189,6 @@ class Stack:
         if service == "world":
             env = stack_env(self.endpoint, self.namespace)
             env.update(self.extra_env)
-            if self.world_server:
-                env["EAMP_WORLD_SERVE"] = "true"
-                env.setdefault("EAMP_WORLD_LINGER_S", "0.3")
             return env
         return dict(self._env[service])
 
@@ -212,9 +209,10 @@ class Stack:
         old = self.procs.get(svc)
         if old is not None and old.poll() is None:
             return
-        self.procs[svc] = spawn(
-            [sys.executable, "-m", f"services.{svc}"], self.env(svc), self._log(svc)
-        )
+        env = self.env(svc)
+        if svc == "world":  # only a serving world is long-lived
+            env.update({"EAMP_WORLD_SERVE": "true", "EAMP_WORLD_LINGER_S": "0.3"})
+        self.procs[svc] = spawn([sys.executable, "-m", f"services.{svc}"], env, self._log(svc))
 
     def stop_service(self, svc: str, timeout_s: float = 8.0) -> None:
         p = self.procs.pop(svc, None)
@@ -270,6 +268,7 @@ class Stack:
                 "EAMP_WORLD_EPISODE_ID": episode_id,
                 "EAMP_WORLD_WAIT_FOR": ",".join(wait_for),
                 "EAMP_WORLD_LINGER_S": "0.3",
+                "EAMP_WORLD_SERVE": "false",  # this one runs the episode above, then exits
             }
         )
         env["EAMP_WORLD_CAMERA"] = camera_mode(self.method, env.get("EAMP_WORLD_CAMERA"))
