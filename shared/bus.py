@@ -41,6 +41,7 @@ class AliveWatch:
     def __init__(self) -> None:
         self.alive: set[str] = set()
         self.seen: set[str] = set()
+        self.subscriber: Any = None  # the liveliness subscriber (Bus.unwatch undeclares it)
 
     def update(self, name: str, up: bool) -> None:
         if up:
@@ -60,6 +61,11 @@ class BusUnavailableError(RuntimeError):
 
 class QueryError(RuntimeError):
     """A request/reply call got no valid answer."""
+
+
+class QueryRefusedError(ValueError):
+    """Raised by a :meth:`Bus.serve` handler: the request is at fault (unknown scenario,
+    busy, another episode); the querier gets the message, the log a warning, no traceback."""
 
 
 class Subscription(Generic[M]):
@@ -268,7 +274,8 @@ class Bus:
         queryable, for :meth:`unserve` (``close`` undeclares the rest).
 
         A request that does not decode gets an error reply naming the problem, as does one
-        the handler refuses by raising ``ValueError`` (logged as a warning, not a failure).
+        the handler refuses by raising :class:`QueryRefusedError` (logged as a warning, not as a
+        failure) or fails on (logged with its traceback).
         """
         loop = self._loop
         assert loop is not None, "open the bus first"
@@ -286,9 +293,9 @@ class Bus:
                 try:
                     rep = await handler(req)
                     query.reply(key, encode(rep))
-                except ValueError as exc:  # the request's fault (say, an unknown scenario)
+                except QueryRefusedError as exc:
                     log.warning("query on %s refused: %s", key, exc)
-                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                    query.reply_err(str(exc).encode())
                 except Exception as exc:
                     log.exception("query handler on %s failed", key)
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
@@ -368,12 +375,19 @@ class Bus:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             watch.update(name, sample.kind == zenoh.SampleKind.PUT)
 
-        self._undeclare.append(
-            self.session.liveliness().declare_subscriber(
-                self.keys.alive("*"), on_sample, history=True
-            )
+        watch.subscriber = self.session.liveliness().declare_subscriber(
+            self.keys.alive("*"), on_sample, history=True
         )
+        self._undeclare.append(watch.subscriber)
         return watch
+
+    def unwatch(self, watch: AliveWatch) -> None:
+        """Stop following the tokens for ``watch`` (a world that serves many episodes
+        follows them per episode, as a world process of its own does)."""
+        with contextlib.suppress(ValueError):
+            self._undeclare.remove(watch.subscriber)
+        with contextlib.suppress(Exception):
+            watch.subscriber.undeclare()
 
     async def alive_services(self, timeout_s: float = 1.0) -> set[str]:
         """The services whose liveliness token is visible now."""

@@ -145,6 +145,7 @@ _NEUTRAL_KEYS = {
     "EAMP_WORLD_LINGER_S",
     "EAMP_WORLD_EPISODE_TIME_LIMIT_S",
     "EAMP_WORLD_CAMERA",  # frames are the same in every mode
+    "EAMP_WORLD_SERVE",  # the stack sets it; a served episode is the same episode
     "EAMP_CONTROLLER_TEMPLATES",  # its content is compared instead (controller_config)
 }
 

@@ -209,11 +209,13 @@ async def run_episode(
     so far while the episode runs. With ``record=False`` only the final status is heard
     (the trace is then empty apart from it): cheaper, for experiment episodes without figures.
     """
+    if stack.world_server and world_env:
+        raise ValueError("world_env needs a world process per episode (Stack world_server off)")
+    if stack.world_server and "world" not in stack.procs:
+        raise StackError("the stack's serving world is not started (Stack.start)")
     episode_id = new_episode_id(scenario, seed, stack.method.name)
     rec = TraceRecorder(bus, episode_id, full=record)
     t0 = time.monotonic()
-    if stack.world_server and world_env:
-        raise ValueError("world_env needs a world process per episode (Stack world_server off)")
     try:
         await wait_alive(bus, stack, stack.services)
         if stack.world_server:
@@ -255,7 +257,8 @@ async def run_episode(
         "episode_id": episode_id,
         "namespace": stack.namespace,
     }
-    assert final.metrics is not None, "the final EpisodeStatus carries metrics"
+    if final.metrics is None:  # aborted before it ran (a start timeout): nothing to measure
+        raise StackError(f"episode {episode_id} ended without metrics: {final.reason}")
     result = EpisodeResult(
         scenario=final.scenario,
         seed=seed,

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from services.world.render import SceneState
 from services.world.settings import WorldSettings
 from services.world.sim import World
-from shared.bus import AliveWatch, Bus, Subscription
+from shared.bus import AliveWatch, Bus, QueryRefusedError, Subscription
 from shared.messages import (
     CameraFrame,
     CameraFrames,
@@ -71,7 +71,6 @@ class WorldNode:
         settings: WorldSettings,
         bus: Bus,
         world: World | None = None,
-        alive: AliveWatch | None = None,
     ) -> None:
         self.settings = settings
         self.bus = bus
@@ -91,7 +90,6 @@ class WorldNode:
         # a world that serves many episodes shares one drop counter across them
         self._cmd_drops_seen = bus.drops.counts.get(self.keys.command, 0)
         self._scenes: OrderedDict[int, SceneState] = OrderedDict()  # camera mode query
-        self._alive_shared = alive  # a serving world's one watch, else declared in run
         self._alive: AliveWatch | None = None  # liveliness of the services, when waited for
         self._was_gone = False
 
@@ -154,7 +152,7 @@ class WorldNode:
 
         A request for another episode is refused: its ticks are not this world's."""
         if req.episode_id and req.episode_id != self.episode_id:
-            raise ValueError(
+            raise QueryRefusedError(
                 f"episode {req.episode_id!r} requested, this world runs {self.episode_id!r}"
             )
         frames = [self._frame(self._scenes[t]) for t in sorted(set(req.ticks)) if t in self._scenes]
@@ -213,7 +211,7 @@ class WorldNode:
         if self.settings.camera == "query":
             camera = bus.serve(k.camera_query, CameraRequest, self._serve_camera)
         if "controller" in self.settings.wait_for:
-            self._alive = self._alive_shared or bus.watch_alive()
+            self._alive = bus.watch_alive()
         try:
             return await self._run(stop, cmds, trig, dec)
         finally:  # a world that serves episodes must not keep hearing this one's topics
@@ -221,6 +219,8 @@ class WorldNode:
                 bus.unsubscribe(sub)
             if camera is not None:
                 bus.unserve(camera)
+            if self._alive is not None:
+                bus.unwatch(self._alive)
 
     async def _run(self, stop, cmds, trig, dec) -> EpisodeStatus:
         bus, k = self.bus, self.keys
@@ -262,10 +262,10 @@ class WorldNode:
             camera=self.settings.camera,
             frames_served=self.counters.frames_served,
         )
-        await self._linger(stop, status)
+        await self.linger(stop, status)
         return status
 
-    async def _linger(self, stop: asyncio.Event, status: EpisodeStatus) -> None:
+    async def linger(self, stop: asyncio.Event, status: EpisodeStatus) -> None:
         """Stay up ``linger_s`` and repeat the final status every ``REPEAT_FINAL_S``: once in
         ~240 bench episodes the single final put never reached the runner under load (root
         cause not found); a listener takes the first copy and ignores the rest."""

@@ -10,7 +10,8 @@ episode's first status and runs it. Nothing of an episode outlives it except the
 so an episode gives the same metrics as in its own process.
 
 A request while an episode runs is refused with an error reply naming it; a request while
-the last one lingers (repeating its final status) ends the linger and starts.
+the last one lingers (repeating its final status) ends the linger and starts. Requests are
+handled one at a time, and none is taken once the server is stopping.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ import contextlib
 import logging
 
 from services.world.node import WorldNode
+from services.world.scenarios import ScenarioError
 from services.world.settings import WorldSettings
 from services.world.sim import World
-from shared.bus import Bus
+from shared.bus import Bus, QueryRefusedError
 from shared.messages import EpisodeRequest, EpisodeStatus
 from shared.runtime import log_event
 
@@ -52,25 +54,39 @@ class EpisodeServer:
     def __init__(self, settings: WorldSettings, bus: Bus) -> None:
         self.settings = settings
         self.bus = bus
-        self.alive = bus.watch_alive()  # one watch for every episode, not one per episode
         self.node: WorldNode | None = None
         self.episodes = 0
         self._task: asyncio.Task[None] | None = None
         self._episode_stop = asyncio.Event()
+        self._stopping = False
+        # requests are handled one after another: two that both find the last episode
+        # lingering must not both start one
+        self._lock = asyncio.Lock()
 
     def declare(self) -> None:
         self.bus.serve(self.bus.keys.episode_query, EpisodeRequest, self._on_request)
 
     async def _on_request(self, req: EpisodeRequest) -> EpisodeStatus:
+        async with self._lock:
+            return await self._start(req)
+
+    async def _start(self, req: EpisodeRequest) -> EpisodeStatus:
+        if self._stopping:
+            raise QueryRefusedError("the world is stopping")
         node, task = self.node, self._task
         if node is not None and task is not None and not task.done():
             if node.final is None:
-                raise ValueError(f"busy: episode {node.episode_id!r} is still running")
+                raise QueryRefusedError(f"busy: episode {node.episode_id!r} is still running")
             self._episode_stop.set()  # it is only lingering
             await task
+            if self._stopping:
+                raise QueryRefusedError("the world is stopping")
         settings = episode_settings(self.settings, req)
-        world = World.from_scenario(settings.scenario, settings.seed)  # ScenarioError: replied
-        node = WorldNode(settings, self.bus, world, alive=self.alive)
+        try:
+            world = World.from_scenario(settings.scenario, settings.seed)
+        except ScenarioError as exc:
+            raise QueryRefusedError(str(exc)) from None
+        node = WorldNode(settings, self.bus, world)
         self.node = node
         self._episode_stop = asyncio.Event()
         self._task = asyncio.create_task(self._run(node, self._episode_stop))
@@ -82,21 +98,29 @@ class EpisodeServer:
             await node.run(stop)
         except Exception as exc:  # a bug must not leave the requester waiting for an end
             log.exception("episode %s failed", node.episode_id)
-            status = node.status().model_copy(
+            try:
+                status = node.status(metrics=True)
+            except Exception:
+                status = node.status()
+            status = status.model_copy(
                 update={"state": "aborted", "reason": f"world error: {type(exc).__name__}: {exc}"}
             )
             node.final = status
             with contextlib.suppress(Exception):
                 self.bus.publish(self.bus.keys.episode, status)
+                await node.linger(stop, status)  # repeated, as any final status is
 
     async def run(self, stop: asyncio.Event) -> None:
         """Serve until ``stop``; then abort the episode that runs (its final status says so)."""
         self.declare()
         log_event(log, "serving episodes", key=self.bus.keys.episode_query)
         await stop.wait()
+        self._stopping = True
         self._episode_stop.set()
-        if self._task is not None:
-            await self._task
+        async with self._lock:  # a request being handled has started its episode or refused
+            self._episode_stop.set()
+            if self._task is not None:
+                await self._task
         log_event(log, "served", episodes=self.episodes)
 
 

@@ -75,8 +75,16 @@ async def test_a_serving_world_runs_episodes_one_after_another(zenoh_settings, b
         await ask(bus, request("c", scenario="logistics-easy", seed=1, camera="query"))
         c = await final_of(status, "c")
         assert (c.scenario, c.seed, c.tick) == ("logistics-easy", 1, 6)
+        # two requests at once while c lingers: one starts, the other finds it running
+        got = await asyncio.gather(
+            ask(bus, request("d")), ask(bus, request("e")), return_exceptions=True
+        )
+        assert sorted(type(g).__name__ for g in got) == ["EpisodeStatus", "QueryError"]
+        assert "busy: episode" in str(next(g for g in got if isinstance(g, QueryError)))
         stop.set()
         await asyncio.wait_for(task, 10.0)
+        with pytest.raises(QueryError, match="the world is stopping"):
+            await ask(bus, request("f"))
         # each episode's subscriptions went with it: none piles up in the long-lived session
         assert wbus._subs == []
-    assert server.episodes == 3
+    assert server.episodes == 4
