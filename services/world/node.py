@@ -66,12 +66,7 @@ class Counters:
 class WorldNode:
     """One episode of ``world`` on ``bus``; counters are public for tests and logs."""
 
-    def __init__(
-        self,
-        settings: WorldSettings,
-        bus: Bus,
-        world: World | None = None,
-    ) -> None:
+    def __init__(self, settings: WorldSettings, bus: Bus, world: World | None = None) -> None:
         self.settings = settings
         self.bus = bus
         self.keys = bus.keys
