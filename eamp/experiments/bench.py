@@ -27,6 +27,7 @@ from typing import Any
 
 import typer
 
+from eamp.experiments.methods import LATENCY_OPTION_HELP, check_latency_profile
 from eamp.provenance import code_version
 
 LEVELS: dict[str, str] = {
@@ -590,10 +591,9 @@ def run_tasks(
 
 
 # --- experiments ---------------------------------------------------------------------------
-def _check(methods: Sequence[str], latency_profile: str) -> None:
-    from eamp.experiments.methods import check_latency_profile, check_models, get_method
+def _check(methods: Sequence[str]) -> None:
+    from eamp.experiments.methods import check_models, get_method
 
-    check_latency_profile(latency_profile)
     for m in methods:
         check_models(get_method(m))
 
@@ -754,7 +754,7 @@ def bench_exp2(
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     workers: int = typer.Option(2, min=1, help="parallel stacks"),
     out: Path = typer.Option(Path("runs/exp2"), help="results directory (resumable)"),
-    latency_profile: str = typer.Option("paper", help="paper | measured"),
+    latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
     first_seed: int = typer.Option(0, help="seed of the first trial"),
     methods: str = typer.Option(None, help="comma-separated subset of rda,ocp,pcs,eamp"),
     levels: str = typer.Option(None, help="comma-separated subset of easy,medium,hard"),
@@ -773,11 +773,10 @@ def bench_exp2(
         if bad:
             raise ValueError(f"unknown level(s) {bad}; known: {', '.join(LEVELS)}")
         if not report_only:
-            _check(ms, latency_profile)
+            _check(ms)
         tasks = plan_exp2(trials, first_seed, ms, lv)
-        return run_experiment(
-            "exp2", tasks, out, workers, latency_profile, progress, not report_only, pin
-        )
+        lp = check_latency_profile(latency_profile)  # canonical: results resume by it
+        return run_experiment("exp2", tasks, out, workers, lp, progress, not report_only, pin)
 
     _print(_guard(go), json_out)
 
@@ -787,7 +786,7 @@ def bench_exp3(
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     workers: int = typer.Option(2, min=1, help="parallel stacks"),
     out: Path = typer.Option(Path("runs/exp3"), help="results directory (resumable)"),
-    latency_profile: str = typer.Option("paper", help="paper | measured"),
+    latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
     first_seed: int = typer.Option(0, help="seed of the first trial"),
     methods: str = typer.Option(
         None, help="comma-separated, of rda,ocp,pcs,eamp (default: ocp,eamp as in Table IV)"
@@ -804,11 +803,10 @@ def bench_exp3(
 
     def go() -> dict[str, Any]:
         if not report_only:
-            _check(ms, latency_profile)
+            _check(ms)
         tasks = plan_exp3(trials, first_seed, ms, scenario)
-        return run_experiment(
-            "exp3", tasks, out, workers, latency_profile, progress, not report_only, pin
-        )
+        lp = check_latency_profile(latency_profile)  # canonical: results resume by it
+        return run_experiment("exp3", tasks, out, workers, lp, progress, not report_only, pin)
 
     _print(_guard(go), json_out)
 

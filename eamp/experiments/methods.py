@@ -94,26 +94,74 @@ def get_method(name: str) -> Method:
     return m
 
 
-def check_latency_profile(name: str) -> str:
-    if name not in LATENCY_PROFILES:
-        raise ValueError(f"unknown latency profile {name!r}; known: {', '.join(LATENCY_PROFILES)}")
-    return name
+LATENCY_MODELS: tuple[str, ...] = ("trigger", "student", "teacher")
+LATENCY_OPTION_HELP = (
+    "paper (the paper's fixed model latencies: deterministic) | measured, optionally with "
+    "fixed latencies in ms: paper,student=MS,trigger=MS,teacher=MS"
+)
+_LATENCY_HELP = (
+    "use measured, paper, or a base with fixed latencies in ms, such as "
+    "'paper,student=500,trigger=100' (trigger, student, teacher)"
+)
+
+
+def parse_latency_profile(spec: str) -> tuple[LatencyName, dict[str, float]]:
+    """``measured``, ``paper``, or either followed by fixed latencies (``name=ms``) for some
+    models: a latency sweep (what if the student took as long as the cloud teacher?) without
+    editing a profile. The strategy's fixed latencies exist only in the paper profile, so
+    ``student=``/``teacher=`` need the ``paper`` base; ``trigger=`` goes with either."""
+    parts = [p.strip() for p in spec.strip().lower().split(",")]
+    base, fixed = parts[0], {}
+    if base not in LATENCY_PROFILES:
+        raise ValueError(f"unknown latency profile {spec!r}: {_LATENCY_HELP}")
+    for part in parts[1:]:
+        name, eq, value = part.partition("=")
+        name = name.strip()
+        if not eq or name not in LATENCY_MODELS:
+            raise ValueError(f"latency profile {spec!r}: bad part {part!r}: {_LATENCY_HELP}")
+        try:
+            ms = float(value.strip().removesuffix("ms"))
+        except ValueError:
+            raise ValueError(
+                f"latency profile {spec!r}: {name} needs a number of ms, got {value!r}"
+            ) from None
+        if not (ms >= 0.0 and ms != float("inf")):
+            raise ValueError(f"latency profile {spec!r}: {name} must be >= 0 ms, got {value!r}")
+        if name in fixed:
+            raise ValueError(f"latency profile {spec!r}: {name} given twice")
+        fixed[name] = ms
+    if base == "measured" and {"student", "teacher"} & set(fixed):
+        raise ValueError(
+            f"latency profile {spec!r}: a fixed student or teacher latency needs the paper "
+            "base (e.g. 'paper,student=500'); only trigger= goes with measured"
+        )
+    return base, fixed  # type: ignore[return-value]
+
+
+def check_latency_profile(spec: str) -> str:
+    """The canonical spelling of ``spec`` (the one results record and resume by)."""
+    base, fixed = parse_latency_profile(spec)
+    return ",".join([base, *(f"{k}={fixed[k]:g}" for k in LATENCY_MODELS if k in fixed)])
 
 
 def service_env(method: Method, latency_profile: str) -> dict[str, dict[str, str]]:
     """Per service, the environment variables that make this method (on top of the user's)."""
-    check_latency_profile(latency_profile)
+    base, fixed = parse_latency_profile(latency_profile)
+    strategy = {
+        "EAMP_STRATEGY_BACKEND": method.strategy_backend,
+        "EAMP_STRATEGY_LATENCY_PROFILE": base,
+        "EAMP_STRATEGY_PORT": "0",  # several stacks share the machine: any free port
+    }
+    for model in ("student", "teacher"):
+        if model in fixed:
+            strategy[f"EAMP_STRATEGY_PAPER_LATENCY__{model.upper()}_MS"] = repr(fixed[model])
     return {
         "trigger": {
             "EAMP_TRIGGER_POLICY": method.trigger_policy,
             "EAMP_TRIGGER_BACKEND": method.trigger_backend,
-            "EAMP_TRIGGER_LATENCY": latency_profile,
+            "EAMP_TRIGGER_LATENCY": repr(fixed["trigger"]) if "trigger" in fixed else base,
         },
-        "strategy": {
-            "EAMP_STRATEGY_BACKEND": method.strategy_backend,
-            "EAMP_STRATEGY_LATENCY_PROFILE": latency_profile,
-            "EAMP_STRATEGY_PORT": "0",  # several stacks share the machine: any free port
-        },
+        "strategy": strategy,
         "controller": {},
     }
 

@@ -12,7 +12,7 @@ from typing import Any
 
 import typer
 
-from eamp.experiments.methods import METHODS
+from eamp.experiments.methods import LATENCY_OPTION_HELP, METHODS
 
 
 class _Terminated(KeyboardInterrupt):
@@ -81,7 +81,7 @@ def run_once(
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
     if latency_profile is None:
         latency_profile = "paper" if mode == "lockstep" else "measured"
-    check_latency_profile(latency_profile)
+    latency_profile = check_latency_profile(latency_profile)
     piped = _read_if_special(scenario)
     sc = parse_scenario(piped, Path(scenario)) if piped is not None else load_scenario(scenario)
     World.from_scenario(sc, seed)  # a draw the simulator cannot build fails here, by name
@@ -190,8 +190,7 @@ def run(
     mode: str = typer.Option("lockstep", help="lockstep (deterministic) | realtime"),
     latency_profile: str = typer.Option(
         None,
-        help="paper (fixed model latencies: deterministic) | measured; default: paper in "
-        "lockstep, measured in realtime",
+        help=LATENCY_OPTION_HELP + "; default: paper in lockstep, measured in realtime",
     ),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     out: Path = typer.Option(None, help="output dir (default runs/<scenario>-<method>-s<seed>)"),

@@ -149,6 +149,15 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
     assert speeds[-1] == pytest.approx(0.0, abs=1e-6)  # and the watchdog stopped it
 
 
+async def test_fixed_latencies_of_the_profile_are_the_ones_the_episode_records(make_stack):
+    st = make_stack("eamp", latency_profile="paper,trigger=50,student=250")
+    res, trace = await episode(st, "logistics-easy", 2, time_limit_s=8.0)
+    assert res.latency_profile == "paper,trigger=50,student=250"
+    assert trace.triggers and trace.decisions, "nothing to check"
+    assert {e.latency_ms for e in trace.triggers} == {50.0}
+    assert {d.latency_ms for d in trace.decisions} == {250.0}
+
+
 async def test_realtime_mode_closes_the_loop_on_the_wall_clock(make_stack) -> None:
     st = make_stack("rda", latency_profile="measured")
     res, trace = await episode(st, "logistics-easy", 0, mode="realtime", time_limit_s=4.0)

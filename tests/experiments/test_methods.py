@@ -8,6 +8,7 @@ from eamp.experiments.methods import (
     METHODS,
     MissingModelError,
     UnknownMethodError,
+    check_latency_profile,
     check_models,
     get_method,
     service_env,
@@ -30,6 +31,37 @@ def test_unknown_method_and_profile_list_the_known_ones() -> None:
         get_method("mpc")
     with pytest.raises(ValueError, match="measured, paper"):
         service_env(get_method("rda"), "fast")
+
+
+def test_fixed_latencies_go_to_the_services_that_use_them() -> None:
+    spec = check_latency_profile(" Paper, trigger=100ms ,student=500")
+    assert spec == "paper,trigger=100,student=500"  # one spelling: results resume by it
+    env = service_env(get_method("eamp"), spec)
+    assert env["trigger"]["EAMP_TRIGGER_LATENCY"] == "100.0"
+    assert env["strategy"]["EAMP_STRATEGY_LATENCY_PROFILE"] == "paper"
+    assert env["strategy"]["EAMP_STRATEGY_PAPER_LATENCY__STUDENT_MS"] == "500.0"
+    assert "EAMP_STRATEGY_PAPER_LATENCY__TEACHER_MS" not in env["strategy"]  # not given
+    measured = service_env(get_method("eamp"), "measured,trigger=0")
+    assert measured["trigger"]["EAMP_TRIGGER_LATENCY"] == "0.0"
+    assert measured["strategy"]["EAMP_STRATEGY_LATENCY_PROFILE"] == "measured"
+
+
+@pytest.mark.parametrize(
+    ("spec", "says"),
+    [
+        ("paper,gate=5", "bad part 'gate=5'"),
+        ("paper,student", "bad part 'student'"),
+        ("paper,student=fast", "student needs a number of ms"),
+        ("paper,student=-1", "student must be >= 0 ms"),
+        ("paper,student=nan", "student must be >= 0 ms"),
+        ("paper,student=1,student=2", "student given twice"),
+        ("measured,student=500", "needs the paper base"),
+        ("fixed,trigger=5", "unknown latency profile"),
+    ],
+)
+def test_a_bad_latency_profile_says_what_is_wrong(spec: str, says: str) -> None:
+    with pytest.raises(ValueError, match=says):
+        check_latency_profile(spec)
 
 
 def test_a_missing_model_is_named_with_how_to_fix_it(tmp_path) -> None:
