@@ -218,13 +218,12 @@ async def run_episode(
     t0 = time.monotonic()
     try:
         await wait_alive(bus, stack, stack.services)
+        req = stack.episode_request(scenario, seed, episode_id, mode, time_limit_s)
         if stack.world_server:
-            await stack.request_episode(bus, scenario, seed, episode_id, mode, time_limit_s)
+            await stack.request_episode(bus, req)
             world = stack.procs["world"]
         else:
-            world = stack.start_world(
-                scenario, seed, episode_id, mode, time_limit_s, extra_env=world_env
-            )
+            world = stack.start_world(req, extra_env=world_env)
         final = None
         while final is None:
             final = await rec.wait_final(0.05)

@@ -249,7 +249,7 @@ class Stack:
             where = f"; see {self._log(svc)}" if self._log(svc) else ""
             raise StackError(f"the {svc} service exited with code {code}{where}")
 
-    def start_world(
+    def episode_request(
         self,
         scenario: str,
         seed: int,
@@ -257,53 +257,52 @@ class Stack:
         mode: str = "lockstep",
         time_limit_s: float | None = None,
         wait_for: tuple[str, ...] = LONG_LIVED,
-        extra_env: Mapping[str, str] | None = None,
-    ) -> subprocess.Popen[bytes]:
-        env = self.env("world")
-        env.update(
-            {
-                "EAMP_WORLD_SCENARIO": scenario,
-                "EAMP_WORLD_SEED": str(seed),
-                "EAMP_WORLD_MODE": mode,
-                "EAMP_WORLD_EPISODE_ID": episode_id,
-                "EAMP_WORLD_WAIT_FOR": ",".join(wait_for),
-                "EAMP_WORLD_LINGER_S": "0.3",
-                "EAMP_WORLD_SERVE": "false",  # this one runs the episode above, then exits
-            }
-        )
-        env["EAMP_WORLD_CAMERA"] = camera_mode(self.method, env.get("EAMP_WORLD_CAMERA"))
-        if time_limit_s is not None:
-            env["EAMP_WORLD_EPISODE_TIME_LIMIT_S"] = repr(float(time_limit_s))
-        env.update(extra_env or {})
-        self._retire_world()
-        self.world = spawn([sys.executable, "-m", "services.world"], env, self._log("world"))
-        return self.world
-
-    async def request_episode(
-        self,
-        bus: Bus,
-        scenario: str,
-        seed: int,
-        episode_id: str,
-        mode: str = "lockstep",
-        time_limit_s: float | None = None,
-        wait_for: tuple[str, ...] = LONG_LIVED,
-        timeout_s: float = 30.0,
-    ) -> EpisodeStatus:
-        """Ask the serving world (``world_server``) to run one episode; returns its
-        ``accepted`` status. The episode's settings are those :meth:`start_world` would give
-        a world process of its own, so either way runs the same episode."""
-        camera = camera_mode(self.method, self.env("world").get("EAMP_WORLD_CAMERA"))
-        req = EpisodeRequest(
+    ) -> EpisodeRequest:
+        """One episode's world settings, for a world process of its own (:meth:`start_world`)
+        or for the serving world (:meth:`request_episode`): the same either way."""
+        return EpisodeRequest(
             sim_time_s=0.0,
             scenario=scenario,
             seed=seed,
             episode_id=episode_id,
             mode=mode,
             time_limit_s=time_limit_s,
-            camera=camera,
+            camera=camera_mode(self.method, self.env("world").get("EAMP_WORLD_CAMERA")),
             wait_for=list(wait_for),
         )
+
+    def start_world(
+        self, req: EpisodeRequest, extra_env: Mapping[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
+        """A world process that runs ``req`` and exits."""
+        env = self.env("world")
+        env.update(
+            {
+                "EAMP_WORLD_SCENARIO": req.scenario,
+                "EAMP_WORLD_SEED": str(req.seed),
+                "EAMP_WORLD_MODE": req.mode,
+                "EAMP_WORLD_EPISODE_ID": req.episode_id,
+                "EAMP_WORLD_LINGER_S": "0.3",
+                "EAMP_WORLD_SERVE": "false",  # this one runs the episode above, then exits
+            }
+        )
+        if req.wait_for is not None:  # None: the world's own setting, as a serving world does
+            env["EAMP_WORLD_WAIT_FOR"] = ",".join(req.wait_for)
+        if req.camera is not None:
+            env["EAMP_WORLD_CAMERA"] = req.camera
+        if req.time_limit_s is not None:
+            env["EAMP_WORLD_EPISODE_TIME_LIMIT_S"] = repr(float(req.time_limit_s))
+        env.update(extra_env or {})
+        self._retire_world()
+        self.world = spawn([sys.executable, "-m", "services.world"], env, self._log("world"))
+        return self.world
+
+    async def request_episode(
+        self, bus: Bus, req: EpisodeRequest, timeout_s: float = 30.0
+    ) -> EpisodeStatus:
+        """Ask the serving world (``world_server``) to run ``req``; returns its ``accepted``
+        status."""
+        episode_id = req.episode_id
         try:
             return await bus.query(bus.keys.episode_query, req, EpisodeStatus, timeout_s)
         except QueryError as exc:
