@@ -302,12 +302,12 @@ class Stack:
     ) -> EpisodeStatus:
         """Ask the serving world (``world_server``) to run ``req``; returns its ``accepted``
         status."""
-        episode_id = req.episode_id
         try:
             return await bus.query(bus.keys.episode_query, req, EpisodeStatus, timeout_s)
         except QueryError as exc:
             where = f" (log: {self._log('world')})" if self.log_dir is not None else ""
-            raise StackError(f"the world did not take episode {episode_id}: {exc}{where}") from exc
+            msg = f"the world did not take episode {req.episode_id}: {exc}{where}"
+            raise StackError(msg) from exc
 
     def _retire_world(self, grace_s: float = OLD_WORLD_GRACE_S) -> None:
         """Let the previous episode's world finish its linger (publishing nothing more)
