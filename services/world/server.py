@@ -1,7 +1,7 @@
 """A world that runs episode after episode on request (``EAMP_WORLD_SERVE=true``).
 
 One world process normally runs the one episode of its settings and exits. A bench worker
-runs a hundred episodes in a row, and each new process paid about 0.8 s of start-up (Python,
+runs a hundred episodes in a row, and each new process paid about 0.85 s of start-up (Python,
 imports, a bus session, the liveliness wait) during which its CPU did no episode work. This
 server keeps one process and one session: the ``{ns}/world/episode`` queryable takes an
 :class:`~shared.messages.EpisodeRequest`, builds a fresh :class:`WorldNode` (a new
