@@ -25,7 +25,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import IO
 
-from eamp.experiments.methods import Method, service_env
+from eamp.experiments.methods import Method, check_latency_profile, service_env
 from eamp.launch import stack_env, stop_all
 from shared.bus import Bus, QueryError
 from shared.messages import EpisodeRequest, EpisodeStatus
@@ -171,7 +171,7 @@ class Stack:
         # worlds of earlier episodes still lingering (they exit on their own, see start_world)
         self._old_worlds: list[tuple[subprocess.Popen[bytes], float]] = []
         self.method = method
-        self.latency_profile = latency_profile
+        self.latency_profile = check_latency_profile(latency_profile)  # as results record it
         self._env = self._envs(method, latency_profile)
 
     # --- environment ----------------------------------------------------------------------
@@ -228,7 +228,7 @@ class Stack:
 
     def set_method(self, method: Method, latency_profile: str | None = None) -> list[str]:
         """Reconfigure for ``method``; restarts only the services whose settings change."""
-        lp = latency_profile or self.latency_profile
+        lp = check_latency_profile(latency_profile or self.latency_profile)
         new = self._envs(method, lp)
         changed = [s for s in LONG_LIVED if new[s] != self._env[s]]
         self.method, self.latency_profile, self._env = method, lp, new

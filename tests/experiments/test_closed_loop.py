@@ -150,9 +150,9 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
 
 
 async def test_fixed_latencies_of_the_profile_are_the_ones_the_episode_records(make_stack):
-    st = make_stack("eamp", latency_profile="paper,trigger=50,student=250")
+    st = make_stack("eamp", latency_profile="Paper, student=250ms, trigger=50")
     res, trace = await episode(st, "logistics-easy", 2, time_limit_s=8.0)
-    assert res.latency_profile == "paper,trigger=50,student=250"
+    assert res.latency_profile == "paper,trigger=50,student=250"  # recorded in one spelling
     assert trace.triggers and trace.decisions, "nothing to check"
     assert {e.latency_ms for e in trace.triggers} == {50.0}
     assert {d.latency_ms for d in trace.decisions} == {250.0}
