@@ -188,6 +188,11 @@ class ControlCommand(Message):
     solve_ms: float = Field(ge=0.0, default=0.0)
     solver_status: str = "ok"
     fallback: str | None = Field(default=None, description="none, shifted_plan or emergency_stop")
+    lockstep_gaps: list[str] = Field(
+        default_factory=list,
+        description="lockstep: what tick k was solved without (its wait ran out, an upstream "
+        "was gone, or an upstream ack's gaps as 'service:what'); empty: the tick is exact",
+    )
 
 
 class EpisodeMetrics(Record):
@@ -208,6 +213,11 @@ class EpisodeMetrics(Record):
     watchdog_stops: int = 0
     road_departures: int = Field(
         default=0, ge=0, description="times the ego's footprint left the drivable road"
+    )
+    lockstep_gaps: int = Field(
+        default=0,
+        ge=0,
+        description="lockstep ticks whose command carried gaps: the episode may not repeat exactly",
     )
 
 
@@ -237,6 +247,11 @@ class LockstepAck(Message):
     tick: int = Field(ge=0)
     published: int = Field(ge=0)
     episode_id: str = ""
+    gaps: list[str] = Field(
+        default_factory=list,
+        description="what the service went on without for this tick (its wait ran out, a "
+        "query failed, the tick raised); empty: the tick is exact",
+    )
 
 
 class StrategyQuery(Message):

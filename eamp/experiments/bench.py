@@ -636,7 +636,9 @@ def run_experiment(
     if run:
         stats = run_tasks(todo, out, workers, latency_profile, show_progress, exp, pin)
     out.mkdir(parents=True, exist_ok=True)
-    records = [r for t in tasks if (r := load_result(out, t, latency_profile, same_as)) is not None]
+    found = [(t, r) for t in tasks if (r := load_result(out, t, latency_profile, same_as))]
+    records = [r for _, r in found]
+    gaps = {t.key: r["lockstep_gaps"] for t, r in found if r.get("lockstep_gaps")}
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
     md = markdown_table(rows, by_level=by_level)
@@ -668,6 +670,8 @@ def run_experiment(
         "episodes_stale": len(redo),
         "episodes_missing": len(tasks) - len(records),
         "errors": stats["errors"],
+        # episodes that were not exact lockstep (a wait ran out): key -> ticks with gaps
+        "lockstep_gaps": gaps,
         "wall_s": round(stats.get("wall_s", 0.0), 1),
         "episode_wall_mean_s": round(sum(walls) / len(walls), 2) if walls else None,
         "ms_per_tick": round(1000 * sum(walls) / sum(ticks), 2) if ticks else None,
@@ -707,6 +711,13 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
         f"{report['ms_per_tick']} ms per tick"
     )
+    if gaps := report["lockstep_gaps"]:
+        from eamp.experiments.run import gap_warning
+
+        c.print(
+            f"[yellow]warning:[/yellow] {gap_warning(sum(gaps.values()), len(gaps))}: "
+            f"{', '.join(sorted(gaps))}"
+        )
     if report["pinned"]:  # what each worker read back, so a failed pin shows
         cpus = report["worker_cpus"]
         where = ", ".join(f"worker {i}: CPU {','.join(map(str, c))}" for i, c in enumerate(cpus))

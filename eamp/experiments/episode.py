@@ -79,6 +79,7 @@ class EpisodeResult(BaseModel):
             "false_triggers_per_min": m.false_triggers_per_min,
             "watchdog_stops": m.watchdog_stops,
             "road_departures": m.road_departures,
+            "lockstep_gaps": m.lockstep_gaps,
             "ticks": self.ticks,
             "wall_s": round(self.wall_s, 2),
             "trace": self.trace,

@@ -149,6 +149,17 @@ def run_once(
     return summary
 
 
+def gap_warning(ticks: int, episodes: int | None = None) -> str:
+    """Why a result with lockstep gaps is not to be trusted to repeat (``episodes``: how
+    many of a bench run's; None: the one episode of ``eamp run``)."""
+    what = "this episode" if episodes is None else f"{episodes} episode(s)"
+    return (
+        f"{what} solved {ticks} lockstep tick(s) without all of their inputs (a service's wait "
+        "ran out or a service was gone; the controller log names them): the same seed may "
+        "give other metrics. Run it again on a less loaded machine"
+    )
+
+
 def _table(summary: dict[str, Any]):
     from rich.table import Table
 
@@ -176,6 +187,7 @@ def _table(summary: dict[str, Any]):
         "strategies",
         "watchdog_stops",
         "road_departures",
+        "lockstep_gaps",
         "ticks",
         "wall_s",
     ):
@@ -236,6 +248,8 @@ def run(
     finally:
         signal.signal(signal.SIGTERM, old)
         signal.signal(signal.SIGINT, old_int)
+    if summary["lockstep_gaps"]:
+        err.print(f"[yellow]warning:[/yellow] {escape(gap_warning(summary['lockstep_gaps']))}")
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
         return

@@ -99,6 +99,7 @@ class Trace:
                         "solve_ms": round(cmd.solve_ms, 3),
                         "solver_status": cmd.solver_status,
                         "fallback": cmd.fallback,
+                        "lockstep_gaps": cmd.lockstep_gaps,
                     },
                     "strategy": None
                     if cmd is None or cmd.active_strategy is None

@@ -162,6 +162,17 @@ class TickBook:
                 out.append(f"{COUNTED_TOPIC[svc]}:{got}/{ack.published}")
         return out
 
+    def gaps(self, tick: WorldTick) -> list[str]:
+        """What solving tick k now goes without: its own missing inputs, and what each
+        upstream ack says its service went without (``service:what``). Empty: tick k is
+        exact, as a lockstep run that repeats needs it to be."""
+        out = self.missing(tick)
+        for svc in self.upstream:
+            ack = self.acks.get((svc, tick.tick))
+            if ack is not None and self._ack_matches(ack, tick):
+                out += [f"{svc}:{g}" for g in ack.gaps]
+        return out
+
     def _ack_matches(self, ack: LockstepAck, tick: WorldTick) -> bool:
         if ack.episode_id and tick.episode_id and ack.episode_id != tick.episode_id:
             return False

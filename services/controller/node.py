@@ -119,6 +119,7 @@ async def run_controller(
                 await asyncio.wait_for(changed.wait(), min(remaining, 0.5))
 
     last_strategy: object = None
+    last_gaps: list[str] = []
     try:
         while not stop.is_set():
             try:
@@ -132,9 +133,14 @@ async def run_controller(
                 mpc.reset()
                 gone.clear()  # the world saw every service alive before this episode's tick 0
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
+            gaps: list[str] = []
             if tick.mode == "lockstep":
                 await wait_ready(tick)
                 mpc.time_budget_ms = budget_ms if settings.budget_in_lockstep else None
+                gaps = book.gaps(tick)
+                if gaps != last_gaps:  # logged when they change: a gone service is every tick
+                    log_event(log, "lockstep gaps", tick=tick.tick, gaps=gaps)
+                    last_gaps = gaps
             else:
                 mpc.time_budget_ms = budget_ms
             ego, objects, route = book.inputs(tick)
@@ -149,7 +155,7 @@ async def run_controller(
                 continue
             act = book.activation(tick.sim_time_s)
             cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
-            cmd = cmd.model_copy(update={"tick": tick.tick})
+            cmd = cmd.model_copy(update={"tick": tick.tick, "lockstep_gaps": gaps})
             bus.publish(keys.command, cmd)
             book.mark_solved()
             if act.strategy != last_strategy:

@@ -84,6 +84,7 @@ class StrategyNode:
         self.received = 0  # trigger events received this episode
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
+        self._gaps: list[str] = []  # lockstep: what the current tick went on without
         self.superseded = 0  # realtime: edges a newer one replaced while the backend was busy
         self.dropped_at_restart = 0  # realtime: edges and events of an episode that ended
         self._last_end_s: float | None = None  # realtime: sim time the last episode reached
@@ -109,7 +110,8 @@ class StrategyNode:
         while not pred():
             remaining = deadline - loop.time()
             if remaining <= 0:
-                log.warning("lockstep: gave up waiting for %s", what)
+                log.warning("lockstep tick %s: gave up waiting for %s", self.last_ack_tick, what)
+                self._gaps.append(what)
                 return False
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
@@ -305,11 +307,13 @@ class StrategyNode:
         if self._is_new_episode(ack):
             self._new_episode(ack)
         self.last_ack_tick = ack.tick
+        self._gaps = []
         try:
             now_s = await self._answer_due(ack)
         except Exception:  # ack anyway: the controller must not wait out a lost tick
             log.exception("lockstep tick %d failed; acking it with what was published", ack.tick)
             now_s = ack.sim_time_s
+            self._gaps.append("error")
         self.bus.publish(
             self.keys.lockstep("strategy"),
             LockstepAck(
@@ -318,26 +322,28 @@ class StrategyNode:
                 tick=ack.tick,
                 published=self.published,
                 episode_id=ack.episode_id,
+                gaps=self._gaps,
             ),
         )
 
     async def _answer_due(self, ack: LockstepAck) -> float:
         """Feed the trigger events ``ack`` counted, answer the edges due; tick k's sim time."""
         k = ack.tick
-        await self._wait(lambda: self.received >= ack.published, f"{ack.published} trigger events")
+        await self._wait(lambda: self.received >= ack.published, "trigger events")
         new, self.unfed = self.unfed, []
         self.tracker.observe(new)
-        await self._wait(lambda: k in self.tick_times, f"WorldTick {k}")
+        await self._wait(lambda: k in self.tick_times, "tick")
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
-        if due and await self._fetch_frame(k, now_s, ack.episode_id):
-            await self._wait(
-                lambda: self._tick_inputs(k, now_s) is not None, f"frame/ego/objects of tick {k}"
-            )
+        if due and not await self._fetch_frame(k, now_s, ack.episode_id):
+            self._gaps.append("camera")
+        elif due:
+            await self._wait(lambda: self._tick_inputs(k, now_s) is not None, "frame/ego/objects")
         if due:
             got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:
                 if got is None:
+                    self._gaps.append("edge inputs")
                     self.skipped += 1
                     log.error("edge %d not answered: no frame/ego up to tick %d", edge.eval_id, k)
                     continue

@@ -131,7 +131,8 @@ class TriggerNode:
         self._episode = tick.episode_id
         log_event(log, "episode", episode_id=tick.episode_id, tick=tick.tick)
 
-    def _have(self, k: int, camera: str = "stream") -> bool:
+    def _missing(self, k: int, camera: str = "stream") -> list[str]:
+        """Which of tick k's inputs have not arrived (empty: ready to evaluate)."""
         clips = self.engine.clips
         got_frame = (
             not self.engine.policy.needs_frames
@@ -143,26 +144,31 @@ class TriggerNode:
         # the ego state too: the gate sees the objects in the ego frame, and the world's
         # topics arrive on separate threads, so tick k's ego may trail its WorldTick
         got_ego = k in self._egos or clips.has(k, "ego")
-        return got_frame and got_objs and got_ego
+        return [
+            n
+            for n, got in (("frame", got_frame), ("objects", got_objs), ("ego", got_ego))
+            if not got
+        ]
 
-    async def _wait_inputs(self, k: int, camera: str = "stream") -> bool:
+    async def _wait_inputs(self, k: int, camera: str = "stream") -> list[str]:
+        """Wait for tick k's inputs; what is still missing when the wait runs out."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.settings.lockstep_wait_s
-        while not self._have(k, camera):
+        while missing := self._missing(k, camera):
             remaining = deadline - loop.time()
             if remaining <= 0:
-                return False
+                return missing
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._changed.wait(), remaining)
-        return True
+        return []
 
     def _evaluates(self, sim_time_s: float) -> bool:
         """Whether the engine's step at ``sim_time_s`` evaluates a gate that reads pixels."""
         eng = self.engine
         return eng.policy.needs_frames and copy.copy(eng.schedule).due(sim_time_s)
 
-    async def _fetch_frames(self, tick: WorldTick) -> None:
+    async def _fetch_frames(self, tick: WorldTick) -> bool:
         """Camera mode query: ask the world for the frames of this evaluation's clip that
         are not here yet (3 of every 7 ticks at 3 Hz, stride 3, instead of all of them).
 
@@ -174,7 +180,7 @@ class TriggerNode:
                 log.warning("the world has no camera (camera=off): the gate sees no frames")
             self.stats["camera_off_ticks"] += 1
         if tick.camera != "query" or not self._evaluates(tick.sim_time_s):
-            return
+            return True
         clips = self.engine.clips
         want = [
             t
@@ -182,7 +188,7 @@ class TriggerNode:
             if t >= 0 and t not in self._frames and not clips.has(t, "frame")
         ]
         if not want:
-            return
+            return True
         req = CameraRequest(sim_time_s=tick.sim_time_s, ticks=want, episode_id=tick.episode_id)
         try:
             got = await self.bus.query(
@@ -191,7 +197,7 @@ class TriggerNode:
         except QueryError as exc:
             self.stats["camera_query_errors"] += 1
             log.warning("tick %d: camera frames %s not had: %s", tick.tick, want, exc)
-            return
+            return False
         missing = set(want) - {f.tick for f in got.frames}
         if got.episode_id != tick.episode_id or missing:
             self.stats["camera_query_errors"] += 1
@@ -202,10 +208,11 @@ class TriggerNode:
                 sorted(missing) if missing else want,
             )
             if got.episode_id != tick.episode_id:
-                return
+                return False
         self.stats["frames_queried"] += len(got.frames)
         for frame in got.frames:
             self._put_frame(frame)
+        return not missing
 
     # --- ticks --------------------------------------------------------------------------
     async def handle_tick(self, tick: WorldTick) -> None:
@@ -214,17 +221,20 @@ class TriggerNode:
         self._last_tick = tick.tick
         self.stats["ticks"] += 1
         k = tick.tick
-        if tick.mode == "lockstep" and not await self._wait_inputs(k, tick.camera):
+        lockstep = tick.mode == "lockstep"
+        gaps = await self._wait_inputs(k, tick.camera) if lockstep else []
+        if gaps:
             self.stats["missing_inputs"] += 1
             log.warning(
-                "tick %d: frame/objects not received within %.1f s; evaluating on what "
-                "arrived (%d so far)",
+                "tick %d: %s not received within %.1f s; evaluating on what arrived (%d so far)",
                 k,
+                "/".join(gaps),
                 self.settings.lockstep_wait_s,
                 self.stats["missing_inputs"],
             )
         try:
-            await self._fetch_frames(tick)
+            if not await self._fetch_frames(tick):
+                gaps.append("camera")
             self._move_into_engine(k)
             self._decode_clip(k, tick.sim_time_s)
             events = await self.engine.step(k, tick.sim_time_s)
@@ -232,16 +242,18 @@ class TriggerNode:
             self.stats["tick_errors"] += 1
             log.exception("tick %d: evaluation failed; acking it with what was published", k)
             events = []
+            gaps.append("error")
         for ev in events:
             self.bus.publish(self.bus.keys.trigger, ev)
             self.stats["evaluations"] += 1
-        if tick.mode == "lockstep":
+        if lockstep:
             ack = LockstepAck(
                 sim_time_s=tick.sim_time_s,
                 service="trigger",
                 tick=k,
                 published=self.engine.published,
                 episode_id=tick.episode_id,
+                gaps=gaps,
             )
             self.bus.publish(self.bus.keys.lockstep("trigger"), ack)
 

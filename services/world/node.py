@@ -60,6 +60,7 @@ class Counters:
     stale: int = 0
     malformed: int = 0
     watchdog: int = 0
+    lockstep_gaps: int = 0  # lockstep commands solved without all of their tick's inputs
     frames_served: int = 0  # camera mode query
 
 
@@ -101,6 +102,8 @@ class WorldNode:
                 f"malformed={c.malformed} watchdog={c.watchdog}; "
                 f"road departures={len(w.road_departures)}"
             )
+            if c.lockstep_gaps:  # only then: the reasons of exact episodes stay as they were
+                reason += f"; lockstep gaps={c.lockstep_gaps}"
         return EpisodeStatus(
             sim_time_s=w.time_s,
             episode_id=self.episode_id,
@@ -109,7 +112,9 @@ class WorldNode:
             tick=w.tick,
             state=out.state,
             reason=reason,
-            metrics=w.metrics(self.triggers, self.decisions, c.watchdog) if metrics else None,
+            metrics=w.metrics(self.triggers, self.decisions, c.watchdog, c.lockstep_gaps)
+            if metrics
+            else None,
         )
 
     def _publish_tick(self) -> None:
@@ -317,6 +322,7 @@ class WorldNode:
                 self._watchdog()
             else:
                 self.counters.commands += 1
+                self.counters.lockstep_gaps += bool(cmd.lockstep_gaps)
                 w.step(cmd.speed_mps, cmd.steer_rad)
             await asyncio.sleep(0)
 

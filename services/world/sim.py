@@ -840,6 +840,7 @@ class World:
         trigger_events: Sequence[m.TriggerEvent] = (),
         decisions: Sequence[m.StrategyDecision] = (),
         watchdog_stops: int = 0,
+        lockstep_gaps: int = 0,
     ) -> m.EpisodeMetrics:
         """Episode metrics so far (final once ``done``); see services.world.metrics."""
         st = self._st
@@ -865,4 +866,5 @@ class World:
             strategies=mx.strategy_counts(d.strategy.value for d in decisions),
             watchdog_stops=watchdog_stops,
             road_departures=len(st.departures),
+            lockstep_gaps=lockstep_gaps,
         )

@@ -88,9 +88,18 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
                 ),
             )
             n_trig += 1
+        # tick 5: the trigger went on without tick 5's objects (its wait ran out)
+        gaps = ["objects"] if k == 5 else []
         bus.publish(
             keys.lockstep("trigger"),
-            LockstepAck(sim_time_s=t, service="trigger", tick=k, published=n_trig, episode_id="ep"),
+            LockstepAck(
+                sim_time_s=t,
+                service="trigger",
+                tick=k,
+                published=n_trig,
+                episode_id="ep",
+                gaps=gaps,
+            ),
         )
         if k == 2:
             # the strategy acks one decision it has not delivered yet: the node must wait
@@ -128,6 +137,7 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     assert all(c.solver_status == "ok" and c.fallback is None for c in got)
     assert [c.active_strategy for c in got] == [None] * 4 + [Strategy.STOP] * 4
     assert all(c.solve_ms > 0 for c in got)
+    assert [c.lockstep_gaps for c in got] == [[]] * 5 + [["trigger:objects"]] + [[]] * 2
     with contextlib.suppress(TimeoutError):
         extra = await commands.get(timeout_s=0.3)
         raise AssertionError(f"unexpected extra command {extra}")

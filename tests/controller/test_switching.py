@@ -124,6 +124,28 @@ def test_tick_waits_for_ego_objects_route_acks_and_counted_messages():
     assert book.missing(t1) == ["ack:strategy"]
 
 
+def test_gaps_name_what_is_missing_and_what_the_upstream_acks_went_without():
+    book = TickBook(upstream=["trigger", "strategy"])
+    t0 = _tick(0)
+    book.begin_tick(t0)
+    book.add_route(straight_route())
+    book.add_ego(_ego(0))
+    book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
+    book.add_ack(_ack("trigger", 0, published=0))
+    book.add_ack(_ack("strategy", 0, published=0))
+    assert book.gaps(t0) == []  # exact
+    book.add_ack(_ack("trigger", 0, 0).model_copy(update={"gaps": ["objects", "camera"]}))
+    assert book.gaps(t0) == ["trigger:objects", "trigger:camera"]
+    t1 = _tick(1)
+    book.begin_tick(t1)
+    book.add_ego(_ego(1))
+    book.add_objects(ObjectList(sim_time_s=0.05, tick=1))
+    book.add_ack(_ack("trigger", 1, 0))
+    # an ack of another episode's tick 1 says nothing about this one; strategy is missing
+    book.add_ack(_ack("strategy", 1, 0, ep="other").model_copy(update={"gaps": ["tick"]}))
+    assert book.gaps(t1) == ["ack:strategy"]
+
+
 def test_empty_upstream_waits_for_world_data_only():
     book = TickBook(upstream=[])
     t0 = _tick(0)

@@ -18,6 +18,7 @@ from eamp.experiments.bench import (
     result_path,
     run_experiment,
     user_settings,
+    write_result,
 )
 
 
@@ -73,6 +74,31 @@ def test_aggregate_means_over_trials_and_successes() -> None:
     assert "|  | EAMP | **100** | **3.50** |" in md  # best of its level in bold
     md3 = markdown_table(aggregate([_rec("", "ocp", True, 1.0, 38.0)], by_level=False), False)
     assert "TTC" not in md3 and "| OCP | 100 | 38.00 |" in md3
+
+
+def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, capsys) -> None:
+    import dataclasses
+
+    from eamp.experiments.bench import _print
+
+    tasks = [
+        dataclasses.replace(t, trace=False) for t in plan_exp2(3, methods=["rda"], levels=["easy"])
+    ]
+    for t, gaps in zip(tasks, (0, 4, 0), strict=True):
+        summary = {
+            **_rec("easy", "rda", True, 3.0, 30.0),
+            "seed": t.seed,
+            "mode": "lockstep",
+            "latency_profile": "paper",
+            "lockstep_gaps": gaps,
+        }
+        write_result(tmp_path, t, summary)
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert report["lockstep_gaps"] == {tasks[1].key: 4}
+    _print(report, json_out=False)
+    out = " ".join(capsys.readouterr().out.split())
+    assert "1 episode(s) solved 4 lockstep tick(s) without all of their inputs" in out
+    assert tasks[1].key in out and tasks[0].key not in out
 
 
 def test_plans_cover_the_paper_grid() -> None:

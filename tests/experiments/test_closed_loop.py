@@ -22,6 +22,8 @@ def _complete(res, trace) -> None:
     assert res.state in ("success", "timeout", "collision"), res.reason
     assert set(range(res.ticks)) <= set(trace.commands), "a tick without a command"
     assert set(range(res.ticks)) <= set(trace.egos)
+    # what the world counted is what the commands said
+    assert res.metrics.lockstep_gaps == sum(bool(c.lockstep_gaps) for c in trace.commands.values())
 
 
 async def test_every_method_runs_the_closed_loop(make_stack) -> None:
@@ -39,6 +41,7 @@ async def test_every_method_runs_the_closed_loop(make_stack) -> None:
         _complete(res, trace)
         assert res.state == "timeout" and res.metrics.watchdog_stops == 0
         assert res.metrics.road_departures == 0  # the controller kept the robot on the road
+        assert res.metrics.lockstep_gaps == 0  # exact lockstep: every wait was met
         assert trace.triggers, "the trigger evaluated"
         seen[name] = {e.policy for e in trace.triggers}
         assert res.metrics.tlen_m > 1.0  # the robot drove
@@ -77,6 +80,7 @@ async def test_a_serving_world_runs_the_episode_a_world_process_runs(make_stack)
         res, trace = await episode(st, where[0], where[1], time_limit_s=where[2])
         _complete(res, trace)
         assert res.state == "timeout" and res.metrics.watchdog_stops == 0
+        assert res.metrics.lockstep_gaps == 0
         runs.append((res, trace, st.procs["world"].pid))
     assert len({pid for *_, pid in runs}) == 1, "one world process served every episode"
     st.stop_service("world")
@@ -109,6 +113,11 @@ async def test_killing_the_strategy_keeps_the_last_strategy_and_the_episode_ends
     assert killed, "no decision was made before the time limit"
     _complete(res, trace)
     assert res.metrics.watchdog_stops == 0  # the controller never stalled the world
+    # not exact lockstep from the kill on, and the episode says so
+    cmds = sorted(trace.commands.items())
+    assert not any(c.lockstep_gaps for k, c in cmds if k <= killed["tick"])
+    assert "ack:strategy" in cmds[-1][1].lockstep_gaps
+    assert res.metrics.lockstep_gaps > 0 and "lockstep gaps=" in res.reason
     d = killed["decision"]
     effective_s = d.sim_time_s + d.latency_ms / 1000.0
     after = [c for k, c in sorted(trace.commands.items()) if k > killed["tick"]]

@@ -96,8 +96,7 @@ async def running_node(zenoh_settings, student_ckpt, **overrides):
         checkpoint_path=student_ckpt,
         latency_profile="paper",
         zenoh=zenoh_settings,
-        wait_timeout_s=3.0,
-        **overrides,
+        **{"wait_timeout_s": 3.0, **overrides},
     )
     engine = StrategyEngine(settings)
     await engine.start()
@@ -210,9 +209,36 @@ async def test_lockstep_camera_query_without_a_world_skips_the_edge_and_acks(bus
         published = play_tick(bus, tick, "ep-nocam", evs, published, camera="query")
         ack = await acks.get(timeout_s=10)
         assert ack.tick == tick and ack.published == 0
+        # the edge (effective at tick 4) went without its frame: that tick is not exact
+        assert ack.gaps == (["camera", "edge inputs"] if tick == 4 else []), tick
     await asyncio.sleep(0.3)
     assert decisions.pending() == 0
     assert service.camera_query_errors == 1 and service.skipped == 1
+
+
+async def test_lockstep_wait_that_runs_out_is_named_in_the_ack(bus, zenoh_settings, student_ckpt):
+    """The trigger's ack counts an event that never comes: after the wait the node acks
+    anyway (the chain goes on) and says what the tick went without."""
+    k = bus.keys
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    async with running_node(zenoh_settings, student_ckpt, wait_timeout_s=0.3):
+        await asyncio.sleep(0.2)
+        published = play_tick(bus, 0, "ep-gap", [], 0)
+        assert (await acks.get(timeout_s=5)).gaps == []
+        bus.publish(k.ego, ego(1))
+        bus.publish(k.objects, objects(1))
+        bus.publish(
+            k.tick, WorldTick(sim_time_s=DT, tick=1, dt_s=DT, mode="lockstep", episode_id="ep-gap")
+        )
+        lost = LockstepAck(
+            sim_time_s=DT, service="trigger", tick=1, published=published + 1, episode_id="ep-gap"
+        )
+        bus.publish(k.lockstep("trigger"), lost)
+        ack = await acks.get(timeout_s=5)
+        assert (ack.tick, ack.published) == (1, 0)
+        assert ack.gaps == ["trigger events"]
+        play_tick(bus, 2, "ep-gap", [], published + 1)  # the count goes on as the trigger's
+        assert (await acks.get(timeout_s=5)).gaps == ["trigger events"]  # still one short
 
 
 async def test_lockstep_waits_for_late_trigger_events(bus, service):

@@ -108,15 +108,17 @@ async def test_pcset_lockstep_events_acks_and_malformed_frames(
     try:
         for k in range(5):
             ack = await world.tick(k)
-            assert ack.published == k + 1
+            assert ack.published == k + 1 and ack.gaps == []
         # tick 5: a payload that is not a CameraFrame at all; tick 6: valid message, corrupt JPEG
-        await world.tick(5, frame=b"\x93garbage")
+        lost = await world.tick(5, frame=b"\x93garbage")
         bad = jpeg_frame(6).model_copy(update={"data": b"\xff\xd8broken"})
-        await world.tick(6, frame=_raw(bad))
+        broken = await world.tick(6, frame=_raw(bad))
         ack = await world.tick(7)
     finally:
         await stop_node(task, stop, nbus)
-    assert ack.published == 8
+    assert ack.published == 8 and ack.gaps == []
+    # each went on without its frame after the wait, and its ack says so (not exact lockstep)
+    assert lost.gaps == ["frame"] and broken.gaps == ["frame"]
     ev = world.got
     assert [e.eval_id for e in ev] == list(range(8))
     assert "".join("1" if e.raw else "0" for e in ev) == "01100110"

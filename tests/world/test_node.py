@@ -123,7 +123,10 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         )
         tick = t2
         while tick.tick < 12:
-            bus.publish(k.command, cmd(tick.tick))
+            c = cmd(tick.tick)
+            if tick.tick in (4, 5):  # solved without all inputs: counted, not refused
+                c = c.model_copy(update={"lockstep_gaps": ["trigger:objects"]})
+            bus.publish(k.command, c)
             try:
                 tick = await ticks.get(5.0)
             except TimeoutError:
@@ -135,6 +138,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
     assert m is not None and m.watchdog_stops == 1
     assert m.strategies == {"yield": 1} and m.triggers == 1
     assert "stale=1" in final.reason and "malformed=2" in final.reason
+    assert m.lockstep_gaps == 2 and final.reason.endswith("; lockstep gaps=2")
 
 
 async def test_a_controller_whose_token_goes_is_braked_for_at_once(zenoh_settings, bus):
