@@ -182,6 +182,11 @@ class ControlCommand(Message):
 
     SCHEMA: ClassVar[str] = "eamp.ControlCommand"
     tick: int = Field(ge=0)
+    episode_id: str = Field(
+        default="",
+        description="the WorldTick's episode_id; a world ignores a command of another "
+        "episode (a late one of the last), empty: not said",
+    )
     speed_mps: float
     steer_rad: float
     active_strategy: Strategy | None = None

@@ -109,7 +109,12 @@ def main():
             if ego is None or rt is None:
                 continue  # the world's watchdog brakes for this tick
             steer, speed = steer_and_speed(ego, rt, (obj or {"objects": []})["objects"])
-            cmd = {"sim_time_s": ego["sim_time_s"], "tick": k}
+            # the episode id lets a long-lived world tell a late command of the last one
+            cmd = {
+                "sim_time_s": ego["sim_time_s"],
+                "tick": k,
+                "episode_id": tick.get("episode_id", ""),
+            }
             cmd.update(speed_mps=speed, steer_rad=steer)  # other fields have defaults
             session.put(f"{NS}/control/cmd", msgpack.packb(cmd, use_bin_type=True))
             for store in (egos, objs):  # forget old ticks

@@ -155,7 +155,9 @@ async def run_controller(
                 continue
             act = book.activation(tick.sim_time_s)
             cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
-            cmd = cmd.model_copy(update={"tick": tick.tick, "lockstep_gaps": gaps})
+            cmd = cmd.model_copy(
+                update={"tick": tick.tick, "episode_id": tick.episode_id, "lockstep_gaps": gaps}
+            )
             bus.publish(keys.command, cmd)
             book.mark_solved()
             if act.strategy != last_strategy:

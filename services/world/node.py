@@ -61,6 +61,7 @@ class Counters:
     malformed: int = 0
     watchdog: int = 0
     lockstep_gaps: int = 0  # lockstep commands solved without all of their tick's inputs
+    foreign: int = 0  # commands of another episode, ignored
     frames_served: int = 0  # camera mode query
 
 
@@ -277,6 +278,17 @@ class WorldNode:
             if not stop.is_set() and loop.time() < end:
                 self.bus.publish(self.keys.episode, status)
 
+    def _foreign(self, cmd: ControlCommand) -> bool:
+        """A command of another episode (a serving world's last one, late): not this
+        episode's business, so neither stepped on nor counted as stale; only logged."""
+        if not cmd.episode_id or cmd.episode_id == self.episode_id:
+            return False
+        self.counters.foreign += 1
+        log_event(
+            log, "command of another episode ignored", episode_id=cmd.episode_id, tick=cmd.tick
+        )
+        return True
+
     def _controller_gone(self) -> bool:
         """The controller's token was up and is gone now (never when the world was not told
         to wait for a controller: then it cannot know who commands it)."""
@@ -309,6 +321,8 @@ class WorldNode:
                         break  # brake now: nobody is left to command this tick
                     continue
                 self._count_drops()
+                if self._foreign(got):
+                    continue
                 if got.tick != k:
                     self.counters.stale += 1
                     log_event(log, "stale command ignored", tick=got.tick, expected=k)
@@ -338,6 +352,8 @@ class WorldNode:
             await asyncio.sleep(max(0.0, nxt - time.monotonic()))
             while cmds.pending():
                 got = await cmds.__anext__()
+                if self._foreign(got):
+                    continue
                 if last is not None and got.tick < last.tick:
                     self.counters.stale += 1
                     continue

@@ -82,6 +82,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         assert frame.tick == 0 and frame.encoding == "jpeg" and frame.width == 320
         # malformed (undecodable, non-finite) and stale commands are ignored: no step
         bus.put_raw(k.command, b"\x00not msgpack")
+        bus.publish(k.command, cmd(0).model_copy(update={"episode_id": "another"}))  # ignored
         bus.publish(k.command, cmd(7))
         bus.publish(k.command, cmd(0, speed=float("nan")))
         for _ in range(200):
@@ -89,6 +90,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
                 break
             await asyncio.sleep(0.05)
         assert node.counters.malformed == 2 and node.counters.stale == 1
+        assert node.counters.foreign == 1  # tick 0's number, but another episode's
         assert node.world.tick == 0 and ticks.pending() == 0  # still waiting for tick 0
         node.settings.command_timeout_s = 0.5  # short, for the watchdog phase below
         bus.publish(k.command, cmd(0, speed=3.0))
@@ -212,11 +214,17 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
                 continue
             seen.append(t.tick)
             assert t.mode == "realtime"
-            bus.publish(bus.keys.command, cmd(t.tick, speed=4.0))
+            if t.tick == 0:  # a late command of the last episode: its tick is no newer
+                late = cmd(900, speed=0.0).model_copy(update={"episode_id": "the-last-one"})
+                bus.publish(bus.keys.command, late)
+            mine = cmd(t.tick, speed=4.0).model_copy(update={"episode_id": t.episode_id})
+            bus.publish(bus.keys.command, mine)
         final = await task
     assert final.state == "timeout" and final.tick == 10
     assert seen == sorted(seen) and seen[0] == 0
-    assert node.counters.commands > 0
+    assert node.counters.commands > 0 and node.counters.foreign == 1
+    assert node.counters.stale == 0  # the late one did not make this episode's stale
+    assert node.world.ego_state().speed_mps > 0.5  # driven by this episode's commands
 
 
 async def test_the_final_status_is_repeated_while_the_world_lingers(zenoh_settings, bus):
