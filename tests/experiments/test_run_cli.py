@@ -178,3 +178,26 @@ def test_realtime_uses_the_measured_latencies_unless_told_otherwise(model_env, t
     decisions = load_trace(Path(out["trace"])).decisions
     assert decisions, "no decision: the strategy path was not exercised"
     assert all(d["latency_ms"] < 1701.0 for d in decisions)  # the model's own time
+
+
+@pytest.mark.slow
+def test_an_episode_that_was_not_exact_lockstep_says_so(model_env, tmp_path) -> None:
+    """The controller is told to wait for a participant that never acks, for 0.1 s: every
+    tick goes on without it. The episode still ends, and the metrics, the trace and the
+    terminal say that it is not one to expect again."""
+    env = {
+        **model_env,
+        "EAMP_CONTROLLER_UPSTREAM": "trigger,strategy,nobody",
+        "EAMP_CONTROLLER_LOCKSTEP_WAIT_S": "0.1",
+    }
+    args = ["--scenario", "logistics-easy", "--method", "rda", "--time-limit-s", "1.5"]
+    p = eamp_run([*args, "--no-plots", "--json", "--out", str(tmp_path)], env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout)
+    assert out["state"] == "timeout" and out["watchdog_stops"] == 0
+    assert out["lockstep_gaps"] == out["ticks"] > 0  # every tick
+    assert out["reason"].endswith(f"; lockstep gaps={out['ticks']}")
+    ticks = load_trace(Path(out["trace"])).ticks
+    assert all(t["cmd"]["lockstep_gaps"] == ["ack:nobody"] for t in ticks if t["cmd"])
+    warning = " ".join(p.stderr.split())
+    assert f"this episode solved {out['ticks']} lockstep tick(s) without all" in warning
