@@ -156,7 +156,7 @@ def gap_warning(ticks: int, episodes: int | None = None) -> str:
     return (
         f"{what} solved {ticks} lockstep tick(s) without all of their inputs (a service's wait "
         "ran out or a service was gone; the controller log names them): the same seed may "
-        "give other metrics. Run it again on a less loaded machine"
+        "give other metrics"
     )
 
 
@@ -249,7 +249,8 @@ def run(
         signal.signal(signal.SIGTERM, old)
         signal.signal(signal.SIGINT, old_int)
     if summary["lockstep_gaps"]:
-        err.print(f"[yellow]warning:[/yellow] {escape(gap_warning(summary['lockstep_gaps']))}")
+        why = gap_warning(summary["lockstep_gaps"])
+        err.print(f"[yellow]warning:[/yellow] {escape(why)}; run it again on a quieter machine")
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
         return

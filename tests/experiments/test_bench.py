@@ -99,6 +99,7 @@ def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, ca
     out = " ".join(capsys.readouterr().out.split())
     assert "1 episode(s) solved 4 lockstep tick(s) without all of their inputs" in out
     assert tasks[1].key in out and tasks[0].key not in out
+    assert f"delete their files in {tmp_path}/episodes" in out
 
 
 def test_plans_cover_the_paper_grid() -> None:
