@@ -717,7 +717,8 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         c.print(
             f"[yellow]warning:[/yellow] {gap_warning(sum(gaps.values()), len(gaps))}: "
             f"{', '.join(sorted(gaps))}. To run them again, delete their files in "
-            f"{report['out']}/episodes and give the same command"
+            f"{report['out']}/episodes and give the same command",
+            soft_wrap=True,  # a path cut in two cannot be pasted
         )
     if report["pinned"]:  # what each worker read back, so a failed pin shows
         cpus = report["worker_cpus"]
