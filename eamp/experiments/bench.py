@@ -688,6 +688,17 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    if gaps := report["lockstep_gaps"]:  # on stderr, also with --json
+        from rich.markup import escape
+
+        from eamp.experiments.episode import gap_warning
+
+        Console(stderr=True).print(
+            f"[yellow]warning:[/yellow] {escape(gap_warning(sum(gaps.values()), len(gaps)))}: "
+            f"{escape(', '.join(sorted(gaps)))}. To run them again, delete their files in "
+            f"{escape(report['out'])}/episodes and give the same command",
+            soft_wrap=True,  # a path cut in two cannot be pasted
+        )
     if json_out:
         sys.stdout.write(json.dumps(report) + "\n")
         return
@@ -711,15 +722,6 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
         f"{report['ms_per_tick']} ms per tick"
     )
-    if gaps := report["lockstep_gaps"]:
-        from eamp.experiments.run import gap_warning
-
-        c.print(
-            f"[yellow]warning:[/yellow] {gap_warning(sum(gaps.values()), len(gaps))}: "
-            f"{', '.join(sorted(gaps))}. To run them again, delete their files in "
-            f"{report['out']}/episodes and give the same command",
-            soft_wrap=True,  # a path cut in two cannot be pasted
-        )
     if report["pinned"]:  # what each worker read back, so a failed pin shows
         cpus = report["worker_cpus"]
         where = ", ".join(f"worker {i}: CPU {','.join(map(str, c))}" for i, c in enumerate(cpus))

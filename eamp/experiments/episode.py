@@ -91,6 +91,17 @@ def deterministic_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if k not in ("wall_s", "trace", "out", "plots")}
 
 
+def gap_warning(ticks: int, episodes: int | None = None) -> str:
+    """Why a result with lockstep gaps is not to be trusted to repeat (``episodes``: how
+    many of a bench run's; None: the one episode of ``eamp run``)."""
+    what = "this episode" if episodes is None else f"{episodes} episode(s)"
+    return (
+        f"{what} solved {ticks} lockstep tick(s) without all of their inputs (a service's wait "
+        "ran out or a service was gone; the controller log names them): the same seed may "
+        "give other metrics"
+    )
+
+
 class TraceRecorder:
     """Subscribes to every topic of a namespace and fills a :class:`Trace`."""
 

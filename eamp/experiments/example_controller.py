@@ -116,6 +116,8 @@ def main():
                 "episode_id": tick.get("episode_id", ""),
             }
             cmd.update(speed_mps=speed, steer_rad=steer)  # other fields have defaults
+            if obj is None:  # went on without tick k's objects: the episode must say so
+                cmd["lockstep_gaps"] = ["objects"]
             session.put(f"{NS}/control/cmd", msgpack.packb(cmd, use_bin_type=True))
             for store in (egos, objs):  # forget old ticks
                 for old in [t for t in store if t < k - 50]:

@@ -149,17 +149,6 @@ def run_once(
     return summary
 
 
-def gap_warning(ticks: int, episodes: int | None = None) -> str:
-    """Why a result with lockstep gaps is not to be trusted to repeat (``episodes``: how
-    many of a bench run's; None: the one episode of ``eamp run``)."""
-    what = "this episode" if episodes is None else f"{episodes} episode(s)"
-    return (
-        f"{what} solved {ticks} lockstep tick(s) without all of their inputs (a service's wait "
-        "ran out or a service was gone; the controller log names them): the same seed may "
-        "give other metrics"
-    )
-
-
 def _table(summary: dict[str, Any]):
     from rich.table import Table
 
@@ -217,6 +206,7 @@ def run(
     from rich.console import Console
     from rich.markup import escape
 
+    from eamp.experiments.episode import gap_warning
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
     from services.world.scenarios import ScenarioError
@@ -250,7 +240,8 @@ def run(
         signal.signal(signal.SIGINT, old_int)
     if summary["lockstep_gaps"]:
         why = gap_warning(summary["lockstep_gaps"])
-        err.print(f"[yellow]warning:[/yellow] {escape(why)}; run it again on a quieter machine")
+        why += ". If no service was down or misconfigured, run it again on a quieter machine"
+        err.print(f"[yellow]warning:[/yellow] {escape(why)}")
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
         return

@@ -132,6 +132,7 @@ async def run_controller(
             if book.begin_tick(tick):
                 mpc.reset()
                 gone.clear()  # the world saw every service alive before this episode's tick 0
+                last_gaps = []
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
             gaps: list[str] = []
             if tick.mode == "lockstep":
@@ -139,7 +140,9 @@ async def run_controller(
                 mpc.time_budget_ms = budget_ms if settings.budget_in_lockstep else None
                 gaps = book.gaps(tick)
                 if gaps != last_gaps:  # logged when they change: a gone service is every tick
-                    log_event(log, "lockstep gaps", tick=tick.tick, gaps=gaps)
+                    log_event(
+                        log, "lockstep gaps", episode_id=tick.episode_id, tick=tick.tick, gaps=gaps
+                    )
                     last_gaps = gaps
             else:
                 mpc.time_budget_ms = budget_ms

@@ -84,7 +84,6 @@ class StrategyNode:
         self.received = 0  # trigger events received this episode
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
-        self._gaps: list[str] = []  # lockstep: what the current tick went on without
         self.superseded = 0  # realtime: edges a newer one replaced while the backend was busy
         self.dropped_at_restart = 0  # realtime: edges and events of an episode that ended
         self._last_end_s: float | None = None  # realtime: sim time the last episode reached
@@ -111,7 +110,6 @@ class StrategyNode:
             remaining = deadline - loop.time()
             if remaining <= 0:
                 log.warning("lockstep tick %s: gave up waiting for %s", self.last_ack_tick, what)
-                self._gaps.append(what)
                 return False
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
@@ -270,13 +268,16 @@ class StrategyNode:
             return None
         return self.frames[max(frames)], self.egos[max(egos)]
 
-    async def _answer(self, edge: Edge, frame: CameraFrame, ego: EgoState, sim_time_s: float):
+    async def _answer(
+        self, edge: Edge, frame: CameraFrame, ego: EgoState, sim_time_s: float
+    ) -> bool:
+        """Answer ``edge`` and publish the decision; False if it could not be answered."""
         try:
             image = decode_frame(frame, "camera frame", self.limits)
         except ImageError as exc:
             self.skipped += 1
             log.error("edge %d not answered: %s", edge.eval_id, exc)
-            return
+            return False
         inp = StrategyInput(
             image=image, ego=ego, description=edge.description, objects=self._objects_for(ego.tick)
         )
@@ -286,7 +287,7 @@ class StrategyNode:
         except (BackendNotLoadedError, AnswerFailedError, UnknownBackendError) as exc:
             self.skipped += 1
             log.error("edge %d not answered: %s", edge.eval_id, exc)
-            return
+            return False
         a = out.answer
         decision = _decision(out, sim_time_s, trigger_eval_id=edge.eval_id)
         self.bus.publish(self.keys.decision, decision)
@@ -302,18 +303,19 @@ class StrategyNode:
             sim_time_s=sim_time_s,
             latency_ms=out.latency_ms,
         )
+        return True
 
     async def _lockstep(self, ack: LockstepAck) -> None:
         if self._is_new_episode(ack):
             self._new_episode(ack)
         self.last_ack_tick = ack.tick
-        self._gaps = []
+        gaps: list[str] = []  # what this tick goes on without (empty: exact)
         try:
-            now_s = await self._answer_due(ack)
+            now_s = await self._answer_due(ack, gaps)
         except Exception:  # ack anyway: the controller must not wait out a lost tick
             log.exception("lockstep tick %d failed; acking it with what was published", ack.tick)
             now_s = ack.sim_time_s
-            self._gaps.append("error")
+            gaps.append("error")
         self.bus.publish(
             self.keys.lockstep("strategy"),
             LockstepAck(
@@ -322,32 +324,38 @@ class StrategyNode:
                 tick=ack.tick,
                 published=self.published,
                 episode_id=ack.episode_id,
-                gaps=self._gaps,
+                gaps=list(dict.fromkeys(gaps)),  # each once, in order
             ),
         )
 
-    async def _answer_due(self, ack: LockstepAck) -> float:
-        """Feed the trigger events ``ack`` counted, answer the edges due; tick k's sim time."""
+    async def _answer_due(self, ack: LockstepAck, gaps: list[str]) -> float:
+        """Feed the trigger events ``ack`` counted, answer the edges due; tick k's sim time.
+        What the tick had to go without is appended to ``gaps``."""
         k = ack.tick
-        await self._wait(lambda: self.received >= ack.published, "trigger events")
+        if not await self._wait(lambda: self.received >= ack.published, "trigger events"):
+            gaps.append("trigger events")
         new, self.unfed = self.unfed, []
         self.tracker.observe(new)
-        await self._wait(lambda: k in self.tick_times, "tick")
+        if not await self._wait(lambda: k in self.tick_times, "tick"):
+            gaps.append("tick")
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
         if due and not await self._fetch_frame(k, now_s, ack.episode_id):
-            self._gaps.append("camera")
-        elif due:
-            await self._wait(lambda: self._tick_inputs(k, now_s) is not None, "frame/ego/objects")
+            gaps.append("camera")
+        elif due and not await self._wait(
+            lambda: self._tick_inputs(k, now_s) is not None, "frame/ego/objects"
+        ):
+            gaps.append("frame/ego/objects")
         if due:
             got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:
                 if got is None:
-                    self._gaps.append("edge inputs")
+                    gaps.append("edge inputs")
                     self.skipped += 1
                     log.error("edge %d not answered: no frame/ego up to tick %d", edge.eval_id, k)
                     continue
-                await self._answer(edge, got[0], got[1], now_s)
+                if not await self._answer(edge, got[0], got[1], now_s):
+                    gaps.append("answer")
         return now_s
 
     async def _lockstep_loop(self, sub) -> None:

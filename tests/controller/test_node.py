@@ -138,6 +138,7 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     assert [c.active_strategy for c in got] == [None] * 4 + [Strategy.STOP] * 4
     assert all(c.solve_ms > 0 for c in got)
     assert [c.lockstep_gaps for c in got] == [[]] * 5 + [["trigger:objects"]] + [[]] * 2
+    assert all(c.episode_id == "ep" for c in got)  # the tick's: a world tells a late one
     with contextlib.suppress(TimeoutError):
         extra = await commands.get(timeout_s=0.3)
         raise AssertionError(f"unexpected extra command {extra}")

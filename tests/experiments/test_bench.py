@@ -95,8 +95,11 @@ def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, ca
         write_result(tmp_path, t, summary)
     report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
     assert report["lockstep_gaps"] == {tasks[1].key: 4}
-    _print(report, json_out=False)
-    out = " ".join(capsys.readouterr().out.split())
+    capsys.readouterr()  # (the report-only run's own messages)
+    _print(report, json_out=True)  # the JSON on stdout, the warning on stderr
+    got = capsys.readouterr()
+    assert json.loads(got.out)["lockstep_gaps"] == {tasks[1].key: 4}
+    out = " ".join(got.err.split())
     assert "1 episode(s) solved 4 lockstep tick(s) without all of their inputs" in out
     assert tasks[1].key in out and tasks[0].key not in out
     assert f"delete their files in {tmp_path}/episodes" in out

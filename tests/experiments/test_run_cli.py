@@ -198,6 +198,7 @@ def test_an_episode_that_was_not_exact_lockstep_says_so(model_env, tmp_path) -> 
     assert out["lockstep_gaps"] == out["ticks"] > 0  # every tick
     assert out["reason"].endswith(f"; lockstep gaps={out['ticks']}")
     ticks = load_trace(Path(out["trace"])).ticks
-    assert all(t["cmd"]["lockstep_gaps"] == ["ack:nobody"] for t in ticks if t["cmd"])
+    # (on a busy machine a real upstream may be named too, after 0.1 s)
+    assert all("ack:nobody" in t["cmd"]["lockstep_gaps"] for t in ticks if t["cmd"])
     warning = " ".join(p.stderr.split())
     assert f"this episode solved {out['ticks']} lockstep tick(s) without all" in warning

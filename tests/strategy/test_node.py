@@ -356,6 +356,7 @@ async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
         )
         ack = await acks.get(timeout_s=5)
         assert ack.published == 0 and node.skipped == 1
+        assert ack.gaps == ["answer"]  # the tick went on without its decision
         await asyncio.sleep(0.2)
         assert decisions.pending() == 0  # never a made-up strategy
         stop.set()
