@@ -192,7 +192,11 @@ class ControlCommand(Message):
     active_strategy: Strategy | None = None
     solve_ms: float = Field(ge=0.0, default=0.0)
     solver_status: str = "ok"
-    fallback: str | None = Field(default=None, description="none, shifted_plan or emergency_stop")
+    fallback: str | None = Field(
+        default=None,
+        description="none, shifted_plan, emergency_stop or back_off (reversing out of a "
+        "blocked pass; speed_mps < 0)",
+    )
     lockstep_gaps: list[str] = Field(
         default_factory=list,
         description="lockstep: what tick k was solved without (its wait ran out, an upstream "

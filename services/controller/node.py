@@ -13,16 +13,19 @@ import logging
 import time
 from collections.abc import Callable
 
+from services.controller.backoff import Backoff
 from services.controller.config import load_config
 from services.controller.lockstep import COUNTED_TOPIC, TickBook
 from services.controller.settings import ControllerSettings
 from services.controller.smpc import SemanticMPC
 from shared.bus import Bus, Subscription
 from shared.messages import (
+    ControlCommand,
     EgoState,
     LockstepAck,
     ObjectList,
     Route,
+    Strategy,
     StrategyDecision,
     TriggerEvent,
     WorldTick,
@@ -41,6 +44,19 @@ def _service_of(missing: str) -> str | None:
     return next((svc for svc, topic in COUNTED_TOPIC.items() if topic == kind), None)
 
 
+def backoff_command(ego: EgoState, speed_mps: float, strategy: Strategy | None) -> ControlCommand:
+    """Reverse straight at ``speed_mps`` (< 0); the SMPC is not asked meanwhile."""
+    return ControlCommand(
+        sim_time_s=ego.sim_time_s,
+        tick=ego.tick,
+        speed_mps=speed_mps,
+        steer_rad=0.0,
+        active_strategy=strategy,
+        solver_status="not solved: backing off",
+        fallback="back_off",
+    )
+
+
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:
     """Load the templates and build the solver (once, at start-up)."""
     return SemanticMPC(load_config(settings.templates), solver=settings.solver)
@@ -51,6 +67,7 @@ async def run_controller(
 ) -> None:
     keys = bus.keys
     book = TickBook(upstream=list(settings.upstream), hold_s=settings.hold_s)
+    backoff = Backoff(settings.backoff)
     changed = asyncio.Event()
     budget_ms = mpc.config.time_budget_ms
 
@@ -131,6 +148,7 @@ async def run_controller(
                     tick = await ticks.get()  # returns at once (wait_for(..., 0) would raise)
             if book.begin_tick(tick):
                 mpc.reset()
+                backoff.reset()
                 gone.clear()  # the world saw every service alive before this episode's tick 0
                 last_gaps = []
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
@@ -157,7 +175,17 @@ async def run_controller(
                 )
                 continue
             act = book.activation(tick.sim_time_s)
-            cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
+            was_backing = backoff.active
+            reverse = backoff.update(ego, objects, act.strategy)
+            if reverse is not None:
+                if not was_backing:
+                    mpc.reset()  # its warm start is a plan from where the robot was stuck
+                    log_event(
+                        log, "back off", tick=tick.tick, n=backoff.count, strategy=act.strategy
+                    )
+                cmd = backoff_command(ego, reverse, act.strategy)
+            else:
+                cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
             cmd = cmd.model_copy(
                 update={"tick": tick.tick, "episode_id": tick.episode_id, "lockstep_gaps": gaps}
             )
@@ -173,7 +201,7 @@ async def run_controller(
                     sigma=act.sigma,
                 )
                 last_strategy = act.strategy
-            if cmd.fallback is not None:
+            if cmd.fallback not in (None, "back_off"):  # (a back-off is logged once, above)
                 log_event(
                     log, "fallback", tick=tick.tick, fallback=cmd.fallback, status=cmd.solver_status
                 )

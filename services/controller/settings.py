@@ -8,6 +8,7 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
+from services.controller.backoff import BackoffSettings
 from shared.settings import ServiceSettings, csv_list
 
 
@@ -30,6 +31,10 @@ class ControllerSettings(ServiceSettings):
     )
     budget_in_lockstep: bool = Field(
         False, description="enforce the solve time budget in lockstep (off: deterministic)"
+    )
+    backoff: BackoffSettings = Field(
+        default_factory=BackoffSettings,
+        description="back up a little when stuck close behind what a pass is to clear",
     )
 
     _csv = field_validator("upstream", mode="before")(csv_list)

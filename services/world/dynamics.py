@@ -32,6 +32,7 @@ class EgoLimits(BaseModel):
     max_steer_rad: float = Field(0.6, gt=0, lt=1.5)
     max_accel_mps2: float = Field(2.0, gt=0)
     max_brake_mps2: float = Field(6.0, gt=0)
+    max_reverse_mps: float = Field(1.0, ge=0, description="fastest backwards (0: cannot)")
     max_steer_rate_radps: float = Field(1.5, gt=0)
 
 
@@ -55,8 +56,13 @@ def bicycle_step(
     """One tick of the limited kinematic bicycle; returns a new state (pure)."""
     if not (math.isfinite(speed_cmd_mps) and math.isfinite(steer_cmd_rad)):
         speed_cmd_mps, steer_cmd_rad = 0.0, st.steer_rad
-    dv = clip(speed_cmd_mps - st.speed_mps, -lim.max_brake_mps2 * dt_s, lim.max_accel_mps2 * dt_s)
-    v = clip(st.speed_mps + dv, 0.0, lim.max_speed_mps)
+    down, up = lim.max_brake_mps2 * dt_s, lim.max_accel_mps2 * dt_s
+    if st.speed_mps < 0.0:  # reversing: slowing down is the brake's job
+        down, up = up, down
+    dv = clip(speed_cmd_mps - st.speed_mps, -down, up)
+    v = clip(
+        st.speed_mps + dv, -lim.max_reverse_mps if lim.max_reverse_mps else 0.0, lim.max_speed_mps
+    )
     rate = lim.max_steer_rate_radps * dt_s
     delta = clip(
         st.steer_rad + clip(steer_cmd_rad - st.steer_rad, -rate, rate),

@@ -658,7 +658,7 @@ class World:
         if st.ego_s >= self.goal_s_m:
             self._finish("success", f"goal reached at t={t:.2f}s")
             return
-        if e.speed_mps > 0.1:
+        if abs(e.speed_mps) > 0.1:  # backing up is moving too
             st.still_since_s = t
         if t >= self.scenario.time_limit_s - 1e-9:
             self._finish("timeout", f"time limit {self.scenario.time_limit_s:.0f}s reached")

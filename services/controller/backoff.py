@@ -1,0 +1,118 @@
+"""Backing off a blocked pass, pure (no I/O).
+
+The SMPC plans forward only (its speed input is >= 0). A robot that has stopped close behind
+something it is to pass (``overtake``, ``nudge``) can stay there for good: from that close
+no forward path clears the object within the steering limits, and standing still is the
+plan's optimum. A driver backs up a little and tries again, and so does :class:`Backoff`:
+after ``stuck_s`` of standstill with a passing strategy and an object in the path within
+``blocked_gap_m``, it reverses straight for ``distance_m`` (less if something is behind),
+then hands back to the SMPC. It never starts while the strategy is another one, so waiting
+(yield, stop, follow) stays waiting.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.messages import EgoState, ObjectList, Strategy
+
+PASSING = frozenset({Strategy.OVERTAKE, Strategy.NUDGE})
+
+
+class BackoffSettings(BaseModel):
+    """When to back off and how far (``EAMP_CONTROLLER_BACKOFF__*``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = True
+    stuck_s: float = Field(3.0, gt=0.0, description="standstill (sim s) before backing off")
+    still_mps: float = Field(0.05, gt=0.0, description="below this speed the robot stands")
+    blocked_gap_m: float = Field(
+        4.0, gt=0.0, description="an object in the path this close ahead (front to its box)"
+    )
+    distance_m: float = Field(2.5, gt=0.0, description="how far to back up")
+    speed_mps: float = Field(0.5, gt=0.0, description="reversing speed")
+    clear_behind_m: float = Field(1.0, ge=0.0, description="never closer to anything behind")
+    band_margin_m: float = Field(0.3, ge=0.0, description="lateral margin of 'in the path'")
+    cooldown_s: float = Field(5.0, ge=0.0, description="sim s after one before the next")
+    max_per_episode: int = Field(3, ge=0, description="so a hopeless pass does not oscillate")
+
+
+def path_gaps(ego: EgoState, objects: ObjectList, margin_m: float) -> tuple[float, float]:
+    """(gap ahead, gap behind) in metres to the nearest object in the ego's lateral band,
+    between the ego's box and a circle around the object's (inf: none)."""
+    c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+    ahead = behind = math.inf
+    for o in objects.objects:
+        dx, dy = o.x_m - ego.x_m, o.y_m - ego.y_m
+        along, across = c * dx + s * dy, -s * dx + c * dy
+        r = 0.5 * max(o.length_m, o.width_m)
+        if abs(across) > 0.5 * ego.width_m + r + margin_m:
+            continue
+        gap = abs(along) - 0.5 * ego.length_m - r
+        if along >= 0.0:
+            ahead = min(ahead, gap)
+        else:
+            behind = min(behind, gap)
+    return ahead, behind
+
+
+@dataclass
+class Backoff:
+    """The back-off state of one episode; :meth:`update` once per tick."""
+
+    settings: BackoffSettings
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode."""
+        self._still_since: float | None = None
+        self._origin: tuple[float, float] | None = None  # where the current back-off began
+        self._started_s = 0.0
+        self._next_ok_s = -math.inf
+        self.count = 0
+
+    @property
+    def active(self) -> bool:
+        return self._origin is not None
+
+    def update(self, ego: EgoState, objects: ObjectList, strategy: Strategy | None) -> float | None:
+        """The speed to command while backing off (negative), None to let the SMPC drive."""
+        st, t = self.settings, ego.sim_time_s
+        if not st.enabled:
+            return None
+        ahead, behind = path_gaps(ego, objects, st.band_margin_m)
+        if self._origin is not None:
+            backed = math.hypot(ego.x_m - self._origin[0], ego.y_m - self._origin[1])
+            limit_s = 2.0 * st.distance_m / st.speed_mps + 1.0
+            if (
+                backed >= st.distance_m
+                or behind <= st.clear_behind_m
+                or strategy not in PASSING
+                or t - self._started_s > limit_s
+            ):
+                self._origin, self._still_since = None, None
+                self._next_ok_s = t + st.cooldown_s
+                return None
+            return -st.speed_mps
+        if abs(ego.speed_mps) >= st.still_mps or strategy not in PASSING:
+            self._still_since = None
+            return None
+        if self._still_since is None:
+            self._still_since = t
+        if (
+            t - self._still_since >= st.stuck_s
+            and ahead <= st.blocked_gap_m
+            and behind > st.clear_behind_m
+            and t >= self._next_ok_s
+            and self.count < st.max_per_episode
+        ):
+            self._origin, self._started_s = (ego.x_m, ego.y_m), t
+            self.count += 1
+            return -st.speed_mps
+        return None
