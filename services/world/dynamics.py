@@ -56,13 +56,14 @@ def bicycle_step(
     """One tick of the limited kinematic bicycle; returns a new state (pure)."""
     if not (math.isfinite(speed_cmd_mps) and math.isfinite(steer_cmd_rad)):
         speed_cmd_mps, steer_cmd_rad = 0.0, st.steer_rad
-    down, up = lim.max_brake_mps2 * dt_s, lim.max_accel_mps2 * dt_s
-    if st.speed_mps < 0.0:  # reversing: slowing down is the brake's job
-        down, up = up, down
-    dv = clip(speed_cmd_mps - st.speed_mps, -down, up)
-    v = clip(
-        st.speed_mps + dv, -lim.max_reverse_mps if lim.max_reverse_mps else 0.0, lim.max_speed_mps
-    )
+    v0 = st.speed_mps
+    brake, accel = lim.max_brake_mps2 * dt_s, lim.max_accel_mps2 * dt_s
+    # going forward, slowing is braking; backwards (or from standstill), speeding up is not
+    dv = clip(speed_cmd_mps - v0, -(brake if v0 > 0.0 else accel), brake if v0 < 0.0 else accel)
+    v = v0 + dv
+    if v0 > 0.0 > v or v0 < 0.0 < v:
+        v = 0.0  # a change of direction stops first, for one tick
+    v = clip(v, -lim.max_reverse_mps if lim.max_reverse_mps else 0.0, lim.max_speed_mps)
     rate = lim.max_steer_rate_radps * dt_s
     delta = clip(
         st.steer_rad + clip(steer_cmd_rad - st.steer_rad, -rate, rate),

@@ -41,7 +41,17 @@ def test_acceleration_and_braking_are_rate_limited():
 def test_speed_and_steer_limits():
     fast = EgoDynState(0, 0, 0, speed_mps=LIM.max_speed_mps)
     assert bicycle_step(fast, 99.0, 0.0, DT, LIM).speed_mps == LIM.max_speed_mps
-    assert bicycle_step(EgoDynState(0, 0, 0), -3.0, 0.0, DT, LIM).speed_mps == 0.0  # no reverse
+    # reverse: from standstill at the acceleration limit, never faster than max_reverse_mps
+    back = bicycle_step(EgoDynState(0, 0, 0), -3.0, 0.0, DT, LIM)
+    assert back.speed_mps == pytest.approx(-LIM.max_accel_mps2 * DT) and back.x_m < 0.0
+    fast_back = EgoDynState(0, 0, 0, speed_mps=-LIM.max_reverse_mps)
+    assert bicycle_step(fast_back, -3.0, 0.0, DT, LIM).speed_mps == -LIM.max_reverse_mps
+    # a command of the other direction stops first (forward and backward), braking
+    assert bicycle_step(EgoDynState(0, 0, 0, speed_mps=0.2), -1.0, 0.0, DT, LIM).speed_mps == 0.0
+    slow_back = bicycle_step(EgoDynState(0, 0, 0, speed_mps=-0.5), 0.0, 0.0, DT, LIM)
+    assert slow_back.speed_mps == pytest.approx(-0.5 + LIM.max_brake_mps2 * DT)  # the brake
+    no_reverse = LIM.model_copy(update={"max_reverse_mps": 0.0})
+    assert bicycle_step(EgoDynState(0, 0, 0), -3.0, 0.0, DT, no_reverse).speed_mps == 0.0
     st = EgoDynState(0, 0, 0, speed_mps=1.0, steer_rad=LIM.max_steer_rad)
     assert bicycle_step(st, 1.0, 1.4, DT, LIM).steer_rad == LIM.max_steer_rad
 
