@@ -48,13 +48,18 @@ def make_stack(
     """``make_stack(method)``: a started Stack on the session router; closed after the test."""
     made: list[Stack] = []
 
-    def make(method: str, latency_profile: str = "paper", world_server: bool = False) -> Stack:
+    def make(
+        method: str,
+        latency_profile: str = "paper",
+        world_server: bool = False,
+        env: dict[str, str] | None = None,
+    ) -> Stack:
         st = Stack(
             router_endpoint,
             get_method(method),
             latency_profile,
             log_dir=tmp_path / f"logs-{len(made)}",
-            extra_env=model_env,
+            extra_env={**model_env, **(env or {})},
             world_server=world_server,
         )
         made.append(st)

@@ -173,3 +173,22 @@ async def test_realtime_mode_closes_the_loop_on_the_wall_clock(make_stack) -> No
     assert res.state == "timeout" and res.mode == "realtime"
     assert res.metrics.watchdog_stops < res.ticks // 2  # the controller kept up (mostly)
     assert res.metrics.tlen_m > 3.0 and trace.commands
+
+
+@pytest.mark.slow
+async def test_a_blocked_pass_backs_off_and_gets_through(make_stack) -> None:
+    """highway-brake seed 1017, outside the shipped seeds: EAMP stops 3.1 m behind a small
+    cargo with the braked lead car beside it and its overtake plan stays at a standstill.
+    Backing off 2.5 m lets it pass; without the back-off the stagnation rule ends it."""
+    res, trace = await episode(make_stack("eamp"), "highway-brake", 1017)
+    _complete(res, trace)
+    backing = [c for _, c in sorted(trace.commands.items()) if c.fallback == "back_off"]
+    assert res.state == "success" and backing, res.reason
+    assert all(c.speed_mps < 0.0 and c.steer_rad == 0.0 for c in backing)
+    start, end = trace.egos[backing[0].tick], trace.egos[backing[-1].tick + 1]
+    assert end.x_m < start.x_m - 1.0 and min(e.speed_mps for e in trace.egos.values()) < 0.0
+    off = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__ENABLED": "false"})
+    res_off, trace_off = await episode(off, "highway-brake", 1017)
+    assert res_off.reason.startswith("stagnation"), res_off.reason
+    assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
+

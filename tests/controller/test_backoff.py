@@ -1,0 +1,112 @@
+"""Backing off a blocked pass (pure): when it starts, how far it goes, what stops it."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.controller.backoff import Backoff, BackoffSettings, path_gaps
+from shared.messages import EgoState, ObjectClass, ObjectList, Strategy, TrackedObject
+
+DT = 0.05
+
+
+def ego(t: float, x: float = 0.0, speed: float = 0.0, yaw: float = 0.0) -> EgoState:
+    return EgoState(sim_time_s=t, tick=round(t / DT), x_m=x, y_m=0.0, yaw_rad=yaw, speed_mps=speed)
+
+
+def box(x: float, y: float = 0.0, length: float = 1.0, width: float = 1.0) -> TrackedObject:
+    return TrackedObject(
+        id=1,
+        cls=ObjectClass.UNKNOWN,
+        x_m=x,
+        y_m=y,
+        yaw_rad=0.0,
+        vx_mps=0.0,
+        vy_mps=0.0,
+        length_m=length,
+        width_m=width,
+        confidence=0.5,
+    )
+
+
+def objs(*boxes: TrackedObject) -> ObjectList:
+    return ObjectList(sim_time_s=0.0, tick=0, objects=list(boxes))
+
+
+def test_gaps_are_measured_in_the_ego_frame_within_its_lateral_band() -> None:
+    # ego 1.6 m long: its front at 0.8; a 1 m box centred at 4 m: its near side at 3.5
+    assert path_gaps(ego(0), objs(box(4.0)), 0.3) == pytest.approx((2.7, math.inf))
+    assert path_gaps(ego(0), objs(box(-3.0)), 0.3) == pytest.approx((math.inf, 1.7))
+    # beside the band (half widths 0.45 + 0.5, margin 0.3): not in the path
+    assert path_gaps(ego(0), objs(box(4.0, y=1.3)), 0.3) == (math.inf, math.inf)
+    # heading up the y axis, the box at x=4 is beside, the one at y=4 ahead
+    up = ego(0, yaw=math.pi / 2)
+    assert path_gaps(up, objs(box(4.0), box(0.0, y=4.0)), 0.3)[0] == pytest.approx(2.7)
+
+
+def run(b: Backoff, strategy, ahead_x: float = 4.0, seconds: float = 10.0, behind=None):
+    """Play ``seconds`` of ticks with a robot that moves only when commanded; the commands."""
+    x, v, out = 0.0, 0.0, []
+    for k in range(round(seconds / DT)):
+        boxes = [box(ahead_x)] + ([box(behind)] if behind is not None else [])
+        cmd = b.update(ego(k * DT, x=x, speed=v), objs(*boxes), strategy)
+        v = cmd if cmd is not None else 0.0  # the SMPC would stay put: it is stuck
+        x += v * DT
+        out.append(cmd)
+    return out, x
+
+
+def test_a_stuck_pass_backs_off_once_its_distance_then_waits_for_the_cooldown() -> None:
+    st = BackoffSettings()
+    b = Backoff(st)
+    cmds, x = run(b, Strategy.OVERTAKE, seconds=st.stuck_s + st.distance_m / st.speed_mps + 1.0)
+    first = next(i for i, c in enumerate(cmds) if c is not None)
+    assert first * DT == pytest.approx(st.stuck_s, abs=DT)  # after stuck_s of standstill
+    backing = [c for c in cmds if c is not None]
+    assert set(backing) == {-st.speed_mps} and b.count == 1
+    assert x == pytest.approx(-st.distance_m, abs=st.speed_mps * DT)  # then it stops
+    assert not b.active and cmds[-1] is None
+
+
+@pytest.mark.parametrize("strategy", [None, Strategy.YIELD, Strategy.STOP, Strategy.FOLLOW])
+def test_waiting_strategies_never_back_off(strategy) -> None:
+    cmds, x = run(Backoff(BackoffSettings()), strategy)
+    assert all(c is None for c in cmds) and x == 0.0
+
+
+def test_nothing_close_ahead_or_something_close_behind_means_no_back_off() -> None:
+    cmds, _ = run(Backoff(BackoffSettings()), Strategy.NUDGE, ahead_x=9.0)  # 7.7 m: not blocked
+    assert all(c is None for c in cmds)
+    cmds, _ = run(Backoff(BackoffSettings()), Strategy.NUDGE, behind=-2.0)  # 0.7 m behind
+    assert all(c is None for c in cmds)
+
+
+def test_backing_stops_short_of_what_is_behind() -> None:
+    st = BackoffSettings()
+    b = Backoff(st)
+    _, x = run(b, Strategy.OVERTAKE, behind=-3.5)  # 2.2 m behind: room for 1.2 m, not 2.5
+    assert b.count >= 1
+    assert -1.2 - st.speed_mps * DT <= x < -1.0
+
+
+def test_a_hopeless_pass_backs_off_at_most_max_per_episode_times() -> None:
+    st = BackoffSettings(max_per_episode=2, cooldown_s=1.0, distance_m=0.5)
+    b = Backoff(st)
+    # the robot never moves forward again (the SMPC stays stuck), so it is stuck again each time
+    run(b, Strategy.OVERTAKE, ahead_x=3.0, seconds=40.0)
+    assert b.count == 2
+    b.reset()  # a new episode may again
+    assert b.count == 0 and not b.active
+
+
+def test_a_strategy_change_ends_a_back_off_and_disabled_never_starts_one() -> None:
+    st = BackoffSettings()
+    b = Backoff(st)
+    cmds, _ = run(b, Strategy.OVERTAKE, seconds=st.stuck_s + 0.5)
+    assert cmds[-1] == -st.speed_mps and b.active
+    assert b.update(ego(10.0, x=-0.2, speed=-st.speed_mps), objs(box(4.0)), Strategy.YIELD) is None
+    assert not b.active
+    cmds, _ = run(Backoff(BackoffSettings(enabled=False)), Strategy.OVERTAKE)
+    assert all(c is None for c in cmds)
