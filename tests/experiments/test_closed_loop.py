@@ -191,4 +191,3 @@ async def test_a_blocked_pass_backs_off_and_gets_through(make_stack) -> None:
     res_off, trace_off = await episode(off, "highway-brake", 1017)
     assert res_off.reason.startswith("stagnation"), res_off.reason
     assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
-
