@@ -153,8 +153,9 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
     if cmd:
         ax.plot([c[0] for c in cmd], [c[1] for c in cmd], c="#888888", lw=0.7, label="command")
     ax.set_ylabel("speed (m/s)")
-    ax.set_ylim(bottom=min([0.0, *v]))  # below 0 only when the robot backed up
-    if min(v, default=0.0) < 0.0:
+    low = min([0.0, *v, *(c[1] for c in cmd)])
+    ax.set_ylim(bottom=low)  # below 0 only when the robot backed up
+    if low < 0.0:
         ax.axhline(0.0, c="#bbbbbb", lw=0.6)
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title(_title(trace), fontsize=9)

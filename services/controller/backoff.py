@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.messages import EgoState, ObjectList, Strategy
+from shared.messages import ControlCommand, EgoState, ObjectList, Strategy
 
 PASSING = frozenset({Strategy.OVERTAKE, Strategy.NUDGE})
 
@@ -31,7 +31,7 @@ class BackoffSettings(BaseModel):
     stuck_s: float = Field(3.0, gt=0.0, description="standstill (sim s) before backing off")
     still_mps: float = Field(0.05, gt=0.0, description="below this speed the robot stands")
     blocked_gap_m: float = Field(
-        4.0, gt=0.0, description="an object in the path this close ahead (front to its box)"
+        4.0, gt=0.0, description="an object in the path this close ahead (box to box)"
     )
     distance_m: float = Field(2.5, gt=0.0, description="how far to back up")
     speed_mps: float = Field(0.5, gt=0.0, description="reversing speed")
@@ -42,17 +42,19 @@ class BackoffSettings(BaseModel):
 
 
 def path_gaps(ego: EgoState, objects: ObjectList, margin_m: float) -> tuple[float, float]:
-    """(gap ahead, gap behind) in metres to the nearest object in the ego's lateral band,
-    between the ego's box and a circle around the object's (inf: none)."""
+    """(gap ahead, gap behind) in metres from the ego's box to the nearest object box in its
+    lateral band, both boxes projected on the ego's axes (inf: none)."""
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
     ahead = behind = math.inf
     for o in objects.objects:
         dx, dy = o.x_m - ego.x_m, o.y_m - ego.y_m
         along, across = c * dx + s * dy, -s * dx + c * dy
-        r = 0.5 * max(o.length_m, o.width_m)
-        if abs(across) > 0.5 * ego.width_m + r + margin_m:
+        rc, rs = abs(math.cos(o.yaw_rad - ego.yaw_rad)), abs(math.sin(o.yaw_rad - ego.yaw_rad))
+        half_along = 0.5 * (rc * o.length_m + rs * o.width_m)
+        half_across = 0.5 * (rs * o.length_m + rc * o.width_m)
+        if abs(across) > 0.5 * ego.width_m + half_across + margin_m:
             continue
-        gap = abs(along) - 0.5 * ego.length_m - r
+        gap = abs(along) - 0.5 * ego.length_m - half_along
         if along >= 0.0:
             ahead = min(ahead, gap)
         else:
@@ -116,3 +118,16 @@ class Backoff:
             self.count += 1
             return -st.speed_mps
         return None
+
+
+def backoff_command(ego: EgoState, speed_mps: float, strategy: Strategy | None) -> ControlCommand:
+    """Reverse straight at ``speed_mps`` (< 0); the SMPC is not asked meanwhile."""
+    return ControlCommand(
+        sim_time_s=ego.sim_time_s,
+        tick=ego.tick,
+        speed_mps=speed_mps,
+        steer_rad=0.0,
+        active_strategy=strategy,
+        solver_status="not solved: backing off",
+        fallback="back_off",
+    )

@@ -13,19 +13,17 @@ import logging
 import time
 from collections.abc import Callable
 
-from services.controller.backoff import Backoff
+from services.controller.backoff import Backoff, backoff_command
 from services.controller.config import load_config
 from services.controller.lockstep import COUNTED_TOPIC, TickBook
 from services.controller.settings import ControllerSettings
 from services.controller.smpc import SemanticMPC
 from shared.bus import Bus, Subscription
 from shared.messages import (
-    ControlCommand,
     EgoState,
     LockstepAck,
     ObjectList,
     Route,
-    Strategy,
     StrategyDecision,
     TriggerEvent,
     WorldTick,
@@ -42,19 +40,6 @@ def _service_of(missing: str) -> str | None:
     if kind == "ack":
         return rest
     return next((svc for svc, topic in COUNTED_TOPIC.items() if topic == kind), None)
-
-
-def backoff_command(ego: EgoState, speed_mps: float, strategy: Strategy | None) -> ControlCommand:
-    """Reverse straight at ``speed_mps`` (< 0); the SMPC is not asked meanwhile."""
-    return ControlCommand(
-        sim_time_s=ego.sim_time_s,
-        tick=ego.tick,
-        speed_mps=speed_mps,
-        steer_rad=0.0,
-        active_strategy=strategy,
-        solver_status="not solved: backing off",
-        fallback="back_off",
-    )
 
 
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:

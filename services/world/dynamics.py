@@ -4,7 +4,9 @@ The reference point is the footprint centre; the axles sit wheelbase/2 ahead and
 Per tick (dt = 0.05 s) the commanded speed and steering are rate-limited and clamped, then the
 pose is integrated with explicit Euler using the *new* speed and steering:
 
-    v'     = clip(v + clip(v_cmd - v, -brake*dt, accel*dt), 0, v_max)
+    v'     = clip(v + clip(v_cmd - v, -brake*dt, accel*dt), -v_rev, v_max)      (v > 0)
+    (from standstill both directions are limited by accel; backwards, slowing is braking;
+    a change of direction stops for one tick; v_rev = 0: no reverse, as before 2026-12-22)
     delta' = clip(delta + clip(delta_cmd - delta, -rate*dt, rate*dt), -delta_max, delta_max)
     beta   = atan(tan(delta') / 2)
     x'     = x + v' cos(yaw + beta) dt,  y' = y + v' sin(yaw + beta) dt

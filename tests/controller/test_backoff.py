@@ -38,6 +38,12 @@ def objs(*boxes: TrackedObject) -> ObjectList:
 def test_gaps_are_measured_in_the_ego_frame_within_its_lateral_band() -> None:
     # ego 1.6 m long: its front at 0.8; a 1 m box centred at 4 m: its near side at 3.5
     assert path_gaps(ego(0), objs(box(4.0)), 0.3) == pytest.approx((2.7, math.inf))
+    # a 4 m car lined up with the ego, 1.6 m to the side: beside it (half widths 0.45 + 0.9,
+    # margin 0.3: 1.65), though its length would reach (0.45 + 2 + 0.3) turned across
+    car = box(3.0, y=1.7, length=4.0, width=1.8)
+    assert path_gaps(ego(0), objs(car), 0.3) == (math.inf, math.inf)
+    across = car.model_copy(update={"yaw_rad": math.pi / 2, "x_m": 5.0})
+    assert path_gaps(ego(0), objs(across), 0.3)[0] == pytest.approx(5.0 - 0.8 - 0.9)
     assert path_gaps(ego(0), objs(box(-3.0)), 0.3) == pytest.approx((math.inf, 1.7))
     # beside the band (half widths 0.45 + 0.5, margin 0.3): not in the path
     assert path_gaps(ego(0), objs(box(4.0, y=1.3)), 0.3) == (math.inf, math.inf)
@@ -46,13 +52,21 @@ def test_gaps_are_measured_in_the_ego_frame_within_its_lateral_band() -> None:
     assert path_gaps(up, objs(box(4.0), box(0.0, y=4.0)), 0.3)[0] == pytest.approx(2.7)
 
 
-def run(b: Backoff, strategy, ahead_x: float = 4.0, seconds: float = 10.0, behind=None):
-    """Play ``seconds`` of ticks with a robot that moves only when commanded; the commands."""
+def run(
+    b: Backoff,
+    strategy: Strategy | None,
+    ahead_x: float = 4.0,
+    seconds: float = 10.0,
+    behind: float | None = None,
+    moves: bool = True,
+) -> tuple[list[float | None], float]:
+    """Play ``seconds`` of ticks with a robot that moves only when commanded (or, with
+    ``moves=False``, not at all); the commands and where the robot ended."""
     x, v, out = 0.0, 0.0, []
     for k in range(round(seconds / DT)):
         boxes = [box(ahead_x)] + ([box(behind)] if behind is not None else [])
         cmd = b.update(ego(k * DT, x=x, speed=v), objs(*boxes), strategy)
-        v = cmd if cmd is not None else 0.0  # the SMPC would stay put: it is stuck
+        v = cmd if cmd is not None and moves else 0.0  # the SMPC would stay put: it is stuck
         x += v * DT
         out.append(cmd)
     return out, x
@@ -71,7 +85,7 @@ def test_a_stuck_pass_backs_off_once_its_distance_then_waits_for_the_cooldown() 
 
 
 @pytest.mark.parametrize("strategy", [None, Strategy.YIELD, Strategy.STOP, Strategy.FOLLOW])
-def test_waiting_strategies_never_back_off(strategy) -> None:
+def test_waiting_strategies_never_back_off(strategy: Strategy | None) -> None:
     cmds, x = run(Backoff(BackoffSettings()), strategy)
     assert all(c is None for c in cmds) and x == 0.0
 
@@ -110,3 +124,25 @@ def test_a_strategy_change_ends_a_back_off_and_disabled_never_starts_one() -> No
     assert not b.active
     cmds, _ = run(Backoff(BackoffSettings(enabled=False)), Strategy.OVERTAKE)
     assert all(c is None for c in cmds)
+
+
+def test_after_a_back_off_the_next_waits_for_the_cooldown() -> None:
+    st = BackoffSettings(cooldown_s=8.0, distance_m=0.5)
+    b = Backoff(st)
+    cmds, _ = run(b, Strategy.OVERTAKE, ahead_x=3.0, seconds=20.0)
+    starts = [
+        i * DT for i, c in enumerate(cmds) if c is not None and (i == 0 or cmds[i - 1] is None)
+    ]
+    assert len(starts) == 2
+    # the first ends 1 s after it began (0.5 m at 0.5 m/s); the robot stands still again at
+    # once, but the next waits out the 8 s cooldown, not only the 3 s of standstill
+    assert starts[1] - starts[0] == pytest.approx(1.0 + st.cooldown_s, abs=2 * DT)
+
+
+def test_a_back_off_that_does_not_move_the_robot_ends_after_its_time_limit() -> None:
+    st = BackoffSettings()
+    b = Backoff(st)
+    cmds, x = run(b, Strategy.OVERTAKE, seconds=st.stuck_s + 20.0, moves=False)
+    backing = sum(c is not None for c in cmds[: round((st.stuck_s + 15.0) / DT)])
+    limit_s = 2.0 * st.distance_m / st.speed_mps + 1.0  # twice the nominal time, and 1 s
+    assert x == 0.0 and backing * DT == pytest.approx(limit_s, abs=2 * DT)

@@ -80,3 +80,18 @@ def test_circle_radius_matches_bicycle_geometry():
     assert math.atan2(math.sin(st.yaw_rad), math.cos(st.yaw_rad)) == pytest.approx(
         math.atan2(math.sin(expected), math.cos(expected)), abs=1e-9
     )
+
+
+def test_forward_motion_is_bit_for_bit_what_it_was_before_reversing_existed() -> None:
+    """Every speed and command >= 0 (all the SMPC sends) gives the floats of the formula
+    before 2026-12-22, ``clip(v + clip(cmd - v, -brake dt, accel dt), 0, v_max)``."""
+
+    def before(v: float, cmd: float) -> float:
+        dv = min(max(cmd - v, -LIM.max_brake_mps2 * DT), LIM.max_accel_mps2 * DT)
+        return min(max(v + dv, 0.0), LIM.max_speed_mps)
+
+    values = [0.0, -0.0, 5e-324, 1e-17, 0.0008, 0.05, 0.1, 0.3, 0.30000000000000004, 3.0, 6.0, 99.0]
+    for v in values:
+        for cmd in values:
+            got = bicycle_step(EgoDynState(0, 0, 0, speed_mps=v), cmd, 0.0, DT, LIM).speed_mps
+            assert got.hex() == before(v, cmd).hex(), (v, cmd)
