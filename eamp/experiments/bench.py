@@ -636,7 +636,9 @@ def run_experiment(
     if run:
         stats = run_tasks(todo, out, workers, latency_profile, show_progress, exp, pin)
     out.mkdir(parents=True, exist_ok=True)
-    found = [(t, r) for t in tasks if (r := load_result(out, t, latency_profile, same_as))]
+    found = [
+        (t, r) for t in tasks if (r := load_result(out, t, latency_profile, same_as)) is not None
+    ]
     records = [r for _, r in found]
     gaps = {t.key: r["lockstep_gaps"] for t, r in found if r.get("lockstep_gaps")}
     by_level = exp == "exp2"

@@ -103,13 +103,15 @@ class StrategyNode:
     async def _notify(self) -> None:
         self._changed.set()
 
-    async def _wait(self, pred: Callable[[], bool], what: str) -> bool:
+    async def _wait(self, pred: Callable[[], bool], what: str, gaps: list[str]) -> bool:
+        """Wait (lockstep) until ``pred``; on giving up, log and add ``what`` to ``gaps``."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.settings.wait_timeout_s
         while not pred():
             remaining = deadline - loop.time()
             if remaining <= 0:
                 log.warning("lockstep tick %s: gave up waiting for %s", self.last_ack_tick, what)
+                gaps.append(what)
                 return False
             self._changed.clear()
             with contextlib.suppress(TimeoutError):
@@ -332,20 +334,18 @@ class StrategyNode:
         """Feed the trigger events ``ack`` counted, answer the edges due; tick k's sim time.
         What the tick had to go without is appended to ``gaps``."""
         k = ack.tick
-        if not await self._wait(lambda: self.received >= ack.published, "trigger events"):
-            gaps.append("trigger events")
+        await self._wait(lambda: self.received >= ack.published, "trigger events", gaps)
         new, self.unfed = self.unfed, []
         self.tracker.observe(new)
-        if not await self._wait(lambda: k in self.tick_times, "tick"):
-            gaps.append("tick")
+        await self._wait(lambda: k in self.tick_times, "tick", gaps)
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)
         if due and not await self._fetch_frame(k, now_s, ack.episode_id):
             gaps.append("camera")
-        elif due and not await self._wait(
-            lambda: self._tick_inputs(k, now_s) is not None, "frame/ego/objects"
-        ):
-            gaps.append("frame/ego/objects")
+        elif due:
+            await self._wait(
+                lambda: self._tick_inputs(k, now_s) is not None, "frame/ego/objects", gaps
+            )
         if due:
             got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:
