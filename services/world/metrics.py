@@ -6,9 +6,9 @@ Definitions (also in docs/world.md):
   velocity vector and heading; their oriented boxes translate up to ``horizon_s`` (5 s). The
   TTC is the first time the boxes overlap (0 if they overlap now), computed exactly with the
   separating-axis theorem in continuous time; None if they never do within the horizon.
-  Only agents whose centre is ahead of the ego's centre (in the ego frame) *or* whose boxes
-  already overlap count ("front and crossing agents"): the ego cannot act on traffic closing
-  in from behind.
+  Only agents whose centre is ahead of the ego's centre in its direction of travel (in the
+  ego frame; behind it while the ego reverses) *or* whose boxes already overlap count
+  ("front and crossing agents"): the ego cannot act on traffic closing in from behind.
 - **min TTC**: the smallest per-tick TTC of the episode; None if no tick had a finite TTC.
 - **SVar**: the population standard deviation (ddof=0) of the ego speed over all ticks.
 - **TLen**: the length of the path driven by the ego (sum of step displacements).
@@ -171,6 +171,11 @@ def pair_geometry_row(
     return clearance, ttc
 
 
+def reversing(ego: Box) -> bool:
+    """Whether the ego's velocity points against its heading (it backs up)."""
+    return ego.vx_mps * math.cos(ego.yaw_rad) + ego.vy_mps * math.sin(ego.yaw_rad) < 0.0
+
+
 def ttc_constant_velocity(
     ego: Box,
     agents: Sequence[Box] | np.ndarray,
@@ -181,7 +186,9 @@ def ttc_constant_velocity(
 
     ``agents`` is a sequence of :class:`Box` or an (N, 7) array with the same field order.
     With ``front_only`` only agents whose centre is ahead of the ego centre (or that overlap
-    already) count: front and crossing agents, not traffic closing in from behind.
+    already) count: front and crossing agents, not traffic closing in from behind. "Ahead"
+    is the direction of travel: behind the ego while it reverses (its velocity points
+    against its heading), since that is what a reversing robot can run into.
     """
     a = _as_array(agents)
     if len(a) == 0:
@@ -189,7 +196,8 @@ def ttc_constant_velocity(
     clearance, ttc = pair_geometry(ego, a, horizon_s)
     if front_only:
         c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
-        ahead = ((a[:, 0] - ego.x_m) * c + (a[:, 1] - ego.y_m) * s) > 0.0
+        lon = (a[:, 0] - ego.x_m) * c + (a[:, 1] - ego.y_m) * s
+        ahead = lon < 0.0 if reversing(ego) else lon > 0.0
         ttc = np.where(ahead | (clearance <= 0), ttc, np.inf)
     best = float(ttc.min())
     return best if math.isfinite(best) else None

@@ -539,7 +539,8 @@ class World:
         for k in near:
             is_near[k] = True
         low = min([b for b, nr in zip(clearance, is_near, strict=True) if not nr], default=inf)
-        rows = []  # (ttc bound, clearance bound, ahead, agent)
+        rows = []  # (ttc bound, clearance bound, ahead (in the direction of travel), agent)
+        back = mx.reversing(ego)
         for k in near:
             ddx, ddy = dx_l[k], dy_l[k]
             lon = ddx * c + ddy * s
@@ -564,7 +565,7 @@ class World:
                     tlb = inf
             lb = g_lon if g_lon > g_lat else g_lat
             clearance[k] = lb
-            rows.append((tlb, lb, lon > 0.0, k))
+            rows.append((tlb, lb, lon < 0.0 if back else lon > 0.0, k))
         cos_sin: tuple[list[float], list[float]] | None = None
         exact: dict[int, tuple[float, float]] = {}
 

@@ -96,7 +96,8 @@ def reference_log(world: World) -> tuple[float | None, float, list[int]]:
         clearance = bound.copy()
         clearance[near] = clr
         c, s = math.cos(e.yaw_rad), math.sin(e.yaw_rad)
-        ahead = (dx[near] * c + dy[near] * s) > 0.0
+        lon = dx[near] * c + dy[near] * s
+        ahead = lon < 0.0 if e.speed_mps < 0.0 else lon > 0.0  # in the direction of travel
         ttc = np.where(ahead | (clr <= 0), ttc, np.inf)
         best = float(ttc.min())
         overlap = near[clr <= 0.0].tolist()
@@ -151,6 +152,34 @@ def test_prefilter_never_skips_a_deciding_agent(agents, speed_mps, steer_rad):
             return speed_mps, steer_rad if world.tick < 10 else 0.0
 
     check_ticks(world, Fixed(world.route(), speed_mps), 80)
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
+)
+@given(st.lists(agent, min_size=1, max_size=6), st.floats(6.0, 8.0), st.floats(0.5, 1.0))
+def test_prefilter_matches_while_reversing(agents, behind_m, reverse_mps):
+    """The ego stops, then backs up towards a static box behind it: the TTC looks behind."""
+    specs = [{"name": f"a{k}", **a} for k, a in enumerate(agents)]
+    specs.append(
+        {
+            "name": "behind",
+            "cls": "car",
+            "lane": 0,
+            "s_m": 20.0 - behind_m,
+            "speed_mps": 0.0,
+            "behaviour": {"kind": "static"},
+        }
+    )
+    world = make_world(specs, ego={"start_s_m": 20.0, "speed_mps": 0.0})
+
+    class Reverse(PurePursuit):
+        def command(self, ego):
+            return -reverse_mps, 0.0
+
+    check_ticks(world, Reverse(world.route(), 0.0), 100)
+    assert world.ego_state().speed_mps < 0.0
+    assert any(v is not None for v in world._st.ttc)  # the box behind was seen
 
 
 def reference_visibility(sx, sy, x, y, yaw, length, width, rays=7):

@@ -79,6 +79,21 @@ def test_ttc_ignores_traffic_from_behind_but_counts_overlap():
     assert mx.ttc_constant_velocity(ego, [box(-1, 0)]) == 0.0
 
 
+def test_ttc_of_a_reversing_ego_looks_behind_it():
+    """Backing up at 1 m/s towards a box 6 m behind (centre to centre): the gap of 2 m
+    closes in 2 s; a box ahead, which it moves away from, no longer counts."""
+    ego = box(0, 0, vx=-1.0)
+    assert mx.reversing(ego) and not mx.reversing(box(0, 0, vx=1.0))
+    assert not mx.reversing(box(0, 0))  # standing: forward, as before
+    assert mx.ttc_constant_velocity(ego, [box(-6, 0)]) == pytest.approx(2.0)
+    oncoming = box(6, 0, vx=-3.0)  # closes on it from ahead faster than it backs away
+    assert mx.ttc_constant_velocity(ego, [oncoming]) is None
+    assert mx.ttc_constant_velocity(ego, [oncoming], front_only=False) == pytest.approx(1.0)
+    facing_west = box(0, 0, yaw=math.pi, vx=1.0)  # heading -x, moving +x: reversing too
+    assert mx.reversing(facing_west)
+    assert mx.ttc_constant_velocity(facing_west, [box(6, 0)]) == pytest.approx(2.0)
+
+
 def test_pair_geometry_clearance():
     clearance, ttc = mx.pair_geometry(box(0, 0), np.array([[10, 0, 0, 4, 2, 0, 0]]))
     assert clearance[0] == pytest.approx(6.0)
