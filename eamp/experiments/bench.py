@@ -20,6 +20,7 @@ import os
 import signal
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -641,6 +642,7 @@ def run_experiment(
     ]
     records = [r for _, r in found]
     gaps = {t.key: r["lockstep_gaps"] for t, r in found if r.get("lockstep_gaps")}
+    versions = dict(Counter(str(r.get("code_version", "unknown")) for r in records))
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
     md = markdown_table(rows, by_level=by_level)
@@ -674,6 +676,9 @@ def run_experiment(
         "errors": stats["errors"],
         # episodes that were not exact lockstep (a wait ran out): key -> ticks with gaps
         "lockstep_gaps": gaps,
+        # code version -> episodes; resuming compares models and settings, not the code, so
+        # more than one version means the table mixes code (a warning says so)
+        "code_versions": versions,
         "wall_s": round(stats.get("wall_s", 0.0), 1),
         "episode_wall_mean_s": round(sum(walls) / len(walls), 2) if walls else None,
         "ms_per_tick": round(1000 * sum(walls) / sum(ticks), 2) if ticks else None,
@@ -700,6 +705,18 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
             f"{escape(', '.join(sorted(gaps)))}. To run them again, delete their files in "
             f"{escape(report['out'])}/episodes and give the same command",
             soft_wrap=True,  # a path cut in two cannot be pasted
+        )
+    if len(versions := report["code_versions"]) > 1:
+        from rich.markup import escape
+
+        Console(stderr=True).print(
+            f"[yellow]warning:[/yellow] the results in {escape(report['out'])} come from "
+            f"{len(versions)} code versions ("
+            + escape(", ".join(f"{v}: {n}" for v, n in sorted(versions.items())))
+            + "): a resumed run keeps results produced with the same models and settings, "
+            "whatever the code was; if the code changed what an episode does, run into an "
+            "empty --out",
+            soft_wrap=True,
         )
     if json_out:
         sys.stdout.write(json.dumps(report) + "\n")

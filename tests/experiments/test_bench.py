@@ -105,6 +105,39 @@ def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, ca
     assert f"delete their files in {tmp_path}/episodes" in out
 
 
+def test_the_report_says_when_its_results_come_from_more_than_one_code_version(
+    tmp_path, capsys
+) -> None:
+    """Resuming compares models and settings, not the code: a table that mixes code says so."""
+    import dataclasses
+
+    from eamp.experiments.bench import _print
+
+    tasks = [
+        dataclasses.replace(t, trace=False) for t in plan_exp2(3, methods=["rda"], levels=["easy"])
+    ]
+    summary = {"mode": "lockstep", "latency_profile": "paper"}
+    for t in tasks:
+        rec = {**_rec("easy", "rda", True, 3.0, 30.0), **summary, "seed": t.seed}
+        write_result(tmp_path, t, rec, "abc123")
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert report["code_versions"] == {"abc123": 3}
+    capsys.readouterr()
+    _print(report, json_out=True)
+    assert "code versions" not in capsys.readouterr().err  # one version: nothing to say
+
+    write_result(tmp_path, tasks[2], rec, "def456")  # (rec: the last task's)
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert report["code_versions"] == {"abc123": 2, "def456": 1}
+    capsys.readouterr()
+    _print(report, json_out=True)
+    got = capsys.readouterr()
+    assert json.loads(got.out)["code_versions"] == {"abc123": 2, "def456": 1}
+    err = " ".join(got.err.split())
+    assert f"the results in {tmp_path} come from 2 code versions (abc123: 2, def456: 1)" in err
+    assert "run into an empty --out" in err
+
+
 def test_plans_cover_the_paper_grid() -> None:
     t2 = plan_exp2(20)
     assert len(t2) == 240 and len({t.key for t in t2}) == 240
