@@ -181,10 +181,10 @@ class WorldNode:
         return True
 
     def _watchdog(self) -> None:
-        self.counters.watchdog += 1
         e = self.world.ego_state()
         log_event(log, "watchdog brake", tick=self.world.tick, sim_time_s=self.world.time_s)
         self.world.step(0.0, e.steer_rad)
+        self.counters.watchdog += 1  # a brake applied (a step that failed is not one)
 
     async def _wait_for_services(self, stop: asyncio.Event) -> bool:
         want = set(self.settings.wait_for)

@@ -88,3 +88,43 @@ async def test_a_serving_world_runs_episodes_one_after_another(zenoh_settings, b
         # each episode's subscriptions went with it: none piles up in the long-lived session
         assert wbus._subs == []
     assert server.episodes == 4
+
+
+async def test_a_world_error_in_an_episode_aborts_it_and_the_server_serves_the_next(
+    zenoh_settings, bus, monkeypatch
+):
+    """A fault injected into the simulator's step (the one thing faked here): the requester
+    gets an aborted final status that names the error, repeated, instead of waiting forever."""
+    from services.world.sim import World
+
+    real_step = World.step
+    faulty = {"on": True}
+
+    def step(self, *args, **kw):
+        if faulty["on"] and self.tick == 3:
+            raise RuntimeError("injected fault at tick 3")
+        return real_step(self, *args, **kw)
+
+    monkeypatch.setattr(World, "step", step)
+    base = WorldSettings(
+        wait_for=[], command_timeout_s=0.05, linger_s=30.0, camera="off", zenoh=zenoh_settings
+    )
+    status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        server = EpisodeServer(base, wbus)
+        stop = asyncio.Event()
+        task = asyncio.create_task(server.run(stop))
+        await ask(bus, request("bad"))
+        bad = await final_of(status, "bad")
+        assert bad.state == "aborted" and bad.tick == 3
+        assert bad.reason == "world error: RuntimeError: injected fault at tick 3"
+        assert bad.metrics is not None and bad.metrics.watchdog_stops == 3
+        again = await final_of(status, "bad")  # repeated while it lingers, as any final
+        assert (again.state, again.reason) == (bad.state, bad.reason)
+        faulty["on"] = False
+        await ask(bus, request("good"))  # ends the linger; a fresh world runs it
+        good = await final_of(status, "good")
+        assert good.state == "timeout" and good.tick == 6
+        stop.set()
+        await asyncio.wait_for(task, 10.0)
+    assert server.episodes == 2
