@@ -5,9 +5,9 @@ something it is to pass (``overtake``, ``nudge``) can stay there for good: from 
 no forward path clears the object within the steering limits, and standing still is the
 plan's optimum. A driver backs up a little and tries again, and so does :class:`Backoff`:
 after ``stuck_s`` of standstill with a passing strategy and an object in the path within
-``blocked_gap_m``, it reverses straight for ``distance_m`` (less if something is behind),
-then hands back to the SMPC. It never starts while the strategy is another one, so waiting
-(yield, stop, follow) stays waiting.
+``blocked_gap_m``, it reverses straight for ``distance_m`` (less if something is behind or
+the road's edge is), then hands back to the SMPC. It never starts while the strategy is
+another one, so waiting (yield, stop, follow) stays waiting.
 """
 
 from __future__ import annotations
@@ -15,8 +15,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.controller.route import RouteGeometry
 from shared.messages import ControlCommand, EgoState, ObjectList, Strategy
 
 PASSING = frozenset({Strategy.OVERTAKE, Strategy.NUDGE})
@@ -35,7 +37,9 @@ class BackoffSettings(BaseModel):
     )
     distance_m: float = Field(2.5, gt=0.0, description="how far to back up")
     speed_mps: float = Field(0.5, gt=0.0, description="reversing speed")
-    clear_behind_m: float = Field(1.0, ge=0.0, description="never closer to anything behind")
+    clear_behind_m: float = Field(
+        1.0, ge=0.0, description="never closer to anything behind, nor to the road's edge"
+    )
     band_margin_m: float = Field(0.3, ge=0.0, description="lateral margin of 'in the path'")
     cooldown_s: float = Field(5.0, ge=0.0, description="sim s after one before the next")
     max_per_episode: int = Field(3, ge=0, description="so a hopeless pass does not oscillate")
@@ -62,6 +66,18 @@ def path_gaps(ego: EgoState, objects: ObjectList, margin_m: float) -> tuple[floa
     return ahead, behind
 
 
+def rear_edge_margin(ego: EgoState, geom: RouteGeometry, back_m: float) -> float:
+    """How far inside the road (m) the ego's rear corners stay after backing ``back_m``
+    straight (negative: one would be off it), from the route's corridor bounds."""
+    c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+    rear = 0.5 * ego.length_m + back_m
+    hw = 0.5 * ego.width_m
+    corners = [(ego.x_m - c * rear - s * side, ego.y_m - s * rear + c * side) for side in (hw, -hw)]
+    arc, lat = geom.project_many(np.array(corners))
+    inside = np.minimum(geom.left_m(arc) - lat, geom.right_m(arc) + lat)
+    return float(inside.min())
+
+
 @dataclass
 class Backoff:
     """The back-off state of one episode; :meth:`update` once per tick."""
@@ -83,12 +99,24 @@ class Backoff:
     def active(self) -> bool:
         return self._origin is not None
 
-    def update(self, ego: EgoState, objects: ObjectList, strategy: Strategy | None) -> float | None:
-        """The speed to command while backing off (negative), None to let the SMPC drive."""
+    def update(
+        self,
+        ego: EgoState,
+        objects: ObjectList,
+        strategy: Strategy | None,
+        geom: RouteGeometry | None = None,
+    ) -> float | None:
+        """The speed to command while backing off (negative), None to let the SMPC drive.
+        With ``geom`` (the route), the road's edge behind counts as something behind."""
         st, t = self.settings, ego.sim_time_s
         if not st.enabled:
             return None
         ahead, behind = path_gaps(ego, objects, st.band_margin_m)
+        could_back = self._origin is not None or (
+            strategy in PASSING and abs(ego.speed_mps) < st.still_mps
+        )  # (the projection is not free: only then)
+        if could_back and geom is not None and rear_edge_margin(ego, geom, st.clear_behind_m) < 0:
+            behind = 0.0  # one more clear_behind_m back would leave the road
         if self._origin is not None:
             backed = math.hypot(ego.x_m - self._origin[0], ego.y_m - self._origin[1])
             limit_s = 2.0 * st.distance_m / st.speed_mps + 1.0

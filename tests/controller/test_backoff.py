@@ -6,14 +6,16 @@ import math
 
 import pytest
 
-from services.controller.backoff import Backoff, BackoffSettings, path_gaps
+from services.controller.backoff import Backoff, BackoffSettings, path_gaps, rear_edge_margin
+from services.controller.route import RouteGeometry
 from shared.messages import EgoState, ObjectClass, ObjectList, Strategy, TrackedObject
+from tests.controller.canned import straight_route
 
 DT = 0.05
 
 
-def ego(t: float, x: float = 0.0, speed: float = 0.0, yaw: float = 0.0) -> EgoState:
-    return EgoState(sim_time_s=t, tick=round(t / DT), x_m=x, y_m=0.0, yaw_rad=yaw, speed_mps=speed)
+def ego(t: float, x: float = 0.0, speed: float = 0.0, yaw: float = 0.0, y: float = 0.0) -> EgoState:
+    return EgoState(sim_time_s=t, tick=round(t / DT), x_m=x, y_m=y, yaw_rad=yaw, speed_mps=speed)
 
 
 def box(x: float, y: float = 0.0, length: float = 1.0, width: float = 1.0) -> TrackedObject:
@@ -59,17 +61,25 @@ def run(
     seconds: float = 10.0,
     behind: float | None = None,
     moves: bool = True,
+    geom: RouteGeometry | None = None,
+    yaw: float = 0.0,
+    y0: float = 0.0,
 ) -> tuple[list[float | None], float]:
     """Play ``seconds`` of ticks with a robot that moves only when commanded (or, with
-    ``moves=False``, not at all); the commands and where the robot ended."""
-    x, v, out = 0.0, 0.0, []
+    ``moves=False``, not at all), along its heading ``yaw``; the commands and how far along
+    its heading it ended (``run.last``: its last state)."""
+    d, v, out = 0.0, 0.0, []
+    c, s = math.cos(yaw), math.sin(yaw)
     for k in range(round(seconds / DT)):
-        boxes = [box(ahead_x)] + ([box(behind)] if behind is not None else [])
-        cmd = b.update(ego(k * DT, x=x, speed=v), objs(*boxes), strategy)
+        boxes = [box(ahead_x * c, y0 + ahead_x * s)]
+        boxes += [box(behind * c, y0 + behind * s)] if behind is not None else []
+        now = ego(k * DT, x=d * c, y=y0 + d * s, speed=v, yaw=yaw)
+        cmd = b.update(now, objs(*boxes), strategy, geom)
         v = cmd if cmd is not None and moves else 0.0  # the SMPC would stay put: it is stuck
-        x += v * DT
+        d += v * DT
         out.append(cmd)
-    return out, x
+    run.last = ego(seconds, x=d * c, y=y0 + d * s, yaw=yaw)
+    return out, d
 
 
 def test_a_stuck_pass_backs_off_once_its_distance_then_waits_for_the_cooldown() -> None:
@@ -146,3 +156,27 @@ def test_a_back_off_that_does_not_move_the_robot_ends_after_its_time_limit() -> 
     backing = sum(c is not None for c in cmds[: round((st.stuck_s + 15.0) / DT)])
     limit_s = 2.0 * st.distance_m / st.speed_mps + 1.0  # twice the nominal time, and 1 s
     assert x == 0.0 and backing * DT == pytest.approx(limit_s, abs=2 * DT)
+
+
+def test_the_road_edge_behind_counts_as_something_behind() -> None:
+    """A straight road along +x, 1.75 m of it to the right of the robot's lane centre. Turned
+    0.5 rad to the left, backing up takes the robot towards the right edge."""
+    st = BackoffSettings()
+    road = RouteGeometry(straight_route(left_m=5.25, right_m=1.75))  # (extended behind x=0)
+    # straight in the lane: room behind, it backs off its whole distance, as without a road
+    b = Backoff(st)
+    _, d = run(b, Strategy.OVERTAKE, geom=road)
+    assert b.count >= 1 and d <= -st.distance_m
+    # turned, near the right edge: one metre back would put a rear corner off the road
+    assert rear_edge_margin(ego(0, y=-0.9, yaw=0.5), road, st.clear_behind_m) < 0.0
+    b = Backoff(st)
+    cmds, d = run(b, Strategy.OVERTAKE, geom=road, yaw=0.5, y0=-0.9)
+    assert b.count == 0 and all(c is None for c in cmds) and d == 0.0
+    # turned, in the middle of the lane: it starts, and stops while a clear metre remains
+    b = Backoff(st)
+    _, d = run(b, Strategy.OVERTAKE, geom=road, yaw=0.5, y0=0.0, seconds=st.stuck_s + 6.0)
+    assert b.count == 1 and -st.distance_m < d < -0.1
+    assert (
+        rear_edge_margin(run.last, road, 0.0) >= 0.0
+        and rear_edge_margin(run.last, road, st.clear_behind_m) < 0.05
+    )
