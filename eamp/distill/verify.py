@@ -40,7 +40,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.messages import STRATEGIES, Strategy
@@ -148,10 +147,7 @@ def rollout(
                 ego = world.ego_box()
                 arr = world.agent_array()
                 clearance, ttc = mx.pair_geometry(ego, arr)
-                c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
-                ahead = ((arr[:, 0] - ego.x_m) * c + (arr[:, 1] - ego.y_m) * s) > 0.0
-                ttc = np.where(ahead | (clearance <= 0), ttc, np.inf)
-                t_best = float(ttc.min())
+                t_best = float(mx.front_ttc(ego, arr, clearance, ttc).min())
                 if math.isfinite(t_best):
                     min_ttc = t_best if min_ttc is None else min(min_ttc, t_best)
                 c_best = max(float(clearance.min()), 0.0)

@@ -195,12 +195,18 @@ def ttc_constant_velocity(
         return None
     clearance, ttc = pair_geometry(ego, a, horizon_s)
     if front_only:
-        c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
-        lon = (a[:, 0] - ego.x_m) * c + (a[:, 1] - ego.y_m) * s
-        ahead = lon < 0.0 if reversing(ego) else lon > 0.0
-        ttc = np.where(ahead | (clearance <= 0), ttc, np.inf)
+        ttc = front_ttc(ego, a, clearance, ttc)
     best = float(ttc.min())
     return best if math.isfinite(best) else None
+
+
+def front_ttc(ego: Box, a: np.ndarray, clearance: np.ndarray, ttc: np.ndarray) -> np.ndarray:
+    """``ttc`` (from :func:`pair_geometry` of ``a``, an (N, 7) array) with inf for every
+    agent that is neither ahead in the direction of travel nor overlapping."""
+    c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+    lon = (a[:, 0] - ego.x_m) * c + (a[:, 1] - ego.y_m) * s
+    ahead = lon < 0.0 if reversing(ego) else lon > 0.0
+    return np.where(ahead | (clearance <= 0), ttc, np.inf)
 
 
 def min_ttc(per_tick: Iterable[float | None]) -> float | None:
