@@ -642,7 +642,7 @@ def run_experiment(
     ]
     records = [r for _, r in found]
     gaps = {t.key: r["lockstep_gaps"] for t, r in found if r.get("lockstep_gaps")}
-    versions = dict(Counter(str(r.get("code_version", "unknown")) for r in records))
+    versions = dict(Counter(str(r.get("code_version") or "unknown") for r in records))
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
     md = markdown_table(rows, by_level=by_level)

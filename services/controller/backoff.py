@@ -38,7 +38,10 @@ class BackoffSettings(BaseModel):
     distance_m: float = Field(2.5, gt=0.0, description="how far to back up")
     speed_mps: float = Field(0.5, gt=0.0, description="reversing speed")
     clear_behind_m: float = Field(
-        1.0, ge=0.0, description="never closer to anything behind, nor to the road's edge"
+        1.0,
+        ge=0.0,
+        description="never closer to anything behind; nor backing this far more would take "
+        "a rear corner over the road's edge",
     )
     band_margin_m: float = Field(0.3, ge=0.0, description="lateral margin of 'in the path'")
     cooldown_s: float = Field(5.0, ge=0.0, description="sim s after one before the next")
@@ -66,16 +69,22 @@ def path_gaps(ego: EgoState, objects: ObjectList, margin_m: float) -> tuple[floa
     return ahead, behind
 
 
-def rear_edge_margin(ego: EgoState, geom: RouteGeometry, back_m: float) -> float:
-    """How far inside the road (m) the ego's rear corners stay after backing ``back_m``
-    straight (negative: one would be off it), from the route's corridor bounds."""
+def rear_edge_margins(ego: EgoState, geom: RouteGeometry, back_m: float) -> np.ndarray:
+    """How far inside the road (m) each of the ego's two rear corners is after backing
+    ``back_m`` straight (negative: off it), from the route's corridor bounds."""
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
     rear = 0.5 * ego.length_m + back_m
     hw = 0.5 * ego.width_m
     corners = [(ego.x_m - c * rear - s * side, ego.y_m - s * rear + c * side) for side in (hw, -hw)]
     arc, lat = geom.project_many(np.array(corners))
-    inside = np.minimum(geom.left_m(arc) - lat, geom.right_m(arc) + lat)
-    return float(inside.min())
+    return np.minimum(geom.left_m(arc) - lat, geom.right_m(arc) + lat)
+
+
+def edge_behind(ego: EgoState, geom: RouteGeometry, back_m: float) -> bool:
+    """Whether backing ``back_m`` more would take a rear corner over the road's edge, or
+    further over it (a corner already over it while backing parallel does not count)."""
+    after = rear_edge_margins(ego, geom, back_m)
+    return bool(np.any((after < 0.0) & (after < rear_edge_margins(ego, geom, 0.0))))
 
 
 @dataclass
@@ -115,8 +124,8 @@ class Backoff:
         could_back = self._origin is not None or (
             strategy in PASSING and abs(ego.speed_mps) < st.still_mps
         )  # (the projection is not free: only then)
-        if could_back and geom is not None and rear_edge_margin(ego, geom, st.clear_behind_m) < 0:
-            behind = 0.0  # one more clear_behind_m back would leave the road
+        if could_back and geom is not None and edge_behind(ego, geom, st.clear_behind_m):
+            behind = 0.0  # the road's edge is within clear_behind_m of the way back
         if self._origin is not None:
             backed = math.hypot(ego.x_m - self._origin[0], ego.y_m - self._origin[1])
             limit_s = 2.0 * st.distance_m / st.speed_mps + 1.0

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from services.controller.backoff import Backoff, BackoffSettings, path_gaps, rear_edge_margin
+from services.controller.backoff import Backoff, BackoffSettings, path_gaps, rear_edge_margins
 from services.controller.route import RouteGeometry
 from shared.messages import EgoState, ObjectClass, ObjectList, Strategy, TrackedObject
 from tests.controller.canned import straight_route
@@ -67,19 +67,23 @@ def run(
 ) -> tuple[list[float | None], float]:
     """Play ``seconds`` of ticks with a robot that moves only when commanded (or, with
     ``moves=False``, not at all), along its heading ``yaw``; the commands and how far along
-    its heading it ended (``run.last``: its last state)."""
+    its heading it ended (:func:`pose` gives where that is)."""
     d, v, out = 0.0, 0.0, []
     c, s = math.cos(yaw), math.sin(yaw)
     for k in range(round(seconds / DT)):
         boxes = [box(ahead_x * c, y0 + ahead_x * s)]
         boxes += [box(behind * c, y0 + behind * s)] if behind is not None else []
-        now = ego(k * DT, x=d * c, y=y0 + d * s, speed=v, yaw=yaw)
+        now = pose(d, yaw, y0, t=k * DT, speed=v)
         cmd = b.update(now, objs(*boxes), strategy, geom)
         v = cmd if cmd is not None and moves else 0.0  # the SMPC would stay put: it is stuck
         d += v * DT
         out.append(cmd)
-    run.last = ego(seconds, x=d * c, y=y0 + d * s, yaw=yaw)
     return out, d
+
+
+def pose(d: float, yaw: float = 0.0, y0: float = 0.0, t: float = 0.0, speed: float = 0.0):
+    """The robot ``d`` along its heading ``yaw`` from (0, ``y0``)."""
+    return ego(t, x=d * math.cos(yaw), y=y0 + d * math.sin(yaw), speed=speed, yaw=yaw)
 
 
 def test_a_stuck_pass_backs_off_once_its_distance_then_waits_for_the_cooldown() -> None:
@@ -159,24 +163,41 @@ def test_a_back_off_that_does_not_move_the_robot_ends_after_its_time_limit() -> 
 
 
 def test_the_road_edge_behind_counts_as_something_behind() -> None:
-    """A straight road along +x, 1.75 m of it to the right of the robot's lane centre. Turned
-    0.5 rad to the left, backing up takes the robot towards the right edge."""
+    """A straight road along +x, 1.75 m of it to the right of the robot's lane centre and
+    5.25 m to the left. Turned towards one edge, backing up takes the robot to the other."""
     st = BackoffSettings()
     road = RouteGeometry(straight_route(left_m=5.25, right_m=1.75))  # (extended behind x=0)
     # straight in the lane: room behind, it backs off its whole distance, as without a road
     b = Backoff(st)
     _, d = run(b, Strategy.OVERTAKE, geom=road)
     assert b.count >= 1 and d <= -st.distance_m
-    # turned, near the right edge: one metre back would put a rear corner off the road
-    assert rear_edge_margin(ego(0, y=-0.9, yaw=0.5), road, st.clear_behind_m) < 0.0
+    for yaw, y0 in ((0.5, -0.9), (-0.5, 4.4)):  # near the right edge, then the left one
+        # one metre back would put a rear corner 0.4 m off the road; without the road it
+        # backs off, with it it does not
+        assert rear_edge_margins(pose(0.0, yaw, y0), road, st.clear_behind_m).min() < -0.3
+        b = Backoff(st)
+        run(b, Strategy.OVERTAKE, yaw=yaw, y0=y0)
+        assert b.count == 1
+        b = Backoff(st)
+        cmds, d = run(b, Strategy.OVERTAKE, geom=road, yaw=yaw, y0=y0)
+        assert b.count == 0 and all(c is None for c in cmds) and d == 0.0
+    # turned, in the middle of the lane: it starts, and stops as soon as one metre more would
+    # take the right rear corner over the edge (at 1.03 m: 0.479 m to the side per metre)
     b = Backoff(st)
-    cmds, d = run(b, Strategy.OVERTAKE, geom=road, yaw=0.5, y0=-0.9)
-    assert b.count == 0 and all(c is None for c in cmds) and d == 0.0
-    # turned, in the middle of the lane: it starts, and stops while a clear metre remains
+    _, d = run(b, Strategy.OVERTAKE, geom=road, yaw=0.5, seconds=st.stuck_s + 6.0)
+    assert b.count == 1 and d == pytest.approx(-1.03, abs=st.speed_mps * DT)
+    after = rear_edge_margins(pose(d, 0.5), road, st.clear_behind_m).min()
+    assert -st.speed_mps * DT < after < 0.0
+    assert rear_edge_margins(pose(d, 0.5), road, 0.0).min() > 0.4  # itself well inside
+
+
+def test_a_corner_already_over_the_edge_does_not_stop_a_parallel_back_off() -> None:
+    """Straight along the road with a rear corner 5 cm over the right edge (the SMPC's
+    widened corridor allows that): backing parallel to the edge makes nothing worse."""
+    st = BackoffSettings()
+    road = RouteGeometry(straight_route(left_m=5.25, right_m=1.75))
+    y0 = -1.75 + 0.45 - 0.05
+    assert rear_edge_margins(pose(0.0, 0.0, y0), road, 0.0).min() == pytest.approx(-0.05)
     b = Backoff(st)
-    _, d = run(b, Strategy.OVERTAKE, geom=road, yaw=0.5, y0=0.0, seconds=st.stuck_s + 6.0)
-    assert b.count == 1 and -st.distance_m < d < -0.1
-    assert (
-        rear_edge_margin(run.last, road, 0.0) >= 0.0
-        and rear_edge_margin(run.last, road, st.clear_behind_m) < 0.05
-    )
+    _, d = run(b, Strategy.OVERTAKE, geom=road, y0=y0)
+    assert b.count >= 1 and d <= -st.distance_m

@@ -157,9 +157,9 @@ def test_prefilter_never_skips_a_deciding_agent(agents, speed_mps, steer_rad):
 @settings(
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
 )
-@given(st.lists(agent, min_size=1, max_size=6), st.floats(6.0, 8.0), st.floats(0.5, 1.0))
+@given(st.lists(agent, min_size=1, max_size=6), st.floats(5.5, 6.5), st.floats(0.6, 1.0))
 def test_prefilter_matches_while_reversing(agents, behind_m, reverse_mps):
-    """The ego stops, then backs up towards a static box behind it: the TTC looks behind."""
+    """The ego, at rest, backs up towards a static box behind it: the TTC looks behind."""
     specs = [{"name": f"a{k}", **a} for k, a in enumerate(agents)]
     specs.append(
         {
@@ -178,8 +178,10 @@ def test_prefilter_matches_while_reversing(agents, behind_m, reverse_mps):
             return -reverse_mps, 0.0
 
     check_ticks(world, Reverse(world.route(), 0.0), 100)
-    assert world.ego_state().speed_mps < 0.0
-    assert any(v is not None for v in world._st.ttc)  # the box behind was seen
+    st_ = world._st
+    # the box behind was seen while reversing (not only an overlap at the start, which
+    # counts in either direction)
+    assert any(t is not None and v < 0.0 for t, v in zip(st_.ttc, st_.speeds, strict=True))
 
 
 def reference_visibility(sx, sy, x, y, yaw, length, width, rays=7):
