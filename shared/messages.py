@@ -228,6 +228,10 @@ class EpisodeMetrics(Record):
         ge=0,
         description="lockstep ticks whose command carried gaps: the episode may not repeat exactly",
     )
+    fallbacks: dict[str, int] = Field(
+        default_factory=dict,
+        description="ticks driven by a controller fallback, by its kind (ControlCommand.fallback)",
+    )
 
 
 class EpisodeStatus(Message):

@@ -289,6 +289,10 @@ def aggregate(records: Sequence[dict[str, Any]], by_level: bool = True) -> list[
             road_departures=None
             if any("road_departures" not in r for r in rs)
             else sum(r["road_departures"] for r in rs),
+            # ticks driven by a controller fallback, by kind, over the cell (None: as above)
+            fallbacks=None
+            if any("fallbacks" not in r for r in rs)
+            else dict(sorted(sum((Counter(r["fallbacks"]) for r in rs), Counter()).items())),
         )
         rows.append(row)
     return rows

@@ -80,6 +80,7 @@ class EpisodeResult(BaseModel):
             "watchdog_stops": m.watchdog_stops,
             "road_departures": m.road_departures,
             "lockstep_gaps": m.lockstep_gaps,
+            "fallbacks": m.fallbacks,
             "ticks": self.ticks,
             "wall_s": round(self.wall_s, 2),
             "trace": self.trace,

@@ -177,6 +177,7 @@ def _table(summary: dict[str, Any]):
         "watchdog_stops",
         "road_departures",
         "lockstep_gaps",
+        "fallbacks",
         "ticks",
         "wall_s",
     ):

@@ -27,8 +27,8 @@ import contextlib
 import logging
 import math
 import time
-from collections import OrderedDict
-from dataclasses import dataclass
+from collections import Counter, OrderedDict
+from dataclasses import dataclass, field
 
 from services.world.render import SceneState
 from services.world.settings import WorldSettings
@@ -62,6 +62,8 @@ class Counters:
     watchdog: int = 0
     lockstep_gaps: int = 0  # lockstep commands solved without all of their tick's inputs
     foreign: int = 0  # commands of another episode, ignored
+    # ticks driven by a command that a controller fallback made, by kind
+    fallbacks: Counter[str] = field(default_factory=Counter)
     frames_served: int = 0  # camera mode query
 
 
@@ -113,7 +115,9 @@ class WorldNode:
             tick=w.tick,
             state=out.state,
             reason=reason,
-            metrics=w.metrics(self.triggers, self.decisions, c.watchdog, c.lockstep_gaps)
+            metrics=w.metrics(
+                self.triggers, self.decisions, c.watchdog, c.lockstep_gaps, c.fallbacks
+            )
             if metrics
             else None,
         )
@@ -179,6 +183,12 @@ class WorldNode:
             log_event(log, "malformed command ignored", tick=cmd.tick, reason="non-finite")
             return False
         return True
+
+    def _count(self, cmd: ControlCommand) -> None:
+        """A command about to drive this tick."""
+        self.counters.commands += 1
+        if cmd.fallback is not None:
+            self.counters.fallbacks[cmd.fallback] += 1
 
     def _watchdog(self) -> None:
         e = self.world.ego_state()
@@ -335,7 +345,7 @@ class WorldNode:
             if cmd is None:
                 self._watchdog()
             else:
-                self.counters.commands += 1
+                self._count(cmd)
                 self.counters.lockstep_gaps += bool(cmd.lockstep_gaps)
                 w.step(cmd.speed_mps, cmd.steer_rad)
             await asyncio.sleep(0)
@@ -364,7 +374,7 @@ class WorldNode:
             if last is None or time.monotonic() - last_wall > self.settings.realtime_watchdog_s:
                 self._watchdog()
             else:
-                self.counters.commands += 1
+                self._count(last)
                 w.step(last.speed_mps, last.steer_rad)
 
 

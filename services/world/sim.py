@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -842,6 +842,7 @@ class World:
         decisions: Sequence[m.StrategyDecision] = (),
         watchdog_stops: int = 0,
         lockstep_gaps: int = 0,
+        fallbacks: Mapping[str, int] | None = None,
     ) -> m.EpisodeMetrics:
         """Episode metrics so far (final once ``done``); see services.world.metrics."""
         st = self._st
@@ -868,4 +869,5 @@ class World:
             watchdog_stops=watchdog_stops,
             road_departures=len(st.departures),
             lockstep_gaps=lockstep_gaps,
+            fallbacks=dict(sorted((fallbacks or {}).items())),
         )

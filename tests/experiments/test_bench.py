@@ -39,6 +39,7 @@ def _rec(
     }
     if dep is not None:  # None: a result stored before the metric existed
         rec["road_departures"] = dep
+        rec["fallbacks"] = {"emergency_stop": dep} if dep else {}
     return rec
 
 
@@ -66,6 +67,8 @@ def test_aggregate_means_over_trials_and_successes() -> None:
     assert rda["ftime"] == pytest.approx(31.0) and rda["collisions"] == 1
     assert rda["road_departures"] == 2 and eamp["road_departures"] == 0
     assert rows[0]["road_departures"] is None  # unknown (one result lacks it), not 1
+    assert rda["fallbacks"] == {"emergency_stop": 2} and eamp["fallbacks"] == {}
+    assert rows[0]["fallbacks"] is None
     md = markdown_table(rows)
     assert md.splitlines()[0].startswith("| Level | Method | SRate")
     assert md.splitlines()[0].endswith("| Off-road | n |")

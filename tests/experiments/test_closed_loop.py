@@ -187,7 +187,9 @@ async def test_a_blocked_pass_backs_off_and_gets_through(make_stack) -> None:
     assert all(c.speed_mps < 0.0 and c.steer_rad == 0.0 for c in backing)
     start, end = trace.egos[backing[0].tick], trace.egos[backing[-1].tick + 1]
     assert end.x_m < start.x_m - 1.0 and min(e.speed_mps for e in trace.egos.values()) < 0.0
+    assert res.metrics.fallbacks.get("back_off") == len(backing)  # the world counted each tick
     off = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__ENABLED": "false"})
     res_off, trace_off = await episode(off, "highway-brake", 1017)
     assert res_off.reason.startswith("stagnation"), res_off.reason
     assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
+    assert "back_off" not in res_off.metrics.fallbacks

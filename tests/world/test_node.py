@@ -128,6 +128,9 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
             c = cmd(tick.tick)
             if tick.tick in (4, 5):  # solved without all inputs: counted, not refused
                 c = c.model_copy(update={"lockstep_gaps": ["trigger:objects"]})
+            if tick.tick in (6, 7, 9):  # a controller fallback drove these: counted by kind
+                kind = "back_off" if tick.tick == 9 else "emergency_stop"
+                c = c.model_copy(update={"fallback": kind})
             bus.publish(k.command, c)
             try:
                 tick = await ticks.get(5.0)
@@ -141,6 +144,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
     assert m.strategies == {"yield": 1} and m.triggers == 1
     assert "stale=1" in final.reason and "malformed=2" in final.reason
     assert m.lockstep_gaps == 2 and final.reason.endswith("; lockstep gaps=2")
+    assert m.fallbacks == {"back_off": 1, "emergency_stop": 2}
 
 
 async def test_a_controller_whose_token_goes_is_braked_for_at_once(zenoh_settings, bus):
@@ -218,9 +222,13 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
                 late = cmd(900, speed=0.0).model_copy(update={"episode_id": "the-last-one"})
                 bus.publish(bus.keys.command, late)
             mine = cmd(t.tick, speed=4.0).model_copy(update={"episode_id": t.episode_id})
+            if t.tick >= 2:  # a fallback from here on: each tick it drives is counted
+                mine = mine.model_copy(update={"fallback": "shifted_plan"})
             bus.publish(bus.keys.command, mine)
         final = await task
     assert final.state == "timeout" and final.tick == 10
+    fb = final.metrics.fallbacks
+    assert list(fb) == ["shifted_plan"] and 0 < fb["shifted_plan"] <= node.counters.commands
     assert seen == sorted(seen) and seen[0] == 0
     assert node.counters.commands > 0 and node.counters.foreign == 1
     assert node.counters.stale == 0  # the late one did not make this episode's stale
