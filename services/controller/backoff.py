@@ -22,6 +22,7 @@ from services.controller.route import RouteGeometry
 from shared.messages import ControlCommand, EgoState, ObjectList, Strategy
 
 PASSING = frozenset({Strategy.OVERTAKE, Strategy.NUDGE})
+FALLBACK_BACK_OFF = "back_off"  # ControlCommand.fallback of a back-off's commands
 
 
 class BackoffSettings(BaseModel):
@@ -166,5 +167,5 @@ def backoff_command(ego: EgoState, speed_mps: float, strategy: Strategy | None) 
         steer_rad=0.0,
         active_strategy=strategy,
         solver_status="not solved: backing off",
-        fallback="back_off",
+        fallback=FALLBACK_BACK_OFF,
     )

@@ -13,7 +13,7 @@ import logging
 import time
 from collections.abc import Callable
 
-from services.controller.backoff import Backoff, backoff_command
+from services.controller.backoff import FALLBACK_BACK_OFF, Backoff, backoff_command
 from services.controller.config import load_config
 from services.controller.lockstep import COUNTED_TOPIC, TickBook
 from services.controller.settings import ControllerSettings
@@ -186,7 +186,7 @@ async def run_controller(
                     sigma=act.sigma,
                 )
                 last_strategy = act.strategy
-            if cmd.fallback not in (None, "back_off"):  # (a back-off is logged once, above)
+            if cmd.fallback not in (None, FALLBACK_BACK_OFF):  # (a back-off is logged once, above)
                 log_event(
                     log, "fallback", tick=tick.tick, fallback=cmd.fallback, status=cmd.solver_status
                 )
