@@ -697,30 +697,27 @@ def run_experiment(
 
 def _print(report: dict[str, Any], json_out: bool) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
-    if gaps := report["lockstep_gaps"]:  # on stderr, also with --json
-        from rich.markup import escape
-
+    # warnings go to stderr, also with --json; a path cut in two cannot be pasted: no wrap
+    err = Console(stderr=True, soft_wrap=True)
+    if gaps := report["lockstep_gaps"]:
         from eamp.experiments.episode import gap_warning
 
-        Console(stderr=True).print(
+        err.print(
             f"[yellow]warning:[/yellow] {escape(gap_warning(sum(gaps.values()), len(gaps)))}: "
             f"{escape(', '.join(sorted(gaps)))}. To run them again, delete their files in "
-            f"{escape(report['out'])}/episodes and give the same command",
-            soft_wrap=True,  # a path cut in two cannot be pasted
+            f"{escape(report['out'])}/episodes and give the same command"
         )
     if len(versions := report["code_versions"]) > 1:
-        from rich.markup import escape
-
-        Console(stderr=True).print(
+        err.print(
             f"[yellow]warning:[/yellow] the results in {escape(report['out'])} come from "
             f"{len(versions)} code versions ("
             + escape(", ".join(f"{v}: {n}" for v, n in sorted(versions.items())))
             + "): a resumed run keeps results produced with the same models and settings, "
             "whatever the code was; if the code changed what an episode does, run into an "
-            "empty --out",
-            soft_wrap=True,
+            "empty --out"
         )
     if json_out:
         sys.stdout.write(json.dumps(report) + "\n")
