@@ -12,6 +12,9 @@ cli = typer.Typer(add_completion=False)
 @cli.command()
 def main(
     solver: str = typer.Option(None, help="MPC solver: fatrop | fatrop_jit | ipopt | ipopt_jit"),
+    rescue_solver: str = typer.Option(
+        None, help="solver tried once after the primary fails (default ipopt; '' for none)"
+    ),
     templates: Path = typer.Option(None, help="controller TOML with the strategy templates"),
     upstream: str = typer.Option(
         None,
@@ -38,6 +41,7 @@ def main(
 
     overrides = {
         "solver": solver,
+        "rescue_solver": rescue_solver,
         "templates": templates,
         "upstream": upstream,
         "hold_s": hold_s,
@@ -56,9 +60,10 @@ def main(
 
         ocp = mpc.ocp
         where = f" (cache {jit_cache_dir()})" if ocp.solver_name.endswith("_jit") else ""
+        rescue = f"; rescue {mpc.rescue.solver.name()}" if mpc.rescue is not None else ""
         typer.echo(
             f"solver {ocp.solver_name}: built {ocp.solver.name()}, "
-            f"compiled={str(ocp.compiled).lower()}{where}"
+            f"compiled={str(ocp.compiled).lower()}{where}{rescue}"
         )
         return
 

@@ -44,7 +44,12 @@ def _service_of(missing: str) -> str | None:
 
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:
     """Load the templates and build the solver (once, at start-up)."""
-    return SemanticMPC(load_config(settings.templates), solver=settings.solver)
+    return SemanticMPC(
+        load_config(settings.templates),
+        solver=settings.solver,
+        rescue_solver=settings.rescue_solver,
+        rescue_max_iter=settings.rescue_max_iter,
+    )
 
 
 async def run_controller(
@@ -78,7 +83,12 @@ async def run_controller(
     ]
     ticks = bus.subscribe(keys.tick, WorldTick, "queue")
     log_event(
-        log, "controller ready", solver=mpc.solver_name, upstream=book.upstream, hold_s=book.hold_s
+        log,
+        "controller ready",
+        solver=mpc.solver_name,
+        rescue=mpc.rescue.solver_name if mpc.rescue else None,
+        upstream=book.upstream,
+        hold_s=book.hold_s,
     )
 
     gone: set[str] = set()  # upstream services whose liveliness token has vanished

@@ -24,7 +24,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -423,9 +423,11 @@ class OcpSolver:
     max_iter: int = 50
     model: BicycleModel = field(default_factory=BicycleModel)
     builds: int = 0  # how many times the NLP solver was built (a strategy switch must not)
+    # an already built problem of this spec and model (a second solver shares it)
+    shared_nlp: InitVar[Nlp | None] = None
 
-    def __post_init__(self) -> None:
-        self.nlp = build_nlp(self.spec, self.model)
+    def __post_init__(self, shared_nlp: Nlp | None) -> None:
+        self.nlp = shared_nlp if shared_nlp is not None else build_nlp(self.spec, self.model)
         self.solver = make_solver(self.nlp, self.solver_name, self.max_iter)
         self.builds += 1
         # a ``*_jit`` solver falls back to the interpreted one without a working C compiler

@@ -21,6 +21,12 @@ class ControllerSettings(ServiceSettings):
 
     templates: Path | None = Field(None, description="controller TOML (default: packaged)")
     solver: str | None = Field(None, description="override the config's solver name")
+    rescue_solver: str | None = Field(
+        "ipopt",
+        description="solver tried once when the primary fails both starts ('' or none: no "
+        "rescue; its commands have fallback=rescue_solver)",
+    )
+    rescue_max_iter: int = Field(100, ge=1, description="iteration cap of the rescue solver")
     upstream: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["trigger", "strategy"],
         description="lockstep participants whose acks tick k waits for (empty: none)",
@@ -38,3 +44,11 @@ class ControllerSettings(ServiceSettings):
     )
 
     _csv = field_validator("upstream", mode="before")(csv_list)
+
+    @field_validator("rescue_solver", mode="before")
+    @classmethod
+    def _no_rescue(cls, value: object) -> object:
+        """'' and 'none' turn the rescue off (an environment variable cannot be null)."""
+        if isinstance(value, str) and value.strip().lower() in ("", "none"):
+            return None
+        return value

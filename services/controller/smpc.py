@@ -5,14 +5,15 @@ pipeline calls it to roll out closed loops with the world simulator. The solver 
 in ``__init__``; a strategy only selects a template (theta = Gamma(s), Psi(s, P_nom)), i.e.
 different parameter values. Fallback chain: a failed or over-budget solve uses the shifted
 previous plan while it stays clear of the current predictions, and otherwise an emergency
-stop at the vehicle's full brake.
+stop at the vehicle's full brake. Before those, a failed solve is retried once from the other
+start and, when a rescue solver is given (the node's default: IPOPT), once with that solver.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -41,6 +42,7 @@ log = logging.getLogger("eamp.controller.smpc")
 
 FALLBACK_SHIFTED = "shifted_plan"
 FALLBACK_STOP = "emergency_stop"
+FALLBACK_RESCUE = "rescue_solver"  # the plan is the rescue solver's, not the primary's
 
 
 @dataclass
@@ -67,7 +69,13 @@ def theta_of(template: Template) -> Theta:
 class SemanticMPC:
     """The semantic MPC of the paper (sec. IV-B): build once, then ``make_step`` per tick."""
 
-    def __init__(self, config: ControllerConfig | None = None, solver: str | None = None) -> None:
+    def __init__(
+        self,
+        config: ControllerConfig | None = None,
+        solver: str | None = None,
+        rescue_solver: str | None = None,
+        rescue_max_iter: int = 100,
+    ) -> None:
         self.config = config or load_config()
         cfg = self.config
         lim = cfg.limits
@@ -85,6 +93,13 @@ class SemanticMPC:
         # the node sets ``config.time_budget_ms`` in realtime mode
         self.time_budget_ms: float | None = None
         self.ocp = OcpSolver(self.spec, self.limits, self.solver_name, cfg.max_iter)
+        # a second solver for a problem the first gave up on (None: none, as in the
+        # distillation's rollouts, whose datasets were verified without one)
+        self.rescue: OcpSolver | None = None
+        if rescue_solver:
+            self.rescue = OcpSolver(
+                self.spec, self.limits, rescue_solver, rescue_max_iter, shared_nlp=self.ocp.nlp
+            )
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
         self._route_obj: Route | None = None
@@ -282,6 +297,16 @@ class SemanticMPC:
                 retry.cpu_ms += sol.cpu_ms
                 retry.iterations += sol.iterations
                 sol = retry
+            rescued_from = None
+            if self._rescue_ok(sol, budget):
+                assert self.rescue is not None
+                rescued = self.rescue.solve(params, guess, theta)
+                rescued.solve_ms += sol.solve_ms
+                rescued.cpu_ms += sol.cpu_ms
+                rescued.iterations += sol.iterations
+                if rescued.ok:
+                    rescued_from = sol.status
+                sol = rescued if rescued.ok else replace(sol, solve_ms=rescued.solve_ms)
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop instead
             log.exception("controller step failed")
@@ -297,7 +322,21 @@ class SemanticMPC:
             )
         self.plan = Plan(ego.sim_time_s, sol)
         v, steer = sol.inputs[0]
+        if rescued_from is not None:
+            assert self.rescue is not None
+            status = f"ok: {self.rescue.solver_name} after {self.solver_name} {rescued_from}"
+            return self._command(ego, v, steer, strategy, sol.solve_ms, status, FALLBACK_RESCUE)
         return self._command(ego, v, steer, strategy, sol.solve_ms, "ok", None)
+
+    def _rescue_ok(self, sol: OcpSolution, budget: float | None) -> bool:
+        """Whether a failed solve goes to the rescue solver: not for non-finite input (no
+        solver can use it), and in realtime only while half the time budget is left."""
+        return (
+            self.rescue is not None
+            and not sol.ok
+            and sol.status != "non_finite_input"
+            and (budget is None or 2.0 * sol.solve_ms < budget)
+        )
 
 
 def simulate_step(ego: EgoState, cmd: ControlCommand, dt_s: float, tick: int) -> EgoState:
