@@ -194,8 +194,9 @@ class ControlCommand(Message):
     solver_status: str = "ok"
     fallback: str | None = Field(
         default=None,
-        description="none, shifted_plan, emergency_stop or back_off (reversing out of a "
-        "blocked pass; speed_mps < 0)",
+        description="none, rescue_solver (the plan of a second solver after the first "
+        "failed), shifted_plan, emergency_stop or back_off (reversing out of a blocked pass; "
+        "speed_mps < 0)",
     )
     lockstep_gaps: list[str] = Field(
         default_factory=list,
@@ -230,7 +231,8 @@ class EpisodeMetrics(Record):
     )
     fallbacks: dict[str, int] = Field(
         default_factory=dict,
-        description="ticks driven by a controller fallback, by its kind (ControlCommand.fallback)",
+        description="ticks driven by a controller fallback, by its kind (ControlCommand.fallback; "
+        "rescue_solver counts plans the primary solver gave up on)",
     )
 
 

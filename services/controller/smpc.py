@@ -297,16 +297,7 @@ class SemanticMPC:
                 retry.cpu_ms += sol.cpu_ms
                 retry.iterations += sol.iterations
                 sol = retry
-            rescued_from = None
-            if self._rescue_ok(sol, budget):
-                assert self.rescue is not None
-                rescued = self.rescue.solve(params, guess, theta)
-                rescued.solve_ms += sol.solve_ms
-                rescued.cpu_ms += sol.cpu_ms
-                rescued.iterations += sol.iterations
-                if rescued.ok:
-                    rescued_from = sol.status
-                sol = rescued if rescued.ok else replace(sol, solve_ms=rescued.solve_ms)
+            sol, rescued_from = self._rescue(params, guess, theta, sol, budget)
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop instead
             log.exception("controller step failed")
@@ -328,15 +319,36 @@ class SemanticMPC:
             return self._command(ego, v, steer, strategy, sol.solve_ms, status, FALLBACK_RESCUE)
         return self._command(ego, v, steer, strategy, sol.solve_ms, "ok", None)
 
-    def _rescue_ok(self, sol: OcpSolution, budget: float | None) -> bool:
-        """Whether a failed solve goes to the rescue solver: not for non-finite input (no
-        solver can use it), and in realtime only while half the time budget is left."""
-        return (
-            self.rescue is not None
-            and not sol.ok
-            and sol.status != "non_finite_input"
-            and (budget is None or 2.0 * sol.solve_ms < budget)
-        )
+    def _rescue(
+        self,
+        params: np.ndarray,
+        guess: np.ndarray,
+        theta: Theta,
+        sol: OcpSolution,
+        budget: float | None,
+    ) -> tuple[OcpSolution, str | None]:
+        """A failed solve tried once with the rescue solver from the first start: (the
+        solution, the primary's status when the rescue's plan is used, else None). Not for
+        non-finite input (no solver can use it), and in realtime only while half the time
+        budget is left. A failed rescue keeps the primary's plan and names both statuses."""
+        rescue = self.rescue
+        if (
+            rescue is None
+            or sol.ok
+            or sol.status == "non_finite_input"
+            or (budget is not None and 2.0 * sol.solve_ms >= budget)
+        ):
+            return sol, None
+        got = rescue.solve(params, guess, theta)
+        total = {
+            "solve_ms": got.solve_ms + sol.solve_ms,
+            "cpu_ms": got.cpu_ms + sol.cpu_ms,
+            "iterations": got.iterations + sol.iterations,
+        }
+        if got.ok:
+            return replace(got, **total), sol.status
+        why = f"{sol.status}; {rescue.solver_name}: {got.status}"
+        return replace(sol, status=why, **total), None
 
 
 def simulate_step(ego: EgoState, cmd: ControlCommand, dt_s: float, tick: int) -> EgoState:
