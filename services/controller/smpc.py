@@ -100,6 +100,7 @@ class SemanticMPC:
             self.rescue = OcpSolver(
                 self.spec, self.limits, rescue_solver, rescue_max_iter, shared_nlp=self.ocp.nlp
             )
+        self.rescue_ms_max = 0.0  # the slowest rescue solve so far (what a budget must hold)
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
         self._route_obj: Route | None = None
@@ -329,17 +330,19 @@ class SemanticMPC:
     ) -> tuple[OcpSolution, str | None]:
         """A failed solve tried once with the rescue solver from the first start: (the
         solution, the primary's status when the rescue's plan is used, else None). Not for
-        non-finite input (no solver can use it), and in realtime only while half the time
-        budget is left. A failed rescue keeps the primary's plan and names both statuses."""
+        non-finite input (no solver can use it), nor when it would not fit the time budget
+        (:func:`rescue_fits`). A failed rescue keeps the primary's plan and names both
+        statuses."""
         rescue = self.rescue
         if (
             rescue is None
             or sol.ok
             or sol.status == "non_finite_input"
-            or (budget is not None and 2.0 * sol.solve_ms >= budget)
+            or not rescue_fits(sol.solve_ms, self.rescue_ms_max, budget)
         ):
             return sol, None
         got = rescue.solve(params, guess, theta)
+        self.rescue_ms_max = max(self.rescue_ms_max, got.solve_ms)
         total = {
             "solve_ms": got.solve_ms + sol.solve_ms,
             "cpu_ms": got.cpu_ms + sol.cpu_ms,
@@ -349,6 +352,16 @@ class SemanticMPC:
             return replace(got, **total), sol.status
         why = f"{sol.status}; {rescue.solver_name}: {got.status}"
         return replace(sol, status=why, **total), None
+
+
+def rescue_fits(spent_ms: float, rescue_ms_max: float, budget_ms: float | None) -> bool:
+    """Whether a rescue solve may start after ``spent_ms`` of failed solves: always without a
+    budget (lockstep, in-process); with one, only while half of it is left and the slowest
+    rescue so far would still finish inside it. A rescue that cannot finish in time would only
+    delay the fallback that follows it."""
+    if budget_ms is None:
+        return True
+    return 2.0 * spent_ms < budget_ms and spent_ms + rescue_ms_max < budget_ms
 
 
 def simulate_step(ego: EgoState, cmd: ControlCommand, dt_s: float, tick: int) -> EgoState:

@@ -14,7 +14,7 @@ from services.controller.config import load_config
 from services.controller.node import build_mpc
 from services.controller.ocp import UnknownSolverError
 from services.controller.settings import ControllerSettings
-from services.controller.smpc import FALLBACK_RESCUE, SemanticMPC
+from services.controller.smpc import FALLBACK_RESCUE, SemanticMPC, rescue_fits
 from shared.messages import ObjectList
 from tests.controller.canned import ego_at, obj, straight_route
 
@@ -45,6 +45,7 @@ def test_a_solve_the_primary_gives_up_on_is_driven_by_the_rescue_solvers_plan(re
     assert cmd.fallback == FALLBACK_RESCUE
     assert cmd.solver_status.startswith("ok: ipopt after fatrop ")
     assert rescued.plan is not None and rescued.plan.solution is rescued.last_solution
+    assert rescued.rescue_ms_max > 0.0  # what a realtime budget is checked against next
     # the very command IPOPT alone gives from the same (first) start
     alone = SemanticMPC(solver="ipopt")
     alone.time_budget_ms = None
@@ -87,6 +88,14 @@ def test_no_rescue_for_non_finite_input_or_without_half_the_budget_left(rescued)
         rescued.time_budget_ms = None
     assert late.fallback == "emergency_stop"
     assert late.solver_status.startswith("failed: ") and "ipopt" not in late.solver_status
+
+
+def test_a_rescue_starts_only_when_it_can_still_finish_inside_the_budget():
+    assert rescue_fits(500.0, 900.0, None)  # lockstep: no budget, always
+    assert rescue_fits(10.0, 0.0, 45.0)  # none seen yet: half the budget left is enough
+    assert not rescue_fits(22.5, 0.0, 45.0)  # not half left
+    assert rescue_fits(10.0, 34.0, 45.0)
+    assert not rescue_fits(10.0, 35.0, 45.0)  # the slowest rescue so far would end late
 
 
 def test_the_node_rescues_with_ipopt_unless_told_not_to(monkeypatch):
