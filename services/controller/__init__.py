@@ -4,8 +4,8 @@ Public in-process API (no bus needed; the distillation pipeline rolls out with i
 
 - ``services.controller.smpc.SemanticMPC(config: ControllerConfig | None = None,
   solver: str | None = None, rescue_solver: str | None = None, rescue_max_iter: int = 100)``:
-  builds the NLP solver once (and the rescue solver, tried once after a failed solve; the
-  node's default is ``ipopt``, in-process the default is none).
+  builds the NLP solver once (and the rescue solver, tried once after a failed solve; none
+  by default, in-process and in the node).
   ``make_step(ego: EgoState, objects: ObjectList, route: Route,
   strategy: Strategy | None = None) -> ControlCommand`` solves one tick (None = nominal
   configuration) and never raises; ``reset()`` forgets the previous plan (new episode);

@@ -13,7 +13,7 @@ cli = typer.Typer(add_completion=False)
 def main(
     solver: str = typer.Option(None, help="MPC solver: fatrop | fatrop_jit | ipopt | ipopt_jit"),
     rescue_solver: str = typer.Option(
-        None, help="solver tried once after the primary fails (default ipopt; '' for none)"
+        None, help="solver tried once after the primary fails, e.g. ipopt (default: none)"
     ),
     templates: Path = typer.Option(None, help="controller TOML with the strategy templates"),
     upstream: str = typer.Option(

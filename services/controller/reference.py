@@ -106,7 +106,9 @@ def predict_obstacles(
     """(T+1, n, 6) constant-velocity predictions of the ``n`` nearest objects, padded far away.
 
     Each row is ``[x, y, cos yaw, sin yaw, a, b]``: an ellipse that circumscribes the
-    Minkowski sum of the object's and the ego's boxes, so keeping outside it is collision-free.
+    Minkowski sum of the object's and the ego's boxes with both at the object's heading, so
+    keeping outside it is collision-free for an ego aligned with the object only (a turned
+    ego's corner can reach past its flanks: a known fault, docs/controller.md).
     """
     ehl, ehw = 0.5 * ego.length_m, 0.5 * ego.width_m
     nearest = sorted(objects, key=lambda o: (math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m), o.id))

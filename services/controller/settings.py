@@ -22,9 +22,9 @@ class ControllerSettings(ServiceSettings):
     templates: Path | None = Field(None, description="controller TOML (default: packaged)")
     solver: str | None = Field(None, description="override the config's solver name")
     rescue_solver: str | None = Field(
-        "ipopt",
-        description="solver tried once when the primary fails both starts ('' or none: no "
-        "rescue; its commands have fallback=rescue_solver)",
+        None,
+        description="solver tried once when the primary fails both starts, e.g. ipopt (none "
+        "by default; '' or none: no rescue; its commands have fallback=rescue_solver)",
     )
     rescue_max_iter: int = Field(100, ge=1, description="iteration cap of the rescue solver")
     upstream: Annotated[list[str], NoDecode] = Field(

@@ -6,7 +6,7 @@ in ``__init__``; a strategy only selects a template (theta = Gamma(s), Psi(s, P_
 different parameter values. Fallback chain: a failed or over-budget solve uses the shifted
 previous plan while it stays clear of the current predictions, and otherwise an emergency
 stop at the vehicle's full brake. Before those, a failed solve is retried once from the other
-start and, when a rescue solver is given (the node's default: IPOPT), once with that solver.
+start and, when a rescue solver is given (opt-in, e.g. IPOPT), once with that solver.
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ def test_build_solver_builds_the_configured_solver_and_exits(tmp_path):
     out = _build_solver(env, ROOT, "--solver", "fatrop")
     assert out.returncode == 0, out.stderr
     assert "solver fatrop: built" in out.stdout and "compiled=false" in out.stdout
-    assert "; rescue smpc_ipopt" in out.stdout  # the node's default rescue solver
+    assert "rescue" not in out.stdout  # none unless asked for
     assert not (tmp_path / "jit").exists()  # the interpreted solver compiles nothing
     if shutil.which("gcc"):
         from services.controller.config import load_config
@@ -50,11 +50,15 @@ def test_build_solver_builds_the_configured_solver_and_exits(tmp_path):
         assert load_config().solver == "fatrop_jit"
 
 
-def test_rescue_solver_option_turns_it_off_or_refuses_an_unknown_name(tmp_path):
+def test_rescue_solver_option_turns_it_on_off_or_refuses_an_unknown_name(tmp_path):
     import os
 
     env = {**os.environ, "EAMP_CONTROLLER_JIT_CACHE_DIR": str(tmp_path / "jit")}
-    off = _build_solver(env, ROOT, "--solver", "fatrop", "--rescue-solver", "")
+    on = _build_solver(env, ROOT, "--solver", "fatrop", "--rescue-solver", "ipopt")
+    assert on.returncode == 0, on.stderr
+    assert "solver fatrop: built" in on.stdout and "; rescue smpc_ipopt" in on.stdout
+    off = {**env, "EAMP_CONTROLLER_RESCUE_SOLVER": "ipopt"}
+    off = _build_solver(off, ROOT, "--solver", "fatrop", "--rescue-solver", "")
     assert off.returncode == 0, off.stderr
     assert "solver fatrop: built" in off.stdout and "rescue" not in off.stdout
     bad = _build_solver(env, ROOT, "--solver", "fatrop", "--rescue-solver", "nope")

@@ -98,14 +98,16 @@ def test_a_rescue_starts_only_when_it_can_still_finish_inside_the_budget():
     assert not rescue_fits(10.0, 35.0, 45.0)  # the slowest rescue so far would end late
 
 
-def test_the_node_rescues_with_ipopt_unless_told_not_to(monkeypatch):
+def test_the_node_rescues_only_when_told_to(monkeypatch):
+    assert ControllerSettings().rescue_solver is None  # opt-in (docs/controller.md says why)
+    monkeypatch.setenv("EAMP_CONTROLLER_RESCUE_SOLVER", "ipopt")
     assert ControllerSettings().rescue_solver == "ipopt"
     for off in ("", "none", " None "):
         assert ControllerSettings(rescue_solver=off).rescue_solver is None
         monkeypatch.setenv("EAMP_CONTROLLER_RESCUE_SOLVER", off)
         assert ControllerSettings().rescue_solver is None
     monkeypatch.delenv("EAMP_CONTROLLER_RESCUE_SOLVER")
-    mpc = build_mpc(ControllerSettings(solver="fatrop", rescue_max_iter=7))
+    mpc = build_mpc(ControllerSettings(solver="fatrop", rescue_solver="ipopt", rescue_max_iter=7))
     assert mpc.rescue is not None and mpc.rescue.solver_name == "ipopt"
     assert mpc.rescue.max_iter == 7 and mpc.rescue.nlp is mpc.ocp.nlp  # one problem, built once
     assert build_mpc(ControllerSettings(solver="fatrop", rescue_solver="")).rescue is None
