@@ -49,6 +49,7 @@ def build_mpc(settings: ControllerSettings) -> SemanticMPC:
         solver=settings.solver,
         rescue_solver=settings.rescue_solver,
         rescue_max_iter=settings.rescue_max_iter,
+        heading_margin_rad=settings.heading_margin_rad,
     )
 
 

@@ -100,15 +100,43 @@ def route_tracks(
     ]
 
 
+def turned_extents(
+    half_length_m: float, half_width_m: float, delta_rad: np.ndarray, margin_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half extents (along, across) of the bounding box of the ego's box seen from an object
+    whose heading differs by ``delta_rad``, over every difference within ``margin_rad`` of it.
+
+    A box is symmetric, so the difference folds into [0, pi/2]; there both extents
+    (``l cos d + w sin d`` and ``l sin d + w cos d``) are concave in ``d``, so the maximum over
+    the interval is the unconstrained maximiser clipped into it.
+    """
+    d = np.abs(np.arctan2(np.sin(delta_rad), np.cos(delta_rad)))
+    d = np.where(d > 0.5 * math.pi, math.pi - d, d)
+    lo = np.maximum(d - margin_rad, 0.0)
+    hi = np.minimum(d + margin_rad, 0.5 * math.pi)
+    hl, hw = half_length_m, half_width_m
+    da = np.clip(math.atan2(hw, hl), lo, hi)
+    db = np.clip(math.atan2(hl, hw), lo, hi)
+    return hl * np.cos(da) + hw * np.sin(da), hl * np.sin(db) + hw * np.cos(db)
+
+
 def predict_obstacles(
-    ego: EgoState, objects: Sequence[TrackedObject], n: int, horizon: int, dt_s: float
+    ego: EgoState,
+    objects: Sequence[TrackedObject],
+    n: int,
+    horizon: int,
+    dt_s: float,
+    heading_margin_rad: float | None = None,
 ) -> np.ndarray:
     """(T+1, n, 6) constant-velocity predictions of the ``n`` nearest objects, padded far away.
 
     Each row is ``[x, y, cos yaw, sin yaw, a, b]``: an ellipse that circumscribes the
-    Minkowski sum of the object's and the ego's boxes with both at the object's heading, so
-    keeping outside it is collision-free for an ego aligned with the object only (a turned
-    ego's corner can reach past its flanks: a known fault, docs/controller.md).
+    Minkowski sum of the object's and the ego's boxes. With ``heading_margin_rad=None`` (the
+    default, what the datasets were verified with) the ego's box is taken at the object's
+    heading, so outside the ellipse the boxes do not touch only for an aligned ego: a turned
+    ego's corner can reach past the flanks (a known fault, docs/controller.md). With a margin,
+    the ego's box is taken at every heading within that margin of its current one
+    (:func:`turned_extents`), which makes the bound hold for those headings.
     """
     ehl, ehw = 0.5 * ego.length_m, 0.5 * ego.width_m
     nearest = sorted(objects, key=lambda o: (math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m), o.id))
@@ -126,8 +154,13 @@ def predict_obstacles(
         out[:, :m, 1] = a[:, 1] + a[:, 3] * t
         out[:, :m, 2] = a[:, 4]
         out[:, :m, 3] = a[:, 5]
-        out[:, :m, 4] = SQRT2 * (0.5 * a[:, 6] + ehl)
-        out[:, :m, 5] = SQRT2 * (0.5 * a[:, 7] + ehw)
+        if heading_margin_rad is None:
+            ea, eb = ehl, ehw
+        else:
+            delta = ego.yaw_rad - np.arctan2(a[:, 5], a[:, 4])
+            ea, eb = turned_extents(ehl, ehw, delta, heading_margin_rad)
+        out[:, :m, 4] = SQRT2 * (0.5 * a[:, 6] + ea)
+        out[:, :m, 5] = SQRT2 * (0.5 * a[:, 7] + eb)
     return out
 
 

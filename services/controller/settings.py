@@ -27,6 +27,13 @@ class ControllerSettings(ServiceSettings):
         "by default; '' or none: no rescue; its commands have fallback=rescue_solver)",
     )
     rescue_max_iter: int = Field(100, ge=1, description="iteration cap of the rescue solver")
+    heading_margin_rad: float | None = Field(
+        None,
+        ge=0.0,
+        le=1.6,
+        description="obstacle ellipses for the ego's heading within this margin of its current "
+        "one (none by default: the ego taken aligned with each object, a known fault)",
+    )
     upstream: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["trigger", "strategy"],
         description="lockstep participants whose acks tick k waits for (empty: none)",
@@ -45,10 +52,10 @@ class ControllerSettings(ServiceSettings):
 
     _csv = field_validator("upstream", mode="before")(csv_list)
 
-    @field_validator("rescue_solver", mode="before")
+    @field_validator("rescue_solver", "heading_margin_rad", mode="before")
     @classmethod
-    def _no_rescue(cls, value: object) -> object:
-        """'' and 'none' turn the rescue off (an environment variable cannot be null)."""
+    def _none(cls, value: object) -> object:
+        """'' and 'none' mean None (an environment variable cannot be null)."""
         if isinstance(value, str) and value.strip().lower() in ("", "none"):
             return None
         return value

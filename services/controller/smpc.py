@@ -75,6 +75,7 @@ class SemanticMPC:
         solver: str | None = None,
         rescue_solver: str | None = None,
         rescue_max_iter: int = 100,
+        heading_margin_rad: float | None = None,
     ) -> None:
         self.config = config or load_config()
         cfg = self.config
@@ -101,6 +102,9 @@ class SemanticMPC:
                 self.spec, self.limits, rescue_solver, rescue_max_iter, shared_nlp=self.ocp.nlp
             )
         self.rescue_ms_max = 0.0  # the slowest rescue solve so far (what a budget must hold)
+        # None: the obstacle ellipses take the ego aligned with each object (the datasets');
+        # a margin: heading-aware ellipses (reference.predict_obstacles, opt-in)
+        self.heading_margin_rad = heading_margin_rad
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
         self._route_obj: Route | None = None
@@ -247,7 +251,12 @@ class SemanticMPC:
             ego_sl=(float(s_m[0]), float(lat_m[0])),
         )
         obstacles = predict_obstacles(
-            ego, objects.objects, self.spec.n_obstacles, self.spec.horizon, self.spec.dt_s
+            ego,
+            objects.objects,
+            self.spec.n_obstacles,
+            self.spec.horizon,
+            self.spec.dt_s,
+            self.heading_margin_rad,
         )
         self.last_obstacles = obstacles  # (what a fallback checks the old plan against)
         stages = StageData(

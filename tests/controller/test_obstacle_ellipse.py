@@ -4,8 +4,9 @@
 *as if both had the same heading*. A known fault (twenty-second session, found in
 ``logistics-hard`` seed 2016 with PCS and the opt-in rescue solver, docs/controller.md): with
 the ego turned against the object, its corner reaches past the ellipse on the flanks. The
-strict xfail turns into a failure once the ellipse is made heading-aware, so this file must
-be updated with the fix.
+strict xfail turns into a failure once the default ellipse is made heading-aware, so this
+file must be updated with the fix. The opt-in heading-aware ellipse (``heading_margin_rad``)
+is checked here too.
 """
 
 from __future__ import annotations
@@ -15,41 +16,65 @@ import math
 import numpy as np
 import pytest
 
-from services.controller.reference import predict_obstacles
+from services.controller.reference import predict_obstacles, turned_extents
 from services.world.geometry import box_corners, boxes_overlap
 from shared.messages import ObjectClass
 from tests.controller.canned import ego_at, obj
 
+SCOOTER = obj(1, 0.0, 0.0, vx_mps=2.0, cls=ObjectClass.TWO_WHEELER)
+XS, YS = np.meshgrid(np.arange(-2.6, 2.6, 0.02), np.arange(-1.3, 1.3, 0.02))  # a 2 cm grid
 
-def _ellipse_value(ego, o) -> float:
-    """(lx/a)^2 + (ly/b)^2 of the ego's position against the object's ellipse (>= 1: outside)."""
-    row = predict_obstacles(ego, [o], 1, 1, 0.3)[0, 0]
-    dx, dy = ego.x_m - row[0], ego.y_m - row[1]
+
+def _ellipse_values(yaw: float, margin: float | None = None) -> np.ndarray:
+    """(lx/a)^2 + (ly/b)^2 of ego poses on the grid, heading ``yaw``, against the scooter's
+    ellipse (>= 1: outside). The ellipse depends on the ego's heading, not its position."""
+    row = predict_obstacles(ego_at(yaw_rad=yaw), [SCOOTER], 1, 1, 0.3, margin)[0, 0]
+    dx, dy = XS - row[0], YS - row[1]
     lx, ly = row[2] * dx + row[3] * dy, -row[3] * dx + row[2] * dy
     return (lx / row[4]) ** 2 + (ly / row[5]) ** 2
 
 
-def _touch(ego, o) -> bool:
-    a = box_corners(ego.x_m, ego.y_m, ego.yaw_rad, ego.length_m, ego.width_m)
-    b = box_corners(o.x_m, o.y_m, math.atan2(o.vy_mps, o.vx_mps), o.length_m, o.width_m)
-    return bool(boxes_overlap(a, b))
+def _touching(yaw: float) -> np.ndarray:
+    """Whether the ego's box at each grid pose touches the scooter's (separating axes)."""
+    ego = ego_at()
+    a = box_corners(XS, YS, np.full_like(XS, yaw), ego.length_m, ego.width_m)
+    yaw_o = math.atan2(SCOOTER.vy_mps, SCOOTER.vx_mps)
+    b = box_corners(0.0, 0.0, yaw_o, SCOOTER.length_m, SCOOTER.width_m)
+    return boxes_overlap(a, np.broadcast_to(b, a.shape))
 
 
-def _poses(yaw_rad: float) -> list:
-    """Ego poses around a scooter at the origin (heading +x), on a 2 cm grid."""
-    xs, ys = np.arange(-2.6, 2.6, 0.02), np.arange(-1.3, 1.3, 0.02)
-    return [ego_at(x_m=float(x), y_m=float(y), yaw_rad=yaw_rad) for x in xs for y in ys]
-
-
-SCOOTER = obj(1, 0.0, 0.0, vx_mps=2.0, cls=ObjectClass.TWO_WHEELER)
+def _bad(yaw: float, margin: float | None = None) -> int:
+    """Poses outside the ellipse whose boxes touch."""
+    return int(np.sum((_ellipse_values(yaw, margin) >= 1.0) & _touching(yaw)))
 
 
 def test_outside_the_ellipse_an_aligned_ego_never_touches():
-    bad = [e for e in _poses(0.0) if _ellipse_value(e, SCOOTER) >= 1.0 and _touch(e, SCOOTER)]
-    assert bad == []
+    assert _touching(0.0).sum() > 1000  # the grid covers the contact region
+    assert _bad(0.0) == 0
 
 
 @pytest.mark.xfail(strict=True, reason="the ellipse ignores the ego's heading (known fault)")
 def test_outside_the_ellipse_a_turned_ego_never_touches():
-    bad = [e for e in _poses(0.31) if _ellipse_value(e, SCOOTER) >= 1.0 and _touch(e, SCOOTER)]
-    assert bad == []
+    assert _bad(0.31) == 0
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.31, 0.8, -1.2, 2.9])
+def test_the_heading_aware_ellipse_holds_for_a_turned_ego(yaw: float):
+    assert _bad(yaw, 0.0) == 0
+    if yaw == 0.0:  # with no turn it is the aligned ellipse itself
+        assert np.array_equal(_ellipse_values(yaw, 0.0), _ellipse_values(yaw))
+
+
+def test_turned_extents_bound_every_heading_within_the_margin():
+    rng = np.random.default_rng(7)
+    hl, hw = 0.8, 0.45
+    for delta, margin in zip(rng.uniform(-4, 4, 200), rng.uniform(0, 0.6, 200), strict=True):
+        a, b = turned_extents(hl, hw, np.array([delta]), float(margin))
+        for d in np.linspace(delta - margin, delta + margin, 41):
+            along = hl * abs(math.cos(d)) + hw * abs(math.sin(d))
+            across = hl * abs(math.sin(d)) + hw * abs(math.cos(d))
+            assert along <= a[0] + 1e-12 and across <= b[0] + 1e-12
+    # tight: with no margin the extents are the rotated box's own
+    a, b = turned_extents(hl, hw, np.array([0.31]), 0.0)
+    assert a[0] == pytest.approx(hl * math.cos(0.31) + hw * math.sin(0.31))
+    assert b[0] == pytest.approx(hl * math.sin(0.31) + hw * math.cos(0.31))
