@@ -78,3 +78,41 @@ def test_turned_extents_bound_every_heading_within_the_margin():
     a, b = turned_extents(hl, hw, np.array([0.31]), 0.0)
     assert a[0] == pytest.approx(hl * math.cos(0.31) + hw * math.sin(0.31))
     assert b[0] == pytest.approx(hl * math.sin(0.31) + hw * math.cos(0.31))
+
+
+def test_the_node_setting_is_off_by_default_and_validated(monkeypatch):
+    from pydantic import ValidationError
+
+    from services.controller.node import build_mpc
+    from services.controller.settings import ControllerSettings
+
+    assert ControllerSettings().heading_margin_rad is None
+    monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "none")
+    assert ControllerSettings().heading_margin_rad is None
+    monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "0.2")
+    assert build_mpc(ControllerSettings(solver="fatrop")).heading_margin_rad == 0.2
+    with pytest.raises(ValidationError, match="heading_margin_rad"):
+        ControllerSettings(heading_margin_rad=-0.1)
+
+
+def test_the_mpc_solves_against_the_heading_aware_ellipses_when_given_a_margin(mpc):
+    from services.controller.smpc import SemanticMPC
+    from shared.messages import ObjectList
+    from tests.controller.canned import straight_route
+
+    aware = SemanticMPC(solver="fatrop", heading_margin_rad=0.1)
+    aware.time_budget_ms = None
+    ego = ego_at(speed_mps=2.0, yaw_rad=0.3)
+    scene = ObjectList(sim_time_s=0.0, tick=0, objects=[obj(1, 8.0, 1.5, vx_mps=2.0)])
+    rows = []
+    for m in (mpc, aware):
+        m.reset()
+        cmd = m.make_step(ego, scene, straight_route(), None)
+        assert cmd.solver_status == "ok"
+        rows.append(m.last_obstacles[0, 0])
+    (x0, *_, a0, b0), (x1, *_, a1, b1) = rows
+    assert x0 == x1 and a1 > a0 and b1 > b0
+    spec = aware.spec
+    expect = predict_obstacles(ego, scene.objects, spec.n_obstacles, spec.horizon, spec.dt_s, 0.1)
+    expect = expect[0, 0]
+    assert np.array_equal(rows[1], expect)
