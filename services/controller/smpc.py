@@ -303,10 +303,7 @@ class SemanticMPC:
                 # one start can mislead the solver: retry once from the other one
                 e, r, u, w = self._alt_guess
                 retry = self.ocp.solve(params, self._guess(e, r, u, warm=w), theta)
-                retry.solve_ms += sol.solve_ms
-                retry.cpu_ms += sol.cpu_ms
-                retry.iterations += sol.iterations
-                sol = retry
+                sol = replace(retry, **_spent(retry, sol))
             sol, rescued_from = self._rescue(params, guess, theta, sol, budget)
             self.last_solution = sol
         except Exception as exc:  # the loop never raises: stop instead
@@ -352,15 +349,20 @@ class SemanticMPC:
             return sol, None
         got = rescue.solve(params, guess, theta)
         self.rescue_ms_max = max(self.rescue_ms_max, got.solve_ms)
-        total = {
-            "solve_ms": got.solve_ms + sol.solve_ms,
-            "cpu_ms": got.cpu_ms + sol.cpu_ms,
-            "iterations": got.iterations + sol.iterations,
-        }
+        total = _spent(got, sol)
         if got.ok:
             return replace(got, **total), sol.status
         why = f"{sol.status}; {rescue.solver_name}: {got.status}"
         return replace(sol, status=why, **total), None
+
+
+def _spent(*solves: OcpSolution) -> dict[str, float | int]:
+    """Time and iterations of several solves of one tick, summed (what the tick cost)."""
+    return {
+        "solve_ms": sum(x.solve_ms for x in solves),
+        "cpu_ms": sum(x.cpu_ms for x in solves),
+        "iterations": sum(x.iterations for x in solves),
+    }
 
 
 def rescue_fits(spent_ms: float, rescue_ms_max: float, budget_ms: float | None) -> bool:
