@@ -297,7 +297,7 @@ class SemanticMPC:
                 not sol.ok
                 and self._alt_guess is not None
                 and sol.status != "non_finite_input"
-                and (budget is None or 2.0 * sol.solve_ms < budget)
+                and solve_fits(sol.solve_ms, 0.0, budget)
             )
             if retry_ok and self._alt_guess is not None:
                 # one start can mislead the solver: retry once from the other one
@@ -337,14 +337,14 @@ class SemanticMPC:
         """A failed solve tried once with the rescue solver from the first start: (the
         solution, the primary's status when the rescue's plan is used, else None). Not for
         non-finite input (no solver can use it), nor when it would not fit the time budget
-        (:func:`rescue_fits`). A failed rescue keeps the primary's plan and names both
+        (:func:`solve_fits`). A failed rescue keeps the primary's plan and names both
         statuses."""
         rescue = self.rescue
         if (
             rescue is None
             or sol.ok
             or sol.status == "non_finite_input"
-            or not rescue_fits(sol.solve_ms, self.rescue_ms_max, budget)
+            or not solve_fits(sol.solve_ms, self.rescue_ms_max, budget)
         ):
             return sol, None
         got = rescue.solve(params, guess, theta)
@@ -365,14 +365,15 @@ def _spent(*solves: OcpSolution) -> dict[str, float | int]:
     }
 
 
-def rescue_fits(spent_ms: float, rescue_ms_max: float, budget_ms: float | None) -> bool:
-    """Whether a rescue solve may start after ``spent_ms`` of failed solves: always without a
-    budget (lockstep, in-process); with one, only while half of it is left and the slowest
-    rescue so far would still finish inside it. A rescue that cannot finish in time would only
+def solve_fits(spent_ms: float, slowest_ms: float, budget_ms: float | None) -> bool:
+    """Whether another solve of this tick (the retry, the rescue) may start after
+    ``spent_ms`` of failed ones: always without a budget (lockstep, in-process); with one,
+    only while half of it is left and the slowest such solve so far (``slowest_ms``; 0 when
+    not tracked) would still finish inside it. A solve that cannot finish in time would only
     delay the fallback that follows it."""
     if budget_ms is None:
         return True
-    return 2.0 * spent_ms < budget_ms and spent_ms + rescue_ms_max < budget_ms
+    return 2.0 * spent_ms < budget_ms and spent_ms + slowest_ms < budget_ms
 
 
 def simulate_step(ego: EgoState, cmd: ControlCommand, dt_s: float, tick: int) -> EgoState:

@@ -14,7 +14,7 @@ from services.controller.config import load_config
 from services.controller.node import build_mpc
 from services.controller.ocp import UnknownSolverError
 from services.controller.settings import ControllerSettings
-from services.controller.smpc import FALLBACK_RESCUE, SemanticMPC, rescue_fits
+from services.controller.smpc import FALLBACK_RESCUE, SemanticMPC, solve_fits
 from shared.messages import ObjectList
 from tests.controller.canned import ego_at, obj, straight_route
 
@@ -91,11 +91,11 @@ def test_no_rescue_for_non_finite_input_or_without_half_the_budget_left(rescued)
 
 
 def test_a_rescue_starts_only_when_it_can_still_finish_inside_the_budget():
-    assert rescue_fits(500.0, 900.0, None)  # lockstep: no budget, always
-    assert rescue_fits(10.0, 0.0, 45.0)  # none seen yet: half the budget left is enough
-    assert not rescue_fits(22.5, 0.0, 45.0)  # not half left
-    assert rescue_fits(10.0, 34.0, 45.0)
-    assert not rescue_fits(10.0, 35.0, 45.0)  # the slowest rescue so far would end late
+    assert solve_fits(500.0, 900.0, None)  # lockstep: no budget, always
+    assert solve_fits(10.0, 0.0, 45.0)  # none seen yet: half the budget left is enough
+    assert not solve_fits(22.5, 0.0, 45.0)  # not half left
+    assert solve_fits(10.0, 34.0, 45.0)
+    assert not solve_fits(10.0, 35.0, 45.0)  # the slowest rescue so far would end late
 
 
 def test_the_node_rescues_only_when_told_to(monkeypatch):
