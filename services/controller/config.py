@@ -96,6 +96,13 @@ class ControllerConfig(Strict):
     )
     w_rate: float = Field(default=0.5, ge=0.0, description="input rate smoothing weight")
     road_margin_m: float = Field(default=0.1, ge=0.0)
+    heading_margin_rad: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=1.6,
+        description="obstacle ellipses hold for the ego's headings within this margin of its "
+        "current one (0: the current heading only)",
+    )
     emergency_decel_mps2: float = Field(
         default=6.0, gt=0.0, description="braking of the last fallback: the vehicle's full brake"
     )

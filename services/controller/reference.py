@@ -126,17 +126,15 @@ def predict_obstacles(
     n: int,
     horizon: int,
     dt_s: float,
-    heading_margin_rad: float | None = None,
+    heading_margin_rad: float = 0.0,
 ) -> np.ndarray:
     """(T+1, n, 6) constant-velocity predictions of the ``n`` nearest objects, padded far away.
 
     Each row is ``[x, y, cos yaw, sin yaw, a, b]``: an ellipse that circumscribes the
-    Minkowski sum of the object's and the ego's boxes. With ``heading_margin_rad=None`` (the
-    default, what the datasets were verified with) the ego's box is taken at the object's
-    heading, so outside the ellipse the boxes do not touch only for an aligned ego: a turned
-    ego's corner can reach past the flanks (a known fault, docs/controller.md). With a margin,
-    the ego's box is taken at every heading within that margin of its current one
-    (:func:`turned_extents`), which makes the bound hold for those headings.
+    Minkowski sum of the object's box and the ego's box taken at every heading within
+    ``heading_margin_rad`` of its current one (:func:`turned_extents`), so outside it the
+    boxes do not touch for those headings. (Before 2026-12-22 the ego's box was taken at the
+    object's heading, which let a turned ego's corner reach past the flanks: docs/controller.md.)
     """
     ehl, ehw = 0.5 * ego.length_m, 0.5 * ego.width_m
     nearest = sorted(objects, key=lambda o: (math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m), o.id))
@@ -154,11 +152,8 @@ def predict_obstacles(
         out[:, :m, 1] = a[:, 1] + a[:, 3] * t
         out[:, :m, 2] = a[:, 4]
         out[:, :m, 3] = a[:, 5]
-        if heading_margin_rad is None:
-            ea, eb = ehl, ehw
-        else:
-            delta = ego.yaw_rad - np.arctan2(a[:, 5], a[:, 4])
-            ea, eb = turned_extents(ehl, ehw, delta, heading_margin_rad)
+        delta = ego.yaw_rad - np.arctan2(a[:, 5], a[:, 4])
+        ea, eb = turned_extents(ehl, ehw, delta, heading_margin_rad)
         out[:, :m, 4] = SQRT2 * (0.5 * a[:, 6] + ea)
         out[:, :m, 5] = SQRT2 * (0.5 * a[:, 7] + eb)
     return out

@@ -31,8 +31,8 @@ class ControllerSettings(ServiceSettings):
         None,
         ge=0.0,
         le=1.6,
-        description="obstacle ellipses for the ego's heading within this margin of its current "
-        "one (none by default: the ego taken aligned with each object, a known fault)",
+        description="override the config's heading_margin_rad: obstacle ellipses hold for the "
+        "ego's headings within this margin of its current one (none: the config's, 0)",
     )
     upstream: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["trigger", "strategy"],

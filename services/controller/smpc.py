@@ -102,9 +102,11 @@ class SemanticMPC:
                 self.spec, self.limits, rescue_solver, rescue_max_iter, shared_nlp=self.ocp.nlp
             )
         self.rescue_ms_max = 0.0  # the slowest rescue solve so far (what a budget must hold)
-        # None: the obstacle ellipses take the ego aligned with each object (the datasets');
-        # a margin: heading-aware ellipses (reference.predict_obstacles, opt-in)
-        self.heading_margin_rad = heading_margin_rad
+        # the obstacle ellipses hold for the ego's headings within this margin of its current
+        # one (reference.predict_obstacles); None: the configuration's
+        self.heading_margin_rad = (
+            cfg.heading_margin_rad if heading_margin_rad is None else heading_margin_rad
+        )
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
         self._route_obj: Route | None = None

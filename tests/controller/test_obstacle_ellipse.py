@@ -1,12 +1,10 @@
 """The obstacle ellipse, the SMPC's hard bound: outside it, may the boxes touch?
 
 ``predict_obstacles`` circumscribes the Minkowski sum of the object's box and the ego's box
-*as if both had the same heading*. A known fault (twenty-second session, found in
-``logistics-hard`` seed 2016 with PCS and the opt-in rescue solver, docs/controller.md): with
-the ego turned against the object, its corner reaches past the ellipse on the flanks. The
-strict xfail turns into a failure once the default ellipse is made heading-aware, so this
-file must be updated with the fix. The opt-in heading-aware ellipse (``heading_margin_rad``)
-is checked here too.
+taken at its heading (and every heading within ``heading_margin_rad`` of it). Until
+2026-12-22 it took the ego's box at the object's heading, so a turned ego's corner reached
+past the flanks (found in ``logistics-hard`` seed 2016 with PCS and the rescue solver,
+docs/controller.md); ``_aligned_values`` keeps that old ellipse to show what it let through.
 """
 
 from __future__ import annotations
@@ -25,10 +23,15 @@ SCOOTER = obj(1, 0.0, 0.0, vx_mps=2.0, cls=ObjectClass.TWO_WHEELER)
 XS, YS = np.meshgrid(np.arange(-2.6, 2.6, 0.02), np.arange(-1.3, 1.3, 0.02))  # a 2 cm grid
 
 
-def _ellipse_values(yaw: float, margin: float | None = None) -> np.ndarray:
+def _ellipse_values(yaw: float, margin: float = 0.0, aligned: bool = False) -> np.ndarray:
     """(lx/a)^2 + (ly/b)^2 of ego poses on the grid, heading ``yaw``, against the scooter's
-    ellipse (>= 1: outside). The ellipse depends on the ego's heading, not its position."""
-    row = predict_obstacles(ego_at(yaw_rad=yaw), [SCOOTER], 1, 1, 0.3, margin)[0, 0]
+    ellipse (>= 1: outside). The ellipse depends on the ego's heading, not its position;
+    ``aligned``: the one from before 2026-12-22, the ego's box at the scooter's heading."""
+    ego = ego_at(yaw_rad=yaw)
+    row = predict_obstacles(ego, [SCOOTER], 1, 1, 0.3, margin)[0, 0]
+    if aligned:
+        row[4] = math.sqrt(2) * 0.5 * (SCOOTER.length_m + ego.length_m)
+        row[5] = math.sqrt(2) * 0.5 * (SCOOTER.width_m + ego.width_m)
     dx, dy = XS - row[0], YS - row[1]
     lx, ly = row[2] * dx + row[3] * dy, -row[3] * dx + row[2] * dy
     return (lx / row[4]) ** 2 + (ly / row[5]) ** 2
@@ -43,26 +46,22 @@ def _touching(yaw: float) -> np.ndarray:
     return boxes_overlap(a, np.broadcast_to(b, a.shape))
 
 
-def _bad(yaw: float, margin: float | None = None) -> int:
+def _bad(yaw: float, margin: float = 0.0, aligned: bool = False) -> int:
     """Poses outside the ellipse whose boxes touch."""
-    return int(np.sum((_ellipse_values(yaw, margin) >= 1.0) & _touching(yaw)))
+    return int(np.sum((_ellipse_values(yaw, margin, aligned) >= 1.0) & _touching(yaw)))
 
 
-def test_outside_the_ellipse_an_aligned_ego_never_touches():
-    assert _touching(0.0).sum() > 1000  # the grid covers the contact region
-    assert _bad(0.0) == 0
-
-
-@pytest.mark.xfail(strict=True, reason="the ellipse ignores the ego's heading (known fault)")
-def test_outside_the_ellipse_a_turned_ego_never_touches():
-    assert _bad(0.31) == 0
+def test_the_grid_covers_the_contact_region_and_the_old_ellipse_failed_a_turned_ego():
+    assert _touching(0.0).sum() > 1000
+    assert _bad(0.0, aligned=True) == 0
+    assert _bad(0.31, aligned=True) > 100  # the fault: 204 touching poses outside it
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.31, 0.8, -1.2, 2.9])
-def test_the_heading_aware_ellipse_holds_for_a_turned_ego(yaw: float):
-    assert _bad(yaw, 0.0) == 0
+def test_outside_the_ellipse_the_boxes_never_touch_at_any_heading(yaw: float):
+    assert _bad(yaw) == 0
     if yaw == 0.0:  # with no turn it is the aligned ellipse itself
-        assert np.array_equal(_ellipse_values(yaw, 0.0), _ellipse_values(yaw))
+        assert np.array_equal(_ellipse_values(yaw), _ellipse_values(yaw, aligned=True))
 
 
 def test_turned_extents_bound_every_heading_within_the_margin():
@@ -80,22 +79,26 @@ def test_turned_extents_bound_every_heading_within_the_margin():
     assert b[0] == pytest.approx(hl * math.sin(0.31) + hw * math.cos(0.31))
 
 
-def test_the_node_setting_is_off_by_default_and_validated(monkeypatch):
+def test_the_margin_comes_from_the_config_and_the_node_setting_overrides_it(monkeypatch):
     from pydantic import ValidationError
 
+    from services.controller.config import ConfigError, load_config
     from services.controller.node import build_mpc
     from services.controller.settings import ControllerSettings
 
+    assert load_config().heading_margin_rad == 0.0
     assert ControllerSettings().heading_margin_rad is None
     monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "none")
-    assert ControllerSettings().heading_margin_rad is None
+    assert build_mpc(ControllerSettings(solver="fatrop")).heading_margin_rad == 0.0
     monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "0.2")
     assert build_mpc(ControllerSettings(solver="fatrop")).heading_margin_rad == 0.2
     with pytest.raises(ValidationError, match="heading_margin_rad"):
         ControllerSettings(heading_margin_rad=-0.1)
+    with pytest.raises(ConfigError, match="heading_margin_rad"):
+        load_config(heading_margin_rad=2.0)
 
 
-def test_the_mpc_solves_against_the_heading_aware_ellipses_when_given_a_margin(mpc):
+def test_the_mpc_solves_against_wider_ellipses_given_a_margin(mpc):
     from services.controller.smpc import SemanticMPC
     from shared.messages import ObjectList
     from tests.controller.canned import straight_route

@@ -95,13 +95,18 @@ def test_nudge_from_a_standstill_close_behind_an_obstacle_still_passes(mpc: Sema
     """The situation of a late decision: the ego already stopped ~3.5 m behind a static box
     that covers the right half of its lane. The in-lane shift must be complete at the box (a
     ramp of fixed length anchored at the ego recedes as it creeps closer, and the gap rule
-    then parks it behind the box for good)."""
+    then parks it behind the box for good).
+
+    So close, the ego passes turned, and the obstacle ellipse holds for its turned box
+    (reference.predict_obstacles): its centre swings about 0.6 m into the free lane on the
+    left (the ellipse before 2026-12-22, which took the ego aligned, kept it in its lane)."""
     route = straight_route()
     box = obj(1, 6.0, -0.4, cls=ObjectClass.UNKNOWN, length_m=1.1, width_m=1.1)
     r = rollout(mpc, ego_at(x_m=1.2, speed_mps=0.0), [box], route, Strategy.NUDGE, 240)
     assert r.xy[-1, 0] > 10.0, "the ego must get past the box"
     assert not r.collided()
-    assert r.xy[:, 1].max() < 0.5 * LANE_W  # its centre never leaves its lane
+    assert r.xy[:, 1].max() < 0.5 * LANE_W + 1.0  # its centre stays in the left lane's half
+    assert abs(r.xy[-1, 1]) < 0.05  # and it returns to its lane
 
 
 def test_overtake_changes_lane_and_returns_after_passing(mpc: SemanticMPC):
