@@ -43,7 +43,9 @@ class Provider:
 
 
 def _make(name: str, server: StandinServer, http: httpx.AsyncClient, **kw: Any) -> Provider:
-    opts = {"timeout_s": 0.5, "retries": 2, "backoff_s": 0.01} | kw
+    # 2 s: a loaded machine can take longer than 0.5 s to answer, and a timed-out
+    # request is retried and takes the next canned reply, which fails the test
+    opts = {"timeout_s": 2.0, "retries": 2, "backoff_s": 0.01} | kw
     if name == "openai":
         client = OpenAIChatClient(server.base_url, "standin-vl", KEY, http, **opts)
 
