@@ -4,7 +4,8 @@
 taken at its heading (and every heading within ``heading_margin_rad`` of it). Until
 2026-12-22 it took the ego's box at the object's heading, so a turned ego's corner reached
 past the flanks (found in ``logistics-hard`` seed 2016 with PCS and the rescue solver,
-docs/controller.md); ``_aligned_values`` keeps that old ellipse to show what it let through.
+docs/controller.md); ``_ellipse_values(..., aligned=True)`` rebuilds that old ellipse to show
+what it let through.
 """
 
 from __future__ import annotations
