@@ -3,10 +3,10 @@
 Public in-process API (no bus needed; the distillation pipeline rolls out with it):
 
 - ``services.controller.smpc.SemanticMPC(config: ControllerConfig | None = None,
-  solver: str | None = None, rescue_solver: str | None = None, rescue_max_iter: int = 100,
-  heading_margin_rad: float | None = None)``: builds the NLP solver once (and the rescue
-  solver, tried once after a failed solve; none by default, in-process and in the node);
-  ``heading_margin_rad`` overrides the config's (the obstacle ellipses' heading margin).
+  solver: str | None = None, rescue_solver: str | None = None, rescue_max_iter: int = 100)``:
+  builds the NLP solver once (and the rescue solver, tried once after a failed solve; none by
+  default, in-process and in the node). Override a config field, such as the obstacle
+  ellipses' ``heading_margin_rad``, with ``load_config(heading_margin_rad=0.1)``.
   ``make_step(ego: EgoState, objects: ObjectList, route: Route,
   strategy: Strategy | None = None) -> ControlCommand`` solves one tick (None = nominal
   configuration) and never raises; ``reset()`` forgets the previous plan (new episode);

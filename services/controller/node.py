@@ -43,13 +43,15 @@ def _service_of(missing: str) -> str | None:
 
 
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:
-    """Load the templates and build the solver (once, at start-up)."""
+    """Load the templates, with the settings' overrides, and build the solver (once)."""
+    overrides: dict[str, object] = {}
+    if settings.heading_margin_rad is not None:
+        overrides["heading_margin_rad"] = settings.heading_margin_rad
     return SemanticMPC(
-        load_config(settings.templates),
+        load_config(settings.templates, **overrides),
         solver=settings.solver,
         rescue_solver=settings.rescue_solver,
         rescue_max_iter=settings.rescue_max_iter,
-        heading_margin_rad=settings.heading_margin_rad,
     )
 
 

@@ -75,7 +75,6 @@ class SemanticMPC:
         solver: str | None = None,
         rescue_solver: str | None = None,
         rescue_max_iter: int = 100,
-        heading_margin_rad: float | None = None,
     ) -> None:
         self.config = config or load_config()
         cfg = self.config
@@ -102,11 +101,6 @@ class SemanticMPC:
                 self.spec, self.limits, rescue_solver, rescue_max_iter, shared_nlp=self.ocp.nlp
             )
         self.rescue_ms_max = 0.0  # the slowest rescue solve so far (what a budget must hold)
-        # the obstacle ellipses hold for the ego's headings within this margin of its current
-        # one (reference.predict_obstacles); None: the configuration's
-        self.heading_margin_rad = (
-            cfg.heading_margin_rad if heading_margin_rad is None else heading_margin_rad
-        )
         self._geom: RouteGeometry | None = None
         self._route_key: tuple[object, ...] | None = None
         self._route_obj: Route | None = None
@@ -258,7 +252,7 @@ class SemanticMPC:
             self.spec.n_obstacles,
             self.spec.horizon,
             self.spec.dt_s,
-            self.heading_margin_rad,
+            cfg.heading_margin_rad,
         )
         self.last_obstacles = obstacles  # (what a fallback checks the old plan against)
         stages = StageData(

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from services.controller.reference import predict_obstacles, turned_extents
+from services.controller.reference import SQRT2, predict_obstacles, turned_extents
 from services.world.geometry import box_corners, boxes_overlap
 from shared.messages import ObjectClass
 from tests.controller.canned import ego_at, obj
@@ -31,8 +31,8 @@ def _ellipse_values(yaw: float, margin: float = 0.0, aligned: bool = False) -> n
     ego = ego_at(yaw_rad=yaw)
     row = predict_obstacles(ego, [SCOOTER], 1, 1, 0.3, margin)[0, 0]
     if aligned:
-        row[4] = math.sqrt(2) * 0.5 * (SCOOTER.length_m + ego.length_m)
-        row[5] = math.sqrt(2) * 0.5 * (SCOOTER.width_m + ego.width_m)
+        row[4] = SQRT2 * 0.5 * (SCOOTER.length_m + ego.length_m)
+        row[5] = SQRT2 * 0.5 * (SCOOTER.width_m + ego.width_m)
     dx, dy = XS - row[0], YS - row[1]
     lx, ly = row[2] * dx + row[3] * dy, -row[3] * dx + row[2] * dy
     return (lx / row[4]) ** 2 + (ly / row[5]) ** 2
@@ -83,16 +83,20 @@ def test_turned_extents_bound_every_heading_within_the_margin():
 def test_the_margin_comes_from_the_config_and_the_node_setting_overrides_it(monkeypatch):
     from pydantic import ValidationError
 
-    from services.controller.config import ConfigError, load_config
+    from services.controller.config import ConfigError, config_digest, load_config
     from services.controller.node import build_mpc
     from services.controller.settings import ControllerSettings
 
     assert load_config().heading_margin_rad == 0.0
     assert ControllerSettings().heading_margin_rad is None
     monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "none")
-    assert build_mpc(ControllerSettings(solver="fatrop")).heading_margin_rad == 0.0
+    default = build_mpc(ControllerSettings(solver="fatrop")).config
+    assert default.heading_margin_rad == 0.0
     monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "0.2")
-    assert build_mpc(ControllerSettings(solver="fatrop")).heading_margin_rad == 0.2
+    wider = build_mpc(ControllerSettings(solver="fatrop")).config
+    assert wider.heading_margin_rad == 0.2
+    # the override is part of the configuration, so a dataset's digest would tell it
+    assert config_digest(wider) != config_digest(default)
     with pytest.raises(ValidationError, match="heading_margin_rad"):
         ControllerSettings(heading_margin_rad=-0.1)
     with pytest.raises(ConfigError, match="heading_margin_rad"):
@@ -100,11 +104,12 @@ def test_the_margin_comes_from_the_config_and_the_node_setting_overrides_it(monk
 
 
 def test_the_mpc_solves_against_wider_ellipses_given_a_margin(mpc):
+    from services.controller.config import load_config
     from services.controller.smpc import SemanticMPC
     from shared.messages import ObjectList
     from tests.controller.canned import straight_route
 
-    aware = SemanticMPC(solver="fatrop", heading_margin_rad=0.1)
+    aware = SemanticMPC(load_config(heading_margin_rad=0.1), solver="fatrop")
     aware.time_budget_ms = None
     ego = ego_at(speed_mps=2.0, yaw_rad=0.3)
     scene = ObjectList(sim_time_s=0.0, tick=0, objects=[obj(1, 8.0, 1.5, vx_mps=2.0)])
