@@ -41,3 +41,15 @@ def pin_process(cpu: int) -> list[int]:
     CPUs it may run on afterwards (read back, not assumed)."""
     os.sched_setaffinity(0, {cpu})
     return available_cpus()
+
+
+def pin_or_run_free(cpu: int | None) -> tuple[list[int], str | None]:
+    """Pin to ``cpu`` if given and possible; else run where the OS allows. Returns the CPUs
+    read back and, where a pin failed (say a CPU outside the container's cpuset), why: a
+    placement never changes a lockstep result, so it is not worth stopping a bench for."""
+    if cpu is None:
+        return available_cpus(), None
+    try:
+        return pin_process(cpu), None
+    except OSError as exc:
+        return available_cpus(), f"not pinned to CPU {cpu} ({exc}); running unpinned"

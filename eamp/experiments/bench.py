@@ -371,7 +371,7 @@ def _worker_main(
     import multiprocessing as mp
     import os
 
-    from eamp.experiments.affinity import available_cpus, pin_process
+    from eamp.experiments.affinity import pin_or_run_free
     from eamp.experiments.stack import die_with_parent
 
     def on_term(*_: object) -> None:
@@ -383,11 +383,9 @@ def _worker_main(
     parent = mp.parent_process()
     if parent is not None and parent.pid != os.getppid():
         return  # it died before the line above took effect
-    try:
-        cpus = pin_process(cpu) if cpu is not None else available_cpus()
-    except OSError as exc:  # e.g. a CPU the container's cpuset does not allow: run unpinned
-        sys.stderr.write(f"worker {index}: not pinned to CPU {cpu} ({exc}); running unpinned\n")
-        cpus = available_cpus()
+    cpus, why_not = pin_or_run_free(cpu)
+    if why_not:
+        sys.stderr.write(f"worker {index}: {why_not}\n")
     holder: dict[str, Any] = {}
     try:
         asyncio.run(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from eamp.experiments.affinity import available_cpus, plan_cpus
+from eamp.experiments.affinity import available_cpus, pin_or_run_free, plan_cpus
 from eamp.experiments.bench import plan_exp2, run_experiment
 from eamp.experiments.compare import compare_episodes, load_episodes
 
@@ -33,6 +33,15 @@ def test_a_pin_that_cannot_be_done_says_why() -> None:
         plan_cpus(2, [], pin=True)
     with pytest.raises(ValueError, match="workers must be >= 1"):
         plan_cpus(0, [0, 1])
+
+
+def test_a_worker_that_cannot_be_pinned_runs_where_it_may_and_says_why() -> None:
+    before = available_cpus()
+    assert pin_or_run_free(None) == (before, None)
+    outside = max(before, default=0) + 4096  # no machine here has this CPU
+    cpus, why = pin_or_run_free(outside)
+    assert cpus == before == available_cpus()  # the failed pin changed nothing
+    assert why is not None and f"not pinned to CPU {outside}" in why and "unpinned" in why
 
 
 @pytest.mark.timeout(300)
