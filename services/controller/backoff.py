@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.controller.reference import SQRT2
 from services.controller.route import RouteGeometry
 from shared.messages import ControlCommand, EgoState, ObjectList, Strategy
 
@@ -45,13 +47,25 @@ class BackoffSettings(BaseModel):
         "a rear corner over the road's edge",
     )
     band_margin_m: float = Field(0.3, ge=0.0, description="lateral margin of 'in the path'")
+    ahead: Literal["keep_out", "boxes"] = Field(
+        "keep_out",
+        description="what blocks the way ahead: an object whose SMPC keep-out ellipse reaches "
+        "the robot's path (keep_out), or only one whose box is in its lateral band (boxes)",
+    )
     cooldown_s: float = Field(5.0, ge=0.0, description="sim s after one before the next")
     max_per_episode: int = Field(3, ge=0, description="so a hopeless pass does not oscillate")
 
 
-def path_gaps(ego: EgoState, objects: ObjectList, margin_m: float) -> tuple[float, float]:
+def path_gaps(
+    ego: EgoState, objects: ObjectList, margin_m: float, keep_out_m: float | None = None
+) -> tuple[float, float]:
     """(gap ahead, gap behind) in metres from the ego's box to the nearest object box in its
-    lateral band, both boxes projected on the ego's axes (inf: none)."""
+    lateral band, both boxes projected on the ego's axes (inf: none).
+
+    With ``keep_out_m`` (the active template's ``d_min_m``) an object also counts ahead when
+    the SMPC's keep-out around it (its ellipse, sqrt(2) x the half extents, plus
+    ``keep_out_m``) reaches the ego's centre line: two objects whose keep-outs close the way
+    between them block the robot as surely as one in its lane."""
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
     ahead = behind = math.inf
     for o in objects.objects:
@@ -60,13 +74,17 @@ def path_gaps(ego: EgoState, objects: ObjectList, margin_m: float) -> tuple[floa
         rc, rs = abs(math.cos(o.yaw_rad - ego.yaw_rad)), abs(math.sin(o.yaw_rad - ego.yaw_rad))
         half_along = 0.5 * (rc * o.length_m + rs * o.width_m)
         half_across = 0.5 * (rs * o.length_m + rc * o.width_m)
-        if abs(across) > 0.5 * ego.width_m + half_across + margin_m:
-            continue
+        in_band = abs(across) <= 0.5 * ego.width_m + half_across + margin_m
         gap = abs(along) - 0.5 * ego.length_m - half_along
-        if along >= 0.0:
+        if along < 0.0:
+            if in_band:
+                behind = min(behind, gap)
+            continue
+        kept_out = keep_out_m is not None and abs(across) <= (
+            SQRT2 * (0.5 * ego.width_m + half_across) + keep_out_m
+        )
+        if in_band or kept_out:
             ahead = min(ahead, gap)
-        else:
-            behind = min(behind, gap)
     return ahead, behind
 
 
@@ -115,13 +133,16 @@ class Backoff:
         objects: ObjectList,
         strategy: Strategy | None,
         geom: RouteGeometry | None = None,
+        keep_out_m: float = 0.0,
     ) -> float | None:
         """The speed to command while backing off (negative), None to let the SMPC drive.
-        With ``geom`` (the route), the road's edge behind counts as something behind."""
+        With ``geom`` (the route), the road's edge behind counts as something behind;
+        ``keep_out_m`` is the active template's ``d_min_m`` (see :func:`path_gaps`)."""
         st, t = self.settings, ego.sim_time_s
         if not st.enabled:
             return None
-        ahead, behind = path_gaps(ego, objects, st.band_margin_m)
+        margin = keep_out_m if st.ahead == "keep_out" else None
+        ahead, behind = path_gaps(ego, objects, st.band_margin_m, margin)
         could_back = self._origin is not None or (
             strategy in PASSING and abs(ego.speed_mps) < st.still_mps
         )  # (the projection is not free: only then)

@@ -54,6 +54,29 @@ def test_gaps_are_measured_in_the_ego_frame_within_its_lateral_band() -> None:
     assert path_gaps(up, objs(box(4.0), box(0.0, y=4.0)), 0.3)[0] == pytest.approx(2.7)
 
 
+def test_keep_outs_that_close_the_way_between_two_objects_block_it() -> None:
+    # two 1 m boxes 3 m ahead, 1.5 m either side: beside the box band (0.45 + 0.5 + 0.3 =
+    # 1.25), but the SMPC's keep-out around each (sqrt(2) x 0.95 + d_min 0.6 = 1.94) reaches
+    # the ego's centre line, so the way between them is closed to its planner
+    left, right = box(3.0, y=1.5), box(3.0, y=-1.5)
+    assert path_gaps(ego(0), objs(left, right), 0.3) == (math.inf, math.inf)
+    ahead, behind = path_gaps(ego(0), objs(left, right), 0.3, keep_out_m=0.6)
+    assert ahead == pytest.approx(3.0 - 0.8 - 0.5) and behind == math.inf
+    # further out the keep-out does not reach, and behind only boxes count
+    assert path_gaps(ego(0), objs(box(3.0, y=2.0)), 0.3, keep_out_m=0.6) == (math.inf,) * 2
+    assert path_gaps(ego(0), objs(box(-3.0, y=1.5)), 0.3, keep_out_m=0.6) == (math.inf,) * 2
+
+
+@pytest.mark.parametrize(("ahead", "backs_off"), [("keep_out", True), ("boxes", False)])
+def test_a_robot_stuck_between_keep_outs_backs_off_unless_told_to_count_boxes_only(
+    ahead: str, backs_off: bool
+) -> None:
+    b = Backoff(BackoffSettings(ahead=ahead))
+    flanks = objs(box(3.0, y=1.5), box(3.0, y=-1.5))
+    cmds = [b.update(ego(k * DT), flanks, Strategy.OVERTAKE, keep_out_m=0.6) for k in range(100)]
+    assert any(c is not None for c in cmds) is backs_off
+
+
 def run(
     b: Backoff,
     strategy: Strategy | None,

@@ -193,3 +193,18 @@ async def test_a_blocked_pass_backs_off_and_gets_through(make_stack) -> None:
     assert res_off.reason.startswith("stagnation"), res_off.reason
     assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
     assert "back_off" not in res_off.metrics.fallbacks
+
+
+@pytest.mark.slow
+async def test_a_pass_closed_by_two_keep_outs_backs_off_too(make_stack) -> None:
+    """highway-brake seed 1001: EAMP stops between a small cargo ahead on its right and the
+    braked lead car ahead on its left. Neither box is in its lane, but their SMPC keep-outs
+    close the way between them. Counting keep-outs (the default) it backs off and reaches
+    the goal; counting boxes only, as before, the stagnation rule ends it."""
+    res, trace = await episode(make_stack("eamp"), "highway-brake", 1001)
+    _complete(res, trace)
+    assert res.state == "success" and res.metrics.fallbacks.get("back_off"), res.reason
+    boxes = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__AHEAD": "boxes"})
+    res_boxes, _ = await episode(boxes, "highway-brake", 1001)
+    assert res_boxes.reason.startswith("stagnation"), res_boxes.reason
+    assert "back_off" not in res_boxes.metrics.fallbacks
