@@ -19,9 +19,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.controller.reference import SQRT2
+from services.controller.reference import SQRT2, turned_extents
 from services.controller.route import RouteGeometry
-from shared.messages import ControlCommand, EgoState, ObjectList, Strategy
+from shared.messages import ControlCommand, EgoState, ObjectList, Strategy, TrackedObject
 
 PASSING = frozenset({Strategy.OVERTAKE, Strategy.NUDGE})
 FALLBACK_BACK_OFF = "back_off"  # ControlCommand.fallback of a back-off's commands
@@ -56,16 +56,33 @@ class BackoffSettings(BaseModel):
     max_per_episode: int = Field(3, ge=0, description="so a hopeless pass does not oscillate")
 
 
-def path_gaps(
-    ego: EgoState, objects: ObjectList, margin_m: float, keep_out_m: float | None = None
-) -> tuple[float, float]:
-    """(gap ahead, gap behind) in metres from the ego's box to the nearest object box in its
-    lateral band, both boxes projected on the ego's axes (inf: none).
+def keep_out_reach(ego: EgoState, o: TrackedObject, d_min_m: float, margin_rad: float) -> float:
+    """How far across the ego's heading, from the object's centre, the SMPC keeps the ego's
+    centre away: its ellipse (:func:`~services.controller.reference.predict_obstacles`,
+    the same semi-axes) widened by ``d_min_m``, as the constraint widens it unless it pays
+    for slack."""
+    delta = o.yaw_rad - ego.yaw_rad
+    ea, eb = turned_extents(0.5 * ego.length_m, 0.5 * ego.width_m, np.array(-delta), margin_rad)
+    a = SQRT2 * (0.5 * o.length_m + float(ea)) + d_min_m
+    b = SQRT2 * (0.5 * o.width_m + float(eb)) + d_min_m
+    return math.hypot(a * math.sin(delta), b * math.cos(delta))
 
-    With ``keep_out_m`` (the active template's ``d_min_m``) an object also counts ahead when
-    the SMPC's keep-out around it (its ellipse, sqrt(2) x the half extents, plus
-    ``keep_out_m``) reaches the ego's centre line: two objects whose keep-outs close the way
-    between them block the robot as surely as one in its lane."""
+
+def path_gaps(
+    ego: EgoState,
+    objects: ObjectList,
+    margin_m: float,
+    keep_out_m: float | None = None,
+    heading_margin_rad: float = 0.0,
+) -> tuple[float, float]:
+    """(gap ahead, gap behind) in metres from the ego's box to the nearest object box that
+    blocks its way, both boxes projected on the ego's axes (inf: none).
+
+    An object blocks when its box is in the ego's lateral band (``margin_m`` wider than the
+    two boxes). With ``keep_out_m`` (the active template's ``d_min_m``), one centred ahead
+    of the ego's front also blocks when its SMPC keep-out (:func:`keep_out_reach`) reaches
+    the ego's centre line: two objects whose keep-outs meet close the way between them to
+    the planner. Behind, only boxes count (the back-off reverses straight, off the plan)."""
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
     ahead = behind = math.inf
     for o in objects.objects:
@@ -80,8 +97,10 @@ def path_gaps(
             if in_band:
                 behind = min(behind, gap)
             continue
-        kept_out = keep_out_m is not None and abs(across) <= (
-            SQRT2 * (0.5 * ego.width_m + half_across) + keep_out_m
+        kept_out = (
+            keep_out_m is not None
+            and along > 0.5 * ego.length_m
+            and abs(across) <= keep_out_reach(ego, o, keep_out_m, heading_margin_rad)
         )
         if in_band or kept_out:
             ahead = min(ahead, gap)
@@ -133,16 +152,18 @@ class Backoff:
         objects: ObjectList,
         strategy: Strategy | None,
         geom: RouteGeometry | None = None,
-        keep_out_m: float = 0.0,
+        keep_out_m: float | None = None,
+        heading_margin_rad: float = 0.0,
     ) -> float | None:
         """The speed to command while backing off (negative), None to let the SMPC drive.
-        With ``geom`` (the route), the road's edge behind counts as something behind;
-        ``keep_out_m`` is the active template's ``d_min_m`` (see :func:`path_gaps`)."""
+        With ``geom`` (the route), the road's edge behind counts as something behind. With
+        ``keep_out_m`` (the active template's ``d_min_m``) and ``ahead="keep_out"``, so do
+        the SMPC's keep-outs ahead (:func:`path_gaps`); without it, boxes only."""
         st, t = self.settings, ego.sim_time_s
         if not st.enabled:
             return None
         margin = keep_out_m if st.ahead == "keep_out" else None
-        ahead, behind = path_gaps(ego, objects, st.band_margin_m, margin)
+        ahead, behind = path_gaps(ego, objects, st.band_margin_m, margin, heading_margin_rad)
         could_back = self._origin is not None or (
             strategy in PASSING and abs(ego.speed_mps) < st.still_mps
         )  # (the projection is not free: only then)

@@ -174,8 +174,14 @@ async def run_controller(
                 continue
             act = book.activation(tick.sim_time_s)
             was_backing = backoff.active
-            keep_out = mpc.config.template(act.strategy).theta.d_min_m
-            reverse = backoff.update(ego, objects, act.strategy, mpc.geometry(route), keep_out)
+            reverse = backoff.update(
+                ego,
+                objects,
+                act.strategy,
+                mpc.geometry(route),
+                keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
+                heading_margin_rad=mpc.config.heading_margin_rad,
+            )
             if reverse is not None:
                 if not was_backing:
                     mpc.reset()  # its warm start is a plan from where the robot was stuck

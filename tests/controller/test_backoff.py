@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from services.controller.backoff import Backoff, BackoffSettings, path_gaps, rear_edge_margins
+from services.controller.backoff import (
+    Backoff,
+    BackoffSettings,
+    keep_out_reach,
+    path_gaps,
+    rear_edge_margins,
+)
+from services.controller.reference import predict_obstacles
 from services.controller.route import RouteGeometry
 from shared.messages import EgoState, ObjectClass, ObjectList, Strategy, TrackedObject
 from tests.controller.canned import straight_route
@@ -65,6 +73,32 @@ def test_keep_outs_that_close_the_way_between_two_objects_block_it() -> None:
     # further out the keep-out does not reach, and behind only boxes count
     assert path_gaps(ego(0), objs(box(3.0, y=2.0)), 0.3, keep_out_m=0.6) == (math.inf,) * 2
     assert path_gaps(ego(0), objs(box(-3.0, y=1.5)), 0.3, keep_out_m=0.6) == (math.inf,) * 2
+
+
+@pytest.mark.parametrize("ego_yaw", [0.0, 0.3])
+@pytest.mark.parametrize("obj_yaw", [0.0, 0.4, math.pi / 4, 1.2, -2.0])
+def test_the_keep_out_reach_is_the_smpc_ellipse_seen_across_the_ego(
+    ego_yaw: float, obj_yaw: float
+) -> None:
+    # the SMPC's own ellipse (predict_obstacles), widened by d_min, sampled on its boundary:
+    # its widest point across the ego's heading, from its centre
+    o = box(3.0, y=1.5, length=2.0, width=1.0).model_copy(update={"yaw_rad": obj_yaw})
+    me = ego(0, yaw=ego_yaw)
+    c, s, a, b = predict_obstacles(me, [o], 1, 0, 0.1)[0, 0, 2:]
+    t = np.linspace(0.0, 2.0 * math.pi, 20001)
+    ca, cb = (a + 0.6) * np.cos(t), (b + 0.6) * np.sin(t)
+    px, py = ca * c - cb * s, ca * s + cb * c  # offsets from the centre, world frame
+    across = -math.sin(ego_yaw) * px + math.cos(ego_yaw) * py
+    assert keep_out_reach(me, o, 0.6, 0.0) == pytest.approx(across.max(), abs=1e-6)
+
+
+def test_a_keep_out_counts_only_for_an_object_centred_ahead_of_the_front() -> None:
+    beside = box(0.5, y=1.5)  # its keep-out reaches the centre line, but beside the robot
+    assert path_gaps(ego(0), objs(beside), 0.3, keep_out_m=0.6) == (math.inf, math.inf)
+    # and a caller that gives no keep-out gets boxes only, whatever the setting
+    b = Backoff(BackoffSettings())
+    flanks = objs(box(3.0, y=1.5), box(3.0, y=-1.5))
+    assert all(b.update(ego(k * DT), flanks, Strategy.OVERTAKE) is None for k in range(100))
 
 
 @pytest.mark.parametrize(("ahead", "backs_off"), [("keep_out", True), ("boxes", False)])

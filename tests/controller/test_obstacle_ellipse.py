@@ -95,7 +95,7 @@ def test_the_margin_comes_from_the_config_and_the_node_setting_overrides_it(monk
     monkeypatch.setenv("EAMP_CONTROLLER_HEADING_MARGIN_RAD", "0.2")
     wider = build_mpc(ControllerSettings(solver="fatrop")).config
     assert wider.heading_margin_rad == 0.2
-    # the override is part of the configuration, so a dataset's digest would tell it
+    # the override is part of the configuration the SMPC is built from, and of its digest
     assert config_digest(wider) != config_digest(default)
     with pytest.raises(ValidationError, match="heading_margin_rad"):
         ControllerSettings(heading_margin_rad=-0.1)
