@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.controller.reference import SQRT2, turned_extents
+from services.controller.reference import ellipse_axes
 from services.controller.route import RouteGeometry
 from shared.messages import ControlCommand, EgoState, ObjectList, Strategy, TrackedObject
 
@@ -62,10 +62,12 @@ def keep_out_reach(ego: EgoState, o: TrackedObject, d_min_m: float, margin_rad: 
     the same semi-axes) widened by ``d_min_m``, as the constraint widens it unless it pays
     for slack."""
     delta = o.yaw_rad - ego.yaw_rad
-    ea, eb = turned_extents(0.5 * ego.length_m, 0.5 * ego.width_m, np.array(-delta), margin_rad)
-    a = SQRT2 * (0.5 * o.length_m + float(ea)) + d_min_m
-    b = SQRT2 * (0.5 * o.width_m + float(eb)) + d_min_m
-    return math.hypot(a * math.sin(delta), b * math.cos(delta))
+    a, b = ellipse_axes(
+        o.length_m, o.width_m, 0.5 * ego.length_m, 0.5 * ego.width_m, np.array(-delta), margin_rad
+    )
+    return math.hypot(
+        (float(a) + d_min_m) * math.sin(delta), (float(b) + d_min_m) * math.cos(delta)
+    )
 
 
 def path_gaps(

@@ -120,6 +120,20 @@ def turned_extents(
     return hl * np.cos(da) + hw * np.sin(da), hl * np.sin(db) + hw * np.cos(db)
 
 
+def ellipse_axes(
+    length_m: float | np.ndarray,
+    width_m: float | np.ndarray,
+    ego_half_length_m: float,
+    ego_half_width_m: float,
+    delta_rad: np.ndarray,
+    margin_rad: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-axes (along, across the object) of the ellipse that keeps the ego's centre out of
+    an object's box: sqrt(2) x (its half extents plus the ego's, :func:`turned_extents`)."""
+    ea, eb = turned_extents(ego_half_length_m, ego_half_width_m, delta_rad, margin_rad)
+    return SQRT2 * (0.5 * length_m + ea), SQRT2 * (0.5 * width_m + eb)
+
+
 def predict_obstacles(
     ego: EgoState,
     objects: Sequence[TrackedObject],
@@ -153,9 +167,9 @@ def predict_obstacles(
         out[:, :m, 2] = a[:, 4]
         out[:, :m, 3] = a[:, 5]
         delta = ego.yaw_rad - np.arctan2(a[:, 5], a[:, 4])
-        ea, eb = turned_extents(ehl, ehw, delta, heading_margin_rad)
-        out[:, :m, 4] = SQRT2 * (0.5 * a[:, 6] + ea)
-        out[:, :m, 5] = SQRT2 * (0.5 * a[:, 7] + eb)
+        out[:, :m, 4], out[:, :m, 5] = ellipse_axes(
+            a[:, 6], a[:, 7], ehl, ehw, delta, heading_margin_rad
+        )
     return out
 
 
