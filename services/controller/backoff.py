@@ -164,11 +164,13 @@ class Backoff:
         st, t = self.settings, ego.sim_time_s
         if not st.enabled:
             return None
-        margin = keep_out_m if st.ahead == "keep_out" else None
+        stuck = strategy in PASSING and abs(ego.speed_mps) < st.still_mps
+        # the gap ahead only decides whether a back-off starts, and the keep-outs are not
+        # free (an ellipse per object): only look for them then
+        looks = st.ahead == "keep_out" and stuck and self._origin is None
+        margin = keep_out_m if looks else None
         ahead, behind = path_gaps(ego, objects, st.band_margin_m, margin, heading_margin_rad)
-        could_back = self._origin is not None or (
-            strategy in PASSING and abs(ego.speed_mps) < st.still_mps
-        )  # (the projection is not free: only then)
+        could_back = self._origin is not None or stuck  # (the projection is not free either)
         if could_back and geom is not None and edge_behind(ego, geom, st.clear_behind_m):
             behind = 0.0  # the road's edge is within clear_behind_m of the way back
         if self._origin is not None:
