@@ -205,15 +205,31 @@ def _smooth_v(x: np.ndarray) -> np.ndarray:
 
 
 def _pass_side(
-    tracks: Sequence[Track], target: Track, l_e: float, lane_w: float, reach_m: float, ehw: float
+    tracks: Sequence[Track],
+    target: Track,
+    l_e: float,
+    lane_w: float,
+    reach_m: float,
+    ehw: float,
+    rooms: tuple[float, float],
 ) -> float:
-    """+1 (left) or -1 (right) for passing ``target``: left unless a (nearly) standing object
-    in the left lane is beside it (within ``reach_m`` of it along the road) while the right
-    lane there has none. Moving traffic does not block a side: the SMPC's predictions wait for
-    it to go by. An ego already a tenth of a lane out to one side keeps that side, so the
-    choice cannot flip mid-pass."""
-    if abs(l_e) > 0.1 * lane_w:
-        return 1.0 if l_e > 0 else -1.0
+    """+1 (left) or -1 (right) for passing ``target``. ``rooms`` is the room (m) to the left
+    and to the right of the route for the ego's centre.
+
+    - A side with room for a lane wins over one without: an ego in the leftmost lane passes
+      on the right, instead of squeezing towards the road's edge where no pass fits. With
+      neither, the side with more room.
+    - With both, a side is blocked when a (nearly) standing object in its lane is beside
+      ``target`` (within ``reach_m`` of it along the road). Moving traffic does not block a
+      side: the SMPC's predictions wait for it to go by. The free side wins over a blocked
+      one, wherever the ego stands: it may have drifted out towards the blocked side before
+      the strategy saw the block, or a back-off may have left it there.
+    - Otherwise an ego already a tenth of a lane out to one side keeps that side, so the
+      choice cannot flip mid-pass; one in the middle goes left.
+    """
+    room_l, room_r = rooms
+    if (room_l >= lane_w) != (room_r >= lane_w) or room_l < lane_w:
+        return 1.0 if room_l >= room_r else -1.0
 
     def blocked(side: float) -> bool:
         centre = side * lane_w
@@ -225,7 +241,12 @@ def _pass_side(
             for tr in tracks
         )
 
-    return -1.0 if blocked(1.0) and not blocked(-1.0) else 1.0
+    left_blocked, right_blocked = blocked(1.0), blocked(-1.0)
+    if left_blocked != right_blocked:
+        return -1.0 if left_blocked else 1.0
+    if abs(l_e) > 0.1 * lane_w:
+        return 1.0 if l_e > 0 else -1.0
+    return 1.0
 
 
 def _join_v(x: np.ndarray) -> np.ndarray:
@@ -360,9 +381,12 @@ def build_reference(
         if target is not None:
             side = 1.0
             if rule.pass_side == "either":
-                side = _pass_side(ahead, target, l_e, lane_w, ext + rule.transition_m, ehw)
-                if side < 0 and min(room_right(s_e), room_right(target.s_m)) < lane_w:
-                    side = 1.0
+                rooms = (
+                    min(room_left(s_e), room_left(target.s_m)),
+                    min(room_right(s_e), room_right(target.s_m)),
+                )
+                reach_m = ext + rule.transition_m
+                side = _pass_side(ahead, target, l_e, lane_w, reach_m, ehw, rooms)
             room_fn = room_left if side > 0 else room_right
             room = min(room_fn(s_e), room_fn(target.s_m))
             lane_ok = room >= lane_w

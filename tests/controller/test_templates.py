@@ -190,6 +190,20 @@ def test_overtake_keeps_left_when_the_left_lane_is_free(mpc: SemanticMPC):
     assert beside.any() and r.xy[beside, 1].min() > 0.7 * LANE_W
 
 
+def test_overtake_from_the_leftmost_lane_passes_on_the_right(mpc: SemanticMPC):
+    """keyframes seed 5015: the ego in the leftmost of two lanes, a cargo ahead in it. Left
+    of the lane there is only its edge: an overtake that squeezes left stops at the edge for
+    good. The lane on the right is the one to pass in."""
+    route = straight_route(length_m=250.0, left_m=0.5 * LANE_W + 0.3, right_m=1.5 * LANE_W)
+    cargo = obj(1, 20.0, 0.1, cls=ObjectClass.UNKNOWN, length_m=1.0, width_m=0.7)
+    r = rollout(mpc, ego_at(speed_mps=4.0), [cargo], route, Strategy.OVERTAKE, 300)
+    assert not r.collided()
+    beside = np.abs(r.xy[:, 0] - 20.0) < 1.0
+    assert beside.any(), "the ego must pass the cargo"
+    assert r.xy[beside, 1].max() < -0.7 * LANE_W  # in the right lane while beside it
+    assert abs(r.xy[-1, 1]) < 0.3  # back in its lane
+
+
 def _overtake_without_an_adjacent_lane(mpc: SemanticMPC):
     route = straight_route(left_m=0.5 * LANE_W + 0.3)
     lead = [obj(1, 15.0, 0.0, vx_mps=1.5)]
