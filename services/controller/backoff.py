@@ -5,9 +5,10 @@ something it is to pass (``overtake``, ``nudge``) can stay there for good: from 
 no forward path clears the object within the steering limits, and standing still is the
 plan's optimum. A driver backs up a little and tries again, and so does :class:`Backoff`:
 after ``stuck_s`` of standstill with a passing strategy and an object in the path within
-``blocked_gap_m``, it reverses straight for ``distance_m`` (less if something is behind or
-the road's edge is), then hands back to the SMPC. It never starts while the strategy is
-another one, so waiting (yield, stop, follow) stays waiting.
+``blocked_gap_m``, it reverses for ``distance_m`` (less if something is behind or the road's
+edge is), steering so the robot comes back in line with the road (:func:`backoff_steer`),
+then hands back to the SMPC. It never starts while the strategy is another one, so waiting
+(yield, stop, follow) stays waiting.
 """
 
 from __future__ import annotations
@@ -51,6 +52,12 @@ class BackoffSettings(BaseModel):
         "keep_out",
         description="what blocks the way ahead: an object whose SMPC keep-out ellipse reaches "
         "the robot's path (keep_out), or only one whose box is in its lateral band (boxes)",
+    )
+    heading_gain_per_s: float = Field(
+        0.5,
+        ge=0.0,
+        description="while reversing, steer so the heading error to the road decays at this "
+        "rate (0: reverse straight, the rule before 2026-12-24)",
     )
     cooldown_s: float = Field(5.0, ge=0.0, description="sim s after one before the next")
     max_per_episode: int = Field(3, ge=0, description="so a hopeless pass does not oscillate")
@@ -203,14 +210,40 @@ class Backoff:
             return -st.speed_mps
         return None
 
+    def steer(
+        self, ego: EgoState, geom: RouteGeometry, speed_mps: float, steer_max: float
+    ) -> float:
+        """The steering of a back-off command at ``speed_mps`` (:func:`backoff_steer`)."""
+        s_e, _ = geom.project(ego.x_m, ego.y_m)
+        heading = geom.heading_rad(s_e)
+        return backoff_steer(ego, heading, speed_mps, self.settings.heading_gain_per_s, steer_max)
 
-def backoff_command(ego: EgoState, speed_mps: float, strategy: Strategy | None) -> ControlCommand:
-    """Reverse straight at ``speed_mps`` (< 0); the SMPC is not asked meanwhile."""
+
+def backoff_steer(
+    ego: EgoState, road_heading_rad: float, speed_mps: float, gain_per_s: float, steer_max: float
+) -> float:
+    """The steering that, reversing at ``speed_mps`` (< 0), turns the heading error to the road
+    down at ``gain_per_s`` (yaw rate = speed tan(steer) / wheelbase, the SMPC's model).
+
+    A robot that stopped turned towards the road's edge (after a nudge, or a pass begun too
+    close) stays turned if it reverses straight, and from there no forward plan may clear the
+    object either. Backing in line, as a driver does, gives the SMPC a fresh start."""
+    err = math.remainder(ego.yaw_rad - road_heading_rad, math.tau)
+    if gain_per_s == 0.0 or speed_mps >= 0.0:
+        return 0.0
+    steer = math.atan(gain_per_s * err * ego.wheelbase_m / -speed_mps)
+    return min(max(steer, -steer_max), steer_max)
+
+
+def backoff_command(
+    ego: EgoState, speed_mps: float, strategy: Strategy | None, steer_rad: float = 0.0
+) -> ControlCommand:
+    """Reverse at ``speed_mps`` (< 0), steering ``steer_rad``; the SMPC is not asked meanwhile."""
     return ControlCommand(
         sim_time_s=ego.sim_time_s,
         tick=ego.tick,
         speed_mps=speed_mps,
-        steer_rad=0.0,
+        steer_rad=steer_rad,
         active_strategy=strategy,
         solver_status="not solved: backing off",
         fallback=FALLBACK_BACK_OFF,

@@ -174,11 +174,12 @@ async def run_controller(
                 continue
             act = book.activation(tick.sim_time_s)
             was_backing = backoff.active
+            geom = mpc.geometry(route)
             reverse = backoff.update(
                 ego,
                 objects,
                 act.strategy,
-                mpc.geometry(route),
+                geom,
                 keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
                 heading_margin_rad=mpc.config.heading_margin_rad,
             )
@@ -188,7 +189,8 @@ async def run_controller(
                     log_event(
                         log, "back off", tick=tick.tick, n=backoff.count, strategy=act.strategy
                     )
-                cmd = backoff_command(ego, reverse, act.strategy)
+                steer = backoff.steer(ego, geom, reverse, mpc.config.limits.steer_max_rad)
+                cmd = backoff_command(ego, reverse, act.strategy, steer)
             else:
                 cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
             cmd = cmd.model_copy(

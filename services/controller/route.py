@@ -87,6 +87,10 @@ class RouteGeometry:
     def tangent(self, s: np.ndarray) -> np.ndarray:
         return self.tangents[self._index(np.asarray(s, dtype=float))]
 
+    def heading_rad(self, s_m: float) -> float:
+        """The road's heading at arc length ``s_m`` (its segment's, unwrapped)."""
+        return float(self.heading[self._index(np.asarray(s_m, dtype=float))])
+
     def normal(self, s: np.ndarray) -> np.ndarray:
         return self.normals[self._index(np.asarray(s, dtype=float))]
 

@@ -10,12 +10,14 @@ import pytest
 from services.controller.backoff import (
     Backoff,
     BackoffSettings,
+    backoff_steer,
     keep_out_reach,
     path_gaps,
     rear_edge_margins,
 )
 from services.controller.reference import predict_obstacles
 from services.controller.route import RouteGeometry
+from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
 from shared.messages import EgoState, ObjectClass, ObjectList, Strategy, TrackedObject
 from tests.controller.canned import straight_route
 
@@ -258,3 +260,39 @@ def test_a_corner_already_over_the_edge_does_not_stop_a_parallel_back_off() -> N
     b = Backoff(st)
     _, d = run(b, Strategy.OVERTAKE, geom=road, y0=y0)
     assert b.count >= 1 and d <= -st.distance_m
+
+
+def reverse_with(b: Backoff, yaw0: float, seconds: float) -> list[float]:
+    """The world's own bicycle (services/world/dynamics.py) reversing at the back-off's speed
+    and steering for ``seconds`` from heading ``yaw0`` on a road along +x: its headings."""
+    lim, geom, st = EgoLimits(), RouteGeometry(straight_route()), b.settings
+    dyn, yaws = EgoDynState(10.0, 0.0, yaw0), []
+    for k in range(round(seconds / DT)):
+        now = ego(k * DT, x=dyn.x_m, y=dyn.y_m, yaw=dyn.yaw_rad, speed=dyn.speed_mps)
+        steer = b.steer(now, geom, -st.speed_mps, 0.5)
+        dyn = bicycle_step(dyn, -st.speed_mps, steer, DT, lim)
+        yaws.append(dyn.yaw_rad)
+    return yaws
+
+
+@pytest.mark.parametrize("yaw0", [-0.3, 0.25])
+def test_backing_off_brings_a_turned_robot_back_in_line_with_the_road(yaw0: float) -> None:
+    st = BackoffSettings()
+    seconds = st.distance_m / st.speed_mps  # one full back-off
+    yaws = reverse_with(Backoff(st), yaw0, seconds)
+    assert abs(yaws[-1]) < 0.15 * abs(yaw0)
+    assert np.all(np.diff(np.abs(yaws)) <= 1e-12) and np.all(np.sign(yaws) == np.sign(yaw0))
+    # gain 0 is the rule before: straight back, still turned
+    straight = reverse_with(Backoff(BackoffSettings(heading_gain_per_s=0.0)), yaw0, seconds)
+    assert straight[-1] == pytest.approx(yaw0, abs=1e-9)
+
+
+def test_the_back_off_steering_measures_the_heading_error_the_short_way_round() -> None:
+    # the road heading (almost) -x, the robot 0.2 rad off it across the +-pi seam
+    me = ego(0, yaw=-math.pi + 0.1)
+    steer = backoff_steer(me, math.pi - 0.1, -0.5, 0.5, 0.5)
+    # error +0.2: reversing, a yaw rate of v tan(steer) / wheelbase < 0 takes it down
+    assert steer == pytest.approx(math.atan(0.5 * 0.2 * me.wheelbase_m / 0.5))
+    assert backoff_steer(me, math.pi - 0.1, -0.5, 0.0, 0.5) == 0.0  # gain 0
+    assert backoff_steer(me, math.pi - 0.1, 0.0, 0.5, 0.5) == 0.0  # not reversing
+    assert backoff_steer(ego(0, yaw=1.0), 0.0, -0.5, 0.5, 0.3) == 0.3  # the steering limit
