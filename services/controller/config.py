@@ -59,8 +59,9 @@ class PathRule(Strict):
     )
     pass_side: Literal["left", "either"] = Field(
         default="left",
-        description="lane_change: 'left', or 'either': the left lane unless something in it "
-        "beside the object blocks the pass and the right lane is free there",
+        description="lane_change: 'left', or 'either': the side with a lane, and with two "
+        "the left unless something standing in it beside the object blocks the pass and the "
+        "right lane is free there",
     )
     stop_standoff_m: float = Field(default=4.0, ge=0.0)
     comfort_decel_mps2: float = Field(default=1.5, gt=0.0)

@@ -181,6 +181,22 @@ def test_overtake_passes_on_the_right_when_a_stopped_car_blocks_the_left_lane(
     assert abs(r.xy[-1, 1]) < 0.3  # back in its lane
 
 
+def test_overtake_takes_the_free_side_even_from_left_of_the_lane_centre(mpc: SemanticMPC):
+    """highway-brake seed 1001: a nudge away from the cargo had left the ego 0.4 m left of
+    its lane centre (more than a tenth of a lane) when the lead braked to a stop in the left
+    lane beside the cargo. Holding the side it leant to, the overtake waited there for good;
+    the free right lane is the one to pass in."""
+    route = straight_route(length_m=250.0, right_m=1.5 * LANE_W)
+    cargo = obj(1, 20.0, -0.3, cls=ObjectClass.UNKNOWN, length_m=1.4, width_m=1.4)
+    stopped = obj(2, 22.0, LANE_W, length_m=4.3, width_m=1.8)
+    start = ego_at(y_m=0.2 * LANE_W, speed_mps=3.0)
+    r = rollout(mpc, start, [cargo, stopped], route, Strategy.OVERTAKE, 300)
+    assert not r.collided()
+    beside = np.abs(r.xy[:, 0] - 20.0) < 1.0
+    assert beside.any(), "the ego must pass the cargo"
+    assert r.xy[beside, 1].max() < -0.7 * LANE_W  # in the right lane while beside it
+
+
 def test_overtake_keeps_left_when_the_left_lane_is_free(mpc: SemanticMPC):
     route = straight_route(length_m=250.0, right_m=1.5 * LANE_W)
     cargo = obj(1, 20.0, 0.2, cls=ObjectClass.UNKNOWN, length_m=1.4, width_m=1.4)

@@ -7,6 +7,7 @@ the passive recorder. Episodes are short (a few seconds of sim time).
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 
@@ -176,35 +177,29 @@ async def test_realtime_mode_closes_the_loop_on_the_wall_clock(make_stack) -> No
 
 
 @pytest.mark.slow
-async def test_a_blocked_pass_backs_off_and_gets_through(make_stack) -> None:
-    """highway-brake seed 1017, outside the shipped seeds: EAMP stops 3.1 m behind a small
-    cargo with the braked lead car beside it and its overtake plan stays at a standstill.
-    Backing off 2.5 m lets it pass; without the back-off the stagnation rule ends it."""
-    res, trace = await episode(make_stack("eamp"), "highway-brake", 1017)
+async def test_a_turned_robot_backs_off_in_line_with_the_road_and_gets_through(make_stack) -> None:
+    """keyframes seed 5006, outside the shipped seeds: a nudge leaves EAMP stopped close
+    behind a small cargo, turned 0.25 rad towards the road's edge, and its overtake plan
+    stays at a standstill. Backing off while steering in line with the road lets it pass.
+    Backing off straight leaves it turned, and it reaches the goal too late; without the
+    back-off the stagnation rule ends it."""
+    res, trace = await episode(make_stack("eamp"), "keyframes", 5006)
     _complete(res, trace)
     backing = [c for _, c in sorted(trace.commands.items()) if c.fallback == "back_off"]
     assert res.state == "success" and backing, res.reason
-    assert all(c.speed_mps < 0.0 and c.steer_rad == 0.0 for c in backing)
+    assert all(c.speed_mps < 0.0 for c in backing)
     start, end = trace.egos[backing[0].tick], trace.egos[backing[-1].tick + 1]
-    assert end.x_m < start.x_m - 1.0 and min(e.speed_mps for e in trace.egos.values()) < 0.0
+    assert abs(end.yaw_rad) < 0.5 * abs(start.yaw_rad)  # (the road runs along +x there)
+    assert math.hypot(end.x_m - start.x_m, end.y_m - start.y_m) > 1.0
+    assert min(e.speed_mps for e in trace.egos.values()) < 0.0
     assert res.metrics.fallbacks.get("back_off") == len(backing)  # the world counted each tick
+    straight = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__HEADING_GAIN_PER_S": "0"})
+    res_straight, trace_straight = await episode(straight, "keyframes", 5006)
+    assert res_straight.reason.startswith("time limit"), res_straight.reason
+    backing = [c for c in trace_straight.commands.values() if c.fallback == "back_off"]
+    assert backing and all(c.steer_rad == 0.0 for c in backing)
     off = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__ENABLED": "false"})
-    res_off, trace_off = await episode(off, "highway-brake", 1017)
+    res_off, trace_off = await episode(off, "keyframes", 5006)
     assert res_off.reason.startswith("stagnation"), res_off.reason
     assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
     assert "back_off" not in res_off.metrics.fallbacks
-
-
-@pytest.mark.slow
-async def test_a_pass_closed_by_two_keep_outs_backs_off_too(make_stack) -> None:
-    """highway-brake seed 1001: EAMP stops between a small cargo ahead on its right and the
-    braked lead car ahead on its left. Neither box is in its lane, but their SMPC keep-outs
-    close the way between them. Counting keep-outs (the default) it backs off and reaches
-    the goal; counting boxes only, as before, the stagnation rule ends it."""
-    res, trace = await episode(make_stack("eamp"), "highway-brake", 1001)
-    _complete(res, trace)
-    assert res.state == "success" and res.metrics.fallbacks.get("back_off"), res.reason
-    boxes = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__AHEAD": "boxes"})
-    res_boxes, _ = await episode(boxes, "highway-brake", 1001)
-    assert res_boxes.reason.startswith("stagnation"), res_boxes.reason
-    assert "back_off" not in res_boxes.metrics.fallbacks
