@@ -180,9 +180,11 @@ async def test_realtime_mode_closes_the_loop_on_the_wall_clock(make_stack) -> No
 async def test_a_turned_robot_backs_off_in_line_with_the_road_and_gets_through(make_stack) -> None:
     """keyframes seed 5006, outside the shipped seeds: a nudge leaves EAMP stopped close
     behind a small cargo, turned 0.25 rad towards the road's edge, and its overtake plan
-    stays at a standstill. Backing off while steering in line with the road lets it pass.
-    Backing off straight leaves it turned, and it reaches the goal too late; without the
-    back-off the stagnation rule ends it."""
+    stays at a standstill. The cargo's box is 2.1 m across the robot's heading, out of its
+    lane, but the SMPC's keep-out around it reaches the robot's path, so it backs off, and
+    backing off while steering in line with the road lets it pass. Backing off straight
+    leaves it turned, and it reaches the goal too late; counting boxes only, or without the
+    back-off, the stagnation rule ends it."""
     res, trace = await episode(make_stack("eamp"), "keyframes", 5006)
     _complete(res, trace)
     backing = [c for _, c in sorted(trace.commands.items()) if c.fallback == "back_off"]
@@ -198,8 +200,11 @@ async def test_a_turned_robot_backs_off_in_line_with_the_road_and_gets_through(m
     assert res_straight.reason.startswith("time limit"), res_straight.reason
     backing = [c for c in trace_straight.commands.values() if c.fallback == "back_off"]
     assert backing and all(c.steer_rad == 0.0 for c in backing)
-    off = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__ENABLED": "false"})
-    res_off, trace_off = await episode(off, "keyframes", 5006)
-    assert res_off.reason.startswith("stagnation"), res_off.reason
-    assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
-    assert "back_off" not in res_off.metrics.fallbacks
+    for env in (
+        {"EAMP_CONTROLLER_BACKOFF__AHEAD": "boxes"},
+        {"EAMP_CONTROLLER_BACKOFF__ENABLED": "false"},
+    ):
+        res_off, trace_off = await episode(make_stack("eamp", env=env), "keyframes", 5006)
+        assert res_off.reason.startswith("stagnation"), (env, res_off.reason)
+        assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
+        assert "back_off" not in res_off.metrics.fallbacks
