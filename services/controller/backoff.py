@@ -91,7 +91,7 @@ def path_gaps(
     two boxes). With ``keep_out_m`` (the active template's ``d_min_m``), one centred ahead
     of the ego's front also blocks when its SMPC keep-out (:func:`keep_out_reach`) reaches
     the ego's centre line: two objects whose keep-outs meet close the way between them to
-    the planner. Behind, only boxes count (the back-off reverses straight, off the plan)."""
+    the planner. Behind, only boxes count (the back-off reverses off the plan, nearly straight)."""
     c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
     ahead = behind = math.inf
     for o in objects.objects:
