@@ -41,6 +41,11 @@ format: setup
 # The six commands of the README that rebuild the shipped student from empty data/ folders
 # (about 90 min on 2 cores); the last one overwrites services/strategy/checkpoints/.
 EAMP := $(VENV)/bin/eamp
+# numpy's and oneDNN's AVX-512 kernels round some floats differently: without them an AVX-512
+# machine builds the same datasets and students as one without (docs/distillation.md,
+# "Pinning the numerics")
+student: export NPY_DISABLE_CPU_FEATURES := X86_V4 AVX512_ICL AVX512_SPR
+student: export ONEDNN_MAX_CPU_ISA := AVX2
 student: setup
 	$(EAMP) dataset build --out data/distill --workers 2
 	$(EAMP) train student --kind compact --data data/distill --seed 0 --members 5 --out data/distill/student-base.pt
