@@ -228,9 +228,9 @@ def backoff_steer(
     A robot that stopped turned towards the road's edge (after a nudge, or a pass begun too
     close) stays turned if it reverses straight, and from there no forward plan may clear the
     object either. Backing in line, as a driver does, gives the SMPC a fresh start."""
-    err = math.remainder(ego.yaw_rad - road_heading_rad, math.tau)
     if gain_per_s == 0.0 or speed_mps >= 0.0:
         return 0.0
+    err = math.remainder(ego.yaw_rad - road_heading_rad, math.tau)
     steer = math.atan(gain_per_s * err * ego.wheelbase_m / -speed_mps)
     return min(max(steer, -steer_max), steer_max)
 

@@ -379,16 +379,16 @@ def build_reference(
         target = min(cands, key=lambda tr: tr.s_m) if cands else None
         shift = 0.0
         if target is not None:
+            # the room for the ego's centre on either side, where it is and beside the target
+            rooms = (
+                min(room_left(s_e), room_left(target.s_m)),
+                min(room_right(s_e), room_right(target.s_m)),
+            )
             side = 1.0
             if rule.pass_side == "either":
-                rooms = (
-                    min(room_left(s_e), room_left(target.s_m)),
-                    min(room_right(s_e), room_right(target.s_m)),
-                )
                 reach_m = ext + rule.transition_m
                 side = _pass_side(ahead, target, l_e, lane_w, reach_m, ehw, rooms)
-            room_fn = room_left if side > 0 else room_right
-            room = min(room_fn(s_e), room_fn(target.s_m))
+            room = rooms[0] if side > 0 else rooms[1]
             lane_ok = room >= lane_w
             shift = side * (lane_w if lane_ok else max(min(room, lane_w), 0.0))
 
