@@ -236,7 +236,7 @@ def backoff_steer(
 
 
 def backoff_command(
-    ego: EgoState, speed_mps: float, strategy: Strategy | None, steer_rad: float = 0.0
+    ego: EgoState, speed_mps: float, strategy: Strategy | None, steer_rad: float
 ) -> ControlCommand:
     """Reverse at ``speed_mps`` (< 0), steering ``steer_rad``; the SMPC is not asked meanwhile."""
     return ControlCommand(

@@ -228,7 +228,7 @@ def _pass_side(
       choice cannot flip mid-pass; one in the middle goes left.
     """
     room_l, room_r = rooms
-    if (room_l >= lane_w) != (room_r >= lane_w) or room_l < lane_w:
+    if not (room_l >= lane_w and room_r >= lane_w):  # a lane on one side at most
         return 1.0 if room_l >= room_r else -1.0
 
     def blocked(side: float) -> bool:
