@@ -47,9 +47,10 @@ async def test_eamp_up_starts_router_and_services_and_stops_on_ctrl_c() -> None:
     try:
         settings = ZenohSettings(connect=[endpoint], namespace=ns)
         bus = Bus(settings)
-        await bus.open(timeout_s=20.0)
+        # deadlines, not timings: generous so that a loaded machine does not fail the test
+        await bus.open(timeout_s=90.0)
         try:
-            assert await _alive(bus, "controller", True, 60.0)
+            assert await _alive(bus, "controller", True, 120.0)
             proc.send_signal(signal.SIGINT)
             assert proc.wait(timeout=30) == 0
         finally:

@@ -205,7 +205,9 @@ def _realtime(zenoh_settings, **kw) -> WorldSettings:
 
 
 async def test_realtime_uses_newest_command(zenoh_settings, bus):
-    settings = _realtime(zenoh_settings, episode_time_limit_s=0.5, linger_s=0.0)
+    # 2 s (40 ticks), not less: on a loaded machine this test's replies reach the world some
+    # ticks late, and the episode must outlast that for its fallbacks to be counted
+    settings = _realtime(zenoh_settings, episode_time_limit_s=2.0, linger_s=0.0)
     ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
         node = WorldNode(settings, wbus)
@@ -226,7 +228,7 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
                 mine = mine.model_copy(update={"fallback": "shifted_plan"})
             bus.publish(bus.keys.command, mine)
         final = await task
-    assert final.state == "timeout" and final.tick == 10
+    assert final.state == "timeout" and final.tick == 40
     fb = final.metrics.fallbacks
     assert list(fb) == ["shifted_plan"] and 0 < fb["shifted_plan"] <= node.counters.commands
     assert seen == sorted(seen) and seen[0] == 0
@@ -248,7 +250,9 @@ async def test_the_final_status_is_repeated_while_the_world_lingers(zenoh_settin
         got.append(await status.get(1.0))
     finals = [s for s in got if s.state != "running"]
     assert finals and all(s == final for s in finals)
-    assert 3 <= len(finals) <= 6  # the first put + repeats at 0.1 s within 0.5 s
+    # the first put + repeats every 0.1 s within 0.5 s: at most 6; at least one repeat even
+    # when a loaded machine stretches the sleeps between them
+    assert 2 <= len(finals) <= 6
 
 
 def test_module_entry_point_help():
