@@ -30,7 +30,7 @@ def decode(data: bytes, model: type[M]) -> M:
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
-        raise DecodeError(f"not msgpack: {exc}") from exc
+        raise DecodeError(f"not msgpack: {str(exc) or type(exc).__name__}") from exc
     if not isinstance(obj, dict):
         raise DecodeError(f"expected a map, got {type(obj).__name__}")
     try:

@@ -45,9 +45,10 @@ class EventKind(StrEnum):
 
 
 class Record(BaseModel):
-    """Base of nested records: strict, immutable, no unknown keys."""
+    """Base of nested records: strict, immutable, no unknown keys, and no NaN or infinity
+    (msgpack carries them, and one would reach the solver or a model as a number)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Message(Record):
@@ -132,6 +133,15 @@ class Route(Message):
     route_id: str
     lane_width_m: float = Field(gt=0.0)
     points: list[RoutePoint] = Field(min_length=2)
+
+    @field_validator("points")
+    @classmethod
+    def _distinct(cls, v: list[RoutePoint]) -> list[RoutePoint]:
+        # a path the controller can follow: two points, however close, must differ somewhere
+        p0 = v[0]
+        if all(abs(p.x_m - p0.x_m) <= 1e-9 and abs(p.y_m - p0.y_m) <= 1e-9 for p in v[1:]):
+            raise ValueError("a route needs at least two distinct points")
+        return v
 
 
 class WorldTick(Message):

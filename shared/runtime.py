@@ -95,6 +95,8 @@ async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
         task = asyncio.create_task(main(bus, stop))
         await _declarations_settled(bus, task)
         await _holds_released(bus, task)
+        if task.done() and not task.cancelled() and task.exception() is not None:
+            task.result()  # it failed while starting: never announce it
         bus.declare_alive()
         log_event(log, "started", service=name, namespace=zenoh.namespace)
         stopper = asyncio.create_task(stop.wait())
@@ -113,6 +115,15 @@ async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
         log_event(log, "stopped", service=name, dropped=bus.drops.total())
 
 
+class ServiceFailedError(RuntimeError):
+    """Raised by a service's main: it cannot do its job; ``run_service`` prints the message as
+    one ``error:`` line and exits with ``code``, without a traceback."""
+
+    def __init__(self, message: str, code: int = 3) -> None:
+        super().__init__(message)
+        self.code = code
+
+
 def run_service(name: str, zenoh: ZenohSettings, main: ServiceMain, log_level: str) -> int:
     """Blocking entry point for ``python -m services.NAME``; returns the exit code."""
     setup_logging(log_level)
@@ -121,6 +132,9 @@ def run_service(name: str, zenoh: ZenohSettings, main: ServiceMain, log_level: s
     except BusUnavailableError as exc:
         logging.getLogger(f"eamp.{name}").error(str(exc))
         return 2
+    except ServiceFailedError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return exc.code
     except KeyboardInterrupt:
         pass
     return 0

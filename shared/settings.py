@@ -7,13 +7,23 @@ Nothing is read at import time: settings are built at the entry point.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import sys
-from typing import Any, Literal, TypeVar
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -27,7 +37,10 @@ def csv_list(v: object) -> object:
     if isinstance(v, str):
         s = v.strip()
         if s.startswith("["):
-            return json.loads(s)
+            try:
+                return json.loads(s)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"not a JSON list ({exc}); or give a,b without brackets") from None
         return [p.strip() for p in s.split(",") if p.strip()]
     return v
 
@@ -43,10 +56,13 @@ class ZenohSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     mode: Literal["peer", "client", "router"] = "client"
-    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
-    listen: list[str] = Field(default_factory=list)
+    # a JSON list or comma-separated endpoints: one bare endpoint is the common case
+    connect: Annotated[list[str], NoDecode] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
     multicast: bool = False
     namespace: str = "eamp/robot0"
+
+    _lists = field_validator("connect", "listen", mode="before")(csv_list)
 
     def to_config(self):
         """Build a ``zenoh.Config``; imported lazily so pure modules never import zenoh."""
@@ -115,6 +131,30 @@ def is_secret_name(name: str) -> bool:
     return any(w in low for w in SECRET_WORDS)
 
 
+def unknown_settings(
+    cls: type[BaseSettings], environ: Mapping[str, str] | None = None
+) -> list[tuple[str, str | None]]:
+    """Environment variables with ``cls``'s own prefix that name none of its settings (a typo,
+    which pydantic-settings ignores), each with the closest setting name or None."""
+    prefix = str(cls.model_config.get("env_prefix", "")).upper()
+    if prefix in ("", "EAMP_"):  # the shared prefix: every service's variables start with it
+        return []
+    names = set()
+    for name, field in cls.model_fields.items():
+        names.add(prefix + name.upper())
+        alias = field.validation_alias
+        for choice in alias.choices if isinstance(alias, AliasChoices) else [alias]:
+            if isinstance(choice, str):
+                names.add(choice.upper())
+    out = []
+    for var in sorted(os.environ if environ is None else environ):
+        head = var.upper().split("__")[0]
+        if head.startswith(prefix) and head not in names:
+            close = difflib.get_close_matches(head, sorted(names), n=1)
+            out.append((var, close[0] if close else None))
+    return out
+
+
 def build_settings(cls: type[S], **overrides: Any) -> S:
     """``cls`` from the environment plus ``overrides`` (command-line options win).
 
@@ -123,6 +163,9 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
     A bad value raises :class:`SettingsError` naming each field and its environment variable,
     so an entry point can print one clear line instead of a traceback.
     """
+    for var, close in unknown_settings(cls):
+        hint = f" (did you mean {close}?)" if close else ""
+        print(f"warning: {var} is not a {cls.__name__} setting; ignored{hint}", file=sys.stderr)
     try:
         return cls(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:

@@ -594,11 +594,21 @@ def run_tasks(
 
 
 # --- experiments ---------------------------------------------------------------------------
-def _check(methods: Sequence[str]) -> None:
-    from eamp.experiments.methods import check_models, get_method
+def _check(methods: Sequence[str], scenarios: Sequence[str] = ()) -> None:
+    """Before any stack starts: the models the methods load, and the scenarios (a name that
+    is not one fails here, by name, not in every episode)."""
+    from rich.console import Console
+
+    from eamp.experiments.methods import backend_notes, check_models, get_method
+    from services.world.scenarios import load_scenario
 
     for m in methods:
-        check_models(get_method(m))
+        method = get_method(m)
+        for note in backend_notes(method):
+            Console(stderr=True).print(note, highlight=False, markup=False)
+        check_models(method)
+    for sc in scenarios:
+        load_scenario(sc)
 
 
 def run_experiment(
@@ -617,6 +627,8 @@ def run_experiment(
     from eamp.experiments import plots
     from eamp.experiments.trace import load_trace
 
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
     # a stored result resumes only if it was produced with this run's models and settings;
     # the others are run again (a report alone takes every stored result, and says so)
     now = Provenance.now()
@@ -696,7 +708,6 @@ def run_experiment(
 def _print(report: dict[str, Any], json_out: bool) -> None:
     from rich.console import Console
     from rich.markup import escape
-    from rich.table import Table
 
     # warnings go to stderr, also with --json; a path cut in two cannot be pasted: no wrap
     err = Console(stderr=True, soft_wrap=True)
@@ -719,7 +730,20 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         )
     if json_out:
         sys.stdout.write(json.dumps(report) + "\n")
-        return
+    else:
+        _print_table(report)
+    if report["errors"]:  # a script must not read a run whose episodes failed as a success
+        err.print(
+            f"[red]error:[/red] {len(report['errors'])} episode(s) failed (the first: "
+            f"{escape(str(report['errors'][0].get('error', ''))[:300])})"
+        )
+        raise typer.Exit(1)
+
+
+def _print_table(report: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
     rows = report["rows"]
     t = Table(title=f"{report['experiment']} ({report['latency_profile']} latency profile)")
     keys = [
@@ -788,7 +812,7 @@ def bench_exp2(
     workers: int = typer.Option(2, min=1, help="parallel stacks"),
     out: Path = typer.Option(Path("runs/exp2"), help="results directory (resumable)"),
     latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
-    first_seed: int = typer.Option(0, help="seed of the first trial"),
+    first_seed: int = typer.Option(0, min=0, help="seed of the first trial"),
     methods: str = typer.Option(None, help="comma-separated subset of rda,ocp,pcs,eamp"),
     levels: str = typer.Option(None, help="comma-separated subset of easy,medium,hard"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
@@ -820,7 +844,7 @@ def bench_exp3(
     workers: int = typer.Option(2, min=1, help="parallel stacks"),
     out: Path = typer.Option(Path("runs/exp3"), help="results directory (resumable)"),
     latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
-    first_seed: int = typer.Option(0, help="seed of the first trial"),
+    first_seed: int = typer.Option(0, min=0, help="seed of the first trial"),
     methods: str = typer.Option(
         None, help="comma-separated, of rda,ocp,pcs,eamp (default: ocp,eamp as in Table IV)"
     ),
@@ -836,7 +860,7 @@ def bench_exp3(
 
     def go() -> dict[str, Any]:
         if not report_only:
-            _check(ms)
+            _check(ms, [scenario])
         tasks = plan_exp3(trials, first_seed, ms, scenario)
         lp = check_latency_profile(latency_profile)  # canonical: results resume by it
         return run_experiment("exp3", tasks, out, workers, lp, progress, not report_only, pin)

@@ -249,7 +249,7 @@ async def run_episode(
                 if final is None:
                     raise StackError(
                         f"the world exited with code {world.returncode} before the episode "
-                        f"ended (log: {stack.log_dir})"
+                        f"ended{stack.why('world') or f' (log: {stack.log_dir})'}"
                     )
             if time.monotonic() - t0 > wall_timeout_s:
                 raise StackError(f"episode {episode_id} did not end within {wall_timeout_s:.0f} s")

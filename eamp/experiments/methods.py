@@ -87,11 +87,45 @@ class MissingModelError(RuntimeError):
     """A method needs a model file that is not there; the message says which and how to fix."""
 
 
-def get_method(name: str) -> Method:
+#: Method field -> the service setting a user may give to swap the model behind it (a real
+#: VLM gate or student, a cloud teacher); the policy is what makes the method, so it is not one.
+BACKEND_SETTINGS = {
+    "trigger_backend": "EAMP_TRIGGER_BACKEND",
+    "strategy_backend": "EAMP_STRATEGY_BACKEND",
+}
+
+
+def get_method(name: str, env: Mapping[str, str] | None = None) -> Method:
+    """The method ``name`` with the backends the environment chooses (``EAMP_TRIGGER_BACKEND``,
+    ``EAMP_STRATEGY_BACKEND``; the compact models when unset). A trigger policy in the
+    environment that is not the method's is refused: the method is that policy."""
     m = METHODS.get(name.strip().lower())
     if m is None:
         raise UnknownMethodError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
-    return m
+    env = os.environ if env is None else env
+    policy = env.get("EAMP_TRIGGER_POLICY", "").strip().lower()
+    if policy and policy != m.trigger_policy:
+        which = ", ".join(f"{x.name}: {x.trigger_policy}" for x in METHODS.values())
+        raise UnknownMethodError(
+            f"EAMP_TRIGGER_POLICY={policy!r} is set, but method {m.name!r} is the "
+            f"{m.trigger_policy!r} policy: a method is its policy ({which}); unset the "
+            "variable or choose the method"
+        )
+    update = {f: env[k].strip() for f, k in BACKEND_SETTINGS.items() if env.get(k, "").strip()}
+    return m.model_copy(update=update) if update else m
+
+
+def backend_notes(method: Method) -> list[str]:
+    """One line per backend the environment swapped in, for the user to see before a run."""
+    default = METHODS[method.name]
+    notes = []
+    for field, key in BACKEND_SETTINGS.items():
+        got, usual = getattr(method, field), getattr(default, field)
+        if got != usual:
+            notes.append(
+                f"{method.label}: {key}={got} from the environment (the method's own: {usual})"
+            )
+    return notes
 
 
 LATENCY_MODELS: tuple[str, ...] = ("trigger", "student", "teacher")
@@ -151,6 +185,7 @@ def service_env(method: Method, latency_profile: str) -> dict[str, dict[str, str
         "EAMP_STRATEGY_BACKEND": method.strategy_backend,
         "EAMP_STRATEGY_LATENCY_PROFILE": base,
         "EAMP_STRATEGY_PORT": "0",  # several stacks share the machine: any free port
+        "EAMP_STRATEGY_REQUIRE_READY": "true",  # no episode without the method's model
     }
     for model in ("student", "teacher"):
         if model in fixed:

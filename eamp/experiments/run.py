@@ -68,7 +68,12 @@ def run_once(
 
     from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
     from eamp.experiments.episode import run_episode, wait_alive
-    from eamp.experiments.methods import check_latency_profile, check_models, get_method
+    from eamp.experiments.methods import (
+        backend_notes,
+        check_latency_profile,
+        check_models,
+        get_method,
+    )
     from eamp.experiments.stack import Router, Stack
     from services.world.scenarios import load_scenario, parse_scenario
     from services.world.sim import World
@@ -77,6 +82,8 @@ def run_once(
 
     say = log or (lambda msg: None)
     method = get_method(method_name)
+    for note in backend_notes(method):
+        say(note)
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
     if latency_profile is None:
@@ -89,6 +96,10 @@ def run_once(
         raise ValueError(f"--time-limit-s must be > 0 sim seconds, got {time_limit_s}")
     check_models(method)
     out = out or Path("runs") / f"{_safe_name(sc.name)}-{method.name}-s{seed}"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    if (out / "metrics.json").exists():
+        say(f"{out} holds an earlier run: its metrics, trace and plots are replaced")
     out.mkdir(parents=True, exist_ok=True)
     kept: Path | None = None
     if piped is not None:  # kept beside the metrics: the world reads this copy
@@ -188,7 +199,7 @@ def _table(summary: dict[str, Any]):
 def run(
     scenario: str = typer.Option(..., help="scenario name (eamp scenario list) or file path"),
     method: str = typer.Option("eamp", help=f"one of {', '.join(METHODS)}"),
-    seed: int = typer.Option(0, help="scenario seed"),
+    seed: int = typer.Option(0, min=0, max=2**63 - 1, help="scenario seed"),
     mode: str = typer.Option("lockstep", help="lockstep (deterministic) | realtime"),
     latency_profile: str = typer.Option(
         None,

@@ -51,6 +51,19 @@ class StackError(RuntimeError):
     """A process of the stack could not start or died; the message names it and its log."""
 
 
+def last_error_line(log: Path, max_chars: int = 300) -> str:
+    """The last line of a service's log that says what went wrong (``error: ...``, as a bad
+    setting is reported, or the last line of a traceback); "" when there is none."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    for ln in reversed(lines):
+        if ln.lower().startswith("error:") or (ln.split(":")[0].endswith(("Error", "Exception"))):
+            return ln[:max_chars]
+    return ""
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -246,8 +259,15 @@ class Stack:
         dead = self.dead()
         if dead:
             svc, code = next(iter(dead.items()))
-            where = f"; see {self._log(svc)}" if self._log(svc) else ""
-            raise StackError(f"the {svc} service exited with code {code}{where}")
+            raise StackError(f"the {svc} service exited with code {code}{self.why(svc)}")
+
+    def why(self, name: str) -> str:
+        """``: <its last error line>; see <its log>`` for a process that died (or "")."""
+        path = self._log(name)
+        if path is None:
+            return ""
+        reason = last_error_line(path)
+        return (f": {reason}" if reason else "") + f"; see {path}"
 
     def episode_request(
         self,

@@ -174,15 +174,19 @@ async def run_controller(
                 continue
             act = book.activation(tick.sim_time_s)
             was_backing = backoff.active
-            geom = mpc.geometry(route)
-            reverse = backoff.update(
-                ego,
-                objects,
-                act.strategy,
-                geom,
-                keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
-                heading_margin_rad=mpc.config.heading_margin_rad,
-            )
+            try:
+                geom = mpc.geometry(route)
+                reverse = backoff.update(
+                    ego,
+                    objects,
+                    act.strategy,
+                    geom,
+                    keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
+                    heading_margin_rad=mpc.config.heading_margin_rad,
+                )
+            except Exception:  # the SMPC step below meets the same input and stops safely
+                log.exception("back-off check failed on tick %d; no back-off", tick.tick)
+                reverse = None
             if reverse is not None:
                 if not was_backing:
                     mpc.reset()  # its warm start is a plan from where the robot was stuck

@@ -35,9 +35,18 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event, sock: Any = No
         loaded = bus.hold_alive()  # the world must not start while the backends load
 
         async def release_when_loaded() -> None:
-            await engine.wait_started()
+            try:
+                await engine.wait_started()
+                if settings.require_ready and not engine.ready:
+                    failed.append(engine.readiness()["reason"] or "not loaded")
+            except Exception as exc:  # never a service that holds its token back for good
+                failed.append(f"{type(exc).__name__}: {exc}")
+            if failed:
+                stop.set()  # never announced: nobody starts an episode on it
+                return
             loaded.set()
 
+        failed: list[str] = []
         loaded_task = asyncio.create_task(release_when_loaded())
     server_task = asyncio.create_task(server.serve(sockets=[sock] if sock is not None else None))
     stopper = asyncio.create_task(stop.wait())
@@ -49,6 +58,15 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event, sock: Any = No
         loaded_task.cancel()
     if node_task is not None:
         await node_task
+    if bus is not None and failed:
+        from shared.runtime import ServiceFailedError
+
+        raise ServiceFailedError(
+            f"backend {settings.backend!r} not loaded: {failed[0]} "
+            "(EAMP_STRATEGY_REQUIRE_READY: this run needs it)"
+            if settings.require_ready
+            else f"the service could not start: {failed[0]}"
+        )
 
 
 def _run_without_bus(settings: Any, sock: Any) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
+import httpx
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
@@ -44,10 +45,32 @@ class TeacherSettings(BaseModel):
     base_url: str = Field(default="", description="empty: the provider's public endpoint")
     model: str = "gemini-3.0-flash"
     api_key: SecretStr = SecretStr("")
-    timeout_s: float = Field(default=20.0, gt=0.0)
+    timeout_s: float = Field(default=20.0, gt=0.0, description="per attempt")
     retries: int = Field(default=2, ge=0, le=10)
     backoff_s: float = Field(default=0.5, ge=0.0)
+    deadline_s: float = Field(
+        default=25.0,
+        gt=0.0,
+        description="for the whole call, attempts and pauses together: a teacher that accepts "
+        "connections but never answers then falls back within it, before the controller's "
+        "lockstep wait (30 s) gives up on the answer",
+    )
     max_tokens: int = Field(default=256, ge=16)
+
+    @field_validator("base_url")
+    @classmethod
+    def _url(cls, v: str) -> str:
+        if not v:
+            return v
+        try:
+            url = httpx.URL(v)
+        except httpx.InvalidURL as exc:
+            raise ValueError(f"not a URL ({exc}); e.g. http://127.0.0.1:8001/v1") from None
+        if url.scheme not in ("http", "https") or not url.host:
+            raise ValueError(
+                "an http:// or https:// URL with a host, e.g. http://127.0.0.1:8001/v1"
+            )
+        return v
 
     def resolved_base_url(self) -> str:
         return self.base_url or PROVIDER_URLS[self.provider]
@@ -83,6 +106,12 @@ class Settings(ServiceSettings):
     latency_profile: Literal["measured", "paper"] = "measured"
     paper_latency: LatencyProfile = Field(default_factory=LatencyProfile)
     torch_threads: int = Field(default=1, ge=1, le=64)
+    require_ready: bool = Field(
+        default=False,
+        description="exit (status 3) when the selected backend cannot load, instead of "
+        "staying up and not ready: the experiment runner sets it, since an episode without "
+        "the method's model measures nothing",
+    )
 
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)

@@ -72,7 +72,12 @@ def decode_image(data: bytes, field: str, limits: SizeLimits = SizeLimits()) -> 
         img = img.convert("RGB")  # forces the full decode: truncated data fails here
     except ImageError:
         raise
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except UnidentifiedImageError as exc:  # its text names a BytesIO object, not the bytes
+        head = data[:8].hex(" ")
+        raise ImageError(
+            f"{field}: not a JPEG or PNG image (no known image format; first bytes {head})"
+        ) from exc
+    except (OSError, ValueError, SyntaxError) as exc:
         raise ImageError(f"{field}: not a decodable JPEG or PNG image ({exc})") from exc
     except Image.DecompressionBombError as exc:
         raise ImageError(f"{field}: image too large to decode ({exc})") from exc

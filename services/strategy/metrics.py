@@ -51,6 +51,19 @@ class StrategyMetrics:
             ["from_backend", "to"],
             registry=self.registry,
         )
+        self.rejected = Counter(
+            "eamp_strategy_rejected",
+            "Requests refused for their input, by source (rest|query|bus) and reason "
+            "(request: fields; image: the picture; backend: an unknown or unloaded one)",
+            ["source", "reason"],
+            registry=self.registry,
+        )
+        self.bus_dropped = Gauge(
+            "eamp_strategy_bus_dropped",
+            "Bus messages dropped as malformed or of another schema, over every key this "
+            "service subscribes to (0 without the bus)",
+            registry=self.registry,
+        )
         self.decisions = Counter(
             "eamp_strategy_bus_decisions",
             "StrategyDecision messages published on the bus",

@@ -23,7 +23,7 @@ from services.strategy.config import Settings
 from services.strategy.edges import EPS_S, Edge, EdgeTracker
 from services.strategy.engine import AnswerFailedError, Outcome, StrategyEngine
 from services.strategy.images import ImageError, SizeLimits, check_clip, decode_frame
-from shared.bus import Bus, QueryError
+from shared.bus import Bus, QueryError, QueryRefusedError
 from shared.messages import (
     CameraFrame,
     CameraFrames,
@@ -278,6 +278,7 @@ class StrategyNode:
             image = decode_frame(frame, "camera frame", self.limits)
         except ImageError as exc:
             self.skipped += 1
+            self.engine.metrics.rejected.labels(source="bus", reason="image").inc()
             log.error("edge %d not answered: %s", edge.eval_id, exc)
             return False
         inp = StrategyInput(
@@ -388,19 +389,29 @@ class StrategyNode:
                 log.exception("realtime edge %d failed", edge.eval_id)
 
     async def _query(self, q: StrategyQuery) -> StrategyDecision:
-        image = decode_frame(q.image, "image", self.limits)
-        clip = tuple(decode_frame(f, f"clip[{i}]", self.limits) for i, f in enumerate(q.clip))
-        check_clip(image, clip, "clip")  # as REST does: one camera's frames
+        rejected = self.engine.metrics.rejected
+        try:
+            image = decode_frame(q.image, "image", self.limits)
+            clip = tuple(decode_frame(f, f"clip[{i}]", self.limits) for i, f in enumerate(q.clip))
+            check_clip(image, clip, "clip")  # as REST does: one camera's frames
+        except ImageError as exc:  # the querier's fault: a refusal, not a server failure
+            rejected.labels(source="query", reason="image").inc()
+            raise QueryRefusedError(f"ImageError: {exc}") from None
         inp = StrategyInput(
             image=image, ego=q.ego, clip=clip, description=q.description, objects=q.objects
         )
-        out = await self.engine.decide(inp, backend=q.backend, source="query")
+        try:
+            out = await self.engine.decide(inp, backend=q.backend, source="query")
+        except (UnknownBackendError, BackendNotLoadedError) as exc:
+            rejected.labels(source="query", reason="backend").inc()
+            raise QueryRefusedError(f"{type(exc).__name__}: {exc}") from None
         return _decision(out, q.sim_time_s)
 
     # --- entry ---------------------------------------------------------------------------
     def start(self) -> list[asyncio.Task]:
         """Declare subscriptions and the queryable now; return the worker tasks."""
         b, k = self.bus, self.keys
+        self.engine.metrics.bus_dropped.set_function(lambda: float(sum(b.drops.counts.values())))
         inputs: list[tuple[str, type, Callable[[Any], None]]] = [
             (k.camera, CameraFrame, lambda f: self._keep(self.frames, f.tick, f)),
             (k.ego, EgoState, lambda e: self._keep(self.egos, e.tick, e)),

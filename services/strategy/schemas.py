@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from shared.messages import EgoState, ObjectList, Strategy
 
@@ -52,13 +51,6 @@ class StrategyRequest(BaseModel):
     backend: str | None = Field(
         default=None, max_length=64, description="override the selected backend"
     )
-
-    @model_validator(mode="after")
-    def _finite_ego(self) -> StrategyRequest:
-        for name, value in self.ego.model_dump().items():
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"ego.{name} must be a finite number, got {value}")
-        return self
 
 
 class StrategyResponse(BaseModel):

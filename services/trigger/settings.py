@@ -42,7 +42,7 @@ class TriggerSettings(ServiceSettings):
     hf_model_path: Path | None = Field(None, description="local Qwen3-VL directory (hf-vlm)")
     hf_adapter_path: Path | None = Field(None, description="optional LoRA adapter (hf-vlm)")
     max_new_tokens: int = Field(32, ge=1, le=512)
-    openai_base_url: str = "http://127.0.0.1:8000/v1"
+    openai_base_url: str = "http://127.0.0.1:8001/v1"  # 8000: the strategy service
     openai_model: str = "Qwen/Qwen3-VL-2B-Instruct"
     openai_api_key: SecretStr = SecretStr("")
     openai_timeout_s: float = Field(5.0, gt=0.0)

@@ -80,7 +80,10 @@ def range_high(r: Range) -> float:
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Scenario records: no unknown keys, and no NaN or infinity (``nan`` and ``inf`` are
+    valid TOML floats, and would reach the road builder as numbers)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 # --- triggers (CARLA scenario-runner conditions) --------------------------------------------

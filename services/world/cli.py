@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 app = typer.Typer(help="Scenarios of the embedded world.", no_args_is_help=True)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 @app.command("list")
@@ -24,13 +25,15 @@ def list_cmd() -> None:
 @app.command("show")
 def show_cmd(
     name: str = typer.Argument(..., help="scenario name or file path"),
-    seed: int = typer.Option(0, help="seed of the draw"),
+    seed: int = typer.Option(0, min=0, help="seed of the draw"),
     out: Path = typer.Option(
-        None, help="BEV PNG path (default: runs/scenarios/<name>-s<seed>.png)"
+        None,
+        help="BEV PNG path, or a folder to write it in (default: "
+        "runs/scenarios/<name>-s<seed>.png)",
     ),
-    at_s: float = typer.Option(0.0, help="advance the world this many sim seconds first"),
-    camera: Path = typer.Option(None, help="also write the front camera image here"),
-    px_per_m: float = typer.Option(6.0, help="BEV resolution"),
+    at_s: float = typer.Option(0.0, min=0.0, help="advance the world this many sim seconds first"),
+    camera: Path = typer.Option(None, help="also write the front camera image here (.png, .jpg)"),
+    px_per_m: float = typer.Option(6.0, min=0.5, max=50.0, help="BEV resolution"),
 ) -> None:
     """Validate a scenario, print what one seed draws and write a bird's-eye PNG."""
     from PIL import Image
@@ -39,6 +42,18 @@ def show_cmd(
     from services.world.scenarios import ScenarioError
     from services.world.sim import World
 
+    stem = f"{Path(name).stem}-s{seed}.png"
+    out = out or Path("runs", "scenarios", stem)
+    if out.is_dir():
+        out = out / stem
+    for opt, path in (("--out", out), ("--camera", camera)):
+        if path is not None and path.suffix.lower() not in IMAGE_SUFFIXES:
+            typer.echo(
+                f"error: {opt} {path}: give a folder or a file ending in "
+                f"{', '.join(IMAGE_SUFFIXES)}",
+                err=True,
+            )
+            raise typer.Exit(2)
     try:
         world = World.from_scenario(name, seed)
     except ScenarioError as exc:
@@ -71,7 +86,6 @@ def show_cmd(
             f"  anomaly {r.kind.value:<16} agent #{r.agent_id} {r.agent_name} "
             f"onset={r.onset_s} end={r.end_s}"
         )
-    out = out or Path("runs", "scenarios", f"{Path(name).stem}-s{seed}.png")
     out.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(world.render_bev(px_per_m=px_per_m)).save(out)
     typer.echo(f"  BEV written to {out}")

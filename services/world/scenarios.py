@@ -38,6 +38,7 @@ from shared.messages import ObjectClass
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 SUFFIXES = (".toml", ".yaml", ".yml")
+MAX_COUNT = 1000  # agents per spec: far above any road's worth, far below a frozen machine
 
 
 class ScenarioError(ValueError):
@@ -122,11 +123,18 @@ class AgentSpec(Strict):
     @field_validator("count", mode="before")
     @classmethod
     def _count(cls, v: Any) -> Any:
-        if isinstance(v, list | tuple):
-            if len(v) != 2 or int(v[0]) > int(v[1]) or int(v[0]) < 0:
-                raise ValueError("count is an integer or an integer range [lo, hi], 0 <= lo <= hi")
-        elif int(v) < 0:
-            raise ValueError("count must be >= 0")
+        shape = "count is an integer or an integer range [lo, hi], 0 <= lo <= hi"
+        bounds = list(v) if isinstance(v, list | tuple) else [v]
+        if len(bounds) != (2 if isinstance(v, list | tuple) else 1) or not all(
+            isinstance(b, int) and not isinstance(b, bool) for b in bounds
+        ):
+            raise ValueError(shape)
+        if bounds[0] < 0 or bounds[0] > bounds[-1]:
+            raise ValueError(shape)
+        if bounds[-1] > MAX_COUNT:
+            raise ValueError(
+                f"count at most {MAX_COUNT}: each one is an agent the world steps every tick"
+            )
         return v
 
     @model_validator(mode="after")
@@ -270,9 +278,14 @@ def _resolve(name_or_path: str | Path) -> Path:
         return shipped
     if p.exists() and not p.is_dir():
         return p
+    if p.suffix not in SUFFIXES:  # ./my-scenario for ./my-scenario.toml
+        for suffix in SUFFIXES:
+            if (q := Path(raw + suffix)).is_file():
+                return q
     if not bare:  # meant as a path (a folder of that name is not one)
         what = "is a folder, not a scenario file" if p.is_dir() else "scenario file not found"
-        raise ScenarioError(f"{p}: {what}")
+        tried = "" if p.suffix in SUFFIXES else f" (nor with {', '.join(SUFFIXES)})"
+        raise ScenarioError(f"{raw}: {what}{tried}")
     raise ScenarioError(
         f"unknown scenario {raw!r}; known: {list_scenarios()} (or give a file path)"
     )
@@ -303,7 +316,7 @@ def _expected_items(text: str) -> list[str]:
 def _merged(errors: list[dict[str, Any]], tags: set[Any]) -> str:
     """One message for a value that fits no member of a union."""
     if tags <= set(_RANGE_TAGS):
-        return "expected a number or a [lo, hi] pair of numbers"
+        return "expected a finite number or a [lo, hi] pair of finite numbers"
     expected = [e.get("ctx", {}).get("expected") for e in errors]
     if all(isinstance(x, str) for x in expected):
         items = [i for x in expected for i in _expected_items(x)]
@@ -348,7 +361,11 @@ def _fmt_errors(path: Path, exc: ValidationError) -> str:
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load and validate a scenario by shipped name or file path (raises ScenarioError)."""
     path = _resolve(name_or_path)
-    return parse_scenario(path.read_text(), path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return parse_scenario(text, path)
 
 
 def parse_scenario(text: str, path: Path) -> Scenario:

@@ -60,6 +60,19 @@ def test_config_typo_names_the_field(tmp_path):
         load_config(bad)
 
 
+def test_config_with_an_infinite_weight_or_bad_bytes_is_refused(tmp_path):
+    """``inf`` is a valid TOML float; as a weight it makes every solve fail (non-finite)."""
+    text = load_config.__globals__["DEFAULT_TEMPLATES"].read_text()
+    bad = tmp_path / "inf.toml"
+    bad.write_text(text.replace("w_s = 1.0", "w_s = inf", 1))
+    with pytest.raises(ConfigError, match=r"(?s)inf\.toml.*w_s.*finite"):
+        load_config(bad)
+    raw = tmp_path / "latin.toml"
+    raw.write_bytes(text.encode() + b"# caf\xe9\n")
+    with pytest.raises(ConfigError, match=r"latin\.toml.*UTF-8"):
+        load_config(raw)
+
+
 def test_config_missing_template(tmp_path):
     text = load_config.__globals__["DEFAULT_TEMPLATES"].read_text()
     cut = text[: text.index("[strategies.stop]")]

@@ -108,6 +108,39 @@ def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, ca
     assert f"delete their files in {tmp_path}/episodes" in out
 
 
+@pytest.mark.parametrize("json_out", [True, False])
+def test_a_report_with_failed_episodes_exits_1_after_printing_it(tmp_path, capsys, json_out):
+    """A script or CI reading the exit code must not take failed episodes for a result."""
+    import typer
+
+    from eamp.experiments.bench import _print
+
+    tasks = plan_exp2(1, methods=["rda"], levels=["easy"])
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    _print(report, json_out=json_out)  # nothing failed: returns
+    report["errors"] = [{"task": tasks[0].key, "error": "StackError: the world died"}]
+    capsys.readouterr()
+    with pytest.raises(typer.Exit) as ended:
+        _print(report, json_out=json_out)
+    assert ended.value.exit_code == 1
+    got = capsys.readouterr()
+    assert "1 episode(s) failed" in got.err and "the world died" in got.err
+    if json_out:
+        assert json.loads(got.out)["errors"] == report["errors"]
+
+
+def test_a_dead_services_last_error_line_is_found_in_its_log(tmp_path) -> None:
+    from eamp.experiments.stack import last_error_line
+
+    log = tmp_path / "controller.log"
+    log.write_text("12:00 INFO starting\nerror: bad ControllerSettings: backoff.speed_mps\n")
+    assert last_error_line(log) == "error: bad ControllerSettings: backoff.speed_mps"
+    log.write_text("Traceback (most recent call last):\n  File x\nOverflowError: too big\n\n")
+    assert last_error_line(log) == "OverflowError: too big"
+    log.write_text("12:00 INFO all fine\n")
+    assert last_error_line(log) == "" and last_error_line(tmp_path / "none.log") == ""
+
+
 def test_the_report_says_when_its_results_come_from_more_than_one_code_version(
     tmp_path, capsys
 ) -> None:

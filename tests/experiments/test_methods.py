@@ -8,6 +8,7 @@ from eamp.experiments.methods import (
     METHODS,
     MissingModelError,
     UnknownMethodError,
+    backend_notes,
     check_latency_profile,
     check_models,
     get_method,
@@ -91,3 +92,22 @@ def test_the_camera_is_on_request_and_never_off_for_a_method_that_reads_frames()
     rda = get_method("rda")
     assert camera_mode(rda) == "off" and camera_mode(rda, "stream") == "stream"
     assert camera_mode(rda, "true") == "stream" and camera_mode(rda, "false") == "off"
+
+
+def test_the_environment_swaps_a_methods_models_but_not_its_policy() -> None:
+    """``EAMP_STRATEGY_BACKEND=hf-lora eamp run ...`` measures that model (and says so); it
+    was silently replaced by the compact student. A policy is what makes the method."""
+    env = {"EAMP_STRATEGY_BACKEND": "hf-lora", "EAMP_TRIGGER_BACKEND": " openai "}
+    m = get_method("eamp", env)
+    assert (m.strategy_backend, m.trigger_backend) == ("hf-lora", "openai")
+    assert not m.needs_student and not m.needs_gate  # no compact model file is asked for
+    svc = service_env(m, "paper")
+    assert svc["strategy"]["EAMP_STRATEGY_BACKEND"] == "hf-lora"
+    assert svc["trigger"]["EAMP_TRIGGER_BACKEND"] == "openai"
+    notes = backend_notes(m)
+    assert len(notes) == 2 and "EAMP_STRATEGY_BACKEND=hf-lora" in notes[1]
+    plain = get_method("eamp", {})
+    assert plain == METHODS["eamp"] and backend_notes(plain) == []
+    assert get_method("pcs", {"EAMP_TRIGGER_POLICY": "periodic"}) == METHODS["pcs"]
+    with pytest.raises(UnknownMethodError, match=r"EAMP_TRIGGER_POLICY='none'.*'pcset'"):
+        get_method("eamp", {"EAMP_TRIGGER_POLICY": "none"})

@@ -75,6 +75,13 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     p = eamp_run(["--scenario", str(bad), "--method", "rda"], {})
     assert p.returncode == 2 and str(bad) in p.stderr and "ego.goal_lane 4" in p.stderr
     assert "Traceback" not in p.stderr
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    p = eamp_run(["--scenario", "logistics-easy", "--method", "rda", "--out", str(a_file)], {})
+    assert p.returncode == 2 and "exists and is not a folder" in p.stderr
+    p = eamp_run(["--scenario", "logistics-easy", "--method", "rda", "--seed", "-1"], {})
+    assert p.returncode == 2 and "--seed" in p.stderr
+    assert "Traceback" not in p.stderr
 
 
 @pytest.mark.slow

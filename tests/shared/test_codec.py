@@ -45,6 +45,47 @@ def test_bad_payloads(payload: bytes, reason: str) -> None:
         decode(payload, m.EgoState)
 
 
+def test_an_unparsable_byte_says_why() -> None:
+    with pytest.raises(DecodeError) as err:
+        decode(b"\xc1", m.EgoState)
+    assert str(err.value) != "not msgpack: " and str(err.value).startswith("not msgpack: ")
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+def test_a_non_finite_number_is_rejected_where_it_is_nested_too(value: float) -> None:
+    """msgpack carries NaN and infinity; they must not reach a solver or a model."""
+    data = msgpack.packb({**ego().model_dump(), "x_m": value}, use_bin_type=True)
+    with pytest.raises(DecodeError, match="x_m"):
+        decode(data, m.EgoState)
+    objs = m.ObjectList(sim_time_s=0.0, tick=0).model_dump()
+    obj = {
+        "id": 1,
+        "cls": "car",
+        "x_m": 1.0,
+        "y_m": value,
+        "yaw_rad": 0.0,
+        "vx_mps": 0.0,
+        "vy_mps": 0.0,
+        "length_m": 4.0,
+        "width_m": 1.8,
+        "confidence": 0.9,
+    }
+    data = msgpack.packb({**objs, "objects": [obj]}, use_bin_type=True)
+    with pytest.raises(DecodeError, match="y_m"):
+        decode(data, m.ObjectList)
+
+
+def test_a_route_without_two_distinct_points_is_rejected() -> None:
+    """The controller cannot follow a point: the route is dropped at the bus, not in a solve."""
+    pt = {"x_m": 3.0, "y_m": 4.0, "left_bound_m": 2.0, "right_bound_m": 2.0, "speed_limit_mps": 5.0}
+    with pytest.raises(ValueError, match="two distinct points"):
+        m.Route(sim_time_s=0.0, route_id="r", lane_width_m=3.5, points=[pt, pt, pt])
+    ok = m.Route(
+        sim_time_s=0.0, route_id="r", lane_width_m=3.5, points=[pt, pt, {**pt, "x_m": 3.5}]
+    )
+    assert len(ok.points) == 3
+
+
 def test_unknown_field_rejected() -> None:
     data = msgpack.packb({**ego().model_dump(), "surprise": 1}, use_bin_type=True)
     with pytest.raises(DecodeError, match="surprise"):

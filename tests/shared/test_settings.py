@@ -33,6 +33,31 @@ def test_env_overrides(monkeypatch) -> None:
     assert z.namespace == "eamp/robot7"
 
 
+@pytest.mark.parametrize(
+    ("raw", "expected"),
+    [
+        ("tcp/127.0.0.1:7447", ["tcp/127.0.0.1:7447"]),
+        ("tcp/127.0.0.1:1, tcp/127.0.0.1:2", ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]),
+        ('["tcp/127.0.0.1:3"]', ["tcp/127.0.0.1:3"]),
+    ],
+)
+def test_bus_endpoints_from_env_may_be_bare(monkeypatch, raw: str, expected: list[str]) -> None:
+    """One endpoint, as most users type it, not only the JSON list (which gave a traceback)."""
+    monkeypatch.setenv("EAMP_ZENOH__CONNECT", raw)
+    monkeypatch.setenv("EAMP_ZENOH__LISTEN", raw)
+    z = BusSettings().zenoh
+    assert z.connect == expected and z.listen == expected
+
+
+def test_a_broken_json_endpoint_list_names_the_variable(monkeypatch) -> None:
+    from services.world.settings import WorldSettings
+    from shared.settings import SettingsError, build_settings
+
+    monkeypatch.setenv("EAMP_ZENOH__CONNECT", "[tcp/127.0.0.1:7447")
+    with pytest.raises(SettingsError, match=r"EAMP_ZENOH__CONNECT.*JSON list"):
+        build_settings(WorldSettings)
+
+
 def test_bad_mode_is_an_error(monkeypatch) -> None:
     monkeypatch.setenv("EAMP_ZENOH__MODE", "broker")
     with pytest.raises(ValidationError, match="mode"):
@@ -149,3 +174,23 @@ def test_a_service_prefixed_bus_variable_is_refused_not_silently_used(monkeypatc
     monkeypatch.setenv("EAMP_CONTROLLER_ZENOH__CONNECT", '["tcp/127.0.0.1:7448"]')
     with pytest.raises(SettingsError, match=r"EAMP_CONTROLLER_ZENOH__CONNECT.*EAMP_ZENOH__"):
         build_settings(ControllerSettings)
+
+
+def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, capsys) -> None:
+    """pydantic-settings ignores a variable that names no field: a typo went unnoticed."""
+    from services.controller.settings import ControllerSettings
+    from shared.settings import build_settings, unknown_settings
+
+    monkeypatch.setenv("EAMP_CONTROLLER_SOLVR", "ipopt")
+    monkeypatch.setenv("EAMP_CONTROLLER_BACKOF__SPEED_MPS", "1")
+    monkeypatch.setenv("EAMP_CONTROLLER_LOG_LEVEL", "INFO")  # a setting (inherited)
+    monkeypatch.setenv("EAMP_CONTROLLER_BACKOFF__SPEED_MPS", "0.4")  # nested, spelt right
+    found = dict(unknown_settings(ControllerSettings))
+    assert found == {
+        "EAMP_CONTROLLER_BACKOF__SPEED_MPS": "EAMP_CONTROLLER_BACKOFF",
+        "EAMP_CONTROLLER_SOLVR": "EAMP_CONTROLLER_SOLVER",
+    }
+    build_settings(ControllerSettings)
+    err = capsys.readouterr().err
+    assert "EAMP_CONTROLLER_SOLVR is not a ControllerSettings setting" in err
+    assert "did you mean EAMP_CONTROLLER_SOLVER?" in err

@@ -75,6 +75,32 @@ async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
     assert rc == 0, proc.stderr.read().decode()[-2000:]
 
 
+async def test_a_run_that_needs_its_backend_ends_when_it_cannot_load(zenoh_env, bus, tmp_path):
+    """With EAMP_STRATEGY_REQUIRE_READY (the experiment runner sets it) a student that cannot
+    load ends the service, by name, before it announces itself; without it, it stays up."""
+    env = dict(zenoh_env, EAMP_STRATEGY_CHECKPOINT_PATH=str(tmp_path / "none.pt"))
+    proc = _start(free_port(), {**env, "EAMP_STRATEGY_REQUIRE_READY": "true"})
+    try:
+        rc = proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    err = proc.stderr.read().decode()
+    assert rc == 3, err[-2000:]
+    assert "error: backend 'compact' not loaded" in err and "none.pt" in err
+    assert "Traceback" not in err
+    assert "strategy" not in await bus.alive_services()
+    port = free_port()
+    proc = _start(port, env)
+    try:
+        deadline = time.monotonic() + 60
+        while "strategy" not in await bus.alive_services(0.5):
+            assert proc.poll() is None and time.monotonic() < deadline
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
+            assert (await c.get("/readyz")).status_code == 503
+    finally:
+        _stop(proc)
+
+
 def test_bad_configuration_is_a_clean_error():
     r = subprocess.run(
         [sys.executable, "-m", "services.strategy", "--no-bus", "--backend", "oracle"],

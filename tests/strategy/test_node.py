@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import random
 
 import pytest
@@ -15,6 +16,7 @@ from services.strategy.images import encode_jpeg
 from services.strategy.node import StrategyNode
 from services.strategy.synthetic import synthetic_image
 from shared.bus import Bus, QueryError
+from shared.codec import encode
 from shared.messages import (
     STRATEGIES,
     CameraFrame,
@@ -329,6 +331,40 @@ async def test_queryable_answers_a_strategy_query(bus, service):
         await bus.query(bus.keys.strategy_query, mixed, StrategyDecision, timeout_s=10)
     d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
     assert d.sim_time_s == 2.5  # and it still answers
+
+
+async def test_malformed_bus_input_is_dropped_counted_and_shown_in_metrics(bus, service):
+    registry = service.engine.metrics.registry
+    assert registry.get_sample_value("eamp_strategy_bus_dropped") == 0.0
+    bus.put_raw(bus.keys.ego, b"\xc1 not msgpack")
+    bus.put_raw(bus.keys.camera, encode(ego(3)))  # msgpack, another schema
+    for _ in range(100):
+        if registry.get_sample_value("eamp_strategy_bus_dropped") == 2.0:
+            break
+        await asyncio.sleep(0.05)
+    assert registry.get_sample_value("eamp_strategy_bus_dropped") == 2.0
+    q = StrategyQuery(sim_time_s=2.5, image=frame(3), ego=ego(3), description="cut-in")
+    d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+    assert d.sim_time_s == 2.5  # still serving
+
+
+async def test_a_query_at_fault_is_refused_and_counted_not_logged_as_a_failure(
+    bus, service, caplog
+):
+    caplog.set_level(logging.WARNING)
+    registry = service.engine.metrics.registry
+    bad = CameraFrame(sim_time_s=0, tick=3, encoding="jpeg", width=128, height=96, data=b"nope")
+    with pytest.raises(QueryError, match="ImageError: image: not a JPEG or PNG"):
+        q = StrategyQuery(sim_time_s=0, image=bad, ego=ego(3))
+        await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+    with pytest.raises(QueryError, match="unknown backend 'oracle'"):
+        q = StrategyQuery(sim_time_s=0, image=frame(3), ego=ego(3), backend="oracle")
+        await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
+    for reason in ("image", "backend"):
+        labels = {"source": "query", "reason": reason}
+        assert registry.get_sample_value("eamp_strategy_rejected_total", labels) == 1.0
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert sum("refused" in r.getMessage() for r in caplog.records) == 2
 
 
 async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(

@@ -18,6 +18,22 @@ from shared.messages import STRATEGIES, EgoState
 from tests.strategy.conftest import body, ego_json, jpeg_b64
 
 
+def _car(**kw) -> dict:
+    car = {
+        "id": 1,
+        "cls": "car",
+        "x_m": 12.0,
+        "y_m": 0.0,
+        "yaw_rad": 0.0,
+        "vx_mps": 2.0,
+        "vy_mps": 0.0,
+        "length_m": 4.3,
+        "width_m": 1.85,
+        "confidence": 0.9,
+    }
+    return {**car, **kw}
+
+
 def _png_b64(size=(128, 96), mode="RGB", fmt="PNG") -> str:
     buf = io.BytesIO()
     Image.new(mode, size, 128).save(buf, format=fmt)
@@ -75,7 +91,7 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
     ("change", "status", "message"),
     [
         ({"image_b64": "not base64!!"}, 400, "image_b64: not valid base64"),
-        ({"image_b64": base64.b64encode(b"hello world").decode()}, 400, "not a decodable JPEG"),
+        ({"image_b64": base64.b64encode(b"hello world").decode()}, 400, "not a JPEG or PNG"),
         ({"image_b64": _png_b64((8, 8))}, 400, "wrong size 8x8"),
         ({"image_b64": _png_b64((5000, 20), mode="L")}, 400, "wrong size 5000x20"),
         ({"image_b64": _png_b64(fmt="GIF")}, 400, "format GIF is not accepted"),
@@ -83,8 +99,13 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
         ({"clip_b64": [jpeg_b64()] * 4}, 422, "clip_b64"),
         ({"backend": "oracle"}, 400, "unknown backend 'oracle'; known: compact, hf-lora, teacher"),
         ({"backend": "teacher"}, 503, "not loaded in this service"),
-        ({"ego": ego_json(speed_mps=float("nan"))}, 422, "ego.speed_mps must be a finite"),
+        ({"ego": ego_json(speed_mps=float("nan"))}, 422, "ego.speed_mps: Input should be a finite"),
         ({"ego": {"tick": 1}}, 422, "ego.sim_time_s: missing field"),
+        (
+            {"objects": {"sim_time_s": 0.0, "tick": 1, "objects": [_car(x_m=float("inf"))]}},
+            422,
+            "objects.objects.0.x_m: Input should be a finite number",
+        ),
         ({"surprise": 1}, 422, "surprise"),
     ],
 )
@@ -104,6 +125,30 @@ def test_missing_fields_and_non_json(student_client):
     assert r.status_code == 422 and "image_b64: missing field" in r.json()["detail"]
     r = c.post("/v1/strategy", content=b"{not json", headers={"content-type": "application/json"})
     assert r.status_code == 422 and "JSON" in r.json()["detail"]
+
+
+def test_a_body_that_is_not_json_says_so_and_is_counted(student_client):
+    c = student_client
+    r = c.post("/v1/strategy", content=b"ego=1", headers={"content-type": "text/plain"})
+    assert r.status_code == 422 and "Content-Type: application/json" in r.json()["detail"]
+    assert "text/plain" in r.json()["detail"]
+    r = c.post(
+        "/v1/strategy", content=b'{"ego": "\xff\xfe"}', headers={"content-type": "application/json"}
+    )
+    assert r.status_code in (400, 422), r.text
+    assert "error parsing the body" not in r.json()["detail"]
+    r = c.post("/v1/strategy", json=body(1, image_b64=base64.b64encode(b"hello").decode()))
+    assert r.status_code == 400 and "BytesIO" not in r.json()["detail"]
+
+    def rejected(reason: str) -> float:
+        line = f'eamp_strategy_rejected_total{{reason="{reason}",source="rest"}} '
+        text = c.get("/metrics").text
+        return float(text.split(line)[1].split()[0]) if line in text else 0.0
+
+    before = rejected("image"), rejected("request")
+    c.post("/v1/strategy", json=body(1, image_b64=base64.b64encode(b"hello").decode()))
+    c.post("/v1/strategy", content=b"ego=1", headers={"content-type": "text/plain"})
+    assert (rejected("image"), rejected("request")) == (before[0] + 1, before[1] + 1)
 
 
 def test_oversized_bodies_get_413(serve, student_ckpt):

@@ -37,6 +37,7 @@ def teacher(request, gemini_standin, openai_standin):
             timeout_s=kw.pop("timeout_s", 5.0),
             retries=kw.pop("retries", 1),
             backoff_s=0.01,
+            deadline_s=kw.pop("deadline_s", 25.0),
         )
         return {"backend": "teacher", "teacher": t, **kw}
 
@@ -110,6 +111,27 @@ def test_slow_teacher_times_out_into_the_fallback(serve, teacher):
         r = c.post("/v1/strategy", json=body(0))
     assert r.status_code == 200, r.text
     assert "did not answer within 0.3 s" in r.json()["fallback"]
+
+
+def test_a_teacher_that_never_answers_falls_back_within_the_call_deadline(serve, teacher):
+    """Each attempt is within its timeout, but three of them are not within the deadline:
+    the answer comes after the deadline's first miss, not after every attempt has run out."""
+    _, server, settings = teacher
+    server.push(Reply.hang(5.0), Reply.hang(5.0), Reply.hang(5.0))
+    with serve(**settings(fallback="keep", timeout_s=4.0, retries=2, deadline_s=0.5)) as c:
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["backend"] == "keep" and "within its deadline of 0.5 s" in out["fallback"]
+    assert len(server.requests) == 1  # the first attempt was still waiting when it ended
+
+
+@pytest.mark.parametrize(
+    "url", ["http://[::1", "ftp://127.0.0.1/v1", "127.0.0.1:8000", "http:///v1"]
+)
+def test_a_teacher_url_that_cannot_be_reached_by_http_is_refused_at_start(url):
+    with pytest.raises(ValueError, match="base_url"):
+        TeacherSettings(provider="openai", base_url=url, model="m")
 
 
 @pytest.mark.parametrize("reply", [Reply.garbage(), Reply.malformed(), Reply.answer("stop!!")])

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import msgpack
 import pytest
 
 from services.world.node import WorldNode
@@ -84,7 +85,8 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         bus.put_raw(k.command, b"\x00not msgpack")
         bus.publish(k.command, cmd(0).model_copy(update={"episode_id": "another"}))  # ignored
         bus.publish(k.command, cmd(7))
-        bus.publish(k.command, cmd(0, speed=float("nan")))
+        nan = msgpack.packb({**cmd(0).model_dump(), "speed_mps": float("nan")}, use_bin_type=True)
+        bus.put_raw(k.command, nan)  # (a ControlCommand cannot hold NaN: another sender's)
         for _ in range(200):
             if node.counters.malformed == 2 and node.counters.stale == 1:
                 break

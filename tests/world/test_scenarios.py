@@ -146,6 +146,20 @@ def test_valid_minimal_file(tmp_path):
             "agents.0.behaviour",
             "> 0",
         ),
+        # NaN and infinity are valid TOML floats, not valid sizes or positions
+        (GOOD.replace('"urban"', '"urban"\nlength_m = nan', 1), "map.length_m", "finite"),
+        (GOOD.replace('"urban"', '"urban"\nmedian_m = inf', 1), "map.median_m", "finite"),
+        (GOOD.replace("s_m = 30", "s_m = [30, inf]"), "agents.0.s_m", "finite"),
+        (
+            GOOD.replace('{ kind = "idm" }', '{ kind = "idm", idm = { desired_speed_mps = nan } }'),
+            "agents.0.behaviour",
+            "finite",
+        ),
+        # a count is an integer (or a range of them), and not one that freezes the machine
+        (GOOD.replace("s_m = 30", "s_m = 30\ncount = { a = 1 }"), "agents.0.count", "integer"),
+        (GOOD.replace("s_m = 30", "s_m = 30\ncount = [2]"), "agents.0.count", "integer"),
+        (GOOD.replace("s_m = 30", "s_m = 30\ncount = 2.5"), "agents.0.count", "integer"),
+        (GOOD.replace("s_m = 30", "s_m = 30\ncount = 100000000"), "agents.0.count", "at most"),
     ],
 )
 def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field, expected):
@@ -157,6 +171,14 @@ def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field
     assert "Spec(" not in msg  # no repr of a whole section instead of the offending value
 
 
+def test_a_file_that_is_not_utf8_is_named_not_a_traceback(tmp_path):
+    p = tmp_path / "latin.toml"
+    p.write_bytes(GOOD.encode() + b"# caf\xe9\n")
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(p)
+    assert str(p) in str(err.value) and "not UTF-8" in str(err.value)
+
+
 def test_a_value_that_is_neither_a_number_nor_a_range_is_one_error(tmp_path):
     """pydantic reports it once per member of the union; the user made one mistake."""
     p = write(tmp_path, GOOD.replace("s_m = 30", 's_m = 30\nspeed_mps = "fast"'))
@@ -164,7 +186,7 @@ def test_a_value_that_is_neither_a_number_nor_a_range_is_one_error(tmp_path):
         load_scenario(p)
     msg = str(err.value)
     assert "(1 error(s))" in msg and msg.count("speed_mps") == 1
-    assert "field 'agents.0.speed_mps': expected a number or a [lo, hi] pair" in msg
+    assert "field 'agents.0.speed_mps': expected a finite number or a [lo, hi] pair" in msg
     assert "tuple[" not in msg
 
 
@@ -335,6 +357,19 @@ def test_a_stray_file_named_like_a_shipped_scenario_does_not_shadow_it(tmp_path,
     assert load_scenario("mine").name == "mine"  # a bare name that is not shipped: the file
     with pytest.raises(ScenarioError, match=r"not valid YAML|expected a table"):
         load_scenario("./highway-brake")  # the file, named as a path
+
+
+def test_a_path_without_its_suffix_finds_the_scenario_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.toml").write_text(GOOD)
+    (tmp_path / "yours.yaml").write_text("name: yours\nmap: {kind: urban}\n")
+    assert load_scenario("./mine").name == "t" and load_scenario("mine").name == "t"
+    assert load_scenario("yours").name == "yours"
+    (tmp_path / "logistics-easy.toml").write_text(GOOD)
+    assert load_scenario("logistics-easy").name == "logistics-easy"  # the shipped one wins
+    assert load_scenario("./logistics-easy").name == "t"  # the local file, named as a path
+    with pytest.raises(ScenarioError, match=r"^\./nothere: scenario file not found \(nor with"):
+        load_scenario("./nothere")
 
 
 def test_a_scenario_without_agents_draws_and_renders(tmp_path):

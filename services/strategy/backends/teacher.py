@@ -7,6 +7,7 @@ only inside the shared.vlm client; it is never logged or echoed.
 
 from __future__ import annotations
 
+import asyncio
 import io
 import logging
 
@@ -104,19 +105,21 @@ class TeacherBackend(Backend):
         text = self.prompt.render(inp.ego, inp.description, JSON_ANSWER)
         frames = list(inp.clip) or [inp.image]
         images = [_jpeg(f.data, f.mime, f.image) for f in frames]
+        t = self.ctx.settings.teacher
+        if self.provider == "gemini":
+            call = self.client.generate(text, images, system=SYSTEM, response_schema=self.schema)
+        else:
+            call = self.client.complete(
+                text, images, system=SYSTEM, json_schema=self.schema, max_tokens=t.max_tokens
+            )
         try:
-            if self.provider == "gemini":
-                raw = await self.client.generate(
-                    text, images, system=SYSTEM, response_schema=self.schema
-                )
-            else:
-                raw = await self.client.complete(
-                    text,
-                    images,
-                    system=SYSTEM,
-                    json_schema=self.schema,
-                    max_tokens=self.ctx.settings.teacher.max_tokens,
-                )
+            raw = await asyncio.wait_for(call, t.deadline_s)
+        except TimeoutError:
+            raise BackendError(
+                f"teacher {self.model_name} gave no answer within its deadline of "
+                f"{t.deadline_s:g} s (EAMP_STRATEGY_TEACHER__DEADLINE_S; {1 + t.retries} "
+                f"attempt(s) of up to {t.timeout_s:g} s each)"
+            ) from None
         except VLMError as exc:
             raise BackendError(f"teacher {self.model_name} failed: {exc}") from exc
         try:
