@@ -83,9 +83,9 @@ class EgoState(Message):
     speed_mps: float
     steer_rad: float = 0.0
     accel_mps2: float = 0.0
-    wheelbase_m: float = 1.0
-    length_m: float = 1.6
-    width_m: float = 0.9
+    wheelbase_m: float = Field(default=1.0, gt=0.0)
+    length_m: float = Field(default=1.6, gt=0.0)
+    width_m: float = Field(default=0.9, gt=0.0)
 
 
 class TrackedObject(Record):

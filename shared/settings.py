@@ -135,11 +135,12 @@ def unknown_settings(
     cls: type[BaseSettings], environ: Mapping[str, str] | None = None
 ) -> list[tuple[str, str | None]]:
     """Environment variables with ``cls``'s own prefix that name none of its settings (a typo,
-    which pydantic-settings ignores), each with the closest setting name or None."""
+    which pydantic-settings ignores), each with the closest setting name or None. A class
+    lists the variables of its prefix that something else reads in ``EXTRA_ENV``."""
     prefix = str(cls.model_config.get("env_prefix", "")).upper()
     if prefix in ("", "EAMP_"):  # the shared prefix: every service's variables start with it
         return []
-    names = set()
+    names = {v.upper() for v in getattr(cls, "EXTRA_ENV", ())}
     for name, field in cls.model_fields.items():
         names.add(prefix + name.upper())
         alias = field.validation_alias

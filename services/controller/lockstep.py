@@ -56,24 +56,41 @@ class TickBook:
         # what had been received when the last tick was solved (see mark_solved)
         self._routes = 0
         self._mark: tuple[int, int, int] | None = None
+        # arrival order of the per-tick inputs: a new episode drops the last one's, whose
+        # tick numbers (and sim times) its own reuse
+        self._arrivals = 0
+        self._arrived: dict[tuple[str, int], int] = {}
+        self._solved_at = 0
+        self._taken: tuple[int, int, int, int] = (0, 0, 0, 0)  # as inputs() last saw them
 
     # --- inputs --------------------------------------------------------------------------
     def add_ego(self, msg: EgoState) -> None:
         _put(self.egos, msg.tick, msg)
+        self._arrive("ego", msg.tick)
         self.latest_ego = msg
 
     def add_objects(self, msg: ObjectList) -> None:
         _put(self.objects, msg.tick, msg)
+        self._arrive("objects", msg.tick)
         self.latest_objects = msg
+
+    def _arrive(self, kind: str, tick: int) -> None:
+        self._arrivals += 1
+        self._arrived[(kind, tick)] = self._arrivals
+        if len(self._arrived) > 4 * KEEP:  # forget what the stores have let go
+            keep = {("ego", k) for k in self.egos} | {("objects", k) for k in self.objects}
+            self._arrived = {k: v for k, v in self._arrived.items() if k in keep}
 
     def add_route(self, msg: Route) -> None:
         self.route = msg
         self._routes += 1
 
     def mark_solved(self) -> None:
-        """Tick solved: every counted input received so far belongs to a solved tick, so
-        whatever arrives after the episode's last solve belongs to the next episode."""
-        self._mark = (len(self.triggers), len(self.decisions), self._routes)
+        """Tick solved: every input received before its inputs were taken belongs to a solved
+        tick, so whatever arrived since (even during the solve: the next episode's first
+        messages can) belongs to the next episode."""
+        nt, nd, nr, self._solved_at = self._taken
+        self._mark = (nt, nd, nr)
 
     def add_ack(self, msg: LockstepAck) -> None:
         _put(self.acks, (msg.service, msg.tick), msg)
@@ -103,20 +120,31 @@ class TickBook:
         if not new:
             return False
         self.episode_id = tick.episode_id
+        # inputs of the new episode are not past its first tick (sim time)
+        horizon = tick.sim_time_s + 0.5 * tick.dt_s
         if prev is not None and self._mark is not None:
             # a long-lived controller: keep only what arrived after the previous episode's
-            # last solved tick (an old event at t=0 would otherwise look like a new one)
+            # last solved tick (an old event at t=0 would otherwise look like a new one), and
+            # of that only what is not later than this tick (a late answer to the last
+            # episode's final seconds is no input of this one)
             nt, nd, nr = self._mark
-            triggers, decisions = self.triggers[nt:], self.decisions[nd:]
+            triggers = [e for e in self.triggers[nt:] if e.sim_time_s <= horizon]
+            decisions = [d for d in self.decisions[nd:] if d.sim_time_s <= horizon]
             if self._routes <= nr:
                 self.route = None  # the previous episode's route, maybe another scenario
-            if tick.mode == "lockstep":  # later ticks cannot have been published yet
-                for store in (self.egos, self.objects):
-                    for k in [k for k in store if k > tick.tick]:
-                        del store[k]
+            for kind, store in (("ego", self.egos), ("objects", self.objects)):
+                old = [
+                    k
+                    for k in store
+                    if self._arrived.get((kind, k), 0) <= self._solved_at
+                    or (tick.mode == "lockstep" and k > tick.tick)  # not published yet
+                ]
+                for k in old:
+                    del store[k]
+            # the newest that is left (the stores are in arrival order), or none
+            self.latest_ego = next(reversed(self.egos.values()), None)
+            self.latest_objects = next(reversed(self.objects.values()), None)
         else:
-            # keep inputs that already belong to the new episode (sim time not past its start)
-            horizon = tick.sim_time_s + 0.5 * tick.dt_s
             triggers = (
                 [e for e in self.triggers if e.sim_time_s <= horizon] if prev else self.triggers
             )
@@ -180,6 +208,7 @@ class TickBook:
 
     def inputs(self, tick: WorldTick) -> tuple[EgoState | None, ObjectList | None, Route | None]:
         """Tick k's inputs, or the newest ones (realtime mode, or a lockstep timeout)."""
+        self._taken = (len(self.triggers), len(self.decisions), self._routes, self._arrivals)
         ego = self.ego_for(tick) or self.latest_ego
         objects = self.objects_for(tick) or self.latest_objects
         if objects is None and ego is not None:

@@ -174,6 +174,7 @@ async def run_controller(
                 continue
             act = book.activation(tick.sim_time_s)
             was_backing = backoff.active
+            cmd = None
             try:
                 geom = mpc.geometry(route)
                 reverse = backoff.update(
@@ -184,18 +185,18 @@ async def run_controller(
                     keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
                     heading_margin_rad=mpc.config.heading_margin_rad,
                 )
+                if reverse is not None:
+                    if not was_backing:
+                        mpc.reset()  # its warm start is a plan from where the robot was stuck
+                        log_event(
+                            log, "back off", tick=tick.tick, n=backoff.count, strategy=act.strategy
+                        )
+                    steer = backoff.steer(ego, geom, reverse, mpc.config.limits.steer_max_rad)
+                    cmd = backoff_command(ego, reverse, act.strategy, steer)
             except Exception:  # the SMPC step below meets the same input and stops safely
-                log.exception("back-off check failed on tick %d; no back-off", tick.tick)
-                reverse = None
-            if reverse is not None:
-                if not was_backing:
-                    mpc.reset()  # its warm start is a plan from where the robot was stuck
-                    log_event(
-                        log, "back off", tick=tick.tick, n=backoff.count, strategy=act.strategy
-                    )
-                steer = backoff.steer(ego, geom, reverse, mpc.config.limits.steer_max_rad)
-                cmd = backoff_command(ego, reverse, act.strategy, steer)
-            else:
+                log.exception("back-off failed on tick %d; the SMPC steps instead", tick.tick)
+                cmd = None
+            if cmd is None:  # (make_step never raises: a failure is its fallback command)
                 cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
             cmd = cmd.model_copy(
                 update={"tick": tick.tick, "episode_id": tick.episode_id, "lockstep_gaps": gaps}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
@@ -18,6 +18,8 @@ class ControllerSettings(ServiceSettings):
     model_config = SettingsConfigDict(
         env_prefix="EAMP_CONTROLLER_", env_nested_delimiter="__", extra="ignore"
     )
+    # read where the compiled solver is built (services/controller/ocp.py), not a setting here
+    EXTRA_ENV: ClassVar[tuple[str, ...]] = ("EAMP_CONTROLLER_JIT_CACHE_DIR",)
 
     templates: Path | None = Field(None, description="controller TOML (default: packaged)")
     solver: str | None = Field(None, description="override the config's solver name")

@@ -42,25 +42,36 @@ class SustainedActivation:
         self.reset()
 
     def reset(self) -> None:
-        self._queue: list[tuple[float, int, str, object]] = []
+        self._queue: list[tuple[float, int, str, float, object]] = []
         self._seq = itertools.count()
+        # per kind, the input time of the newest input applied: an older one that takes
+        # effect later (its answer took longer) is superseded, not applied over it
+        self._newest: dict[str, float] = {}
         self.trigger_on = False
         self.hold_until_s = float("-inf")
         self.strategy: Strategy | None = None
         self.t_s = float("-inf")
 
     # --- inputs ------------------------------------------------------------------------
-    def add_trigger(self, effective_s: float, filtered: bool) -> None:
-        heapq.heappush(self._queue, (effective_s, next(self._seq), "trigger", bool(filtered)))
+    def add_trigger(self, effective_s: float, filtered: bool, input_s: float | None = None) -> None:
+        """``input_s``: the time of the data it was computed from (default: ``effective_s``)."""
+        src = effective_s if input_s is None else input_s
+        heapq.heappush(self._queue, (effective_s, next(self._seq), "trigger", src, bool(filtered)))
 
-    def add_decision(self, effective_s: float, strategy: Strategy) -> None:
-        heapq.heappush(self._queue, (effective_s, next(self._seq), "decision", Strategy(strategy)))
+    def add_decision(
+        self, effective_s: float, strategy: Strategy, input_s: float | None = None
+    ) -> None:
+        src = effective_s if input_s is None else input_s
+        value = Strategy(strategy)
+        heapq.heappush(self._queue, (effective_s, next(self._seq), "decision", src, value))
 
     def on_trigger(self, event: TriggerEvent) -> None:
-        self.add_trigger(event.sim_time_s + event.latency_ms / 1000.0, event.filtered)
+        eff = event.sim_time_s + event.latency_ms / 1000.0
+        self.add_trigger(eff, event.filtered, event.sim_time_s)
 
     def on_decision(self, decision: StrategyDecision) -> None:
-        self.add_decision(decision.sim_time_s + decision.latency_ms / 1000.0, decision.strategy)
+        eff = decision.sim_time_s + decision.latency_ms / 1000.0
+        self.add_decision(eff, decision.strategy, decision.sim_time_s)
 
     # --- state -------------------------------------------------------------------------
     def _sigma(self, t_s: float) -> bool:
@@ -73,7 +84,10 @@ class SustainedActivation:
     def update(self, t_s: float) -> Activation:
         """Apply every input effective at or before ``t_s`` and return the state at ``t_s``."""
         while self._queue and self._queue[0][0] <= t_s:
-            eff, _, kind, value = heapq.heappop(self._queue)
+            eff, _, kind, src, value = heapq.heappop(self._queue)
+            if src < self._newest.get(kind, float("-inf")):
+                continue  # superseded by a newer input of its kind, already in force
+            self._newest[kind] = src
             self._expire(eff)
             if kind == "trigger":
                 if value:

@@ -79,10 +79,27 @@ def test_late_decision_runs_for_the_minimum_hold():
 def test_newer_decision_replaces_the_active_one_and_order_is_by_effective_time():
     sw = SustainedActivation(hold_s=1.0)
     sw.on_trigger(trig(0.0, True))
-    sw.on_decision(dec(0.5, Strategy.STOP, latency_ms=1000))  # effective 1.5
-    sw.on_decision(dec(0.6, Strategy.FOLLOW, latency_ms=100))  # effective 0.7 (sent later)
+    sw.on_decision(dec(0.2, Strategy.YIELD, latency_ms=100))  # effective 0.3
+    sw.on_decision(dec(0.6, Strategy.FOLLOW, latency_ms=100))  # effective 0.7
+    assert sw.update(0.5).strategy == Strategy.YIELD
     assert sw.update(1.0).strategy == Strategy.FOLLOW
-    assert sw.update(1.5).strategy == Strategy.STOP
+
+
+def test_an_older_answer_that_arrives_later_does_not_replace_a_newer_one():
+    """With measured latencies a slow answer to an earlier question can land after a quick
+    answer to a later one: the later question saw newer data, so its answer stays."""
+    sw = SustainedActivation(hold_s=1.0)
+    sw.on_trigger(trig(0.0, True))
+    sw.on_decision(dec(0.5, Strategy.STOP, latency_ms=1000))  # effective 1.5, asked first
+    sw.on_decision(dec(0.6, Strategy.FOLLOW, latency_ms=100))  # effective 0.7
+    assert sw.update(1.0).strategy == Strategy.FOLLOW
+    assert sw.update(1.6).strategy == Strategy.FOLLOW  # the stale STOP was superseded
+    # the same for the trigger: eval 0 (on, slow) must not undo eval 1 (off, quick)
+    sw = SustainedActivation(hold_s=0.5)
+    sw.on_trigger(trig(1.0, True, latency_ms=900, eval_id=0))  # effective 1.9
+    sw.on_trigger(trig(1.35, False, latency_ms=50, eval_id=1))  # effective 1.4
+    assert not sw.update(1.5).trigger_on
+    assert not sw.update(2.0).trigger_on and not sw.update(2.0).sigma
 
 
 def test_negative_hold_is_rejected():
@@ -173,3 +190,73 @@ def test_new_episode_ignores_stale_inputs_of_the_previous_one():
     assert "ack:trigger" not in book.missing(t0)
     stale = _tick(20, ep="ep2").model_copy(update={"sim_time_s": 0.05 * 20 + 5.0})
     assert "ego" in book.missing(stale)  # same tick number, other sim time: not this episode
+
+
+def _solve_episode(book: TickBook, ep: str, ticks: int) -> None:
+    book.begin_tick(_tick(0, ep))
+    book.add_route(straight_route())
+    for k in range(ticks):
+        book.begin_tick(_tick(k, ep))
+        book.add_ego(_ego(k))
+        book.add_objects(ObjectList(sim_time_s=0.05 * k, tick=k))
+        book.add_ack(_ack("trigger", k, published=0, ep=ep))
+        book.inputs(_tick(k, ep))  # as the node does: inputs taken, solved, marked
+        book.mark_solved()
+
+
+def test_a_new_episode_is_not_solved_with_the_last_ones_world_data():
+    """Episode 1 was short, so its tick 0 is still stored, with the same tick number and sim
+    time as episode 2's: it must not stand in for episode 2's (ordering across keys)."""
+    book = TickBook(upstream=["trigger"])
+    _solve_episode(book, "ep1", 10)
+    t0 = _tick(0, ep="ep2")
+    assert book.begin_tick(t0)
+    assert {"ego", "objects"} <= set(book.missing(t0))  # episode 1's tick 0 is gone
+    assert book.inputs(t0)[0] is None  # and is not the newest ego either
+    mine = _ego(0).model_copy(update={"x_m": 5.0})
+    book.add_ego(mine)
+    book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
+    assert book.ego_for(t0) is mine
+
+
+def test_episode_two_keeps_its_own_data_that_came_before_its_first_tick():
+    book = TickBook(upstream=["trigger"])
+    _solve_episode(book, "ep1", 10)
+    mine = _ego(0).model_copy(update={"x_m": 5.0})
+    book.add_ego(mine)  # episode 2's, published before its WorldTick
+    book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
+    book.add_route(straight_route())
+    t0 = _tick(0, ep="ep2")
+    assert book.begin_tick(t0)
+    assert book.ego_for(t0) is mine and book.route is not None
+
+
+def test_what_arrives_while_the_last_tick_is_solved_belongs_to_the_next_episode():
+    """The last command is out before the solve is marked: episode 2's route and first event
+    can arrive in between, and must not be dropped as episode 1's."""
+    book = TickBook(upstream=["trigger"])
+    _solve_episode(book, "ep1", 9)
+    t9 = _tick(9, "ep1")
+    book.begin_tick(t9)
+    book.add_ego(_ego(9))
+    book.add_objects(ObjectList(sim_time_s=0.45, tick=9))
+    book.inputs(t9)
+    new_route = straight_route()
+    book.add_route(new_route)  # episode 2's, during episode 1's last solve
+    book.add_trigger(trig(0.0, True))
+    book.mark_solved()
+    assert book.begin_tick(_tick(0, ep="ep2"))
+    assert book.route is new_route and book.received("trigger") == 1
+
+
+def test_a_late_answer_to_the_last_episode_is_no_input_of_the_next():
+    """Published after episode 1's last solve (the student answering its final seconds), a
+    decision and an event of sim time 0.45 s are not episode 2's (which starts at 0)."""
+    book = TickBook(upstream=["trigger", "strategy"])
+    _solve_episode(book, "ep1", 10)
+    book.add_trigger(trig(0.45, True))
+    book.add_decision(dec(0.45, Strategy.STOP, latency_ms=0.0))
+    book.add_trigger(trig(0.0, False))  # episode 2's first evaluation, already here
+    assert book.begin_tick(_tick(0, ep="ep2"))
+    assert book.received("trigger") == 1 and book.received("strategy") == 0
+    assert book.activation(1.0).strategy is None

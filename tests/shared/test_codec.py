@@ -75,6 +75,15 @@ def test_a_non_finite_number_is_rejected_where_it_is_nested_too(value: float) ->
         decode(data, m.ObjectList)
 
 
+@pytest.mark.parametrize("field", ["wheelbase_m", "length_m", "width_m"])
+def test_an_ego_body_has_a_size(field: str) -> None:
+    """A zero wheelbase divided the controller's every step by zero (an emergency stop for
+    good); the message is refused instead."""
+    data = msgpack.packb({**ego().model_dump(), field: 0.0}, use_bin_type=True)
+    with pytest.raises(DecodeError, match=field):
+        decode(data, m.EgoState)
+
+
 def test_a_route_without_two_distinct_points_is_rejected() -> None:
     """The controller cannot follow a point: the route is dropped at the bus, not in a solve."""
     pt = {"x_m": 3.0, "y_m": 4.0, "left_bound_m": 2.0, "right_bound_m": 2.0, "speed_limit_mps": 5.0}

@@ -185,6 +185,7 @@ def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, c
     monkeypatch.setenv("EAMP_CONTROLLER_BACKOF__SPEED_MPS", "1")
     monkeypatch.setenv("EAMP_CONTROLLER_LOG_LEVEL", "INFO")  # a setting (inherited)
     monkeypatch.setenv("EAMP_CONTROLLER_BACKOFF__SPEED_MPS", "0.4")  # nested, spelt right
+    monkeypatch.setenv("EAMP_CONTROLLER_JIT_CACHE_DIR", "/tmp/x")  # read by the solver build
     found = dict(unknown_settings(ControllerSettings))
     assert found == {
         "EAMP_CONTROLLER_BACKOF__SPEED_MPS": "EAMP_CONTROLLER_BACKOFF",
