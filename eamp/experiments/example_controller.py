@@ -19,7 +19,8 @@ import msgpack
 import zenoh
 
 NS = os.environ.get("EAMP_ZENOH__NAMESPACE", "eamp/robot0")
-CONNECT = json.loads(os.environ.get("EAMP_ZENOH__CONNECT", '["tcp/127.0.0.1:7447"]'))
+_RAW = os.environ.get("EAMP_ZENOH__CONNECT", "tcp/127.0.0.1:7447").strip()  # or a JSON list
+CONNECT = json.loads(_RAW) if _RAW.startswith("[") else [e.strip() for e in _RAW.split(",")]
 
 
 def unpack(sample):
@@ -60,7 +61,7 @@ def main():
             break
         except zenoh.ZError:
             if attempt == 49:
-                raise
+                raise SystemExit(f"no Zenoh router at {CONNECT}: start one (eamp router)") from None
             time.sleep(0.2)
 
     ticks = queue.Queue()  # WorldTick payloads, in order

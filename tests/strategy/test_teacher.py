@@ -155,3 +155,13 @@ def test_unloadable_fallback_is_reported(serve, teacher, tmp_path):
     detail = r.json()["detail"]
     assert "HTTP 400" in detail and "fallback compact failed too" in detail
     assert "no student is loaded" in detail
+
+
+@pytest.mark.parametrize("provider", ["gemini", "openai"])
+def test_a_public_endpoint_without_a_key_is_not_ready_and_says_why(serve, provider):
+    """Every call would be refused (401/403): say so at load, not as one 502 per request."""
+    t = TeacherSettings(provider=provider, model="m")  # no base_url: the provider's own
+    with serve(backend="teacher", teacher=t, fallback="none") as c:
+        r = c.get("/readyz")
+    assert r.status_code == 503
+    assert "needs a key" in r.json()["reason"] and "EAMP_STRATEGY_TEACHER__API_KEY" in r.text

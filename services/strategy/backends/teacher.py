@@ -79,6 +79,12 @@ class TeacherBackend(Backend):
         except PromptError as exc:
             raise BackendNotLoadedError(str(exc)) from exc
         key = t.api_key.get_secret_value() or None
+        if key is None and not t.base_url:  # a local server may not need one; these do
+            raise BackendNotLoadedError(
+                f"teacher: {t.provider}'s public endpoint ({t.resolved_base_url()}) needs a key: "
+                "set EAMP_STRATEGY_TEACHER__API_KEY, or EAMP_STRATEGY_TEACHER__BASE_URL for "
+                "a local OpenAI-compatible server"
+            )
         common = dict(
             model=t.model,
             api_key=key,
