@@ -52,21 +52,24 @@ def test_unknown_solver_lists_the_known_ones():
         OcpSolver(solver_name="nope")
 
 
-def test_config_typo_names_the_field(tmp_path):
+@pytest.mark.parametrize(
+    ("old", "new", "says"),
+    [
+        ("d_min_m = 0.8", "d_minn_m = 0.8", r"follow.*d_minn_m"),  # a typo names the field
+        # ``inf`` is a valid TOML float; as a weight it makes every solve fail (non-finite)
+        ("w_s = 1.0", "w_s = inf", r"w_s.*finite"),
+    ],
+)
+def test_a_bad_config_value_names_the_file_and_the_field(tmp_path, old, new, says):
     text = load_config.__globals__["DEFAULT_TEMPLATES"].read_text()
     bad = tmp_path / "bad.toml"
-    bad.write_text(text.replace("d_min_m = 0.8", "d_minn_m = 0.8", 1))
-    with pytest.raises(ConfigError, match=r"(?s)bad\.toml.*follow.*d_minn_m"):
+    bad.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError, match=rf"(?s)bad\.toml.*{says}"):
         load_config(bad)
 
 
-def test_config_with_an_infinite_weight_or_bad_bytes_is_refused(tmp_path):
-    """``inf`` is a valid TOML float; as a weight it makes every solve fail (non-finite)."""
+def test_a_config_that_is_not_utf8_is_named(tmp_path):
     text = load_config.__globals__["DEFAULT_TEMPLATES"].read_text()
-    bad = tmp_path / "inf.toml"
-    bad.write_text(text.replace("w_s = 1.0", "w_s = inf", 1))
-    with pytest.raises(ConfigError, match=r"(?s)inf\.toml.*w_s.*finite"):
-        load_config(bad)
     raw = tmp_path / "latin.toml"
     raw.write_bytes(text.encode() + b"# caf\xe9\n")
     with pytest.raises(ConfigError, match=r"latin\.toml.*UTF-8"):
