@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import Counter
 from typing import TypeVar
@@ -47,9 +48,12 @@ class DropCounter:
         self._last_log: dict[str, float] = {}
         self._interval = log_interval_s
         self._clock = clock
+        # drops are counted on Zenoh's threads, totals read on the event loop (/metrics)
+        self._lock = threading.Lock()
 
     def drop(self, topic: str, reason: str) -> None:
-        self.counts[topic] += 1
+        with self._lock:
+            self.counts[topic] += 1
         now = self._clock()
         if now - self._last_log.get(topic, -1e9) >= self._interval:
             self._last_log[topic] = now
@@ -58,4 +62,5 @@ class DropCounter:
             )
 
     def total(self) -> int:
-        return sum(self.counts.values())
+        with self._lock:
+            return sum(self.counts.values())

@@ -7,7 +7,9 @@ deterministic. Units are in the field names. docs/protocol.md documents the same
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
+from itertools import pairwise
 from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -111,6 +113,9 @@ class ObjectList(Message):
     objects: list[TrackedObject] = Field(default_factory=list)
 
 
+MIN_SEGMENT_M = 1e-9  # shorter route segments are repeated points (RouteGeometry drops them)
+
+
 class RoutePoint(Record):
     """A centreline point of the ego lane with the drivable corridor around it.
 
@@ -137,9 +142,10 @@ class Route(Message):
     @field_validator("points")
     @classmethod
     def _distinct(cls, v: list[RoutePoint]) -> list[RoutePoint]:
-        # a path the controller can follow: two points, however close, must differ somewhere
-        p0 = v[0]
-        if all(abs(p.x_m - p0.x_m) <= 1e-9 and abs(p.y_m - p0.y_m) <= 1e-9 for p in v[1:]):
+        # a path the controller can follow (RouteGeometry drops the shorter segments)
+        if not any(
+            math.hypot(b.x_m - a.x_m, b.y_m - a.y_m) > MIN_SEGMENT_M for a, b in pairwise(v)
+        ):
             raise ValueError("a route needs at least two distinct points")
         return v
 

@@ -92,7 +92,9 @@ class ServiceSettings(BaseSettings):
     as a JSON list), whatever the service's prefix, so one environment configures the stack.
     """
 
-    model_config = SettingsConfigDict(env_prefix="EAMP_", env_nested_delimiter="__", extra="ignore")
+    model_config = SettingsConfigDict(
+        env_prefix="EAMP_", env_nested_delimiter="__", extra="ignore", allow_inf_nan=False
+    )
 
     zenoh: ZenohSettings = Field(default_factory=lambda: BusSettings().zenoh)
     log_level: str = Field(default_factory=lambda: BusSettings().log_level)

@@ -625,10 +625,10 @@ def run_experiment(
     a result, write table/rows/plots. ``pin``: whether each worker's stack keeps to one CPU
     (None: when there are as many workers as CPUs)."""
     from eamp.experiments import plots
+    from eamp.experiments.run import check_out_dir
     from eamp.experiments.trace import load_trace
 
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
+    check_out_dir(out)
     # a stored result resumes only if it was produced with this run's models and settings;
     # the others are run again (a report alone takes every stored result, and says so)
     now = Provenance.now()

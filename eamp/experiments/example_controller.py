@@ -20,7 +20,7 @@ import zenoh
 
 NS = os.environ.get("EAMP_ZENOH__NAMESPACE", "eamp/robot0")
 _RAW = os.environ.get("EAMP_ZENOH__CONNECT", "tcp/127.0.0.1:7447").strip()  # or a JSON list
-CONNECT = json.loads(_RAW) if _RAW.startswith("[") else [e.strip() for e in _RAW.split(",")]
+CONNECT = json.loads(_RAW) if _RAW.startswith("[") else [e for e in _RAW.split(",") if e.strip()]
 
 
 def unpack(sample):

@@ -185,7 +185,9 @@ def service_env(method: Method, latency_profile: str) -> dict[str, dict[str, str
         "EAMP_STRATEGY_BACKEND": method.strategy_backend,
         "EAMP_STRATEGY_LATENCY_PROFILE": base,
         "EAMP_STRATEGY_PORT": "0",  # several stacks share the machine: any free port
-        "EAMP_STRATEGY_REQUIRE_READY": "true",  # no episode without the method's model
+        # no episode without the method's model; for RDA too, which never asks it: one value
+        # for every method, so a worker's stack switching methods restarts the trigger only
+        "EAMP_STRATEGY_REQUIRE_READY": "true",
     }
     for model in ("student", "teacher"):
         if model in fixed:

@@ -46,6 +46,12 @@ def _safe_name(name: str) -> str:
     return name if re.fullmatch(r"[\w][\w.-]*", name) else "scenario"
 
 
+def check_out_dir(out: Path) -> None:
+    """``--out`` is a folder, or nothing yet (a file there would end in a traceback)."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+
+
 def run_once(
     scenario: str,
     method_name: str,
@@ -96,8 +102,7 @@ def run_once(
         raise ValueError(f"--time-limit-s must be > 0 sim seconds, got {time_limit_s}")
     check_models(method)
     out = out or Path("runs") / f"{_safe_name(sc.name)}-{method.name}-s{seed}"
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
+    check_out_dir(out)
     if (out / "metrics.json").exists():
         say(f"{out} holds an earlier run: its metrics, trace and plots are replaced")
     out.mkdir(parents=True, exist_ok=True)
@@ -142,6 +147,8 @@ def run_once(
             "scenario_copy": str(kept) if kept is not None else None,
             "code_version": code_version(),
             "models": model_fingerprint(),
+            # which models answered: the method's compact ones unless the environment swapped
+            "backends": {"trigger": method.trigger_backend, "strategy": method.strategy_backend},
             "controller_config": controller_fingerprint(),
         },
     }

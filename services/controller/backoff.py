@@ -31,7 +31,7 @@ FALLBACK_BACK_OFF = "back_off"  # ControlCommand.fallback of a back-off's comman
 class BackoffSettings(BaseModel):
     """When to back off and how far (``EAMP_CONTROLLER_BACKOFF__*``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     enabled: bool = True
     stuck_s: float = Field(3.0, gt=0.0, description="standstill (sim s) before backing off")

@@ -95,6 +95,7 @@ async def run_controller(
     )
 
     gone: set[str] = set()  # upstream services whose liveliness token has vanished
+    backoff_failed = False  # its traceback was logged this episode
     # followed, not polled: a poll under load can time out and call a live service gone,
     # after which the episode would race it (and the same seed give other metrics)
     watch = bus.watch_alive()
@@ -147,6 +148,7 @@ async def run_controller(
             if book.begin_tick(tick):
                 mpc.reset()
                 backoff.reset()
+                backoff_failed = False
                 gone.clear()  # the world saw every service alive before this episode's tick 0
                 last_gaps = []
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
@@ -194,7 +196,9 @@ async def run_controller(
                     steer = backoff.steer(ego, geom, reverse, mpc.config.limits.steer_max_rad)
                     cmd = backoff_command(ego, reverse, act.strategy, steer)
             except Exception:  # the SMPC step below meets the same input and stops safely
-                log.exception("back-off failed on tick %d; the SMPC steps instead", tick.tick)
+                if not backoff_failed:  # once per episode, not at 20 Hz
+                    log.exception("back-off failed on tick %d; the SMPC steps instead", tick.tick)
+                backoff_failed = True
                 cmd = None
             if cmd is None:  # (make_step never raises: a failure is its fallback command)
                 cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.messages import Route
+from shared.messages import MIN_SEGMENT_M, Route
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class RouteGeometry:
         pts = np.array([[p.x_m, p.y_m] for p in route.points], dtype=float)
         seg = np.diff(pts, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
-        keep = np.concatenate([[True], seg_len > 1e-9])  # drop repeated points
+        keep = np.concatenate([[True], seg_len > MIN_SEGMENT_M])  # drop repeated points
         pts = pts[keep]
         self.route_id = route.route_id
         self.lane_width_m = route.lane_width_m

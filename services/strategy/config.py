@@ -10,7 +10,15 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import httpx
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, SecretStr, field_validator
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import NoDecode, SettingsConfigDict
 
 from shared.settings import ServiceSettings, csv_list
@@ -24,7 +32,7 @@ DEFAULT_TEMPLATES = PACKAGE_DIR.parent / "controller" / "templates.toml"
 class LatencyProfile(BaseModel):
     """Fixed latencies per backend kind (ms); ``measured`` uses real wall time instead."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     student_ms: float = Field(default=1701.0, ge=0.0)
     teacher_ms: float = Field(default=11569.0, ge=0.0)
@@ -39,7 +47,7 @@ PROVIDER_URLS = {
 class TeacherSettings(BaseModel):
     """The cloud teacher proxy (``teacher`` backend)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     provider: Literal["gemini", "openai"] = "gemini"
     base_url: str = Field(default="", description="empty: the provider's public endpoint")
@@ -71,6 +79,16 @@ class TeacherSettings(BaseModel):
                 "an http:// or https:// URL with a host, e.g. http://127.0.0.1:8001/v1"
             )
         return v
+
+    @model_validator(mode="after")
+    def _deadline_fits_an_attempt(self) -> TeacherSettings:
+        if self.deadline_s < self.timeout_s:
+            raise ValueError(
+                f"deadline_s ({self.deadline_s:g} s) is below timeout_s ({self.timeout_s:g} s), "
+                "so no attempt could take its timeout: raise EAMP_STRATEGY_TEACHER__DEADLINE_S "
+                "with EAMP_STRATEGY_TEACHER__TIMEOUT_S"
+            )
+        return self
 
     def resolved_base_url(self) -> str:
         return self.base_url or PROVIDER_URLS[self.provider]

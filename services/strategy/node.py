@@ -403,6 +403,8 @@ class StrategyNode:
         try:
             out = await self.engine.decide(inp, backend=q.backend, source="query")
         except (UnknownBackendError, BackendNotLoadedError) as exc:
+            if q.backend is None:  # the service's own backend: its fault, not the querier's
+                raise
             rejected.labels(source="query", reason="backend").inc()
             raise QueryRefusedError(f"{type(exc).__name__}: {exc}") from None
         return _decision(out, q.sim_time_s)
@@ -411,7 +413,7 @@ class StrategyNode:
     def start(self) -> list[asyncio.Task]:
         """Declare subscriptions and the queryable now; return the worker tasks."""
         b, k = self.bus, self.keys
-        self.engine.metrics.bus_dropped.set_function(lambda: float(sum(b.drops.counts.values())))
+        self.engine.metrics.bus_dropped.set_function(lambda: float(b.drops.total()))
         inputs: list[tuple[str, type, Callable[[Any], None]]] = [
             (k.camera, CameraFrame, lambda f: self._keep(self.frames, f.tick, f)),
             (k.ego, EgoState, lambda e: self._keep(self.egos, e.tick, e)),

@@ -33,8 +33,8 @@ class LatencyProfile:
             raise ValueError(
                 f"unknown latency profile {spec!r}: use one of {PROFILES} or a number of ms"
             ) from None
-        if ms < 0:
-            raise ValueError(f"latency must be >= 0 ms, got {ms}")
+        if not (0 <= ms < float("inf")):  # (NaN fails too)
+            raise ValueError(f"latency must be a finite number of ms >= 0, got {ms}")
         return cls(f"fixed-{ms:g}ms", ms)
 
     def latency_ms(self, measured_ms: float) -> float:

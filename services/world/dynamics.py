@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 class EgoLimits(BaseModel):
     """Physical limits of the delivery robot (documented in docs/world.md)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     wheelbase_m: float = Field(1.0, gt=0)
     length_m: float = Field(1.6, gt=0)

@@ -29,20 +29,20 @@ def test_methods_differ_only_in_the_trigger_policy() -> None:
 
 def test_unknown_method_and_profile_list_the_known_ones() -> None:
     with pytest.raises(UnknownMethodError, match="rda, pcs, ocp, eamp"):
-        get_method("mpc")
+        get_method("mpc", {})
     with pytest.raises(ValueError, match="measured, paper"):
-        service_env(get_method("rda"), "fast")
+        service_env(get_method("rda", {}), "fast")
 
 
 def test_fixed_latencies_go_to_the_services_that_use_them() -> None:
     spec = check_latency_profile(" Paper, trigger=100ms ,student=500")
     assert spec == "paper,trigger=100,student=500"  # one spelling: results resume by it
-    env = service_env(get_method("eamp"), spec)
+    env = service_env(get_method("eamp", {}), spec)
     assert env["trigger"]["EAMP_TRIGGER_LATENCY"] == "100.0"
     assert env["strategy"]["EAMP_STRATEGY_LATENCY_PROFILE"] == "paper"
     assert env["strategy"]["EAMP_STRATEGY_PAPER_LATENCY__STUDENT_MS"] == "500.0"
     assert "EAMP_STRATEGY_PAPER_LATENCY__TEACHER_MS" not in env["strategy"]  # not given
-    measured = service_env(get_method("eamp"), "measured,trigger=0")
+    measured = service_env(get_method("eamp", {}), "measured,trigger=0")
     assert measured["trigger"]["EAMP_TRIGGER_LATENCY"] == "0.0"
     assert measured["strategy"]["EAMP_STRATEGY_LATENCY_PROFILE"] == "measured"
 
@@ -70,13 +70,13 @@ def test_a_missing_model_is_named_with_how_to_fix_it(tmp_path) -> None:
         "EAMP_TRIGGER_CHECKPOINT": str(tmp_path / "no-gate.pt"),
         "EAMP_STRATEGY_CHECKPOINT_PATH": str(tmp_path / "no-student.pt"),
     }
-    check_models(get_method("rda"), env)  # RDA never asks a model
+    check_models(get_method("rda", {}), env)  # RDA never asks a model
     with pytest.raises(MissingModelError) as exc:
-        check_models(get_method("eamp"), env)
+        check_models(get_method("eamp", {}), env)
     msg = str(exc.value)
     assert "no-gate.pt" in msg and "no-student.pt" in msg and "eamp train gate" in msg
     with pytest.raises(MissingModelError, match=r"no-student\.pt") as exc:
-        check_models(get_method("ocp"), env)
+        check_models(get_method("ocp", {}), env)
     assert "no-gate.pt" not in str(exc.value)
 
 
@@ -84,12 +84,12 @@ def test_the_camera_is_on_request_and_never_off_for_a_method_that_reads_frames()
     from eamp.experiments.stack import camera_mode
 
     for name in ("pcs", "ocp", "eamp"):
-        m = get_method(name)
+        m = get_method(name, {})
         assert camera_mode(m) == "query"
         assert camera_mode(m, "stream") == "stream" and camera_mode(m, " Query ") == "query"
         assert camera_mode(m, "off") == camera_mode(m, "false") == "query"
         assert camera_mode(m, "true") == "stream" and camera_mode(m, "streem") == "streem"
-    rda = get_method("rda")
+    rda = get_method("rda", {})
     assert camera_mode(rda) == "off" and camera_mode(rda, "stream") == "stream"
     assert camera_mode(rda, "true") == "stream" and camera_mode(rda, "false") == "off"
 

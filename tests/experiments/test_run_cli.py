@@ -58,6 +58,7 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     prov = json.loads((tmp_path / "run0" / "metrics.json").read_text())["provenance"]
     assert Path(prov["scenario_source"]).name == f"{a['scenario']}.toml"
     assert prov["code_version"] and set(prov["models"]) == {"gate", "student"}
+    assert prov["backends"] == {"trigger": "compact", "strategy": "compact"}
     assert prov["controller_config"] == controller_fingerprint()
 
 

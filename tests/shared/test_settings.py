@@ -191,7 +191,38 @@ def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, c
         "EAMP_CONTROLLER_BACKOF__SPEED_MPS": "EAMP_CONTROLLER_BACKOFF",
         "EAMP_CONTROLLER_SOLVR": "EAMP_CONTROLLER_SOLVER",
     }
+    from services.controller.ocp import JIT_CACHE_ENV
+
+    assert ControllerSettings.EXTRA_ENV == (JIT_CACHE_ENV,)
     build_settings(ControllerSettings)
     err = capsys.readouterr().err
     assert "EAMP_CONTROLLER_SOLVR is not a ControllerSettings setting" in err
     assert "did you mean EAMP_CONTROLLER_SOLVER?" in err
+
+
+@pytest.mark.parametrize(
+    ("module", "cls", "var"),
+    [
+        ("services.trigger.settings", "TriggerSettings", "EAMP_TRIGGER_LATENCY"),
+        ("services.controller.settings", "ControllerSettings", "EAMP_CONTROLLER_HOLD_S"),
+        (
+            "services.controller.settings",
+            "ControllerSettings",
+            "EAMP_CONTROLLER_BACKOFF__SPEED_MPS",
+        ),
+        ("services.strategy.config", "Settings", "EAMP_STRATEGY_PAPER_LATENCY__TEACHER_MS"),
+        ("services.world.settings", "WorldSettings", "EAMP_WORLD_EPISODE_TIME_LIMIT_S"),
+    ],
+)
+def test_a_non_finite_setting_is_refused_by_name(monkeypatch, module, cls, var) -> None:
+    """``inf`` parses as a float: as a latency it made every trigger event invalid, as a
+    back-off speed every back-off command."""
+    import importlib
+
+    from shared.settings import SettingsError, build_settings
+
+    settings_cls = getattr(importlib.import_module(module), cls)
+    for bad in ("inf", "nan"):
+        monkeypatch.setenv(var, bad)
+        with pytest.raises(SettingsError, match=rf"{var}.*finite"):
+            build_settings(settings_cls)

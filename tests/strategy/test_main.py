@@ -80,15 +80,20 @@ async def test_a_run_that_needs_its_backend_ends_when_it_cannot_load(zenoh_env, 
     load ends the service, by name, before it announces itself; without it, it stays up."""
     env = dict(zenoh_env, EAMP_STRATEGY_CHECKPOINT_PATH=str(tmp_path / "none.pt"))
     proc = _start(free_port(), {**env, "EAMP_STRATEGY_REQUIRE_READY": "true"})
+    seen = set()
     try:
-        rc = proc.wait(timeout=60)
+        deadline = time.monotonic() + 60
+        while proc.poll() is None:  # watched while it starts: it never announces itself
+            seen |= await bus.alive_services(0.2)
+            assert time.monotonic() < deadline
+        rc = proc.wait()
     finally:
         proc.kill()
     err = proc.stderr.read().decode()
     assert rc == 3, err[-2000:]
     assert "error: backend 'compact' not loaded" in err and "none.pt" in err
     assert "Traceback" not in err
-    assert "strategy" not in await bus.alive_services()
+    assert "strategy" not in seen
     port = free_port()
     proc = _start(port, env)
     try:

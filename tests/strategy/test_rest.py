@@ -135,8 +135,8 @@ def test_a_body_that_is_not_json_says_so_and_is_counted(student_client):
     r = c.post(
         "/v1/strategy", content=b'{"ego": "\xff\xfe"}', headers={"content-type": "application/json"}
     )
-    assert r.status_code in (400, 422), r.text
-    assert "error parsing the body" not in r.json()["detail"]
+    assert r.status_code == 400, r.text
+    assert r.json()["detail"].startswith("the body is not a JSON document that can be parsed")
     r = c.post("/v1/strategy", json=body(1, image_b64=base64.b64encode(b"hello").decode()))
     assert r.status_code == 400 and "BytesIO" not in r.json()["detail"]
 

@@ -114,16 +114,22 @@ def test_slow_teacher_times_out_into_the_fallback(serve, teacher):
 
 
 def test_a_teacher_that_never_answers_falls_back_within_the_call_deadline(serve, teacher):
-    """Each attempt is within its timeout, but three of them are not within the deadline:
-    the answer comes after the deadline's first miss, not after every attempt has run out."""
+    """Three attempts of 0.4 s do not fit a 0.5 s deadline: the fallback answers when the
+    deadline is over, not after every attempt has run out (timers fire in time order, so the
+    third attempt never starts)."""
     _, server, settings = teacher
     server.push(Reply.hang(5.0), Reply.hang(5.0), Reply.hang(5.0))
-    with serve(**settings(fallback="keep", timeout_s=4.0, retries=2, deadline_s=0.5)) as c:
+    with serve(**settings(fallback="keep", timeout_s=0.4, retries=2, deadline_s=0.5)) as c:
         r = c.post("/v1/strategy", json=body(0))
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["backend"] == "keep" and "within its deadline of 0.5 s" in out["fallback"]
-    assert len(server.requests) == 1  # the first attempt was still waiting when it ended
+    assert 1 <= len(server.requests) <= 2
+
+
+def test_a_deadline_shorter_than_one_attempt_is_refused():
+    with pytest.raises(ValueError, match=r"deadline_s .* is below timeout_s"):
+        TeacherSettings(timeout_s=60.0, deadline_s=25.0)
 
 
 @pytest.mark.parametrize(

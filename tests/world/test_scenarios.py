@@ -150,6 +150,7 @@ def test_valid_minimal_file(tmp_path):
         (GOOD.replace('"urban"', '"urban"\nlength_m = nan', 1), "map.length_m", "finite"),
         (GOOD.replace('"urban"', '"urban"\nmedian_m = inf', 1), "map.median_m", "finite"),
         (GOOD.replace("s_m = 30", "s_m = [30, inf]"), "agents.0.s_m", "finite"),
+        (GOOD + "[ego]\nlimits = { length_m = inf }\n", "ego.limits.length_m", "finite"),
         (
             GOOD.replace('{ kind = "idm" }', '{ kind = "idm", idm = { desired_speed_mps = nan } }'),
             "agents.0.behaviour",
