@@ -602,10 +602,11 @@ def _check(methods: Sequence[str], scenarios: Sequence[str] = ()) -> None:
     from eamp.experiments.methods import backend_notes, check_models, get_method
     from services.world.scenarios import load_scenario
 
+    err = Console(stderr=True)
     for m in methods:
         method = get_method(m)
         for note in backend_notes(method):
-            Console(stderr=True).print(note, highlight=False, markup=False)
+            err.print(note, highlight=False, markup=False)
         check_models(method)
     for sc in scenarios:
         load_scenario(sc)

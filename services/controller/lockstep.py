@@ -59,7 +59,10 @@ class TickBook:
         # arrival order of the per-tick inputs: a new episode drops the last one's, whose
         # tick numbers (and sim times) its own reuse
         self._arrivals = 0
-        self._arrived: dict[tuple[str, int], int] = {}
+        self._arrived: dict[str, OrderedDict[int, int]] = {
+            "ego": OrderedDict(),
+            "objects": OrderedDict(),
+        }
         self._solved_at = 0
         self._taken: tuple[int, int, int, int] = (0, 0, 0, 0)  # as inputs() last saw them
 
@@ -76,10 +79,7 @@ class TickBook:
 
     def _arrive(self, kind: str, tick: int) -> None:
         self._arrivals += 1
-        self._arrived[(kind, tick)] = self._arrivals
-        if len(self._arrived) > 4 * KEEP:  # forget what the stores have let go
-            keep = {("ego", k) for k in self.egos} | {("objects", k) for k in self.objects}
-            self._arrived = {k: v for k, v in self._arrived.items() if k in keep}
+        _put(self._arrived[kind], tick, self._arrivals)  # kept and let go as the store is
 
     def add_route(self, msg: Route) -> None:
         self.route = msg
@@ -128,29 +128,27 @@ class TickBook:
             # of that only what is not later than this tick (a late answer to the last
             # episode's final seconds is no input of this one)
             nt, nd, nr = self._mark
-            triggers = [e for e in self.triggers[nt:] if e.sim_time_s <= horizon]
-            decisions = [d for d in self.decisions[nd:] if d.sim_time_s <= horizon]
+            triggers, decisions = self.triggers[nt:], self.decisions[nd:]
             if self._routes <= nr:
                 self.route = None  # the previous episode's route, maybe another scenario
             for kind, store in (("ego", self.egos), ("objects", self.objects)):
                 old = [
                     k
                     for k in store
-                    if self._arrived.get((kind, k), 0) <= self._solved_at
+                    if self._arrived[kind].get(k, 0) <= self._solved_at
                     or (tick.mode == "lockstep" and k > tick.tick)  # not published yet
                 ]
                 for k in old:
                     del store[k]
+                    self._arrived[kind].pop(k, None)
             # the newest that is left (the stores are in arrival order), or none
             self.latest_ego = next(reversed(self.egos.values()), None)
             self.latest_objects = next(reversed(self.objects.values()), None)
         else:
-            triggers = (
-                [e for e in self.triggers if e.sim_time_s <= horizon] if prev else self.triggers
-            )
-            decisions = (
-                [d for d in self.decisions if d.sim_time_s <= horizon] if prev else self.decisions
-            )
+            triggers, decisions = self.triggers, self.decisions
+        if prev is not None:  # what is kept must already belong to the new episode
+            triggers = [e for e in triggers if e.sim_time_s <= horizon]
+            decisions = [d for d in decisions if d.sim_time_s <= horizon]
         self._mark = None
         self.switching.reset()
         self.triggers, self.decisions = [], []
