@@ -95,13 +95,18 @@ class Subscription(Generic[M]):
         self._closed = False
         self._zsub: Any = None
         self.callback: Callable[[M], None] | None = None  # see Bus.subscribe
+        self.on_drop: Callable[[str], None] | None = None  # see Bus.subscribe
 
     # --- zenoh thread -------------------------------------------------------------------
     def _on_sample(self, sample: Any) -> None:
         try:
             msg = decode(sample.payload.to_bytes(), self.model)
         except DecodeError as exc:
-            self._drops.drop(str(sample.key_expr), str(exc))
+            key = str(sample.key_expr)
+            self._drops.drop(key, str(exc))
+            if self.on_drop is not None:
+                with contextlib.suppress(RuntimeError):  # loop closed during shutdown
+                    self._loop.call_soon_threadsafe(self._dropped, key)
             return
         try:
             self._loop.call_soon_threadsafe(self._deliver, msg)
@@ -109,6 +114,14 @@ class Subscription(Generic[M]):
             pass
 
     # --- event loop ---------------------------------------------------------------------
+    def _dropped(self, key: str) -> None:
+        if self._closed or self.on_drop is None:
+            return
+        try:
+            self.on_drop(key)
+        except Exception:
+            log.exception("drop callback on %s failed", self.key)
+
     def _deliver(self, msg: M) -> None:
         if self._closed:
             return
@@ -241,17 +254,23 @@ class Bus:
         policy: Policy = "queue",
         depth: int | None = None,
         callback: Callable[[M], None] | None = None,
+        on_drop: Callable[[str], None] | None = None,
     ) -> Subscription[M]:
         """Subscribe to ``key``; ``depth`` defaults to 1 for ``latest``, 4096 for ``queue``.
 
         ``callback``: called on the event loop with every message, in arrival order, instead
         of buffering it (the iterator then stays empty); it saves a task wake-up per message
         on high-rate topics. An exception in it is logged, never raised.
+
+        ``on_drop``: called on the event loop with the sample's key whenever a payload on
+        ``key`` does not decode (it is counted in :attr:`drops` either way), so that a
+        lockstep reader knows an input it waits for is lost rather than late.
         """
         assert self._loop is not None, "open the bus first"
         depth = depth if depth is not None else (1 if policy == "latest" else 4096)
         sub: Subscription[M] = Subscription(self._loop, key, model, self.drops, policy, depth)
         sub.callback = callback
+        sub.on_drop = on_drop
         sub._zsub = self.session.declare_subscriber(key, sub._on_sample)
         self._subs.append(sub)
         self.declared_at = time.monotonic()

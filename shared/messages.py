@@ -217,7 +217,8 @@ class ControlCommand(Message):
     lockstep_gaps: list[str] = Field(
         default_factory=list,
         description="lockstep: what tick k was solved without (its wait ran out, an upstream "
-        "was gone, or an upstream ack's gaps as 'service:what'); empty: the tick is exact",
+        "was gone, an input arrived but did not decode as 'what:lost', or an upstream ack's "
+        "gaps as 'service:what'); empty: the tick is exact",
     )
 
 
@@ -280,8 +281,9 @@ class LockstepAck(Message):
     episode_id: str = ""
     gaps: list[str] = Field(
         default_factory=list,
-        description="what the service went on without for this tick (its wait ran out, a "
-        "query failed, the tick raised); empty: the tick is exact",
+        description="what the service went on without for this tick (its wait ran out, an "
+        "input did not decode as 'what:lost', a query failed, the tick raised); empty: the "
+        "tick is exact",
     )
 
 

@@ -3,12 +3,14 @@
 For tick k the controller needs the ego state and objects of tick k, a route, and for each
 configured upstream participant its ``LockstepAck`` of tick k with every message it counted
 (``published``) received. Messages of a previous episode are told apart by episode id and sim
-time, because ordering across keys is not guaranteed.
+time, because ordering across keys is not guaranteed. An input that arrived but did not
+decode (:meth:`TickBook.lose`) is not waited for: it will never come, and the tick's gaps say
+it was lost.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
 from services.controller.switching import Activation, SustainedActivation
@@ -65,6 +67,11 @@ class TickBook:
         }
         self._solved_at = 0
         self._taken: tuple[int, int, int, int] = (0, 0, 0, 0)  # as inputs() last saw them
+        # inputs that arrived but did not decode: counted ones per episode, per-tick ones
+        # (ego, objects, ack:<service>) by arrival number, so a loss after the last solve
+        # is the next tick's
+        self.lost: Counter[str] = Counter()
+        self._lost_at: dict[str, int] = {}
 
     # --- inputs --------------------------------------------------------------------------
     def add_ego(self, msg: EgoState) -> None:
@@ -102,6 +109,19 @@ class TickBook:
     def add_decision(self, msg: StrategyDecision) -> None:
         self.decisions.append(msg)
         self.switching.on_decision(msg)
+
+    def lose(self, what: str) -> None:
+        """An input that did not decode: ``trigger`` or ``decision`` (one counted message of
+        this episode), or ``ego``, ``objects`` or ``ack:<service>`` (the next tick's)."""
+        if what in COUNTED_TOPIC.values():
+            self.lost[what] += 1
+            return
+        self._arrivals += 1
+        self._lost_at[what] = self._arrivals
+
+    def _lost_now(self, what: str) -> bool:
+        """Whether ``what`` was lost since the last solved tick took its inputs."""
+        return self._lost_at.get(what, 0) > self._solved_at
 
     def received(self, service: str) -> int | None:
         topic = COUNTED_TOPIC.get(service)
@@ -150,6 +170,7 @@ class TickBook:
             triggers = [e for e in triggers if e.sim_time_s <= horizon]
             decisions = [d for d in decisions if d.sim_time_s <= horizon]
         self._mark = None
+        self.lost.clear()
         self.switching.reset()
         self.triggers, self.decisions = [], []
         for e in triggers:
@@ -174,25 +195,46 @@ class TickBook:
         out = []
         if self.route is None:
             out.append("route")
-        if self.ego_for(tick) is None:
+        if self.ego_for(tick) is None and not self._lost_now("ego"):
             out.append("ego")
-        if self.objects_for(tick) is None:
+        if self.objects_for(tick) is None and not self._lost_now("objects"):
             out.append("objects")
         for svc in self.upstream:
             ack = self.acks.get((svc, tick.tick))
             if ack is None or not self._ack_matches(ack, tick):
-                out.append(f"ack:{svc}")
+                if not self._lost_now(f"ack:{svc}"):
+                    out.append(f"ack:{svc}")
                 continue
             got = self.received(svc)
-            if got is not None and got < ack.published:
+            if got is not None and got + self.lost[COUNTED_TOPIC[svc]] < ack.published:
                 out.append(f"{COUNTED_TOPIC[svc]}:{got}/{ack.published}")
+        return out
+
+    def _lost_gaps(self, tick: WorldTick) -> list[str]:
+        """The inputs of tick k that were lost (``ego:lost``), and the counted messages of
+        this episode that an ack counts and only losses account for (``trigger:lost:1``); a
+        loss that no ack counts (a stray payload) is no gap."""
+        out = []
+        if self.ego_for(tick) is None and self._lost_now("ego"):
+            out.append("ego:lost")
+        if self.objects_for(tick) is None and self._lost_now("objects"):
+            out.append("objects:lost")
+        for svc in self.upstream:
+            ack = self.acks.get((svc, tick.tick))
+            if ack is None or not self._ack_matches(ack, tick):
+                if self._lost_now(f"ack:{svc}"):
+                    out.append(f"ack:{svc}:lost")
+                continue
+            got, topic = self.received(svc), COUNTED_TOPIC.get(svc)
+            if got is not None and topic is not None and got < ack.published and self.lost[topic]:
+                out.append(f"{topic}:lost:{min(self.lost[topic], ack.published - got)}")
         return out
 
     def gaps(self, tick: WorldTick) -> list[str]:
         """What solving tick k now goes without: its own missing inputs, and what each
         upstream ack says its service went without (``service:what``). Empty: tick k is
         exact, as a lockstep run that repeats needs it to be."""
-        out = self.missing(tick)
+        out = self.missing(tick) + self._lost_gaps(tick)
         for svc in self.upstream:
             ack = self.acks.get((svc, tick.tick))
             if ack is not None and self._ack_matches(ack, tick):

@@ -72,17 +72,28 @@ async def run_controller(
                 log.exception("input on %s not recorded", sub.key)
             changed.set()
 
+    def lost(what: str | None) -> Callable[[str], None]:
+        """A payload that did not decode: the book stops waiting for it (a lockstep wait
+        would otherwise run out on every later tick for a counted message)."""
+
+        def on_drop(key: str) -> None:
+            name = what or f"ack:{key.rsplit('/', 1)[-1]}"  # lockstep/<service>
+            book.lose(name)
+            changed.set()
+
+        return on_drop
+
     feeds = [
-        (keys.ego, EgoState, "queue", book.add_ego),
-        (keys.objects, ObjectList, "queue", book.add_objects),
-        (keys.route, Route, "latest", book.add_route),
-        (keys.trigger, TriggerEvent, "queue", book.add_trigger),
-        (keys.decision, StrategyDecision, "queue", book.add_decision),
-        (keys.lockstep("*"), LockstepAck, "queue", book.add_ack),
+        (keys.ego, EgoState, "queue", book.add_ego, "ego"),
+        (keys.objects, ObjectList, "queue", book.add_objects, "objects"),
+        (keys.route, Route, "latest", book.add_route, "route"),
+        (keys.trigger, TriggerEvent, "queue", book.add_trigger, "trigger"),
+        (keys.decision, StrategyDecision, "queue", book.add_decision, "decision"),
+        (keys.lockstep("*"), LockstepAck, "queue", book.add_ack, None),
     ]
     tasks = [
-        asyncio.create_task(pump(bus.subscribe(key, model, policy), add))
-        for key, model, policy, add in feeds
+        asyncio.create_task(pump(bus.subscribe(key, model, policy, on_drop=lost(what)), add))
+        for key, model, policy, add, what in feeds
     ]
     ticks = bus.subscribe(keys.tick, WorldTick, "queue")
     log_event(

@@ -82,6 +82,8 @@ class StrategyNode:
         self._queried: set[int] = set()  # ticks whose frame was asked for (not streamed)
         self.unfed: list[TriggerEvent] = []  # arrived, not yet given to the tracker
         self.received = 0  # trigger events received this episode
+        self.lost_events = 0  # trigger events that arrived this episode but did not decode
+        self._lost: set[str] = set()  # tick inputs that did not decode since the last ack
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
         self.superseded = 0  # realtime: edges a newer one replaced while the backend was busy
@@ -137,6 +139,19 @@ class StrategyNode:
 
         return on_message
 
+    def _lost_input(self, what: str) -> Callable[[str], None]:
+        """A payload that did not decode: a lockstep wait for it would only run out."""
+
+        def on_drop(_key: str) -> None:
+            if what == "events":
+                if not self.realtime:
+                    self.lost_events += 1
+            else:
+                self._lost.add(what)
+            self._changed.set()
+
+        return on_drop
+
     # --- inputs --------------------------------------------------------------------------
     def _on_tick(self, t: WorldTick) -> None:
         self.world_mode = t.mode
@@ -179,6 +194,8 @@ class StrategyNode:
         start_s = ack.sim_time_s + EPS_S
         self.unfed = [e for e in self.unfed if e.sim_time_s <= start_s]
         self.received = len(self.unfed)
+        self.lost_events = 0
+        self._lost.clear()
         self._forget_after(ack.tick)
         self.published = 0
         self.tracker.reset()
@@ -334,8 +351,19 @@ class StrategyNode:
     async def _answer_due(self, ack: LockstepAck, gaps: list[str]) -> float:
         """Feed the trigger events ``ack`` counted, answer the edges due; tick k's sim time.
         What the tick had to go without is appended to ``gaps``."""
+        try:
+            return await self._answer_tick(ack, gaps)
+        finally:
+            self._lost.clear()  # tick k+1's inputs come after this ack
+
+    async def _answer_tick(self, ack: LockstepAck, gaps: list[str]) -> float:
         k = ack.tick
-        await self._wait(lambda: self.received >= ack.published, "trigger events", gaps)
+        # a counted event that did not decode will never come: it is not waited for
+        await self._wait(
+            lambda: self.received + self.lost_events >= ack.published, "trigger events", gaps
+        )
+        if self.lost_events and self.received < ack.published:
+            gaps.append(f"trigger:lost:{min(self.lost_events, ack.published - self.received)}")
         new, self.unfed = self.unfed, []
         self.tracker.observe(new)
         await self._wait(lambda: k in self.tick_times, "tick", gaps)
@@ -345,8 +373,12 @@ class StrategyNode:
             gaps.append("camera")
         elif due:
             await self._wait(
-                lambda: self._tick_inputs(k, now_s) is not None, "frame/ego/objects", gaps
+                lambda: self._tick_inputs(k, now_s) is not None or bool(self._lost),
+                "frame/ego/objects",
+                gaps,
             )
+            if self._tick_inputs(k, now_s) is None and self._lost:  # the newest older ones
+                gaps += [f"{n}:lost" for n in sorted(self._lost)]
         if due:
             got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:
@@ -421,8 +453,10 @@ class StrategyNode:
             (k.tick, WorldTick, self._on_tick),
             (k.trigger, TriggerEvent, self._on_event),
         ]
+        lost = {k.camera: "frame", k.ego: "ego", k.objects: "objects", k.trigger: "events"}
         for key, model, sink in inputs:  # stored straight from the bus callback (no task)
-            b.subscribe(key, model, "queue", callback=self._input(key, sink))
+            on_drop = self._lost_input(lost[key]) if key in lost else None
+            b.subscribe(key, model, "queue", callback=self._input(key, sink), on_drop=on_drop)
         acks = b.subscribe(k.lockstep("trigger"), LockstepAck, "queue")
         b.serve(k.strategy_query, StrategyQuery, self._query)
         tasks = [asyncio.create_task(self._lockstep_loop(acks))]

@@ -5,7 +5,8 @@ frame, ego state and objects of tick k, let the engine evaluate if k is an evalu
 the TriggerEvent(s), then ``LockstepAck(service="trigger", tick=k, published=<events this
 episode>)``. Realtime: no waiting, only the newest tick is handled, on the newest data.
 A frame that fails to decode is dropped and counted in ``bus.drops`` like any malformed
-payload; the node goes on with the frames it has.
+payload; the node goes on with the frames it has. A tick's input that arrived but did not
+decode is not waited for (it will never come): the ack's gaps say ``frame:lost``.
 
 Cost per tick (lockstep runs ~1000 ticks an episode): inputs are stored straight from the
 bus callbacks; a JPEG is decoded only when an evaluation's clip uses it (about 9 of every 20
@@ -58,6 +59,9 @@ class TriggerNode:
         self._changed = asyncio.Event()
         self._last_tick: int | None = None
         self._episode: str | None = None
+        # inputs that arrived but did not decode since the last tick's inputs were in: in
+        # lockstep the world sends tick k's only after every ack of tick k-1, so they are k's
+        self._lost: set[str] = set()
         self.ready = asyncio.Event()  # set once the subscriptions are declared
 
     # --- inputs (bus callbacks on the event loop) ---------------------------------------
@@ -72,12 +76,22 @@ class TriggerNode:
 
         return on_message
 
+    def _drop(self, key: str) -> Callable[[str], None]:
+        name = {self.bus.keys.camera: "frame", self.bus.keys.objects: "objects"}.get(key, "ego")
+
+        def on_drop(_key: str) -> None:
+            self._lost.add(name)
+            self._changed.set()
+
+        return on_drop
+
     def _put_frame(self, msg: CameraFrame) -> None:
         # header checked now, pixels decoded only if a clip uses the frame (_decode_clip)
         try:
             self._frames[msg.tick] = decode_frame(msg, lazy=True)
         except FrameError as exc:
             self._bad_frame(exc)
+            self._lost.add("frame")
 
     def _bad_frame(self, exc: FrameError) -> None:
         self.stats["frame_errors"] += 1
@@ -147,8 +161,15 @@ class TriggerNode:
         return [
             n
             for n, got in (("frame", got_frame), ("objects", got_objs), ("ego", got_ego))
-            if not got
+            if not got and n not in self._lost
         ]
+
+    def _lost_gaps(self, k: int, camera: str) -> list[str]:
+        """Tick k's inputs that were lost (not decodable) and did not come after all; the
+        record of what was lost is then cleared, since tick k+1's come after this ack."""
+        kept, self._lost = self._lost, set()
+        absent = self._missing(k, camera)
+        return [f"{n}:lost" for n in ("frame", "objects", "ego") if n in kept and n in absent]
 
     async def _wait_inputs(self, k: int, camera: str = "stream") -> list[str]:
         """Wait for tick k's inputs; what is still missing when the wait runs out."""
@@ -232,6 +253,10 @@ class TriggerNode:
                 self.settings.lockstep_wait_s,
                 self.stats["missing_inputs"],
             )
+        lost = self._lost_gaps(k, tick.camera)  # (cleared in realtime too)
+        if lockstep and lost:
+            self.stats["lost_inputs"] += 1
+            gaps += lost
         try:
             if not await self._fetch_frames(tick):
                 gaps.append("camera")
@@ -278,7 +303,9 @@ class TriggerNode:
         if self.engine.policy.needs_frames:  # none/periodic/confidence never look at pixels
             inputs.insert(0, (keys.camera, CameraFrame, self._put_frame))
         for key, model, put in inputs:  # stored straight from the bus callback (no task)
-            b.subscribe(key, model, "queue", 512, callback=self._input(key, put))
+            b.subscribe(
+                key, model, "queue", 512, callback=self._input(key, put), on_drop=self._drop(key)
+            )
         ticks = b.subscribe(keys.tick, WorldTick, "queue", 4096)
         self.ready.set()
         loop_task = asyncio.create_task(self._tick_loop(ticks))

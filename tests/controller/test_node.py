@@ -73,9 +73,13 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
             for key in (keys.ego, keys.objects, keys.trigger, keys.decision, keys.tick):
                 bus.put_raw(key, b"\x00not msgpack")
             bus.put_raw(keys.lockstep("strategy"), b"\x81\xa4tick\xa3bad")  # {"tick": "bad"}
-        bus.publish(
-            keys.ego, EgoState(sim_time_s=t, tick=k, x_m=x, y_m=0.0, yaw_rad=0.0, speed_mps=speed)
-        )
+        if k == 7:  # tick 7's ego arrives, but does not decode: lost, not waited for
+            bus.put_raw(keys.ego, b"\x00not msgpack")
+        else:
+            bus.publish(
+                keys.ego,
+                EgoState(sim_time_s=t, tick=k, x_m=x, y_m=0.0, yaw_rad=0.0, speed_mps=speed),
+            )
         bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[obj(1, 30.0, 0.0)]))
         bus.publish(
             keys.tick, WorldTick(sim_time_s=t, tick=k, dt_s=DT, mode="lockstep", episode_id="ep")
@@ -87,6 +91,9 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
                     sim_time_s=t, eval_id=0, raw=True, filtered=True, policy="pcset", latency_ms=0.0
                 ),
             )
+            n_trig += 1
+        if k == 6:  # an event the trigger counts but the controller cannot decode
+            bus.put_raw(keys.trigger, b"\x81\xa8eval_id\xa3bad")
             n_trig += 1
         # tick 5: the trigger went on without tick 5's objects (its wait ran out)
         gaps = ["objects"] if k == 5 else []
@@ -137,7 +144,13 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     assert all(c.solver_status == "ok" and c.fallback is None for c in got)
     assert [c.active_strategy for c in got] == [None] * 4 + [Strategy.STOP] * 4
     assert all(c.solve_ms > 0 for c in got)
-    assert [c.lockstep_gaps for c in got] == [[]] * 5 + [["trigger:objects"]] + [[]] * 2
+    # ticks 6 and 7 went without the lost event (the wait would otherwise run out on every
+    # later tick), tick 7 also without its ego (solved from tick 6's)
+    assert [c.lockstep_gaps for c in got] == [[]] * 5 + [
+        ["trigger:objects"],
+        ["trigger:lost:1"],
+        ["ego:lost", "trigger:lost:1"],
+    ]
     assert all(c.episode_id == "ep" for c in got)  # the tick's: a world tells a late one
     with contextlib.suppress(TimeoutError):
         extra = await commands.get(timeout_s=0.3)

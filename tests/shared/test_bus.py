@@ -44,10 +44,11 @@ async def test_every_message_round_trips_through_another_process(bus, echo_proce
         assert got == msg
 
 
-async def test_garbage_and_wrong_schema_are_dropped_and_counted(zenoh_settings):
+async def test_garbage_and_wrong_schema_are_dropped_counted_and_told(zenoh_settings):
     async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
         key = sub_bus.keys.ego
-        sub = sub_bus.subscribe(key, m.EgoState)
+        lost: list[str] = []
+        sub = sub_bus.subscribe(key, m.EgoState, on_drop=lost.append)
         await asyncio.sleep(0.3)
         pub.put_raw(key, b"\x00\x01 not msgpack at all")
         pub.put_raw(key, encode(camera()))  # valid msgpack, wrong schema
@@ -56,6 +57,7 @@ async def test_garbage_and_wrong_schema_are_dropped_and_counted(zenoh_settings):
         got = await sub.get(timeout_s=5.0)
         assert got.tick == 9
         assert sub_bus.drops.counts[key] == 3
+        assert lost == [key] * 3  # told on the event loop, before the next good message
         pub.publish(key, ego(tick=10))
         assert (await sub.get(timeout_s=5.0)).tick == 10
 

@@ -243,6 +243,46 @@ async def test_lockstep_wait_that_runs_out_is_named_in_the_ack(bus, zenoh_settin
         assert (await acks.get(timeout_s=5)).gaps == ["trigger events"]  # still one short
 
 
+async def test_lockstep_does_not_wait_for_inputs_that_arrived_but_did_not_decode(
+    bus, zenoh_settings, student_ckpt
+):
+    """A counted event and a frame that do not decode will never come: the node acks at
+    once (a 30 s wait would otherwise run out on every later tick) and names them lost."""
+    k = bus.keys
+    acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+    async with running_node(zenoh_settings, student_ckpt, wait_timeout_s=30.0, requery_s=0.0):
+        await asyncio.sleep(0.2)
+        published = play_tick(bus, 0, "ep-lost", [], 0)
+        assert (await acks.get(timeout_s=10)).gaps == []
+        bus.put_raw(k.trigger, encode(ego(1)))  # the trigger counts it; it is no event
+        published = play_tick(bus, 1, "ep-lost", [], published + 1)
+        assert (await acks.get(timeout_s=10)).gaps == ["trigger:lost:1"]
+        # tick 2: a rising edge, and tick 2's frame does not decode
+        bus.put_raw(k.camera, b"\xc1 not msgpack")
+        bus.publish(k.ego, ego(2))
+        bus.publish(k.objects, objects(2))
+        bus.publish(
+            k.tick,
+            WorldTick(sim_time_s=2 * DT, tick=2, dt_s=DT, mode="lockstep", episode_id="ep-lost"),
+        )
+        bus.publish(k.trigger, event(1, 2 * DT, True, latency_ms=0.0))
+        bus.publish(
+            k.lockstep("trigger"),
+            LockstepAck(
+                sim_time_s=2 * DT,
+                service="trigger",
+                tick=2,
+                published=published + 1,
+                episode_id="ep-lost",
+            ),
+        )
+        ack = await acks.get(timeout_s=10)
+        assert ack.gaps == ["trigger:lost:1", "frame:lost"] and ack.published == 1
+        d = await decisions.get(timeout_s=5)  # answered with tick 1's frame
+        assert d.trigger_eval_id == 1
+
+
 async def test_lockstep_waits_for_late_trigger_events(bus, service):
     """The ack counts 1 event that arrives after it: the node waits for it before acking."""
     k = bus.keys

@@ -117,8 +117,9 @@ async def test_pcset_lockstep_events_acks_and_malformed_frames(
     finally:
         await stop_node(task, stop, nbus)
     assert ack.published == 8 and ack.gaps == []
-    # each went on without its frame after the wait, and its ack says so (not exact lockstep)
-    assert lost.gaps == ["frame"] and broken.gaps == ["frame"]
+    # each went on without its frame at once (lost, not late), and its ack says so (not
+    # exact lockstep)
+    assert lost.gaps == ["frame:lost"] and broken.gaps == ["frame:lost"]
     ev = world.got
     assert [e.eval_id for e in ev] == list(range(8))
     assert "".join("1" if e.raw else "0" for e in ev) == "01100110"
@@ -128,7 +129,8 @@ async def test_pcset_lockstep_events_acks_and_malformed_frames(
     assert all(e.latency_ms == 333.0 for e in ev)
     assert [round(e.sim_time_s, 3) for e in ev] == [round(k * DT_S, 3) for k in range(8)]
     assert nbus.drops.counts[nbus.keys.camera] == 2  # both bad frames dropped and counted
-    assert node.stats["frame_errors"] == 1 and node.stats["missing_inputs"] == 2
+    assert node.stats["frame_errors"] == 1 and node.stats["lost_inputs"] == 2
+    assert node.stats["missing_inputs"] == 0  # neither was waited for
     assert node.engine.policy.gate.stats["unparseable"] == 1
     assert len(openai_standin.requests) == 8  # evaluations on ticks 5, 6 used older frames
 
