@@ -7,7 +7,7 @@ nothing reads the environment at import time.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import httpx
 from pydantic import (
@@ -22,6 +22,7 @@ from pydantic import (
 from pydantic_settings import NoDecode, SettingsConfigDict
 
 from shared.settings import ServiceSettings, csv_list
+from shared.vlm.openai_chat import MaxTokensField
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_CHECKPOINT = PACKAGE_DIR / "checkpoints" / "compact_student.pt"
@@ -51,7 +52,7 @@ class TeacherSettings(BaseModel):
 
     provider: Literal["gemini", "openai"] = "gemini"
     base_url: str = Field(default="", description="empty: the provider's public endpoint")
-    model: str = "gemini-3.0-flash"
+    model: str = "gemini-3.5-flash"
     api_key: SecretStr = SecretStr("")
     timeout_s: float = Field(default=20.0, gt=0.0, description="per attempt")
     retries: int = Field(default=2, ge=0, le=10)
@@ -63,7 +64,28 @@ class TeacherSettings(BaseModel):
         "connections but never answers then falls back within it, before the controller's "
         "lockstep wait (30 s) gives up on the answer",
     )
-    max_tokens: int = Field(default=256, ge=16)
+    max_tokens: int = Field(
+        default=256,
+        ge=16,
+        description="OpenAI-compatible: the answer's token limit (Gemini: set maxOutputTokens "
+        "in extra_generation_config; a thinking model counts its thoughts in it)",
+    )
+    max_tokens_as: MaxTokensField = Field(
+        default="auto",
+        description="OpenAI-compatible: the body field of max_tokens; auto: "
+        "max_completion_tokens for api.openai.com (its reasoning models refuse max_tokens), "
+        "max_tokens elsewhere",
+    )
+    extra_body: dict[str, Any] = Field(
+        default_factory=dict,
+        description="OpenAI-compatible: JSON merged into every request body; null removes a "
+        'field (e.g. {"temperature": null} for a model that takes only its default)',
+    )
+    extra_generation_config: dict[str, Any] = Field(
+        default_factory=dict,
+        description='Gemini: JSON merged into generationConfig (e.g. {"maxOutputTokens": 1024, '
+        '"thinkingConfig": {"thinkingLevel": "low"}}); null removes a field',
+    )
 
     @field_validator("base_url")
     @classmethod

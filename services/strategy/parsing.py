@@ -12,6 +12,7 @@ import re
 from dataclasses import dataclass
 
 from shared.messages import Strategy
+from shared.vlm.text import answer_body
 
 _NAMES = {s.value: s for s in Strategy}
 _WORD = re.compile(r"^[\s\"'`*]*(?:strategy\s*[:=]\s*)?[\"'`*]*([a-z_]+)[\"'`*.!\s]*$", re.I)
@@ -38,7 +39,7 @@ def _excerpt(raw: str, n: int = 120) -> str:
 
 def parse_strategy_text(raw: str) -> ParsedAnswer:
     """A bare strategy word (``"yield"``, ``"Strategy: yield."``) or a JSON object."""
-    text = raw.strip()
+    text = answer_body(raw)
     if text.startswith("{"):
         return parse_strategy_json(text)
     m = _WORD.match(text)
@@ -49,9 +50,7 @@ def parse_strategy_text(raw: str) -> ParsedAnswer:
 
 def parse_strategy_json(raw: str) -> ParsedAnswer:
     """``{"strategy": "<one of S>", "confidence": 0..1?, "rationale": str?}``, nothing looser."""
-    text = raw.strip()
-    if text.startswith("```"):  # some servers fence JSON even in JSON mode
-        text = text.strip("`").removeprefix("json").strip()
+    text = answer_body(raw)  # some servers fence JSON even in JSON mode
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as exc:

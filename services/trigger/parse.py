@@ -1,6 +1,7 @@
 """Strict parser of a VLM gate answer into (bit, description) (paper eq. 5).
 
-Accepted answers (surrounding whitespace and one pair of code fences are ignored):
+Accepted answers (surrounding whitespace, a leading ``<think>`` block and one pair of code
+fences are ignored, :func:`shared.vlm.text.answer_body`):
 
 - ``0``                      -> (0, "")
 - ``1: <description>``       -> (1, description); description non-empty, one line
@@ -18,9 +19,10 @@ import json
 import re
 from dataclasses import dataclass
 
+from shared.vlm.text import answer_body
+
 MAX_DESCRIPTION_CHARS = 200
 _LINE = re.compile(r"^1\s*:\s*(?P<desc>[^\n]+)$")
-_FENCE = re.compile(r"^```(?:json|text)?\s*\n?(?P<body>.*?)\n?```$", re.DOTALL)
 
 
 @dataclass(frozen=True)
@@ -40,10 +42,7 @@ def parse_gate_answer(text: str) -> GateAnswer | None:
     """The (bit, description) in ``text``, or None when it does not follow the format."""
     if not isinstance(text, str):
         return None
-    s = text.strip()
-    fenced = _FENCE.match(s)
-    if fenced:
-        s = fenced.group("body").strip()
+    s = answer_body(text)
     if s == "0":
         return GateAnswer(False, "")
     line = _LINE.match(s)
@@ -84,7 +83,9 @@ GATE_JSON_SCHEMA: dict[str, object] = {
     "type": "object",
     "properties": {
         "anomaly": {"type": "integer", "enum": [0, 1]},
-        "description": {"type": "string", "maxLength": MAX_DESCRIPTION_CHARS},
+        # no maxLength: OpenAI's strict mode refuses length keywords; the parser holds the
+        # description to MAX_DESCRIPTION_CHARS
+        "description": {"type": "string"},
     },
     "required": ["anomaly", "description"],
     "additionalProperties": False,

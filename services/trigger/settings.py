@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
@@ -11,6 +11,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 from services.trigger.latency import LatencyProfile
 from shared.messages import EventKind
 from shared.settings import ServiceSettings, csv_list
+from shared.vlm.openai_chat import MaxTokensField
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_PROMPT = HERE / "prompts" / "pcset.txt"
@@ -49,6 +50,16 @@ class TriggerSettings(ServiceSettings):
     openai_retries: int = Field(0, ge=0)
     openai_backoff_s: float = Field(0.2, ge=0.0)
     openai_json_schema: bool = Field(False, description="ask for structured (JSON) output")
+    openai_extra_body: dict[str, Any] = Field(
+        default_factory=dict,
+        description="JSON merged into every request body; null removes a field (e.g. "
+        '{"temperature": null} for a model that takes only its default)',
+    )
+    openai_max_tokens_as: MaxTokensField = Field(
+        "auto",
+        description="the body field of the answer's token limit; auto: max_completion_tokens "
+        "for api.openai.com, max_tokens elsewhere",
+    )
     lockstep_wait_s: float = Field(
         2.0, gt=0.0, description="wall-clock wait for a tick's frame/objects before going on"
     )

@@ -52,6 +52,11 @@ def clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+def slip_angle(steer_rad: float) -> float:
+    """beta: the angle between the heading and the footprint centre's velocity."""
+    return math.atan(math.tan(steer_rad) / 2.0)
+
+
 def bicycle_step(
     st: EgoDynState, speed_cmd_mps: float, steer_cmd_rad: float, dt_s: float, lim: EgoLimits
 ) -> EgoDynState:
@@ -72,7 +77,7 @@ def bicycle_step(
         -lim.max_steer_rad,
         lim.max_steer_rad,
     )
-    beta = math.atan(math.tan(delta) / 2.0)
+    beta = slip_angle(delta)
     x = st.x_m + v * math.cos(st.yaw_rad + beta) * dt_s
     y = st.y_m + v * math.sin(st.yaw_rad + beta) * dt_s
     yaw = st.yaw_rad + v * math.sin(beta) / (lim.wheelbase_m / 2.0) * dt_s

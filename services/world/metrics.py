@@ -226,10 +226,12 @@ def min_distance(ego: Box, agents: Sequence[Box]) -> float | None:
 
 
 def speed_std(speeds_mps: Sequence[float]) -> float:
-    """SVar: population standard deviation of the ego speed (m/s)."""
+    """SVar: population standard deviation of the ego speed (m/s), the magnitude: backing
+    up at 1 m/s is as smooth as driving on at 1 m/s (a signed velocity's spread would count
+    the direction change as a speed change of twice the speed)."""
     if len(speeds_mps) == 0:
         return 0.0
-    return float(np.std(np.asarray(speeds_mps, dtype=float)))
+    return float(np.std(np.abs(np.asarray(speeds_mps, dtype=float))))
 
 
 def path_length(xs_m: Sequence[float], ys_m: Sequence[float]) -> float:

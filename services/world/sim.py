@@ -20,7 +20,7 @@ import numpy as np
 
 from services.world import metrics as mx
 from services.world.behaviours import AnomalyRecord, Behaviour, LaneFollow, StepContext, Walk
-from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
+from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step, slip_angle
 from services.world.perception import (
     KNOWN_CONF,
     UNKNOWN_CONF,
@@ -335,15 +335,18 @@ class World:
         return x, y, yaw, vx, vy
 
     def ego_box(self) -> mx.Box:
+        """The ego footprint with its centre's velocity (along yaw + slip angle, as the
+        bicycle model moves it: a steering robot does not move along its heading)."""
         e = self._st.ego
+        course = e.yaw_rad + slip_angle(e.steer_rad)
         return mx.Box(
             e.x_m,
             e.y_m,
             e.yaw_rad,
             self.limits.length_m,
             self.limits.width_m,
-            e.speed_mps * math.cos(e.yaw_rad),
-            e.speed_mps * math.sin(e.yaw_rad),
+            e.speed_mps * math.cos(course),
+            e.speed_mps * math.sin(course),
         )
 
     def agent_array(self) -> np.ndarray:

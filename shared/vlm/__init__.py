@@ -11,6 +11,7 @@ from shared.vlm.errors import (
     VLMError,
     VLMHTTPError,
     VLMTimeout,
+    VLMTruncated,
 )
 from shared.vlm.gemini import GeminiClient
 from shared.vlm.openai_chat import OpenAIChatClient
@@ -23,4 +24,5 @@ __all__ = [
     "VLMError",
     "VLMHTTPError",
     "VLMTimeout",
+    "VLMTruncated",
 ]

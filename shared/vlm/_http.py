@@ -4,8 +4,11 @@ timeouts, connection errors, 429 and 5xx; other statuses fail at once. Keys neve
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import email.utils
 import json
 import logging
+from datetime import UTC, datetime
 from typing import Any
 
 import httpx
@@ -20,8 +23,11 @@ from shared.vlm.errors import (
 log = logging.getLogger("shared.vlm")
 
 _BODY_EXCERPT_CHARS = 200
-#: A numeric Retry-After from the server (on 429/5xx) is honoured, capped at this many seconds.
+#: The wait a server asks for (on 429/5xx) is honoured up to this many seconds; a longer one
+#: (a quota that resets in a minute) fails at once instead of spending the attempts.
 MAX_RETRY_AFTER_S = 10.0
+#: Error codes a retry cannot cure (OpenAI's: the account has no credit left).
+FINAL_ERROR_CODES = frozenset({"insufficient_quota"})
 
 
 def image_mime(data: bytes) -> str:
@@ -155,16 +161,53 @@ async def post_json(
         error = VLMHTTPError(status, f"{provider} at {url} answered HTTP {status}: {excerpt!r}")
         if not _retryable_status(status):
             raise error
-        retry_after_s = _retry_after_s(response)
+        if _error_code(response) in FINAL_ERROR_CODES:
+            raise VLMHTTPError(status, f"{error} (not retried: it would fail the same way)")
+        wanted_s = _retry_after_s(response)
+        if wanted_s > MAX_RETRY_AFTER_S and attempt + 1 < attempts:
+            raise VLMHTTPError(
+                status,
+                f"{error} (the server asks to wait {wanted_s:g} s before another attempt, "
+                f"more than the {MAX_RETRY_AFTER_S:g} s a retry waits: not retried)",
+            )
+        retry_after_s = wanted_s
         last = error
     assert last is not None
     raise last
 
 
 def _retry_after_s(response: httpx.Response) -> float:
-    """Seconds from a numeric Retry-After header, capped; 0 when absent or not a number."""
+    """Seconds the server asks to wait before the next attempt, 0 when it does not say:
+    ``retry-after-ms``, ``Retry-After`` (seconds or an HTTP date), or Gemini's
+    ``google.rpc.RetryInfo`` detail in the error body (``"retryDelay": "58s"``)."""
+    headers = response.headers
+    with contextlib.suppress(ValueError):
+        if "retry-after-ms" in headers:
+            return max(float(headers["retry-after-ms"]) / 1000.0, 0.0)
+    value = headers.get("retry-after")
+    if value is not None:
+        with contextlib.suppress(ValueError):
+            return max(float(value), 0.0)
+        with contextlib.suppress(TypeError, ValueError, IndexError, OverflowError):
+            when = email.utils.parsedate_to_datetime(value)
+            return max((when - datetime.now(UTC)).total_seconds(), 0.0)
+    for detail in _error_field(response, "details") or []:
+        if isinstance(detail, dict) and str(detail.get("@type", "")).endswith("RetryInfo"):
+            delay = str(detail.get("retryDelay", ""))
+            with contextlib.suppress(ValueError):
+                return max(float(delay.removesuffix("s")), 0.0)
+    return 0.0
+
+
+def _error_field(response: httpx.Response, name: str) -> Any:
+    """``error.<name>`` of a JSON error body (OpenAI's and Gemini's shape), else None."""
     try:
-        value = float(response.headers.get("retry-after", "0"))
-    except ValueError:
-        return 0.0
-    return min(max(value, 0.0), MAX_RETRY_AFTER_S)
+        body = response.json()
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+        return None
+    error = body.get("error") if isinstance(body, dict) else None
+    return error.get(name) if isinstance(error, dict) else None
+
+
+def _error_code(response: httpx.Response) -> Any:
+    return _error_field(response, "code")

@@ -25,3 +25,12 @@ class VLMHTTPError(VLMError):
 
 class VLMBadResponse(VLMError):  # noqa: N818 (public name fixed by the team)
     """The remote API answered 2xx but the body is not the shape its API promises."""
+
+
+class VLMTruncated(VLMBadResponse):
+    """The answer was cut off at the token limit (``finish_reason`` length, ``MAX_TOKENS``);
+    ``text`` holds what came, which a caller whose format survives a cut may still use."""
+
+    def __init__(self, message: str, text: str = "") -> None:
+        super().__init__(message)
+        self.text = text

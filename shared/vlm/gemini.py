@@ -12,7 +12,7 @@ from typing import Any
 import httpx
 
 from shared.vlm._http import RemoteClient, image_mime, merge_overrides
-from shared.vlm.errors import VLMBadResponse
+from shared.vlm.errors import VLMBadResponse, VLMTruncated
 
 PROVIDER = "Gemini API"
 GEMINI_BASE_URL = "https://generativelanguage.googleapis.com"
@@ -60,7 +60,9 @@ class GeminiClient(RemoteClient):
         payload: dict[str, Any] = {"contents": [{"role": "user", "parts": parts}]}
         if system is not None:
             payload["system_instruction"] = {"parts": [{"text": system}]}
-        config: dict[str, Any] = {"temperature": 0}
+        # Gemini 3 models are tuned for their default temperature (1.0), and Google advises
+        # against lowering it (looping, degraded answers); older ones answer steadier at 0
+        config: dict[str, Any] = {} if self.model.startswith("gemini-3") else {"temperature": 0}
         if response_schema is not None:
             config["responseMimeType"] = "application/json"
             config["responseSchema"] = response_schema
@@ -88,6 +90,9 @@ class GeminiClient(RemoteClient):
 
 
 def _first_candidate_text(body: Any, url: str) -> str:
+    """candidates[0]'s text parts joined (thought summaries left out); a blocked, filtered
+    or token-limited answer is an error that names its finish reason (VLMTruncated keeps
+    the text that came)."""
     if not isinstance(body, dict):
         raise VLMBadResponse(f"{PROVIDER} at {url} answered with a non-object JSON body")
     candidates = body.get("candidates")
@@ -95,14 +100,29 @@ def _first_candidate_text(body: Any, url: str) -> str:
         reason = (body.get("promptFeedback") or {}).get("blockReason")
         why = f" (prompt blocked: {reason})" if reason else ""
         raise VLMBadResponse(f"{PROVIDER} at {url} answered without candidates{why}")
+    first = candidates[0] if isinstance(candidates, list) else None
+    finish = first.get("finishReason") if isinstance(first, dict) else None
     try:
-        parts = candidates[0]["content"]["parts"]
-        texts = [p["text"] for p in parts if isinstance(p, dict) and "text" in p]
-    except (KeyError, IndexError, TypeError):
+        parts = first.get("content", {}).get("parts", []) if finish else first["content"]["parts"]
+        texts = [
+            p["text"] for p in parts if isinstance(p, dict) and "text" in p and not p.get("thought")
+        ]
+    except (KeyError, IndexError, TypeError, AttributeError):
         raise VLMBadResponse(
             f"{PROVIDER} at {url} answered without candidates[0].content.parts"
         ) from None
-    if not texts or not all(isinstance(t, str) for t in texts):
-        finish = candidates[0].get("finishReason") if isinstance(candidates[0], dict) else None
+    if not all(isinstance(t, str) for t in texts):
+        raise VLMBadResponse(f"{PROVIDER} at {url} answered with non-text parts")
+    text = "".join(texts)
+    if finish == "MAX_TOKENS":
+        hint = "" if text else " before any text (a thinking model may have spent the budget)"
+        raise VLMTruncated(
+            f"{PROVIDER} at {url} cut the answer off at the token limit (finish MAX_TOKENS)"
+            f"{hint}: raise maxOutputTokens",
+            text,
+        )
+    if finish not in (None, "STOP", "FINISH_REASON_UNSPECIFIED"):
+        raise VLMBadResponse(f"{PROVIDER} at {url} withheld the answer (finish {finish})")
+    if not texts:
         raise VLMBadResponse(f"{PROVIDER} at {url} answered with no text (finish {finish})")
-    return "".join(texts)
+    return text

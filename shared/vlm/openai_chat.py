@@ -8,14 +8,25 @@ from __future__ import annotations
 import base64
 import re
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 
 from shared.vlm._http import RemoteClient, image_mime, merge_overrides
-from shared.vlm.errors import VLMBadResponse
+from shared.vlm.errors import VLMBadResponse, VLMTruncated
 
 PROVIDER = "OpenAI-compatible server"
+MaxTokensField = Literal["auto", "max_tokens", "max_completion_tokens"]
+
+
+def max_tokens_field(base_url: str, choice: MaxTokensField = "auto") -> str:
+    """The body field that limits the answer: OpenAI's own API refuses ``max_tokens`` for
+    its reasoning models (gpt-5, o-series) and takes ``max_completion_tokens`` for all;
+    local servers (vLLM, Ollama, SGLang) have long read ``max_tokens``."""
+    if choice != "auto":
+        return choice
+    host = httpx.URL(base_url).host if base_url else ""
+    return "max_completion_tokens" if host == "api.openai.com" else "max_tokens"
 
 
 def image_data_url(image: bytes) -> str:
@@ -39,11 +50,13 @@ class OpenAIChatClient(RemoteClient):
         backoff_s: float = 0.5,
         *,
         extra_body: dict[str, Any] | None = None,
+        max_tokens_as: MaxTokensField = "auto",
     ) -> None:
         super().__init__(base_url, model, api_key, http, timeout_s, retries, backoff_s)
-        # merged last into every request body, e.g. {"max_completion_tokens": 256} for servers
-        # that refuse `max_tokens`, or {"temperature": None} to drop a field (None removes it)
+        # merged last into every request body, e.g. {"temperature": None} to drop a field for
+        # a model that only takes its default (None removes it)
         self.extra_body = dict(extra_body or {})
+        self.max_tokens_field = max_tokens_field(self.base_url, max_tokens_as)
 
     def build_payload(
         self,
@@ -65,7 +78,7 @@ class OpenAIChatClient(RemoteClient):
         payload: dict[str, Any] = {
             "model": self.model,
             "messages": messages,
-            "max_tokens": int(max_tokens),
+            self.max_tokens_field: int(max_tokens),
             "temperature": 0,
             "stream": False,
         }
@@ -104,16 +117,37 @@ class OpenAIChatClient(RemoteClient):
 
 
 def _first_choice_text(body: Any, url: str) -> str:
+    """choices[0]'s text; a refusal, a filtered answer or one cut at the token limit is an
+    error that says so (VLMTruncated keeps the text that came)."""
     try:
-        content = body["choices"][0]["message"]["content"]
-    except (KeyError, IndexError, TypeError):
+        choice = body["choices"][0]
+        message = choice["message"]
+        content = message.get("content")
+    except (KeyError, IndexError, TypeError, AttributeError):
         raise VLMBadResponse(
             f"{PROVIDER} at {url} answered without choices[0].message.content"
         ) from None
+    finish = choice.get("finish_reason") if isinstance(choice, dict) else None
+    refusal = message.get("refusal")
+    if content is None and isinstance(refusal, str) and refusal:
+        raise VLMBadResponse(f"{PROVIDER} at {url} refused to answer: {refusal[:200]!r}")
+    if finish == "content_filter":
+        raise VLMBadResponse(
+            f"{PROVIDER} at {url} withheld the answer (finish_reason content_filter)"
+        )
     if isinstance(content, list):  # some servers return content parts
         texts = [p.get("text") for p in content if isinstance(p, dict)]
         if texts and all(isinstance(t, str) for t in texts):
-            return "".join(texts)
+            content = "".join(texts)
+    if content is None and finish == "length":
+        content = ""
     if not isinstance(content, str):
-        raise VLMBadResponse(f"{PROVIDER} at {url} answered with non-text content")
+        why = f" (finish_reason {finish})" if finish else ""
+        raise VLMBadResponse(f"{PROVIDER} at {url} answered with non-text content{why}")
+    if finish == "length":
+        raise VLMTruncated(
+            f"{PROVIDER} at {url} cut the answer off at the token limit (finish_reason "
+            f"length) after {len(content)} characters: raise the limit",
+            content,
+        )
     return content

@@ -16,6 +16,8 @@ from shared.messages import Strategy
         ('"overtake"', Strategy.OVERTAKE),
         ("Strategy: nudge", Strategy.NUDGE),
         ('{"strategy": "follow"}', Strategy.FOLLOW),
+        ("<think>the child may run</think>\n\nstop", Strategy.STOP),  # a reasoning model
+        ('```JSON\n{"strategy": "yield"}\n```', Strategy.YIELD),
     ],
 )
 def test_text_answers_in_s(raw, expected):
@@ -23,7 +25,17 @@ def test_text_answers_in_s(raw, expected):
 
 
 @pytest.mark.parametrize(
-    "raw", ["", "fly", "yield or stop", "I think we should yield", "cruise, follow", "{}"]
+    "raw",
+    [
+        "",
+        "fly",
+        "yield or stop",
+        "I think we should yield",
+        "cruise, follow",
+        "{}",
+        "stop <think>no</think>",  # thoughts only before the answer
+        "<think>unfinished: stop",
+    ],
 )
 def test_text_answers_outside_s_are_rejected(raw):
     with pytest.raises(AnswerError):

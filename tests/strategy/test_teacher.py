@@ -38,6 +38,7 @@ def teacher(request, gemini_standin, openai_standin):
             retries=kw.pop("retries", 1),
             backoff_s=0.01,
             deadline_s=kw.pop("deadline_s", 25.0),
+            **kw.pop("teacher", {}),
         )
         return {"backend": "teacher", "teacher": t, **kw}
 
@@ -73,6 +74,36 @@ def test_teacher_answers_with_a_schema_enum_of_s(serve, teacher, caplog):
     else:
         assert req.headers["authorization"] == f"Bearer {KEY}"
     assert KEY not in r.text and KEY not in backends and KEY not in caplog.text
+
+
+def test_request_overrides_from_settings_reach_the_server(serve, teacher):
+    """A model that refuses a field (temperature 0, max_tokens) is reached by settings alone."""
+    provider, server, settings = teacher
+    server.push(_answer("stop"))
+    extra = (
+        {"extra_generation_config": {"maxOutputTokens": 512, "temperature": None}}
+        if provider == "gemini"
+        else {"extra_body": {"temperature": None}, "max_tokens_as": "max_completion_tokens"}
+    )
+    with serve(**settings(teacher=extra)) as c:
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 200 and r.json()["strategy"] == "stop", r.text
+    sent = server.requests[-1].body
+    if provider == "gemini":
+        assert sent["generationConfig"]["maxOutputTokens"] == 512
+        assert "temperature" not in sent["generationConfig"]
+    else:
+        assert "temperature" not in sent and "max_tokens" not in sent
+        assert sent["max_completion_tokens"] == 256
+
+
+def test_a_cut_answer_falls_back_and_says_it_was_cut(serve, teacher):
+    provider, server, settings = teacher
+    server.push(Reply.finished("MAX_TOKENS" if provider == "gemini" else "length", '{"strat'))
+    with serve(**settings(fallback="keep", retries=0)) as c:
+        r = c.post("/v1/strategy", json=body(0))
+    assert r.status_code == 200 and r.json()["backend"] == "keep", r.text
+    assert "token limit" in r.json()["fallback"]
 
 
 def test_answer_outside_s_is_rejected_and_the_current_strategy_kept(serve, teacher):

@@ -30,13 +30,18 @@ HANG_S = 60.0
 
 @dataclass(frozen=True)
 class Reply:
-    """One scripted answer. `kind`: answer | status | garbage | malformed | empty | hang."""
+    """One scripted answer. `kind`: answer | status | garbage | malformed | empty | hang |
+    refusal; an answer's `finish` is the API's finish reason (None: a normal stop)."""
 
     kind: str = "answer"
     text: str = "ok"
     status: int = 200
     delay_s: float = 0.0
     body: str | None = None
+    finish: str | None = None
+    headers: tuple[tuple[str, str], ...] = ()
+    code: str | None = None  # the error body's code (OpenAI's e.g. "insufficient_quota")
+    retry_delay: str | None = None  # Gemini's RetryInfo.retryDelay in the error body, e.g. "58s"
 
     @classmethod
     def answer(cls, text: str, delay_s: float = 0.0) -> Reply:
@@ -44,9 +49,38 @@ class Reply:
         return cls("answer", text=text, delay_s=delay_s)
 
     @classmethod
-    def error(cls, status: int, body: str | None = None, delay_s: float = 0.0) -> Reply:
-        """An HTTP error in the API's own error format (or `body` verbatim)."""
-        return cls("status", status=status, body=body, delay_s=delay_s)
+    def error(
+        cls,
+        status: int,
+        body: str | None = None,
+        delay_s: float = 0.0,
+        *,
+        headers: dict[str, str] | None = None,
+        code: str | None = None,
+        retry_delay: str | None = None,
+    ) -> Reply:
+        """An HTTP error in the API's own error format (or `body` verbatim), with `headers`
+        (e.g. Retry-After) and the body's `code` or Gemini `retry_delay` detail."""
+        return cls(
+            "status",
+            status=status,
+            body=body,
+            delay_s=delay_s,
+            headers=tuple((headers or {}).items()),
+            code=code,
+            retry_delay=retry_delay,
+        )
+
+    @classmethod
+    def finished(cls, finish: str, text: str = "") -> Reply:
+        """A 2xx answer that ended for `finish` (OpenAI: length, content_filter; Gemini:
+        MAX_TOKENS, SAFETY, RECITATION), with the `text` that came (none: no content)."""
+        return cls("answer", text=text, finish=finish)
+
+    @classmethod
+    def refusal(cls, text: str = "I can't help with that.") -> Reply:
+        """OpenAI: `content` null and the model's `refusal` text."""
+        return cls("refusal", text=text)
 
     @classmethod
     def garbage(cls, body: str = "<html>502 Bad Gateway</html>", status: int = 200) -> Reply:
@@ -195,7 +229,7 @@ class StandinServer:
         )
         if self.require_key is not None and self._key_of(recorded) != self.require_key:
             self._next_reply_record_only(recorded)
-            return JSONResponse(self.error_body(401, "invalid API key"), status_code=401)
+            return JSONResponse(self.error_body(401, "invalid API key", None), status_code=401)
         reply = self._next_reply(recorded)
         epoch = self._epoch
         deadline = time.monotonic() + reply.delay_s
@@ -204,16 +238,20 @@ class StandinServer:
         if reply.kind == "hang":
             return Response(status_code=504)
         if reply.kind == "status":
+            headers = dict(reply.headers)
             if reply.body is not None:
-                return Response(reply.body, status_code=reply.status, media_type="text/plain")
-            return JSONResponse(self.error_body(reply.status, "scripted error"), reply.status)
+                return Response(
+                    reply.body, status_code=reply.status, media_type="text/plain", headers=headers
+                )
+            body = self.error_body(reply.status, "scripted error", reply)
+            return JSONResponse(body, reply.status, headers=headers)
         if reply.kind == "garbage":
             return Response(reply.body or "", status_code=reply.status, media_type="text/html")
         if reply.kind == "malformed":
             return JSONResponse({"unexpected": True, "id": next(self._ids)})
         if reply.kind == "empty":
             return JSONResponse(self.success_body("", recorded, empty=True))
-        return JSONResponse(self.success_body(reply.text, recorded))
+        return JSONResponse(self.success_body(reply.text, recorded, reply=reply))
 
     def _next_reply_record_only(self, request: RecordedRequest) -> None:
         with self._lock:
@@ -225,10 +263,12 @@ class StandinServer:
     def _key_of(self, request: RecordedRequest) -> str | None:
         raise NotImplementedError
 
-    def error_body(self, status: int, message: str) -> dict[str, Any]:
+    def error_body(self, status: int, message: str, reply: Reply | None) -> dict[str, Any]:
         raise NotImplementedError
 
-    def success_body(self, text: str, request: RecordedRequest, empty: bool = False) -> dict:
+    def success_body(
+        self, text: str, request: RecordedRequest, empty: bool = False, reply: Reply | None = None
+    ) -> dict:
         raise NotImplementedError
 
 
@@ -259,21 +299,21 @@ class OpenAIStandin(StandinServer):
         auth = request.headers.get("authorization", "")
         return auth[len("Bearer ") :] if auth.startswith("Bearer ") else None
 
-    def error_body(self, status: int, message: str) -> dict[str, Any]:
-        return {"error": {"message": message, "type": "standin_error", "code": status}}
+    def error_body(self, status: int, message: str, reply: Reply | None) -> dict[str, Any]:
+        code = reply.code if reply is not None and reply.code else status
+        return {"error": {"message": message, "type": "standin_error", "code": code}}
 
-    def success_body(self, text: str, request: RecordedRequest, empty: bool = False) -> dict:
-        choices = (
-            []
-            if empty
-            else [
-                {
-                    "index": 0,
-                    "message": {"role": "assistant", "content": text},
-                    "finish_reason": "stop",
-                }
-            ]
-        )
+    def success_body(
+        self, text: str, request: RecordedRequest, empty: bool = False, reply: Reply | None = None
+    ) -> dict:
+        message: dict[str, Any] = {"role": "assistant", "content": text, "refusal": None}
+        finish = "stop"
+        if reply is not None and reply.kind == "refusal":
+            message = {"role": "assistant", "content": None, "refusal": reply.text}
+        elif reply is not None and reply.finish is not None:
+            finish = reply.finish
+            message["content"] = text or None
+        choices = [] if empty else [{"index": 0, "message": message, "finish_reason": finish}]
         return {
             "id": f"chatcmpl-standin-{next(self._ids)}",
             "object": "chat.completion",
@@ -309,21 +349,33 @@ class GeminiStandin(StandinServer):
     def _key_of(self, request: RecordedRequest) -> str | None:
         return request.headers.get("x-goog-api-key")
 
-    def error_body(self, status: int, message: str) -> dict[str, Any]:
-        return {"error": {"code": status, "message": message, "status": "STANDIN_ERROR"}}
-
-    def success_body(self, text: str, request: RecordedRequest, empty: bool = False) -> dict:
-        candidates = (
-            []
-            if empty
-            else [
+    def error_body(self, status: int, message: str, reply: Reply | None) -> dict[str, Any]:
+        error: dict[str, Any] = {"code": status, "message": message, "status": "STANDIN_ERROR"}
+        if reply is not None and reply.retry_delay is not None:
+            error["details"] = [
                 {
-                    "content": {"role": "model", "parts": [{"text": text}]},
-                    "finishReason": "STOP",
-                    "index": 0,
+                    "@type": "type.googleapis.com/google.rpc.RetryInfo",
+                    "retryDelay": reply.retry_delay,
                 }
             ]
-        )
+        return {"error": error}
+
+    def success_body(
+        self, text: str, request: RecordedRequest, empty: bool = False, reply: Reply | None = None
+    ) -> dict:
+        candidate: dict[str, Any] = {
+            "content": {"role": "model", "parts": [{"text": text}]},
+            "finishReason": "STOP",
+            "index": 0,
+        }
+        if reply is not None and reply.finish is not None:
+            candidate["finishReason"] = reply.finish
+            if not text:  # as the API sends it: a blocked answer has no content, a cut one
+                if reply.finish == "MAX_TOKENS":  # only its role
+                    candidate["content"] = {"role": "model"}
+                else:
+                    del candidate["content"]
+        candidates = [] if empty else [candidate]
         return {
             "candidates": candidates,
             "usageMetadata": {"promptTokenCount": 1, "candidatesTokenCount": 1},

@@ -74,6 +74,28 @@ async def test_errors_and_garbage_are_zero_counted_and_logged(
     assert all(SECRET not in rec.getMessage() for rec in caplog.records)
 
 
+async def test_a_cut_answer_keeps_its_bit_and_a_cut_json_one_is_unusable(openai_standin) -> None:
+    openai_standin.push(Reply.finished("length", "1: a car brakes ha"))
+    g = gate(openai_standin, openai_extra_body={"temperature": None, "top_k": 1})
+    try:
+        r = await g.evaluate(clip_at(10))
+    finally:
+        await g.aclose()
+    assert (r.bit, r.description, r.ok) == (True, "a car brakes ha", True)
+    body = openai_standin.requests[0].body
+    assert "temperature" not in body and body["top_k"] == 1  # the settings' extra body
+    openai_standin.push(Reply.finished("length", '{"anomaly": 1, "descrip'))
+    g = gate(openai_standin, openai_json_schema=True)
+    try:
+        r = await g.evaluate(clip_at(10))
+    finally:
+        await g.aclose()
+    assert (r.bit, r.ok, r.error) == (False, False, "bad_response")
+    body = openai_standin.requests[1].body
+    assert body["max_tokens"] >= 96  # room for the JSON keys
+    assert "maxLength" not in str(body["response_format"])  # strict mode refuses it
+
+
 async def test_timeout_is_zero_and_the_next_call_works(openai_standin) -> None:
     openai_standin.push(Reply.hang(5.0), Reply.answer("1: car cuts in"))
     g = gate(openai_standin, timeout_s=0.3)

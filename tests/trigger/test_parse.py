@@ -22,6 +22,11 @@ from services.trigger.parse import GateAnswer, parse_gate_answer
         ('{"anomaly": false, "description": ""}', GateAnswer(False, "")),
         ('{"anomaly": 0}', GateAnswer(False, "")),
         ('```json\n{"anomaly": true, "description": "x"}\n```', GateAnswer(True, "x")),
+        ('```JSON\n{"anomaly": 0}\n```', GateAnswer(False, "")),
+        (
+            "<think>\nthe car ahead...\n</think>\n\n1: lead car brakes",
+            GateAnswer(True, "lead car brakes"),
+        ),
     ],
 )
 def test_good_answers(text: str, expected: GateAnswer) -> None:

@@ -104,6 +104,7 @@ def test_min_ttc_speed_std_path_length():
     assert mx.min_ttc([None, 3.0, 1.5, None]) == 1.5
     assert mx.min_ttc([None, None]) is None
     assert mx.speed_std([1.0, 3.0]) == pytest.approx(1.0)  # population std
+    assert mx.speed_std([2.0, 2.0, -1.0, -1.0]) == pytest.approx(0.5)  # of the speed, |v|
     assert mx.speed_std([]) == 0.0
     assert mx.path_length([0, 3, 3], [0, 4, 0]) == pytest.approx(9.0)
 

@@ -96,11 +96,18 @@ class TeacherBackend(Backend):
         if t.provider == "gemini":
             from shared.vlm.gemini import GeminiClient
 
-            self.client = GeminiClient(t.resolved_base_url(), **common)
+            self.client = GeminiClient(
+                t.resolved_base_url(), **common, extra_generation_config=t.extra_generation_config
+            )
         else:
             from shared.vlm.openai_chat import OpenAIChatClient
 
-            self.client = OpenAIChatClient(t.resolved_base_url(), **common)
+            self.client = OpenAIChatClient(
+                t.resolved_base_url(),
+                **common,
+                extra_body=t.extra_body,
+                max_tokens_as=t.max_tokens_as,
+            )
         self.provider = t.provider
         self.schema = answer_schema(t.provider)
         self.model_name = f"{t.provider}:{t.model}"

@@ -9,7 +9,7 @@ never logged or repr'd.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from services.trigger.backends.base import GateBackend, GateResult
 from services.trigger.clip import Clip
@@ -18,6 +18,8 @@ from services.trigger.prompts import load_prompt
 
 if TYPE_CHECKING:
     from services.trigger.settings import TriggerSettings
+
+JSON_MIN_TOKENS = 96  # {"anomaly": 1, "description": "..."} with a short description
 
 
 class OpenAIGate(GateBackend):
@@ -34,6 +36,8 @@ class OpenAIGate(GateBackend):
         backoff_s: float = 0.2,
         json_schema: bool = False,
         max_tokens: int = 64,
+        extra_body: dict[str, Any] | None = None,
+        max_tokens_as: str = "auto",
     ) -> None:
         super().__init__()
         self.base_url = base_url
@@ -45,6 +49,8 @@ class OpenAIGate(GateBackend):
         self.backoff_s = backoff_s
         self.json_schema = json_schema
         self.max_tokens = max_tokens
+        self.extra_body = dict(extra_body or {})
+        self.max_tokens_as = max_tokens_as
         self._http = None
         self._client = None
         self.last_answer = ""
@@ -63,7 +69,10 @@ class OpenAIGate(GateBackend):
             s.openai_retries,
             s.openai_backoff_s,
             s.openai_json_schema,
-            max(16, s.max_new_tokens),
+            # a JSON answer spends tokens on its keys: a cut one does not parse
+            max(JSON_MIN_TOKENS if s.openai_json_schema else 16, s.max_new_tokens),
+            s.openai_extra_body,
+            s.openai_max_tokens_as,
         )
 
     def _ensure_client(self):
@@ -81,6 +90,8 @@ class OpenAIGate(GateBackend):
                 timeout_s=self.timeout_s,
                 retries=self.retries,
                 backoff_s=self.backoff_s,
+                extra_body=self.extra_body,
+                max_tokens_as=self.max_tokens_as,
             )
         return self._client
 
@@ -91,6 +102,7 @@ class OpenAIGate(GateBackend):
             VLMError,
             VLMHTTPError,
             VLMTimeout,
+            VLMTruncated,
         )
 
         client = self._ensure_client()
@@ -108,6 +120,10 @@ class OpenAIGate(GateBackend):
             return self._unusable("connection_error", str(exc))
         except VLMHTTPError as exc:
             return self._unusable("http_error", str(exc))
+        except VLMTruncated as exc:
+            if self.json_schema or not exc.text:  # a cut JSON object does not parse
+                return self._unusable("bad_response", str(exc))
+            answer = exc.text  # "1: a car brakes ha": the bit and most of the description
         except VLMBadResponse as exc:
             return self._unusable("bad_response", str(exc))
         except VLMError as exc:

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import base64
+import email.utils
 import json
 import logging
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import httpx
@@ -19,6 +21,7 @@ from shared.vlm import (
     VLMConnectionError,
     VLMHTTPError,
     VLMTimeout,
+    VLMTruncated,
 )
 from tests.support.standins import Reply, StandinServer
 
@@ -211,16 +214,110 @@ async def test_key_never_in_logs_exceptions_or_repr(
     assert KEY not in str(vars(provider.client).get("api_key", ""))
 
 
-def test_retry_after_is_read_and_capped() -> None:
-    from shared.vlm._http import MAX_RETRY_AFTER_S, _retry_after_s
+def test_retry_after_is_read_from_headers_and_gemini_retry_info() -> None:
+    from shared.vlm._http import _retry_after_s
 
-    def resp(value: str | None) -> httpx.Response:
-        return httpx.Response(429, headers={} if value is None else {"Retry-After": value})
+    def resp(headers: dict[str, str] | None = None, body: Any = None) -> httpx.Response:
+        return httpx.Response(429, headers=headers or {}, json=body)
 
-    assert _retry_after_s(resp("2")) == 2.0
-    assert _retry_after_s(resp("3600")) == MAX_RETRY_AFTER_S
-    assert _retry_after_s(resp("Wed, 21 Oct 2015 07:28:00 GMT")) == 0.0
-    assert _retry_after_s(resp(None)) == 0.0
+    assert _retry_after_s(resp({"Retry-After": "2"})) == 2.0
+    assert _retry_after_s(resp({"Retry-After": "3600"})) == 3600.0  # post_json decides
+    assert _retry_after_s(resp({"Retry-After": "Wed, 21 Oct 2015 07:28:00 GMT"})) == 0.0
+    soon = email.utils.format_datetime(datetime.now(UTC) + timedelta(seconds=30), usegmt=True)
+    assert 25.0 < _retry_after_s(resp({"Retry-After": soon})) <= 30.0
+    assert _retry_after_s(resp({"retry-after-ms": "1500"})) == 1.5
+    info = {"@type": "type.googleapis.com/google.rpc.RetryInfo", "retryDelay": "58s"}
+    assert _retry_after_s(resp(body={"error": {"code": 429, "details": [info]}})) == 58.0
+    assert _retry_after_s(resp()) == 0.0
+
+
+async def test_a_wait_beyond_the_cap_and_a_spent_quota_are_not_retried(
+    openai_standin, gemini_standin
+) -> None:
+    """A quota that resets in a minute, or an account without credit: retrying in a second
+    spends the attempts (and the deadline) on the same answer."""
+    async with httpx.AsyncClient() as http:
+        gm = _make("gemini", gemini_standin, http)
+        gemini_standin.push(Reply.error(429, retry_delay="58s"))
+        with pytest.raises(VLMHTTPError, match="asks to wait 58 s"):
+            await gm.call("go")
+        oa = _make("openai", openai_standin, http)
+        openai_standin.push(Reply.error(429, code="insufficient_quota"))
+        with pytest.raises(VLMHTTPError, match="not retried"):
+            await oa.call("go")
+        openai_standin.push(Reply.error(429, headers={"retry-after-ms": "20"}), Reply.answer("go"))
+        assert await oa.call("go") == "go"  # a short wait is waited out, then retried
+    assert len(gemini_standin.requests) == 1 and len(openai_standin.requests) == 3
+
+
+@pytest.mark.parametrize(
+    ("name", "reply", "error", "match"),
+    [
+        ("openai", Reply.finished("length", '{"strategy": "yi'), VLMTruncated, "token limit"),
+        ("openai", Reply.finished("length"), VLMTruncated, "after 0 characters"),
+        ("openai", Reply.finished("content_filter"), VLMBadResponse, "content_filter"),
+        ("openai", Reply.refusal("I can't help"), VLMBadResponse, "refused.*I can't help"),
+        ("gemini", Reply.finished("MAX_TOKENS", '{"strategy": "yi'), VLMTruncated, "MAX_TOKENS"),
+        ("gemini", Reply.finished("MAX_TOKENS"), VLMTruncated, "before any text"),
+        ("gemini", Reply.finished("SAFETY"), VLMBadResponse, "finish SAFETY"),
+        ("gemini", Reply.finished("RECITATION", "partial"), VLMBadResponse, "RECITATION"),
+    ],
+)
+async def test_an_answer_that_did_not_finish_says_why(
+    openai_standin, gemini_standin, name, reply, error, match
+) -> None:
+    server = openai_standin if name == "openai" else gemini_standin
+    server.push(reply)
+    async with httpx.AsyncClient() as http:
+        with pytest.raises(error, match=match) as info:
+            await _make(name, server, http).call("go")
+    if error is VLMTruncated:
+        assert info.value.text == reply.text  # what came, for a caller that can use it
+    assert len(server.requests) == 1  # not retried: it would end the same way
+
+
+def test_gemini_thought_parts_are_not_the_answer() -> None:
+    body = {
+        "candidates": [
+            {
+                "content": {
+                    "role": "model",
+                    "parts": [{"text": "Let me think...", "thought": True}, {"text": "yield"}],
+                },
+                "finishReason": "STOP",
+            }
+        ]
+    }
+    from shared.vlm.gemini import _first_candidate_text
+
+    assert _first_candidate_text(body, "u") == "yield"
+
+
+async def test_openai_token_limit_field_follows_the_server(openai_standin) -> None:
+    from shared.vlm.openai_chat import max_tokens_field
+
+    assert max_tokens_field("https://api.openai.com/v1") == "max_completion_tokens"
+    assert max_tokens_field("http://127.0.0.1:8001/v1") == "max_tokens"
+    assert max_tokens_field("http://127.0.0.1:8001/v1", "max_completion_tokens") == (
+        "max_completion_tokens"
+    )
+    async with httpx.AsyncClient() as http:
+        client = OpenAIChatClient(
+            openai_standin.base_url, "m", None, http, max_tokens_as="max_completion_tokens"
+        )
+        await client.complete("hi", max_tokens=40)
+    body = openai_standin.requests[0].body
+    assert body["max_completion_tokens"] == 40 and "max_tokens" not in body
+
+
+async def test_gemini_3_keeps_its_default_temperature(gemini_standin) -> None:
+    async with httpx.AsyncClient() as http:
+        for model in ("gemini-3.5-flash", "gemini-2.5-flash"):
+            await GeminiClient(
+                gemini_standin.base_url, model=model, api_key=None, http=http
+            ).generate("hi")
+    new, old = (r.body["generationConfig"] for r in gemini_standin.requests)
+    assert "temperature" not in new and old["temperature"] == 0
 
 
 async def test_extra_body_and_schema_name(openai_standin, gemini_standin) -> None:
