@@ -119,9 +119,11 @@ MIN_SEGMENT_M = 1e-9  # shorter route segments are repeated points (RouteGeometr
 class RoutePoint(Record):
     """A centreline point of the ego lane with the drivable corridor around it.
 
-    ``left_bound_m``/``right_bound_m`` are distances from the point to the road edges,
-    measured perpendicular to the route (left positive), so a lane change to the left is
-    possible where ``left_bound_m`` exceeds one lane width.
+    ``left_bound_m``/``right_bound_m`` are distances from the point to the drivable road's
+    edges, measured perpendicular to the route (left positive): the whole carriageway,
+    oncoming lanes and shoulder included (the route says nothing of lane directions). So
+    ``left_bound_m`` above one lane width means there is road to the left, not that it is
+    a lane in the ego's direction; what is in it is in the object list.
     """
 
     x_m: float
@@ -174,7 +176,13 @@ class TriggerEvent(Message):
     raw: bool
     filtered: bool
     description: str = ""
-    policy: Literal["none", "periodic", "confidence", "pcset"]
+    policy: str = Field(
+        min_length=1,
+        max_length=32,
+        pattern=r"^[a-z][a-z0-9_-]*$",
+        description="the trigger's policy: none, periodic, confidence, pcset, or a replacement "
+        "trigger's own name (informational: no reader acts on it)",
+    )
     backend: str = ""
     latency_ms: float = Field(ge=0.0)
 

@@ -15,6 +15,7 @@ stagnation ends an episode early, which would otherwise look "fast").
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -112,9 +113,16 @@ class Provenance:
     def now(cls) -> Provenance:
         return cls(model_fingerprint(), user_settings(), controller_fingerprint())
 
-    def differs(self, rec: dict[str, Any], method: str) -> str | None:
-        """Why ``rec`` was produced otherwise, or None."""
+    def differs(self, rec: dict[str, Any], method: str, scenario: str | None = None) -> str | None:
+        """Why ``rec`` was produced otherwise, or None. With ``scenario`` (the task's): also
+        when the scenario file's content changed (a result that predates the digest is not
+        compared, as it is not for code)."""
         from eamp.experiments.methods import get_method
+
+        if scenario is not None and "scenario_digest" in rec:
+            now = scenario_fingerprint(scenario)
+            if rec["scenario_digest"] != now:
+                return f"scenario {scenario} {rec['scenario_digest']} (now {now})"
 
         m = get_method(method)
         used = [n for n, yes in (("gate", m.needs_gate), ("student", m.needs_student)) if yes]
@@ -182,7 +190,7 @@ def load_result(
         and rec.get("time_limit_s") == task.time_limit_s
         and (not task.trace or trace_path(out, task).is_file())
     )
-    if ok and same_as is not None and same_as.differs(rec, task.method):
+    if ok and same_as is not None and same_as.differs(rec, task.method, task.scenario):
         return None
     return rec if ok else None
 
@@ -204,6 +212,19 @@ def model_fingerprint() -> dict[str, str | None]:
         except OSError:
             out[name] = None
     return out
+
+
+@functools.cache
+def scenario_fingerprint(scenario: str) -> str | None:
+    """Digest of a scenario's validated content (not its path or name): an edited file under
+    the same path counts as another scenario. None if it does not load (its episodes fail,
+    and say why). Cached: one bench run reads each file once."""
+    from services.world.scenarios import ScenarioError, load_scenario, scenario_digest
+
+    try:
+        return scenario_digest(load_scenario(scenario))
+    except (ScenarioError, OSError):
+        return None
 
 
 def controller_fingerprint(environ: Mapping[str, str] | None = None) -> str | None:
@@ -248,6 +269,7 @@ def write_result(
     rec["models"] = models or {}
     rec["settings"] = settings or {}
     rec["controller_config"] = controller
+    rec["scenario_digest"] = scenario_fingerprint(task.scenario)
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)
@@ -638,7 +660,7 @@ def run_experiment(
     redo = {  # stale: task key -> why
         t.key: why
         for t, rec in stored.items()
-        if rec is not None and (why := now.differs(rec, t.method))
+        if rec is not None and (why := now.differs(rec, t.method, t.scenario))
     }
     if redo:
         k, why = next(iter(redo.items()))

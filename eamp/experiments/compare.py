@@ -25,6 +25,7 @@ PROVENANCE_KEYS = (
     "models",
     "settings",
     "controller_config",
+    "scenario_digest",
     "wall_with_setup_s",
 )
 SHOW = 8  # episodes named per one-side-only list on the terminal
@@ -145,6 +146,7 @@ def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
         "models": distinct(r.get("models") or {} for r in recs),
         "settings": distinct(_relevant(r.get("settings") or {}) for r in recs),
         "controller_config": distinct(r.get("controller_config") for r in recs),
+        "scenario_digest": distinct(r.get("scenario_digest") for r in recs),
         "mode": distinct(r["mode"] for r in recs),
     }
 

@@ -81,7 +81,7 @@ def run_once(
         get_method,
     )
     from eamp.experiments.stack import Router, Stack
-    from services.world.scenarios import load_scenario, parse_scenario
+    from services.world.scenarios import load_scenario, parse_scenario, scenario_digest
     from services.world.sim import World
     from shared.bus import Bus
     from shared.settings import ZenohSettings
@@ -144,6 +144,7 @@ def run_once(
         # the code and the model files the method loaded
         "provenance": {
             "scenario_source": sc.source,
+            "scenario_digest": scenario_digest(sc),
             "scenario_copy": str(kept) if kept is not None else None,
             "code_version": code_version(),
             "models": model_fingerprint(),

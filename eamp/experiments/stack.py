@@ -51,15 +51,27 @@ class StackError(RuntimeError):
     """A process of the stack could not start or died; the message names it and its log."""
 
 
-def last_error_line(log: Path, max_chars: int = 300) -> str:
-    """The last line of a service's log that says what went wrong (``error: ...``, as a bad
-    setting is reported, or the last line of a traceback); "" when there is none."""
+ERROR_CONTINUATION_LINES = 4  # a pydantic error: its model, the field, the message
+
+
+def last_error_line(log: Path, max_chars: int = 400) -> str:
+    """What went wrong, from a service's log: its last ``error: ...`` line (as a bad setting
+    is reported) with the lines that continue it (a validation error names the field on
+    the next ones), joined by " | "; else the last line of a traceback; "" when neither."""
     try:
         lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return ""
-    for ln in reversed(lines):
-        if ln.lower().startswith("error:") or (ln.split(":")[0].endswith(("Error", "Exception"))):
+    for i in range(len(lines) - 1, -1, -1):
+        ln = lines[i]
+        if ln.lower().startswith("error:"):
+            more = []
+            for nxt in lines[i + 1 : i + 1 + ERROR_CONTINUATION_LINES]:
+                if nxt.startswith(("{", "Traceback")) or nxt.lower().startswith("error:"):
+                    break  # a log record (JSON lines) or another report: not this one's
+                more.append(nxt)
+            return " | ".join([ln, *more])[:max_chars]
+        if ln.split(":")[0].endswith(("Error", "Exception")):
             return ln[:max_chars]
     return ""
 

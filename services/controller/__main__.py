@@ -32,6 +32,9 @@ def main(
 ) -> None:
     """Controller service. Every option also reads EAMP_CONTROLLER_<NAME>
     (e.g. EAMP_CONTROLLER_SOLVER, EAMP_CONTROLLER_UPSTREAM='trigger,strategy')."""
+    from shared.plugins import load_plugins_or_exit
+
+    load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup
     from services.controller.config import ConfigError
     from services.controller.node import build_mpc, run_controller
     from services.controller.ocp import UnknownSolverError

@@ -105,6 +105,9 @@ def main(
     Every option is also an EAMP_STRATEGY_* variable (EAMP_API_TOKEN for the bearer token);
     options given here win.
     """
+    from shared.plugins import load_plugins_or_exit
+
+    load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup
     from services.strategy.config import Settings
     from shared.runtime import run_service
 
@@ -127,7 +130,7 @@ def main(
         settings = build_settings(Settings, **overrides)
         check_names(settings)
     except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
-        typer.echo(f"strategy service: bad configuration: {exc}", err=True)
+        typer.echo(f"error: strategy service: bad configuration: {exc}", err=True)
         raise typer.Exit(2) from None
     from services.strategy.server import bind_socket
 
@@ -135,7 +138,7 @@ def main(
         sock = bind_socket(settings.host, settings.port)
     except OSError as exc:  # port in use, address not local, ...
         typer.echo(
-            f"strategy service: cannot listen on {settings.host}:{settings.port} "
+            f"error: strategy service: cannot listen on {settings.host}:{settings.port} "
             f"(EAMP_STRATEGY_HOST/EAMP_STRATEGY_PORT): {exc}",
             err=True,
         )

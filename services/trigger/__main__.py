@@ -31,6 +31,9 @@ def main(
 ) -> None:
     """Trigger service. Every option also reads EAMP_TRIGGER_<NAME> (e.g. EAMP_TRIGGER_K);
     the API key only from EAMP_TRIGGER_OPENAI_API_KEY."""
+    from shared.plugins import load_plugins_or_exit
+
+    load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup
     from services.trigger.node import run_trigger
     from services.trigger.settings import TriggerSettings
     from shared.runtime import run_service, setup_logging

@@ -26,6 +26,9 @@ def main(
 ) -> None:
     """World service. Every option also reads EAMP_WORLD_<NAME> (e.g. EAMP_WORLD_SCENARIO,
     EAMP_WORLD_WAIT_FOR='controller,trigger', EAMP_WORLD_START_TIMEOUT_S)."""
+    from shared.plugins import load_plugins_or_exit
+
+    load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup
     from services.world.node import run_world
     from services.world.scenarios import ScenarioError, load_scenario
     from services.world.settings import WorldSettings

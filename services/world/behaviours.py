@@ -274,10 +274,14 @@ class Behaviour(ABC):
         if kind is not None:
             self.anomaly = AnomalyRecord(kind, agent_id, agent_name)
 
-    def _start(self, ctx: StepContext, phase: str) -> None:
+    def _start(self, ctx: StepContext, phase: str, i: int) -> None:
+        """Enter ``phase``; the anomaly's onset is now, unless agent ``i`` is off the map
+        (a time trigger can fire for an agent drawn beyond its end, or one that drove off
+        it): no camera sees it, so no trigger can be owed to it."""
         self.phase = phase
-        if self.anomaly is not None and self.anomaly.onset_s is None:
-            self.anomaly.onset_s = ctx.time_s
+        a = self.anomaly
+        if a is not None and a.onset_s is None and 0.0 <= float(ctx.s[i]) <= ctx.road.length_m:
+            a.onset_s = ctx.time_s
 
     def _end(self, ctx: StepContext) -> None:
         a = self.anomaly
@@ -373,7 +377,7 @@ class HardBrake(Behaviour):
     def act(self, ctx: StepContext, i: int) -> tuple[float, float]:
         if self.phase == "cruise":
             if self.trigger.fired(ctx, i):
-                self._start(ctx, "braking")
+                self._start(ctx, "braking", i)
             else:
                 return self.idm.accel(ctx, i), 0.0
         if self.phase == "braking":
@@ -440,7 +444,7 @@ class CutIn(Behaviour):
                 if lane is not None and abs(lane.d_m - ctx.d[i]) > 0.3:
                     self.target_d = lane.d_m
                     self.vd = (self.target_d - float(ctx.d[i])) / self.duration
-                    self._start(ctx, "cutting")
+                    self._start(ctx, "cutting", i)
             if self.phase == "approach":
                 return self.idm.accel(ctx, i), 0.0
         if self.phase == "cutting":
@@ -534,7 +538,7 @@ class _Cross(Behaviour):
                     if other
                     else (road.road_right_m - 1.0 if d > 0 else road.road_left_m + 1.0)
                 )
-                self._start(ctx, "crossing")
+                self._start(ctx, "crossing", i)
             else:
                 return (self.walk - float(ctx.speed[i])) / ctx.dt_s, 0.0
         if self.phase == "crossing":
@@ -604,7 +608,7 @@ class Static(Behaviour):
     def act(self, ctx: StepContext, i: int) -> tuple[float, float]:
         if self.anomaly is not None:
             if self.anomaly.onset_s is None and self.trigger.fired(ctx, i):
-                self._start(ctx, "static")
+                self._start(ctx, "static", i)
             elif ctx.ego_s - ctx.ego_length / 2 > ctx.s[i] + ctx.length[i] / 2:
                 self._end(ctx)  # the ego has passed it
         return -float(ctx.speed[i]) / ctx.dt_s, 0.0
@@ -647,7 +651,7 @@ class SlowTraffic(Behaviour):
     def act(self, ctx: StepContext, i: int) -> tuple[float, float]:
         if self.anomaly is not None:
             if self.anomaly.onset_s is None and self.trigger.fired(ctx, i):
-                self._start(ctx, "slow")
+                self._start(ctx, "slow", i)
             elif ctx.ego_s - ctx.ego_length / 2 > ctx.s[i] + ctx.length[i] / 2:
                 self._end(ctx)  # the ego has passed it
         v0 = self.idm.v0 * (

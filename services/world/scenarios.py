@@ -8,6 +8,8 @@ randomised ranges (``[lo, hi]`` anywhere a number is allowed). ``load_scenario``
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import tomllib
 from dataclasses import dataclass
@@ -182,7 +184,7 @@ class Layout(Strict):
             nearest, _ = self._s_span(a)
             if getattr(a.behaviour, "kind", "") == "crosswalk_cross":
                 self._check_on_a_crosswalk(k, a)
-            if not oncoming and nearest > range_high(self.map.length_m):
+            if not oncoming and nearest >= range_high(self.map.length_m):
                 field = "s_m" if a.s_m is not None else "s_from_ego_m"
                 raise ValueError(
                     f"agents[{k}] ({a.name}).{field} {getattr(a, field)} puts it beyond the end "
@@ -356,6 +358,13 @@ def _fmt_errors(path: Path, exc: ValidationError) -> str:
             got_s = got_s[:57] + "..."
         lines.append(f"  {where}: {msg} (got {got_s})")
     return "\n".join([f"{path}: invalid scenario ({len(lines)} error(s))", *lines])
+
+
+def scenario_digest(sc: Scenario) -> str:
+    """sha256 (first 16 hex) of a scenario's validated content, not of where it was read:
+    benchmarks tell an edited file from the one their stored results came from."""
+    blob = json.dumps(sc.model_dump(mode="json", exclude={"source"}), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:

@@ -135,6 +135,15 @@ def test_a_dead_services_last_error_line_is_found_in_its_log(tmp_path) -> None:
     log = tmp_path / "controller.log"
     log.write_text("12:00 INFO starting\nerror: bad ControllerSettings: backoff.speed_mps\n")
     assert last_error_line(log) == "error: bad ControllerSettings: backoff.speed_mps"
+    log.write_text(
+        "error: /tmp/t.toml: invalid controller config:\n1 validation error for ControllerConfig"
+        "\nstrategies.creep.[key]\n  Input should be 'cruise'\n"
+        '{"level": "INFO", "msg": "stopped"}\n'
+    )
+    assert last_error_line(log) == (
+        "error: /tmp/t.toml: invalid controller config: | 1 validation error for "
+        "ControllerConfig | strategies.creep.[key] | Input should be 'cruise'"
+    )  # the field it names, not the JSON log record after it
     log.write_text("Traceback (most recent call last):\n  File x\nOverflowError: too big\n\n")
     assert last_error_line(log) == "OverflowError: too big"
     log.write_text("12:00 INFO all fine\n")
@@ -286,3 +295,27 @@ def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path)
         f"controller config {other} (now {shipped})"
     )
     assert "controller config None" in now.differs({**rec, "controller_config": None}, "rda")
+
+
+def test_a_result_resumes_only_with_the_same_scenario_content(tmp_path) -> None:
+    """An edited scenario file under the same path is another scenario: its stored results
+    are run again, as an edited controller file's are."""
+    from eamp.experiments.bench import Provenance, scenario_fingerprint
+    from services.world.scenarios import SCENARIO_DIR
+
+    f = tmp_path / "mine.toml"
+    text = (SCENARIO_DIR / "logistics-easy.toml").read_text(encoding="utf-8")
+    f.write_text(text, encoding="utf-8")
+    first = scenario_fingerprint(str(f))
+    assert first == scenario_fingerprint("logistics-easy")  # content, not path or name
+    now = Provenance({"gate": "g", "student": "s"}, {}, controller_fingerprint({}))
+    rec = {"models": {"gate": "g", "student": "s"}, "settings": {}}
+    rec["controller_config"] = now.controller
+    assert now.differs({**rec, "scenario_digest": first}, "rda", str(f)) is None
+    assert now.differs(rec, "rda", str(f)) is None  # a result from before the digest
+    edited = tmp_path / "edited.toml"
+    edited.write_text(text.replace("speed_limit_mps = ", "speed_limit_mps = 0.5 + "), "utf-8")
+    assert scenario_fingerprint(str(edited)) is None  # not TOML any more: it does not load
+    edited.write_text(text.replace("time_limit_s = 90", "time_limit_s = 61"), encoding="utf-8")
+    why = now.differs({**rec, "scenario_digest": first}, "rda", str(edited))
+    assert why is not None and why.startswith(f"scenario {edited} {first} (now ")

@@ -332,3 +332,25 @@ def test_trigger_conditions(trigger, check):
     else:
         expected = 1.5
     assert onset == pytest.approx(expected)
+
+
+def test_an_event_of_an_agent_off_the_map_has_no_onset():
+    """A time trigger fires for a car that has driven off the map's end: nobody can see it,
+    so no trigger is owed to it (a missed one would count against the method)."""
+    car = {
+        "cls": "car",
+        "lane": 0,
+        "speed_mps": 6.0,
+        "behaviour": {
+            "kind": "hard_brake",
+            "idm": {"desired_speed_mps": 6.0},
+            "trigger": {"kind": "time", "time_s": 2.0},
+        },
+    }
+    w = make_world([{**car, "name": "seen", "s_m": 60.0}, {**car, "name": "gone", "s_m": 145.0}])
+    for _ in range(60):
+        w.step(0.0, 0.0)
+    assert w.agents[1].s_m > w.road.length_m  # it drove off before its event
+    seen, gone = w.anomalies
+    assert seen.onset_s == pytest.approx(2.0, abs=0.06)
+    assert gone.onset_s is None and w.agents[1].phase != "cruise"  # it braked all the same
