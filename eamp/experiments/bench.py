@@ -170,6 +170,9 @@ def _relevant(settings: Mapping[str, str]) -> dict[str, str]:
     }
 
 
+FINISHED = ("success", "collision", "timeout")  # the states an episode result can end in
+
+
 def load_result(
     out: Path, task: Task, latency_profile: str, same_as: Provenance | None = None
 ) -> dict[str, Any] | None:
@@ -182,6 +185,7 @@ def load_result(
         return None
     ok = (
         isinstance(rec, dict)
+        and rec.get("state") in FINISHED
         and rec.get("latency_profile") == latency_profile
         and rec.get("mode") == "lockstep"
         and rec.get("scenario_arg") == task.scenario
@@ -439,7 +443,7 @@ async def _worker(
 
     from eamp.experiments.episode import run_episode
     from eamp.experiments.methods import get_method
-    from eamp.experiments.stack import Stack
+    from eamp.experiments.stack import Stack, StackError
     from shared.bus import Bus
     from shared.settings import ZenohSettings
 
@@ -481,6 +485,8 @@ async def _worker(
                     )
                     # a service that died during the episode degraded it: do not keep it
                     stack.check_alive()
+                    if res.state not in FINISHED:  # stopped from outside: not an outcome
+                        raise StackError(f"the episode did not finish: {res.reason}")
                     if task.trace:
                         p = trace.write_jsonl(trace_path(out, task))
                         res = res.model_copy(update={"trace": str(p)})
@@ -683,7 +689,15 @@ def run_experiment(
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
     md = markdown_table(rows, by_level=by_level)
-    (out / "table.md").write_text(md)
+    scenarios = sorted({t.scenario for t in tasks})
+    seeds = sorted({t.seed for t in tasks})
+    caption = (  # what the table is of: a custom --scenario looks like Table IV otherwise
+        f"{exp} on {', '.join(f'`{x}`' for x in scenarios)}, seeds {seeds[0]}-{seeds[-1]}, "
+        f"latency profile `{latency_profile}`\n\n"
+        if tasks
+        else ""
+    )
+    (out / "table.md").write_text(caption + md)
     (out / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
     figures = []
     if rows:
@@ -703,6 +717,7 @@ def run_experiment(
     ticks = stats["ticks"]
     return {
         "experiment": exp,
+        "scenarios": scenarios,
         "latency_profile": latency_profile,
         "rows": rows,
         "episodes_planned": len(tasks),
@@ -783,9 +798,12 @@ def _print_table(report: dict[str, Any]) -> None:
     c.print(
         f"{report['episodes_run_now']} episodes run now, {report['episodes_resumed']} resumed, "
         f"{report['episodes_stale']} stale, {report['episodes_missing']} missing, "
-        f"{len(report['errors'])} errors; "
-        f"{report['wall_s']} s wall, {report['episode_wall_mean_s']} s per episode, "
-        f"{report['ms_per_tick']} ms per tick"
+        f"{len(report['errors'])} errors; {report['wall_s']} s wall"
+        + (  # none ran now (all resumed): no per-episode figures
+            f", {report['episode_wall_mean_s']} s per episode, {report['ms_per_tick']} ms per tick"
+            if report["episode_wall_mean_s"] is not None
+            else ""
+        )
     )
     if report["pinned"]:  # what each worker read back, so a failed pin shows
         cpus = report["worker_cpus"]

@@ -115,8 +115,10 @@ def get_method(name: str, env: Mapping[str, str] | None = None) -> Method:
     return m.model_copy(update=update) if update else m
 
 
-def backend_notes(method: Method) -> list[str]:
-    """One line per backend the environment swapped in, for the user to see before a run."""
+def backend_notes(method: Method, env: Mapping[str, str] | None = None) -> list[str]:
+    """One line per thing the environment swapped in (a backend, the controller's templates,
+    plug-in modules), for the user to see before a run measures it."""
+    environ = os.environ if env is None else env
     default = METHODS[method.name]
     notes = []
     for field, key in BACKEND_SETTINGS.items():
@@ -125,6 +127,10 @@ def backend_notes(method: Method) -> list[str]:
             notes.append(
                 f"{method.label}: {key}={got} from the environment (the method's own: {usual})"
             )
+    if templates := environ.get("EAMP_CONTROLLER_TEMPLATES"):
+        notes.append(f"{method.label}: the controller's templates from {templates}")
+    if plugins := environ.get("EAMP_PLUGINS"):
+        notes.append(f"{method.label}: plug-in modules {plugins} (EAMP_PLUGINS)")
     return notes
 
 

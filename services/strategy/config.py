@@ -103,6 +103,19 @@ class TeacherSettings(BaseModel):
         return v
 
     @model_validator(mode="after")
+    def _gemini_root(self) -> TeacherSettings:
+        path = httpx.URL(self.base_url).path if self.base_url else ""
+        if self.provider == "gemini" and ("/v1beta" in path or "/models" in path):
+            raise ValueError(
+                f"base_url {self.base_url!r}: give the Gemini server's root (e.g. "
+                "https://generativelanguage.googleapis.com); the client adds "
+                "/v1beta/models/<model>:generateContent"
+            )
+        if self.model.startswith("models/"):
+            raise ValueError(f"model {self.model!r}: without the 'models/' prefix")
+        return self
+
+    @model_validator(mode="after")
     def _deadline_fits_an_attempt(self) -> TeacherSettings:
         if self.deadline_s < self.timeout_s:
             raise ValueError(

@@ -37,8 +37,8 @@ from services.strategy.descriptions import EVENT_KINDS, event_kind_of
 from shared.messages import STRATEGIES, EgoState, ObjectClass, ObjectList, Strategy
 
 CHECKPOINT_FORMAT = "eamp.student"
-CHECKPOINT_VERSION = 3  # 3: member count (ensembles) and relative object features
-READABLE_VERSIONS = (2, 3)
+CHECKPOINT_VERSION = 4  # 3: members, relative features; 4: turned extents
+READABLE_VERSIONS = (2, 3, 4)
 CLASSES: tuple[str, ...] = tuple(s.value for s in STRATEGIES)
 
 # name -> (EgoState attribute, scale): features are attribute / scale, clipped to +-5.
@@ -93,6 +93,13 @@ class StudentConfig(BaseModel):
         "the rules of the road are written in, which a small net learns poorly from "
         "absolute numbers",
     )
+    turned_extents: bool = Field(
+        default=False,
+        description="relative features measure the bumper gap and the lateral clearance to "
+        "the object's box turned by its heading relative to the ego, as the teacher's rules "
+        "and the SMPC do: a car cutting in at 15 degrees reaches 0.5 m farther across than "
+        "its half width",
+    )
     dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
 
 
@@ -131,7 +138,14 @@ def object_features(config: StudentConfig | bool) -> int:
 
 
 def relative_features(
-    ego: EgoState, x: float, y: float, vx: float, vy: float, length: float, width: float
+    ego: EgoState,
+    x: float,
+    y: float,
+    vx: float,
+    vy: float,
+    length: float,
+    width: float,
+    rel_yaw: float | None = None,
 ) -> tuple[float, ...]:
     """(gap, lateral clearance, closing speed, approach speed, TTC, width) of one object in
     the ego frame, scaled:
@@ -145,10 +159,18 @@ def relative_features(
     - how fast the object moves towards the ego's line;
     - gap / closing speed for an object wholly ahead (capped; the cap when the gap opens,
       the bodies overlap or the object is behind);
-    - the width, unscaled (the teacher's 1 m nudge rule sits in a narrow band of it)."""
-    reach = (ego.length_m + length) / 2.0
+    - the width, unscaled (the teacher's 1 m nudge rule sits in a narrow band of it).
+
+    With ``rel_yaw`` (the object's heading in the ego frame) the gap and clearance are to
+    the object's turned box: half extents ``(L|cos| + W|sin|) / 2`` along and
+    ``(W|cos| + L|sin|) / 2`` across; without, to its box as if aligned."""
+    half_l, half_w = length / 2.0, width / 2.0
+    if rel_yaw is not None:
+        c, s = abs(math.cos(rel_yaw)), abs(math.sin(rel_yaw))
+        half_l, half_w = (length * c + width * s) / 2.0, (width * c + length * s) / 2.0
+    reach = ego.length_m / 2.0 + half_l
     gap = x - reach
-    clearance = abs(y) - (ego.width_m + width) / 2.0
+    clearance = abs(y) - ego.width_m / 2.0 - half_w
     closing = ego.speed_mps - vx
     approach = -math.copysign(1.0, y) * vy if abs(y) > 1e-6 else 0.0
     ttc = TTC_CAP_S
@@ -158,11 +180,16 @@ def relative_features(
 
 
 def object_array(
-    objects: ObjectList | None, ego: EgoState, slots: int, relative: bool = False
+    objects: ObjectList | None,
+    ego: EgoState,
+    slots: int,
+    relative: bool = False,
+    turned: bool = False,
 ) -> np.ndarray:
     """The ``slots`` nearest objects within the window ahead, ego frame (x forward, y left),
     nearest first, zero-padded; a slot's last feature says whether it is filled. With
-    ``relative``, :func:`relative_features` come before that flag."""
+    ``relative``, :func:`relative_features` come before that flag (``turned``: to the
+    object's turned box)."""
     out = np.zeros((slots, object_features(relative)), dtype=np.float32)
     if objects is None or slots == 0:
         return out.reshape(-1)
@@ -189,7 +216,8 @@ def object_array(
             o.width_m / 3.0,
         ]
         if relative:
-            row.extend(relative_features(ego, x, y, vx, vy, o.length_m, o.width_m))
+            yaw = o.yaw_rad - ego.yaw_rad if turned else None
+            row.extend(relative_features(ego, x, y, vx, vy, o.length_m, o.width_m, yaw))
         out[i, n_cls:] = (*row, 1.0)
     out = np.nan_to_num(out, nan=0.0, posinf=5.0, neginf=-5.0)
     return np.clip(out, -5.0, 5.0).reshape(-1)
@@ -203,7 +231,15 @@ def state_array(
     if config.event_kind:
         parts.append(kind_array(description))
     if config.object_slots:
-        parts.append(object_array(objects, ego, config.object_slots, config.relative_features))
+        parts.append(
+            object_array(
+                objects,
+                ego,
+                config.object_slots,
+                config.relative_features,
+                config.turned_extents,
+            )
+        )
     return np.concatenate(parts)
 
 
@@ -502,6 +538,8 @@ def load_checkpoint(path: str | Path) -> LoadedStudent:
         raw = dict(payload["config"])
         if payload["format_version"] == 2:  # before relative features existed
             raw.setdefault("relative_features", False)
+        if payload["format_version"] <= 3:  # before turned extents existed
+            raw.setdefault("turned_extents", False)
         config = StudentConfig.model_validate(raw)
     except (ValidationError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad student config ({exc})") from exc

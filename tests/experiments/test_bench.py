@@ -11,6 +11,7 @@ from eamp.experiments.bench import (
     TTC_HORIZON_S,
     aggregate,
     controller_fingerprint,
+    load_result,
     markdown_table,
     pending,
     plan_exp2,
@@ -28,6 +29,7 @@ def _rec(
     rec = {
         "task_group": level,
         "method": method,
+        "state": "success" if ok else "collision",
         "success": ok,
         "collision": not ok,
         "timeout": False,
@@ -98,6 +100,10 @@ def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, ca
         write_result(tmp_path, t, summary)
     report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
     assert report["lockstep_gaps"] == {tasks[1].key: 4}
+    # an episode stopped from outside is no outcome: it is not taken, and would be run again
+    write_result(tmp_path, tasks[0], {**summary, "seed": tasks[0].seed, "state": "aborted"})
+    assert load_result(tmp_path, tasks[0], "paper") is None
+    assert load_result(tmp_path, tasks[1], "paper") is not None
     capsys.readouterr()  # (the report-only run's own messages)
     _print(report, json_out=True)  # the JSON on stdout, the warning on stderr
     got = capsys.readouterr()

@@ -104,10 +104,15 @@ def test_the_environment_swaps_a_methods_models_but_not_its_policy() -> None:
     svc = service_env(m, "paper")
     assert svc["strategy"]["EAMP_STRATEGY_BACKEND"] == "hf-lora"
     assert svc["trigger"]["EAMP_TRIGGER_BACKEND"] == "openai"
-    notes = backend_notes(m)
+    notes = backend_notes(m, {})
     assert len(notes) == 2 and "EAMP_STRATEGY_BACKEND=hf-lora" in notes[1]
     plain = get_method("eamp", {})
-    assert plain == METHODS["eamp"] and backend_notes(plain) == []
+    assert plain == METHODS["eamp"] and backend_notes(plain, {}) == []
+    tuned = backend_notes(plain, {"EAMP_CONTROLLER_TEMPLATES": "/t.toml", "EAMP_PLUGINS": "x"})
+    assert tuned == [
+        "EAMP: the controller's templates from /t.toml",
+        "EAMP: plug-in modules x (EAMP_PLUGINS)",
+    ]
     assert get_method("pcs", {"EAMP_TRIGGER_POLICY": "periodic"}) == METHODS["pcs"]
     with pytest.raises(UnknownMethodError, match=r"EAMP_TRIGGER_POLICY='none'.*'pcset'"):
         get_method("eamp", {"EAMP_TRIGGER_POLICY": "none"})

@@ -171,6 +171,19 @@ def test_a_teacher_url_that_cannot_be_reached_by_http_is_refused_at_start(url):
         TeacherSettings(provider="openai", base_url=url, model="m")
 
 
+@pytest.mark.parametrize(
+    ("url", "model"),
+    [
+        ("https://generativelanguage.googleapis.com/v1beta", "gemini-3.5-flash"),
+        ("https://generativelanguage.googleapis.com/v1beta/models", "gemini-3.5-flash"),
+        ("", "models/gemini-3.5-flash"),
+    ],
+)
+def test_a_gemini_path_the_client_would_double_is_refused(url, model):
+    with pytest.raises(ValueError, match=r"root|prefix"):
+        TeacherSettings(provider="gemini", base_url=url, model=model)
+
+
 @pytest.mark.parametrize("reply", [Reply.garbage(), Reply.malformed(), Reply.answer("stop!!")])
 def test_garbage_answers_with_no_fallback_are_502(serve, teacher, reply):
     _, server, settings = teacher
