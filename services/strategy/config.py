@@ -6,6 +6,7 @@ nothing reads the environment at import time.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -151,7 +152,11 @@ class Settings(ServiceSettings):
     adapter_path: Path | None = Field(default=None, description="hf-lora: PEFT adapter directory")
     prompt_path: Path = DEFAULT_PROMPT
     templates_path: Path | None = Field(
-        default=DEFAULT_TEMPLATES, description="controller templates shown by /v1/strategies"
+        default_factory=lambda: Path(
+            os.environ.get("EAMP_CONTROLLER_TEMPLATES") or DEFAULT_TEMPLATES
+        ),
+        description="controller templates shown by /v1/strategies (default: the controller's "
+        "own, EAMP_CONTROLLER_TEMPLATES or the packaged templates.toml)",
     )
     max_new_tokens: int = Field(default=16, ge=1, le=512)
     hf_system: str | None = Field(default=None, description="hf-lora: system prompt, if any")

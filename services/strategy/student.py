@@ -37,8 +37,8 @@ from services.strategy.descriptions import EVENT_KINDS, event_kind_of
 from shared.messages import STRATEGIES, EgoState, ObjectClass, ObjectList, Strategy
 
 CHECKPOINT_FORMAT = "eamp.student"
-CHECKPOINT_VERSION = 4  # 3: members, relative features; 4: turned extents
-READABLE_VERSIONS = (2, 3, 4)
+CHECKPOINT_VERSION = 3  # 3: member count (ensembles) and relative object features
+READABLE_VERSIONS = (2, 3)
 CLASSES: tuple[str, ...] = tuple(s.value for s in STRATEGIES)
 
 # name -> (EgoState attribute, scale): features are attribute / scale, clipped to +-5.
@@ -93,13 +93,6 @@ class StudentConfig(BaseModel):
         "the rules of the road are written in, which a small net learns poorly from "
         "absolute numbers",
     )
-    turned_extents: bool = Field(
-        default=False,
-        description="relative features measure the bumper gap and the lateral clearance to "
-        "the object's box turned by its heading relative to the ego, as the teacher's rules "
-        "and the SMPC do: a car cutting in at 15 degrees reaches 0.5 m farther across than "
-        "its half width",
-    )
     dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
 
 
@@ -138,14 +131,7 @@ def object_features(config: StudentConfig | bool) -> int:
 
 
 def relative_features(
-    ego: EgoState,
-    x: float,
-    y: float,
-    vx: float,
-    vy: float,
-    length: float,
-    width: float,
-    rel_yaw: float | None = None,
+    ego: EgoState, x: float, y: float, vx: float, vy: float, length: float, width: float
 ) -> tuple[float, ...]:
     """(gap, lateral clearance, closing speed, approach speed, TTC, width) of one object in
     the ego frame, scaled:
@@ -159,18 +145,10 @@ def relative_features(
     - how fast the object moves towards the ego's line;
     - gap / closing speed for an object wholly ahead (capped; the cap when the gap opens,
       the bodies overlap or the object is behind);
-    - the width, unscaled (the teacher's 1 m nudge rule sits in a narrow band of it).
-
-    With ``rel_yaw`` (the object's heading in the ego frame) the gap and clearance are to
-    the object's turned box: half extents ``(L|cos| + W|sin|) / 2`` along and
-    ``(W|cos| + L|sin|) / 2`` across; without, to its box as if aligned."""
-    half_l, half_w = length / 2.0, width / 2.0
-    if rel_yaw is not None:
-        c, s = abs(math.cos(rel_yaw)), abs(math.sin(rel_yaw))
-        half_l, half_w = (length * c + width * s) / 2.0, (width * c + length * s) / 2.0
-    reach = ego.length_m / 2.0 + half_l
+    - the width, unscaled (the teacher's 1 m nudge rule sits in a narrow band of it)."""
+    reach = (ego.length_m + length) / 2.0
     gap = x - reach
-    clearance = abs(y) - ego.width_m / 2.0 - half_w
+    clearance = abs(y) - (ego.width_m + width) / 2.0
     closing = ego.speed_mps - vx
     approach = -math.copysign(1.0, y) * vy if abs(y) > 1e-6 else 0.0
     ttc = TTC_CAP_S
@@ -180,16 +158,11 @@ def relative_features(
 
 
 def object_array(
-    objects: ObjectList | None,
-    ego: EgoState,
-    slots: int,
-    relative: bool = False,
-    turned: bool = False,
+    objects: ObjectList | None, ego: EgoState, slots: int, relative: bool = False
 ) -> np.ndarray:
     """The ``slots`` nearest objects within the window ahead, ego frame (x forward, y left),
     nearest first, zero-padded; a slot's last feature says whether it is filled. With
-    ``relative``, :func:`relative_features` come before that flag (``turned``: to the
-    object's turned box)."""
+    ``relative``, :func:`relative_features` come before that flag."""
     out = np.zeros((slots, object_features(relative)), dtype=np.float32)
     if objects is None or slots == 0:
         return out.reshape(-1)
@@ -216,8 +189,7 @@ def object_array(
             o.width_m / 3.0,
         ]
         if relative:
-            yaw = o.yaw_rad - ego.yaw_rad if turned else None
-            row.extend(relative_features(ego, x, y, vx, vy, o.length_m, o.width_m, yaw))
+            row.extend(relative_features(ego, x, y, vx, vy, o.length_m, o.width_m))
         out[i, n_cls:] = (*row, 1.0)
     out = np.nan_to_num(out, nan=0.0, posinf=5.0, neginf=-5.0)
     return np.clip(out, -5.0, 5.0).reshape(-1)
@@ -231,15 +203,7 @@ def state_array(
     if config.event_kind:
         parts.append(kind_array(description))
     if config.object_slots:
-        parts.append(
-            object_array(
-                objects,
-                ego,
-                config.object_slots,
-                config.relative_features,
-                config.turned_extents,
-            )
-        )
+        parts.append(object_array(objects, ego, config.object_slots, config.relative_features))
     return np.concatenate(parts)
 
 
@@ -538,8 +502,6 @@ def load_checkpoint(path: str | Path) -> LoadedStudent:
         raw = dict(payload["config"])
         if payload["format_version"] == 2:  # before relative features existed
             raw.setdefault("relative_features", False)
-        if payload["format_version"] <= 3:  # before turned extents existed
-            raw.setdefault("turned_extents", False)
         config = StudentConfig.model_validate(raw)
     except (ValidationError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad student config ({exc})") from exc

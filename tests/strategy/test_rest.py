@@ -187,6 +187,15 @@ def test_strategies_show_the_controller_templates(serve, student_ckpt, tmp_path)
     assert rows["cruise"]["template"] is None and rows["cruise"]["meaning"]
 
 
+def test_strategies_follow_the_controllers_templates_by_default(tmp_path, monkeypatch):
+    from services.strategy.config import DEFAULT_TEMPLATES, Settings
+
+    monkeypatch.delenv("EAMP_CONTROLLER_TEMPLATES", raising=False)
+    assert Settings(bus=False).templates_path == DEFAULT_TEMPLATES
+    monkeypatch.setenv("EAMP_CONTROLLER_TEMPLATES", str(tmp_path / "tuned.toml"))
+    assert Settings(bus=False).templates_path == tmp_path / "tuned.toml"  # what it drives
+
+
 def test_bearer_auth_on(serve, student_ckpt):
     with serve(checkpoint_path=student_ckpt, api_token="s3cret-token") as c:
         r = c.post("/v1/strategy", json=body(0))

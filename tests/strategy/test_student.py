@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import random
 
 import pytest
@@ -112,35 +111,6 @@ def test_relative_features_are_the_gap_clearance_closing_approach_and_ttc():
     assert row[-1 - st.RELATIVE_FEATURES] == pytest.approx(7.2 / 2.5)  # then the gap
 
 
-def test_turned_extents_measure_to_the_box_as_it_stands():
-    """A car at an angle reaches farther across (and less far along) than its aligned box."""
-    ego = EgoState(sim_time_s=0, tick=0, x_m=0, y_m=0, yaw_rad=0.3, speed_mps=6.0)
-    aligned = st.relative_features(ego, 10.0, 3.0, 2.0, 0.0, 4.0, 2.0)
-    assert st.relative_features(ego, 10.0, 3.0, 2.0, 0.0, 4.0, 2.0, 0.0) == aligned
-    across = st.relative_features(ego, 10.0, 3.0, 2.0, 0.0, 4.0, 2.0, math.pi / 2)
-    assert across[0] * 2.5 == pytest.approx(10.0 - (1.6 + 2.0) / 2)  # its width is along now
-    assert across[1] == pytest.approx(3.0 - (0.9 + 4.0) / 2)  # and its length across
-    c, s = math.cos(0.25), math.sin(0.25)
-    cut = st.relative_features(ego, 10.0, 3.0, 2.0, 0.0, 4.0, 2.0, -0.25)
-    assert cut[1] == pytest.approx(3.0 - 0.45 - (2.0 * c + 4.0 * s) / 2)
-    # in the state vector, from the object's heading relative to the ego's
-    objs = ObjectList(sim_time_s=0, tick=0, objects=[_obj(1, 10, 3, vx=2.0)])
-    obj = objs.objects[0].model_copy(update={"yaw_rad": 0.3 + math.pi / 2})
-    turned = st.object_array(ObjectList(sim_time_s=0, tick=0, objects=[obj]), ego, 1, True, True)
-    plain = st.object_array(ObjectList(sim_time_s=0, tick=0, objects=[obj]), ego, 1, True)
-    i = -1 - st.RELATIVE_FEATURES
-    assert turned[i] != plain[i] and turned[i + 1] < plain[i + 1]
-
-
-def test_checkpoints_written_before_turned_extents_load_without_them(tmp_path):
-    path = st.save_checkpoint(tmp_path / "v3.pt", st.StudentNet(CFG), {})
-    payload = torch.load(path, weights_only=True)
-    del payload["config"]["turned_extents"]
-    payload["format_version"] = 3
-    torch.save(payload, path)
-    assert st.load_checkpoint(path).config.turned_extents is False
-
-
 def test_ensemble_is_the_mean_of_its_members_and_round_trips(tmp_path):
     torch.manual_seed(0)
     nets = [st.StudentNet(CFG).eval() for _ in range(3)]
@@ -177,7 +147,7 @@ def test_checkpoints_written_before_relative_features_still_load(tmp_path):
     assert loaded.config == old_cfg and isinstance(loaded.model, st.StudentNet)
     payload["format_version"] = 9
     torch.save(payload, path)
-    with pytest.raises(st.CheckpointError, match="checkpoint format 9, this code reads 2, 3, 4"):
+    with pytest.raises(st.CheckpointError, match="checkpoint format 9, this code reads 2, 3"):
         st.load_checkpoint(path)
 
 
