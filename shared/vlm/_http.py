@@ -8,6 +8,7 @@ import contextlib
 import email.utils
 import json
 import logging
+from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
 
@@ -83,6 +84,9 @@ class RemoteClient:
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.backoff_s = float(backoff_s)
+        # the last failed attempt of the current call: what a caller whose own deadline cut
+        # the call short can still report (its retries hid it)
+        self.last_attempt_error: str | None = None
 
     def __repr__(self) -> str:
         key = "set" if self._api_key else "none"
@@ -90,6 +94,11 @@ class RemoteClient:
         return f"{name}(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
 
     async def _post(self, url: str, headers: dict[str, str], payload: dict[str, Any]) -> Any:
+        self.last_attempt_error = None
+
+        def failed(exc: Exception) -> None:
+            self.last_attempt_error = str(exc)
+
         return await post_json(
             self._http,
             url=url,
@@ -100,6 +109,7 @@ class RemoteClient:
             backoff_s=self.backoff_s,
             provider=self.provider,
             secret=self._api_key,
+            on_failed_attempt=failed,
         )
 
 
@@ -118,6 +128,7 @@ async def post_json(
     backoff_s: float,
     provider: str,
     secret: str | None,
+    on_failed_attempt: Callable[[Exception], None] | None = None,
 ) -> Any:
     """POST `payload` as JSON and return the decoded JSON body of the first 2xx answer.
 
@@ -128,6 +139,8 @@ async def post_json(
     last: Exception | None = None
     retry_after_s = 0.0
     for attempt in range(attempts):
+        if last is not None and on_failed_attempt is not None:
+            on_failed_attempt(last)
         if attempt:
             delay_s = max(backoff_s * (2 ** (attempt - 1)), retry_after_s)
             log.info("%s retry %d/%d in %.2f s after %s", provider, attempt, retries, delay_s, last)

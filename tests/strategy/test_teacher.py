@@ -156,6 +156,8 @@ def test_a_teacher_that_never_answers_falls_back_within_the_call_deadline(serve,
     out = r.json()
     assert out["backend"] == "keep" and "within its deadline of 0.5 s" in out["fallback"]
     assert 1 <= len(server.requests) <= 2
+    # and why the attempt before the deadline failed, which the retries would hide
+    assert "the last failed attempt:" in out["fallback"] and "within 0.4 s" in out["fallback"]
 
 
 def test_a_deadline_shorter_than_one_attempt_is_refused():

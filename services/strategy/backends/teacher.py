@@ -128,10 +128,12 @@ class TeacherBackend(Backend):
         try:
             raw = await asyncio.wait_for(call, t.deadline_s)
         except TimeoutError:
+            last = self.client.last_attempt_error
             raise BackendError(
                 f"teacher {self.model_name} gave no answer within its deadline of "
                 f"{t.deadline_s:g} s (EAMP_STRATEGY_TEACHER__DEADLINE_S; {1 + t.retries} "
                 f"attempt(s) of up to {t.timeout_s:g} s each)"
+                + (f"; the last failed attempt: {last}" if last else "")
             ) from None
         except VLMError as exc:
             raise BackendError(f"teacher {self.model_name} failed: {exc}") from exc
