@@ -118,7 +118,10 @@ class Provenance:
         when the scenario file's content changed (a result that predates the digest is not
         compared, as it is not for code)."""
         from eamp.experiments.methods import get_method
+        from services.world.metrics import METRICS_VERSION
 
+        if rec.get("metrics_version", 1) != METRICS_VERSION:  # (none stored: before 2)
+            return f"metrics version {rec.get('metrics_version', 1)} (now {METRICS_VERSION})"
         if scenario is not None and "scenario_digest" in rec:
             now = scenario_fingerprint(scenario)
             if rec["scenario_digest"] != now:
@@ -264,6 +267,8 @@ def write_result(
     settings: dict[str, str] | None = None,
     controller: str | None = None,
 ) -> Path:
+    from services.world.metrics import METRICS_VERSION
+
     p = result_path(out, task)
     p.parent.mkdir(parents=True, exist_ok=True)
     rec = {**summary, **{f"task_{k}": v for k, v in asdict(task).items()}}
@@ -274,6 +279,7 @@ def write_result(
     rec["settings"] = settings or {}
     rec["controller_config"] = controller
     rec["scenario_digest"] = scenario_fingerprint(task.scenario)
+    rec["metrics_version"] = METRICS_VERSION
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)

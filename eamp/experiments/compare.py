@@ -26,6 +26,7 @@ PROVENANCE_KEYS = (
     "settings",
     "controller_config",
     "scenario_digest",
+    "metrics_version",
     "wall_with_setup_s",
 )
 SHOW = 8  # episodes named per one-side-only list on the terminal
@@ -147,6 +148,7 @@ def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
         "settings": distinct(_relevant(r.get("settings") or {}) for r in recs),
         "controller_config": distinct(r.get("controller_config") for r in recs),
         "scenario_digest": distinct(r.get("scenario_digest") for r in recs),
+        "metrics_version": distinct(r.get("metrics_version", 1) for r in recs),
         "mode": distinct(r["mode"] for r in recs),
     }
 

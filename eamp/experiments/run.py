@@ -81,6 +81,7 @@ def run_once(
         get_method,
     )
     from eamp.experiments.stack import Router, Stack
+    from services.world.metrics import METRICS_VERSION
     from services.world.scenarios import load_scenario, parse_scenario, scenario_digest
     from services.world.sim import World
     from shared.bus import Bus
@@ -145,6 +146,7 @@ def run_once(
         "provenance": {
             "scenario_source": sc.source,
             "scenario_digest": scenario_digest(sc),
+            "metrics_version": METRICS_VERSION,
             "scenario_copy": str(kept) if kept is not None else None,
             "code_version": code_version(),
             "models": model_fingerprint(),

@@ -67,10 +67,12 @@ class TickBook:
         }
         self._solved_at = 0
         self._taken: tuple[int, int, int, int] = (0, 0, 0, 0)  # as inputs() last saw them
-        # inputs that arrived but did not decode: counted ones per episode, per-tick ones
-        # (ego, objects, ack:<service>) by arrival number, so a loss after the last solve
-        # is the next tick's
+        # inputs that arrived but did not decode: counted ones per episode (and as many as
+        # when the last tick was solved: a new episode's own come after), per-tick ones
+        # (ego, objects, ack:<service>) by arrival number, so a loss after the last tick
+        # took its inputs is the next tick's
         self.lost: Counter[str] = Counter()
+        self._lost_solved: Counter[str] = Counter()
         self._lost_at: dict[str, int] = {}
 
     # --- inputs --------------------------------------------------------------------------
@@ -98,6 +100,7 @@ class TickBook:
         messages can) belongs to the next episode."""
         nt, nd, nr, self._solved_at = self._taken
         self._mark = (nt, nd, nr)
+        self._lost_solved = Counter(self.lost)
 
     def add_ack(self, msg: LockstepAck) -> None:
         _put(self.acks, (msg.service, msg.tick), msg)
@@ -120,8 +123,8 @@ class TickBook:
         self._lost_at[what] = self._arrivals
 
     def _lost_now(self, what: str) -> bool:
-        """Whether ``what`` was lost since the last solved tick took its inputs."""
-        return self._lost_at.get(what, 0) > self._solved_at
+        """Whether ``what`` was lost since the last tick took its inputs (solved or skipped)."""
+        return self._lost_at.get(what, 0) > self._taken[3]
 
     def received(self, service: str) -> int | None:
         topic = COUNTED_TOPIC.get(service)
@@ -169,8 +172,10 @@ class TickBook:
         if prev is not None:  # what is kept must already belong to the new episode
             triggers = [e for e in triggers if e.sim_time_s <= horizon]
             decisions = [d for d in decisions if d.sim_time_s <= horizon]
+        if prev is not None:  # losses after the last solve are the new episode's own
+            self.lost = self.lost - self._lost_solved
+        self._lost_solved = Counter()
         self._mark = None
-        self.lost.clear()
         self.switching.reset()
         self.triggers, self.decisions = [], []
         for e in triggers:

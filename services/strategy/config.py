@@ -53,7 +53,7 @@ class TeacherSettings(BaseModel):
 
     provider: Literal["gemini", "openai"] = "gemini"
     base_url: str = Field(default="", description="empty: the provider's public endpoint")
-    model: str = "gemini-3.5-flash"
+    model: str = "gemini-3.6-flash"
     api_key: SecretStr = SecretStr("")
     timeout_s: float = Field(default=20.0, gt=0.0, description="per attempt")
     retries: int = Field(default=2, ge=0, le=10)
@@ -112,7 +112,7 @@ class TeacherSettings(BaseModel):
                 "https://generativelanguage.googleapis.com); the client adds "
                 "/v1beta/models/<model>:generateContent"
             )
-        if self.model.startswith("models/"):
+        if self.provider == "gemini" and self.model.startswith("models/"):
             raise ValueError(f"model {self.model!r}: without the 'models/' prefix")
         return self
 

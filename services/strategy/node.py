@@ -82,7 +82,12 @@ class StrategyNode:
         self._queried: set[int] = set()  # ticks whose frame was asked for (not streamed)
         self.unfed: list[TriggerEvent] = []  # arrived, not yet given to the tracker
         self.received = 0  # trigger events received this episode
-        self.lost_events = 0  # trigger events that arrived this episode but did not decode
+        # trigger events that arrived but did not decode: all of them, and how many had when
+        # the last ack was handled (a new episode's own are those after it: they can come
+        # before its first ack)
+        self.lost_events_total = 0
+        self._lost_at_ack = 0
+        self._lost_base = 0
         self._lost: set[str] = set()  # tick inputs that did not decode since the last ack
         self.published = 0  # decisions this episode
         self.skipped = 0  # edges that could not be answered
@@ -145,7 +150,7 @@ class StrategyNode:
         def on_drop(_key: str) -> None:
             if what == "events":
                 if not self.realtime:
-                    self.lost_events += 1
+                    self.lost_events_total += 1
             else:
                 self._lost.add(what)
             self._changed.set()
@@ -194,8 +199,7 @@ class StrategyNode:
         start_s = ack.sim_time_s + EPS_S
         self.unfed = [e for e in self.unfed if e.sim_time_s <= start_s]
         self.received = len(self.unfed)
-        self.lost_events = 0
-        self._lost.clear()
+        self._lost_base = self._lost_at_ack  # (tick inputs lost before this ack are its own)
         self._forget_after(ack.tick)
         self.published = 0
         self.tracker.reset()
@@ -243,6 +247,16 @@ class StrategyNode:
         if any(abs(m.sim_time_s - now_s) > tol for m in (f, e, o)):
             return None  # leftovers of another episode
         return f, e
+
+    def _tick_pending(self, k: int, now_s: float) -> list[str]:
+        """Tick k's inputs that have neither come (with tick k's sim time) nor been lost."""
+        tol = 0.5 * self.dt_s
+        out = []
+        for name, store in (("frame", self.frames), ("ego", self.egos), ("objects", self.objects)):
+            m = store.get(k)
+            if (m is None or abs(m.sim_time_s - now_s) > tol) and name not in self._lost:
+                out.append(name)
+        return out
 
     def _objects_for(self, tick: int) -> ObjectList | None:
         """The object list of ``tick`` (the student's state input), else the newest before
@@ -355,6 +369,12 @@ class StrategyNode:
             return await self._answer_tick(ack, gaps)
         finally:
             self._lost.clear()  # tick k+1's inputs come after this ack
+            self._lost_at_ack = self.lost_events_total
+
+    @property
+    def lost_events(self) -> int:
+        """Trigger events of this episode that arrived but did not decode."""
+        return self.lost_events_total - self._lost_base
 
     async def _answer_tick(self, ack: LockstepAck, gaps: list[str]) -> float:
         k = ack.tick
@@ -372,13 +392,9 @@ class StrategyNode:
         if due and not await self._fetch_frame(k, now_s, ack.episode_id):
             gaps.append("camera")
         elif due:
-            await self._wait(
-                lambda: self._tick_inputs(k, now_s) is not None or bool(self._lost),
-                "frame/ego/objects",
-                gaps,
-            )
+            await self._wait(lambda: not self._tick_pending(k, now_s), "frame/ego/objects", gaps)
             if self._tick_inputs(k, now_s) is None and self._lost:  # the newest older ones
-                gaps += [f"{n}:lost" for n in sorted(self._lost)]
+                gaps += [f"{n}:lost" for n in ("frame", "ego", "objects") if n in self._lost]
         if due:
             got = self._tick_inputs(k, now_s) or self._inputs_at(k)
             for edge in due:

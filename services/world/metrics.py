@@ -10,7 +10,8 @@ Definitions (also in docs/world.md):
   ego frame; behind it while the ego reverses) *or* whose boxes already overlap count
   ("front and crossing agents"): the ego cannot act on traffic closing in from behind.
 - **min TTC**: the smallest per-tick TTC of the episode; None if no tick had a finite TTC.
-- **SVar**: the population standard deviation (ddof=0) of the ego speed over all ticks.
+- **SVar**: the population standard deviation (ddof=0) of the ego speed (its magnitude)
+  over all ticks.
 - **TLen**: the length of the path driven by the ego (sum of step displacements).
 - **FTime**: the sim time at which the episode ended (goal reached, collision or timeout).
 - **trigger delay** of an anomaly: effective time (``sim_time_s + latency_ms/1000``) of the first
@@ -33,6 +34,10 @@ import numpy as np
 
 from services.world.geometry import box_corners, box_distance
 
+#: Which definitions a result was measured with; stored with every bench result, whose
+#: resume runs an older one again. 2 (2026-12-24): SVar of the speed's magnitude, the
+#: ego's TTC velocity along its course, no onset for an agent off the map.
+METRICS_VERSION = 2
 TTC_HORIZON_S = 5.0
 TRIGGER_GRACE_S = 2.0
 

@@ -84,21 +84,19 @@ class RemoteClient:
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.backoff_s = float(backoff_s)
-        # the last failed attempt of the current call: what a caller whose own deadline cut
-        # the call short can still report (its retries hid it)
-        self.last_attempt_error: str | None = None
 
     def __repr__(self) -> str:
         key = "set" if self._api_key else "none"
         name = type(self).__name__
         return f"{name}(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
 
-    async def _post(self, url: str, headers: dict[str, str], payload: dict[str, Any]) -> Any:
-        self.last_attempt_error = None
-
-        def failed(exc: Exception) -> None:
-            self.last_attempt_error = str(exc)
-
+    async def _post(
+        self,
+        url: str,
+        headers: dict[str, str],
+        payload: dict[str, Any],
+        on_failed_attempt: Callable[[Exception], None] | None = None,
+    ) -> Any:
         return await post_json(
             self._http,
             url=url,
@@ -109,7 +107,7 @@ class RemoteClient:
             backoff_s=self.backoff_s,
             provider=self.provider,
             secret=self._api_key,
-            on_failed_attempt=failed,
+            on_failed_attempt=on_failed_attempt,
         )
 
 

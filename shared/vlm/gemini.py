@@ -6,7 +6,7 @@ Handed its `httpx.AsyncClient`, so tests aim it at a local stand-in speaking the
 from __future__ import annotations
 
 import base64
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import httpx
@@ -76,15 +76,20 @@ class GeminiClient(RemoteClient):
         images: Sequence[bytes] = (),
         system: str | None = None,
         response_schema: dict | None = None,
+        on_failed_attempt: Callable[[Exception], None] | None = None,
     ) -> str:
         """Text of candidates[0] (its text parts joined). `images` are encoded image bytes
-        (JPEG, or PNG/WebP), sent as `inline_data` parts."""
+        (JPEG, or PNG/WebP), sent as `inline_data` parts. `on_failed_attempt`: as for
+        :meth:`OpenAIChatClient.complete`."""
         headers = {"Content-Type": "application/json"}
         if self._api_key:
             headers["x-goog-api-key"] = self._api_key
         url = f"{self.base_url}/v1beta/models/{self.model}:generateContent"
         body = await self._post(
-            url, headers, self.build_payload(prompt, images, system, response_schema)
+            url,
+            headers,
+            self.build_payload(prompt, images, system, response_schema),
+            on_failed_attempt,
         )
         return _first_candidate_text(body, url)
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import base64
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import httpx
@@ -103,15 +103,20 @@ class OpenAIChatClient(RemoteClient):
         system: str | None = None,
         json_schema: dict | None = None,
         max_tokens: int = 256,
+        on_failed_attempt: Callable[[Exception], None] | None = None,
     ) -> str:
         """The text of the first choice. `images` are encoded image bytes (JPEG, or PNG/WebP),
-        sent as `image_url` parts with base64 `data:` URLs."""
+        sent as `image_url` parts with base64 `data:` URLs. `on_failed_attempt` is told of
+        each attempt that failed and was retried (what a caller's own deadline would hide)."""
         headers = {"Content-Type": "application/json"}
         if self._api_key:
             headers["Authorization"] = f"Bearer {self._api_key}"
         url = f"{self.base_url}/chat/completions"
         body = await self._post(
-            url, headers, self.build_payload(prompt, images, system, json_schema, max_tokens)
+            url,
+            headers,
+            self.build_payload(prompt, images, system, json_schema, max_tokens),
+            on_failed_attempt,
         )
         return _first_choice_text(body, url)
 

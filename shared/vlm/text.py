@@ -6,8 +6,13 @@ import re
 
 # a reasoning model's thoughts (Qwen3 on vLLM or Ollama with thinking on) before the answer
 _THINK = re.compile(r"^\s*<think>.*?</think>", re.DOTALL | re.IGNORECASE)
-# one pair of code fences, with any language tag (```json, ```JSON, ```text)
-_FENCE = re.compile(r"^```[A-Za-z0-9_-]*[ \t]*\n?(?P<body>.*?)\n?```$", re.DOTALL)
+# one pair of code fences: a language tag (```json, ```JSON, ```text) only where a line
+# break follows it, or json/text and a space, so that a one-line ```0``` or ```yield```
+# keeps its answer
+_FENCE = re.compile(
+    r"^```(?:(?i:json|text)[ \t]+|[A-Za-z0-9_-]+[ \t]*\n|[ \t]*\n?)(?P<body>.*?)\n?```$",
+    re.DOTALL,
+)
 
 
 def answer_body(text: str) -> str:

@@ -174,13 +174,12 @@ def test_a_lost_input_is_not_waited_for_and_is_a_gap_of_the_next_tick_only():
     book.lose("ack:trigger")
     assert book.missing(t0) == []
     assert book.gaps(t0) == ["ego:lost", "ack:trigger:lost"]
-    book.inputs(t0)
-    book.mark_solved()
+    book.inputs(t0)  # no ego at all: the node skips tick 0 (it is not solved)
     t1 = _tick(1)
     book.begin_tick(t1)
     book.add_objects(ObjectList(sim_time_s=0.05, tick=1))
     book.add_ack(_ack("strategy", 1, published=0))
-    # what was lost before tick 0 was solved is not tick 1's
+    # what was lost before tick 0 took its inputs is not tick 1's: its ego is waited for
     assert book.missing(t1) == ["ego", "ack:trigger"]
     book.add_ego(_ego(1))
     book.add_ack(_ack("trigger", 1, published=2))  # counts two events, one came, one lost
@@ -190,7 +189,11 @@ def test_a_lost_input_is_not_waited_for_and_is_a_gap_of_the_next_tick_only():
     assert book.missing(t1) == [] and book.gaps(t1) == ["trigger:lost:1"]
     book.lose("decision")  # a stray payload that no ack counts: no gap
     assert book.gaps(t1) == ["trigger:lost:1"]
-    assert book.begin_tick(_tick(0, ep="ep2")) and not book.lost  # counted per episode
+    book.inputs(t1)
+    book.mark_solved()
+    book.lose("trigger")  # episode 2's first event, lost before its first tick is read
+    assert book.begin_tick(_tick(0, ep="ep2"))
+    assert book.lost == {"trigger": 1}  # counted per episode, its own kept
 
 
 def test_empty_upstream_waits_for_world_data_only():

@@ -21,6 +21,7 @@ from eamp.experiments.bench import (
     user_settings,
     write_result,
 )
+from services.world.metrics import METRICS_VERSION
 
 
 def _rec(
@@ -256,8 +257,18 @@ def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
             "EAMP_WORLD_LOG_LEVEL": "info",
         },
     )
-    same = {"models": {"gate": "g1", "student": "s1"}, "settings": {"EAMP_STRATEGY_REQUERY_S": "0"}}
+    same = {
+        "models": {"gate": "g1", "student": "s1"},
+        "settings": {"EAMP_STRATEGY_REQUERY_S": "0"},
+        "metrics_version": METRICS_VERSION,
+    }
     assert now.differs(same, "eamp") is None  # bus address and log level do not matter
+    # a result measured with older metric definitions (none stored: the first) is run again
+    assert now.differs({**same, "metrics_version": 1}, "rda") == (
+        f"metrics version 1 (now {METRICS_VERSION})"
+    )
+    old = {k: v for k, v in same.items() if k != "metrics_version"}
+    assert now.differs(old, "rda") == f"metrics version 1 (now {METRICS_VERSION})"
     other_student = {**same, "models": {"gate": "g1", "student": "s0"}}
     assert "student s0 (now s1)" in now.differs(other_student, "pcs")
     assert now.differs(other_student, "rda") is None  # RDA loads no model
@@ -296,6 +307,7 @@ def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path)
     assert controller_fingerprint({"EAMP_CONTROLLER_TEMPLATES": str(tmp_path / "no.toml")}) is None
     now = Provenance({"gate": "g", "student": "s"}, {}, shipped)
     rec = {"models": {"gate": "g", "student": "s"}, "settings": {}, "controller_config": shipped}
+    rec["metrics_version"] = METRICS_VERSION
     assert now.differs(rec, "rda") is None
     assert now.differs({**rec, "controller_config": other}, "rda") == (
         f"controller config {other} (now {shipped})"
@@ -317,6 +329,7 @@ def test_a_result_resumes_only_with_the_same_scenario_content(tmp_path) -> None:
     now = Provenance({"gate": "g", "student": "s"}, {}, controller_fingerprint({}))
     rec = {"models": {"gate": "g", "student": "s"}, "settings": {}}
     rec["controller_config"] = now.controller
+    rec["metrics_version"] = METRICS_VERSION
     assert now.differs({**rec, "scenario_digest": first}, "rda", str(f)) is None
     assert now.differs(rec, "rda", str(f)) is None  # a result from before the digest
     edited = tmp_path / "edited.toml"

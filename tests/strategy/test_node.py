@@ -253,11 +253,13 @@ async def test_lockstep_does_not_wait_for_inputs_that_arrived_but_did_not_decode
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     async with running_node(zenoh_settings, student_ckpt, wait_timeout_s=30.0, requery_s=0.0):
         await asyncio.sleep(0.2)
-        published = play_tick(bus, 0, "ep-lost", [], 0)
-        assert (await acks.get(timeout_s=10)).gaps == []
-        bus.put_raw(k.trigger, encode(ego(1)))  # the trigger counts it; it is no event
-        published = play_tick(bus, 1, "ep-lost", [], published + 1)
+        # the episode's first event is lost before its first ack (which starts the episode)
+        bus.put_raw(k.trigger, encode(ego(0)))  # the trigger counts it; it is no event
+        published = play_tick(bus, 0, "ep-lost", [], 1)
         assert (await acks.get(timeout_s=10)).gaps == ["trigger:lost:1"]
+        bus.put_raw(k.trigger, encode(ego(1)))
+        published = play_tick(bus, 1, "ep-lost", [], published + 1)
+        assert (await acks.get(timeout_s=10)).gaps == ["trigger:lost:2"]
         # tick 2: a rising edge, and tick 2's frame does not decode
         bus.put_raw(k.camera, b"\xc1 not msgpack")
         bus.publish(k.ego, ego(2))
@@ -278,7 +280,7 @@ async def test_lockstep_does_not_wait_for_inputs_that_arrived_but_did_not_decode
             ),
         )
         ack = await acks.get(timeout_s=10)
-        assert ack.gaps == ["trigger:lost:1", "frame:lost"] and ack.published == 1
+        assert ack.gaps == ["trigger:lost:2", "frame:lost"] and ack.published == 1
         d = await decisions.get(timeout_s=5)  # answered with tick 1's frame
         assert d.trigger_eval_id == 1
 

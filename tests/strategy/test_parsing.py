@@ -18,6 +18,8 @@ from shared.messages import Strategy
         ('{"strategy": "follow"}', Strategy.FOLLOW),
         ("<think>the child may run</think>\n\nstop", Strategy.STOP),  # a reasoning model
         ('```JSON\n{"strategy": "yield"}\n```', Strategy.YIELD),
+        ("```yield```", Strategy.YIELD),
+        ('```json {"strategy": "stop"}```', Strategy.STOP),
     ],
 )
 def test_text_answers_in_s(raw, expected):

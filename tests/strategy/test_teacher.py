@@ -184,6 +184,8 @@ def test_a_teacher_url_that_cannot_be_reached_by_http_is_refused_at_start(url):
 def test_a_gemini_path_the_client_would_double_is_refused(url, model):
     with pytest.raises(ValueError, match=r"root|prefix"):
         TeacherSettings(provider="gemini", base_url=url, model=model)
+    # an OpenAI-compatible server may name a model by its path (vLLM's --model)
+    assert TeacherSettings(provider="openai", base_url="http://127.0.0.1:8001/v1", model=model)
 
 
 @pytest.mark.parametrize("reply", [Reply.garbage(), Reply.malformed(), Reply.answer("stop!!")])

@@ -23,6 +23,8 @@ from services.trigger.parse import GateAnswer, parse_gate_answer
         ('{"anomaly": 0}', GateAnswer(False, "")),
         ('```json\n{"anomaly": true, "description": "x"}\n```', GateAnswer(True, "x")),
         ('```JSON\n{"anomaly": 0}\n```', GateAnswer(False, "")),
+        ("```0```", GateAnswer(False, "")),  # one line: no language tag to take off
+        ("```1: a car brakes```", GateAnswer(True, "a car brakes")),
         (
             "<think>\nthe car ahead...\n</think>\n\n1: lead car brakes",
             GateAnswer(True, "lead car brakes"),

@@ -119,16 +119,28 @@ class TeacherBackend(Backend):
         frames = list(inp.clip) or [inp.image]
         images = [_jpeg(f.data, f.mime, f.image) for f in frames]
         t = self.ctx.settings.teacher
+        failed: list[str] = []  # this call's failed attempts (calls may overlap)
+
+        def note(exc: Exception) -> None:
+            failed.append(str(exc))
+
         if self.provider == "gemini":
-            call = self.client.generate(text, images, system=SYSTEM, response_schema=self.schema)
+            call = self.client.generate(
+                text, images, system=SYSTEM, response_schema=self.schema, on_failed_attempt=note
+            )
         else:
             call = self.client.complete(
-                text, images, system=SYSTEM, json_schema=self.schema, max_tokens=t.max_tokens
+                text,
+                images,
+                system=SYSTEM,
+                json_schema=self.schema,
+                max_tokens=t.max_tokens,
+                on_failed_attempt=note,
             )
         try:
             raw = await asyncio.wait_for(call, t.deadline_s)
         except TimeoutError:
-            last = self.client.last_attempt_error
+            last = failed[-1] if failed else None
             raise BackendError(
                 f"teacher {self.model_name} gave no answer within its deadline of "
                 f"{t.deadline_s:g} s (EAMP_STRATEGY_TEACHER__DEADLINE_S; {1 + t.retries} "
