@@ -114,9 +114,10 @@ class Provenance:
         return cls(model_fingerprint(), user_settings(), controller_fingerprint())
 
     def differs(self, rec: dict[str, Any], method: str, scenario: str | None = None) -> str | None:
-        """Why ``rec`` was produced otherwise, or None. With ``scenario`` (the task's): also
-        when the scenario file's content changed (a result that predates the digest is not
-        compared, as it is not for code)."""
+        """Why ``rec`` was produced otherwise, or None: other metric definitions (a result
+        that stores none has the first), models, controller config or settings; with
+        ``scenario`` (the task's), also another scenario content (a result that predates
+        the digest is not compared on it, as none is on code)."""
         from eamp.experiments.methods import get_method
         from services.world.metrics import METRICS_VERSION
 

@@ -238,25 +238,26 @@ class StrategyNode:
             self.frames.pop(t, None)  # frames of this episode arrive before its ack)
         self._queried.clear()
 
+    def _of_tick(self, k: int, now_s: float) -> dict[str, Any]:
+        """Tick k's frame, ego state and objects that arrived with tick k's sim time (one
+        with another is a leftover of another episode), by name."""
+        stores = {"frame": self.frames, "ego": self.egos, "objects": self.objects}
+        got = {name: store.get(k) for name, store in stores.items()}
+        return {
+            n: m
+            for n, m in got.items()
+            if m is not None and abs(m.sim_time_s - now_s) <= 0.5 * self.dt_s
+        }
+
     def _tick_inputs(self, k: int, now_s: float) -> tuple[CameraFrame, EgoState] | None:
         """Tick k's frame and ego state (and objects), if all arrived with tick k's sim time."""
-        f, e, o = self.frames.get(k), self.egos.get(k), self.objects.get(k)
-        tol = 0.5 * self.dt_s
-        if f is None or e is None or o is None:
-            return None
-        if any(abs(m.sim_time_s - now_s) > tol for m in (f, e, o)):
-            return None  # leftovers of another episode
-        return f, e
+        got = self._of_tick(k, now_s)
+        return (got["frame"], got["ego"]) if len(got) == 3 else None
 
     def _tick_pending(self, k: int, now_s: float) -> list[str]:
         """Tick k's inputs that have neither come (with tick k's sim time) nor been lost."""
-        tol = 0.5 * self.dt_s
-        out = []
-        for name, store in (("frame", self.frames), ("ego", self.egos), ("objects", self.objects)):
-            m = store.get(k)
-            if (m is None or abs(m.sim_time_s - now_s) > tol) and name not in self._lost:
-                out.append(name)
-        return out
+        got = self._of_tick(k, now_s)
+        return [n for n in ("frame", "ego", "objects") if n not in got and n not in self._lost]
 
     def _objects_for(self, tick: int) -> ObjectList | None:
         """The object list of ``tick`` (the student's state input), else the newest before
