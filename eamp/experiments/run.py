@@ -82,7 +82,12 @@ def run_once(
     )
     from eamp.experiments.stack import Router, Stack
     from services.world.metrics import METRICS_VERSION
-    from services.world.scenarios import load_scenario, parse_scenario, scenario_digest
+    from services.world.scenarios import (
+        load_scenario,
+        parse_scenario,
+        scenario_digest,
+        scenario_format,
+    )
     from services.world.sim import World
     from shared.bus import Bus
     from shared.settings import ZenohSettings
@@ -109,9 +114,9 @@ def run_once(
     out.mkdir(parents=True, exist_ok=True)
     kept: Path | None = None
     if piped is not None:  # kept beside the metrics: the world reads this copy
-        # read as it was parsed (TOML only if so named); a file without a name field is named
-        # by its stem, and an unsafe name is always written in the file
-        suffix = ".toml" if Path(scenario).suffix == ".toml" else ".yaml"
+        # named as it was parsed (TOML if so named, or if it is TOML and not YAML); a file
+        # without a name field is named by its stem, and an unsafe name is always written in it
+        suffix = "." + scenario_format(piped, Path(scenario))
         kept = out / f"{_safe_name(sc.name)}{suffix}"
         kept.write_text(piped)
         scenario = str(kept)

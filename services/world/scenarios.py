@@ -377,11 +377,30 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return parse_scenario(text, path)
 
 
+def scenario_format(text: str, path: Path) -> Literal["toml", "yaml"]:
+    """TOML for a file named .toml; otherwise YAML, unless the text is not a YAML table but
+    is a TOML one (a TOML scenario on a pipe, ``/dev/stdin``, has no name to tell by)."""
+    if path.suffix == ".toml":
+        return "toml"
+    try:
+        if isinstance(yaml.safe_load(text), dict):
+            return "yaml"
+    except yaml.YAMLError:
+        pass
+    try:
+        return "toml" if isinstance(tomllib.loads(text), dict) else "yaml"
+    except tomllib.TOMLDecodeError:
+        return "yaml"  # its YAML error is the one reported
+
+
 def parse_scenario(text: str, path: Path) -> Scenario:
-    """Validate a scenario's text; ``path`` names it in errors and picks TOML or YAML (a pipe,
-    read once, is parsed here so that its text can be kept)."""
-    is_toml = path.suffix == ".toml"
-    as_yaml = "" if is_toml else " (a file not named .toml is read as YAML)"
+    """Validate a scenario's text; ``path`` names it in errors and, with the text, picks TOML
+    or YAML (:func:`scenario_format`; a pipe, read once, is parsed here so that its text can
+    be kept)."""
+    is_toml = scenario_format(text, path) == "toml"
+    as_yaml = (
+        "" if is_toml else " (a file not named .toml is read as YAML, or TOML when it is not YAML)"
+    )
     try:
         data = tomllib.loads(text) if is_toml else yaml.safe_load(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:

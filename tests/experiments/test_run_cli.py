@@ -86,12 +86,17 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stdin", ["pipe", "file"])
+@pytest.mark.parametrize(("stdin", "fmt"), [("pipe", "yaml"), ("file", "yaml"), ("pipe", "toml")])
 def test_a_scenario_on_stdin_runs_and_is_kept_beside_the_metrics(
-    stdin: str, tmp_path: Path
+    stdin: str, fmt: str, tmp_path: Path
 ) -> None:
-    """The world reads the scenario itself, and has neither a pipe nor our stdin."""
-    text = "name: piped\nmap: {kind: urban, length_m: 60}\nego: {route_length_m: 40}\n"
+    """The world reads the scenario itself, and has neither a pipe nor our stdin; the copy
+    it reads is named for what the text is (TOML on a pipe too)."""
+    text = (
+        "name: piped\nmap: {kind: urban, length_m: 60}\nego: {route_length_m: 40}\n"
+        if fmt == "yaml"
+        else 'name = "piped"\n[map]\nkind = "urban"\nlength_m = 60\n[ego]\nroute_length_m = 40\n'
+    )
     src = tmp_path / "given.yaml"
     src.write_text(text)
     out = tmp_path / "out"
@@ -106,7 +111,7 @@ def test_a_scenario_on_stdin_runs_and_is_kept_beside_the_metrics(
         )
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(p.stdout)["scenario"] == "piped"
-    kept = out / "piped.yaml"
+    kept = out / f"piped.{fmt}"
     assert kept.read_text() == text
     prov = json.loads((out / "metrics.json").read_text())["provenance"]
     assert prov["scenario_source"] == "/dev/stdin" and prov["scenario_copy"] == str(kept)

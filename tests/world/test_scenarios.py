@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import re
+from pathlib import Path
 
 import pytest
 
@@ -314,6 +315,22 @@ def test_scenarios_are_not_impossible(name):
     assert all(a.onset_s is not None for a in w.anomalies)
 
 
+def test_a_scenario_without_a_suffix_is_yaml_or_else_toml(tmp_path):
+    """A pipe (/dev/stdin) has no name to tell TOML by: text that is no YAML table but a TOML
+    one is read as TOML; anything else is YAML, and its YAML error is the one reported."""
+    from services.world.scenarios import parse_scenario, scenario_format
+
+    pipe = Path("/dev/stdin")
+    assert scenario_format(GOOD, pipe) == "toml" and parse_scenario(GOOD, pipe).name == "t"
+    yaml_text = "name: y\nmap: {kind: urban}\n"
+    assert scenario_format(yaml_text, pipe) == "yaml"
+    assert parse_scenario(yaml_text, pipe).name == "y"
+    assert scenario_format("name: [unclosed\n", pipe) == "yaml"
+    with pytest.raises(ScenarioError, match="not valid YAML"):
+        parse_scenario("name: [unclosed\n", pipe)
+    assert scenario_format(yaml_text, Path("x.toml")) == "toml"  # a name decides
+
+
 def test_yaml_scenario_equals_its_toml_twin(tmp_path):
     y = write(
         tmp_path,
@@ -352,12 +369,11 @@ def test_a_folder_named_like_a_shipped_scenario_does_not_shadow_it(tmp_path, mon
 
 def test_a_stray_file_named_like_a_shipped_scenario_does_not_shadow_it(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "highway-brake").write_text(GOOD)  # read as YAML, so it would not even load
+    (tmp_path / "highway-brake").write_text(GOOD)  # TOML without the suffix: it would load
     assert load_scenario("highway-brake").name == "highway-brake"
     (tmp_path / "mine").write_text("name: mine\nmap: {kind: urban}\n")
     assert load_scenario("mine").name == "mine"  # a bare name that is not shipped: the file
-    with pytest.raises(ScenarioError, match=r"not valid YAML|expected a table"):
-        load_scenario("./highway-brake")  # the file, named as a path
+    assert load_scenario("./highway-brake").name == "t"  # the file, named as a path
 
 
 def test_a_path_without_its_suffix_finds_the_scenario_file(tmp_path, monkeypatch):
