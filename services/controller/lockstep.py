@@ -3,9 +3,11 @@
 For tick k the controller needs the ego state and objects of tick k, a route, and for each
 configured upstream participant its ``LockstepAck`` of tick k with every message it counted
 (``published``) received. Messages of a previous episode are told apart by episode id and sim
-time, because ordering across keys is not guaranteed. An input that arrived but did not
-decode (:meth:`TickBook.lose`) is not waited for: it will never come, and the tick's gaps say
-it was lost.
+time, because ordering across keys is not guaranteed. A counted message that arrived but
+did not decode (:meth:`TickBook.lose`) is not waited for: it will never come, and the gaps
+say it was lost. (A tick's own ego state, objects or ack that did not decode is waited for
+as before, one bounded wait: stray bytes beside the real message would otherwise let the
+tick go on without it.)
 """
 
 from __future__ import annotations
@@ -67,13 +69,10 @@ class TickBook:
         }
         self._solved_at = 0
         self._taken: tuple[int, int, int, int] = (0, 0, 0, 0)  # as inputs() last saw them
-        # inputs that arrived but did not decode: counted ones per episode (and as many as
-        # when the last tick was solved: a new episode's own come after), per-tick ones
-        # (ego, objects, ack:<service>) by arrival number, so a loss after the last tick
-        # took its inputs is the next tick's
+        # counted messages that arrived but did not decode, this episode (and as many as when
+        # the last tick was solved: a new episode's own come after)
         self.lost: Counter[str] = Counter()
         self._lost_solved: Counter[str] = Counter()
-        self._lost_at: dict[str, int] = {}
 
     # --- inputs --------------------------------------------------------------------------
     def add_ego(self, msg: EgoState) -> None:
@@ -113,18 +112,11 @@ class TickBook:
         self.decisions.append(msg)
         self.switching.on_decision(msg)
 
-    def lose(self, what: str) -> None:
-        """An input that did not decode: ``trigger`` or ``decision`` (one counted message of
-        this episode), or ``ego``, ``objects`` or ``ack:<service>`` (the next tick's)."""
-        if what in COUNTED_TOPIC.values():
-            self.lost[what] += 1
-            return
-        self._arrivals += 1
-        self._lost_at[what] = self._arrivals
-
-    def _lost_now(self, what: str) -> bool:
-        """Whether ``what`` was lost since the last tick took its inputs (solved or skipped)."""
-        return self._lost_at.get(what, 0) > self._taken[3]
+    def lose(self, topic: str) -> None:
+        """A counted message (``trigger`` or ``decision``) that did not decode."""
+        if topic not in COUNTED_TOPIC.values():
+            raise ValueError(f"not a counted topic: {topic!r}")
+        self.lost[topic] += 1
 
     def received(self, service: str) -> int | None:
         topic = COUNTED_TOPIC.get(service)
@@ -200,15 +192,14 @@ class TickBook:
         out = []
         if self.route is None:
             out.append("route")
-        if self.ego_for(tick) is None and not self._lost_now("ego"):
+        if self.ego_for(tick) is None:
             out.append("ego")
-        if self.objects_for(tick) is None and not self._lost_now("objects"):
+        if self.objects_for(tick) is None:
             out.append("objects")
         for svc in self.upstream:
             ack = self.acks.get((svc, tick.tick))
             if ack is None or not self._ack_matches(ack, tick):
-                if not self._lost_now(f"ack:{svc}"):
-                    out.append(f"ack:{svc}")
+                out.append(f"ack:{svc}")
                 continue
             got = self.received(svc)
             if got is not None and got + self.lost[COUNTED_TOPIC[svc]] < ack.published:
@@ -216,19 +207,12 @@ class TickBook:
         return out
 
     def _lost_gaps(self, tick: WorldTick) -> list[str]:
-        """The inputs of tick k that were lost (``ego:lost``), and the counted messages of
-        this episode that an ack counts and only losses account for (``trigger:lost:1``); a
-        loss that no ack counts (a stray payload) is no gap."""
+        """The counted messages of this episode that an ack counts and only losses account
+        for (``trigger:lost:1``); a loss that no ack counts (a stray payload) is no gap."""
         out = []
-        if self.ego_for(tick) is None and self._lost_now("ego"):
-            out.append("ego:lost")
-        if self.objects_for(tick) is None and self._lost_now("objects"):
-            out.append("objects:lost")
         for svc in self.upstream:
             ack = self.acks.get((svc, tick.tick))
             if ack is None or not self._ack_matches(ack, tick):
-                if self._lost_now(f"ack:{svc}"):
-                    out.append(f"ack:{svc}:lost")
                 continue
             got, topic = self.received(svc), COUNTED_TOPIC.get(svc)
             if got is not None and topic is not None and got < ack.published and self.lost[topic]:

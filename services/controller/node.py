@@ -72,28 +72,29 @@ async def run_controller(
                 log.exception("input on %s not recorded", sub.key)
             changed.set()
 
-    def lost(what: str | None) -> Callable[[str], None]:
-        """A payload that did not decode: the book stops waiting for it (a lockstep wait
-        would otherwise run out on every later tick for a counted message)."""
+    def lost(topic: str) -> Callable[[str], None]:
+        """A counted message that did not decode: the book stops waiting for it (a lockstep
+        wait would otherwise run out on every later tick of the episode)."""
 
-        def on_drop(key: str) -> None:
-            name = what or f"ack:{key.rsplit('/', 1)[-1]}"  # lockstep/<service>
-            book.lose(name)
+        def on_drop(_key: str) -> None:
+            book.lose(topic)
             changed.set()
 
         return on_drop
 
     feeds = [
-        (keys.ego, EgoState, "queue", book.add_ego, "ego"),
-        (keys.objects, ObjectList, "queue", book.add_objects, "objects"),
-        (keys.route, Route, "latest", book.add_route, "route"),
+        (keys.ego, EgoState, "queue", book.add_ego, None),
+        (keys.objects, ObjectList, "queue", book.add_objects, None),
+        (keys.route, Route, "latest", book.add_route, None),
         (keys.trigger, TriggerEvent, "queue", book.add_trigger, "trigger"),
         (keys.decision, StrategyDecision, "queue", book.add_decision, "decision"),
         (keys.lockstep("*"), LockstepAck, "queue", book.add_ack, None),
     ]
     tasks = [
-        asyncio.create_task(pump(bus.subscribe(key, model, policy, on_drop=lost(what)), add))
-        for key, model, policy, add, what in feeds
+        asyncio.create_task(
+            pump(bus.subscribe(key, model, policy, on_drop=lost(t) if t else None), add)
+        )
+        for key, model, policy, add, t in feeds
     ]
     ticks = bus.subscribe(keys.tick, WorldTick, "queue")
     log_event(

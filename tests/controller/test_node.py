@@ -73,13 +73,9 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
             for key in (keys.ego, keys.objects, keys.trigger, keys.decision, keys.tick):
                 bus.put_raw(key, b"\x00not msgpack")
             bus.put_raw(keys.lockstep("strategy"), b"\x81\xa4tick\xa3bad")  # {"tick": "bad"}
-        if k == 7:  # tick 7's ego arrives, but does not decode: lost, not waited for
-            bus.put_raw(keys.ego, b"\x00not msgpack")
-        else:
-            bus.publish(
-                keys.ego,
-                EgoState(sim_time_s=t, tick=k, x_m=x, y_m=0.0, yaw_rad=0.0, speed_mps=speed),
-            )
+        bus.publish(
+            keys.ego, EgoState(sim_time_s=t, tick=k, x_m=x, y_m=0.0, yaw_rad=0.0, speed_mps=speed)
+        )
         bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[obj(1, 30.0, 0.0)]))
         bus.publish(
             keys.tick, WorldTick(sim_time_s=t, tick=k, dt_s=DT, mode="lockstep", episode_id="ep")
@@ -145,11 +141,11 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     assert [c.active_strategy for c in got] == [None] * 4 + [Strategy.STOP] * 4
     assert all(c.solve_ms > 0 for c in got)
     # ticks 6 and 7 went without the lost event (the wait would otherwise run out on every
-    # later tick), tick 7 also without its ego (solved from tick 6's)
+    # later tick)
     assert [c.lockstep_gaps for c in got] == [[]] * 5 + [
         ["trigger:objects"],
         ["trigger:lost:1"],
-        ["ego:lost", "trigger:lost:1"],
+        ["trigger:lost:1"],
     ]
     assert all(c.episode_id == "ep" for c in got)  # the tick's: a world tells a late one
     with contextlib.suppress(TimeoutError):

@@ -163,33 +163,24 @@ def test_gaps_name_what_is_missing_and_what_the_upstream_acks_went_without():
     assert book.gaps(t1) == ["ack:strategy"]
 
 
-def test_a_lost_input_is_not_waited_for_and_is_a_gap_of_the_next_tick_only():
+def test_a_lost_counted_message_is_not_waited_for_and_is_a_gap_of_its_episode():
     book = TickBook(upstream=["trigger", "strategy"])
     t0 = _tick(0)
     book.begin_tick(t0)
     book.add_route(straight_route())
+    book.add_ego(_ego(0))
     book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
+    book.add_ack(_ack("trigger", 0, published=2))  # counts two events, one came, one lost
     book.add_ack(_ack("strategy", 0, published=0))
-    book.lose("ego")
-    book.lose("ack:trigger")
-    assert book.missing(t0) == []
-    assert book.gaps(t0) == ["ego:lost", "ack:trigger:lost"]
-    book.inputs(t0)  # no ego at all: the node skips tick 0 (it is not solved)
-    t1 = _tick(1)
-    book.begin_tick(t1)
-    book.add_objects(ObjectList(sim_time_s=0.05, tick=1))
-    book.add_ack(_ack("strategy", 1, published=0))
-    # what was lost before tick 0 took its inputs is not tick 1's: its ego is waited for
-    assert book.missing(t1) == ["ego", "ack:trigger"]
-    book.add_ego(_ego(1))
-    book.add_ack(_ack("trigger", 1, published=2))  # counts two events, one came, one lost
-    book.add_trigger(trig(0.05, True))
-    assert book.missing(t1) == ["trigger:1/2"]
+    book.add_trigger(trig(0.0, True))
+    assert book.missing(t0) == ["trigger:1/2"]
     book.lose("trigger")
-    assert book.missing(t1) == [] and book.gaps(t1) == ["trigger:lost:1"]
+    assert book.missing(t0) == [] and book.gaps(t0) == ["trigger:lost:1"]
     book.lose("decision")  # a stray payload that no ack counts: no gap
-    assert book.gaps(t1) == ["trigger:lost:1"]
-    book.inputs(t1)
+    assert book.gaps(t0) == ["trigger:lost:1"]
+    with pytest.raises(ValueError, match="counted"):
+        book.lose("ego")  # a tick's own inputs are waited for (stray bytes beside them)
+    book.inputs(t0)
     book.mark_solved()
     book.lose("trigger")  # episode 2's first event, lost before its first tick is read
     assert book.begin_tick(_tick(0, ep="ep2"))
