@@ -141,15 +141,22 @@ def test_tick_waits_for_ego_objects_route_acks_and_counted_messages():
     assert book.missing(t1) == ["ack:strategy"]
 
 
-def test_gaps_name_what_is_missing_and_what_the_upstream_acks_went_without():
+def _at_tick0(triggers: int = 0) -> tuple[TickBook, WorldTick]:
+    """A book at tick 0 with its route, ego and objects, and both acks (the trigger's
+    counting ``triggers`` events)."""
     book = TickBook(upstream=["trigger", "strategy"])
     t0 = _tick(0)
     book.begin_tick(t0)
     book.add_route(straight_route())
     book.add_ego(_ego(0))
     book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
-    book.add_ack(_ack("trigger", 0, published=0))
+    book.add_ack(_ack("trigger", 0, published=triggers))
     book.add_ack(_ack("strategy", 0, published=0))
+    return book, t0
+
+
+def test_gaps_name_what_is_missing_and_what_the_upstream_acks_went_without():
+    book, t0 = _at_tick0()
     assert book.gaps(t0) == []  # exact
     book.add_ack(_ack("trigger", 0, 0).model_copy(update={"gaps": ["objects", "camera"]}))
     assert book.gaps(t0) == ["trigger:objects", "trigger:camera"]
@@ -164,14 +171,7 @@ def test_gaps_name_what_is_missing_and_what_the_upstream_acks_went_without():
 
 
 def test_a_lost_counted_message_is_not_waited_for_and_is_a_gap_of_its_episode():
-    book = TickBook(upstream=["trigger", "strategy"])
-    t0 = _tick(0)
-    book.begin_tick(t0)
-    book.add_route(straight_route())
-    book.add_ego(_ego(0))
-    book.add_objects(ObjectList(sim_time_s=0.0, tick=0))
-    book.add_ack(_ack("trigger", 0, published=2))  # counts two events, one came, one lost
-    book.add_ack(_ack("strategy", 0, published=0))
+    book, t0 = _at_tick0(triggers=2)  # the trigger counts two events: one comes, one is lost
     book.add_trigger(trig(0.0, True))
     assert book.missing(t0) == ["trigger:1/2"]
     book.lose("trigger")
