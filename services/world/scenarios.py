@@ -377,38 +377,49 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return parse_scenario(text, path)
 
 
-def scenario_format(text: str, path: Path) -> Literal["toml", "yaml"]:
-    """TOML for a file named .toml; otherwise YAML, unless the text is not a YAML table but
-    is a TOML one (a TOML scenario on a pipe, ``/dev/stdin``, has no name to tell by)."""
+_AS_YAML = " (a file not named .toml is read as YAML, or TOML when it is not YAML)"
+
+
+def _decode(text: str, path: Path) -> tuple[Literal["toml", "yaml"], Any]:
+    """(format, decoded text), each format tried once: TOML for a file named .toml;
+    otherwise YAML, unless the text is not a YAML table but is a TOML one (a TOML scenario
+    on a pipe, ``/dev/stdin``, has no name to tell by). Raises ScenarioError with the
+    chosen format's syntax error (a text neither parses as is reported as YAML)."""
     if path.suffix == ".toml":
-        return "toml"
+        try:
+            return "toml", tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
     try:
-        if isinstance(yaml.safe_load(text), dict):
-            return "yaml"
-    except yaml.YAMLError:
-        pass
+        data, error = yaml.safe_load(text), None
+    except yaml.YAMLError as exc:
+        data, error = None, exc
+    if not isinstance(data, dict):
+        try:
+            return "toml", tomllib.loads(text)  # a TOML document is always a table
+        except tomllib.TOMLDecodeError:
+            pass
+    if error is not None:
+        raise ScenarioError(f"{path}: not valid YAML{_AS_YAML}: {error}") from error
+    return "yaml", data
+
+
+def scenario_format(text: str, path: Path) -> Literal["toml", "yaml"]:
+    """The format :func:`parse_scenario` reads ``text`` as (``yaml`` for text neither
+    format reads)."""
     try:
-        return "toml" if isinstance(tomllib.loads(text), dict) else "yaml"
-    except tomllib.TOMLDecodeError:
-        return "yaml"  # its YAML error is the one reported
+        return _decode(text, path)[0]
+    except ScenarioError:
+        return "toml" if path.suffix == ".toml" else "yaml"
 
 
 def parse_scenario(text: str, path: Path) -> Scenario:
     """Validate a scenario's text; ``path`` names it in errors and, with the text, picks TOML
     or YAML (:func:`scenario_format`; a pipe, read once, is parsed here so that its text can
     be kept)."""
-    is_toml = scenario_format(text, path) == "toml"
-    as_yaml = (
-        "" if is_toml else " (a file not named .toml is read as YAML, or TOML when it is not YAML)"
-    )
-    try:
-        data = tomllib.loads(text) if is_toml else yaml.safe_load(text)
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        raise ScenarioError(
-            f"{path}: not valid {'TOML' if is_toml else 'YAML'}{as_yaml}: {exc}"
-        ) from exc
+    _, data = _decode(text, path)  # (TOML is always a table)
     if not isinstance(data, dict):
-        raise ScenarioError(f"{path}: expected a table of fields at the top level{as_yaml}")
+        raise ScenarioError(f"{path}: expected a table of fields at the top level{_AS_YAML}")
     data.setdefault("name", path.stem)
     try:
         sc = Scenario.model_validate(data)
