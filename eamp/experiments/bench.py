@@ -827,11 +827,12 @@ def _guard(fn):
     from rich.markup import escape
 
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
+    from shared.plugins import PluginError
 
     err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     try:
         return fn()
-    except (MissingModelError, UnknownMethodError, ValueError) as exc:
+    except (MissingModelError, UnknownMethodError, PluginError, ValueError) as exc:
         err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
@@ -861,7 +862,9 @@ def bench_exp2(
     out: Path = typer.Option(Path("runs/exp2"), help="results directory (resumable)"),
     latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
     first_seed: int = typer.Option(0, min=0, help="seed of the first trial"),
-    methods: str = typer.Option(None, help="comma-separated subset of rda,ocp,pcs,eamp"),
+    methods: str = typer.Option(
+        None, help="comma-separated subset of rda,ocp,pcs,eamp, or methods a plug-in registers"
+    ),
     levels: str = typer.Option(None, help="comma-separated subset of easy,medium,hard"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),
     report_only: bool = typer.Option(
@@ -894,7 +897,9 @@ def bench_exp3(
     latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
     first_seed: int = typer.Option(0, min=0, help="seed of the first trial"),
     methods: str = typer.Option(
-        None, help="comma-separated, of rda,ocp,pcs,eamp (default: ocp,eamp as in Table IV)"
+        None,
+        help="comma-separated, of rda,ocp,pcs,eamp or methods a plug-in registers (default: "
+        "ocp,eamp as in Table IV)",
     ),
     scenario: str = typer.Option(EXP3_SCENARIO, help="scenario name or file"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar on stderr"),

@@ -3,7 +3,8 @@
 The four methods run the *same* processes (world, trigger, strategy, controller); they differ
 only in the trigger's coordination policy (RDA: none, PCS: periodic, OCP: confidence, EAMP:
 PC-SET with the compact gate). Every method that can raise a trigger asks the same compact
-strategy student, so the comparison isolates *when* semantic reasoning is invoked.
+strategy student, so the comparison isolates *when* semantic reasoning is invoked. A method
+of your own is a policy a plug-in registers plus :func:`register_method` (docs/trigger.md).
 """
 
 from __future__ import annotations
@@ -24,9 +25,12 @@ class Method(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    name: str
-    label: str = Field(description="the name used in the paper's tables")
-    trigger_policy: Literal["none", "periodic", "confidence", "pcset"]
+    name: str = Field(pattern=r"^[a-z][a-z0-9_-]{0,31}$", description="what --method takes")
+    label: str = Field(min_length=1, description="the name used in the paper's tables")
+    trigger_policy: str = Field(
+        pattern=r"^[a-z][a-z0-9_-]{0,31}$",
+        description="built in (none, periodic, confidence, pcset) or registered by a plug-in",
+    )
     trigger_backend: str = "compact"
     strategy_backend: str = "compact"
     description: str = ""
@@ -48,6 +52,7 @@ class Method(BaseModel):
         return self.trigger_policy != "none" and self.strategy_backend == "compact"
 
 
+#: the paper's four; :func:`register_method` adds to it
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
@@ -79,8 +84,25 @@ METHODS: dict[str, Method] = {
 }
 
 
+BUILTIN_METHODS = frozenset(METHODS)
+
+
 class UnknownMethodError(ValueError):
     pass
+
+
+def register_method(method: Method) -> Method:
+    """Make ``method`` one that ``eamp run --method`` and ``eamp bench ... --methods`` take.
+    Called from a module named in ``EAMP_PLUGINS``, which every service imports too, so the
+    module also registers the method's policy (``register_policy``) where the trigger runs.
+    A built-in name, or a name with another definition, is refused; the same one again is a
+    no-op (returns it)."""
+    if method.name in BUILTIN_METHODS:
+        raise ValueError(f"method name {method.name!r} is built in; choose another name")
+    if METHODS.get(method.name, method) != method:
+        raise ValueError(f"method {method.name!r} is already registered otherwise")
+    METHODS[method.name] = method
+    return method
 
 
 class MissingModelError(RuntimeError):
@@ -97,12 +119,28 @@ BACKEND_SETTINGS = {
 
 def get_method(name: str, env: Mapping[str, str] | None = None) -> Method:
     """The method ``name`` with the backends the environment chooses (``EAMP_TRIGGER_BACKEND``,
-    ``EAMP_STRATEGY_BACKEND``; the compact models when unset). A trigger policy in the
-    environment that is not the method's is refused: the method is that policy."""
+    ``EAMP_STRATEGY_BACKEND``; the compact models when unset). The plug-ins of
+    ``EAMP_PLUGINS`` are imported first (their methods and policies exist then; PluginError
+    when one does not import). A trigger policy in the environment that is not the method's
+    is refused: the method is that policy. So is a method whose policy nobody registered,
+    before any process starts."""
+    from services.trigger.policies import POLICIES, known_policies
+    from shared.plugins import load_plugins
+
+    env = os.environ if env is None else env
+    load_plugins(env)
     m = METHODS.get(name.strip().lower())
     if m is None:
-        raise UnknownMethodError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
-    env = os.environ if env is None else env
+        raise UnknownMethodError(
+            f"unknown method {name!r}; known: {', '.join(METHODS)} (a method of your own is "
+            "registered by a module named in EAMP_PLUGINS: docs/trigger.md)"
+        )
+    if m.trigger_policy not in POLICIES:
+        raise UnknownMethodError(
+            f"method {m.name!r} uses trigger policy {m.trigger_policy!r}, which is not "
+            f"registered (known: {', '.join(known_policies())}); the module that registers the "
+            "method must also call services.trigger.policies.register_policy"
+        )
     policy = env.get("EAMP_TRIGGER_POLICY", "").strip().lower()
     if policy and policy != m.trigger_policy:
         which = ", ".join(f"{x.name}: {x.trigger_policy}" for x in METHODS.values())
@@ -119,7 +157,7 @@ def backend_notes(method: Method, env: Mapping[str, str] | None = None) -> list[
     """One line per thing the environment swapped in (a backend, the controller's templates,
     plug-in modules), for the user to see before a run measures it."""
     environ = os.environ if env is None else env
-    default = METHODS[method.name]
+    default = METHODS.get(method.name, method)
     notes = []
     for field, key in BACKEND_SETTINGS.items():
         got, usual = getattr(method, field), getattr(default, field)

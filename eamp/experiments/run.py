@@ -213,7 +213,9 @@ def _table(summary: dict[str, Any]):
 
 def run(
     scenario: str = typer.Option(..., help="scenario name (eamp scenario list) or file path"),
-    method: str = typer.Option("eamp", help=f"one of {', '.join(METHODS)}"),
+    method: str = typer.Option(
+        "eamp", help=f"one of {', '.join(METHODS)}, or a method a plug-in registers (EAMP_PLUGINS)"
+    ),
     seed: int = typer.Option(0, min=0, max=2**63 - 1, help="scenario seed"),
     mode: str = typer.Option("lockstep", help="lockstep (deterministic) | realtime"),
     latency_profile: str = typer.Option(
@@ -237,6 +239,7 @@ def run(
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
     from services.world.scenarios import ScenarioError
+    from shared.plugins import PluginError
 
     err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     old = signal.signal(signal.SIGTERM, _on_sigterm)
@@ -253,7 +256,7 @@ def run(
             plots=plots,
             log=lambda m: err.print(f"[dim]{m}[/dim]"),
         )
-    except (MissingModelError, UnknownMethodError, ScenarioError, ValueError) as exc:
+    except (MissingModelError, UnknownMethodError, ScenarioError, PluginError, ValueError) as exc:
         err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
         raise typer.Exit(2) from None
     except StackError as exc:

@@ -15,7 +15,7 @@ cli = typer.Typer(add_completion=False)
 
 @cli.command()
 def main(
-    policy: str = typer.Option(None, help="none | periodic | confidence | pcset"),
+    policy: str = typer.Option(None, help="none | periodic | confidence | pcset | registered"),
     backend: str = typer.Option(None, help="pcset gate backend: compact | hf-vlm | openai"),
     rate_hz: float = typer.Option(None, help="max evaluations per sim second (default 3)"),
     k: int = typer.Option(None, "--k", help="temporal filter window K"),

@@ -77,7 +77,7 @@ class TriggerEngine:
             raw=d.raw,
             filtered=d.filtered,
             description=d.description,
-            policy=self.policy.name,  # type: ignore[arg-type]
+            policy=self.policy.name,
             backend=self.policy.backend_name,
             latency_ms=round(self.latency.latency_ms(measured_ms), 3),
         )

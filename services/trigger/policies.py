@@ -3,11 +3,13 @@
 ``none`` (RDA: geometric MPC only), ``periodic`` (PCS: every N s), ``confidence`` (OCP:
 any tracked object below confidence C), ``pcset`` (EAMP: gate + temporal filter). Each is
 a class in :data:`POLICIES`; an unknown name lists the known ones. Policies only see
-clips and sim time, never a clock or the bus.
+clips and sim time, never a clock or the bus. A policy of your own registers with
+:func:`register_policy` from a module named in ``EAMP_PLUGINS`` (docs/trigger.md).
 """
 
 from __future__ import annotations
 
+import re
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -128,22 +130,62 @@ def _pcset(s: TriggerSettings) -> Policy:
     return PCSETPolicy(build_backend(s.backend, s), s.k, s.m)
 
 
-POLICIES: dict[str, Callable[[TriggerSettings], Policy]] = {
+PolicyFactory = Callable[["TriggerSettings"], Policy]
+
+POLICIES: dict[str, PolicyFactory] = {
     "none": lambda s: NonePolicy(),
     "periodic": lambda s: PeriodicPolicy(s.period_s),
     "confidence": lambda s: ConfidencePolicy(s.confidence_threshold),
     "pcset": _pcset,
 }
+BUILTIN_POLICIES = frozenset(POLICIES)
+#: what a TriggerEvent's ``policy`` field accepts (shared.messages), so a name registered
+#: here can be published
+POLICY_NAME = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
 
 
 class UnknownPolicyError(ValueError):
     pass
 
 
+def register_policy(name: str, factory: PolicyFactory) -> None:
+    """Make ``name`` a policy (``EAMP_TRIGGER_POLICY=name``); ``factory(settings)`` builds it,
+    and the policy it builds must carry that ``name`` (the events say which policy sent
+    them). A built-in name, or a name another factory has, is refused: two plug-ins that
+    pick one name would otherwise replace each other silently. Registering the same factory
+    again is a no-op."""
+    if not isinstance(name, str) or not POLICY_NAME.match(name):
+        raise ValueError(
+            f"policy name {name!r}: 1-32 characters, lowercase letters, digits, '-' or '_', "
+            "starting with a letter (it travels in every TriggerEvent)"
+        )
+    if name in BUILTIN_POLICIES:
+        raise ValueError(f"policy name {name!r} is built in; choose another name")
+    if not callable(factory):
+        raise TypeError(f"policy {name!r}: the factory must be callable (settings -> Policy)")
+    if POLICIES.get(name, factory) is not factory:
+        raise ValueError(f"policy {name!r} is already registered by another factory")
+    POLICIES[name] = factory
+
+
+def known_policies() -> list[str]:
+    """Every policy name the trigger accepts now (built in, then registered)."""
+    return [*sorted(BUILTIN_POLICIES), *sorted(set(POLICIES) - BUILTIN_POLICIES)]
+
+
 def build_policy(settings: TriggerSettings) -> Policy:
     factory = POLICIES.get(settings.policy)
     if factory is None:
         raise UnknownPolicyError(
-            f"unknown policy {settings.policy!r} (EAMP_TRIGGER_POLICY); known: {sorted(POLICIES)}"
+            f"unknown policy {settings.policy!r} (EAMP_TRIGGER_POLICY); known: "
+            f"{', '.join(known_policies())}; a policy of your own registers with "
+            "register_policy() from a module named in EAMP_PLUGINS"
         )
-    return factory(settings)
+    policy = factory(settings)
+    if not isinstance(policy, Policy) or policy.name != settings.policy:
+        got = getattr(policy, "name", type(policy).__name__)
+        raise UnknownPolicyError(
+            f"policy {settings.policy!r}: its factory built {got!r}, not a Policy named "
+            f"{settings.policy!r} (set the class's name to the registered one)"
+        )
+    return policy

@@ -25,7 +25,11 @@ class TriggerSettings(ServiceSettings):
         env_prefix="EAMP_TRIGGER_", env_nested_delimiter="__", extra="ignore"
     )
 
-    policy: str = Field("pcset", description="none (RDA), periodic (PCS), confidence (OCP), pcset")
+    policy: str = Field(
+        "pcset",
+        description="none (RDA), periodic (PCS), confidence (OCP), pcset (EAMP), or one a "
+        "plug-in registers (register_policy)",
+    )
     backend: str = Field("compact", description="gate backend of pcset: compact, hf-vlm, openai")
     rate_hz: float = Field(3.0, gt=0.0, le=20.0, description="max evaluations per sim second")
     clip_stride_ticks: int = Field(3, ge=1, description="ticks between the 3 frames of a clip")

@@ -1,0 +1,126 @@
+"""A method of one's own: a policy and a method registered by a plug-in (EAMP_PLUGINS), run
+by ``eamp run`` like the paper's four. The plug-in is the shipped example
+(``eamp.experiments.example_policy``: a TTC trigger)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+import eamp.experiments.methods as methods
+import services.trigger.policies as policies
+from eamp.experiments.methods import Method, UnknownMethodError, get_method, register_method
+from eamp.experiments.trace import load_trace
+from services.trigger.clip import Clip
+from services.trigger.policies import (
+    NonePolicy,
+    UnknownPolicyError,
+    build_policy,
+    known_policies,
+    register_policy,
+)
+from services.trigger.settings import TriggerSettings
+from shared.messages import EgoState, ObjectList, TrackedObject
+from tests.experiments.test_run_cli import eamp_run
+
+PLUGIN = {"EAMP_PLUGINS": "eamp.experiments.example_policy"}
+
+
+@pytest.fixture
+def registries(monkeypatch):
+    """What a test registers is gone after it."""
+    monkeypatch.setattr(policies, "POLICIES", dict(policies.POLICIES))
+    monkeypatch.setattr(methods, "METHODS", dict(methods.METHODS))
+
+
+class Quiet(NonePolicy):
+    name = "quiet"
+
+
+def test_a_registered_policy_is_built_by_name(registries) -> None:
+    def factory(settings):
+        return Quiet()
+
+    assert "quiet" not in known_policies()
+    register_policy("quiet", factory)
+    register_policy("quiet", factory)  # the same again: a no-op
+    assert known_policies()[-1] == "quiet"
+    assert build_policy(TriggerSettings(policy="quiet")).name == "quiet"
+    with pytest.raises(ValueError, match="already registered"):
+        register_policy("quiet", lambda s: Quiet())
+    with pytest.raises(ValueError, match="built in"):
+        register_policy("pcset", factory)
+    with pytest.raises(ValueError, match="lowercase letters"):
+        register_policy("My Policy", factory)  # could not travel in a TriggerEvent
+    register_policy("other", factory)  # builds a policy by another name: refused when built
+    with pytest.raises(UnknownPolicyError, match=r"'other'.*built 'quiet'"):
+        build_policy(TriggerSettings(policy="other"))
+    with pytest.raises(UnknownPolicyError, match=r"known: .*quiet.*EAMP_PLUGINS"):
+        build_policy(TriggerSettings(policy="nope"))
+
+
+def test_a_registered_method_needs_its_policy(registries) -> None:
+    mine = Method(name="mine", label="Mine", trigger_policy="quiet")
+    assert register_method(mine) is mine and register_method(mine) is mine
+    with pytest.raises(UnknownMethodError, match=r"policy 'quiet', which is not registered"):
+        get_method("mine", {})
+    register_policy("quiet", lambda s: Quiet())
+    assert get_method("mine", {}) == mine
+    with pytest.raises(ValueError, match="built in"):
+        register_method(Method(name="eamp", label="X", trigger_policy="quiet"))
+    with pytest.raises(ValueError, match="registered otherwise"):
+        register_method(Method(name="mine", label="Other", trigger_policy="quiet"))
+    with pytest.raises(UnknownMethodError, match=r"unknown method 'ttc'.*EAMP_PLUGINS"):
+        get_method("ttc", {})
+
+
+def _clip(obj_x: float, obj_vx: float) -> Clip:
+    ego = EgoState(sim_time_s=1.0, tick=20, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=4.0)
+    car = TrackedObject(
+        id=7, cls="car", x_m=obj_x, y_m=0.0, yaw_rad=0.0, vx_mps=obj_vx, vy_mps=0.0,
+        length_m=4.0, width_m=1.8, confidence=0.9,
+    )  # fmt: skip
+    objs = ObjectList(sim_time_s=1.0, tick=20, objects=[car])
+    return Clip(20, 1.0, (), (objs,), (ego,))
+
+
+async def test_the_example_ttc_policy_fires_below_its_threshold(registries, monkeypatch) -> None:
+    monkeypatch.delitem(sys.modules, "eamp.experiments.example_policy", raising=False)
+    assert get_method("ttc", PLUGIN).trigger_policy == "ttc"  # the plug-in registered both
+    from eamp.experiments.example_policy import TTCPolicy
+
+    policy = TTCPolicy(threshold_s=3.0)
+    # a stopped car 10 m ahead: the gap of 10 - 0.8 - 2 m closes at 4 m/s in 1.8 s
+    d = await policy.evaluate(_clip(10.0, 0.0))
+    assert d.raw and d.filtered and d.description == "time to collision 1.8 s with car id=7"
+    assert not (await policy.evaluate(_clip(20.0, 0.0))).raw  # 4.3 s: above the threshold
+    assert not (await policy.evaluate(_clip(10.0, 5.0))).raw  # it drives away
+    assert not (await policy.evaluate(_clip(-10.0, 0.0))).raw  # behind the robot
+    assert not (await policy.evaluate(Clip(0, 0.0, ()))).raw  # nothing seen yet
+
+
+@pytest.mark.slow
+def test_eamp_run_runs_a_plugin_method(model_env, tmp_path: Path) -> None:
+    # highway-brake seed 1: the lead's brake brings the TTC below 3 s at 11.55 s
+    args = ["--scenario", "highway-brake", "--method", "ttc", "--seed", "1"]
+    args += ["--time-limit-s", "14", "--json", "--no-plots", "--out", str(tmp_path / "run")]
+    p = eamp_run(args, {**model_env, **PLUGIN})
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "TTC: plug-in modules eamp.experiments.example_policy" in p.stderr
+    out = json.loads(p.stdout)
+    assert out["method"] == "ttc" and out["triggers"] >= 1 and out["strategies"]
+    trace = load_trace(Path(out["trace"]))
+    assert {e["policy"] for e in trace.triggers} == {"ttc"}
+    assert any(e["description"].startswith("time to collision") for e in trace.triggers)
+    assert trace.decisions, "the student answered the plug-in's trigger"
+
+
+def test_eamp_run_names_a_plugin_that_does_not_import(tmp_path: Path) -> None:
+    args = ["--scenario", "highway-brake", "--method", "ttc", "--out", str(tmp_path / "r")]
+    p = eamp_run(args, {"EAMP_PLUGINS": "eamp_no_such_module"})
+    assert p.returncode == 2
+    assert "error: EAMP_PLUGINS: module 'eamp_no_such_module' did not import" in p.stderr
+    assert not (tmp_path / "r").exists()  # refused before anything started
