@@ -13,7 +13,7 @@ from typing import Any, Literal
 import httpx
 
 from shared.vlm._http import RemoteClient, image_mime, merge_overrides
-from shared.vlm.errors import VLMBadResponse, VLMTruncated
+from shared.vlm.errors import VLMBadResponse, VLMHTTPError, VLMTruncated
 
 PROVIDER = "OpenAI-compatible server"
 MaxTokensField = Literal["auto", "max_tokens", "max_completion_tokens"]
@@ -112,13 +112,29 @@ class OpenAIChatClient(RemoteClient):
         if self._api_key:
             headers["Authorization"] = f"Bearer {self._api_key}"
         url = f"{self.base_url}/chat/completions"
-        body = await self._post(
-            url,
-            headers,
-            self.build_payload(prompt, images, system, json_schema, max_tokens),
-            on_failed_attempt,
-        )
+        try:
+            body = await self._post(
+                url,
+                headers,
+                self.build_payload(prompt, images, system, json_schema, max_tokens),
+                on_failed_attempt,
+            )
+        except VLMHTTPError as exc:
+            if exc.status == 404 and (hint := missing_v1_hint(self.base_url)):
+                raise VLMHTTPError(404, f"{exc}; {hint}") from None
+            raise
         return _first_choice_text(body, url)
+
+
+def missing_v1_hint(base_url: str) -> str | None:
+    """Why a 404 may be the base URL's fault: OpenAI-compatible servers (vLLM, llama.cpp,
+    Ollama, LM Studio, OpenAI itself) serve ``/v1/chat/completions``, and a base URL given
+    without its ``/v1`` reaches ``/chat/completions``, which they do not serve."""
+    path = httpx.URL(base_url).path.rstrip("/")
+    if any(part.startswith("v") and part[1:].isdigit() for part in path.split("/")):
+        return None  # a version in the path: the server's own layout
+    base = base_url.rstrip("/")
+    return f"the base URL has no /v1: most OpenAI-compatible servers answer at {base}/v1"
 
 
 def _first_choice_text(body: Any, url: str) -> str:

@@ -356,3 +356,17 @@ async def test_standin_responder_answers_from_the_request(provider: Provider) ->
     provider.server.push(Reply.answer("scripted first"))
     assert await provider.call("again") == "scripted first"  # the script wins over the responder
     assert await provider.call("x", JPEGS) == "3 images: x"
+
+
+async def test_a_404_from_a_base_url_without_v1_says_so(openai_standin) -> None:
+    root = openai_standin.base_url.removesuffix("/v1")  # the stand-in serves /v1/... only
+    async with httpx.AsyncClient() as http:
+        client = OpenAIChatClient(root + "/", "standin-vl", KEY, http, timeout_s=2.0)
+        with pytest.raises(VLMHTTPError, match=rf"has no /v1: .* answer at {root}/v1$") as info:
+            await client.complete("go")
+        assert info.value.status == 404
+        openai_standin.default = Reply.error(404)  # a 404 of its own with /v1: no hint
+        client = OpenAIChatClient(openai_standin.base_url, "standin-vl", KEY, http)
+        with pytest.raises(VLMHTTPError) as info:
+            await client.complete("go")
+        assert "/v1" not in str(info.value).split("answered HTTP 404")[1]
