@@ -254,6 +254,12 @@ class EpisodeMetrics(Record):
         ge=0,
         description="lockstep ticks whose command carried gaps: the episode may not repeat exactly",
     )
+    lockstep_gap_kinds: dict[str, int] = Field(
+        default_factory=dict,
+        description="per gap named in the commands (ControlCommand.lockstep_gaps), the ticks "
+        "that carried it; one ending in ':error' means a service's evaluation raised there, "
+        "so the episode is not the method's",
+    )
     fallbacks: dict[str, int] = Field(
         default_factory=dict,
         description="ticks driven by a controller fallback, by its kind (ControlCommand.fallback; "

@@ -6,7 +6,9 @@ gate or strategy backend then needs no edit of this package."""
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
+import traceback
 from collections.abc import Mapping
 
 ENV = "EAMP_PLUGINS"
@@ -29,11 +31,30 @@ def load_plugins(environ: Mapping[str, str] | None = None) -> list[str]:
         try:
             importlib.import_module(name)
         except Exception as exc:  # a plugin's own error too: the service must not start half
-            raise PluginError(
-                f"{ENV}: module {name!r} did not import ({type(exc).__name__}: {exc}); it must "
-                "be importable from the service's working directory or PYTHONPATH"
-            ) from exc
+            raise PluginError(f"{ENV}: module {name!r} did not import ({_why(exc, name)})") from exc
     return names
+
+
+def _why(exc: Exception, name: str) -> str:
+    """What went wrong: not found (where it must be), or what its code raised and where."""
+    missing = isinstance(exc, ModuleNotFoundError) and exc.name is not None
+    if missing and (name == exc.name or name.startswith(f"{exc.name}.")):
+        return (
+            f"{type(exc).__name__}: {exc}; it must be importable from the service's working "
+            "directory or PYTHONPATH"
+        )
+    where = ""
+    if isinstance(exc, SyntaxError) and exc.filename:
+        where = f" at {exc.filename}:{exc.lineno}"
+    elif tb := traceback.extract_tb(exc.__traceback__):
+        try:  # the line of the plug-in's own file that led to it, else the deepest one
+            origin = getattr(importlib.util.find_spec(name), "origin", None)
+        except (ImportError, ValueError):
+            origin = None
+        own = [f for f in tb if f.filename == origin]
+        frame = own[-1] if own else tb[-1]
+        where = f" at {frame.filename}:{frame.lineno}"
+    return f"it raised {type(exc).__name__}: {exc}{where}"
 
 
 def load_plugins_or_exit() -> None:

@@ -134,6 +134,12 @@ class Provenance:
         for name in used:
             if stored.get(name) != self.models.get(name):
                 return f"{name} {stored.get(name)} (now {self.models.get(name)})"
+        plug_old, plug_new = _plugins(stored), _plugins(self.models)
+        if plug_old != plug_new:  # an edited policy of one's own makes other episodes
+            keys = sorted(
+                k for k in plug_old.keys() | plug_new.keys() if plug_old.get(k) != plug_new.get(k)
+            )
+            return ", ".join(f"{k} {plug_old.get(k)} (now {plug_new.get(k)})" for k in keys)
         if rec.get("controller_config") != self.controller:
             return f"controller config {rec.get('controller_config')} (now {self.controller})"
         old, new = _relevant(rec.get("settings") or {}), _relevant(self.settings)
@@ -162,6 +168,10 @@ _NEUTRAL_KEYS = {
     "EAMP_WORLD_SERVE",  # the stack sets it; a served episode is the same episode
     "EAMP_CONTROLLER_TEMPLATES",  # its content is compared instead (controller_config)
 }
+
+
+def _plugins(models: Mapping[str, str | None]) -> dict[str, str | None]:
+    return {k: v for k, v in models.items() if k.startswith(PLUGIN_PREFIX)}
 
 
 def _relevant(settings: Mapping[str, str]) -> dict[str, str]:
@@ -207,11 +217,17 @@ def pending(tasks: Iterable[Task], out: Path, latency_profile: str) -> list[Task
     return [t for t in tasks if load_result(out, t, latency_profile) is None]
 
 
+PLUGIN_PREFIX = "plugin:"
+
+
 def model_fingerprint() -> dict[str, str | None]:
-    """sha256 (first 16 hex) of the gate and student files the services will load."""
+    """sha256 (first 16 hex) of the gate and student files the services will load, and of
+    the source file of each ``EAMP_PLUGINS`` module (``plugin:NAME``), whose code is part
+    of the method: a stored result of other plug-in code is not resumed."""
     import hashlib
 
     from eamp.experiments.methods import model_paths
+    from shared.plugins import plugin_names
 
     out: dict[str, str | None] = {}
     for name, path in zip(("gate", "student"), model_paths(), strict=True):
@@ -219,7 +235,23 @@ def model_fingerprint() -> dict[str, str | None]:
             out[name] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
         except OSError:
             out[name] = None
+    for name in plugin_names():
+        out[PLUGIN_PREFIX + name] = _source_digest(name)
     return out
+
+
+def _source_digest(module: str) -> str | None:
+    """sha256 (16 hex) of a module's source file, found without importing it; None if
+    there is none (a module that does not import fails before any episode anyway)."""
+    import hashlib
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec(module)
+        origin = spec.origin if spec is not None else None
+        return hashlib.sha256(Path(origin).read_bytes()).hexdigest()[:16] if origin else None
+    except (ImportError, ValueError, OSError):
+        return None
 
 
 @functools.cache
@@ -448,7 +480,7 @@ async def _worker(
     import asyncio
     import uuid
 
-    from eamp.experiments.episode import run_episode
+    from eamp.experiments.episode import evaluation_error_message, evaluation_errors, run_episode
     from eamp.experiments.methods import get_method
     from eamp.experiments.stack import Stack, StackError
     from shared.bus import Bus
@@ -494,6 +526,9 @@ async def _worker(
                     stack.check_alive()
                     if res.state not in FINISHED:  # stopped from outside: not an outcome
                         raise StackError(f"the episode did not finish: {res.reason}")
+                    if errors := evaluation_errors(res.metrics.lockstep_gap_kinds):
+                        # a policy or model that raised: not kept, so a fixed one runs it again
+                        raise StackError(evaluation_error_message(errors, str(log_dir)))
                     if task.trace:
                         p = trace.write_jsonl(trace_path(out, task))
                         res = res.model_copy(update={"trace": str(p)})
@@ -692,6 +727,9 @@ def run_experiment(
     ]
     records = [r for _, r in found]
     gaps = {t.key: r["lockstep_gaps"] for t, r in found if r.get("lockstep_gaps")}
+    gap_kinds: Counter[str] = Counter()
+    for r in records:
+        gap_kinds.update(r.get("lockstep_gap_kinds") or {})
     versions = dict(Counter(str(r.get("code_version") or "unknown") for r in records))
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
@@ -735,6 +773,7 @@ def run_experiment(
         "errors": stats["errors"],
         # episodes that were not exact lockstep (a wait ran out): key -> ticks with gaps
         "lockstep_gaps": gaps,
+        "lockstep_gap_kinds": dict(sorted(gap_kinds.items())),  # gap name -> ticks, summed
         # code version -> episodes; resuming compares models and settings, not the code, so
         # more than one version means the table mixes code (a warning says so)
         "code_versions": versions,
@@ -760,9 +799,12 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
         from eamp.experiments.episode import gap_warning
 
         err.print(
-            f"[yellow]warning:[/yellow] {escape(gap_warning(sum(gaps.values()), len(gaps)))}: "
-            f"{escape(', '.join(sorted(gaps)))}. To run them again, delete their files in "
-            f"{escape(report['out'])}/episodes and give the same command"
+            "[yellow]warning:[/yellow] "
+            + escape(gap_warning(sum(gaps.values()), len(gaps), report.get("lockstep_gap_kinds")))
+            + ": "
+            + escape(", ".join(sorted(gaps)))
+            + ". To run them again, delete their files in "
+            + f"{escape(report['out'])}/episodes and give the same command"
         )
     if len(versions := report["code_versions"]) > 1:
         err.print(

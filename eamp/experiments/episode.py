@@ -13,7 +13,7 @@ import asyncio
 import contextlib
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
@@ -80,6 +80,7 @@ class EpisodeResult(BaseModel):
             "watchdog_stops": m.watchdog_stops,
             "road_departures": m.road_departures,
             "lockstep_gaps": m.lockstep_gaps,
+            "lockstep_gap_kinds": m.lockstep_gap_kinds,
             "fallbacks": m.fallbacks,
             "ticks": self.ticks,
             "wall_s": round(self.wall_s, 2),
@@ -92,14 +93,37 @@ def deterministic_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if k not in ("wall_s", "trace", "out", "plots")}
 
 
-def gap_warning(ticks: int, episodes: int | None = None) -> str:
+def gap_warning(
+    ticks: int, episodes: int | None = None, kinds: Mapping[str, int] | None = None
+) -> str:
     """Why a result with lockstep gaps is not to be trusted to repeat (``episodes``: how
-    many of a bench run's; None: the one episode of ``eamp run``)."""
+    many of a bench run's; None: the one episode of ``eamp run``; ``kinds``: ticks per gap
+    name, which are then listed)."""
     what = "this episode" if episodes is None else f"{episodes} episode(s)"
+    named = f" ({', '.join(f'{k} on {n}' for k, n in sorted(kinds.items()))})" if kinds else ""
     return (
-        f"{what} solved {ticks} lockstep tick(s) without all of their inputs (a service's wait "
-        "ran out or a service was gone; the controller log names them): the same seed may "
-        "give other metrics"
+        f"{what} solved {ticks} lockstep tick(s) without all of their inputs{named} (a "
+        "service's wait ran out or a service was gone; the controller log names them): the "
+        "same seed may give other metrics"
+    )
+
+
+def evaluation_errors(kinds: Mapping[str, int]) -> dict[str, int]:
+    """The gaps that say a service's own evaluation raised (``trigger:error``: the trigger's
+    policy or gate, ``strategy:error`` ...), with their ticks: on those ticks the method did
+    not run as configured, so the episode is no result of it (a bug, not a slow machine)."""
+    return {k: n for k, n in kinds.items() if k.rsplit(":", 1)[-1] == "error"}
+
+
+def evaluation_error_message(errors: Mapping[str, int], log_dir: str) -> str:
+    """One line naming each service whose evaluation raised and where its traceback is."""
+    parts = [
+        f"{k.split(':', 1)[0]} on {n} tick(s) (traceback in {log_dir}/{k.split(':', 1)[0]}.log)"
+        for k, n in sorted(errors.items())
+    ]
+    return (
+        "a service's evaluation raised: " + "; ".join(parts) + ". Those ticks ran without the "
+        "method's policy or model, so the episode is not a result of the method"
     )
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from eamp.experiments.methods import Method, register_method
@@ -38,6 +38,15 @@ class TTCSettings(BaseSettings):
 
     threshold_s: float = Field(3.0, gt=0.0, description="trigger while some TTC is below this")
     horizon_s: float = Field(TTC_HORIZON_S, gt=0.0, description="look this far ahead")
+
+    @model_validator(mode="after")
+    def _within_horizon(self) -> TTCSettings:
+        if self.threshold_s > self.horizon_s:  # a TTC beyond the horizon is never found
+            raise ValueError(
+                f"EAMP_TTC_THRESHOLD_S ({self.threshold_s:g}) must not exceed "
+                f"EAMP_TTC_HORIZON_S ({self.horizon_s:g}): no TTC beyond the horizon is found"
+            )
+        return self
 
 
 def ego_box(ego: EgoState) -> Box:

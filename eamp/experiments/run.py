@@ -235,7 +235,7 @@ def run(
     from rich.console import Console
     from rich.markup import escape
 
-    from eamp.experiments.episode import gap_warning
+    from eamp.experiments.episode import evaluation_error_message, evaluation_errors, gap_warning
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
     from services.world.scenarios import ScenarioError
@@ -268,15 +268,20 @@ def run(
     finally:
         signal.signal(signal.SIGTERM, old)
         signal.signal(signal.SIGINT, old_int)
-    if summary["lockstep_gaps"]:
-        why = gap_warning(summary["lockstep_gaps"])
+    kinds = summary.get("lockstep_gap_kinds") or {}
+    errors = evaluation_errors(kinds)
+    if summary["lockstep_gaps"] and not errors:
+        why = gap_warning(summary["lockstep_gaps"], kinds=kinds)
         why += ". If no service was down or misconfigured, run it again on a quieter machine"
         err.print(f"[yellow]warning:[/yellow] {escape(why)}")
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
-        return
-    Console().print(_table(summary))
-    where = summary.get("plots") or []
-    typer.echo(f"trace: {summary['trace']}")
-    for p in where:
-        typer.echo(f"plot:  {p}")
+    else:
+        Console().print(_table(summary))
+        typer.echo(f"trace: {summary['trace']}")
+        for p in summary.get("plots") or []:
+            typer.echo(f"plot:  {p}")
+    if errors:  # printed last, where it is seen; the metrics above are kept for debugging
+        logs = str(Path(summary["out"]) / "logs")
+        err.print(f"[red]error:[/red] {escape(evaluation_error_message(errors, logs))}")
+        raise typer.Exit(1)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 from services.trigger.clip import Clip, ClipBuilder, Frame
 from services.trigger.latency import LatencyProfile
-from services.trigger.policies import Policy
+from services.trigger.policies import Decision, Policy
 from services.trigger.schedule import EvalSchedule
 from shared.messages import EgoState, ObjectList, TriggerEvent
 
@@ -35,6 +35,26 @@ class TriggerEngine:
         self.published = 0
         self.episode_id: str | None = None
         self.last_event: TriggerEvent | None = None
+        # what the policy raised at the last evaluation (its event then says "off")
+        self.last_error: Exception | None = None
+
+    def _event(self, d: Decision, sim_time_s: float, measured_ms: float) -> TriggerEvent:
+        """The event of decision ``d``; TypeError when ``d`` is not a Decision of bools and a
+        string (a policy of one's own may return anything)."""
+        if not isinstance(d, Decision):
+            raise TypeError(f"evaluate returned {type(d).__name__}, not a Decision")
+        if not (type(d.raw) is bool and type(d.filtered) is bool and type(d.description) is str):
+            raise TypeError(f"a Decision needs raw/filtered bools and a str description: {d!r}")
+        return TriggerEvent(
+            sim_time_s=sim_time_s,
+            eval_id=self.published,
+            raw=d.raw,
+            filtered=d.filtered,
+            description=d.description,
+            policy=self.policy.name,
+            backend=self.policy.backend_name,
+            latency_ms=round(self.latency.latency_ms(measured_ms), 3),
+        )
 
     def reset(self, episode_id: str = "") -> None:
         """Start a new episode: empty history, filter, schedule and event count."""
@@ -60,7 +80,10 @@ class TriggerEngine:
         return bool(self.last_event and self.last_event.filtered)
 
     async def step(self, tick: int, sim_time_s: float) -> list[TriggerEvent]:
-        """Evaluate if ``tick`` is an evaluation tick; the events to publish (0 or 1)."""
+        """Evaluate if ``tick`` is an evaluation tick; the events to publish (0 or 1). A
+        policy that raises, or returns no proper Decision, gives an "off" event whose
+        description says why, and ``last_error`` holds the exception."""
+        self.last_error = None
         if self.policy.needs_frames and not self.clips.has_frame():
             return []
         if not self.schedule.due(sim_time_s):
@@ -69,18 +92,15 @@ class TriggerEngine:
         if clip is None:
             clip = Clip(tick, sim_time_s, ())
         t0 = self.clock()
-        d = await self.policy.evaluate(clip)
-        measured_ms = (self.clock() - t0) * 1000.0
-        ev = TriggerEvent(
-            sim_time_s=sim_time_s,
-            eval_id=self.published,
-            raw=d.raw,
-            filtered=d.filtered,
-            description=d.description,
-            policy=self.policy.name,
-            backend=self.policy.backend_name,
-            latency_ms=round(self.latency.latency_ms(measured_ms), 3),
-        )
+        try:
+            d = await self.policy.evaluate(clip)
+            measured_ms = (self.clock() - t0) * 1000.0
+            ev = self._event(d, sim_time_s, measured_ms)
+        except Exception as exc:  # a policy's bug: said "off", and the node flags the tick
+            measured_ms = (self.clock() - t0) * 1000.0
+            self.last_error = exc
+            off = Decision(False, False, f"policy error: {type(exc).__name__}: {exc}"[:200])
+            ev = self._event(off, sim_time_s, measured_ms)
         self.published += 1
         self.last_event = ev
         return [ev]

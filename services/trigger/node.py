@@ -263,6 +263,16 @@ class TriggerNode:
             self._move_into_engine(k)
             self._decode_clip(k, tick.sim_time_s)
             events = await self.engine.step(k, tick.sim_time_s)
+            if (exc := self.engine.last_error) is not None:
+                self.stats["tick_errors"] += 1
+                self.stats["policy_errors"] += 1
+                log.error(
+                    "tick %d: policy %r raised; published 'off' for it",
+                    k,
+                    self.engine.policy.name,
+                    exc_info=(type(exc), exc, exc.__traceback__),
+                )
+                gaps.append("error")
         except Exception:  # ack anyway: the chain must not wait out a failed evaluation
             self.stats["tick_errors"] += 1
             log.exception("tick %d: evaluation failed; acking it with what was published", k)

@@ -9,6 +9,7 @@ clips and sim time, never a clock or the bus. A policy of your own registers wit
 
 from __future__ import annotations
 
+import inspect
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -148,12 +149,19 @@ class UnknownPolicyError(ValueError):
     pass
 
 
+def _same_code(a: PolicyFactory, b: PolicyFactory) -> bool:
+    """Whether two factories are one definition (the same module imported again, such as
+    a retry after it failed half-way in a notebook or test session)."""
+    key = ("__module__", "__qualname__")
+    return all(getattr(a, k, None) == getattr(b, k, object()) for k in key)
+
+
 def register_policy(name: str, factory: PolicyFactory) -> None:
     """Make ``name`` a policy (``EAMP_TRIGGER_POLICY=name``); ``factory(settings)`` builds it,
     and the policy it builds must carry that ``name`` (the events say which policy sent
     them). A built-in name, or a name another factory has, is refused: two plug-ins that
-    pick one name would otherwise replace each other silently. Registering the same factory
-    again is a no-op."""
+    pick one name would otherwise replace each other silently. The same factory again
+    (also from the same module imported again) replaces it."""
     if not isinstance(name, str) or not POLICY_NAME.match(name):
         raise ValueError(
             f"policy name {name!r}: 1-32 characters, lowercase letters, digits, '-' or '_', "
@@ -163,7 +171,8 @@ def register_policy(name: str, factory: PolicyFactory) -> None:
         raise ValueError(f"policy name {name!r} is built in; choose another name")
     if not callable(factory):
         raise TypeError(f"policy {name!r}: the factory must be callable (settings -> Policy)")
-    if POLICIES.get(name, factory) is not factory:
+    old = POLICIES.get(name)
+    if old is not None and old is not factory and not _same_code(old, factory):
         raise ValueError(f"policy {name!r} is already registered by another factory")
     POLICIES[name] = factory
 
@@ -173,19 +182,37 @@ def known_policies() -> list[str]:
     return [*sorted(BUILTIN_POLICIES), *sorted(set(POLICIES) - BUILTIN_POLICIES)]
 
 
+class BadPolicyError(ValueError):
+    """A registered factory failed or built something that is no usable policy."""
+
+
 def build_policy(settings: TriggerSettings) -> Policy:
-    factory = POLICIES.get(settings.policy)
+    name = settings.policy
+    factory = POLICIES.get(name)
     if factory is None:
         raise UnknownPolicyError(
-            f"unknown policy {settings.policy!r} (EAMP_TRIGGER_POLICY); known: "
+            f"unknown policy {name!r} (EAMP_TRIGGER_POLICY or --policy); known: "
             f"{', '.join(known_policies())}; a policy of your own registers with "
             "register_policy() from a module named in EAMP_PLUGINS"
         )
-    policy = factory(settings)
-    if not isinstance(policy, Policy) or policy.name != settings.policy:
-        got = getattr(policy, "name", type(policy).__name__)
-        raise UnknownPolicyError(
-            f"policy {settings.policy!r}: its factory built {got!r}, not a Policy named "
-            f"{settings.policy!r} (set the class's name to the registered one)"
+    if name in BUILTIN_POLICIES:  # their errors (a missing checkpoint ...) say it themselves
+        return factory(settings)
+    try:
+        policy = factory(settings)
+    except Exception as exc:
+        raise BadPolicyError(
+            f"policy {name!r}: its factory(settings) raised {type(exc).__name__}: {exc}"
+        ) from exc
+    got = getattr(policy, "name", None)
+    if not isinstance(policy, Policy) or got != name:
+        what = f"a {type(policy).__name__} named {got!r}" if got else repr(policy)
+        raise BadPolicyError(
+            f"policy {name!r}: its factory built {what}, not a Policy named {name!r} (set "
+            "the class's name to the registered one)"
+        )
+    if not inspect.iscoroutinefunction(policy.evaluate):
+        raise BadPolicyError(
+            f"policy {name!r}: evaluate must be 'async def' (the trigger awaits it; run "
+            "blocking work in it with asyncio.to_thread)"
         )
     return policy

@@ -61,6 +61,7 @@ class Counters:
     malformed: int = 0
     watchdog: int = 0
     lockstep_gaps: int = 0  # lockstep commands solved without all of their tick's inputs
+    gap_kinds: Counter[str] = field(default_factory=Counter)  # ticks per gap name
     foreign: int = 0  # commands of another episode, ignored
     # ticks driven by a command that a controller fallback made, by kind
     fallbacks: Counter[str] = field(default_factory=Counter)
@@ -116,7 +117,12 @@ class WorldNode:
             state=out.state,
             reason=reason,
             metrics=w.metrics(
-                self.triggers, self.decisions, c.watchdog, c.lockstep_gaps, c.fallbacks
+                self.triggers,
+                self.decisions,
+                c.watchdog,
+                c.lockstep_gaps,
+                c.fallbacks,
+                c.gap_kinds,
             )
             if metrics
             else None,
@@ -347,6 +353,7 @@ class WorldNode:
             else:
                 self._count(cmd)
                 self.counters.lockstep_gaps += bool(cmd.lockstep_gaps)
+                self.counters.gap_kinds.update(set(cmd.lockstep_gaps))
                 w.step(cmd.speed_mps, cmd.steer_rad)
             await asyncio.sleep(0)
 

@@ -846,6 +846,7 @@ class World:
         watchdog_stops: int = 0,
         lockstep_gaps: int = 0,
         fallbacks: Mapping[str, int] | None = None,
+        gap_kinds: Mapping[str, int] | None = None,
     ) -> m.EpisodeMetrics:
         """Episode metrics so far (final once ``done``); see services.world.metrics."""
         st = self._st
@@ -872,5 +873,6 @@ class World:
             watchdog_stops=watchdog_stops,
             road_departures=len(st.departures),
             lockstep_gaps=lockstep_gaps,
+            lockstep_gap_kinds=dict(sorted((gap_kinds or {}).items())),
             fallbacks=dict(sorted((fallbacks or {}).items())),
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -288,6 +289,25 @@ def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
         },
     }
     assert now.differs(neutral, "rda") is None
+
+
+def test_a_result_resumes_only_with_the_same_plugin_code(tmp_path, monkeypatch) -> None:
+    from eamp.experiments.bench import Provenance, model_fingerprint
+
+    (tmp_path / "eamp_test_digest_plugin.py").write_text("RADIUS_M = 10.0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("EAMP_PLUGINS", "eamp_test_digest_plugin")
+    first = model_fingerprint()  # found by path, not imported
+    assert first["plugin:eamp_test_digest_plugin"] and "eamp_test_digest_plugin" not in sys.modules
+    stored = {"models": first, "settings": {}, "metrics_version": METRICS_VERSION}
+    assert Provenance(model_fingerprint(), {}).differs(stored, "rda") is None
+    (tmp_path / "eamp_test_digest_plugin.py").write_text("RADIUS_M = 30.0\n")  # edited
+    why = Provenance(model_fingerprint(), {}).differs(stored, "rda")
+    assert why is not None and why.startswith("plugin:eamp_test_digest_plugin ")
+    before = {**stored, "models": {"gate": first["gate"], "student": first["student"]}}
+    assert "(now " in Provenance(model_fingerprint(), {}).differs(before, "rda")
+    monkeypatch.delenv("EAMP_PLUGINS")
+    assert Provenance(model_fingerprint(), {}).differs(before, "rda") is None
 
 
 def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path) -> None:

@@ -5,6 +5,8 @@ by ``eamp run`` like the paper's four. The plug-in is the shipped example
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -16,6 +18,7 @@ from eamp.experiments.methods import Method, UnknownMethodError, get_method, reg
 from eamp.experiments.trace import load_trace
 from services.trigger.clip import Clip
 from services.trigger.policies import (
+    BadPolicyError,
     NonePolicy,
     UnknownPolicyError,
     build_policy,
@@ -56,7 +59,7 @@ def test_a_registered_policy_is_built_by_name(registries) -> None:
     with pytest.raises(ValueError, match="lowercase letters"):
         register_policy("My Policy", factory)  # could not travel in a TriggerEvent
     register_policy("other", factory)  # builds a policy by another name: refused when built
-    with pytest.raises(UnknownPolicyError, match=r"'other'.*built 'quiet'"):
+    with pytest.raises(BadPolicyError, match=r"'other'.*built a Quiet named 'quiet'"):
         build_policy(TriggerSettings(policy="other"))
     with pytest.raises(UnknownPolicyError, match=r"known: .*quiet.*EAMP_PLUGINS"):
         build_policy(TriggerSettings(policy="nope"))
@@ -124,3 +127,61 @@ def test_eamp_run_names_a_plugin_that_does_not_import(tmp_path: Path) -> None:
     assert p.returncode == 2
     assert "error: EAMP_PLUGINS: module 'eamp_no_such_module' did not import" in p.stderr
     assert not (tmp_path / "r").exists()  # refused before anything started
+
+
+BUGGY = """
+from eamp.experiments.methods import Method, register_method
+from services.trigger.policies import Decision, Policy, register_policy
+
+
+class Buggy(Policy):
+    name = "buggy"
+
+    async def evaluate(self, clip):
+        if clip.sim_time_s >= 1.0:
+            raise KeyError("speed")
+        return Decision(True, True, "on from the start")
+
+
+register_policy("buggy", lambda settings: Buggy())
+register_method(Method(name="buggy", label="Buggy", trigger_policy="buggy"))
+"""
+
+
+@pytest.fixture
+def buggy_env(tmp_path: Path, model_env) -> dict[str, str]:
+    (tmp_path / "eamp_test_buggy.py").write_text(BUGGY, encoding="utf-8")
+    path = os.pathsep.join(p for p in (str(tmp_path), os.environ.get("PYTHONPATH", "")) if p)
+    return {**model_env, "EAMP_PLUGINS": "eamp_test_buggy", "PYTHONPATH": path}
+
+
+@pytest.mark.slow
+def test_a_policy_that_raises_fails_the_run_and_says_where(buggy_env, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["--scenario", "highway-brake", "--method", "buggy", "--seed", "1"]
+    args += ["--time-limit-s", "3", "--json", "--no-plots", "--out", str(out)]
+    p = eamp_run(args, buggy_env)
+    assert p.returncode == 1, p.stderr[-3000:]
+    res = json.loads(p.stdout)  # the metrics are still printed, for debugging
+    kinds = res["lockstep_gap_kinds"]
+    assert set(kinds) == {"trigger:error"} and kinds["trigger:error"] == res["lockstep_gaps"] > 0
+    n = kinds["trigger:error"]
+    assert f"trigger on {n} tick(s) (traceback in {out}/logs/trigger.log)" in p.stderr
+    assert "KeyError: 'speed'" in (out / "logs" / "trigger.log").read_text()
+    trace = load_trace(Path(res["trace"]))
+    assert trace.triggers[0]["filtered"] and not trace.triggers[-1]["filtered"]  # not held on
+    assert trace.triggers[-1]["description"] == "policy error: KeyError: 'speed'"
+
+
+@pytest.mark.slow
+def test_the_bench_keeps_no_episode_whose_policy_raised(buggy_env, tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    cmd = [sys.executable, "-m", "eamp", "bench", "exp3", "--methods", "buggy", "--trials", "1"]
+    cmd += ["--workers", "1", "--no-progress", "--json", "--out", str(out)]
+    env = {**os.environ, **buggy_env}
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 1, p.stderr[-3000:]
+    report = json.loads(p.stdout)
+    assert report["episodes_missing"] == 1 and len(report["errors"]) == 1
+    assert "a service's evaluation raised: trigger on" in json.dumps(report["errors"])
+    assert not list((out / "episodes").glob("*.json"))  # a fixed policy runs it again

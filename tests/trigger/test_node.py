@@ -177,7 +177,7 @@ def test_service_help() -> None:
     [
         (["--k", "1", "--m", "2"], "EAMP_TRIGGER_M (2) must be <= EAMP_TRIGGER_K (1)"),
         (["--rate-hz", "0"], "rate_hz (EAMP_TRIGGER_RATE_HZ)"),
-        (["--policy", "foo"], "unknown policy 'foo' (EAMP_TRIGGER_POLICY); known:"),
+        (["--policy", "foo"], "unknown policy 'foo' (EAMP_TRIGGER_POLICY or --policy); known:"),
         (["--checkpoint", "/nonexistent/gate.pt"], "/nonexistent/gate.pt not found"),
     ],
 )

@@ -4,19 +4,23 @@ from __future__ import annotations
 
 import pytest
 
+import services.trigger.policies as policies
 from services.trigger.backends.base import GateBackend, GateResult
 from services.trigger.clip import Clip, decode_frame
 from services.trigger.engine import TriggerEngine
 from services.trigger.latency import LatencyProfile
 from services.trigger.policies import (
     POLICIES,
+    BadPolicyError,
     ConfidencePolicy,
+    Decision,
     NonePolicy,
     PCSETPolicy,
     PeriodicPolicy,
     Policy,
     UnknownPolicyError,
     build_policy,
+    register_policy,
 )
 from services.trigger.settings import TriggerSettings
 from shared.messages import ObjectClass
@@ -132,3 +136,80 @@ def test_settings_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("EAMP_TRIGGER_LATENCY", "soon")
     with pytest.raises(ValueError, match="latency"):
         TriggerSettings()
+
+
+class Flaky(Policy):
+    """Fires, then raises at every evaluation from the third: a policy with a bug."""
+
+    name = "flaky"
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    async def evaluate(self, clip: Clip):
+        self.n += 1
+        if self.n >= 3:
+            raise ZeroDivisionError("division by zero")
+        return Decision(True, True, "on")
+
+
+class Sloppy(Policy):
+    name = "sloppy"
+
+    def __init__(self, answer) -> None:
+        self.answer = answer
+
+    async def evaluate(self, clip: Clip):
+        return self.answer
+
+
+async def test_a_policy_that_raises_says_off_and_the_error_is_kept() -> None:
+    eng, events = await run(Flaky(), ticks=30)
+    assert [e.filtered for e in events[:2]] == [True, True]
+    # the bit is not held on after the bug: each evaluation that raised is an "off" event
+    assert events[2:] and not any(e.raw or e.filtered for e in events[2:])
+    assert events[2].description == "policy error: ZeroDivisionError: division by zero"
+    # the error of each evaluation is kept until the next tick (the node logs and flags it)
+    eng.reset("ep2")
+    eng.add_objects(stream(0))
+    eng.add_ego(ego(0))
+    assert (await eng.step(0, 0.0))[0].description.startswith("policy error")
+    assert isinstance(eng.last_error, ZeroDivisionError)
+    assert await eng.step(1, DT_S) == [] and eng.last_error is None  # no evaluation
+
+
+@pytest.mark.parametrize(
+    "answer, why",
+    [
+        ((True, True, ""), "returned tuple, not a Decision"),
+        (Decision(1, 1, ""), "bools and a str description"),  # type: ignore[arg-type]
+        (Decision(True, True, None), "bools and a str description"),  # type: ignore[arg-type]
+    ],
+)
+async def test_a_policy_that_returns_no_decision_is_an_error(answer, why) -> None:
+    eng, events = await run(Sloppy(answer), ticks=1)
+    assert len(events) == 1 and not events[0].raw and not events[0].filtered
+    assert why in str(eng.last_error) and events[0].description.startswith("policy error")
+
+
+def test_a_registered_policy_that_cannot_work_is_refused_when_built(monkeypatch) -> None:
+    monkeypatch.setattr(policies, "POLICIES", dict(POLICIES))
+
+    class Blocking(NonePolicy):
+        name = "blocking"
+
+        def evaluate(self, clip):  # type: ignore[override]  (not async)
+            return Decision(False, False)
+
+    def broken(settings):
+        raise FileNotFoundError("weights.pt")
+
+    register_policy("blocking", lambda s: Blocking())
+    register_policy("broken", broken)
+    register_policy("anonymous", lambda s: object())
+    with pytest.raises(BadPolicyError, match=r"'blocking': evaluate must be 'async def'"):
+        build_policy(TriggerSettings(policy="blocking"))
+    with pytest.raises(BadPolicyError, match=r"'broken'.*raised FileNotFoundError: weights.pt"):
+        build_policy(TriggerSettings(policy="broken"))
+    with pytest.raises(BadPolicyError, match=r"'anonymous': its factory built <object"):
+        build_policy(TriggerSettings(policy="anonymous"))
