@@ -673,9 +673,11 @@ def _check(methods: Sequence[str], scenarios: Sequence[str] = ()) -> None:
     from services.world.scenarios import load_scenario
 
     err = Console(stderr=True)
+    if names := os.environ.get("EAMP_PLUGINS"):  # once: every method's stack imports them
+        err.print(f"plug-in modules {names} (EAMP_PLUGINS)", highlight=False, markup=False)
     for m in methods:
         method = get_method(m)
-        for note in backend_notes(method):
+        for note in backend_notes(method, plugins=False):
             err.print(note, highlight=False, markup=False)
         check_models(method)
     for sc in scenarios:

@@ -153,9 +153,12 @@ def get_method(name: str, env: Mapping[str, str] | None = None) -> Method:
     return m.model_copy(update=update) if update else m
 
 
-def backend_notes(method: Method, env: Mapping[str, str] | None = None) -> list[str]:
+def backend_notes(
+    method: Method, env: Mapping[str, str] | None = None, plugins: bool = True
+) -> list[str]:
     """One line per thing the environment swapped in (a backend, the controller's templates,
-    plug-in modules), for the user to see before a run measures it."""
+    plug-in modules unless ``plugins`` is false), for the user to see before a run
+    measures it."""
     environ = os.environ if env is None else env
     default = METHODS.get(method.name, method)
     notes = []
@@ -167,8 +170,8 @@ def backend_notes(method: Method, env: Mapping[str, str] | None = None) -> list[
             )
     if templates := environ.get("EAMP_CONTROLLER_TEMPLATES"):
         notes.append(f"{method.label}: the controller's templates from {templates}")
-    if plugins := environ.get("EAMP_PLUGINS"):
-        notes.append(f"{method.label}: plug-in modules {plugins} (EAMP_PLUGINS)")
+    if plugins and (names := environ.get("EAMP_PLUGINS")):
+        notes.append(f"{method.label}: plug-in modules {names} (EAMP_PLUGINS)")
     return notes
 
 
