@@ -256,9 +256,10 @@ class EpisodeMetrics(Record):
     )
     lockstep_gap_kinds: dict[str, int] = Field(
         default_factory=dict,
-        description="per gap named in the commands (ControlCommand.lockstep_gaps), the ticks "
-        "that carried it; one ending in ':error' means a service's evaluation raised there, "
-        "so the episode is not the method's",
+        description="per kind of gap in the commands (ControlCommand.lockstep_gaps, counts "
+        "as '#': 'trigger:#/#'), the ticks that carried it; a kind ending in 'error' means a "
+        "service's tick raised there ('trigger:policy-error': the trigger's policy), so the "
+        "episode is not the method's",
     )
     fallbacks: dict[str, int] = Field(
         default_factory=dict,

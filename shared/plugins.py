@@ -49,7 +49,7 @@ def _why(exc: Exception, name: str) -> str:
     elif tb := traceback.extract_tb(exc.__traceback__):
         try:  # the line of the plug-in's own file that led to it, else the deepest one
             origin = getattr(importlib.util.find_spec(name), "origin", None)
-        except (ImportError, ValueError):
+        except Exception:  # (a parent package that raises raises here again)
             origin = None
         own = [f for f in tb if f.filename == origin]
         frame = own[-1] if own else tb[-1]

@@ -135,7 +135,9 @@ class Provenance:
             if stored.get(name) != self.models.get(name):
                 return f"{name} {stored.get(name)} (now {self.models.get(name)})"
         plug_old, plug_new = _plugins(stored), _plugins(self.models)
-        if plug_old != plug_new:  # an edited policy of one's own makes other episodes
+        # an edited plug-in makes other episodes, of every method (each service imports it);
+        # a result that predates the digests is not compared on them, as for scenarios
+        if plug_old != plug_new and any(k.startswith(PLUGIN_PREFIX) for k in stored):
             keys = sorted(
                 k for k in plug_old.keys() | plug_new.keys() if plug_old.get(k) != plug_new.get(k)
             )
@@ -241,8 +243,9 @@ def model_fingerprint() -> dict[str, str | None]:
 
 
 def _source_digest(module: str) -> str | None:
-    """sha256 (16 hex) of a module's source file, found without importing it; None if
-    there is none (a module that does not import fails before any episode anyway)."""
+    """sha256 (16 hex) of a module's source file (found without importing the module
+    itself; its parent packages are imported); None if there is none (a module that does not
+    import fails before any episode anyway)."""
     import hashlib
     import importlib.util
 
@@ -250,7 +253,7 @@ def _source_digest(module: str) -> str | None:
         spec = importlib.util.find_spec(module)
         origin = spec.origin if spec is not None else None
         return hashlib.sha256(Path(origin).read_bytes()).hexdigest()[:16] if origin else None
-    except (ImportError, ValueError, OSError):
+    except Exception:  # (a parent package that raises: it fails by name when loaded)
         return None
 
 

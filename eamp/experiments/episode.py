@@ -109,21 +109,22 @@ def gap_warning(
 
 
 def evaluation_errors(kinds: Mapping[str, int]) -> dict[str, int]:
-    """The gaps that say a service's own evaluation raised (``trigger:error``: the trigger's
-    policy or gate, ``strategy:error`` ...), with their ticks: on those ticks the method did
-    not run as configured, so the episode is no result of it (a bug, not a slow machine)."""
-    return {k: n for k, n in kinds.items() if k.rsplit(":", 1)[-1] == "error"}
+    """The gap kinds that say a service's tick raised (``trigger:policy-error``: the
+    trigger's policy; ``trigger:error``, ``strategy:error``: anything else in their tick),
+    with their ticks: those ticks did not run as the method is configured, so the episode is
+    no result of it (a bug or a broken service, not a slow machine)."""
+    return {k: n for k, n in kinds.items() if k.rsplit(":", 1)[-1].endswith("error")}
 
 
 def evaluation_error_message(errors: Mapping[str, int], log_dir: str) -> str:
-    """One line naming each service whose evaluation raised and where its traceback is."""
-    parts = [
-        f"{k.split(':', 1)[0]} on {n} tick(s) (traceback in {log_dir}/{k.split(':', 1)[0]}.log)"
-        for k, n in sorted(errors.items())
-    ]
+    """One line naming each service whose tick raised and where its traceback is."""
+    parts = []
+    for kind, n in sorted(errors.items()):
+        svc = kind.split(":", 1)[0]
+        parts.append(f"{kind} on {n} tick(s) (traceback in {log_dir}/{svc}.log)")
     return (
-        "a service's evaluation raised: " + "; ".join(parts) + ". Those ticks ran without the "
-        "method's policy or model, so the episode is not a result of the method"
+        "a service's tick raised: " + "; ".join(parts) + ". Those ticks did not run as the "
+        "method is configured, so the episode is not a result of the method"
     )
 
 

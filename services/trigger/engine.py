@@ -39,12 +39,11 @@ class TriggerEngine:
         self.last_error: Exception | None = None
 
     def _event(self, d: Decision, sim_time_s: float, measured_ms: float) -> TriggerEvent:
-        """The event of decision ``d``; TypeError when ``d`` is not a Decision of bools and a
-        string (a policy of one's own may return anything)."""
+        """The event of decision ``d``; TypeError when ``d`` is no Decision, ValidationError
+        when its fields are no bools and string (a policy of one's own may return anything;
+        numpy bools pass, as the message converts them)."""
         if not isinstance(d, Decision):
             raise TypeError(f"evaluate returned {type(d).__name__}, not a Decision")
-        if not (type(d.raw) is bool and type(d.filtered) is bool and type(d.description) is str):
-            raise TypeError(f"a Decision needs raw/filtered bools and a str description: {d!r}")
         return TriggerEvent(
             sim_time_s=sim_time_s,
             eval_id=self.published,

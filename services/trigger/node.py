@@ -62,6 +62,7 @@ class TriggerNode:
         # inputs that arrived but did not decode since the last tick's inputs were in: in
         # lockstep the world sends tick k's only after every ack of tick k-1, so they are k's
         self._lost: set[str] = set()
+        self._policy_errors_logged = False  # its traceback: once per episode
         self.ready = asyncio.Event()  # set once the subscriptions are declared
 
     # --- inputs (bus callbacks on the event loop) ---------------------------------------
@@ -139,6 +140,7 @@ class TriggerNode:
 
     def _start_episode(self, tick: WorldTick) -> None:
         self.engine.reset(tick.episode_id)
+        self._policy_errors_logged = False
         for buf in (self._frames, self._objects, self._egos):
             for t in [t for t in buf if t > tick.tick]:  # leftovers of the last episode
                 del buf[t]
@@ -235,6 +237,23 @@ class TriggerNode:
             self._put_frame(frame)
         return not missing
 
+    def _policy_error(self, k: int, exc: Exception) -> None:
+        """Count and log what the policy raised: its traceback once per episode, then one
+        line (a broken policy raises at every evaluation, 3 times a second)."""
+        self.stats["tick_errors"] += 1
+        self.stats["policy_errors"] += 1
+        first = not self._policy_errors_logged
+        self._policy_errors_logged = True
+        log.error(
+            "tick %d: policy %r raised %s: %s; published 'off' for it%s",
+            k,
+            self.engine.policy.name,
+            type(exc).__name__,
+            exc,
+            "" if first else " (traceback as before)",
+            exc_info=(type(exc), exc, exc.__traceback__) if first else None,
+        )
+
     # --- ticks --------------------------------------------------------------------------
     async def handle_tick(self, tick: WorldTick) -> None:
         if self._new_episode(tick):
@@ -264,15 +283,8 @@ class TriggerNode:
             self._decode_clip(k, tick.sim_time_s)
             events = await self.engine.step(k, tick.sim_time_s)
             if (exc := self.engine.last_error) is not None:
-                self.stats["tick_errors"] += 1
-                self.stats["policy_errors"] += 1
-                log.error(
-                    "tick %d: policy %r raised; published 'off' for it",
-                    k,
-                    self.engine.policy.name,
-                    exc_info=(type(exc), exc, exc.__traceback__),
-                )
-                gaps.append("error")
+                self._policy_error(k, exc)
+                gaps.append("policy-error")
         except Exception:  # ack anyway: the chain must not wait out a failed evaluation
             self.stats["tick_errors"] += 1
             log.exception("tick %d: evaluation failed; acking it with what was published", k)

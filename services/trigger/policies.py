@@ -152,8 +152,13 @@ class UnknownPolicyError(ValueError):
 def _same_code(a: PolicyFactory, b: PolicyFactory) -> bool:
     """Whether two factories are one definition (the same module imported again, such as
     a retry after it failed half-way in a notebook or test session)."""
-    key = ("__module__", "__qualname__")
-    return all(getattr(a, k, None) == getattr(b, k, object()) for k in key)
+
+    def where(f: PolicyFactory) -> tuple[object, ...]:
+        code = getattr(f, "__code__", None)  # (two lambdas of one module: their lines differ)
+        line = code.co_firstlineno if code is not None else None
+        return (getattr(f, "__module__", None), getattr(f, "__qualname__", None), line)
+
+    return where(a) == where(b) and where(a)[0] is not None
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:

@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import re
 import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
@@ -52,6 +53,12 @@ REPEAT_FINAL_S = 0.1  # while lingering, the final status is published again thi
 # only this long for a command, so a dead controller stops the robot in about the episode's
 # sim time instead of command_timeout_s per tick; a restarted one declares it again
 GONE_WAIT_S = 0.05
+
+
+def gap_kind(gap: str) -> str:
+    """A gap's name with its counts as ``#`` (``trigger:41/42`` -> ``trigger:#/#``), so an
+    episode has a few kinds, not one per count."""
+    return re.sub(r"\d+", "#", gap)
 
 
 @dataclass
@@ -353,7 +360,7 @@ class WorldNode:
             else:
                 self._count(cmd)
                 self.counters.lockstep_gaps += bool(cmd.lockstep_gaps)
-                self.counters.gap_kinds.update(set(cmd.lockstep_gaps))
+                self.counters.gap_kinds.update({gap_kind(g) for g in cmd.lockstep_gaps})
                 w.step(cmd.speed_mps, cmd.steer_rad)
             await asyncio.sleep(0)
 

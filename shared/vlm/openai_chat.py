@@ -131,7 +131,7 @@ def missing_v1_hint(base_url: str) -> str | None:
     Ollama, LM Studio, OpenAI itself) serve ``/v1/chat/completions``, and a base URL given
     without its ``/v1`` reaches ``/chat/completions``, which they do not serve."""
     path = httpx.URL(base_url).path.rstrip("/")
-    if any(part.startswith("v") and part[1:].isdigit() for part in path.split("/")):
+    if any(re.fullmatch(r"v\d+[a-z0-9]*", part) for part in path.split("/")):  # v1, v1beta
         return None  # a version in the path: the server's own layout
     base = base_url.rstrip("/")
     return f"the base URL has no /v1: most OpenAI-compatible servers answer at {base}/v1"

@@ -299,15 +299,16 @@ def test_a_result_resumes_only_with_the_same_plugin_code(tmp_path, monkeypatch) 
     monkeypatch.setenv("EAMP_PLUGINS", "eamp_test_digest_plugin")
     first = model_fingerprint()  # found by path, not imported
     assert first["plugin:eamp_test_digest_plugin"] and "eamp_test_digest_plugin" not in sys.modules
+    assert first["plugin:eamp_test_digest_plugin"] != model_fingerprint().get("plugin:x")
     stored = {"models": first, "settings": {}, "metrics_version": METRICS_VERSION}
     assert Provenance(model_fingerprint(), {}).differs(stored, "rda") is None
     (tmp_path / "eamp_test_digest_plugin.py").write_text("RADIUS_M = 30.0\n")  # edited
     why = Provenance(model_fingerprint(), {}).differs(stored, "rda")
     assert why is not None and why.startswith("plugin:eamp_test_digest_plugin ")
+    # a result from before the digests is not compared on them (as for scenario digests)
     before = {**stored, "models": {"gate": first["gate"], "student": first["student"]}}
-    assert "(now " in Provenance(model_fingerprint(), {}).differs(before, "rda")
-    monkeypatch.delenv("EAMP_PLUGINS")
     assert Provenance(model_fingerprint(), {}).differs(before, "rda") is None
+    monkeypatch.delitem(sys.modules, "eamp_test_digest_plugin", raising=False)
 
 
 def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path) -> None:

@@ -32,11 +32,19 @@ from tests.experiments.test_run_cli import eamp_run
 PLUGIN = {"EAMP_PLUGINS": "eamp.experiments.example_policy"}
 
 
+EXAMPLE = "eamp.experiments.example_policy"
+
+
 @pytest.fixture
 def registries(monkeypatch):
-    """What a test registers is gone after it."""
+    """What a test registers is gone after it, and the example plug-in's import too (its
+    registrations went into the copies)."""
     monkeypatch.setattr(policies, "POLICIES", dict(policies.POLICIES))
     monkeypatch.setattr(methods, "METHODS", dict(methods.METHODS))
+    had = EXAMPLE in sys.modules
+    yield
+    if not had:
+        sys.modules.pop(EXAMPLE, None)
 
 
 class Quiet(NonePolicy):
@@ -91,7 +99,7 @@ def _clip(obj_x: float, obj_vx: float) -> Clip:
 
 
 async def test_the_example_ttc_policy_fires_below_its_threshold(registries, monkeypatch) -> None:
-    monkeypatch.delitem(sys.modules, "eamp.experiments.example_policy", raising=False)
+    monkeypatch.delitem(sys.modules, EXAMPLE, raising=False)
     assert get_method("ttc", PLUGIN).trigger_policy == "ttc"  # the plug-in registered both
     from eamp.experiments.example_policy import TTCPolicy
 
@@ -163,10 +171,12 @@ def test_a_policy_that_raises_fails_the_run_and_says_where(buggy_env, tmp_path: 
     p = eamp_run(args, buggy_env)
     assert p.returncode == 1, p.stderr[-3000:]
     res = json.loads(p.stdout)  # the metrics are still printed, for debugging
-    kinds = res["lockstep_gap_kinds"]
-    assert set(kinds) == {"trigger:error"} and kinds["trigger:error"] == res["lockstep_gaps"] > 0
-    n = kinds["trigger:error"]
-    assert f"trigger on {n} tick(s) (traceback in {out}/logs/trigger.log)" in p.stderr
+    kinds = res["lockstep_gap_kinds"]  # (a wait that ran out on a busy machine may add one)
+    assert {k for k in kinds if k.endswith("error")} == {"trigger:policy-error"}
+    n = kinds["trigger:policy-error"]
+    assert 0 < n <= res["lockstep_gaps"]
+    where = f"trigger:policy-error on {n} tick(s) (traceback in {out}/logs/trigger.log)"
+    assert where in p.stderr
     assert "KeyError: 'speed'" in (out / "logs" / "trigger.log").read_text()
     trace = load_trace(Path(res["trace"]))
     assert trace.triggers[0]["filtered"] and not trace.triggers[-1]["filtered"]  # not held on
@@ -183,5 +193,5 @@ def test_the_bench_keeps_no_episode_whose_policy_raised(buggy_env, tmp_path: Pat
     assert p.returncode == 1, p.stderr[-3000:]
     report = json.loads(p.stdout)
     assert report["episodes_missing"] == 1 and len(report["errors"]) == 1
-    assert "a service's evaluation raised: trigger on" in json.dumps(report["errors"])
+    assert "a service's tick raised: trigger:policy-error on" in json.dumps(report["errors"])
     assert not list((out / "episodes").glob("*.json"))  # a fixed policy runs it again

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 import services.trigger.policies as policies
@@ -182,14 +183,20 @@ async def test_a_policy_that_raises_says_off_and_the_error_is_kept() -> None:
     "answer, why",
     [
         ((True, True, ""), "returned tuple, not a Decision"),
-        (Decision(1, 1, ""), "bools and a str description"),  # type: ignore[arg-type]
-        (Decision(True, True, None), "bools and a str description"),  # type: ignore[arg-type]
+        (Decision(2, True, ""), "raw\n  Input should be a valid boolean"),  # type: ignore[arg-type]
+        (Decision(True, True, None), "description\n  Input should be a valid string"),  # type: ignore[arg-type]
     ],
 )
 async def test_a_policy_that_returns_no_decision_is_an_error(answer, why) -> None:
     eng, events = await run(Sloppy(answer), ticks=1)
     assert len(events) == 1 and not events[0].raw and not events[0].filtered
     assert why in str(eng.last_error) and events[0].description.startswith("policy error")
+
+
+async def test_numpy_bools_are_bools() -> None:
+    """A gate's ``prob > threshold`` on numpy values is a numpy bool: it counts as one."""
+    eng, events = await run(Sloppy(Decision(np.True_, np.False_, "numpy")), ticks=1)
+    assert eng.last_error is None and events[0].raw is True and events[0].filtered is False
 
 
 def test_a_registered_policy_that_cannot_work_is_refused_when_built(monkeypatch) -> None:

@@ -129,7 +129,8 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         while tick.tick < 12:
             c = cmd(tick.tick)
             if tick.tick in (4, 5):  # solved without all inputs: counted, not refused
-                c = c.model_copy(update={"lockstep_gaps": ["trigger:objects"]})
+                gaps = ["trigger:objects", f"trigger:{tick.tick}/9"]  # (counts are kinds' #)
+                c = c.model_copy(update={"lockstep_gaps": gaps})
             if tick.tick in (6, 7, 9):  # a controller fallback drove these: counted by kind
                 kind = "back_off" if tick.tick == 9 else "emergency_stop"
                 c = c.model_copy(update={"fallback": kind})
@@ -146,6 +147,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
     assert m.strategies == {"yield": 1} and m.triggers == 1
     assert "stale=1" in final.reason and "malformed=2" in final.reason
     assert m.lockstep_gaps == 2 and final.reason.endswith("; lockstep gaps=2")
+    assert m.lockstep_gap_kinds == {"trigger:#/#": 2, "trigger:objects": 2}
     assert m.fallbacks == {"back_off": 1, "emergency_stop": 2}
 
 

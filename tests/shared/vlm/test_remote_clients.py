@@ -23,6 +23,7 @@ from shared.vlm import (
     VLMTimeout,
     VLMTruncated,
 )
+from shared.vlm.openai_chat import missing_v1_hint
 from tests.support.standins import Reply, StandinServer
 
 KEY = "sk-test-SECRET-7f3a9c"
@@ -370,3 +371,6 @@ async def test_a_404_from_a_base_url_without_v1_says_so(openai_standin) -> None:
         with pytest.raises(VLMHTTPError) as info:
             await client.complete("go")
         assert "/v1" not in str(info.value).split("answered HTTP 404")[1]
+    for versioned in ("http://h/v1beta/openai", "http://h/api/v2", "http://h/v1/"):
+        assert missing_v1_hint(versioned) is None  # Gemini's OpenAI layout among them
+    assert missing_v1_hint("http://h:8001/") is not None
