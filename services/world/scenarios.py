@@ -159,23 +159,31 @@ class Layout(Strict):
 
     @model_validator(mode="after")
     def _indices(self) -> Layout:
+        """Every check across fields at once, so a file with several such mistakes shows
+        them all in one error instead of one per run."""
+        if problems := self._problems():
+            raise ValueError("; ".join(problems))
+        return self
+
+    def _problems(self) -> list[str]:
+        out = []
         n = self.map.lanes_forward + self.map.lanes_backward
         fwd = f"a forward lane (0..{self.map.lanes_forward - 1})"
         if self.ego.lane >= self.map.lanes_forward:
-            raise ValueError(f"ego.lane {self.ego.lane} must be {fwd}")
+            out.append(f"ego.lane {self.ego.lane} must be {fwd}")
         if self.ego.goal_lane is not None and not 0 <= self.ego.goal_lane < self.map.lanes_forward:
-            raise ValueError(f"ego.goal_lane {self.ego.goal_lane} must be {fwd}")
+            out.append(f"ego.goal_lane {self.ego.goal_lane} must be {fwd}")
         shortest = range_low(self.map.length_m)
         if range_high(self.ego.start_s_m) + 2.0 > shortest:
-            raise ValueError(
+            out.append(
                 f"ego.start_s_m {self.ego.start_s_m} must end at least 2 m before the end of the "
                 f"map (map.length_m {self.map.length_m})"
             )
         for k, a in enumerate(self.agents):
             if a.lane is not None and a.lane >= n:
-                raise ValueError(f"agents[{k}] ({a.name}).lane {a.lane} >= number of lanes {n}")
+                out.append(f"agents[{k}] ({a.name}).lane {a.lane} >= number of lanes {n}")
             if a.sidewalk is not None and not self.map.has_sidewalks:
-                raise ValueError(f"agents[{k}] ({a.name}) is on a sidewalk but the map has none")
+                out.append(f"agents[{k}] ({a.name}) is on a sidewalk but the map has none")
             # agents may start behind the map's start, or an oncoming one beyond its end, and
             # drive in; one that travels forwards from beyond the end in every draw never does
             oncoming = (a.lane is not None and a.lane >= self.map.lanes_forward) or (
@@ -183,15 +191,15 @@ class Layout(Strict):
             )
             nearest, _ = self._s_span(a)
             if getattr(a.behaviour, "kind", "") == "crosswalk_cross":
-                self._check_on_a_crosswalk(k, a)
+                out += self._crosswalk_problems(k, a)
             if not oncoming and nearest >= range_high(self.map.length_m):
                 field = "s_m" if a.s_m is not None else "s_from_ego_m"
-                raise ValueError(
+                out.append(
                     f"agents[{k}] ({a.name}).{field} {getattr(a, field)} puts it beyond the end "
                     f"of the map (map.length_m {self.map.length_m}) in every draw, travelling "
                     "away from it"
                 )
-        return self
+        return out
 
     def _s_span(self, a: AgentSpec) -> tuple[float, float]:
         """The lowest and highest s an agent can be drawn at (``s_from_ego_m`` counts from
@@ -201,13 +209,13 @@ class Layout(Strict):
         rel, start = a.s_from_ego_m or 0.0, self.ego.start_s_m
         return range_low(start) + range_low(rel), range_high(start) + range_high(rel)
 
-    def _check_on_a_crosswalk(self, k: int, a: AgentSpec) -> None:
+    def _crosswalk_problems(self, k: int, a: AgentSpec) -> list[str]:
         """A crosswalk crossing needs a crosswalk its position range can meet (the two are
         drawn independently, so a range that never meets one is a mistake in the file)."""
         if not self.map.crosswalks_s_m:
-            raise ValueError(
+            return [
                 f"agents[{k}] ({a.name}) crosses at a crosswalk but map.crosswalks_s_m is empty"
-            )
+            ]
         half = self.map.crosswalk_width_m / 2
         lo, hi = self._s_span(a)
         if a.s_m is not None:
@@ -220,10 +228,11 @@ class Layout(Strict):
             lo <= range_high(c) + half and range_low(c) - half <= hi
             for c in self.map.crosswalks_s_m
         ):
-            raise ValueError(
+            return [
                 f"agents[{k}] ({a.name}).{field} {value} never meets a crosswalk "
                 f"(map.crosswalks_s_m {self.map.crosswalks_s_m})"
-            )
+            ]
+        return []
 
 
 class Scenario(Strict):

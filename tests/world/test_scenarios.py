@@ -173,6 +173,17 @@ def test_validation_errors_name_file_field_and_expectation(tmp_path, text, field
     assert "Spec(" not in msg  # no repr of a whole section instead of the offending value
 
 
+def test_mistakes_across_fields_are_named_all_at_once(tmp_path):
+    """A file with several such mistakes needs one run to see them, not one per mistake."""
+    text = GOOD.replace("lane = 0", "lane = 7") + "[ego]\ngoal_lane = 5\nstart_s_m = 500\n"
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(write(tmp_path, text))
+    msg = str(err.value)
+    for part in ("ego.goal_lane 5", "ego.start_s_m 500", "agents[0] (a).lane 7 >= number"):
+        assert part in msg
+    assert msg.count("; ") == 2
+
+
 def test_a_file_that_is_not_utf8_is_named_not_a_traceback(tmp_path):
     p = tmp_path / "latin.toml"
     p.write_bytes(GOOD.encode() + b"# caf\xe9\n")
