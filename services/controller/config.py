@@ -108,6 +108,12 @@ class ControllerConfig(Strict):
         default=6.0, gt=0.0, description="braking of the last fallback: the vehicle's full brake"
     )
     plan_max_age_s: float = Field(default=1.5, gt=0.0, description="shifted plan fallback age")
+    prediction: Literal["straight", "road"] = Field(
+        default="straight",
+        description="obstacle predictions: 'straight', constant velocity in the plane (the "
+        "paper's), or 'road', constant velocity in route coordinates, so an object near the "
+        "route follows its bends (opt-in: docs/controller.md)",
+    )
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
     nominal: Template
     strategies: dict[Strategy, Template]
@@ -124,10 +130,19 @@ class ControllerConfig(Strict):
         return self.nominal if strategy is None else self.strategies[Strategy(strategy)]
 
 
+#: settings added after datasets and results recorded digests: at these values they are left
+#: out of the digest, which is then the one those records hold
+ADDED_LATER: dict[str, object] = {"prediction": "straight"}
+
+
 def config_digest(config: ControllerConfig) -> str:
     """sha256 (first 16 hex) of the validated configuration, not of the file: what a dataset
     or a result records, so an edited copy of ``templates.toml`` under the same path shows."""
-    blob = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    dump = config.model_dump(mode="json")
+    for key, default in ADDED_LATER.items():  # so digests recorded before them still match
+        if dump.get(key) == default:
+            del dump[key]
+    blob = json.dumps(dump, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -134,6 +134,9 @@ def ellipse_axes(
     return SQRT2 * (0.5 * length_m + ea), SQRT2 * (0.5 * width_m + eb)
 
 
+ROAD_PREDICTION_MAX_LAT_M = 10.0  # farther from the route, an object keeps a straight line
+
+
 def predict_obstacles(
     ego: EgoState,
     objects: Sequence[TrackedObject],
@@ -141,6 +144,7 @@ def predict_obstacles(
     horizon: int,
     dt_s: float,
     heading_margin_rad: float = 0.0,
+    road: tuple[RouteGeometry, Sequence[Track]] | None = None,
 ) -> np.ndarray:
     """(T+1, n, 6) constant-velocity predictions of the ``n`` nearest objects, padded far away.
 
@@ -149,9 +153,21 @@ def predict_obstacles(
     ``heading_margin_rad`` of its current one (:func:`turned_extents`), so outside it the
     boxes do not touch for those headings. (Before 2026-12-22 the ego's box was taken at the
     object's heading, which let a turned ego's corner reach past the flanks: docs/controller.md.)
+
+    With ``road`` (the route and the objects' :class:`Track` s, in ``objects`` order), an
+    object within ``ROAD_PREDICTION_MAX_LAT_M`` of the route keeps its velocity in route
+    coordinates instead of in the plane: it follows the bends, and turns with them (the
+    ``prediction = "road"`` option; a straight line leaves its lane on a tight bend).
     """
     ehl, ehw = 0.5 * ego.length_m, 0.5 * ego.width_m
-    nearest = sorted(objects, key=lambda o: (math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m), o.id))
+    order = sorted(
+        range(len(objects)),
+        key=lambda i: (
+            math.hypot(objects[i].x_m - ego.x_m, objects[i].y_m - ego.y_m),
+            objects[i].id,
+        ),
+    )
+    nearest = [objects[i] for i in order]
     out = np.empty((horizon + 1, n, OBST_FIELDS))
     j = np.arange(n)
     # padding: far from the ego, a unit circle
@@ -166,11 +182,44 @@ def predict_obstacles(
         out[:, :m, 1] = a[:, 1] + a[:, 3] * t
         out[:, :m, 2] = a[:, 4]
         out[:, :m, 3] = a[:, 5]
-        delta = ego.yaw_rad - np.arctan2(a[:, 5], a[:, 4])
+        if road is not None:
+            _along_road(out, road[0], [road[1][i] for i in order[:m]], a, t)
+        delta = ego.yaw_rad - np.arctan2(out[:, :m, 3], out[:, :m, 2])
         out[:, :m, 4], out[:, :m, 5] = ellipse_axes(
             a[:, 6], a[:, 7], ehl, ehw, delta, heading_margin_rad
         )
     return out
+
+
+def _along_road(
+    out: np.ndarray, geom: RouteGeometry, tracks: list[Track], a: np.ndarray, t: np.ndarray
+) -> None:
+    """Overwrite the straight-line rows of the objects near the route with their motion in
+    route coordinates (s + vs t, lat + vl t), heading turned with the route; row 0, where
+    they are now, stays exactly as measured."""
+    s0 = np.array([tr.s_m for tr in tracks])
+    lat0 = np.array([tr.lat_m for tr in tracks])
+    near = np.abs(lat0) <= ROAD_PREDICTION_MAX_LAT_M
+    if not near.any():
+        return
+    k = np.nonzero(near)[0]
+    vs = np.array([tracks[i].vs_mps for i in k])
+    vl = np.array([tracks[i].vl_mps for i in k])
+    s_t = s0[k] + vs * t[1:]  # (T, K)
+    l_t = lat0[k] + vl * t[1:]
+    flat = s_t.ravel()
+    centre, normal = geom.centre_normal(flat)
+    tan = geom.tangent(flat)
+    xy = centre + normal * l_t.ravel()[:, None]
+    shape = s_t.shape
+    out[1:, k, 0] = xy[:, 0].reshape(shape)
+    out[1:, k, 1] = xy[:, 1].reshape(shape)
+    # the object's heading relative to the route where it is now, kept along the route
+    t0 = geom.tangent(s0[k])
+    rel = np.arctan2(a[k, 5], a[k, 4]) - np.arctan2(t0[:, 1], t0[:, 0])
+    yaw = np.arctan2(tan[:, 1], tan[:, 0]).reshape(shape) + rel
+    out[1:, k, 2] = np.cos(yaw)
+    out[1:, k, 3] = np.sin(yaw)
 
 
 def clear_of_obstacles(xy: np.ndarray, obstacles: np.ndarray) -> bool:

@@ -253,6 +253,7 @@ class SemanticMPC:
             self.spec.horizon,
             self.spec.dt_s,
             cfg.heading_margin_rad,
+            road=(geom, tracks) if cfg.prediction == "road" else None,
         )
         self.last_obstacles = obstacles  # (what a fallback checks the old plan against)
         stages = StageData(
