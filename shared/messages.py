@@ -168,6 +168,10 @@ class WorldTick(Message):
     )
 
 
+#: a short lowercase name (a trigger policy's, a method's): it travels in every TriggerEvent
+NAME_PATTERN = r"^[a-z][a-z0-9_-]{0,31}$"
+
+
 class TriggerEvent(Message):
     """One gate evaluation (eq. 5-8); takes effect at sim_time_s + latency_ms / 1000."""
 
@@ -177,9 +181,7 @@ class TriggerEvent(Message):
     filtered: bool
     description: str = ""
     policy: str = Field(
-        min_length=1,
-        max_length=32,
-        pattern=r"^[a-z][a-z0-9_-]*$",
+        pattern=NAME_PATTERN,
         description="the trigger's policy: none, periodic, confidence, pcset, or a replacement "
         "trigger's own name (informational: no reader acts on it)",
     )

@@ -16,6 +16,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from shared.messages import NAME_PATTERN
+
 LatencyName = Literal["measured", "paper"]
 LATENCY_PROFILES: tuple[str, ...] = ("measured", "paper")
 
@@ -25,10 +27,10 @@ class Method(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    name: str = Field(pattern=r"^[a-z][a-z0-9_-]{0,31}$", description="what --method takes")
+    name: str = Field(pattern=NAME_PATTERN, description="what --method takes")
     label: str = Field(min_length=1, description="the name used in the paper's tables")
     trigger_policy: str = Field(
-        pattern=r"^[a-z][a-z0-9_-]{0,31}$",
+        pattern=NAME_PATTERN,
         description="built in (none, periodic, confidence, pcset) or registered by a plug-in",
     )
     trigger_backend: str = "compact"

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 from services.trigger.clip import Clip
 from services.trigger.filter import TemporalFilter
+from shared.messages import NAME_PATTERN
 
 if TYPE_CHECKING:
     from services.trigger.backends.base import GateBackend
@@ -140,9 +141,7 @@ POLICIES: dict[str, PolicyFactory] = {
     "pcset": _pcset,
 }
 BUILTIN_POLICIES = frozenset(POLICIES)
-#: what a TriggerEvent's ``policy`` field accepts (shared.messages), so a name registered
-#: here can be published
-POLICY_NAME = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
+POLICY_NAME = re.compile(NAME_PATTERN)  # what a TriggerEvent's ``policy`` accepts
 
 
 class UnknownPolicyError(ValueError):
