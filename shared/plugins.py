@@ -10,6 +10,7 @@ import importlib.util
 import os
 import traceback
 from collections.abc import Mapping
+from pathlib import Path
 
 ENV = "EAMP_PLUGINS"
 
@@ -35,6 +36,18 @@ def load_plugins(environ: Mapping[str, str] | None = None) -> list[str]:
     return names
 
 
+def source_file(module: str) -> str | None:
+    """The path of a module's source file, found without importing the module itself (its
+    parent packages are imported); None when there is none or the lookup fails (a parent
+    package that raises raises here again)."""
+    try:
+        spec = importlib.util.find_spec(module)
+    except Exception:
+        return None
+    origin = spec.origin if spec is not None else None
+    return origin if origin and Path(origin).is_file() else None
+
+
 def _why(exc: Exception, name: str) -> str:
     """What went wrong: not found (where it must be), or what its code raised and where."""
     missing = isinstance(exc, ModuleNotFoundError) and exc.name is not None
@@ -47,10 +60,7 @@ def _why(exc: Exception, name: str) -> str:
     if isinstance(exc, SyntaxError) and exc.filename:
         where = f" at {exc.filename}:{exc.lineno}"
     elif tb := traceback.extract_tb(exc.__traceback__):
-        try:  # the line of the plug-in's own file that led to it, else the deepest one
-            origin = getattr(importlib.util.find_spec(name), "origin", None)
-        except Exception:  # (a parent package that raises raises here again)
-            origin = None
+        origin = source_file(name)  # the plug-in's own line that led to it, else the deepest
         own = [f for f in tb if f.filename == origin]
         frame = own[-1] if own else tb[-1]
         where = f" at {frame.filename}:{frame.lineno}"

@@ -138,15 +138,13 @@ class Provenance:
         # an edited plug-in makes other episodes, of every method (each service imports it);
         # a result that predates the digests is not compared on them, as for scenarios
         if plug_old != plug_new and any(k.startswith(PLUGIN_PREFIX) for k in stored):
-            keys = sorted(
-                k for k in plug_old.keys() | plug_new.keys() if plug_old.get(k) != plug_new.get(k)
-            )
+            keys = _changed(plug_old, plug_new)
             return ", ".join(f"{k} {plug_old.get(k)} (now {plug_new.get(k)})" for k in keys)
         if rec.get("controller_config") != self.controller:
             return f"controller config {rec.get('controller_config')} (now {self.controller})"
         old, new = _relevant(rec.get("settings") or {}), _relevant(self.settings)
         if old != new:
-            keys = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+            keys = _changed(old, new)
             return ", ".join(f"{k}={old.get(k)!r} (now {new.get(k)!r})" for k in keys)
         return None
 
@@ -170,6 +168,11 @@ _NEUTRAL_KEYS = {
     "EAMP_WORLD_SERVE",  # the stack sets it; a served episode is the same episode
     "EAMP_CONTROLLER_TEMPLATES",  # its content is compared instead (controller_config)
 }
+
+
+def _changed(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """The keys whose values differ between two mappings (one side missing counts), sorted."""
+    return sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
 
 
 def _plugins(models: Mapping[str, str | None]) -> dict[str, str | None]:
@@ -243,17 +246,16 @@ def model_fingerprint() -> dict[str, str | None]:
 
 
 def _source_digest(module: str) -> str | None:
-    """sha256 (16 hex) of a module's source file (found without importing the module
-    itself; its parent packages are imported); None if there is none (a module that does not
-    import fails before any episode anyway)."""
+    """sha256 (16 hex) of a module's source file (:func:`shared.plugins.source_file`); None
+    if there is none (a module that does not import fails before any episode anyway)."""
     import hashlib
-    import importlib.util
 
+    from shared.plugins import source_file
+
+    path = source_file(module)
     try:
-        spec = importlib.util.find_spec(module)
-        origin = spec.origin if spec is not None else None
-        return hashlib.sha256(Path(origin).read_bytes()).hexdigest()[:16] if origin else None
-    except Exception:  # (a parent package that raises: it fails by name when loaded)
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16] if path else None
+    except OSError:
         return None
 
 

@@ -209,7 +209,7 @@ def _along_road(
     l_t = lat0[k] + vl * t[1:]
     flat = s_t.ravel()
     centre, normal = geom.centre_normal(flat)
-    tan = geom.tangent(flat)
+    tan = np.stack([normal[:, 1], -normal[:, 0]], axis=1)  # (normal = tangent turned left)
     xy = centre + normal * l_t.ravel()[:, None]
     shape = s_t.shape
     out[1:, k, 0] = xy[:, 0].reshape(shape)
