@@ -88,6 +88,7 @@ def run_once(
         scenario_digest,
         scenario_format,
     )
+    from services.trigger.engine import reports_policy_error
     from services.world.sim import World
     from shared.bus import Bus
     from shared.settings import ZenohSettings
@@ -162,6 +163,9 @@ def run_once(
     }
     (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")
     summary = result.summary()
+    # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack
+    # carries the gap, so this is where a broken policy shows (in lockstep the gaps say it too)
+    summary["policy_errors"] = sum(reports_policy_error(e) for e in trace.triggers)
     if plots:
         from eamp.experiments.plots import plot_bev, plot_speed
         from eamp.experiments.trace import load_trace
@@ -270,6 +274,8 @@ def run(
         signal.signal(signal.SIGINT, old_int)
     kinds = summary.get("lockstep_gap_kinds") or {}
     errors = evaluation_errors(kinds)
+    if summary["policy_errors"] and "trigger:policy-error" not in errors:
+        errors["trigger:policy-error"] = summary["policy_errors"]  # realtime: no acks say it
     if summary["lockstep_gaps"] and not errors:
         why = gap_warning(summary["lockstep_gaps"], kinds=kinds)
         why += ". If no service was down or misconfigured, run it again on a quieter machine"

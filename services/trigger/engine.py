@@ -17,6 +17,15 @@ from services.trigger.policies import Decision, Policy
 from services.trigger.schedule import EvalSchedule
 from shared.messages import EgoState, ObjectList, TriggerEvent
 
+# how an evaluation whose policy raised is described: it is published as "off", and whoever
+# reads the events (``eamp run`` in realtime, where no lockstep ack carries the gap) finds it
+POLICY_ERROR_PREFIX = "policy error: "
+
+
+def reports_policy_error(event: TriggerEvent) -> bool:
+    """Whether this event stands for an evaluation whose policy raised."""
+    return event.description.startswith(POLICY_ERROR_PREFIX)
+
 
 class TriggerEngine:
     def __init__(
@@ -98,7 +107,7 @@ class TriggerEngine:
         except Exception as exc:  # a policy's bug: said "off", and the node flags the tick
             measured_ms = (self.clock() - t0) * 1000.0
             self.last_error = exc
-            off = Decision(False, False, f"policy error: {type(exc).__name__}: {exc}"[:200])
+            off = Decision(False, False, f"{POLICY_ERROR_PREFIX}{type(exc).__name__}: {exc}"[:200])
             ev = self._event(off, sim_time_s, measured_ms)
         self.published += 1
         self.last_event = ev

@@ -174,7 +174,7 @@ def test_a_policy_that_raises_fails_the_run_and_says_where(buggy_env, tmp_path: 
     kinds = res["lockstep_gap_kinds"]  # (a wait that ran out on a busy machine may add one)
     assert {k for k in kinds if k.endswith("error")} == {"trigger:policy-error"}
     n = kinds["trigger:policy-error"]
-    assert 0 < n <= res["lockstep_gaps"]
+    assert 0 < n <= res["lockstep_gaps"] and res["policy_errors"] > 0
     where = f"trigger:policy-error on {n} tick(s) (traceback in {out}/logs/trigger.log)"
     assert where in p.stderr
     assert "KeyError: 'speed'" in (out / "logs" / "trigger.log").read_text()
@@ -195,3 +195,20 @@ def test_the_bench_keeps_no_episode_whose_policy_raised(buggy_env, tmp_path: Pat
     assert report["episodes_missing"] == 1 and len(report["errors"]) == 1
     assert "a service's tick raised: trigger:policy-error on" in json.dumps(report["errors"])
     assert not list((out / "episodes").glob("*.json"))  # a fixed policy runs it again
+
+
+@pytest.mark.slow
+def test_a_policy_that_raises_fails_a_realtime_run_too(buggy_env, tmp_path: Path) -> None:
+    # realtime has no lockstep acks and so no gaps: the trace's events are what say it
+    out = tmp_path / "run"
+    args = ["--scenario", "highway-brake", "--method", "buggy", "--seed", "1", "--mode"]
+    args += ["realtime", "--time-limit-s", "3", "--json", "--no-plots", "--out", str(out)]
+    p = eamp_run(args, buggy_env)
+    assert p.returncode == 1, p.stderr[-3000:]
+    res = json.loads(p.stdout)
+    assert res["mode"] == "realtime" and res["lockstep_gaps"] == 0
+    n = res["policy_errors"]
+    trace = load_trace(Path(res["trace"]))
+    said = [e for e in trace.triggers if e["description"].startswith("policy error: KeyError")]
+    assert n == len(said) > 0
+    assert f"trigger:policy-error on {n} tick(s) (traceback in {out}/logs/trigger.log)" in p.stderr
