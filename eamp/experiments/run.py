@@ -81,6 +81,7 @@ def run_once(
         get_method,
     )
     from eamp.experiments.stack import Router, Stack
+    from services.trigger.engine import reports_policy_error
     from services.world.metrics import METRICS_VERSION
     from services.world.scenarios import (
         load_scenario,
@@ -88,7 +89,6 @@ def run_once(
         scenario_digest,
         scenario_format,
     )
-    from services.trigger.engine import reports_policy_error
     from services.world.sim import World
     from shared.bus import Bus
     from shared.settings import ZenohSettings
