@@ -10,6 +10,7 @@ from __future__ import annotations
 import difflib
 import json
 import os
+import re
 import sys
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal, TypeVar
@@ -19,6 +20,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SecretStr,
     ValidationError,
     field_validator,
     model_validator,
@@ -124,13 +126,69 @@ class SettingsError(ValueError):
     """A setting (option or environment variable) has a bad value; the message names it."""
 
 
-SECRET_WORDS = ("key", "token", "secret", "password")
+# a name part ending in one of these (API_KEY, APIKEY, EAMP_API_TOKEN, ...) names a secret;
+# "tokens" does not: MAX_TOKENS is a limit that changes results and is recorded
+SECRET_WORDS = ("key", "keys", "token", "secret", "secrets", "password", "passwd", "credential")
+SECRET_WORDS += ("credentials",)
+_NAME_PARTS = re.compile(r"[^a-z0-9]+")
+_URL_USERINFO = re.compile(r"(?P<scheme>\b[a-zA-Z][a-zA-Z0-9+.-]*://)[^/\s@]+@")
 
 
 def is_secret_name(name: str) -> bool:
     """A setting (field or variable name) whose value must never be echoed or recorded."""
-    low = name.lower()
-    return any(w in low for w in SECRET_WORDS)
+    return any(p.endswith(SECRET_WORDS) for p in _NAME_PARTS.split(name.lower()) if p)
+
+
+def mask_url_credentials(text: str) -> str:
+    """``text`` with the ``user:password@`` of every URL in it written ``***@``."""
+    return _URL_USERINFO.sub(r"\g<scheme>***@", text)
+
+
+def recordable(value: str) -> str:
+    """A setting's value as a result may record it: URL credentials masked, and in a JSON
+    block (``EAMP_STRATEGY_TEACHER='{"api_key": ...}'``) every secret-named field's value."""
+    value = mask_url_credentials(value)
+    if not value.lstrip().startswith(("{", "[")):
+        return value
+    try:
+        block = json.loads(value)
+    except ValueError:
+        return value
+    masked = _mask_secret_fields(block)
+    return json.dumps(masked) if masked != block else value
+
+
+def _mask_secret_fields(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: "***" if is_secret_name(k) else _mask_secret_fields(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_mask_secret_fields(v) for v in obj]
+    return obj
+
+
+def clean_key(value: Any) -> Any:
+    """An API key or token as one word (a ``mode="before"`` validator of a ``SecretStr``):
+    surrounding whitespace is dropped, since a key read from a file keeps its newline; one
+    with whitespace or control characters inside is refused. HTTP refuses such a header, and
+    the error it raises would print the key."""
+    raw = value.get_secret_value() if isinstance(value, SecretStr) else value
+    if not isinstance(raw, str):
+        return value
+    word = raw.strip()
+    if any(c.isspace() or not c.isprintable() for c in word):
+        raise ValueError("has whitespace or a control character inside: a key is one word")
+    return word
+
+
+def no_url_credentials(url: str) -> str:
+    """Refuse ``user:password@`` in an endpoint URL: every error and log line names the URL,
+    so they would be printed; a key goes in the API-key setting, sent as a header."""
+    if mask_url_credentials(url) != url:
+        raise ValueError(
+            "has credentials in it (user:password@), which every error and log line would "
+            "print: give the key in the API-key setting (sent as a header) instead"
+        )
+    return url
 
 
 def unknown_settings(
@@ -181,8 +239,10 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
                 continue
             env = ("EAMP_" if loc[0] == "zenoh" else prefix) + "__".join(loc).upper()
             secret = any(is_secret_name(p) for p in loc)
+            # never echo a secret: nor an unknown field's value (a mistyped key's name)
             shown = "input" in err and not secret and not isinstance(err["input"], dict)
-            got = f" (got {err['input']!r})" if shown else ""  # never echo a secret
+            shown = shown and err["type"] != "extra_forbidden"
+            got = f" (got {mask_url_credentials(repr(err['input']))})" if shown else ""
             problems.append(f"{'.'.join(loc)} ({env}): {err['msg']}{got}")
         raise SettingsError(f"bad {cls.__name__}: " + "; ".join(problems)) from None
 

@@ -288,12 +288,16 @@ def controller_fingerprint(environ: Mapping[str, str] | None = None) -> str | No
 
 def user_settings(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     """The ``EAMP_*`` variables the services inherit from the bench's environment (secrets
-    left out): an ablation such as ``EAMP_STRATEGY_REQUERY_S=0`` is recorded with its
-    results instead of living only in the name of the output directory."""
-    from shared.settings import is_secret_name
+    left out, and masked inside a value): an ablation such as ``EAMP_STRATEGY_REQUERY_S=0``
+    is recorded with its results instead of living only in the name of the output directory."""
+    from shared.settings import is_secret_name, recordable
 
     env = os.environ if environ is None else environ
-    return {k: v for k, v in sorted(env.items()) if k.startswith("EAMP_") and not is_secret_name(k)}
+    return {
+        k: recordable(v)
+        for k, v in sorted(env.items())
+        if k.startswith("EAMP_") and not is_secret_name(k)
+    }
 
 
 def write_result(

@@ -22,7 +22,7 @@ from pydantic import (
 )
 from pydantic_settings import NoDecode, SettingsConfigDict
 
-from shared.settings import ServiceSettings, csv_list
+from shared.settings import ServiceSettings, clean_key, csv_list, no_url_credentials
 from shared.vlm.openai_chat import MaxTokensField
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -101,7 +101,9 @@ class TeacherSettings(BaseModel):
             raise ValueError(
                 "an http:// or https:// URL with a host, e.g. http://127.0.0.1:8001/v1"
             )
-        return v
+        return no_url_credentials(v)
+
+    _one_word_key = field_validator("api_key", mode="before")(clean_key)
 
     @model_validator(mode="after")
     def _gemini_root(self) -> TeacherSettings:
@@ -207,6 +209,8 @@ class Settings(ServiceSettings):
         return v.strip().lower()
 
     _split = field_validator("preload", mode="before")(csv_list)
+
+    _one_word_token = field_validator("api_token", mode="before")(clean_key)
 
     @field_validator("api_token")
     @classmethod

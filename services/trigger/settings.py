@@ -10,7 +10,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 
 from services.trigger.latency import LatencyProfile
 from shared.messages import EventKind
-from shared.settings import ServiceSettings, csv_list
+from shared.settings import ServiceSettings, clean_key, csv_list, no_url_credentials
 from shared.vlm.openai_chat import MaxTokensField
 
 HERE = Path(__file__).resolve().parent
@@ -76,6 +76,8 @@ class TriggerSettings(ServiceSettings):
         return v
 
     _kinds_csv = field_validator("kinds", mode="before")(csv_list)
+    _one_word_key = field_validator("openai_api_key", mode="before")(clean_key)
+    _no_url_credentials = field_validator("openai_base_url")(no_url_credentials)
 
     @model_validator(mode="after")
     def _m_le_k(self) -> TriggerSettings:

@@ -43,10 +43,28 @@ def image_mime(data: bytes) -> str:
 
 
 def redact(text: str, secret: str | None) -> str:
-    """`text` with every occurrence of `secret` replaced (servers sometimes echo keys)."""
+    """`text` with every occurrence of `secret` replaced (servers sometimes echo keys), also
+    as a repr would escape it; cut a text to length after this, never before."""
     if secret:
         text = text.replace(secret, "***")
+        escaped = repr(secret)[1:-1]
+        if escaped != secret:
+            text = text.replace(escaped, "***")
     return text
+
+
+def redact_json(obj: Any, secret: str | None) -> Any:
+    """A decoded JSON body with :func:`redact` applied to every string in it: an answer, a
+    refusal or a rationale that echoes the key never leaves the client."""
+    if not secret:
+        return obj
+    if isinstance(obj, str):
+        return redact(obj, secret)
+    if isinstance(obj, list):
+        return [redact_json(v, secret) for v in obj]
+    if isinstance(obj, dict):
+        return {redact(k, secret): redact_json(v, secret) for k, v in obj.items()}
+    return obj
 
 
 def merge_overrides(target: dict[str, Any], overrides: dict[str, Any]) -> None:
@@ -161,14 +179,14 @@ async def post_json(
         status = response.status_code
         if 200 <= status <= 299:
             try:
-                return response.json()
+                return redact_json(response.json(), secret)
             except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
-                excerpt = redact(response.text[:_BODY_EXCERPT_CHARS], secret)
+                excerpt = redact(response.text, secret)[:_BODY_EXCERPT_CHARS]
                 raise VLMBadResponse(
                     f"{provider} at {url} answered {status} with a body that is not JSON: "
                     f"{excerpt!r}"
                 ) from None
-        excerpt = redact(response.text[:_BODY_EXCERPT_CHARS], secret)
+        excerpt = redact(response.text, secret)[:_BODY_EXCERPT_CHARS]
         error = VLMHTTPError(status, f"{provider} at {url} answered HTTP {status}: {excerpt!r}")
         if not _retryable_status(status):
             raise error

@@ -208,6 +208,18 @@ def test_results_record_the_eamp_settings_but_no_secret() -> None:
         "HOME": "/root",
     }
     assert user_settings(env) == {"EAMP_STRATEGY_REQUERY_S": "0"}
+    # inside a value: a JSON block's secret fields and a URL's credentials; a limit is kept
+    block = '{"provider": "openai", "api_key": "sk-secret", "max_tokens": 64}'
+    env = {
+        "EAMP_STRATEGY_TEACHER": block,
+        "EAMP_TRIGGER_OPENAI_BASE_URL": "http://u:pw@127.0.0.1:9/v1",
+        "EAMP_TRIGGER_MAX_NEW_TOKENS": "8",
+    }
+    assert user_settings(env) == {
+        "EAMP_STRATEGY_TEACHER": '{"provider": "openai", "api_key": "***", "max_tokens": 64}',
+        "EAMP_TRIGGER_MAX_NEW_TOKENS": "8",
+        "EAMP_TRIGGER_OPENAI_BASE_URL": "http://***@127.0.0.1:9/v1",
+    }
 
 
 @pytest.mark.timeout(300)

@@ -226,3 +226,54 @@ def test_a_non_finite_setting_is_refused_by_name(monkeypatch, module, cls, var) 
         monkeypatch.setenv(var, bad)
         with pytest.raises(SettingsError, match=rf"{var}.*finite"):
             build_settings(settings_cls)
+
+
+def test_a_key_read_with_its_newline_is_one_word_and_a_key_with_a_space_is_refused(
+    monkeypatch,
+) -> None:
+    # an HTTP client refuses such a header, and its error would print the key
+    from services.strategy.config import Settings
+    from services.trigger.settings import TriggerSettings
+
+    monkeypatch.setenv("EAMP_STRATEGY_TEACHER__API_KEY", "sk-SECRET123\n")
+    monkeypatch.setenv("EAMP_TRIGGER_OPENAI_API_KEY", " sk-SECRET123\r\n")
+    monkeypatch.setenv("EAMP_API_TOKEN", "t0k\n")
+    s = build_settings(Settings)
+    assert s.teacher.api_key.get_secret_value() == "sk-SECRET123"
+    assert s.api_token is not None and s.api_token.get_secret_value() == "t0k"
+    assert build_settings(TriggerSettings).openai_api_key.get_secret_value() == "sk-SECRET123"
+    monkeypatch.setenv("EAMP_STRATEGY_TEACHER__API_KEY", "sk-SECRET 123")
+    with pytest.raises(SettingsError, match=r"teacher\.api_key .*a key is one word") as info:
+        build_settings(Settings)
+    assert "SECRET" not in str(info.value)
+
+
+def test_credentials_in_an_endpoint_url_are_refused_and_not_echoed(monkeypatch) -> None:
+    from services.strategy.config import Settings
+    from services.trigger.settings import TriggerSettings
+
+    url = "http://proxyuser:SECRET123@127.0.0.1:9/v1"
+    monkeypatch.setenv("EAMP_STRATEGY_TEACHER__BASE_URL", url)
+    monkeypatch.setenv("EAMP_TRIGGER_OPENAI_BASE_URL", url)
+    for cls in (Settings, TriggerSettings):
+        with pytest.raises(SettingsError, match=r"base_url .*has credentials in it") as info:
+            build_settings(cls)
+        assert "SECRET123" not in str(info.value) and "http://***@127.0.0.1:9/v1" in str(info.value)
+
+
+def test_a_mistyped_secret_field_is_named_without_its_value(monkeypatch) -> None:
+    from services.strategy.config import Settings
+
+    monkeypatch.setenv("EAMP_STRATEGY_TEACHER__API_KY", "sk-SECRET123")
+    with pytest.raises(SettingsError, match=r"teacher\.api_ky .*Extra inputs") as info:
+        build_settings(Settings)
+    assert "SECRET123" not in str(info.value)
+
+
+def test_secret_names_are_whole_words_and_limits_are_not_secrets() -> None:
+    from shared.settings import is_secret_name
+
+    for name in ("EAMP_STRATEGY_TEACHER__API_KEY", "EAMP_API_TOKEN", "APIKEY", "credentials"):
+        assert is_secret_name(name), name
+    for name in ("EAMP_STRATEGY_TEACHER__MAX_TOKENS", "EAMP_TRIGGER_MAX_NEW_TOKENS", "keyframes"):
+        assert not is_secret_name(name), name

@@ -374,3 +374,33 @@ async def test_a_404_from_a_base_url_without_v1_says_so(openai_standin) -> None:
     for versioned in ("http://h/v1beta/openai", "http://h/api/v2", "http://h/v1/"):
         assert missing_v1_hint(versioned) is None  # Gemini's OpenAI layout among them
     assert missing_v1_hint("http://h:8001/") is not None
+
+
+async def test_a_key_cut_by_the_excerpt_or_echoed_in_an_answer_is_masked(
+    provider: Provider,
+) -> None:
+    # redaction before the 200-character cut: a key across it would show its first part
+    provider.server.push(Reply.error(400, body="x" * 193 + KEY))
+    with pytest.raises(VLMHTTPError) as info:
+        await provider.call("go")
+    assert KEY[:7] not in str(info.value)
+    # a 2xx answer that echoes the key reaches the caller (and its logs) masked
+    provider.server.push(Reply.answer(f"not json, key {KEY}"))
+    got = await provider.call("go")
+    assert got == "not json, key ***"
+
+
+async def test_an_openai_refusal_that_echoes_the_key_is_masked(openai_standin) -> None:
+    openai_standin.push(Reply.refusal(f"I won't use {KEY}"))
+    async with httpx.AsyncClient() as http:
+        with pytest.raises(VLMBadResponse) as info:
+            await _make("openai", openai_standin, http).call("go")
+    assert KEY not in str(info.value) and "***" in str(info.value)
+
+
+def test_redact_also_masks_a_key_as_a_repr_escapes_it() -> None:
+    from shared.vlm._http import redact
+
+    header = b"Bearer sk-1\n"
+    text = f"Illegal header value {header!r}"  # as h11 says it: the newline escaped
+    assert text.endswith("sk-1\\n'") and "sk-1" not in redact(text, "sk-1\n")
