@@ -13,11 +13,12 @@ import os
 import typer
 
 from eamp import __version__
+from shared.extras import CommandLine
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-app = typer.Typer(
+app = CommandLine(
     help="EAMP: event-adaptive motion planning over Zenoh.",
     no_args_is_help=True,
     add_completion=False,

@@ -14,6 +14,14 @@ import typer
 SERVICES = ("world", "trigger", "strategy", "controller")
 
 
+def module_command(module: str, *args: str) -> list[str]:
+    """``python -P -m module args``: ``-P`` keeps the working directory off the child's
+    import path, so a user's own ``shared.py`` or ``services/`` there cannot shadow the
+    package (a plug-in beside the user is still found: :func:`shared.plugins.load_plugins`
+    looks there last)."""
+    return [sys.executable, "-P", "-m", module, *args]
+
+
 def available_services() -> list[str]:
     """Services that have a runnable ``python -m services.NAME`` entry point."""
     return [s for s in SERVICES if importlib.util.find_spec(f"services.{s}.__main__") is not None]
@@ -32,7 +40,7 @@ def stack_env(endpoint: str, namespace: str | None = None) -> dict[str, str]:
 
 
 def start_router(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "eamp", "router", "--listen", endpoint], env=env)
+    return subprocess.Popen(module_command("eamp", "router", "--listen", endpoint), env=env)
 
 
 def stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 8.0) -> None:
@@ -87,7 +95,7 @@ def up(
             procs["router"] = start_router(endpoint, env)
             time.sleep(0.5)
         for name in names:
-            procs[name] = subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=env)
+            procs[name] = subprocess.Popen(module_command(f"services.{name}"), env=env)
         typer.echo(f"eamp up: {', '.join(procs)} running (Ctrl-C stops them)", err=True)
         code = 0
         while not stopping:

@@ -83,6 +83,8 @@ def render(text: str) -> str:
 
 
 if __name__ == "__main__":
+    if not DOC.is_file():  # an installed package has no docs/: this is a checkout's tool
+        sys.exit(f"error: {DOC} not found: run this in a checkout of EAMP (it rewrites its docs)")
     new = render(DOC.read_text())
     if "--check" in sys.argv:
         sys.exit(0 if new == DOC.read_text() else 1)

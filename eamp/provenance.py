@@ -3,19 +3,31 @@
 from __future__ import annotations
 
 import subprocess
+from importlib import metadata
 from pathlib import Path
+
+# the checkout (or site-packages) that holds the eamp package
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def code_version() -> str:
-    """``git describe`` of the working tree, or ``unknown`` (not a git checkout)."""
+    """``git describe`` of EAMP's own checkout; an installed package's version
+    (``eamp-0.1.0``) when it is not one, since git would describe whatever repository the
+    environment happens to sit in; ``unknown`` when neither says."""
+    if (ROOT / ".git").exists():
+        try:
+            out = subprocess.run(
+                ["git", "describe", "--always", "--dirty"],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=10,
+            )
+            if described := out.stdout.strip():
+                return described
+        except (OSError, subprocess.SubprocessError):
+            pass
     try:
-        out = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
+        return f"eamp-{metadata.version('eamp')}"
+    except metadata.PackageNotFoundError:
         return "unknown"

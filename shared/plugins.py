@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import sys
 import traceback
 from collections.abc import Mapping
 from pathlib import Path
@@ -28,6 +29,10 @@ def plugin_names(environ: Mapping[str, str] | None = None) -> list[str]:
 def load_plugins(environ: Mapping[str, str] | None = None) -> list[str]:
     """Import every module of ``EAMP_PLUGINS`` (once; Python caches imports); their names."""
     names = plugin_names(environ)
+    if names and not {"", os.getcwd()} & set(sys.path):
+        # a plug-in beside the user (the console script and ``python -P`` leave the working
+        # directory out); looked at last, so nothing there shadows an installed package
+        sys.path.append(os.getcwd())
     for name in names:
         try:
             importlib.import_module(name)
@@ -70,8 +75,6 @@ def _why(exc: Exception, name: str) -> str:
 def load_plugins_or_exit() -> None:
     """:func:`load_plugins` for a service entry point: a plugin that does not import prints
     one ``error:`` line on stderr and exits with status 2."""
-    import sys
-
     try:
         load_plugins()
     except PluginError as exc:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import typer
 from typer.testing import CliRunner
 
@@ -70,3 +71,30 @@ def test_make_student_runs_the_readme_chain_and_each_command_parses() -> None:
             assert cmd is not None, f"no command {name!r} in {' '.join(words)}"
         # raises on an unknown option or a bad value
         cmd.make_context(words[-1], args, parent=ctx, resilient_parsing=False)
+
+
+BLOCKED = """
+import runpy, sys
+sys.modules[sys.argv[1]] = None  # as if the extra that brings it were not installed
+module, sys.argv = sys.argv[2], sys.argv[2:]
+runpy.run_module(module, run_name="__main__", alter_sys=True)
+"""
+
+
+@pytest.mark.parametrize(
+    ("blocked", "argv", "extra"),
+    [
+        ("httpx", ["eamp", "run", "--scenario", "logistics-easy", "--method", "eamp"], "trigger"),
+        ("casadi", ["services.controller", "--build-solver"], "controller"),
+    ],
+)
+def test_a_missing_extra_is_one_line_that_says_what_to_install(
+    blocked: str, argv: list[str], extra: str, tmp_path
+) -> None:
+    # a base install (pip install eamp, no extras) running a command that needs one
+    cmd = [sys.executable, "-c", BLOCKED, blocked, *argv]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    assert f"error: {blocked} is not installed: it comes with the extra(s) " in p.stderr
+    assert extra in p.stderr and "pip install 'eamp[all]'" in p.stderr

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import IO
 
 from eamp.experiments.methods import Method, check_latency_profile, service_env
-from eamp.launch import stack_env, stop_all
+from eamp.launch import module_command, stack_env, stop_all
 from shared.bus import Bus, QueryError
 from shared.messages import EpisodeRequest, EpisodeStatus
 
@@ -149,10 +149,13 @@ class Router:
         self.endpoint = f"tcp/127.0.0.1:{port}"
         log = None if log_dir is None else log_dir / "router.log"
         self.proc = spawn(
-            [sys.executable, "-m", "eamp", "router", "--listen", self.endpoint], os.environ, log
+            module_command("eamp", "router", "--listen", self.endpoint), os.environ, log
         )
         try:
             wait_for_port(port, timeout_s, self.proc)
+        except StackError as exc:
+            self.close()
+            raise StackError(f"{exc} (its output: {log})" if log else str(exc)) from None
         except BaseException:
             self.close()
             raise
@@ -237,7 +240,7 @@ class Stack:
         env = self.env(svc)
         if svc == "world":  # only a serving world is long-lived
             env.update({"EAMP_WORLD_SERVE": "true", "EAMP_WORLD_LINGER_S": "0.3"})
-        self.procs[svc] = spawn([sys.executable, "-m", f"services.{svc}"], env, self._log(svc))
+        self.procs[svc] = spawn(module_command(f"services.{svc}"), env, self._log(svc))
 
     def stop_service(self, svc: str, timeout_s: float = 8.0) -> None:
         p = self.procs.pop(svc, None)
@@ -326,7 +329,7 @@ class Stack:
             env["EAMP_WORLD_EPISODE_TIME_LIMIT_S"] = repr(float(req.time_limit_s))
         env.update(extra_env or {})
         self._retire_world()
-        self.world = spawn([sys.executable, "-m", "services.world"], env, self._log("world"))
+        self.world = spawn(module_command("services.world"), env, self._log("world"))
         return self.world
 
     async def request_episode(

@@ -6,7 +6,9 @@ from pathlib import Path
 
 import typer
 
-cli = typer.Typer(add_completion=False)
+from shared.extras import CommandLine
+
+cli = CommandLine(add_completion=False)
 
 
 @cli.command()

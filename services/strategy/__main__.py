@@ -10,7 +10,9 @@ from typing import Any
 
 import typer
 
-cli = typer.Typer(add_completion=False, help=__doc__)
+from shared.extras import CommandLine
+
+cli = CommandLine(add_completion=False, help=__doc__)
 log = logging.getLogger("eamp.strategy")
 
 

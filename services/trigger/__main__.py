@@ -7,10 +7,12 @@ from pathlib import Path
 
 import typer
 
+from shared.extras import CommandLine
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-cli = typer.Typer(add_completion=False)
+cli = CommandLine(add_completion=False)
 
 
 @cli.command()

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import typer
 
-cli = typer.Typer(add_completion=False)
+from shared.extras import CommandLine
+
+cli = CommandLine(add_completion=False)
 
 
 @cli.command()

@@ -212,3 +212,33 @@ def test_a_policy_that_raises_fails_a_realtime_run_too(buggy_env, tmp_path: Path
     said = [e for e in trace.triggers if e["description"].startswith("policy error: KeyError")]
     assert n == len(said) > 0
     assert f"trigger:policy-error on {n} tick(s) (traceback in {out}/logs/trigger.log)" in p.stderr
+
+
+MINE = """
+from eamp.experiments.methods import Method, register_method
+
+register_method(Method(name="mine", label="Mine", trigger_policy="periodic"))
+"""
+SHADOW = "raise RuntimeError('the user\\'s own module was imported instead of the package')\n"
+
+
+@pytest.mark.slow
+def test_a_plugin_beside_the_user_is_found_and_their_own_shared_py_shadows_nothing(
+    model_env, tmp_path: Path
+) -> None:
+    # the installed console script, run where a researcher keeps a plug-in next to files
+    # named like the package's top-level modules: the plug-in is found (the script's
+    # sys.path has no working directory) and the services' imports are the package's
+    (tmp_path / "eamp_mine.py").write_text(MINE, encoding="utf-8")
+    (tmp_path / "shared.py").write_text(SHADOW, encoding="utf-8")
+    (tmp_path / "services").mkdir()
+    (tmp_path / "services" / "__init__.py").write_text(SHADOW, encoding="utf-8")
+    script = Path(sys.executable).with_name("eamp")
+    out = tmp_path / "run"
+    cmd = [str(script), "run", "--scenario", "highway-brake", "--method", "mine", "--seed", "1"]
+    cmd += ["--time-limit-s", "2", "--json", "--no-plots", "--out", str(out)]
+    env = {**os.environ, **model_env, "EAMP_PLUGINS": "eamp_mine"}
+    p = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout)
+    assert res["method"] == "mine" and res["lockstep_gaps"] == 0

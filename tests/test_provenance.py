@@ -1,0 +1,31 @@
+"""The code version recorded with every result names EAMP's code, not a repository around it."""
+
+from __future__ import annotations
+
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+import eamp.provenance as provenance
+
+
+def test_a_checkout_is_described_by_git() -> None:
+    assert (provenance.ROOT / ".git").exists()  # the tests run from a checkout
+    got = provenance.code_version()
+    head = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=provenance.ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    assert head[:7] in got
+
+
+def test_an_install_inside_someone_elses_repository_gives_the_package_version(
+    tmp_path: Path, monkeypatch
+) -> None:
+    # a venv in a researcher's own project: git there would describe their commit
+    git = ["git", "-c", "user.name=r", "-c", "user.email=r@example.org"]
+    subprocess.run([*git, "init", "-q", str(tmp_path)], check=True)
+    subprocess.run([*git, "-C", str(tmp_path), "commit", "-q", "--allow-empty", "-m", "mine"])
+    site = tmp_path / ".venv" / "lib" / "site-packages"
+    site.mkdir(parents=True)
+    monkeypatch.setattr(provenance, "ROOT", site)
+    assert provenance.code_version() == f"eamp-{metadata.version('eamp')}"
