@@ -10,7 +10,6 @@ import io
 import json
 import os
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -19,6 +18,7 @@ import numpy as np
 import typer
 
 from eamp.figures import print_figures
+from eamp.launch import child_env, module_command
 from shared import messages as m
 from shared.bus import Bus
 from shared.settings import ZenohSettings
@@ -43,8 +43,8 @@ def test_frame(width: int = 640, height: int = 360) -> bytes:
 
 
 def _spawn(prefix: str, env: dict[str, str], raw: bool) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "eamp.bench_bus_peer", prefix] + (["--raw"] if raw else [])
-    return subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE)
+    cmd = module_command("eamp.bench_bus_peer", prefix, *(["--raw"] if raw else []))
+    return subprocess.Popen(cmd, env=child_env(env), stdin=subprocess.PIPE)
 
 
 async def _wait_token(bus: Bus, key: str, timeout_s: float = 20.0) -> None:

@@ -5,21 +5,41 @@ from __future__ import annotations
 import importlib.util
 import os
 import signal
+import site
 import subprocess
 import sys
+import sysconfig
 import time
+from collections.abc import Mapping
+from pathlib import Path
 
 import typer
 
 SERVICES = ("world", "trigger", "strategy", "controller")
 
 
+# the directory this eamp (and its services and shared) was imported from
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+
+
 def module_command(module: str, *args: str) -> list[str]:
     """``python -P -m module args``: ``-P`` keeps the working directory off the child's
     import path, so a user's own ``shared.py`` or ``services/`` there cannot shadow the
     package (a plug-in beside the user is still found: :func:`shared.plugins.load_plugins`
-    looks there last)."""
+    looks there last). Start it with :func:`child_env`."""
     return [sys.executable, "-P", "-m", module, *args]
+
+
+def child_env(env: Mapping[str, str]) -> dict[str, str]:
+    """``env`` for a :func:`module_command` child: PYTHONPATH starts with the directory the
+    parent's packages came from unless that is a site directory, so the child runs the same
+    code (a checkout run in place, not another copy installed in the environment)."""
+    root = str(PACKAGE_ROOT)
+    sites = {*site.getsitepackages(), site.getusersitepackages(), sysconfig.get_path("purelib")}
+    parts = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if root in sites or root in parts:
+        return dict(env)
+    return {**env, "PYTHONPATH": os.pathsep.join([root, *parts])}
 
 
 def available_services() -> list[str]:
@@ -40,7 +60,9 @@ def stack_env(endpoint: str, namespace: str | None = None) -> dict[str, str]:
 
 
 def start_router(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(module_command("eamp", "router", "--listen", endpoint), env=env)
+    return subprocess.Popen(
+        module_command("eamp", "router", "--listen", endpoint), env=child_env(env)
+    )
 
 
 def stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 8.0) -> None:
@@ -95,7 +117,7 @@ def up(
             procs["router"] = start_router(endpoint, env)
             time.sleep(0.5)
         for name in names:
-            procs[name] = subprocess.Popen(module_command(f"services.{name}"), env=env)
+            procs[name] = subprocess.Popen(module_command(f"services.{name}"), env=child_env(env))
         typer.echo(f"eamp up: {', '.join(procs)} running (Ctrl-C stops them)", err=True)
         code = 0
         while not stopping:

@@ -27,7 +27,7 @@ def missing_extra(exc: BaseException) -> str | None:
     if not isinstance(exc, ModuleNotFoundError) or not exc.name:
         return None
     top = exc.name.split(".", 1)[0]
-    if top not in EXTRA_OF:
+    if exc.name != top or top not in EXTRA_OF:  # a submodule missing: the package is there
         return None
     return (
         f"{top} is not installed: it comes with the extra(s) {EXTRA_OF[top]} of eamp; "

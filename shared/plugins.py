@@ -29,10 +29,8 @@ def plugin_names(environ: Mapping[str, str] | None = None) -> list[str]:
 def load_plugins(environ: Mapping[str, str] | None = None) -> list[str]:
     """Import every module of ``EAMP_PLUGINS`` (once; Python caches imports); their names."""
     names = plugin_names(environ)
-    if names and not {"", os.getcwd()} & set(sys.path):
-        # a plug-in beside the user (the console script and ``python -P`` leave the working
-        # directory out); looked at last, so nothing there shadows an installed package
-        sys.path.append(os.getcwd())
+    if names:
+        _working_directory_last()
     for name in names:
         try:
             importlib.import_module(name)
@@ -41,10 +39,19 @@ def load_plugins(environ: Mapping[str, str] | None = None) -> list[str]:
     return names
 
 
+def _working_directory_last() -> None:
+    """Put the working directory at the end of ``sys.path`` if it is not on it: a plug-in
+    beside the user is found (the console script and ``python -P`` leave it out), and
+    nothing there shadows an installed package."""
+    if not {"", os.getcwd()} & set(sys.path):
+        sys.path.append(os.getcwd())
+
+
 def source_file(module: str) -> str | None:
     """The path of a module's source file, found without importing the module itself (its
-    parent packages are imported); None when there is none or the lookup fails (a parent
-    package that raises raises here again)."""
+    parent packages are imported) where :func:`load_plugins` would import it; None when
+    there is none or the lookup fails (a parent package that raises raises here again)."""
+    _working_directory_last()
     try:
         spec = importlib.util.find_spec(module)
     except Exception:

@@ -131,7 +131,8 @@ class SettingsError(ValueError):
 SECRET_WORDS = ("key", "keys", "token", "secret", "secrets", "password", "passwd", "credential")
 SECRET_WORDS += ("credentials",)
 _NAME_PARTS = re.compile(r"[^a-z0-9]+")
-_URL_USERINFO = re.compile(r"(?P<scheme>\b[a-zA-Z][a-zA-Z0-9+.-]*://)[^/\s@]+@")
+# from a scheme to the last "@" of one value: everything a URL's userinfo may hold
+_URL_USERINFO = re.compile(r"(?P<scheme>\b[a-zA-Z][a-zA-Z0-9+.-]*://).*@")
 
 
 def is_secret_name(name: str) -> bool:
@@ -139,54 +140,60 @@ def is_secret_name(name: str) -> bool:
     return any(p.endswith(SECRET_WORDS) for p in _NAME_PARTS.split(name.lower()) if p)
 
 
-def mask_url_credentials(text: str) -> str:
-    """``text`` with the ``user:password@`` of every URL in it written ``***@``."""
-    return _URL_USERINFO.sub(r"\g<scheme>***@", text)
+def mask_url_credentials(value: str) -> str:
+    """One value (a URL, not a text holding several) with everything between its scheme
+    and its last ``@`` written ``***``: the ``user:password`` of a URL, whatever it holds."""
+    return _URL_USERINFO.sub(r"\g<scheme>***@", value)
 
 
 def recordable(value: str) -> str:
-    """A setting's value as a result may record it: URL credentials masked, and in a JSON
-    block (``EAMP_STRATEGY_TEACHER='{"api_key": ...}'``) every secret-named field's value."""
-    value = mask_url_credentials(value)
-    if not value.lstrip().startswith(("{", "[")):
-        return value
-    try:
-        block = json.loads(value)
-    except ValueError:
-        return value
-    masked = _mask_secret_fields(block)
-    return json.dumps(masked) if masked != block else value
+    """A setting's value as a result may record it: a URL's credentials masked, and in a JSON
+    block (``EAMP_STRATEGY_TEACHER='{"api_key": ...}'``) every secret-named field's value and
+    the credentials of each URL in it (the block is parsed first, so nothing spans fields)."""
+    if value.lstrip().startswith(("{", "[")):
+        try:
+            block = json.loads(value)
+        except ValueError:
+            pass
+        else:
+            masked = _mask_secrets(block)
+            return json.dumps(masked) if masked != block else value
+    return mask_url_credentials(value)
 
 
-def _mask_secret_fields(obj: Any) -> Any:
+def _mask_secrets(obj: Any) -> Any:
     if isinstance(obj, dict):
-        return {k: "***" if is_secret_name(k) else _mask_secret_fields(v) for k, v in obj.items()}
+        return {k: "***" if is_secret_name(k) else _mask_secrets(v) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_mask_secret_fields(v) for v in obj]
-    return obj
+        return [_mask_secrets(v) for v in obj]
+    return mask_url_credentials(obj) if isinstance(obj, str) else obj
 
 
 def clean_key(value: Any) -> Any:
     """An API key or token as one word (a ``mode="before"`` validator of a ``SecretStr``):
     surrounding whitespace is dropped, since a key read from a file keeps its newline; one
-    with whitespace or control characters inside is refused. HTTP refuses such a header, and
-    the error it raises would print the key."""
+    with whitespace or control characters inside is refused, and so is one of whitespace
+    only (a blank token must not read as "no token", which turns the check off). HTTP
+    refuses such a header, and the error it raises would print the key."""
     raw = value.get_secret_value() if isinstance(value, SecretStr) else value
     if not isinstance(raw, str):
         return value
     word = raw.strip()
+    if raw and not word:
+        raise ValueError("is blank (whitespace only): leave it unset or give the key")
     if any(c.isspace() or not c.isprintable() for c in word):
         raise ValueError("has whitespace or a control character inside: a key is one word")
     return word
 
 
 def no_url_credentials(url: str) -> str:
-    """Refuse ``user:password@`` in an endpoint URL: every error and log line names the URL,
-    so they would be printed; a key goes in the API-key setting, sent as a header."""
+    """Refuse an ``@`` in an endpoint URL (``user:password@``): every error and log line names
+    the URL, so they would be printed; a key goes in the API-key setting, sent as a header.
+    Call it before anything parses the URL, whose errors would quote it."""
     if mask_url_credentials(url) != url:
         raise ValueError(
-            "has credentials in it (user:password@), which every error and log line would "
-            "print: give the key in the API-key setting (sent as a header) instead"
+            "has an '@' in it, as credentials (user:password@) have, which every error and log "
+            "line would print: give the key in the API-key setting (sent as a header) instead"
         )
     return url
 
@@ -238,11 +245,15 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
                 problems.append(err["msg"])
                 continue
             env = ("EAMP_" if loc[0] == "zenoh" else prefix) + "__".join(loc).upper()
+            if len(loc) == 1 and loc[0].startswith("EAMP_"):  # a field read by its alias
+                env = loc[0]
             secret = any(is_secret_name(p) for p in loc)
             # never echo a secret: nor an unknown field's value (a mistyped key's name)
             shown = "input" in err and not secret and not isinstance(err["input"], dict)
             shown = shown and err["type"] != "extra_forbidden"
-            got = f" (got {mask_url_credentials(repr(err['input']))})" if shown else ""
+            value = err.get("input")
+            value = mask_url_credentials(value) if isinstance(value, str) else value
+            got = f" (got {value!r})" if shown else ""
             problems.append(f"{'.'.join(loc)} ({env}): {err['msg']}{got}")
         raise SettingsError(f"bad {cls.__name__}: " + "; ".join(problems)) from None
 

@@ -98,3 +98,28 @@ def test_a_missing_extra_is_one_line_that_says_what_to_install(
     assert "Traceback" not in p.stderr
     assert f"error: {blocked} is not installed: it comes with the extra(s) " in p.stderr
     assert extra in p.stderr and "pip install 'eamp[all]'" in p.stderr
+
+
+def test_the_extras_table_matches_pyproject() -> None:
+    import tomllib
+
+    from shared.extras import EXTRA_OF
+
+    deps = tomllib.loads((Path(__file__).parent.parent / "pyproject.toml").read_text())
+    extras = deps["project"]["optional-dependencies"]
+    brings: dict[str, set[str]] = {}
+    for extra, reqs in extras.items():
+        if extra in ("all", "dev"):
+            continue
+        for req in reqs:
+            name = re.split(r"[<>=!~\[ ]", req, maxsplit=1)[0]
+            brings.setdefault(name, set()).add(extra)
+    assert {m: set(e.split(", ")) for m, e in EXTRA_OF.items()} == brings
+
+
+def test_a_missing_submodule_of_an_installed_package_is_not_called_a_missing_extra() -> None:
+    from shared.extras import missing_extra
+
+    assert missing_extra(ModuleNotFoundError("x", name="casadi")) is not None
+    assert missing_extra(ModuleNotFoundError("x", name="matplotlib.no_backend")) is None
+    assert missing_extra(ModuleNotFoundError("x", name="my_module")) is None

@@ -165,3 +165,22 @@ async def test_a_held_token_appears_once_the_service_has_loaded(bus, zenoh_env) 
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_a_child_imports_the_code_its_parent_runs(monkeypatch) -> None:
+    # -P leaves the working directory out: a checkout run in place (or one on PYTHONPATH
+    # beside an installed copy) still gives its children its own packages
+    import os
+
+    from eamp import launch
+
+    root = str(launch.PACKAGE_ROOT)
+    env = launch.child_env({"PYTHONPATH": "/elsewhere", "X": "1"})
+    assert env["PYTHONPATH"].split(os.pathsep) == [root, "/elsewhere"] and env["X"] == "1"
+    assert launch.child_env({"PYTHONPATH": root}) == {"PYTHONPATH": root}
+    monkeypatch.setattr(launch, "PACKAGE_ROOT", launch.Path(launch.sysconfig.get_path("purelib")))
+    assert launch.child_env({}) == {}  # an installed package: the child finds it anyway
+    out = subprocess.run(
+        [*launch.module_command("json.tool", "--help")], capture_output=True, text=True
+    )
+    assert out.returncode == 0 and launch.module_command("m")[1:3] == ["-P", "-m"]

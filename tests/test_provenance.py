@@ -6,16 +6,21 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
+import pytest
+
 import eamp.provenance as provenance
 
 
-def test_a_checkout_is_described_by_git() -> None:
-    assert (provenance.ROOT / ".git").exists()  # the tests run from a checkout
-    got = provenance.code_version()
-    head = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], cwd=provenance.ROOT, capture_output=True, text=True
+def test_a_checkout_is_described_by_git_in_its_own_directory() -> None:
+    if not (provenance.ROOT / ".git").exists():
+        pytest.skip("not run from a git checkout (an sdist, say)")
+    described = subprocess.run(
+        ["git", "describe", "--always", "--dirty"],
+        cwd=provenance.ROOT,
+        capture_output=True,
+        text=True,
     ).stdout.strip()
-    assert head[:7] in got
+    assert described and provenance.code_version() == described
 
 
 def test_an_install_inside_someone_elses_repository_gives_the_package_version(

@@ -31,6 +31,7 @@ import typer
 
 from eamp.experiments.methods import LATENCY_OPTION_HELP, check_latency_profile
 from eamp.provenance import code_version
+from shared.settings import recordable
 
 LEVELS: dict[str, str] = {
     "easy": "logistics-easy",
@@ -142,7 +143,9 @@ class Provenance:
             return ", ".join(f"{k} {plug_old.get(k)} (now {plug_new.get(k)})" for k in keys)
         if rec.get("controller_config") != self.controller:
             return f"controller config {rec.get('controller_config')} (now {self.controller})"
-        old, new = _relevant(rec.get("settings") or {}), _relevant(self.settings)
+        # stored before masking, a value may hold a secret: compared (and shown) masked
+        stored_settings = {k: recordable(v) for k, v in (rec.get("settings") or {}).items()}
+        old, new = _relevant(stored_settings), _relevant(self.settings)
         if old != new:
             keys = _changed(old, new)
             return ", ".join(f"{k}={old.get(k)!r} (now {new.get(k)!r})" for k in keys)
@@ -290,7 +293,7 @@ def user_settings(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     """The ``EAMP_*`` variables the services inherit from the bench's environment (secrets
     left out, and masked inside a value): an ablation such as ``EAMP_STRATEGY_REQUERY_S=0``
     is recorded with its results instead of living only in the name of the output directory."""
-    from shared.settings import is_secret_name, recordable
+    from shared.settings import is_secret_name
 
     env = os.environ if environ is None else environ
     return {

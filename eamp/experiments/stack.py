@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import IO
 
 from eamp.experiments.methods import Method, check_latency_profile, service_env
-from eamp.launch import module_command, stack_env, stop_all
+from eamp.launch import child_env, module_command, stack_env, stop_all
 from shared.bus import Bus, QueryError
 from shared.messages import EpisodeRequest, EpisodeStatus
 
@@ -117,7 +117,7 @@ def spawn(
     try:
         return subprocess.Popen(
             args,
-            env=dict(env),
+            env=child_env(env),
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,

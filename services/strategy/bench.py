@@ -142,18 +142,14 @@ def run_bench(
     body = json.dumps(payload).encode()
     port = _free_port()
     env = dict(os.environ, EAMP_STRATEGY_TORCH_THREADS="1", EAMP_STRATEGY_CHECKPOINT_PATH=str(ckpt))
-    cmd = [
-        sys.executable,
-        "-m",
-        "services.strategy",
-        "--no-bus",
-        "--port",
-        str(port),
-        "--log-level",
-        "warning",
-    ]
+    from eamp.launch import child_env, module_command
+
+    cmd = module_command("services.strategy", "--no-bus", "--port", str(port))
+    cmd += ["--log-level", "warning"]
     _say(f"starting {' '.join(cmd[1:])}")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        cmd, env=child_env(env), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         with httpx.Client(base_url=url, timeout=30) as c:

@@ -93,6 +93,7 @@ class TeacherSettings(BaseModel):
     def _url(cls, v: str) -> str:
         if not v:
             return v
+        no_url_credentials(v)  # first: a parse error would quote the URL
         try:
             url = httpx.URL(v)
         except httpx.InvalidURL as exc:
@@ -101,7 +102,7 @@ class TeacherSettings(BaseModel):
             raise ValueError(
                 "an http:// or https:// URL with a host, e.g. http://127.0.0.1:8001/v1"
             )
-        return no_url_credentials(v)
+        return v
 
     _one_word_key = field_validator("api_key", mode="before")(clean_key)
 

@@ -220,6 +220,12 @@ def test_results_record_the_eamp_settings_but_no_secret() -> None:
         "EAMP_TRIGGER_MAX_NEW_TOKENS": "8",
         "EAMP_TRIGGER_OPENAI_BASE_URL": "http://***@127.0.0.1:9/v1",
     }
+    # the block is parsed before URLs are masked: an "@" further on does not join two fields
+    block = '{"base_url": "https://h", "extra_body": {"user": "me@x.org"}, "api_key": "sk-1"}'
+    got = json.loads(user_settings({"EAMP_STRATEGY_TEACHER": block})["EAMP_STRATEGY_TEACHER"])
+    assert got == {"base_url": "https://h", "extra_body": {"user": "me@x.org"}, "api_key": "***"}
+    same = '{"base_url": "https://h", "model": "m@v1"}'
+    assert user_settings({"EAMP_STRATEGY_TEACHER": same}) == {"EAMP_STRATEGY_TEACHER": same}
 
 
 @pytest.mark.timeout(300)

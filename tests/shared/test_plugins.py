@@ -67,3 +67,23 @@ def test_every_service_refuses_to_start_without_its_plugins(service, zenoh_env) 
     )
     assert proc.returncode == 2
     assert "error: EAMP_PLUGINS: module 'eamp_no_such_plugin' did not import" in proc.stderr
+
+
+def test_a_plugin_beside_the_user_is_found_last_when_the_path_has_no_working_directory(
+    tmp_path, monkeypatch
+) -> None:
+    # the console script's sys.path starts with its bin directory, not the working one
+    import os
+
+    from shared.plugins import source_file
+
+    (tmp_path / "eamp_beside.py").write_text("LOADED = True\n", encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", os.getcwd())])
+    assert source_file("eamp_beside") == str(tmp_path / "eamp_beside.py")  # bench digests
+    assert sys.path[-1] == str(tmp_path)
+    monkeypatch.setattr(sys, "path", sys.path[:-1])
+    monkeypatch.delitem(sys.modules, "eamp_beside", raising=False)
+    assert load_plugins({"EAMP_PLUGINS": "eamp_beside"}) == ["eamp_beside"]
+    assert sys.modules["eamp_beside"].LOADED and sys.path[-1] == str(tmp_path)
+    monkeypatch.delitem(sys.modules, "eamp_beside")

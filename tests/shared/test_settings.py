@@ -246,19 +246,27 @@ def test_a_key_read_with_its_newline_is_one_word_and_a_key_with_a_space_is_refus
     with pytest.raises(SettingsError, match=r"teacher\.api_key .*a key is one word") as info:
         build_settings(Settings)
     assert "SECRET" not in str(info.value)
+    # a blank token is no "no token": that would turn the REST check off
+    monkeypatch.delenv("EAMP_STRATEGY_TEACHER__API_KEY")
+    monkeypatch.setenv("EAMP_API_TOKEN", "\n")
+    with pytest.raises(SettingsError, match=r"^bad Settings: EAMP_API_TOKEN \(EAMP_API_TOKEN\)"):
+        build_settings(Settings)
+    monkeypatch.setenv("EAMP_API_TOKEN", "")
+    assert build_settings(Settings).api_token is None  # empty: unset, as before
 
 
 def test_credentials_in_an_endpoint_url_are_refused_and_not_echoed(monkeypatch) -> None:
     from services.strategy.config import Settings
     from services.trigger.settings import TriggerSettings
 
-    url = "http://proxyuser:SECRET123@127.0.0.1:9/v1"
-    monkeypatch.setenv("EAMP_STRATEGY_TEACHER__BASE_URL", url)
-    monkeypatch.setenv("EAMP_TRIGGER_OPENAI_BASE_URL", url)
-    for cls in (Settings, TriggerSettings):
-        with pytest.raises(SettingsError, match=r"base_url .*has credentials in it") as info:
-            build_settings(cls)
-        assert "SECRET123" not in str(info.value) and "http://***@127.0.0.1:9/v1" in str(info.value)
+    # a password may hold "/", "#" or a space: none of it may reach the message
+    for url in ("http://proxyuser:SECRET123@127.0.0.1:9/v1", "http://u:SE/CRET123#x@h:9/v1"):
+        monkeypatch.setenv("EAMP_STRATEGY_TEACHER__BASE_URL", url)
+        monkeypatch.setenv("EAMP_TRIGGER_OPENAI_BASE_URL", url)
+        for cls in (Settings, TriggerSettings):
+            with pytest.raises(SettingsError, match=r"base_url .*has an '@' in it") as info:
+                build_settings(cls)
+            assert "CRET123" not in str(info.value) and "http://***@" in str(info.value)
 
 
 def test_a_mistyped_secret_field_is_named_without_its_value(monkeypatch) -> None:
