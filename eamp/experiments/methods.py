@@ -36,11 +36,18 @@ class Method(BaseModel):
     trigger_backend: str = "compact"
     strategy_backend: str = "compact"
     description: str = ""
+    uses_gate: bool = Field(
+        default=False,
+        description="a plug-in policy that asks the trigger's gate backend, as PC-SET does: "
+        "the compact gate's file is then checked before a run, and its digest decides "
+        "whether a stored bench result resumes",
+    )
 
     @property
     def needs_gate(self) -> bool:
-        """The trigger loads a gate model (only PC-SET has one)."""
-        return self.trigger_policy == "pcset" and self.trigger_backend == "compact"
+        """The trigger loads the compact gate model (PC-SET, or a policy that says it does)."""
+        uses = self.trigger_policy == "pcset" or self.uses_gate
+        return uses and self.trigger_backend == "compact"
 
     @property
     def needs_camera(self) -> bool:

@@ -6,6 +6,7 @@ import pytest
 
 from eamp.experiments.methods import (
     METHODS,
+    Method,
     MissingModelError,
     UnknownMethodError,
     backend_notes,
@@ -116,3 +117,15 @@ def test_the_environment_swaps_a_methods_models_but_not_its_policy() -> None:
     assert get_method("pcs", {"EAMP_TRIGGER_POLICY": "periodic"}) == METHODS["pcs"]
     with pytest.raises(UnknownMethodError, match=r"EAMP_TRIGGER_POLICY='none'.*'pcset'"):
         get_method("eamp", {"EAMP_TRIGGER_POLICY": "none"})
+
+
+def test_a_plugin_method_that_asks_the_gate_says_so_and_its_gate_is_checked() -> None:
+    plain = Method(name="mine", label="Mine", trigger_policy="periodic")
+    gated = Method(name="mine", label="Mine", trigger_policy="periodic", uses_gate=True)
+    assert not plain.needs_gate and gated.needs_gate
+    other = gated.model_copy(update={"trigger_backend": "openai"})
+    assert not other.needs_gate  # no compact gate file is read then
+    env = {"EAMP_TRIGGER_CHECKPOINT": "/nonexistent/gate.pt"}
+    with pytest.raises(MissingModelError, match=r"the compact PC-SET gate /nonexistent/gate\.pt"):
+        check_models(gated, env)
+    check_models(plain, env)  # a policy without the gate runs without its file
