@@ -33,10 +33,28 @@ def load_plugins(environ: Mapping[str, str] | None = None) -> list[str]:
         _working_directory_last()
     for name in names:
         try:
-            importlib.import_module(name)
+            module = importlib.import_module(name)
         except Exception as exc:  # a plugin's own error too: the service must not start half
             raise PluginError(f"{ENV}: module {name!r} did not import ({_why(exc, name)})") from exc
+        if shadowed := _shadowed_file(name, module):
+            print(
+                f"warning: {ENV}: {name!r} is {getattr(module, '__file__', None) or 'built in'}, "
+                f"not {shadowed} in the working directory, which is searched last: rename yours",
+                file=sys.stderr,
+            )
     return names
+
+
+def _shadowed_file(name: str, module: object) -> Path | None:
+    """The working directory's file of that name when another module of the name won (a
+    top-level name only: a package's module there may be a checkout's own copy)."""
+    if "." in name:
+        return None
+    beside = Path.cwd() / f"{name}.py"
+    got = getattr(module, "__file__", None)
+    if beside.is_file() and (got is None or Path(got).resolve() != beside.resolve()):
+        return beside
+    return None
 
 
 def _working_directory_last() -> None:

@@ -87,3 +87,18 @@ def test_a_plugin_beside_the_user_is_found_last_when_the_path_has_no_working_dir
     assert load_plugins({"EAMP_PLUGINS": "eamp_beside"}) == ["eamp_beside"]
     assert sys.modules["eamp_beside"].LOADED and sys.path[-1] == str(tmp_path)
     monkeypatch.delitem(sys.modules, "eamp_beside")
+
+
+def test_a_plugin_named_like_an_installed_module_is_named_in_a_warning(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    # the working directory is searched last: its `colorsys.py` loses to the stdlib's
+    import os
+
+    (tmp_path / "colorsys.py").write_text("MINE = True\n", encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", os.getcwd())])
+    assert load_plugins({"EAMP_PLUGINS": "colorsys"}) == ["colorsys"]
+    err = capsys.readouterr().err
+    assert f"not {tmp_path / 'colorsys.py'} in the working directory" in err
+    assert "rename yours" in err and not hasattr(sys.modules["colorsys"], "MINE")
