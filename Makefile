@@ -38,8 +38,8 @@ format: setup
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
-# The six commands of the README that rebuild the shipped student from empty data/ folders
-# (about 90 min on 2 cores); the last one overwrites services/strategy/checkpoints/.
+# The ten commands of the README that rebuild the shipped student from empty data/ folders
+# (about 4.5 h on 2 cores); the last one overwrites services/strategy/checkpoints/.
 EAMP := $(VENV)/bin/eamp
 # numpy's and oneDNN's AVX-512 kernels round some floats differently: without them an AVX-512
 # machine builds the same datasets and students as one without (docs/distillation.md,
@@ -53,8 +53,15 @@ student: setup
 	    --n-train 500 --n-heldout 0 --train-seed0 2300000 --workers 2
 	$(EAMP) dataset outcomes --data data/onpolicy --split train --workers 2
 	$(EAMP) dataset build --out data/distill-more --n-train 2000 --n-heldout 0 --train-seed0 3000000 --workers 2
+	$(EAMP) dataset build --out data/distill-more2 --n-train 2000 --n-heldout 0 --train-seed0 4000000 --workers 2
+	$(EAMP) dataset build --out data/distill-more3 --n-train 4000 --n-heldout 0 --train-seed0 5000000 --workers 2
+	$(EAMP) dataset build --out data/distill-more4 --n-train 5000 --n-heldout 0 --train-seed0 6000000 --workers 2
+	$(EAMP) dataset build --out data/distill-more5 --n-train 3000 --n-heldout 0 --train-seed0 7000000 --workers 2
 	$(EAMP) train student --kind compact --data data/distill --extra-data data/distill-more \
-	    --extra-data data/onpolicy --extra-label verified --extra-label near-best \
+	    --extra-data data/onpolicy --extra-data data/distill-more2 --extra-data data/distill-more3 \
+	    --extra-data data/distill-more4 --extra-data data/distill-more5 \
+	    --extra-label verified --extra-label near-best --extra-label verified \
+	    --extra-label verified --extra-label verified --extra-label verified \
 	    --seed 0 --members 5
 	$(EAMP) bench exp1 --data data/distill
 

@@ -50,7 +50,7 @@ def _commands(text: str, prefix: str) -> list[list[str]]:
 
 
 def test_make_student_runs_the_readme_chain_and_each_command_parses() -> None:
-    """The README's six commands, ``make student`` and the CLI must not drift apart."""
+    """The README's ten commands (and exp1), ``make student`` and the CLI must not drift apart."""
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
     block = readme.split("`make student` runs them", 1)[1].split("```bash", 1)[1]
@@ -60,7 +60,7 @@ def test_make_student_runs_the_readme_chain_and_each_command_parses() -> None:
     )
     assert dry.returncode == 0, dry.stderr
     assert _commands(dry.stdout, ".venv/bin/eamp") == documented
-    assert len(documented) == 7
+    assert len(documented) == 11
     group = typer.main.get_command(app)
     for words in documented:
         args, cmd, ctx = words[1:], group, None
