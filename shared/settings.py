@@ -128,8 +128,10 @@ class SettingsError(ValueError):
 
 # a name part ending in one of these (API_KEY, APIKEY, EAMP_API_TOKEN, ...) names a secret;
 # "tokens" does not: MAX_TOKENS is a limit that changes results and is recorded
-SECRET_WORDS = ("key", "keys", "token", "secret", "secrets", "password", "passwd", "credential")
-SECRET_WORDS += ("credentials",)
+SECRET_WORDS = (
+    *("key", "keys", "token", "secret", "secrets"),
+    *("password", "passwd", "credential", "credentials"),
+)
 _NAME_PARTS = re.compile(r"[^a-z0-9]+")
 # from a scheme to the last "@" of one value: everything a URL's userinfo may hold
 _URL_USERINFO = re.compile(r"(?P<scheme>\b[a-zA-Z][a-zA-Z0-9+.-]*://).*@")
