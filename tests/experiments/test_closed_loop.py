@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import pytest
 
 from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.methods import get_method
 from tests.experiments.helpers import episode
+
+# the student shipped until 2026-12-24 (weights 98c7874d9b7b4177): a scenario's driver below
+STUDENT_4050 = Path(__file__).resolve().parents[1] / "data" / "compact_student_4050.pt"
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
@@ -184,8 +188,13 @@ async def test_a_turned_robot_backs_off_in_line_with_the_road_and_gets_through(m
     lane, but the SMPC's keep-out around it reaches the robot's path, so it backs off, and
     backing off while steering in line with the road lets it pass. Backing off straight
     leaves it turned, and it reaches the goal too late; counting boxes only, or without the
-    back-off, the stagnation rule ends it."""
-    res, trace = await episode(make_stack("eamp"), "keyframes", 5006)
+    back-off, the stagnation rule ends it.
+
+    The student that drives it there is the one shipped until 2026-12-24 (4050 samples,
+    kept in tests/data for this): the shipped one answers otherwise on this seed and never
+    gets stuck, and the state is what the test is about, not the student."""
+    old = {"EAMP_STRATEGY_CHECKPOINT_PATH": str(STUDENT_4050)}
+    res, trace = await episode(make_stack("eamp", env=old), "keyframes", 5006)
     _complete(res, trace)
     backing = [c for _, c in sorted(trace.commands.items()) if c.fallback == "back_off"]
     assert res.state == "success" and backing, res.reason
@@ -195,7 +204,7 @@ async def test_a_turned_robot_backs_off_in_line_with_the_road_and_gets_through(m
     assert math.hypot(end.x_m - start.x_m, end.y_m - start.y_m) > 1.0
     assert min(e.speed_mps for e in trace.egos.values()) < 0.0
     assert res.metrics.fallbacks.get("back_off") == len(backing)  # the world counted each tick
-    straight = make_stack("eamp", env={"EAMP_CONTROLLER_BACKOFF__HEADING_GAIN_PER_S": "0"})
+    straight = make_stack("eamp", env={**old, "EAMP_CONTROLLER_BACKOFF__HEADING_GAIN_PER_S": "0"})
     res_straight, trace_straight = await episode(straight, "keyframes", 5006)
     assert res_straight.reason.startswith("time limit"), res_straight.reason
     backing = [c for c in trace_straight.commands.values() if c.fallback == "back_off"]
@@ -204,7 +213,9 @@ async def test_a_turned_robot_backs_off_in_line_with_the_road_and_gets_through(m
         {"EAMP_CONTROLLER_BACKOFF__AHEAD": "boxes"},
         {"EAMP_CONTROLLER_BACKOFF__ENABLED": "false"},
     ):
-        res_off, trace_off = await episode(make_stack("eamp", env=env), "keyframes", 5006)
+        res_off, trace_off = await episode(
+            make_stack("eamp", env={**old, **env}), "keyframes", 5006
+        )
         assert res_off.reason.startswith("stagnation"), (env, res_off.reason)
         assert not any(c.fallback == "back_off" for c in trace_off.commands.values())
         assert "back_off" not in res_off.metrics.fallbacks
