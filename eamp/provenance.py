@@ -4,17 +4,15 @@ from __future__ import annotations
 
 import subprocess
 from importlib import metadata
-from pathlib import Path
 
-# the checkout (or site-packages) that holds the eamp package
-ROOT = Path(__file__).resolve().parent.parent
+from shared.checkout import ROOT, in_checkout
 
 
 def code_version() -> str:
     """``git describe`` of EAMP's own checkout; an installed package's version
     (``eamp-0.1.0``) when it is not one, since git would describe whatever repository the
     environment happens to sit in; ``unknown`` when neither says."""
-    if (ROOT / ".git").exists():
+    if in_checkout(ROOT):
         try:
             out = subprocess.run(
                 ["git", "describe", "--always", "--dirty"],

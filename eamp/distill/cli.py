@@ -310,7 +310,8 @@ def train_student(
     out: Path | None = typer.Option(
         None,
         "--out",
-        help="compact: checkpoint file (default: the strategy service's shipped checkpoint); "
+        help="compact: checkpoint file (default, in EAMP's checkout only: the strategy "
+        "service's shipped checkpoint); "
         "lora: adapter directory (default data/distill/lora-adapter)",
     ),
     seed: int = typer.Option(0, "--seed", help="compact: member k is trained from seed + k"),
@@ -364,6 +365,15 @@ def train_student(
         if value not in LABEL_RULES:
             err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
             raise typer.Exit(2)
+    if kind == "compact" and out is None:
+        from services.strategy.config import DEFAULT_CHECKPOINT
+        from shared.checkout import ShippedCheckpointError, default_output
+
+        try:
+            out = default_output(DEFAULT_CHECKPOINT, "EAMP_STRATEGY_CHECKPOINT_PATH")
+        except ShippedCheckpointError as exc:
+            err.print(f"[red]{exc}")
+            raise typer.Exit(2) from None
     try:
         if kind == "compact":
             card = _train_compact_cli(
@@ -419,14 +429,12 @@ def train_student(
     )
 
 
-def _train_compact_cli(data: Path, out: Path | None, err, **opts) -> dict:
+def _train_compact_cli(data: Path, out: Path, err, **opts) -> dict:
     """``train_compact`` with a progress bar; ``opts`` are its keyword arguments."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from eamp.distill.train import train_compact
-    from services.strategy.config import DEFAULT_CHECKPOINT
 
-    out = out or DEFAULT_CHECKPOINT
     members = opts["members"]
     with Progress(
         TextColumn("compact student {task.fields[member]}"),

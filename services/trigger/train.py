@@ -16,6 +16,7 @@ import numpy as np
 import typer
 
 from services.trigger.dataset import ClipSet
+from shared.checkout import ShippedCheckpointError, default_output
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 
@@ -194,7 +195,11 @@ def _stderr_console():
 
 
 def gate(
-    out: Path = typer.Option(CHECKPOINTS / "compact.pt", help="checkpoint to write"),
+    out: Path | None = typer.Option(
+        None,
+        help="checkpoint to write (default, in EAMP's checkout only: the shipped "
+        "checkpoints/compact.pt)",
+    ),
     train_per_scenario: int = typer.Option(14, help="training seeds per scenario"),
     val_per_scenario: int = typer.Option(3, help="validation seeds per scenario"),
     keyframes_factor: int = typer.Option(3, help="keyframes gets this many times more seeds"),
@@ -216,6 +221,12 @@ def gate(
     from services.trigger.model import ModelConfig
 
     console = _stderr_console()
+    if out is None:
+        try:
+            out = default_output(CHECKPOINTS / "compact.pt", "EAMP_TRIGGER_CHECKPOINT")
+        except ShippedCheckpointError as exc:
+            console.print(f"[red]{exc}")
+            raise typer.Exit(2) from None
     scen = splits.available()
     tr_specs = splits.episodes("train", train_per_scenario, scen, keyframes_factor)
     va_specs = splits.episodes("val", val_per_scenario, scen, keyframes_factor)

@@ -234,3 +234,32 @@ def test_extra_label_count_must_match_the_extra_datasets(synthetic_dataset):
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 2
     assert "--extra-label: once for all 2 extra datasets or once each, not 3 times" in res.output
+
+
+@pytest.mark.parametrize(
+    ("args", "setting"),
+    [
+        (["train", "student", "--kind", "compact"], "EAMP_STRATEGY_CHECKPOINT_PATH"),
+        (["train", "gate"], "EAMP_TRIGGER_CHECKPOINT"),
+    ],
+)
+def test_an_installed_package_does_not_train_over_its_shipped_checkpoint(
+    synthetic_dataset, tmp_path, monkeypatch, args, setting
+):
+    """Without --out, a package install is refused before any work: the default would
+    overwrite a file inside site-packages."""
+    from typer.testing import CliRunner
+
+    import shared.checkout
+    from eamp.cli import app
+    from services.strategy.config import DEFAULT_CHECKPOINT
+
+    shipped = DEFAULT_CHECKPOINT.read_bytes()
+    monkeypatch.setattr(shared.checkout, "ROOT", tmp_path / "site-packages")
+    if args[1] == "student":
+        args = [*args, "--data", str(synthetic_dataset), "--epochs", "1"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2, res.output
+    message = " ".join(res.output.split())
+    assert "--out is required" in message and f"{setting}=FILE" in message
+    assert DEFAULT_CHECKPOINT.read_bytes() == shipped
