@@ -52,6 +52,16 @@ def log_event(logger: logging.Logger, msg: str, **fields: object) -> None:
     logger.info(msg, extra={"fields": fields})
 
 
+# a log line's field: the work of one tick or edge raised. In realtime no lockstep ack says
+# so, and `eamp run` counts these lines in each service's log instead.
+TICK_FAILED = "tick_failed"
+
+
+def log_tick_failure(logger: logging.Logger, msg: str, *args: object) -> None:
+    """Log the exception being handled as a failed tick, marked so a runner can count it."""
+    logger.error(msg, *args, exc_info=True, extra={"fields": {TICK_FAILED: True}})
+
+
 async def _declarations_settled(
     bus: Bus, task: asyncio.Task[None], quiet_s: float = 0.1, max_wait_s: float = 10.0
 ) -> None:

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import time
 import uuid
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
@@ -32,6 +34,7 @@ from shared.messages import (
     TriggerEvent,
     WorldTick,
 )
+from shared.runtime import TICK_FAILED
 
 BIG = 1 << 20  # queue depth of the recorder's subscriptions: it never drops a tick
 
@@ -126,6 +129,27 @@ def evaluation_error_message(errors: Mapping[str, int], log_dir: str) -> str:
         "a service's tick raised: " + "; ".join(parts) + ". Those ticks did not run as the "
         "method is configured, so the episode is not a result of the method"
     )
+
+
+def tick_failures(log_dir: Path) -> dict[str, int]:
+    """Per service, the log lines that say a tick's (or an edge's) work raised
+    (``shared.runtime.log_tick_failure``): how a realtime run, which has no lockstep acks,
+    learns that a service's tick raised. Lines that are not JSON are skipped."""
+    counts: dict[str, int] = {}
+    for path in sorted(log_dir.glob("*.log")):
+        n = 0
+        with path.open(encoding="utf-8", errors="replace") as lines:
+            for line in lines:
+                if f'"{TICK_FAILED}"' not in line:
+                    continue
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                n += isinstance(rec, dict) and rec.get(TICK_FAILED) is True
+        if n:
+            counts[path.stem] = n
+    return counts
 
 
 class TraceRecorder:

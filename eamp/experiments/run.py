@@ -73,7 +73,7 @@ def run_once(
     import asyncio
 
     from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
-    from eamp.experiments.episode import run_episode, wait_alive
+    from eamp.experiments.episode import run_episode, tick_failures, wait_alive
     from eamp.experiments.methods import (
         backend_notes,
         check_latency_profile,
@@ -166,6 +166,7 @@ def run_once(
     # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack
     # carries the gap, so this is where a broken policy shows (in lockstep the gaps say it too)
     summary["policy_errors"] = sum(reports_policy_error(e) for e in trace.triggers)
+    summary["tick_failures"] = tick_failures(logs)  # per service, from its log
     if plots:
         from eamp.experiments.plots import plot_bev, plot_speed
         from eamp.experiments.trace import load_trace
@@ -276,6 +277,8 @@ def run(
     errors = evaluation_errors(kinds)
     if summary["policy_errors"] and "trigger:policy-error" not in errors:
         errors["trigger:policy-error"] = summary["policy_errors"]  # realtime: no acks say it
+    for svc, n in summary["tick_failures"].items():  # the same: realtime has no acks
+        errors.setdefault(f"{svc}:error", n)
     if summary["lockstep_gaps"] and not errors:
         why = gap_warning(summary["lockstep_gaps"], kinds=kinds)
         why += ". If no service was down or misconfigured, run it again on a quieter machine"

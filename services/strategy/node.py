@@ -36,7 +36,7 @@ from shared.messages import (
     TriggerEvent,
     WorldTick,
 )
-from shared.runtime import log_event
+from shared.runtime import log_event, log_tick_failure
 
 log = logging.getLogger("eamp.strategy.node")
 KEEP_TICKS = 256
@@ -348,7 +348,9 @@ class StrategyNode:
         try:
             now_s = await self._answer_due(ack, gaps)
         except Exception:  # ack anyway: the controller must not wait out a lost tick
-            log.exception("lockstep tick %d failed; acking it with what was published", ack.tick)
+            log_tick_failure(
+                log, "lockstep tick %d failed; acking it with what was published", ack.tick
+            )
             now_s = ack.sim_time_s
             gaps.append("error")
         self.bus.publish(
@@ -415,7 +417,7 @@ class StrategyNode:
             try:
                 await self._lockstep(ack)
             except Exception:  # one bad tick must not stop the barrier chain
-                log.exception("lockstep tick %d failed", ack.tick)
+                log_tick_failure(log, "lockstep tick %d failed", ack.tick)
 
     async def _realtime_loop(self) -> None:
         while True:
@@ -435,7 +437,7 @@ class StrategyNode:
             try:
                 await self._answer(edge, frame, ego, max(frame.sim_time_s, ego.sim_time_s))
             except Exception:
-                log.exception("realtime edge %d failed", edge.eval_id)
+                log_tick_failure(log, "realtime edge %d failed", edge.eval_id)
 
     async def _query(self, q: StrategyQuery) -> StrategyDecision:
         rejected = self.engine.metrics.rejected

@@ -40,7 +40,7 @@ from shared.messages import (
     ObjectList,
     WorldTick,
 )
-from shared.runtime import log_event
+from shared.runtime import log_event, log_tick_failure
 
 log = logging.getLogger("eamp.trigger")
 
@@ -287,7 +287,9 @@ class TriggerNode:
                 gaps.append("policy-error")
         except Exception:  # ack anyway: the chain must not wait out a failed evaluation
             self.stats["tick_errors"] += 1
-            log.exception("tick %d: evaluation failed; acking it with what was published", k)
+            log_tick_failure(
+                log, "tick %d: evaluation failed; acking it with what was published", k
+            )
             events = []
             gaps.append("error")
         for ev in events:
@@ -314,7 +316,7 @@ class TriggerNode:
                 await self.handle_tick(tick)
             except Exception:
                 self.stats["tick_errors"] += 1
-                log.exception("tick %d failed; going on", tick.tick)
+                log_tick_failure(log, "tick %d failed; going on", tick.tick)
 
     async def run(self, stop: asyncio.Event) -> None:
         b, keys = self.bus, self.bus.keys
