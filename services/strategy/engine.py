@@ -67,6 +67,10 @@ class StrategyEngine:
         self.metrics = metrics or StrategyMetrics()
         self.backends: dict[str, Backend] = {}
         self.current: Strategy | None = None  # last strategy decided on the bus
+        # per backend: answers failed in a row and the last failure (redacted by the clients):
+        # a loaded teacher that cannot be reached is still "ready" (the fallback answers), so
+        # /readyz says what is failing instead
+        self.failing: dict[str, tuple[int, str]] = {}
         self._http = http
         self._own_http = False
         self._started = False
@@ -125,11 +129,18 @@ class StrategyEngine:
             reason = "starting: backends not loaded yet"
         elif not b.loaded:
             reason = b.load_error
+        backends = []
+        for x in self.backends.values():
+            n, last = self.failing.get(x.name, (0, None))
+            backends.append({**x.status(), "failed_in_a_row": n, "last_failure": last})
+        n_selected = self.failing.get(self.settings.backend, (0, None))[0]
         return {
             "ready": self.ready,
             "backend": self.settings.backend,
             "reason": reason,
-            "backends": [x.status() for x in self.backends.values()],
+            # ready, but its last answer failed: the fallback policy answers meanwhile
+            "degraded": self.ready and n_selected > 0,
+            "backends": backends,
         }
 
     # --- answering -----------------------------------------------------------------------
@@ -155,16 +166,26 @@ class StrategyEngine:
     async def _ask(self, b: Backend, inp: StrategyInput) -> BackendAnswer:
         t0 = time.perf_counter()
         try:
-            return await b.decide(inp)
+            answer = await b.decide(inp)
         except BackendError as exc:
             self.metrics.errors.labels(b.name, "answer").inc()
+            self._failed(b.name, str(exc))
             raise exc
         except Exception as exc:  # a bug in a backend must not kill the caller
             self.metrics.errors.labels(b.name, "internal").inc()
             log.exception("backend %s raised", b.name)
-            raise BackendError(f"backend {b.name} failed: {type(exc).__name__}: {exc}") from exc
+            why = f"backend {b.name} failed: {type(exc).__name__}: {exc}"
+            self._failed(b.name, why)
+            raise BackendError(why) from exc
+        else:
+            self.failing.pop(b.name, None)
+            return answer
         finally:
             self.metrics.latency.labels(b.name).observe(time.perf_counter() - t0)
+
+    def _failed(self, name: str, why: str) -> None:
+        n = self.failing.get(name, (0, ""))[0]
+        self.failing[name] = (n + 1, why[:300])
 
     async def decide(
         self, inp: StrategyInput, backend: str | None = None, source: str = "rest"

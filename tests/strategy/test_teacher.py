@@ -135,6 +135,26 @@ def test_failing_teacher_retries_then_falls_back_to_the_student(serve, teacher, 
     assert 'eamp_strategy_errors_total{backend="teacher",kind="answer"} 1.0' in metrics
 
 
+def test_readyz_says_when_the_loaded_teacher_keeps_failing(serve, teacher):
+    """Ready (the fallback answers), but degraded while the teacher's answers fail."""
+    _, server, settings = teacher
+    server.push(Reply.error(503), Reply.error(503), _answer("follow", 0.7))
+    with serve(**settings(fallback="keep", retries=0)) as c:
+        assert c.get("/readyz").json()["degraded"] is False
+        for i in range(2):
+            assert c.post("/v1/strategy", json=body(i)).json()["backend"] == "keep"
+        r = c.get("/readyz")
+        assert r.status_code == 200
+        info = r.json()
+        (t,) = [b for b in info["backends"] if b["name"] == "teacher"]
+        assert info["degraded"] is True and t["failed_in_a_row"] == 2
+        assert "HTTP 503" in t["last_failure"]
+        assert c.post("/v1/strategy", json=body(2)).json()["backend"] == "teacher"
+        info = c.get("/readyz").json()
+    (t,) = [b for b in info["backends"] if b["name"] == "teacher"]
+    assert info["degraded"] is False and (t["failed_in_a_row"], t["last_failure"]) == (0, None)
+
+
 def test_slow_teacher_times_out_into_the_fallback(serve, teacher):
     _, server, settings = teacher
     server.push(Reply.hang(5.0))
