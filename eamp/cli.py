@@ -13,7 +13,7 @@ import os
 import typer
 
 from eamp import __version__
-from shared.extras import CommandLine
+from shared.cli import CommandLine
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -22,6 +22,7 @@ app = CommandLine(
     help="EAMP: event-adaptive motion planning over Zenoh.",
     no_args_is_help=True,
     add_completion=False,
+    sigterm_interrupts=True,
 )
 bench_app = typer.Typer(
     help="Benchmarks: print figures (--json for machines).", no_args_is_help=True

@@ -26,7 +26,16 @@ def open_router(listen: list[str]):
     """Open and return a router session (the caller closes it)."""
     import zenoh
 
-    return zenoh.open(router_config(listen))
+    from shared.bus import BusUnavailableError
+
+    try:
+        return zenoh.open(router_config(listen))
+    except Exception as exc:  # zenoh raises its own ZError: say what was asked for
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise BusUnavailableError(
+            f"cannot open a Zenoh router listening on {', '.join(listen)}: {first} "
+            "(an endpoint is like tcp/127.0.0.1:7447; is the port free?)"
+        ) from exc
 
 
 def run_router(listen: list[str]) -> None:

@@ -784,6 +784,7 @@ def run_experiment(
         "episodes_resumed": len(tasks) - len(todo),
         "episodes_stale": len(redo),
         "episodes_missing": len(tasks) - len(records),
+        "report_only": not run,
         "errors": stats["errors"],
         # episodes that were not exact lockstep (a wait ran out): key -> ticks with gaps
         "lockstep_gaps": gaps,
@@ -806,6 +807,8 @@ def run_experiment(
 def _print(report: dict[str, Any], json_out: bool) -> None:
     from rich.console import Console
     from rich.markup import escape
+
+    from eamp.figures import json_safe
 
     # warnings go to stderr, also with --json; a path cut in two cannot be pasted: no wrap
     err = Console(stderr=True, soft_wrap=True)
@@ -830,13 +833,20 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
             "empty --out"
         )
     if json_out:
-        sys.stdout.write(json.dumps(report) + "\n")
+        sys.stdout.write(json.dumps(json_safe(report), allow_nan=False) + "\n")
     else:
         _print_table(report)
     if report["errors"]:  # a script must not read a run whose episodes failed as a success
         err.print(
             f"[red]error:[/red] {len(report['errors'])} episode(s) failed (the first: "
             f"{escape(str(report['errors'][0].get('error', ''))[:300])})"
+        )
+        raise typer.Exit(1)
+    if report["episodes_missing"] and not report["report_only"]:  # a worker died, say
+        err.print(
+            f"[red]error:[/red] {report['episodes_missing']} of {report['episodes_planned']} "
+            "planned episode(s) have no result, and no error says why (was a worker "
+            "killed?); the table is of the others. Give the same command to run them"
         )
         raise typer.Exit(1)
 
@@ -896,8 +906,36 @@ def _guard(fn):
         raise typer.Exit(130) from None
 
 
-def _methods(csv: str | None, default: Sequence[str]) -> list[str]:
-    return [m.strip().lower() for m in csv.split(",") if m.strip()] if csv else list(default)
+def _names(csv: str | None, default: Sequence[str], option: str) -> list[str]:
+    """A comma-separated option as names, each once (a repeated method would count its
+    episodes twice in the table), in the order given; ``default`` when it is not given."""
+    if csv is None:
+        return list(default)
+    names = list(dict.fromkeys(m.strip().lower() for m in csv.split(",") if m.strip()))
+    if not names:
+        raise typer.BadParameter(f"no name in {csv!r}", param_hint=option)
+    return names
+
+
+def _check_report(exp: str, methods: Sequence[str], out: Path) -> None:
+    """--report-only reads what is there: it refuses a directory without episodes or one of
+    another experiment, instead of writing an empty table over it; and unknown method names."""
+    from eamp.experiments.methods import get_method
+
+    for m in methods:
+        get_method(m)
+    stored = sorted((out / "episodes").glob("*.json")) if out.is_dir() else []
+    if not stored:
+        raise ValueError(f"--report-only: {out} holds no episodes (nothing to report)")
+    kinds: Counter[str] = Counter()
+    for p in stored:
+        try:
+            kinds[str(json.loads(p.read_text()).get("task_exp"))] += 1
+        except (OSError, ValueError, AttributeError):
+            continue
+    if kinds and exp not in kinds:
+        other = ", ".join(f"{k} ({n})" for k, n in kinds.most_common())
+        raise ValueError(f"--report-only: {out} holds results of {other}, not of {exp}")
 
 
 def _pin_option() -> Any:
@@ -929,14 +967,16 @@ def bench_exp2(
     pin: bool | None = _pin_option(),
 ) -> None:
     """Experiment 2 (Table III): logistics easy/medium/hard x RDA, OCP, PCS, EAMP."""
-    ms = _methods(methods, EXP2_METHODS)
-    lv = _methods(levels, tuple(LEVELS))
+    ms = _names(methods, EXP2_METHODS, "--methods")
+    lv = _names(levels, tuple(LEVELS), "--levels")
 
     def go() -> dict[str, Any]:
         bad = sorted(set(lv) - set(LEVELS))
         if bad:
             raise ValueError(f"unknown level(s) {bad}; known: {', '.join(LEVELS)}")
-        if not report_only:
+        if report_only:
+            _check_report("exp2", ms, out)
+        else:
             _check(ms)
         tasks = plan_exp2(trials, first_seed, ms, lv)
         lp = check_latency_profile(latency_profile)  # canonical: results resume by it
@@ -965,10 +1005,12 @@ def bench_exp3(
     pin: bool | None = _pin_option(),
 ) -> None:
     """Experiment 3 (Table IV, Fig. 7): highway-brake x OCP, EAMP."""
-    ms = _methods(methods, EXP3_METHODS)
+    ms = _names(methods, EXP3_METHODS, "--methods")
 
     def go() -> dict[str, Any]:
-        if not report_only:
+        if report_only:
+            _check_report("exp3", ms, out)
+        else:
             _check(ms, [scenario])
         tasks = plan_exp3(trials, first_seed, ms, scenario)
         lp = check_latency_profile(latency_profile)  # canonical: results resume by it

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 import signal
 import sys
@@ -105,8 +106,8 @@ def run_once(
     piped = _read_if_special(scenario)
     sc = parse_scenario(piped, Path(scenario)) if piped is not None else load_scenario(scenario)
     World.from_scenario(sc, seed)  # a draw the simulator cannot build fails here, by name
-    if time_limit_s is not None and not time_limit_s > 0:
-        raise ValueError(f"--time-limit-s must be > 0 sim seconds, got {time_limit_s}")
+    if time_limit_s is not None and not (time_limit_s > 0 and math.isfinite(time_limit_s)):
+        raise ValueError(f"--time-limit-s must be finite and > 0 sim seconds, got {time_limit_s}")
     check_models(method)
     out = out or Path("runs") / f"{_safe_name(sc.name)}-{method.name}-s{seed}"
     check_out_dir(out)
@@ -243,6 +244,7 @@ def run(
     from eamp.experiments.episode import evaluation_error_message, evaluation_errors, gap_warning
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
+    from eamp.figures import json_safe
     from services.world.scenarios import ScenarioError
     from shared.plugins import PluginError
 
@@ -284,7 +286,7 @@ def run(
         why += ". If no service was down or misconfigured, run it again on a quieter machine"
         err.print(f"[yellow]warning:[/yellow] {escape(why)}")
     if json_out:
-        sys.stdout.write(json.dumps(summary) + "\n")
+        sys.stdout.write(json.dumps(json_safe(summary), allow_nan=False) + "\n")
     else:
         Console().print(_table(summary))
         typer.echo(f"trace: {summary['trace']}")

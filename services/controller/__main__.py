@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from shared.extras import CommandLine
+from shared.cli import CommandLine
 
 cli = CommandLine(add_completion=False)
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import typer
 
-from shared.extras import CommandLine
+from shared.cli import CommandLine
 
 cli = CommandLine(add_completion=False, help=__doc__)
 log = logging.getLogger("eamp.strategy")

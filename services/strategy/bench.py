@@ -38,6 +38,9 @@ def _student(checkpoint: Path | None, seed: int, workdir: Path) -> tuple[Path, s
     from services.strategy.config import DEFAULT_CHECKPOINT
 
     if checkpoint is not None:
+        from services.strategy.student import load_checkpoint
+
+        load_checkpoint(checkpoint)  # a missing or broken file fails here, before any server
         return checkpoint, f"given: {checkpoint}"
     if DEFAULT_CHECKPOINT.is_file():
         return DEFAULT_CHECKPOINT, f"shipped: {DEFAULT_CHECKPOINT.name}"
@@ -142,6 +145,7 @@ def run_bench(
     body = json.dumps(payload).encode()
     port = _free_port()
     env = dict(os.environ, EAMP_STRATEGY_TORCH_THREADS="1", EAMP_STRATEGY_CHECKPOINT_PATH=str(ckpt))
+    env["EAMP_STRATEGY_REQUIRE_READY"] = "1"  # a student that cannot load ends the server
     from eamp.launch import child_env, module_command
 
     cmd = module_command("services.strategy", "--no-bus", "--port", str(port))
@@ -161,7 +165,10 @@ def run_bench(
                 except httpx.TransportError:
                     pass
                 if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"server did not become ready: {proc.stderr.read()[-2000:]}")
+                    if proc.poll() is None:  # stop it first: its stderr ends when it does
+                        proc.kill()
+                    why = proc.communicate(timeout=15)[1].decode(errors="replace")[-2000:]
+                    raise RuntimeError(f"the strategy server did not become ready: {why}")
                 time.sleep(0.1)
         conn = _Client(port)
         for _ in range(30):  # warm-up
@@ -266,12 +273,14 @@ def run_bench(
 
 
 def bench_strategy(
-    n: int = typer.Option(300, help="Sequential requests (and model-only calls)."),
-    concurrency: int = typer.Option(4, help="Concurrent clients for the rps figure."),
-    n_concurrent: int = typer.Option(400, help="Requests in the concurrent phase."),
-    width: int = typer.Option(320, help="Test image width (px)."),
-    height: int = typer.Option(240, help="Test image height (px)."),
-    seed: int = typer.Option(0, help="Seed of the test image and of a freshly trained student."),
+    n: int = typer.Option(300, min=1, help="Sequential requests (and model-only calls)."),
+    concurrency: int = typer.Option(4, min=1, help="Concurrent clients for the rps figure."),
+    n_concurrent: int = typer.Option(400, min=1, help="Requests in the concurrent phase."),
+    width: int = typer.Option(320, min=16, help="Test image width (px)."),
+    height: int = typer.Option(240, min=16, help="Test image height (px)."),
+    seed: int = typer.Option(
+        0, min=0, help="Seed of the test image and of a freshly trained student."
+    ),
     checkpoint: Path = typer.Option(None, help="Student checkpoint (default: the shipped one)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:

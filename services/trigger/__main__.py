@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from shared.extras import CommandLine
+from shared.cli import CommandLine
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")

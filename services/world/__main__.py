@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from shared.extras import CommandLine
+from shared.cli import CommandLine
 
 cli = CommandLine(add_completion=False)
 

@@ -182,8 +182,8 @@ def run_bench(
 
 def bench_world(
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
-    ticks: int = typer.Option(400, help="ticks for the step figure"),
-    renders: int = typer.Option(100, help="frames for the render figure"),
+    ticks: int = typer.Option(400, min=1, help="ticks for the step figure"),
+    renders: int = typer.Option(100, min=1, help="frames for the render figure"),
 ) -> None:
     """Simulator speed: step (physics + perception, 30 agents), camera render, real-time factor."""
     res = run_bench(ticks, renders)

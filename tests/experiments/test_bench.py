@@ -377,3 +377,58 @@ def test_a_result_resumes_only_with_the_same_scenario_content(tmp_path) -> None:
     edited.write_text(text.replace("time_limit_s = 90", "time_limit_s = 61"), encoding="utf-8")
     why = now.differs({**rec, "scenario_digest": first}, "rda", str(edited))
     assert why is not None and why.startswith(f"scenario {edited} {first} (now ")
+
+
+def _bench(args: list[str]):
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    return CliRunner().invoke(app, ["bench", *args])
+
+
+def test_report_only_refuses_an_empty_or_foreign_directory_and_leaves_it_alone(tmp_path):
+    missing = tmp_path / "typo"
+    res = _bench(["exp2", "--report-only", "--out", str(missing)])
+    assert res.exit_code == 2 and "holds no episodes" in " ".join(res.output.split())
+    assert not missing.exists()  # nothing created
+    (task,) = plan_exp3(1, methods=["eamp"])
+    write_result(tmp_path / "b3", task, {**_rec("", "eamp", True, 2.0, 30.0), "seed": task.seed})
+    (tmp_path / "b3" / "table.md").write_text("the exp3 table\n")
+    res = _bench(["exp2", "--report-only", "--out", str(tmp_path / "b3")])
+    assert res.exit_code == 2, res.output
+    assert "holds results of exp3 (1), not of exp2" in " ".join(res.output.split())
+    assert (tmp_path / "b3" / "table.md").read_text() == "the exp3 table\n"
+    res = _bench(["exp3", "--report-only", "--methods", "nosuch", "--out", str(tmp_path / "b3")])
+    assert res.exit_code == 2 and "nosuch" in res.output
+
+
+@pytest.mark.parametrize("option", ["--methods", "--levels"])
+def test_an_empty_name_list_is_refused(option):
+    res = _bench(["exp2", option, ",", "--out", "unused"])
+    assert res.exit_code == 2 and "no name in ','" in " ".join(res.output.split())
+
+
+def test_a_name_given_twice_is_planned_once():
+    from eamp.experiments.bench import _names
+
+    assert _names("eamp, EAMP,ocp", ("x",), "--methods") == ["eamp", "ocp"]
+    assert _names(None, ("rda", "ocp"), "--methods") == ["rda", "ocp"]
+
+
+def test_a_run_that_leaves_planned_episodes_without_a_result_exits_1(tmp_path, capsys):
+    """A killed worker loses its episode without an error record: the exit code says so."""
+    import typer
+
+    from eamp.experiments.bench import _print
+
+    tasks = plan_exp2(1, methods=["rda"], levels=["easy"])
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert report["episodes_missing"] == 1
+    _print(report, json_out=True)  # a report of what is there: a partial table is fine
+    report["report_only"] = False  # the same, after a run that was to run it
+    capsys.readouterr()
+    with pytest.raises(typer.Exit) as ended:
+        _print(report, json_out=True)
+    assert ended.value.exit_code == 1
+    assert "1 of 1 planned episode(s) have no result" in " ".join(capsys.readouterr().err.split())

@@ -1,0 +1,84 @@
+"""The base of every command line (``eamp`` and each ``python -m services.NAME``).
+
+A run that fails on the user's input or environment ends in one ``error:`` line, not a
+traceback: a missing optional dependency (with the extra that brings it), a value one of the
+project's own checks refused, a file that cannot be read or written, a bus that cannot be
+opened. Anything else is a bug and keeps its traceback. ``EAMP_TRACEBACK=1`` shows the
+traceback of every error.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+from typing import Any
+
+import typer
+
+from shared.extras import missing_extra
+
+OWN_PACKAGES = ("eamp", "services", "shared")
+# raised by the project's own code for what it was given, not by a bug (exit 2), and for
+# what the environment did not provide (exit 1)
+INPUT_ERRORS = (ValueError, LookupError, ImportError)
+RUNTIME_ERRORS = ("BusUnavailableError", "StackError", "MissingModelError", "CheckpointError")
+
+
+def _own(exc: BaseException) -> bool:
+    return type(exc).__module__.split(".", 1)[0] in OWN_PACKAGES
+
+
+def _text(exc: BaseException) -> str:
+    if isinstance(exc, LookupError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
+        return exc.args[0]  # str(KeyError) would quote the message
+    return str(exc) or type(exc).__name__
+
+
+def one_line(exc: BaseException) -> tuple[str, int] | None:
+    """``(message, exit status)`` for an error of the user's input or environment; None for
+    anything else (a bug: its traceback is shown)."""
+    if (why := missing_extra(exc)) is not None:
+        return why, 2
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        fields = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or '(input)'}: {e['msg']}" for e in exc.errors()
+        )
+        return f"{exc.title}: {fields}", 2
+    if isinstance(exc, OSError) and exc.filename is not None:
+        where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
+        return f"{exc.strerror or type(exc).__name__}: {where}", 1
+    if _own(exc) and type(exc).__name__ in RUNTIME_ERRORS:
+        return _text(exc), 1
+    if _own(exc) and isinstance(exc, INPUT_ERRORS):
+        return _text(exc), 2
+    return None
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # the Ctrl-C path: every command already stops its children there
+
+
+class CommandLine(typer.Typer):
+    """A Typer app whose user-facing failures end in one ``error:`` line. With
+    ``sigterm_interrupts``, SIGTERM is handled as Ctrl-C, so the processes a command started
+    are stopped too (the default action would end it at once and orphan them)."""
+
+    def __init__(self, *args: Any, sigterm_interrupts: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.sigterm_interrupts = sigterm_interrupts
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if self.sigterm_interrupts:
+            signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            return super().__call__(*args, **kwargs)
+        except Exception as exc:
+            said = None if os.environ.get("EAMP_TRACEBACK") else one_line(exc)
+            if said is None:
+                raise
+            message, status = said
+            print(f"error: {message}", file=sys.stderr)
+            raise SystemExit(status) from None
