@@ -38,11 +38,16 @@ LABEL_SOURCES = ("teacher", "best_feasible")
 EVENTS = (*(k.value for k in EventKind), "none")  # a calm keyframe's event is "none"
 
 
+UNPARSED = "<unparsed>"  # a VLM's answer that named no strategy: wrong, and counted
+
+
 def confusion(preds: list[str], labels: list[str]) -> dict[str, dict[str, int]]:
     """label -> prediction -> count, over every strategy (zeros kept: a fixed shape for
-    machines); where the errors go, which SAcc alone does not say."""
+    machines) and, when a VLM gave any, its unparsed answers; where the errors go, which SAcc
+    alone does not say."""
     names = [s.value for s in STRATEGIES]
-    out = {y: dict.fromkeys(names, 0) for y in names}
+    columns = names + ([UNPARSED] if UNPARSED in preds else [])
+    out = {y: dict.fromkeys(columns, 0) for y in names}
     for p, y in zip(preds, labels, strict=True):
         out[y][p] += 1
     return out
@@ -157,7 +162,7 @@ def hf_predictions(
         try:
             preds.append(parse_strategy_text(raw).strategy.value)
         except AnswerError:
-            preds.append("<unparsed>")
+            preds.append(UNPARSED)
             unparsed += 1
     return preds, lat, unparsed
 

@@ -71,3 +71,23 @@ def test_lora_student_trains_saves_and_serves(synthetic_dataset, tiny_qwen_dir, 
     assert row["model"] == "hf-lora" and row["n"] == 3
     assert row["sacc"] == 1.0  # every label is "stop" and the adapter learned to say it
     assert row["latency_ms"] > 0
+
+
+def test_an_untrained_vlm_whose_answers_do_not_parse_still_gets_its_row(
+    synthetic_dataset, tiny_qwen_dir, tmp_path
+):
+    """The randomly initialised model answers garbage: each such answer is an error in its
+    row (and a column of its confusion), not the end of Experiment 1."""
+    from eamp.distill.exp1 import UNPARSED, confusion, run_exp1
+    from eamp.distill.train import train_compact
+
+    ckpt = tmp_path / "student.pt"
+    train_compact(synthetic_dataset, ckpt, epochs=1, seed=0, threads=1)
+    result = run_exp1(synthetic_dataset, ckpt, hf_model=tiny_qwen_dir, limit=3)
+    row = result["rows"][-1]
+    assert row["model"] == "hf-base" and row["n"] == 3
+    assert row["unparsed"] > 0 and row["sacc"] <= 1 - row["unparsed"] / 3
+    table = row["confusion"]
+    assert sum(n for y in table.values() for n in y.values()) == 3
+    assert sum(y[UNPARSED] for y in table.values()) == row["unparsed"]
+    assert UNPARSED not in confusion(["stop"], ["stop"])["stop"]  # the column only when needed
