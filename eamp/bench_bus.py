@@ -168,7 +168,7 @@ async def run_bench(n: int, endpoint: str | None) -> dict[str, float | int | str
 
 
 def bench_bus(
-    n: int = typer.Option(2000, help="Small-message pings (frames: n/5, at least 100)."),
+    n: int = typer.Option(2000, min=1, help="Small-message pings (frames: n/5, at least 100)."),
     endpoint: str = typer.Option(None, help="Use this router instead of starting one."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ) -> None:

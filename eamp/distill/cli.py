@@ -329,7 +329,7 @@ def train_student(
     patience: int = typer.Option(
         25, "--patience", min=1, help="compact: epochs without a lower validation loss"
     ),
-    lr: float | None = typer.Option(None, "--lr", help="learning rate"),
+    lr: float | None = typer.Option(None, "--lr", min=1e-12, help="learning rate"),
     threads: int = typer.Option(2, "--threads", min=1, max=64, help="torch threads"),
     kind_dropout: float = typer.Option(
         0.5,
@@ -374,6 +374,9 @@ def train_student(
         except ShippedCheckpointError as exc:
             err.print(f"[red]{exc}")
             raise typer.Exit(2) from None
+    if kind == "compact" and out.is_dir():  # found now, not after the training
+        err.print(f"[red]--out {out} is a directory: give the checkpoint's file name")
+        raise typer.Exit(2)
     try:
         if kind == "compact":
             card = _train_compact_cli(

@@ -471,6 +471,10 @@ def _worker_main(
     except KeyboardInterrupt:
         pass
     finally:
+        # a second Ctrl-C or the bench's SIGTERM must not cut the stack's shutdown short
+        # (a KeyboardInterrupt traceback from inside it); the bench kills what hangs
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         stack = holder.get("stack")
         if stack is not None:
             stack.close()

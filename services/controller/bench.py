@@ -216,7 +216,7 @@ def run_baseline(mpc, records, progress_every: int = 100) -> dict:
 def bench_mpc(
     json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     solves: int = typer.Option(500, min=10, help="number of closed-loop solves"),
-    seed: int = typer.Option(0, help="seed of the obstacle sequence"),
+    seed: int = typer.Option(0, min=0, help="seed of the obstacle sequence"),
     solver: str = typer.Option(
         None,
         help="solver name (default: the controller config's, fatrop_jit: compiled once "

@@ -200,15 +200,19 @@ def gate(
         help="checkpoint to write (default, in EAMP's checkout only: the shipped "
         "checkpoints/compact.pt)",
     ),
-    train_per_scenario: int = typer.Option(14, help="training seeds per scenario"),
-    val_per_scenario: int = typer.Option(3, help="validation seeds per scenario"),
-    keyframes_factor: int = typer.Option(3, help="keyframes gets this many times more seeds"),
-    epochs: int = typer.Option(40),
-    seed: int = typer.Option(0, help="seed of initialisation and batching"),
-    threads: int = typer.Option(1, help="torch threads (1 is fastest on a busy 2-core machine)"),
-    no_image: bool = typer.Option(False, help="objects only (ablation)"),
-    no_objects: bool = typer.Option(False, help="pixels only (ablation)"),
-    max_time_s: float = typer.Option(45.0, help="episode length cap (sim s)"),
+    train_per_scenario: int = typer.Option(14, min=1, help="training seeds per scenario"),
+    val_per_scenario: int = typer.Option(3, min=1, help="validation seeds per scenario"),
+    keyframes_factor: int = typer.Option(
+        3, min=1, help="keyframes gets this many times more seeds"
+    ),
+    epochs: int = typer.Option(40, min=1, help="training epochs"),
+    seed: int = typer.Option(0, min=0, help="seed of initialisation and batching"),
+    threads: int = typer.Option(
+        1, min=1, help="torch threads (1 is fastest on a busy 2-core machine)"
+    ),
+    no_image: bool = typer.Option(False, "--no-image", help="objects only (ablation)"),
+    no_objects: bool = typer.Option(False, "--no-objects", help="pixels only (ablation)"),
+    max_time_s: float = typer.Option(45.0, min=0.05, help="episode length cap (sim s)"),
     cache: Path = typer.Option(
         None, help="cache rendered episodes here (clear it when the world changes)"
     ),

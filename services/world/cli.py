@@ -25,7 +25,7 @@ def list_cmd() -> None:
 @app.command("show")
 def show_cmd(
     name: str = typer.Argument(..., help="scenario name or file path"),
-    seed: int = typer.Option(0, min=0, help="seed of the draw"),
+    seed: int = typer.Option(0, min=0, max=2**63 - 1, help="seed of the draw"),
     out: Path = typer.Option(
         None,
         help="BEV PNG path, or a folder to write it in (default: "
