@@ -53,8 +53,8 @@ def test_nan_is_written_as_null_so_the_json_is_json() -> None:
     assert got == {"p50": None, "rows": [{"x": None}, 1.5], "n": 0}
 
 
-def _eamp(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false"}
+def _eamp(*args: str, **extra: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false", **extra}
     return subprocess.run(
         [sys.executable, "-m", "eamp", *args], env=env, capture_output=True, text=True, timeout=120
     )
@@ -65,6 +65,8 @@ def test_a_router_that_cannot_listen_says_so_in_one_line() -> None:
     assert p.returncode == 1
     assert p.stderr.startswith("error: cannot open a Zenoh router listening on tcp/127.0.0.1:99999")
     assert "Traceback" not in p.stderr and len(p.stderr.splitlines()) == 1
+    p = _eamp("router", "--listen", "tcp/127.0.0.1:99999", EAMP_TRACEBACK="1")
+    assert p.returncode == 1 and "Traceback" in p.stderr and "BusUnavailableError" in p.stderr
 
 
 def test_sigterm_stops_a_command_and_the_processes_it_started() -> None:
