@@ -62,7 +62,7 @@ student: setup
 	    --extra-data data/distill-more4 --extra-data data/distill-more5 \
 	    --extra-label verified --extra-label near-best --extra-label verified \
 	    --extra-label verified --extra-label verified --extra-label verified \
-	    --seed 0 --members 5
+	    --seed 0 --members 5 --out services/strategy/checkpoints/compact_student.pt
 	$(EAMP) bench exp1 --data data/distill
 
 clean:

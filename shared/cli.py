@@ -2,9 +2,10 @@
 
 A run that fails on the user's input or environment ends in one ``error:`` line, not a
 traceback: a missing optional dependency (with the extra that brings it), a value one of the
-project's own checks refused, a file that cannot be read or written, a bus that cannot be
-opened. Anything else is a bug and keeps its traceback. ``EAMP_TRACEBACK=1`` shows the
-traceback of every error.
+project's own checks refused (its own error classes: where a pydantic model validates the
+user's input, the project wraps the error in one), a file that cannot be read or written, a
+bus that cannot be opened. Anything else is a bug and keeps its traceback, a bare pydantic
+``ValidationError`` included. ``EAMP_TRACEBACK=1`` shows the traceback of every error.
 """
 
 from __future__ import annotations
@@ -22,7 +23,13 @@ OWN_PACKAGES = ("eamp", "services", "shared")
 # raised by the project's own code for what it was given, not by a bug (exit 2), and for
 # what the environment did not provide (exit 1)
 INPUT_ERRORS = (ValueError, LookupError, ImportError)
-RUNTIME_ERRORS = ("BusUnavailableError", "StackError", "MissingModelError", "CheckpointError")
+RUNTIME_ERRORS = (
+    "BusUnavailableError",
+    "StackError",
+    "MissingModelError",
+    "CheckpointError",
+    "BenchError",
+)
 
 
 def _own(exc: BaseException) -> bool:
@@ -40,13 +47,6 @@ def one_line(exc: BaseException) -> tuple[str, int] | None:
     anything else (a bug: its traceback is shown)."""
     if (why := missing_extra(exc)) is not None:
         return why, 2
-    from pydantic import ValidationError
-
-    if isinstance(exc, ValidationError):
-        fields = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or '(input)'}: {e['msg']}" for e in exc.errors()
-        )
-        return f"{exc.title}: {fields}", 2
     if isinstance(exc, OSError) and exc.filename is not None:
         where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
         return f"{exc.strerror or type(exc).__name__}: {where}", 1
@@ -57,8 +57,23 @@ def one_line(exc: BaseException) -> tuple[str, int] | None:
     return None
 
 
+_INSTALLED_IN: int | None = None  # the pid whose SIGTERM is Ctrl-C
+
+
 def _interrupt(signum: int, frame: Any) -> None:
+    if os.getpid() != _INSTALLED_IN:  # a forked child (a multiprocessing pool's worker):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # Pool.terminate() expects it to die
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
     raise KeyboardInterrupt  # the Ctrl-C path: every command already stops its children there
+
+
+def _default_sigterm_in_child() -> None:
+    if signal.getsignal(signal.SIGTERM) is _interrupt:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+os.register_at_fork(after_in_child=_default_sigterm_in_child)
 
 
 class CommandLine(typer.Typer):
@@ -72,6 +87,8 @@ class CommandLine(typer.Typer):
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if self.sigterm_interrupts:
+            global _INSTALLED_IN
+            _INSTALLED_IN = os.getpid()
             signal.signal(signal.SIGTERM, _interrupt)
         try:
             return super().__call__(*args, **kwargs)

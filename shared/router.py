@@ -30,7 +30,8 @@ def open_router(listen: list[str]):
 
     try:
         return zenoh.open(router_config(listen))
-    except Exception as exc:  # zenoh raises its own ZError: say what was asked for
+    except zenoh.ZError as exc:  # zenoh's own error (a bad endpoint, a port in use): say what
+        # was asked for; any other exception is a bug and keeps its traceback
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise BusUnavailableError(
             f"cannot open a Zenoh router listening on {', '.join(listen)}: {first} "

@@ -32,17 +32,15 @@ def test_errors_of_the_input_or_environment_are_one_line_and_bugs_are_not(tmp_pa
         1,
     )
     assert one_line(PluginError("no module eamp_mine"))[1] == 2  # an ImportError of ours
-    try:
-        (tmp_path / "a-file").write_text("")
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(OSError) as raised:
         (tmp_path / "a-file" / "sub").mkdir()
-    except OSError as exc:
-        assert one_line(exc) == (f"Not a directory: {tmp_path / 'a-file' / 'sub'}", 1)
-    try:
+    assert one_line(raised.value) == (f"Not a directory: {tmp_path / 'a-file' / 'sub'}", 1)
+    # not ours, or not of the input: a bug, whose traceback is shown; a bare pydantic error
+    # too (where a model validates the user's input, the project wraps it in its own error)
+    with pytest.raises(ValidationError) as invalid:
         _Limit(time_limit_s="soon")
-    except ValidationError as exc:
-        message, status = one_line(exc)
-        assert status == 2 and message.startswith("_Limit: time_limit_s: Input should be")
-    # not ours, or not of the input: a bug, whose traceback is shown
+    assert one_line(invalid.value) is None
     assert one_line(ValueError("numpy said so")) is None
     assert one_line(KeyError("speed")) is None
     assert one_line(RuntimeError("boom")) is None
@@ -53,10 +51,14 @@ def test_nan_is_written_as_null_so_the_json_is_json() -> None:
     assert got == {"p50": None, "rows": [{"x": None}, 1.5], "n": 0}
 
 
-def _eamp(*args: str, **extra: str) -> subprocess.CompletedProcess:
+def _eamp(*args: str, timeout_s: float = 120, **extra: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false", **extra}
     return subprocess.run(
-        [sys.executable, "-m", "eamp", *args], env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "eamp", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
     )
 
 
@@ -69,35 +71,48 @@ def test_a_router_that_cannot_listen_says_so_in_one_line() -> None:
     assert p.returncode == 1 and "Traceback" in p.stderr and "BusUnavailableError" in p.stderr
 
 
-def test_sigterm_stops_a_command_and_the_processes_it_started() -> None:
-    """SIGTERM is Ctrl-C for `eamp`: `eamp up` stops its router and services on it."""
-    import socket
+def _group(pgid: int) -> list[str]:
+    got = subprocess.run(["pgrep", "-g", str(pgid)], capture_output=True, text=True)
+    return got.stdout.split()
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+
+def test_sigterm_stops_a_command_and_the_processes_it_started() -> None:
+    """SIGTERM is Ctrl-C for `eamp`: `bench strategy` stops the server it started (by
+    default SIGTERM ended the bench at once and left its server running)."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false"}
     p = subprocess.Popen(
-        [sys.executable, "-m", "eamp", "up", "--endpoint", f"tcp/127.0.0.1:{port}"],
+        [sys.executable, "-m", "eamp", "bench", "strategy", "--n", "1000000"],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
     )
-    time.sleep(3)
-    p.send_signal(signal.SIGTERM)
     try:
+        deadline = time.monotonic() + 90
+        while len(_group(p.pid)) < 2:  # the bench and its server
+            assert p.poll() is None and time.monotonic() < deadline, "no server started"
+            time.sleep(0.2)
+        p.send_signal(signal.SIGTERM)
         p.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(p.pid, signal.SIGKILL)
-        pytest.fail("eamp up did not stop on SIGTERM")
-    left = subprocess.run(
-        ["pgrep", "-g", str(p.pid)], capture_output=True, text=True
-    ).stdout.split()
-    if left:
-        os.killpg(p.pid, signal.SIGKILL)
-    assert not left, f"processes left behind: {left}"
+        left = _group(p.pid)
+        assert not left, f"processes left behind: {left}"
+        assert p.returncode != 0
+    finally:
+        if _group(p.pid):
+            os.killpg(p.pid, signal.SIGKILL)
+
+
+def test_a_fork_pool_of_workers_still_ends_on_its_terminate(tmp_path: Path) -> None:
+    """`dataset build` ends its worker pool with Pool.terminate(), which is SIGTERM: a forked
+    worker must die of it, not raise the parent's Ctrl-C inside multiprocessing and hang."""
+    p = _eamp(
+        "dataset", "build", "--out", str(tmp_path / "d"), "--n-train", "4",
+        "--n-heldout", "0", "--workers", "2", timeout_s=240,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "KeyboardInterrupt" not in p.stderr
+    assert (tmp_path / "d" / "dataset_card.json").is_file()
 
 
 @pytest.mark.parametrize("path", [Path("/proc/no-such-dir/x.png")])

@@ -146,8 +146,16 @@ def run_once(
         router.close()
     trace_path = trace.write_jsonl(out / "trace.jsonl")
     result = result.model_copy(update={"trace": str(trace_path)})
+    # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack
+    # carries the gap, so this is where a broken policy shows (in lockstep the gaps say it
+    # too); and, per service, the ticks whose work raised, from its log
+    failed = {
+        "policy_errors": sum(reports_policy_error(e) for e in trace.triggers),
+        "tick_failures": tick_failures(logs),
+    }
     record = {
         **result.model_dump(mode="json"),
+        **failed,  # in the file too: a script reading it must not take a failed run as good
         # what produced it: the scenario file (a copy may keep a shipped scenario's name),
         # the code and the model files the method loaded
         "provenance": {
@@ -163,11 +171,7 @@ def run_once(
         },
     }
     (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")
-    summary = result.summary()
-    # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack
-    # carries the gap, so this is where a broken policy shows (in lockstep the gaps say it too)
-    summary["policy_errors"] = sum(reports_policy_error(e) for e in trace.triggers)
-    summary["tick_failures"] = tick_failures(logs)  # per service, from its log
+    summary = {**result.summary(), **failed}
     if plots:
         from eamp.experiments.plots import plot_bev, plot_speed
         from eamp.experiments.trace import load_trace

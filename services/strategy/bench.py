@@ -21,6 +21,11 @@ from pathlib import Path
 import typer
 
 
+class BenchError(RuntimeError):
+    """The server could not be benchmarked (it did not become ready): the settings' fault,
+    said in one line by the command line."""
+
+
 def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -168,7 +173,7 @@ def run_bench(
                     if proc.poll() is None:  # stop it first: its stderr ends when it does
                         proc.kill()
                     why = proc.communicate(timeout=15)[1].decode(errors="replace")[-2000:]
-                    raise RuntimeError(f"the strategy server did not become ready: {why}")
+                    raise BenchError(f"the strategy server did not become ready: {why}")
                 time.sleep(0.1)
         conn = _Client(port)
         for _ in range(30):  # warm-up

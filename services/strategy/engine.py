@@ -68,8 +68,8 @@ class StrategyEngine:
         self.backends: dict[str, Backend] = {}
         self.current: Strategy | None = None  # last strategy decided on the bus
         # per backend: answers failed in a row and the last failure (redacted by the clients):
-        # a loaded teacher that cannot be reached is still "ready" (the fallback answers), so
-        # /readyz says what is failing instead
+        # a loaded teacher that cannot be reached is still "ready" (a fallback may answer), so
+        # /readyz says that it is failing and /v1/backends (behind the token) what failed
         self.failing: dict[str, tuple[int, str]] = {}
         self._http = http
         self._own_http = False
@@ -129,19 +129,25 @@ class StrategyEngine:
             reason = "starting: backends not loaded yet"
         elif not b.loaded:
             reason = b.load_error
-        backends = []
-        for x in self.backends.values():
-            n, last = self.failing.get(x.name, (0, None))
-            backends.append({**x.status(), "failed_in_a_row": n, "last_failure": last})
-        n_selected = self.failing.get(self.settings.backend, (0, None))[0]
+        backends = [
+            {**x.status(), "failed_in_a_row": self.failing.get(x.name, (0, ""))[0]}
+            for x in self.backends.values()
+        ]
+        n_selected = self.failing.get(self.settings.backend, (0, ""))[0]
         return {
             "ready": self.ready,
             "backend": self.settings.backend,
             "reason": reason,
-            # ready, but its last answer failed: the fallback policy answers meanwhile
+            # loaded, but its last answer failed: the fallback policy decides meanwhile
             "degraded": self.ready and n_selected > 0,
             "backends": backends,
         }
+
+    def last_failures(self) -> dict[str, str | None]:
+        """Per backend, its last answer's failure while its answers fail (None otherwise):
+        for /v1/backends, which the API token guards, since the text may name the teacher's
+        URL or quote its answer."""
+        return {name: self.failing.get(name, (0, None))[1] for name in self.backends}
 
     # --- answering -----------------------------------------------------------------------
     def _usable(self, name: str) -> Backend:

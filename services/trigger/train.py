@@ -225,6 +225,9 @@ def gate(
     from services.trigger.model import ModelConfig
 
     console = _stderr_console()
+    if no_image and no_objects:
+        console.print("[red]--no-image and --no-objects together leave the gate no input")
+        raise typer.Exit(2)
     if out is None:
         try:
             out = default_output(CHECKPOINTS / "compact.pt", "EAMP_TRIGGER_CHECKPOINT")

@@ -240,7 +240,7 @@ def test_extra_label_count_must_match_the_extra_datasets(synthetic_dataset):
     ("args", "setting"),
     [
         (["train", "student", "--kind", "compact"], "EAMP_STRATEGY_CHECKPOINT_PATH"),
-        (["train", "gate"], "EAMP_TRIGGER_CHECKPOINT"),
+        (["train", "gate", "--epochs", "1"], "EAMP_TRIGGER_CHECKPOINT"),
     ],
 )
 def test_an_installed_package_does_not_train_over_its_shipped_checkpoint(
@@ -252,9 +252,11 @@ def test_an_installed_package_does_not_train_over_its_shipped_checkpoint(
 
     import shared.checkout
     from eamp.cli import app
-    from services.strategy.config import DEFAULT_CHECKPOINT
+    from services.strategy.config import DEFAULT_CHECKPOINT as STUDENT
+    from services.trigger.settings import DEFAULT_CHECKPOINT as GATE
 
-    shipped = DEFAULT_CHECKPOINT.read_bytes()
+    shipped = STUDENT if args[1] == "student" else GATE
+    before = shipped.read_bytes()
     monkeypatch.setattr(shared.checkout, "ROOT", tmp_path / "site-packages")
     if args[1] == "student":
         args = [*args, "--data", str(synthetic_dataset), "--epochs", "1"]
@@ -262,4 +264,4 @@ def test_an_installed_package_does_not_train_over_its_shipped_checkpoint(
     assert res.exit_code == 2, res.output
     message = " ".join(res.output.split())
     assert "--out is required" in message and f"{setting}=FILE" in message
-    assert DEFAULT_CHECKPOINT.read_bytes() == shipped
+    assert shipped.read_bytes() == before

@@ -148,10 +148,12 @@ def test_readyz_says_when_the_loaded_teacher_keeps_failing(serve, teacher):
         info = r.json()
         (t,) = [b for b in info["backends"] if b["name"] == "teacher"]
         assert info["degraded"] is True and t["failed_in_a_row"] == 2
-        assert "HTTP 503" in t["last_failure"]
+        assert "last_failure" not in t and "503" not in r.text  # open endpoint: no detail
+        (t,) = [b for b in c.get("/v1/backends").json()["loaded"] if b["name"] == "teacher"]
+        assert t["failed_in_a_row"] == 2 and "HTTP 503" in t["last_failure"]
         assert c.post("/v1/strategy", json=body(2)).json()["backend"] == "teacher"
         info = c.get("/readyz").json()
-    (t,) = [b for b in info["backends"] if b["name"] == "teacher"]
+        (t,) = [b for b in c.get("/v1/backends").json()["loaded"] if b["name"] == "teacher"]
     assert info["degraded"] is False and (t["failed_in_a_row"], t["last_failure"]) == (0, None)
 
 

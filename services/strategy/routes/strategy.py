@@ -91,10 +91,19 @@ async def list_strategies(settings=Depends(get_settings)) -> StrategySet:
 
 @router.get("/backends")
 async def list_backends(engine: StrategyEngine = Depends(get_engine)) -> dict:
-    """Known backend names and the state of the loaded ones."""
+    """Known backend names and the state of the loaded ones, with what their answers'
+    last failure was while they fail (``last_failure``)."""
+    failures = engine.last_failures()
     return {
         "selected": engine.settings.backend,
         "fallback": engine.settings.fallback,
         "known": known_backends(),
-        "loaded": [b.status() for b in engine.backends.values()],
+        "loaded": [
+            {
+                **b.status(),
+                "failed_in_a_row": engine.failing.get(b.name, (0, ""))[0],
+                "last_failure": failures[b.name],
+            }
+            for b in engine.backends.values()
+        ],
     }
