@@ -70,7 +70,7 @@ class StrategyEngine:
         # per backend: answers failed in a row and the last failure (redacted by the clients):
         # a loaded teacher that cannot be reached is still "ready" (a fallback may answer), so
         # /readyz says that it is failing and /v1/backends (behind the token) what failed
-        self.failing: dict[str, tuple[int, str]] = {}
+        self.failing: dict[str, tuple[int, str | None]] = {}
         self._http = http
         self._own_http = False
         self._started = False
@@ -130,10 +130,10 @@ class StrategyEngine:
         elif not b.loaded:
             reason = b.load_error
         backends = [
-            {**x.status(), "failed_in_a_row": self.failing.get(x.name, (0, ""))[0]}
+            {**x.status(), "failed_in_a_row": self.failures(x.name)[0]}
             for x in self.backends.values()
         ]
-        n_selected = self.failing.get(self.settings.backend, (0, ""))[0]
+        n_selected = self.failures(self.settings.backend)[0]
         return {
             "ready": self.ready,
             "backend": self.settings.backend,
@@ -143,11 +143,11 @@ class StrategyEngine:
             "backends": backends,
         }
 
-    def last_failures(self) -> dict[str, str | None]:
-        """Per backend, its last answer's failure while its answers fail (None otherwise):
-        for /v1/backends, which the API token guards, since the text may name the teacher's
-        URL or quote its answer."""
-        return {name: self.failing.get(name, (0, None))[1] for name in self.backends}
+    def failures(self, name: str) -> tuple[int, str | None]:
+        """How many of ``name``'s answers failed in a row, and the last failure (None when
+        its last answer did not fail). The text may name the teacher's URL or quote its
+        answer: /v1/backends, which the API token guards, shows it, /readyz does not."""
+        return self.failing.get(name, (0, None))
 
     # --- answering -----------------------------------------------------------------------
     def _usable(self, name: str) -> Backend:
@@ -190,8 +190,7 @@ class StrategyEngine:
             self.metrics.latency.labels(b.name).observe(time.perf_counter() - t0)
 
     def _failed(self, name: str, why: str) -> None:
-        n = self.failing.get(name, (0, ""))[0]
-        self.failing[name] = (n + 1, why[:300])
+        self.failing[name] = (self.failures(name)[0] + 1, why[:300])
 
     async def decide(
         self, inp: StrategyInput, backend: str | None = None, source: str = "rest"

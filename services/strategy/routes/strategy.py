@@ -93,17 +93,13 @@ async def list_strategies(settings=Depends(get_settings)) -> StrategySet:
 async def list_backends(engine: StrategyEngine = Depends(get_engine)) -> dict:
     """Known backend names and the state of the loaded ones, with what their answers'
     last failure was while they fail (``last_failure``)."""
-    failures = engine.last_failures()
+    loaded = []
+    for b in engine.backends.values():
+        n, last = engine.failures(b.name)
+        loaded.append({**b.status(), "failed_in_a_row": n, "last_failure": last})
     return {
         "selected": engine.settings.backend,
         "fallback": engine.settings.fallback,
         "known": known_backends(),
-        "loaded": [
-            {
-                **b.status(),
-                "failed_in_a_row": engine.failing.get(b.name, (0, ""))[0],
-                "last_failure": failures[b.name],
-            }
-            for b in engine.backends.values()
-        ],
+        "loaded": loaded,
     }
