@@ -69,8 +69,11 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert "needs a model that is not shipped" in p.stderr and "missing-student.pt" in p.stderr
     p = eamp_run(["--scenario", "no-such-scenario", "--method", "rda"], {})
     assert p.returncode == 2 and "no-such-scenario" in p.stderr
-    p = eamp_run(["--scenario", "logistics-easy", "--method", "rda", "--time-limit-s", "-5"], {})
-    assert p.returncode == 2 and "--time-limit-s must be > 0" in p.stderr
+    for limit in ("-5", "inf"):  # refused before the stack starts
+        p = eamp_run(
+            ["--scenario", "logistics-easy", "--method", "rda", "--time-limit-s", limit], {}
+        )
+        assert p.returncode == 2 and "--time-limit-s must be finite and > 0" in p.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "b"\n[map]\nkind = "urban"\n[ego]\ngoal_lane = 4\n')
     p = eamp_run(["--scenario", str(bad), "--method", "rda"], {})
