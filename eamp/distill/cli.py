@@ -342,8 +342,8 @@ def train_student(
     model_path: Path | None = typer.Option(
         None, "--model-path", help="lora: local Qwen3-VL directory"
     ),
-    rank: int = typer.Option(16, "--rank", min=1, help="lora rank"),
-    alpha: int = typer.Option(32, "--alpha", min=1, help="lora alpha"),
+    rank: int | None = typer.Option(None, "--rank", min=1, help="lora rank (default 16)"),
+    alpha: int | None = typer.Option(None, "--alpha", min=1, help="lora alpha (default 32)"),
     limit: int | None = typer.Option(None, "--limit", min=1, help="lora: use the first N samples"),
 ) -> None:
     """Distil the verified dataset into a student (eq. 13); seeded, early-stopped."""
@@ -365,6 +365,10 @@ def train_student(
         if value not in LABEL_RULES:
             err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
             raise typer.Exit(2)
+    lora_only = {"--model-path": model_path, "--rank": rank, "--alpha": alpha, "--limit": limit}
+    if kind == "compact" and (given := [k for k, v in lora_only.items() if v is not None]):
+        err.print(f"[red]{', '.join(given)}: for --kind lora only")
+        raise typer.Exit(2)
     if kind == "compact" and out is None:
         from services.strategy.config import DEFAULT_CHECKPOINT
         from shared.checkout import ShippedCheckpointError, default_output
@@ -410,8 +414,8 @@ def train_student(
                 out or (DEFAULT_DATA / "lora-adapter"),
                 epochs=epochs or 3,
                 lr=lr or 2e-4,
-                rank=rank,
-                alpha=alpha,
+                rank=rank or 16,
+                alpha=alpha or 32,
                 seed=seed,
                 threads=threads,
                 limit=limit,

@@ -956,7 +956,7 @@ def _pin_option() -> Any:
 def bench_exp2(
     trials: int = typer.Option(20, min=1, help="trials (seeds) per level and method"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
-    workers: int = typer.Option(2, min=1, help="parallel stacks"),
+    workers: int = typer.Option(2, min=1, max=64, help="parallel stacks (each a whole stack)"),
     out: Path = typer.Option(Path("runs/exp2"), help="results directory (resumable)"),
     latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
     first_seed: int = typer.Option(0, min=0, help="seed of the first trial"),
@@ -992,7 +992,7 @@ def bench_exp2(
 def bench_exp3(
     trials: int = typer.Option(20, min=1, help="trials (seeds) per method"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
-    workers: int = typer.Option(2, min=1, help="parallel stacks"),
+    workers: int = typer.Option(2, min=1, max=64, help="parallel stacks (each a whole stack)"),
     out: Path = typer.Option(Path("runs/exp3"), help="results directory (resumable)"),
     latency_profile: str = typer.Option("paper", help=LATENCY_OPTION_HELP),
     first_seed: int = typer.Option(0, min=0, help="seed of the first trial"),

@@ -238,6 +238,10 @@ def bench_compare(
 ) -> None:
     """Compare two experiment result directories episode by episode (lockstep runs are
     deterministic: did a change alter any outcome, and which seeds moved?)."""
+    if allow_missing and not fail_on_change:  # it would change nothing: say so
+        raise typer.BadParameter(
+            "only has an effect with --fail-on-change", param_hint="--allow-missing"
+        )
     try:
         ea, eb = load_episodes(a), load_episodes(b)
     except ValueError as exc:

@@ -94,6 +94,17 @@ def test_rebuild_command_writes_a_checkpoint_the_compact_backend_serves(
         backend._pool.shutdown(wait=False)
 
 
+def test_lora_options_are_refused_for_a_compact_student(synthetic_dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    args = ["train", "student", "--kind", "compact", "--data", str(synthetic_dataset)]
+    res = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "s.pt"), "--rank", "4"])
+    assert res.exit_code == 2 and "--rank: for --kind lora only" in res.output
+    assert not (tmp_path / "s.pt").exists()
+
+
 def test_lora_without_model_path_is_refused(synthetic_dataset):
     from typer.testing import CliRunner
 

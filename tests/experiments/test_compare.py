@@ -111,6 +111,8 @@ def test_episodes_on_one_side_only_are_listed(real_run: Path, tmp_path: Path) ->
     strict = ["bench", "compare", str(real_run), str(empty), "--fail-on-change"]
     assert runner.invoke(app, strict).exit_code == 1  # nothing compared is no pass
     assert runner.invoke(app, [*strict, "--allow-missing"]).exit_code == 0
+    alone = runner.invoke(app, [*strict[:-1], "--allow-missing"])  # would change nothing
+    assert alone.exit_code == 2 and "only has an effect with --fail-on-change" in alone.output
 
 
 def test_episodes_are_listed_in_seed_order() -> None:
