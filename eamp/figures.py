@@ -20,10 +20,15 @@ def json_safe(value: Any) -> Any:
     return value
 
 
+def json_line(value: Any) -> str:
+    """The one JSON object a ``--json`` command prints (NaN and infinities as null)."""
+    return json.dumps(json_safe(value), allow_nan=False) + "\n"
+
+
 def print_figures(title: str, figures: Mapping[str, Any], json_out: bool) -> None:
     """``--json``: one JSON object on stdout (machines); otherwise a two-column table."""
     if json_out:
-        print(json.dumps(json_safe(dict(figures)), allow_nan=False), flush=True)
+        print(json_line(dict(figures)), end="", flush=True)
         return
     from rich.console import Console
     from rich.table import Table

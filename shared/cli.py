@@ -57,18 +57,13 @@ def one_line(exc: BaseException) -> tuple[str, int] | None:
     return None
 
 
-_INSTALLED_IN: int | None = None  # the pid whose SIGTERM is Ctrl-C
-
-
 def _interrupt(signum: int, frame: Any) -> None:
-    if os.getpid() != _INSTALLED_IN:  # a forked child (a multiprocessing pool's worker):
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # Pool.terminate() expects it to die
-        os.kill(os.getpid(), signal.SIGTERM)
-        return
     raise KeyboardInterrupt  # the Ctrl-C path: every command already stops its children there
 
 
 def _default_sigterm_in_child() -> None:
+    """A forked child (a multiprocessing pool's worker) gets the default action back:
+    Pool.terminate() sends SIGTERM and expects it to die, not to raise in its queue code."""
     if signal.getsignal(signal.SIGTERM) is _interrupt:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
@@ -87,8 +82,6 @@ class CommandLine(typer.Typer):
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if self.sigterm_interrupts:
-            global _INSTALLED_IN
-            _INSTALLED_IN = os.getpid()
             signal.signal(signal.SIGTERM, _interrupt)
         try:
             return super().__call__(*args, **kwargs)

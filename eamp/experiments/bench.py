@@ -812,7 +812,7 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
     from rich.console import Console
     from rich.markup import escape
 
-    from eamp.figures import json_safe
+    from eamp.figures import json_line
 
     # warnings go to stderr, also with --json; a path cut in two cannot be pasted: no wrap
     err = Console(stderr=True, soft_wrap=True)
@@ -837,7 +837,7 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
             "empty --out"
         )
     if json_out:
-        sys.stdout.write(json.dumps(json_safe(report), allow_nan=False) + "\n")
+        sys.stdout.write(json_line(report))
     else:
         _print_table(report)
     if report["errors"]:  # a script must not read a run whose episodes failed as a success
@@ -934,10 +934,13 @@ def _check_report(exp: str, methods: Sequence[str], out: Path) -> None:
     kinds: Counter[str] = Counter()
     for p in stored:
         try:
-            kinds[str(json.loads(p.read_text()).get("task_exp"))] += 1
+            kind = str(json.loads(p.read_text()).get("task_exp"))
         except (OSError, ValueError, AttributeError):
             continue
-    if kinds and exp not in kinds:
+        if kind == exp:  # one is enough: the run reads them all next
+            return
+        kinds[kind] += 1
+    if kinds:
         other = ", ".join(f"{k} ({n})" for k, n in kinds.most_common())
         raise ValueError(f"--report-only: {out} holds results of {other}, not of {exp}")
 

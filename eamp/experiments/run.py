@@ -248,7 +248,7 @@ def run(
     from eamp.experiments.episode import evaluation_error_message, evaluation_errors, gap_warning
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
-    from eamp.figures import json_safe
+    from eamp.figures import json_line
     from services.world.scenarios import ScenarioError
     from shared.plugins import PluginError
 
@@ -290,7 +290,7 @@ def run(
         why += ". If no service was down or misconfigured, run it again on a quieter machine"
         err.print(f"[yellow]warning:[/yellow] {escape(why)}")
     if json_out:
-        sys.stdout.write(json.dumps(json_safe(summary), allow_nan=False) + "\n")
+        sys.stdout.write(json_line(summary))
     else:
         Console().print(_table(summary))
         typer.echo(f"trace: {summary['trace']}")
