@@ -45,6 +45,32 @@ def test_scenario_show_writes_bev_png(tmp_path):
     assert Image.open(cam).size == (640, 480)
 
 
+def test_scenario_list_json_has_every_shipped_scenario():
+    res = runner.invoke(app, ["list", "--json"])
+    assert res.exit_code == 0, res.output
+    rows = json.loads(res.stdout)["scenarios"]
+    assert [r["name"] for r in rows] == list_scenarios()
+    assert {r["name"]: r["variants"] for r in rows}["keyframes"] > 1
+
+
+def test_scenario_show_json_is_the_text_as_one_object(tmp_path):
+    args = ["show", "logistics-hard", "--seed", "2", "--out", str(tmp_path)]
+    text = runner.invoke(app, args)
+    res = runner.invoke(app, [*args, "--json"])
+    assert res.exit_code == 0, res.output
+    draw = json.loads(res.stdout)  # one object, nothing else on stdout
+    assert (draw["scenario"], draw["seed"], draw["bev"]) == (
+        "logistics-hard",
+        2,
+        str(tmp_path / "logistics-hard-s2.png"),
+    )
+    names = {a["name"] for a in draw["agents"]}
+    assert "scooter-1" in names and all(f" {n} " in text.output for n in names)
+    kinds = [x["kind"] for x in draw["anomalies"]]
+    assert "jaywalk" in kinds and len(kinds) == text.output.count("  anomaly ")
+    assert "camera" not in draw
+
+
 def test_scenario_show_writes_under_runs_by_default(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # not into the working tree's root
     res = runner.invoke(app, ["show", "logistics-easy", "--seed", "3"])
