@@ -56,7 +56,6 @@ def show_cmd(
     from PIL import Image
 
     from eamp.figures import json_line
-
     from services.world.autopilot import PurePursuit
     from services.world.scenarios import ScenarioError
     from services.world.sim import World
