@@ -91,18 +91,45 @@ def up(
         "--no-router",
         help="Join an existing router at --endpoint instead of starting one there.",
     ),
+    external: list[str] = typer.Option(
+        None,
+        "--external",
+        "-x",
+        help="A service you run yourself in place of ours (trigger, strategy, controller): "
+        "the world waits for its liveliness token too before tick 0.",
+    ),
+    scenario: str | None = typer.Option(
+        None, help="The world's scenario, a shipped name or a file (EAMP_WORLD_SCENARIO)."
+    ),
+    seed: int | None = typer.Option(
+        None, min=0, max=2**63 - 1, help="The world's seed (EAMP_WORLD_SEED)."
+    ),
 ) -> None:
     """Start the router and the services as local processes; all stop when the world's
-    episode ends (exit 0), when one of them exits (exit 1), or on Ctrl-C."""
-    names = service or available_services()
+    episode ends (exit 0), when one of them exits (exit 1), or on Ctrl-C (exit 0, as a
+    service stopped on purpose)."""
+    external = external or []
+    names = service or [s for s in available_services() if s not in external]
     unknown = sorted(set(names) - set(SERVICES))
     if unknown:
         raise typer.BadParameter(f"unknown service(s) {unknown}; known: {list(SERVICES)}")
+    _check_external(external, names)
     env = stack_env(endpoint)
+    if scenario is not None:
+        from services.world.scenarios import load_scenario
+
+        load_scenario(scenario)  # a bad file fails here, naming the file and the field
+        env["EAMP_WORLD_SCENARIO"] = scenario  # the world runs in this directory too
+    if seed is not None:
+        env["EAMP_WORLD_SEED"] = str(seed)
     # the world's first tick waits for a controller (its own or yours, which declares the
-    # token 'controller') and for the other services started here, as docker-compose sets it
+    # token 'controller'), for the other services started here, as docker-compose sets it,
+    # and for the ones you run yourself
     waited = ["controller", *(n for n in names if n not in ("world", "controller"))]
-    env.setdefault("EAMP_WORLD_WAIT_FOR", ",".join(waited))
+    if "EAMP_WORLD_WAIT_FOR" in env:
+        waited = [w.strip() for w in env["EAMP_WORLD_WAIT_FOR"].split(",") if w.strip()]
+    waited += [x for x in external if x not in waited]
+    env["EAMP_WORLD_WAIT_FOR"] = ",".join(waited)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     stopping = False
 
@@ -136,6 +163,25 @@ def up(
     finally:
         stop_all(procs)
     raise typer.Exit(code)
+
+
+def _check_external(external: list[str], started: list[str]) -> None:
+    for name in external:
+        if name == "world":
+            raise typer.BadParameter(
+                "the world is the one that waits: leave it out of --service and start yours "
+                "with EAMP_WORLD_WAIT_FOR naming what it should wait for",
+                param_hint="--external",
+            )
+        if name not in SERVICES:
+            raise typer.BadParameter(
+                f"unknown service {name!r}; known: {list(SERVICES[1:])}", param_hint="--external"
+            )
+        if name in started:
+            raise typer.BadParameter(
+                f"{name!r} is also given with --service: ours would run beside yours",
+                param_hint="--external",
+            )
 
 
 def router(

@@ -8,6 +8,8 @@ import subprocess
 import sys
 import uuid
 
+import pytest
+
 from shared.bus import Bus
 from shared.settings import ZenohSettings
 from tests.conftest import free_port
@@ -69,7 +71,6 @@ def test_eamp_up_waits_for_its_services_and_ends_well_with_the_episode() -> None
     env = {
         **os.environ,
         "EAMP_ZENOH__NAMESPACE": f"eamp/up-{uuid.uuid4().hex[:6]}",
-        "EAMP_WORLD_SCENARIO": "highway-brake",
         "EAMP_WORLD_EPISODE_TIME_LIMIT_S": "1.0",
         "EAMP_WORLD_LINGER_S": "0",
     }
@@ -86,6 +87,10 @@ def test_eamp_up_waits_for_its_services_and_ends_well_with_the_episode() -> None
             "world",
             "-s",
             "controller",
+            "--scenario",
+            "highway-brake",
+            "--seed",
+            "3",
         ],
         env=env,
         capture_output=True,
@@ -95,6 +100,10 @@ def test_eamp_up_waits_for_its_services_and_ends_well_with_the_episode() -> None
     assert out.returncode == 0, out.stderr[-2000:]
     assert "the world finished its episode" in out.stderr
     assert "start timeout" not in out.stderr
+    start = next(
+        ln for ln in out.stderr.splitlines() if '"episode start"' in ln and "eamp.world" in ln
+    )
+    assert '"scenario": "highway-brake"' in start and '"seed": 3' in start
 
 
 def test_eamp_up_world_alone_waits_for_a_controller_and_fails_without_one() -> None:
@@ -118,6 +127,51 @@ def test_eamp_up_world_alone_waits_for_a_controller_and_fails_without_one() -> N
     )
     assert out.returncode == 1, out.stderr[-2000:]
     assert "world exited with code 3" in out.stderr and "start timeout" in out.stderr
+
+
+def test_eamp_up_external_service_is_waited_for_and_not_started() -> None:
+    """``--external trigger``: ours is not started, and the world waits for yours (here none
+    comes, so the world's start timeout names it)."""
+    import os
+
+    env = {
+        **os.environ,
+        "EAMP_ZENOH__NAMESPACE": f"eamp/up-{uuid.uuid4().hex[:6]}",
+        "EAMP_WORLD_START_TIMEOUT_S": "2",
+    }
+    env.pop("EAMP_WORLD_WAIT_FOR", None)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "world"]
+    out = subprocess.run(
+        [*cmd, "-s", "controller", "--external", "trigger", "--scenario", "highway-brake"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 1, out.stderr[-2000:]
+    assert "router, world, controller running" in out.stderr
+    timeout = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
+    assert '"waiting_for": ["trigger"]' in timeout
+
+
+@pytest.mark.parametrize(
+    ("args", "said"),
+    [
+        (["--external", "world"], "the world is the one that waits"),
+        (["--external", "planner"], "unknown service 'planner'"),
+        (["-s", "trigger", "--external", "trigger"], "also given with --service"),
+        (["--scenario", "no-such-scenario"], "unknown scenario 'no-such-scenario'"),
+    ],
+)
+def test_eamp_up_refuses_what_cannot_run(args: list[str], said: str) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "eamp", "up", "--no-router", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and said in " ".join(out.stderr.split()), out.stderr
 
 
 def test_eamp_up_rejects_unknown_service() -> None:

@@ -231,9 +231,28 @@ class TickBook:
         return out
 
     def _ack_matches(self, ack: LockstepAck, tick: WorldTick) -> bool:
+        return self.ack_mismatch(ack, tick) is None
+
+    def ack_mismatch(self, ack: LockstepAck, tick: WorldTick) -> str | None:
+        """Why an ack numbered tick k is not tick k's (None: it is). A replacement service
+        that stamps its ack with another time or episode is never taken, and this says why."""
         if ack.episode_id and tick.episode_id and ack.episode_id != tick.episode_id:
-            return False
-        return self._same_time(ack.sim_time_s, tick)
+            return f"its episode_id {ack.episode_id!r} is not the tick's {tick.episode_id!r}"
+        if not self._same_time(ack.sim_time_s, tick):
+            return (
+                f"its sim_time_s {ack.sim_time_s:g} is not the tick's {tick.sim_time_s:g} "
+                f"(within {0.5 * tick.dt_s:g} s)"
+            )
+        return None
+
+    def ignored_acks(self, tick: WorldTick) -> dict[str, str]:
+        """The upstream acks numbered tick k that are not tick k's, with the reason."""
+        out = {}
+        for svc in self.upstream:
+            ack = self.acks.get((svc, tick.tick))
+            if ack is not None and (why := self.ack_mismatch(ack, tick)) is not None:
+                out[svc] = why
+        return out
 
     def inputs(self, tick: WorldTick) -> tuple[EgoState | None, ObjectList | None, Route | None]:
         """Tick k's inputs, or the newest ones (realtime mode, or a lockstep timeout)."""

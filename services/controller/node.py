@@ -107,6 +107,7 @@ async def run_controller(
     )
 
     gone: set[str] = set()  # upstream services whose liveliness token has vanished
+    told: set[str] = set()  # services whose ignored ack was logged this episode
     backoff_failed = False  # its traceback was logged this episode
     # followed, not polled: a poll under load can time out and call a live service gone,
     # after which the episode would race it (and the same seed give other metrics)
@@ -125,6 +126,13 @@ async def run_controller(
             missing = [m for m in book.missing(tick) if _service_of(m) not in gone]
             if not missing:
                 return
+            for svc, why in book.ignored_acks(tick).items():
+                if svc not in told:  # once per episode: a wrong stamp is wrong on every tick
+                    told.add(svc)
+                    log.warning(
+                        "ack ignored: not this tick's; waiting for one that is",
+                        extra={"fields": {"service": svc, "tick": tick.tick, "why": why}},
+                    )
             now = time.monotonic()
             waiting_on = {s for m in missing if (s := _service_of(m)) is not None}
             if waiting_on and now - probed >= PROBE_AFTER_S:
@@ -162,6 +170,7 @@ async def run_controller(
                 backoff.reset()
                 backoff_failed = False
                 gone.clear()  # the world saw every service alive before this episode's tick 0
+                told.clear()
                 last_gaps = []
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
             gaps: list[str] = []

@@ -4,7 +4,7 @@ No simulation logic lives here (that is :mod:`services.world.sim`); this module 
 the LOCKSTEP / realtime protocol of docs/protocol.md:
 
 - start: wait until the liveliness tokens of ``settings.wait_for`` are visible, publish the
-  route and the first ``EpisodeStatus(state="running")``;
+  first ``EpisodeStatus(state="running")``, then the route with tick 0's sensors;
 - tick k: publish camera frame, ego state, objects (all ``tick=k``), then ``WorldTick(k)``;
   the route again every ``route_period_s`` of sim time (before the tick's sensors). With
   ``camera="query"`` the frame is not rendered: the tick's scene is kept and the

@@ -151,3 +151,44 @@ async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     with contextlib.suppress(TimeoutError):
         extra = await commands.get(timeout_s=0.3)
         raise AssertionError(f"unexpected extra command {extra}")
+
+
+async def test_node_waits_for_an_ack_stamped_with_the_ticks_time_and_logs_why(
+    bus: Bus, controller_proc
+):
+    """A replacement trigger's ack with the time of the data before the tick is not taken
+    as the tick's (the barrier would let a tick pass that the trigger has not finished):
+    the node waits for the right one and its log says why, once."""
+    keys = bus.keys
+    for svc in ("trigger", "strategy"):
+        bus.declare_alive(svc)  # alive: the node waits for them, not past them
+    commands = bus.subscribe(keys.command, ControlCommand, "queue")
+    await _wait_alive(bus, controller_proc, "controller")
+    await asyncio.sleep(0.3)
+    bus.publish(keys.route, straight_route())
+    for k in range(2):
+        t = k * DT
+        ego = EgoState(sim_time_s=t, tick=k, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=0.0)
+        bus.publish(keys.ego, ego)
+        bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[]))
+        tick = WorldTick(sim_time_s=t, tick=k, dt_s=DT, mode="lockstep", episode_id="e")
+        bus.publish(keys.tick, tick)
+        for svc in ("strategy", "trigger"):
+            # tick 1's trigger ack carries tick 0's time, as a service that stamps the
+            # time of the data it used would
+            stamp = 0.0 if svc == "trigger" else t
+            ack = LockstepAck(sim_time_s=stamp, service=svc, tick=k, published=0, episode_id="e")
+            bus.publish(keys.lockstep(svc), ack)
+        if k == 1:
+            for _ in range(2):
+                with pytest.raises(TimeoutError):
+                    await commands.get(timeout_s=1.0)
+                bus.publish(keys.lockstep("trigger"), ack)  # again: still not tick 1's
+            bus.publish(keys.lockstep("trigger"), ack.model_copy(update={"sim_time_s": t}))
+        cmd = await commands.get(timeout_s=15.0)
+        assert cmd.tick == k and cmd.lockstep_gaps == []
+    controller_proc.terminate()
+    _, err = controller_proc.communicate(timeout=15)
+    lines = [ln for ln in err.decode().splitlines() if "ack ignored" in ln]
+    assert len(lines) == 1, err.decode()[-2000:]
+    assert "trigger" in lines[0] and "sim_time_s 0 is not the tick's 0.05" in lines[0]

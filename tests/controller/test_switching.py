@@ -187,6 +187,23 @@ def test_a_lost_counted_message_is_not_waited_for_and_is_a_gap_of_its_episode():
     assert book.lost == {"trigger": 1}  # counted per episode, its own kept
 
 
+def test_an_ack_stamped_with_another_time_or_episode_is_ignored_and_says_why():
+    book, t0 = _at_tick0()
+    assert book.ignored_acks(t0) == {}
+    t1 = _tick(1)
+    book.begin_tick(t1)
+    book.add_ego(_ego(1))
+    book.add_objects(ObjectList(sim_time_s=0.05, tick=1))
+    # a replacement trigger that stamps the time of the data before the tick's
+    book.add_ack(_ack("trigger", 1, 0).model_copy(update={"sim_time_s": 0.0}))
+    book.add_ack(_ack("strategy", 1, 0, ep="other"))
+    why = book.ignored_acks(t1)
+    assert set(why) == {"trigger", "strategy"}
+    assert "sim_time_s 0 is not the tick's 0.05" in why["trigger"]
+    assert "episode_id 'other' is not the tick's 'ep1'" in why["strategy"]
+    assert set(book.missing(t1)) == {"ack:trigger", "ack:strategy"}  # waited for, not taken
+
+
 def test_empty_upstream_waits_for_world_data_only():
     book = TickBook(upstream=[])
     t0 = _tick(0)
