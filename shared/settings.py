@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
+    AfterValidator,
     AliasChoices,
     BaseModel,
     ConfigDict,
@@ -28,6 +29,19 @@ from pydantic import (
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def _log_level(v: str) -> str:
+    """A level logging knows, in capitals: a typo is refused when the settings load, not
+    raised by ``setLevel`` after the service has started."""
+    level = v.strip().upper()
+    if level not in LOG_LEVELS:
+        raise ValueError(f"{v!r} is no log level; one of {', '.join(LOG_LEVELS)}")
+    return level
+
+
+LogLevel = Annotated[str, AfterValidator(_log_level)]
 
 
 def csv_list(v: object) -> object:
@@ -84,7 +98,7 @@ class BusSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EAMP_", env_nested_delimiter="__", extra="ignore")
 
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
-    log_level: str = "INFO"
+    log_level: LogLevel = "INFO"
 
 
 class ServiceSettings(BaseSettings):
@@ -99,7 +113,7 @@ class ServiceSettings(BaseSettings):
     )
 
     zenoh: ZenohSettings = Field(default_factory=lambda: BusSettings().zenoh)
-    log_level: str = Field(default_factory=lambda: BusSettings().log_level)
+    log_level: LogLevel = Field(default_factory=lambda: BusSettings().log_level)
 
     @model_validator(mode="before")
     @classmethod
@@ -247,6 +261,8 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
                 problems.append(err["msg"])
                 continue
             env = ("EAMP_" if loc[0] == "zenoh" else prefix) + "__".join(loc).upper()
+            if loc == ["log_level"] and prefix != "EAMP_":  # the service's, or the stack's
+                env += " or EAMP_LOG_LEVEL"
             if len(loc) == 1 and loc[0].startswith("EAMP_"):  # a field read by its alias
                 env = loc[0]
             secret = any(is_secret_name(p) for p in loc)

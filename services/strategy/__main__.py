@@ -93,7 +93,9 @@ def main(
     port: int = typer.Option(None, help="HTTP port (default 8000)."),
     backend: str = typer.Option(None, help="Backend: compact, hf-lora or teacher."),
     fallback: str = typer.Option(None, help="A backend name, 'keep' or 'none'."),
-    checkpoint: Path = typer.Option(None, help="compact: student checkpoint file."),
+    checkpoint: Path = typer.Option(
+        None, help="compact: student checkpoint file (EAMP_STRATEGY_CHECKPOINT_PATH)."
+    ),
     model_path: Path = typer.Option(None, help="hf-lora: local VLM directory."),
     adapter_path: Path = typer.Option(None, help="hf-lora: PEFT adapter directory."),
     latency_profile: str = typer.Option(None, help="measured or paper."),
@@ -104,8 +106,8 @@ def main(
 ) -> None:
     """Serve POST /v1/strategy and answer trigger edges on the bus.
 
-    Every option is also an EAMP_STRATEGY_* variable (EAMP_API_TOKEN for the bearer token);
-    options given here win.
+    Every option is also an EAMP_STRATEGY_<NAME> variable (--checkpoint is
+    EAMP_STRATEGY_CHECKPOINT_PATH; EAMP_API_TOKEN is the bearer token); options given here win.
     """
     from shared.plugins import load_plugins_or_exit
 

@@ -137,7 +137,11 @@ class Settings(ServiceSettings):
     """Everything the service reads; every field is an ``EAMP_STRATEGY_<NAME>`` variable."""
 
     model_config = SettingsConfigDict(
-        env_prefix="EAMP_STRATEGY_", env_nested_delimiter="__", extra="ignore"
+        env_prefix="EAMP_STRATEGY_",
+        env_nested_delimiter="__",
+        extra="ignore",
+        validate_by_name=True,
+        validate_by_alias=True,
     )
 
     backend: str = Field(default="compact", description="selected backend (registry name)")
@@ -181,7 +185,9 @@ class Settings(ServiceSettings):
     image_max_px: int = Field(default=4096, ge=16)
     api_token: SecretStr | None = Field(
         default=None,
-        validation_alias=AliasChoices("EAMP_API_TOKEN", "api_token"),
+        # the name the docs give, and the EAMP_STRATEGY_ one every other setting has (a bare
+        # API_TOKEN of some other program's is not ours); api_token= by name in code
+        validation_alias=AliasChoices("EAMP_API_TOKEN", "EAMP_STRATEGY_API_TOKEN"),
         description="when set, /v1/* and /metrics need 'Authorization: Bearer <token>'",
     )
 

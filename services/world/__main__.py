@@ -20,14 +20,17 @@ def main(
     command_timeout_s: float = typer.Option(
         None, help="lockstep: wall-clock wait for a command before the watchdog brakes, s"
     ),
-    time_limit_s: float = typer.Option(None, help="override the episode time limit, sim s"),
+    time_limit_s: float = typer.Option(
+        None, help="override the episode time limit, sim s (EAMP_WORLD_EPISODE_TIME_LIMIT_S)"
+    ),
     log_level: str = typer.Option(None, help="log level"),
     serve: bool = typer.Option(
         None, "--serve/--no-serve", help="run episodes on request (world/episode) until stopped"
     ),
 ) -> None:
     """World service. Every option also reads EAMP_WORLD_<NAME> (e.g. EAMP_WORLD_SCENARIO,
-    EAMP_WORLD_WAIT_FOR='controller,trigger', EAMP_WORLD_START_TIMEOUT_S)."""
+    EAMP_WORLD_WAIT_FOR='controller,trigger', EAMP_WORLD_START_TIMEOUT_S; --time-limit-s is
+    EAMP_WORLD_EPISODE_TIME_LIMIT_S, --log-level also EAMP_LOG_LEVEL)."""
     from shared.plugins import load_plugins_or_exit
 
     load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup

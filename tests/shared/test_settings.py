@@ -253,6 +253,12 @@ def test_a_key_read_with_its_newline_is_one_word_and_a_key_with_a_space_is_refus
         build_settings(Settings)
     monkeypatch.setenv("EAMP_API_TOKEN", "")
     assert build_settings(Settings).api_token is None  # empty: unset, as before
+    monkeypatch.delenv("EAMP_API_TOKEN")
+    monkeypatch.setenv("API_TOKEN", "another-programs")  # not ours: no prefix
+    assert build_settings(Settings).api_token is None
+    monkeypatch.setenv("EAMP_STRATEGY_API_TOKEN", "t1k")  # the prefix of every other setting
+    assert build_settings(Settings).api_token.get_secret_value() == "t1k"
+    assert Settings(api_token="t2k").api_token.get_secret_value() == "t2k"  # by name in code
 
 
 def test_credentials_in_an_endpoint_url_are_refused_and_not_echoed(monkeypatch) -> None:
@@ -285,3 +291,16 @@ def test_secret_names_are_whole_words_and_limits_are_not_secrets() -> None:
         assert is_secret_name(name), name
     for name in ("EAMP_STRATEGY_TEACHER__MAX_TOKENS", "EAMP_TRIGGER_MAX_NEW_TOKENS", "keyframes"):
         assert not is_secret_name(name), name
+
+
+def test_a_log_level_logging_does_not_know_is_refused_when_the_settings_load(monkeypatch) -> None:
+    from services.world.settings import WorldSettings
+
+    monkeypatch.setenv("EAMP_LOG_LEVEL", "debug")  # the stack's, in any case
+    assert build_settings(WorldSettings).log_level == "DEBUG"
+    monkeypatch.setenv("EAMP_LOG_LEVEL", "verbose")
+    with pytest.raises(SettingsError, match=r"EAMP_WORLD_LOG_LEVEL or EAMP_LOG_LEVEL.*'verbose'"):
+        build_settings(WorldSettings)
+    monkeypatch.delenv("EAMP_LOG_LEVEL")
+    with pytest.raises(SettingsError, match=r"no log level; one of DEBUG, INFO, WARNING"):
+        build_settings(WorldSettings, log_level="loud")  # --log-level loud

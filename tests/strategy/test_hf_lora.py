@@ -93,3 +93,33 @@ def test_hf_lora_with_a_bad_prompt_file_is_not_ready(serve, tiny_qwen_dir, tmp_p
     with serve(backend="hf-lora", model_path=tiny_qwen_dir, prompt_path=bad) as c:
         reason = c.get("/readyz").json()["reason"]
         assert "unknown placeholder(s) ['speed_kmh']" in reason
+
+
+def test_hf_lora_sends_the_configured_system_prompt(tiny_qwen_dir, tiny_prompt):
+    """EAMP_STRATEGY_HF_SYSTEM reaches the model: the backend's answer is the reference
+    model's with that system prompt, which differs from its answer without one."""
+    from services.strategy.backends.base import BackendContext, StrategyInput
+    from services.strategy.backends.hf_lora import HFLoraBackend, vlm_request
+    from services.strategy.config import Settings
+    from services.strategy.prompt import StrategyPrompt
+    from shared.messages import EgoState
+    from shared.vlm.qwen import QwenVL
+
+    prompt_path, samples = tiny_prompt
+    img = decode_image(decode_b64(_b64(samples[0].images[0]), "x"), "x")
+    inp = StrategyInput(image=img, ego=EgoState(**ego_json()))
+    images, text, _ = vlm_request(StrategyPrompt.load(prompt_path), inp)
+    reference = QwenVL.load(tiny_qwen_dir)
+    with_system = reference.generate(images, text, system=SYSTEM, max_new_tokens=12)
+    assert with_system != reference.generate(images, text, max_new_tokens=12)  # it tells
+    settings = Settings(
+        backend="hf-lora",
+        model_path=tiny_qwen_dir,
+        prompt_path=prompt_path,
+        hf_system=SYSTEM,
+        bus=False,
+        max_new_tokens=12,
+    )
+    backend = HFLoraBackend(BackendContext(settings=settings))
+    backend.load_sync()
+    assert backend.answer_text(inp) == with_system

@@ -62,15 +62,20 @@ class HFLoraBackend(ThreadedBackend):
         adapter = f"+{s.adapter_path.name}" if s.adapter_path else ""
         self.model_name = f"{s.model_path.name}{adapter}"
 
-    def decide_sync(self, inp: StrategyInput) -> BackendAnswer:
+    def answer_text(self, inp: StrategyInput) -> str:
+        """The model's raw answer to ``inp``: the request of :func:`vlm_request`, with the
+        configured system prompt (``EAMP_STRATEGY_HF_SYSTEM``)."""
         from shared.vlm.errors import VLMError
 
-        text = self.prompt.render(inp.ego, inp.description, WORD_ANSWER)
-        images = [c.image for c in inp.clip] or [inp.image.image]
+        s = self.ctx.settings
+        images, text, system = vlm_request(self.prompt, inp, s.hf_system)
         try:
-            raw = self.vlm.generate(images, text, max_new_tokens=self.ctx.settings.max_new_tokens)
+            return self.vlm.generate(images, text, system=system, max_new_tokens=s.max_new_tokens)
         except VLMError as exc:
             raise BackendError(f"hf-lora generation failed: {exc}") from exc
+
+    def decide_sync(self, inp: StrategyInput) -> BackendAnswer:
+        raw = self.answer_text(inp)
         try:
             parsed = parse_strategy_text(raw)
         except AnswerError as exc:
