@@ -220,9 +220,16 @@ def unknown_settings(
     """Environment variables with ``cls``'s own prefix that name none of its settings (a typo,
     which pydantic-settings ignores), each with the closest setting name or None. A class
     lists the variables of its prefix that something else reads in ``EXTRA_ENV``."""
+    environ = os.environ if environ is None else environ
+    out: list[tuple[str, str | None]] = []
+    if "zenoh" in cls.model_fields:  # EAMP_ZENOH_CONNECT: one underscore short of the block
+        for var in sorted(environ):
+            up = var.upper()
+            if up.startswith("EAMP_ZENOH_") and not up.startswith("EAMP_ZENOH__"):
+                out.append((var, "EAMP_ZENOH__" + up.removeprefix("EAMP_ZENOH_")))
     prefix = str(cls.model_config.get("env_prefix", "")).upper()
     if prefix in ("", "EAMP_"):  # the shared prefix: every service's variables start with it
-        return []
+        return out
     names = {v.upper() for v in getattr(cls, "EXTRA_ENV", ())}
     for name, field in cls.model_fields.items():
         names.add(prefix + name.upper())
@@ -230,8 +237,7 @@ def unknown_settings(
         for choice in alias.choices if isinstance(alias, AliasChoices) else [alias]:
             if isinstance(choice, str):
                 names.add(choice.upper())
-    out = []
-    for var in sorted(os.environ if environ is None else environ):
+    for var in sorted(environ):
         head = var.upper().split("__")[0]
         if head.startswith(prefix) and head not in names:
             close = difflib.get_close_matches(head, sorted(names), n=1)

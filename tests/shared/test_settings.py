@@ -186,11 +186,15 @@ def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, c
     monkeypatch.setenv("EAMP_CONTROLLER_LOG_LEVEL", "INFO")  # a setting (inherited)
     monkeypatch.setenv("EAMP_CONTROLLER_BACKOFF__SPEED_MPS", "0.4")  # nested, spelt right
     monkeypatch.setenv("EAMP_CONTROLLER_JIT_CACHE_DIR", "/tmp/x")  # read by the solver build
+    monkeypatch.setenv("EAMP_ZENOH_CONNECT", "tcp/127.0.0.1:7447")  # the bus, one "_" short
+    monkeypatch.setenv("EAMP_ZENOH__MODE", "client")  # spelt right
     found = dict(unknown_settings(ControllerSettings))
     assert found == {
         "EAMP_CONTROLLER_BACKOF__SPEED_MPS": "EAMP_CONTROLLER_BACKOFF",
         "EAMP_CONTROLLER_SOLVR": "EAMP_CONTROLLER_SOLVER",
+        "EAMP_ZENOH_CONNECT": "EAMP_ZENOH__CONNECT",
     }
+    assert dict(unknown_settings(BusSettings)) == {"EAMP_ZENOH_CONNECT": "EAMP_ZENOH__CONNECT"}
     from services.controller.ocp import JIT_CACHE_ENV
 
     assert ControllerSettings.EXTRA_ENV == (JIT_CACHE_ENV,)
