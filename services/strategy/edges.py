@@ -15,6 +15,10 @@ An edge is an evaluation that needs a (new) strategy decision:
 An edge becomes *due* at its effective time (event sim time + trigger latency) and is handed out
 exactly once. Everything is keyed on sim time and evaluation order, so lockstep stays
 deterministic.
+
+A trigger process that restarts mid-episode numbers its evaluations from 0 again: an
+``eval_id`` that goes back with a *later* sim time is that (counted in ``restarts``, and the
+filtered bit starts low again, as the new process's filter does), not a late evaluation.
 """
 
 from __future__ import annotations
@@ -41,7 +45,8 @@ class Edge:
 
 @dataclass
 class EdgeTracker:
-    """Feed events in any order per batch; they are applied in ``eval_id`` order.
+    """Feed events in any order per batch; they are applied in sim time order (``eval_id``
+    order for one trigger process).
 
     ``requery_s``: 0 turns the refresh rule off; ``on_kind_change`` the kind rule.
     """
@@ -53,6 +58,8 @@ class EdgeTracker:
     pending: list[Edge] = field(default_factory=list)
     edges_seen: int = 0
     stale: int = 0
+    restarts: int = 0  # the trigger began counting again (a new process, same episode)
+    last_event_s: float = float("-inf")  # sim time of the last applied evaluation
     _asked_s: float = float("-inf")
     _asked_kinds: set[str] = field(default_factory=set)  # since the bit last rose
 
@@ -75,11 +82,18 @@ class EdgeTracker:
     def observe(self, events: Iterable[TriggerEvent]) -> list[Edge]:
         """Apply new events; return the edges they contain (also queued as pending)."""
         new = []
-        for ev in sorted(events, key=lambda e: e.eval_id):
-            if ev.eval_id <= self.last_eval_id:
+        for ev in sorted(events, key=lambda e: (e.sim_time_s, e.eval_id)):
+            if ev.sim_time_s < self.last_event_s - EPS_S or (
+                ev.eval_id <= self.last_eval_id and ev.sim_time_s <= self.last_event_s + EPS_S
+            ):
                 self.stale += 1  # a late or repeated evaluation cannot change the past
                 continue
+            if ev.eval_id <= self.last_eval_id:  # numbered from 0 again, later: a restart
+                self.restarts += 1
+                self.filtered = False
+                self._asked_kinds.clear()
             self.last_eval_id = ev.eval_id
+            self.last_event_s = ev.sim_time_s
             kind = event_kind_of(ev.description) if ev.filtered else None
             reason = self._reason(ev, kind)
             if reason is not None:
@@ -112,6 +126,7 @@ class EdgeTracker:
     def reset(self) -> None:
         self.filtered = False
         self.last_eval_id = -1
+        self.last_event_s = float("-inf")
         self.pending.clear()
         self._asked_s = float("-inf")
         self._asked_kinds.clear()

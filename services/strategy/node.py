@@ -179,12 +179,22 @@ class StrategyNode:
             if self._from_last_episode(ev):
                 self.dropped_at_restart += 1
                 return
-            self.tracker.observe([ev])
+            self._observe([ev])
             for edge in self.tracker.take_all():  # (pending would otherwise grow forever)
                 self._realtime_q.put_nowait(edge)
             return
         self.unfed.append(ev)
         self.received += 1
+
+    def _observe(self, events: list[TriggerEvent]) -> None:
+        before = self.tracker.restarts
+        self.tracker.observe(events)
+        if self.tracker.restarts != before:
+            log.warning(
+                "trigger restarted: its evaluations count from 0 again (episode %s)",
+                self.episode_id,
+                extra={"fields": {"restarts": self.tracker.restarts}},
+            )
 
     def _is_new_episode(self, ack: LockstepAck) -> bool:
         if self.last_ack_tick is None or ack.episode_id != self.episode_id:
@@ -388,7 +398,7 @@ class StrategyNode:
         if self.lost_events and self.received < ack.published:
             gaps.append(f"trigger:lost:{min(self.lost_events, ack.published - self.received)}")
         new, self.unfed = self.unfed, []
-        self.tracker.observe(new)
+        self._observe(new)
         await self._wait(lambda: k in self.tick_times, "tick", gaps)
         now_s = self.tick_times.get(k, ack.sim_time_s)
         due = self.tracker.due(now_s)

@@ -40,6 +40,28 @@ def test_late_and_repeated_evaluations_are_ignored_and_counted():
     assert [e.eval_id for e in tr.observe([ev(0, True)])] == [0]
 
 
+def test_a_restarted_trigger_counting_from_0_again_is_heard_not_taken_for_late():
+    """The trigger process restarts mid-episode: its eval_id goes back, its sim time does not.
+    Its first filtered evaluation is a rise (its filter starts empty); a late evaluation of
+    the old process, older than what was applied, is still stale."""
+    tr = EdgeTracker()
+    assert [e.eval_id for e in tr.observe([ev(i, True) for i in range(44)])] == [0]  # to 15.05 s
+    edges = tr.observe([ev(0, False, t=18.3), ev(1, True, t=18.65)])
+    assert [(e.eval_id, e.event_time_s, e.reason) for e in edges] == [(1, 18.65, "rise")]
+    assert tr.restarts == 1 and tr.stale == 0
+    assert tr.observe([ev(40, True, t=14.0)]) == [] and tr.stale == 1  # the old process's
+    assert tr.observe([ev(2, True, t=19.0)]) == [] and tr.restarts == 1  # on, no new edge
+
+
+def test_one_batch_across_a_restart_is_applied_in_time_order():
+    tr = EdgeTracker()
+    tr.observe([ev(i, False, t=i * 0.35) for i in range(44)])
+    edges = tr.observe([ev(1, True, t=18.65), ev(44, True, t=15.4), ev(0, False, t=18.3)])
+    # old 44 (15.4 s) rises first; the new process's 0 restarts the count, and its 1 rises
+    assert [(e.eval_id, e.reason) for e in edges] == [(44, "rise"), (1, "rise")]
+    assert tr.restarts == 1
+
+
 def evd(i: int, filtered: bool, description: str, t: float | None = None) -> TriggerEvent:
     return ev(i, filtered, t).model_copy(update={"description": description})
 
