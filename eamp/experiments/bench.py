@@ -712,12 +712,32 @@ def run_experiment(
 ) -> dict[str, Any]:
     """Run what is missing (unless ``run`` is False), aggregate everything planned that has
     a result, write table/rows/plots. ``pin``: whether each worker's stack keeps to one CPU
-    (None: when there are as many workers as CPUs)."""
-    from eamp.experiments import plots
+    (None: when there are as many workers as CPUs). A run holds ``out`` (a second command
+    into the same folder is refused); a report alone does not."""
+    from eamp.experiments.outdir import claimed
     from eamp.experiments.run import check_out_dir
-    from eamp.experiments.trace import load_trace
 
     check_out_dir(out)
+    args = (exp, tasks, out, workers, latency_profile, show_progress, run, pin)
+    if not run:
+        return _run_experiment(*args)
+    with claimed(out):
+        return _run_experiment(*args)
+
+
+def _run_experiment(
+    exp: str,
+    tasks: list[Task],
+    out: Path,
+    workers: int,
+    latency_profile: str,
+    show_progress: bool,
+    run: bool,
+    pin: bool | None,
+) -> dict[str, Any]:
+    from eamp.experiments import plots
+    from eamp.experiments.trace import load_trace
+
     # a stored result resumes only if it was produced with this run's models and settings;
     # the others are run again (a report alone takes every stored result, and says so)
     now = Provenance.now()

@@ -71,28 +71,15 @@ def run_once(
     in realtime, where a decision takes effect when the model has answered.
     Raises MissingModelError / UnknownMethodError / ScenarioError before starting anything.
     """
-    import asyncio
-
-    from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
-    from eamp.experiments.episode import run_episode, tick_failures, wait_alive
     from eamp.experiments.methods import (
         backend_notes,
         check_latency_profile,
         check_models,
         get_method,
     )
-    from eamp.experiments.stack import Router, Stack
-    from services.trigger.engine import reports_policy_error
-    from services.world.metrics import METRICS_VERSION
-    from services.world.scenarios import (
-        load_scenario,
-        parse_scenario,
-        scenario_digest,
-        scenario_format,
-    )
+    from eamp.experiments.outdir import claimed, clear_earlier_run
+    from services.world.scenarios import load_scenario, parse_scenario
     from services.world.sim import World
-    from shared.bus import Bus
-    from shared.settings import ZenohSettings
 
     say = log or (lambda msg: None)
     method = get_method(method_name)
@@ -111,9 +98,50 @@ def run_once(
     check_models(method)
     out = out or Path("runs") / f"{_safe_name(sc.name)}-{method.name}-s{seed}"
     check_out_dir(out)
-    if (out / "metrics.json").exists():
-        say(f"{out} holds an earlier run: its metrics, trace and plots are replaced")
-    out.mkdir(parents=True, exist_ok=True)
+    with claimed(out):
+        if clear_earlier_run(out):
+            say(f"{out} held an earlier run: its metrics, trace, plots and logs were removed")
+        return _run_in(
+            out,
+            sc,
+            scenario,
+            piped,
+            method,
+            seed,
+            mode=mode,
+            latency_profile=latency_profile,
+            time_limit_s=time_limit_s,
+            plots=plots,
+            say=say,
+        )
+
+
+def _run_in(
+    out: Path,
+    sc: Any,
+    scenario: str,
+    piped: str | None,
+    method: Any,
+    seed: int,
+    *,
+    mode: str,
+    latency_profile: str,
+    time_limit_s: float | None,
+    plots: bool,
+    say: Any,
+) -> dict[str, Any]:
+    """The part of :func:`run_once` that writes into ``out`` (held by this process)."""
+    import asyncio
+
+    from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
+    from eamp.experiments.episode import run_episode, tick_failures, wait_alive
+    from eamp.experiments.stack import Router, Stack
+    from services.trigger.engine import reports_policy_error
+    from services.world.metrics import METRICS_VERSION
+    from services.world.scenarios import scenario_digest, scenario_format
+    from shared.bus import Bus
+    from shared.settings import ZenohSettings
+
     kept: Path | None = None
     if piped is not None:  # kept beside the metrics: the world reads this copy
         # named as it was parsed (TOML if so named, or if it is TOML and not YAML); a file
@@ -123,8 +151,6 @@ def run_once(
         kept.write_text(piped)
         scenario = str(kept)
     logs = out / "logs"
-    for old in logs.glob("*.log"):
-        old.unlink()
     t0 = time.monotonic()
     router = Router(logs)
     stack = Stack(router.endpoint, method, latency_profile, log_dir=logs)

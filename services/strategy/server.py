@@ -30,12 +30,25 @@ def make_server(app: Any, host: str, port: int, log_level: str = "warning") -> A
     return _Server(config)
 
 
+BACKLOG = 2048  # uvicorn's default
+
+
 def bind_socket(host: str, port: int) -> socket.socket:
-    """A listening-ready TCP socket (port 0: a free one; read it from getsockname())."""
+    """A listening TCP socket (port 0: a free one; read it from getsockname()).
+
+    It listens at once, not when uvicorn starts after the backends have loaded: with
+    SO_REUSEADDR two sockets that only bound may share a port, so a second service started
+    in that window would pass the check and fail later with a traceback. Connections made
+    while the backends load wait in the backlog."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET  # "::1", "::" as uvicorn takes
     # IPPROTO_TCP explicitly: asyncio only sets TCP_NODELAY on accepted sockets whose proto is
     # TCP, and without it Nagle + delayed ACK add ~40 ms to every response.
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((host, port))
+    try:
+        sock.bind((host, port))
+        sock.listen(BACKLOG)
+    except OSError:
+        sock.close()
+        raise
     return sock

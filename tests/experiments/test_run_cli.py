@@ -60,6 +60,13 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     assert prov["code_version"] and set(prov["models"]) == {"gate", "student"}
     assert prov["backends"] == {"trigger": "compact", "strategy": "compact"}
     assert prov["controller_config"] == controller_fingerprint()
+    # the same command into run0 without plots: the earlier run's plots do not stay beside it
+    p = eamp_run([*base, "--no-plots", "--out", str(tmp_path / "run0")], model_env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "held an earlier run" in p.stderr
+    assert deterministic_metrics(json.loads(p.stdout)) == deterministic_metrics(a)
+    assert not (tmp_path / "run0" / "bev.png").exists()
+    assert not (tmp_path / "run0" / "speed.png").exists()
 
 
 def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:

@@ -34,3 +34,19 @@ def test_accepted_connections_get_tcp_nodelay() -> None:
 
     asyncio.run(main())
     assert seen and seen[0] != 0
+
+
+def test_a_second_service_on_the_same_port_is_refused_at_once() -> None:
+    """The first socket listens when it is bound, so the port is taken before the backends
+    load (two sockets that only bound with SO_REUSEADDR would both pass)."""
+    import errno
+
+    import pytest
+
+    first = bind_socket("127.0.0.1", 0)
+    try:
+        with pytest.raises(OSError) as info:
+            bind_socket("127.0.0.1", first.getsockname()[1])
+        assert info.value.errno == errno.EADDRINUSE
+    finally:
+        first.close()
