@@ -106,8 +106,9 @@ def up(
     ),
 ) -> None:
     """Start the router and the services as local processes; all stop when the world's
-    episode ends (exit 0), when one of them exits (exit 1), or on Ctrl-C (exit 0, as a
-    service stopped on purpose)."""
+    episode ends (exit 0), when one of them exits (exit 1), or on Ctrl-C or SIGTERM (exit
+    130, as eamp run: the episode did not finish). The strategy's REST port is
+    EAMP_STRATEGY_PORT (8000): a second stack beside this one needs another (0: any free)."""
     external = external or []
     names = service or [s for s in available_services() if s not in external]
     unknown = sorted(set(names) - set(SERVICES))
@@ -131,11 +132,11 @@ def up(
     waited += [x for x in external if x not in waited]
     env["EAMP_WORLD_WAIT_FOR"] = ",".join(waited)
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    stopping = False
+    stopping = interrupted = False
 
     def on_signal(*_: object) -> None:
-        nonlocal stopping
-        stopping = True
+        nonlocal stopping, interrupted
+        stopping = interrupted = True
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
@@ -162,6 +163,9 @@ def up(
             time.sleep(0.2)
     finally:
         stop_all(procs)
+    if interrupted:  # (a service that Ctrl-C reached first may have exited before we saw it)
+        typer.echo("eamp up: interrupted; every process was stopped", err=True)
+        code = 130
     raise typer.Exit(code)
 
 

@@ -36,7 +36,7 @@ async def test_service_stops_cleanly_on_sigterm(bus, zenoh_env) -> None:
         proc.kill()
 
 
-async def test_eamp_up_starts_router_and_services_and_stops_on_ctrl_c() -> None:
+async def test_eamp_up_starts_router_and_services_and_stops_on_ctrl_c_with_130() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ns = f"eamp/up-{uuid.uuid4().hex[:6]}"
     env = {"EAMP_ZENOH__NAMESPACE": ns}
@@ -54,7 +54,7 @@ async def test_eamp_up_starts_router_and_services_and_stops_on_ctrl_c() -> None:
         try:
             assert await _alive(bus, "controller", True, 120.0)
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=30) == 0
+            assert proc.wait(timeout=30) == 130  # the episode did not finish
         finally:
             await bus.close()
     finally:

@@ -222,6 +222,9 @@ class WorldNode:
             if time.monotonic() >= deadline:
                 break
             await asyncio.sleep(0.1)
+        if stop.is_set():  # stopped on purpose while waiting: no timeout, and no episode
+            log_event(log, "stopped before the episode started", waiting_for=sorted(want - seen))
+            return False
         log_event(log, "start timeout", waiting_for=sorted(want - seen), seen=sorted(seen))
         return self.settings.start_anyway
 
@@ -249,9 +252,8 @@ class WorldNode:
     async def _run(self, stop, cmds, trig, dec) -> EpisodeStatus:
         bus, k = self.bus, self.keys
         if not await self._wait_for_services(stop):
-            status = self.status().model_copy(
-                update={"state": "aborted", "reason": "start timeout: services not alive"}
-            )
+            why = "stopped before tick 0" if stop.is_set() else "start timeout: services not alive"
+            status = self.status().model_copy(update={"state": "aborted", "reason": why})
             bus.publish(k.episode, status)
             self.final = status
             return status
@@ -272,9 +274,9 @@ class WorldNode:
         self._count_drops()
         status = self.status(metrics=True)
         if not self.world.done:  # stopped from outside before the episode ended
-            status = status.model_copy(
-                update={"state": "aborted", "reason": "stopped: " + status.reason}
-            )
+            rest = status.reason.lstrip("; ")  # the counters (the episode has no outcome)
+            why = f"stopped at t={self.world.time_s:.2f}s" + (f"; {rest}" if rest else "")
+            status = status.model_copy(update={"state": "aborted", "reason": why})
         bus.publish(k.episode, status)
         self.final = status
         log_event(

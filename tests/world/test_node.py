@@ -340,6 +340,30 @@ async def test_stop_signal_ends_with_aborted_status(zenoh_settings, bus):
         stop.set()  # nobody answers tick 0; the world must not wait for its long timeout
         final = await asyncio.wait_for(task, 10.0)
     assert final.state == "aborted" and final.metrics is not None and final.tick == 0
+    assert final.reason.startswith("stopped at t=0.00s; commands ok=0")
+
+
+async def test_a_stop_while_waiting_for_the_services_is_no_start_timeout(zenoh_settings, bus):
+    """Ctrl-C before anyone came: the world was stopped, it did not time out (whose exit
+    status, 3, says the services never came)."""
+    settings = WorldSettings(
+        scenario="logistics-easy",
+        wait_for=["nobody"],
+        start_timeout_s=60.0,
+        start_anyway=True,  # a timeout would start the episode anyway; a stop must not
+        linger_s=0.0,
+        zenoh=zenoh_settings,
+    )
+    ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
+    async with Bus(zenoh_settings, service="world") as wbus:
+        stop = asyncio.Event()
+        task = asyncio.create_task(WorldNode(settings, wbus).run(stop))
+        await asyncio.sleep(1.0)  # waiting for "nobody"
+        stop.set()
+        final = await asyncio.wait_for(task, 10.0)
+    assert (final.state, final.reason) == ("aborted", "stopped before tick 0")
+    with pytest.raises(TimeoutError):
+        await ticks.get(0.5)  # no episode was started
 
 
 async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:

@@ -232,3 +232,19 @@ def test_ground_truth_agents():
     a = {x.name: x for x in w.agents}["lead"]
     assert a.cls == ObjectClass.CAR and a.behaviour == "hard_brake" and a.phase == "cruise"
     assert a.speed_mps > 0 and a.lane == 2
+
+
+def test_the_package_exports_are_imported_when_used_and_all_resolve() -> None:
+    """``services.world`` names its public API without importing the simulator up front
+    (``python -m services.world`` reaches its Ctrl-C handling first)."""
+    import subprocess
+    import sys
+
+    import services.world as w
+
+    assert sorted(w.__all__) == sorted(w._EXPORTS)
+    for name in w.__all__:
+        assert getattr(w, name) is not None
+    code = "import sys, services.world; print('services.world.sim' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
