@@ -127,12 +127,21 @@ def up(
     # token 'controller'), for the other services started here, as docker-compose sets it,
     # and for the ones you run yourself
     waited = ["controller", *(n for n in names if n not in ("world", "controller"))]
-    if "EAMP_WORLD_WAIT_FOR" in env:
-        waited = [w.strip() for w in env["EAMP_WORLD_WAIT_FOR"].split(",") if w.strip()]
+    if "EAMP_WORLD_WAIT_FOR" in env:  # yours replaces ours (csv or a JSON list)
+        from shared.settings import SettingsError, csv_list
+
+        try:
+            given = csv_list(env["EAMP_WORLD_WAIT_FOR"])
+        except ValueError as exc:
+            raise SettingsError(f"EAMP_WORLD_WAIT_FOR: {exc}") from None
+        if not isinstance(given, list):
+            raise SettingsError("EAMP_WORLD_WAIT_FOR: not a list of service names")
+        waited = [str(w) for w in given]
     waited += [x for x in external if x not in waited]
     env["EAMP_WORLD_WAIT_FOR"] = ",".join(waited)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     stopping = interrupted = False
+    ended: str | None = None  # the process whose exit ended the loop (None: a signal)
 
     def on_signal(*_: object) -> None:
         nonlocal stopping, interrupted
@@ -152,7 +161,7 @@ def up(
             for name, p in procs.items():
                 if p.poll() is None:
                     continue
-                stopping = True
+                stopping, ended = True, name
                 if name == "world" and p.returncode == 0:
                     # the world runs one episode and exits: the stack's work is done
                     typer.echo("eamp up: the world finished its episode; stopping", err=True)
@@ -163,7 +172,7 @@ def up(
             time.sleep(0.2)
     finally:
         stop_all(procs)
-    if interrupted:  # (a service that Ctrl-C reached first may have exited before we saw it)
+    if interrupted and ended is None:  # not after the episode had ended or a service failed
         typer.echo("eamp up: interrupted; every process was stopped", err=True)
         code = 130
     raise typer.Exit(code)

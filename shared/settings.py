@@ -30,13 +30,15 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+_LOG_ALIASES = {"WARN": "WARNING", "FATAL": "CRITICAL", "NOTSET": "NOTSET"}
 
 
 def _log_level(v: str) -> str:
     """A level logging knows, in capitals: a typo is refused when the settings load, not
     raised by ``setLevel`` after the service has started."""
     level = v.strip().upper()
-    if level not in LOG_LEVELS:
+    level = _LOG_ALIASES.get(level, level)
+    if level not in (*LOG_LEVELS, "NOTSET"):
         raise ValueError(f"{v!r} is no log level; one of {', '.join(LOG_LEVELS)}")
     return level
 
@@ -98,7 +100,9 @@ class BusSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EAMP_", env_nested_delimiter="__", extra="ignore")
 
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
-    log_level: LogLevel = "INFO"
+    # checked where it is used (ServiceSettings): a service's --log-level wins over a bad
+    # EAMP_LOG_LEVEL, and this class also builds the bus default of every service
+    log_level: str = "INFO"
 
 
 class ServiceSettings(BaseSettings):
@@ -113,7 +117,9 @@ class ServiceSettings(BaseSettings):
     )
 
     zenoh: ZenohSettings = Field(default_factory=lambda: BusSettings().zenoh)
-    log_level: LogLevel = Field(default_factory=lambda: BusSettings().log_level)
+    log_level: LogLevel = Field(
+        default_factory=lambda: BusSettings().log_level, validate_default=True
+    )
 
     @model_validator(mode="before")
     @classmethod

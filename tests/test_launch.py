@@ -153,6 +153,18 @@ def test_eamp_up_external_service_is_waited_for_and_not_started() -> None:
     assert "router, world, controller running" in out.stderr
     timeout = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
     assert '"waiting_for": ["trigger"]' in timeout
+    # a waiting list of yours (a JSON list too) replaces ours; --external adds to it
+    env["EAMP_WORLD_WAIT_FOR"] = '["controller", "trigger"]'
+    out = subprocess.run(
+        [*cmd, "-s", "controller", "-s", "trigger", "--external", "strategy"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 1, out.stderr[-2000:]
+    timeout = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
+    assert '"waiting_for": ["strategy"]' in timeout
 
 
 @pytest.mark.parametrize(

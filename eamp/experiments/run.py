@@ -98,8 +98,9 @@ def run_once(
     check_models(method)
     out = out or Path("runs") / f"{_safe_name(sc.name)}-{method.name}-s{seed}"
     check_out_dir(out)
-    with claimed(out):
-        if clear_earlier_run(out):
+    running = None if piped is not None else Path(scenario)  # (a piped one is copied anew)
+    with claimed(out) as used_before:
+        if clear_earlier_run(out, running, used_before):
             say(f"{out} held an earlier run: its metrics, trace, plots and logs were removed")
         return _run_in(
             out,

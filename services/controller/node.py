@@ -126,8 +126,12 @@ async def run_controller(
             missing = [m for m in book.missing(tick) if _service_of(m) not in gone]
             if not missing:
                 return
-            for svc, why in book.ignored_acks(tick).items():
-                if svc not in told:  # once per episode: a wrong stamp is wrong on every tick
+            # an ack of the last episode's tick k is normal until this one's comes: said only
+            # when it is still all there is after a while, once per episode (a wrong stamp is
+            # wrong on every tick)
+            ignored = book.ignored_acks(tick) if time.monotonic() - t0 >= PROBE_AFTER_S else {}
+            for svc, why in ignored.items():
+                if svc not in told:
                     told.add(svc)
                     log.warning(
                         "ack ignored: not this tick's; waiting for one that is",

@@ -192,7 +192,7 @@ class StrategyNode:
         if self.tracker.restarts != before:
             log.warning(
                 "trigger restarted: its evaluations count from 0 again (episode %s)",
-                self.episode_id,
+                self.episode_id or self.world_episode,  # (lockstep acks set the first)
                 extra={"fields": {"restarts": self.tracker.restarts}},
             )
 

@@ -305,6 +305,7 @@ def test_a_log_level_logging_does_not_know_is_refused_when_the_settings_load(mon
     monkeypatch.setenv("EAMP_LOG_LEVEL", "verbose")
     with pytest.raises(SettingsError, match=r"EAMP_WORLD_LOG_LEVEL or EAMP_LOG_LEVEL.*'verbose'"):
         build_settings(WorldSettings)
+    assert build_settings(WorldSettings, log_level="warn").log_level == "WARNING"  # option wins
     monkeypatch.delenv("EAMP_LOG_LEVEL")
     with pytest.raises(SettingsError, match=r"no log level; one of DEBUG, INFO, WARNING"):
         build_settings(WorldSettings, log_level="loud")  # --log-level loud
