@@ -141,29 +141,25 @@ def test_eamp_up_external_service_is_waited_for_and_not_started() -> None:
     }
     env.pop("EAMP_WORLD_WAIT_FOR", None)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "world"]
-    out = subprocess.run(
-        [*cmd, "-s", "controller", "--external", "trigger", "--scenario", "highway-brake"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
+
+    def up_until_the_start_timeout(*args: str) -> tuple[str, str]:
+        """``eamp up -s world ARGS``: its stderr and the world's start-timeout line."""
+        cmd = [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "world", *args]
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 1, out.stderr[-2000:]
+        line = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
+        return out.stderr, line
+
+    err, timeout = up_until_the_start_timeout(
+        "-s", "controller", "--external", "trigger", "--scenario", "highway-brake"
     )
-    assert out.returncode == 1, out.stderr[-2000:]
-    assert "router, world, controller running" in out.stderr
-    timeout = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
+    assert "router, world, controller running" in err
     assert '"waiting_for": ["trigger"]' in timeout
     # a waiting list of yours (a JSON list too) replaces ours; --external adds to it
     env["EAMP_WORLD_WAIT_FOR"] = '["controller", "trigger"]'
-    out = subprocess.run(
-        [*cmd, "-s", "controller", "-s", "trigger", "--external", "strategy"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
+    _, timeout = up_until_the_start_timeout(
+        "-s", "controller", "-s", "trigger", "--external", "strategy"
     )
-    assert out.returncode == 1, out.stderr[-2000:]
-    timeout = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
     assert '"waiting_for": ["strategy"]' in timeout
 
 
