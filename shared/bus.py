@@ -268,6 +268,7 @@ class Bus:
         """
         assert self._loop is not None, "open the bus first"
         depth = depth if depth is not None else (1 if policy == "latest" else 4096)
+        self.drops.watch(key)
         sub: Subscription[M] = Subscription(self._loop, key, model, self.drops, policy, depth)
         sub.callback = callback
         sub.on_drop = on_drop
@@ -298,6 +299,7 @@ class Bus:
         """
         loop = self._loop
         assert loop is not None, "open the bus first"
+        self.drops.watch(key)
 
         async def answer(query: Any, payload: bytes | None) -> None:
             try:

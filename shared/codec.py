@@ -61,6 +61,16 @@ class DropCounter:
                 "dropped payload on %s (%d so far): %s", topic, self.counts[topic], reason[:300]
             )
 
+    def watch(self, topic: str) -> None:
+        """Count ``topic`` from 0, so that a reader of :meth:`by_topic` sees it before any drop."""
+        with self._lock:
+            self.counts.setdefault(topic, 0)
+
     def total(self) -> int:
         with self._lock:
             return sum(self.counts.values())
+
+    def by_topic(self, dropped_only: bool = False) -> dict[str, int]:
+        """Per topic, the payloads dropped so far (``dropped_only``: those with any)."""
+        with self._lock:
+            return {t: n for t, n in sorted(self.counts.items()) if n or not dropped_only}

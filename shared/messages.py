@@ -180,6 +180,12 @@ class TriggerEvent(Message):
     raw: bool
     filtered: bool
     description: str = ""
+    gate_error: str = Field(
+        default="",
+        description="why the gate's answer was unusable, so raw is 0: 'unparseable' (the "
+        "model answered, not in the format), or the gate did not answer ('timeout', "
+        "'connection_error', 'http_error', 'bad_response', 'error'); '' when it answered",
+    )
     policy: str = Field(
         pattern=NAME_PATTERN,
         description="the trigger's policy: none, periodic, confidence, pcset, or a replacement "
@@ -260,8 +266,8 @@ class EpisodeMetrics(Record):
         default_factory=dict,
         description="per kind of gap in the commands (ControlCommand.lockstep_gaps, counts "
         "as '#': 'trigger:#/#'), the ticks that carried it; a kind ending in 'error' means a "
-        "service's tick raised there ('trigger:policy-error': the trigger's policy), so the "
-        "episode is not the method's",
+        "service's tick raised there ('trigger:policy-error': the trigger's policy) or its "
+        "model gave no answer ('trigger:gate-error'), so the episode is not the method's",
     )
     fallbacks: dict[str, int] = Field(
         default_factory=dict,
@@ -299,8 +305,8 @@ class LockstepAck(Message):
     gaps: list[str] = Field(
         default_factory=list,
         description="what the service went on without for this tick (its wait ran out, an "
-        "input did not decode as 'what:lost', a query failed, the tick raised); empty: the "
-        "tick is exact",
+        "input did not decode as 'what:lost', a query failed, the tick raised, its model gave "
+        "no answer as 'gate-error'); empty: the tick is exact",
     )
 
 

@@ -122,7 +122,13 @@ async def serve(name: str, zenoh: ZenohSettings, main: ServiceMain) -> None:
             task.result()
     finally:
         await bus.close()
-        log_event(log, "stopped", service=name, dropped=bus.drops.total())
+        log_event(
+            log,
+            "stopped",
+            service=name,
+            dropped=bus.drops.total(),
+            dropped_by_topic=bus.drops.by_topic(dropped_only=True),
+        )
 
 
 class ServiceFailedError(RuntimeError):

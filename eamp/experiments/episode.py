@@ -112,21 +112,31 @@ def gap_warning(
 
 
 def evaluation_errors(kinds: Mapping[str, int]) -> dict[str, int]:
-    """The gap kinds that say a service's tick raised (``trigger:policy-error``: the
-    trigger's policy; ``trigger:error``, ``strategy:error``: anything else in their tick),
-    with their ticks: those ticks did not run as the method is configured, so the episode is
-    no result of it (a bug or a broken service, not a slow machine)."""
+    """The gap kinds that say a service's tick failed (``trigger:policy-error``: the
+    trigger's policy raised; ``trigger:gate-error``: its model gave no answer;
+    ``trigger:error``, ``strategy:error``: anything else in their tick raised), with their
+    ticks: those ticks did not run as the method is configured, so the episode is no result
+    of it (a bug or a broken service, not a slow machine)."""
     return {k: n for k, n in kinds.items() if k.rsplit(":", 1)[-1].endswith("error")}
 
 
+#: the gap of a tick whose gate gave no answer (timeout, connection refused...): no traceback
+GATE_ERROR = "trigger:gate-error"
+
+
 def evaluation_error_message(errors: Mapping[str, int], log_dir: str) -> str:
-    """One line naming each service whose tick raised and where its traceback is."""
+    """One line naming each service whose tick failed and where its log says why."""
     parts = []
     for kind, n in sorted(errors.items()):
         svc = kind.split(":", 1)[0]
-        parts.append(f"{kind} on {n} tick(s) (traceback in {log_dir}/{svc}.log)")
+        where = (
+            f"the gate gave no answer; {log_dir}/{svc}.log says why"
+            if kind == GATE_ERROR
+            else f"traceback in {log_dir}/{svc}.log"
+        )
+        parts.append(f"{kind} on {n} tick(s) ({where})")
     return (
-        "a service's tick raised: " + "; ".join(parts) + ". Those ticks did not run as the "
+        "a service's tick failed: " + "; ".join(parts) + ". Those ticks did not run as the "
         "method is configured, so the episode is not a result of the method"
     )
 

@@ -8,6 +8,7 @@ import re
 import signal
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -178,6 +179,10 @@ def _run_in(
     # too); and, per service, the ticks whose work raised, from its log
     failed = {
         "policy_errors": sum(reports_policy_error(e) for e in trace.triggers),
+        # per reason, the evaluations whose gate answer was unusable and so raw 0
+        "gate_errors": dict(
+            sorted(Counter(e.gate_error for e in trace.triggers if e.gate_error).items())
+        ),
         "tick_failures": tick_failures(logs),
     }
     record = {
@@ -272,10 +277,16 @@ def run(
     from rich.console import Console
     from rich.markup import escape
 
-    from eamp.experiments.episode import evaluation_error_message, evaluation_errors, gap_warning
+    from eamp.experiments.episode import (
+        GATE_ERROR,
+        evaluation_error_message,
+        evaluation_errors,
+        gap_warning,
+    )
     from eamp.experiments.methods import MissingModelError, UnknownMethodError
     from eamp.experiments.stack import StackError
     from eamp.figures import json_line
+    from services.trigger.backends.base import UNPARSEABLE
     from services.world.scenarios import ScenarioError
     from shared.plugins import PluginError
 
@@ -310,6 +321,17 @@ def run(
     errors = evaluation_errors(kinds)
     if summary["policy_errors"] and "trigger:policy-error" not in errors:
         errors["trigger:policy-error"] = summary["policy_errors"]  # realtime: no acks say it
+    gate = summary["gate_errors"]
+    if (
+        no_answer := sum(n for r, n in gate.items() if r != UNPARSEABLE)
+    ) and GATE_ERROR not in errors:
+        errors[GATE_ERROR] = no_answer  # the same
+    if gate.get(UNPARSEABLE):  # the model's own answers: the episode is still the method's
+        err.print(
+            f"[yellow]warning:[/yellow] the gate's answer was not in the format on "
+            f"{gate[UNPARSEABLE]} evaluation(s), each counted as raw 0 "
+            f"({escape(summary['out'])}/logs/trigger.log has them)"
+        )
     for svc, n in summary["tick_failures"].items():  # the same: realtime has no acks
         errors.setdefault(f"{svc}:error", n)
     if summary["lockstep_gaps"] and not errors:

@@ -141,7 +141,7 @@ class Trace:
                 }
             )
         recs.extend(self.tick_records())
-        for e in sorted(self.triggers, key=lambda e: e.eval_id):
+        for e in sorted(self.triggers, key=lambda e: (e.sim_time_s, e.eval_id)):  # (a restart)
             d = e.model_dump(mode="json")
             d.update(kind="trigger", effective_s=e.sim_time_s + e.latency_ms / 1000.0)
             recs.append(d)

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
 
 LATENCY_BUCKETS_S = (
     0.001,
@@ -21,6 +25,25 @@ LATENCY_BUCKETS_S = (
     30.0,
     60.0,
 )
+
+
+class BusDrops(Collector):
+    """``eamp_strategy_bus_dropped{topic}``: read from the bus's drop counter at each scrape
+    (every key the service reads is there from 0; none without the bus)."""
+
+    def __init__(self) -> None:
+        self.source: Callable[[], dict[str, int]] = dict
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        family = GaugeMetricFamily(
+            "eamp_strategy_bus_dropped",
+            "Bus messages dropped as malformed or of another schema, per key this service "
+            "subscribes to or answers queries on",
+            labels=["topic"],
+        )
+        for topic, n in self.source().items():
+            family.add_metric([topic], float(n))
+        yield family
 
 
 class StrategyMetrics:
@@ -58,12 +81,8 @@ class StrategyMetrics:
             ["source", "reason"],
             registry=self.registry,
         )
-        self.bus_dropped = Gauge(
-            "eamp_strategy_bus_dropped",
-            "Bus messages dropped as malformed or of another schema, over every key this "
-            "service subscribes to (0 without the bus)",
-            registry=self.registry,
-        )
+        self.bus_dropped = BusDrops()
+        self.registry.register(self.bus_dropped)
         self.decisions = Counter(
             "eamp_strategy_bus_decisions",
             "StrategyDecision messages published on the bus",

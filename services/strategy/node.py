@@ -474,7 +474,7 @@ class StrategyNode:
     def start(self) -> list[asyncio.Task]:
         """Declare subscriptions and the queryable now; return the worker tasks."""
         b, k = self.bus, self.keys
-        self.engine.metrics.bus_dropped.set_function(lambda: float(b.drops.total()))
+        self.engine.metrics.bus_dropped.source = b.drops.by_topic
         inputs: list[tuple[str, type, Callable[[Any], None]]] = [
             (k.camera, CameraFrame, lambda f: self._keep(self.frames, f.tick, f)),
             (k.ego, EgoState, lambda e: self._keep(self.egos, e.tick, e)),

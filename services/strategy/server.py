@@ -33,6 +33,12 @@ def make_server(app: Any, host: str, port: int, log_level: str = "warning") -> A
 BACKLOG = 2048  # uvicorn's default
 
 
+def socket_url(sock: socket.socket) -> str:
+    """The base URL a bound socket serves (port 0 was a free one: this names it)."""
+    host, port = sock.getsockname()[:2]
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
 def bind_socket(host: str, port: int) -> socket.socket:
     """A listening TCP socket (port 0: a free one; read it from getsockname()).
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from services.trigger.backends.base import UNPARSEABLE
 from services.trigger.clip import Clip, ClipBuilder, Frame
 from services.trigger.latency import LatencyProfile
 from services.trigger.policies import Decision, Policy
@@ -25,6 +26,12 @@ POLICY_ERROR_PREFIX = "policy error: "
 def reports_policy_error(event: TriggerEvent) -> bool:
     """Whether this event stands for an evaluation whose policy raised."""
     return event.description.startswith(POLICY_ERROR_PREFIX)
+
+
+def reports_gate_failure(event: TriggerEvent) -> bool:
+    """Whether the gate gave no answer for this evaluation (timeout, connection refused...):
+    its raw 0 is the service's, not the model's, so the episode is no result of the method."""
+    return bool(event.gate_error) and event.gate_error != UNPARSEABLE
 
 
 class TriggerEngine:
@@ -59,6 +66,7 @@ class TriggerEngine:
             raw=d.raw,
             filtered=d.filtered,
             description=d.description,
+            gate_error=d.gate_error,
             policy=self.policy.name,
             backend=self.policy.backend_name,
             latency_ms=round(self.latency.latency_ms(measured_ms), 3),

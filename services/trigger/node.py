@@ -27,7 +27,7 @@ from collections.abc import Callable
 from typing import Any
 
 from services.trigger.clip import Frame, FrameError, decode_frame
-from services.trigger.engine import TriggerEngine
+from services.trigger.engine import TriggerEngine, reports_gate_failure
 from services.trigger.policies import Policy, build_policy
 from services.trigger.settings import TriggerSettings
 from shared.bus import Bus, QueryError, Subscription
@@ -295,6 +295,9 @@ class TriggerNode:
         for ev in events:
             self.bus.publish(self.bus.keys.trigger, ev)
             self.stats["evaluations"] += 1
+            if reports_gate_failure(ev):  # logged by the gate (why, how many so far)
+                self.stats["gate_failures"] += 1
+                gaps.append("gate-error")
         if lockstep:
             ack = LockstepAck(
                 sim_time_s=tick.sim_time_s,
@@ -341,7 +344,14 @@ class TriggerNode:
                 t.cancel()
             await asyncio.gather(stopper, loop_task, return_exceptions=True)
             await self.engine.policy.aclose()
-            log_event(log, "trigger stats", **dict(self.stats), dropped=self.bus.drops.total())
+            gate = getattr(self.engine.policy, "gate", None)
+            log_event(
+                log,
+                "trigger stats",
+                **dict(self.stats),
+                gate=dict(getattr(gate, "stats", {})),
+                dropped=self.bus.drops.total(),
+            )
 
 
 async def run_trigger(

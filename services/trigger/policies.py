@@ -30,6 +30,8 @@ class Decision:
     raw: bool
     filtered: bool
     description: str = ""
+    #: why the gate's answer was unusable and counted as raw 0 (GateResult.error); "" if usable
+    gate_error: str = ""
 
 
 class Policy(ABC):
@@ -116,7 +118,7 @@ class PCSETPolicy(Policy):
         desc = res.description if res.bit else (self._last_desc if filtered else "")
         if not filtered:
             self._last_desc = ""
-        return Decision(res.bit, filtered, desc)
+        return Decision(res.bit, filtered, desc, "" if res.ok else res.error or "error")
 
     def reset(self) -> None:
         self.filter.reset()

@@ -193,7 +193,7 @@ def test_the_bench_keeps_no_episode_whose_policy_raised(buggy_env, tmp_path: Pat
     assert p.returncode == 1, p.stderr[-3000:]
     report = json.loads(p.stdout)
     assert report["episodes_missing"] == 1 and len(report["errors"]) == 1
-    assert "a service's tick raised: trigger:policy-error on" in json.dumps(report["errors"])
+    assert "a service's tick failed: trigger:policy-error on" in json.dumps(report["errors"])
     assert not list((out / "episodes").glob("*.json"))  # a fixed policy runs it again
 
 

@@ -377,14 +377,20 @@ async def test_queryable_answers_a_strategy_query(bus, service):
 
 async def test_malformed_bus_input_is_dropped_counted_and_shown_in_metrics(bus, service):
     registry = service.engine.metrics.registry
-    assert registry.get_sample_value("eamp_strategy_bus_dropped") == 0.0
+
+    def dropped(key: str) -> float | None:
+        return registry.get_sample_value("eamp_strategy_bus_dropped", {"topic": key})
+
+    keys = (bus.keys.ego, bus.keys.camera, bus.keys.objects, bus.keys.strategy_query)
+    assert [dropped(k) for k in keys] == [0.0] * 4  # every key it reads, before any drop
     bus.put_raw(bus.keys.ego, b"\xc1 not msgpack")
     bus.put_raw(bus.keys.camera, encode(ego(3)))  # msgpack, another schema
+    bus.put_raw(bus.keys.camera, b"")
     for _ in range(100):
-        if registry.get_sample_value("eamp_strategy_bus_dropped") == 2.0:
+        if dropped(bus.keys.camera) == 2.0 and dropped(bus.keys.ego) == 1.0:
             break
         await asyncio.sleep(0.05)
-    assert registry.get_sample_value("eamp_strategy_bus_dropped") == 2.0
+    assert [dropped(k) for k in keys] == [1.0, 2.0, 0.0, 0.0]
     q = StrategyQuery(sim_time_s=2.5, image=frame(3), ego=ego(3), description="cut-in")
     d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
     assert d.sim_time_s == 2.5  # still serving

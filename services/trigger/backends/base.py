@@ -13,6 +13,10 @@ from services.trigger.parse import parse_gate_answer
 
 log = logging.getLogger("eamp.trigger.gate")
 
+#: the error of an answer that came but was not in the format: the model's doing, so the
+#: episode is still the method's (every other error means the gate did not answer)
+UNPARSEABLE = "unparseable"
+
 
 @dataclass(frozen=True)
 class GateResult:
@@ -56,5 +60,5 @@ class GateBackend(ABC):
         self.stats["answers"] += 1
         parsed = parse_gate_answer(answer)
         if parsed is None:
-            return self._unusable("unparseable", repr(answer))
+            return self._unusable(UNPARSEABLE, repr(answer))
         return GateResult(parsed.bit, parsed.description)
