@@ -92,3 +92,10 @@ class CommandLine(typer.Typer):
             message, status = said
             print(f"error: {message}", file=sys.stderr)
             raise SystemExit(status) from None
+
+
+#: the --check option of every service (``shared.settings.print_checked`` prints the result)
+CHECK_HELP = (
+    "check the options, the environment and what the service loads before it joins the bus "
+    "(scenario, models, solver), print the settings as JSON and exit; no bus"
+)

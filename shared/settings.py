@@ -296,3 +296,21 @@ def settings_or_exit(cls: type[S], **overrides: Any) -> S:
     except SettingsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def _shown(value: Any) -> Any:
+    """A settings dump with credentials in URLs masked (SecretStr fields already are)."""
+    if isinstance(value, dict):
+        return {k: _shown(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_shown(v) for v in value]
+    return mask_url_credentials(value) if isinstance(value, str) else value
+
+
+def print_checked(service: str, settings: BaseSettings, **extra: Any) -> None:
+    """``--check``: the settings a service would run with, as one JSON line on stdout (secrets
+    hidden), after everything it checks before joining the bus has passed (``extra``: what
+    it loaded, by name)."""
+    dump = _shown(settings.model_dump(mode="json"))
+    out = {"service": service, "ok": True, "settings": dump, **_shown(extra)}
+    print(json.dumps(out, sort_keys=True))

@@ -120,3 +120,41 @@ def test_an_out_that_cannot_be_created_is_one_line(path: Path) -> None:
     p = _eamp("scenario", "show", "logistics-easy", "--out", str(path))
     assert p.returncode == 1 and p.stderr.strip().splitlines()[-1].startswith("error: ")
     assert "Traceback" not in p.stderr
+
+
+def _check(service: str, *args: str, **env: str) -> subprocess.CompletedProcess[str]:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("EAMP_")}
+    return subprocess.run(
+        [sys.executable, "-m", f"services.{service}", *args, "--check"],
+        capture_output=True,
+        text=True,
+        env={**clean, "EAMP_ZENOH__MULTICAST": "false", **env},
+        timeout=180,
+    )
+
+
+def test_check_fails_on_what_the_service_would_fail_on_at_start(tmp_path: Path) -> None:
+    missing = tmp_path / "nowhere.pt"
+    trigger = _check("trigger", "--checkpoint", str(missing))
+    assert trigger.returncode == 2 and str(missing) in trigger.stderr, trigger.stderr[-2000:]
+    assert not trigger.stdout
+    strategy = _check("strategy", "--checkpoint", str(missing))
+    assert strategy.returncode == 2, strategy.stderr[-2000:]
+    assert "backend 'compact' not loaded" in strategy.stderr and str(missing) in strategy.stderr
+    world = _check("world", "--scenario", str(tmp_path / "no-such.yaml"))
+    assert world.returncode == 2 and "no-such.yaml" in world.stderr, world.stderr[-2000:]
+    bad = tmp_path / "controller.toml"
+    bad.write_text("[templates.cruise]\nspeed_scale = 'fast'\n")
+    controller = _check("controller", "--templates", str(bad))
+    assert controller.returncode == 2 and "controller.toml" in controller.stderr, controller.stderr
+
+
+def test_check_prints_the_settings_with_secrets_hidden() -> None:
+    import json
+
+    out = _check("strategy", EAMP_API_TOKEN="tok-123", EAMP_STRATEGY_TEACHER__API_KEY="key-456")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "tok-123" not in out.stdout + out.stderr and "key-456" not in out.stdout + out.stderr
+    got = json.loads(out.stdout)
+    assert got["service"] == "strategy" and got["settings"]["api_token"] == "**********"
+    assert [b["name"] for b in got["backends"] if b["loaded"]] == ["compact"]

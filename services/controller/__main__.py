@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from shared.cli import CommandLine
+from shared.cli import CHECK_HELP, CommandLine
 
 cli = CommandLine(add_completion=False)
 
@@ -31,6 +31,11 @@ def main(
         "--build-solver",
         help="build the solver (compiling and caching a *_jit one), print what was built, exit",
     ),
+    check: bool = typer.Option(
+        False,
+        "--check",
+        help=CHECK_HELP,
+    ),
 ) -> None:
     """Controller service. Every option also reads EAMP_CONTROLLER_<NAME>
     (e.g. EAMP_CONTROLLER_SOLVER, EAMP_CONTROLLER_UPSTREAM='trigger,strategy')."""
@@ -42,7 +47,7 @@ def main(
     from services.controller.ocp import UnknownSolverError
     from services.controller.settings import ControllerSettings
     from shared.runtime import run_service, setup_logging
-    from shared.settings import settings_or_exit
+    from shared.settings import print_checked, settings_or_exit
 
     overrides = {
         "solver": solver,
@@ -60,6 +65,9 @@ def main(
     except (ConfigError, UnknownSolverError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
+    if check:  # templates read, solver built
+        print_checked("controller", settings)
+        return
     if build_solver:
         from services.controller.ocp import jit_cache_dir
 

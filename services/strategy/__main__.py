@@ -50,6 +50,13 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event, sock: Any = No
 
         failed: list[str] = []
         loaded_task = asyncio.create_task(release_when_loaded())
+    if sock is not None:  # uvicorn does not say it for a socket it was given
+        from services.strategy.server import socket_url
+        from shared.runtime import log_event
+
+        log_event(
+            log, "http listening", url=socket_url(sock), metrics=f"{socket_url(sock)}/metrics"
+        )
     server_task = asyncio.create_task(server.serve(sockets=[sock] if sock is not None else None))
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait({server_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
@@ -87,6 +94,34 @@ def _run_without_bus(settings: Any, sock: Any) -> int:
     return 0
 
 
+def _check(settings: Any) -> int:
+    """``--check``: load every backend as the service would; 2 if one did not."""
+    from services.strategy.engine import StrategyEngine
+    from shared.runtime import setup_logging
+    from shared.settings import print_checked
+
+    setup_logging(settings.log_level)
+
+    async def load() -> list[dict[str, Any]]:
+        engine = StrategyEngine(settings)
+        await engine.start()
+        try:
+            return engine.readiness()["backends"]
+        finally:
+            await engine.stop()
+
+    backends = asyncio.run(load())
+    failed = [b for b in backends if not b["loaded"]]
+    for b in failed:
+        typer.echo(
+            f"error: strategy service: backend {b['name']!r} not loaded: {b['error']}", err=True
+        )
+    if failed:
+        return 2
+    print_checked("strategy", settings, backends=backends)
+    return 0
+
+
 @cli.command()
 def main(
     host: str = typer.Option(None, help="HTTP bind address (default 127.0.0.1)."),
@@ -103,6 +138,12 @@ def main(
         None, "--bus/--no-bus", help="Run the Zenoh node (default on; EAMP_STRATEGY_BUS)."
     ),
     log_level: str = typer.Option(None, help="Log level (default INFO)."),
+    check: bool = typer.Option(
+        False,
+        "--check",
+        help="Check the options and environment, load the backends, print the settings and "
+        "each backend as JSON and exit (no bus, no port; exit 2 if one did not load).",
+    ),
 ) -> None:
     """Serve POST /v1/strategy and answer trigger edges on the bus.
 
@@ -136,6 +177,8 @@ def main(
     except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
         typer.echo(f"error: strategy service: bad configuration: {exc}", err=True)
         raise typer.Exit(2) from None
+    if check:
+        raise typer.Exit(_check(settings))
     from services.strategy.server import bind_socket
 
     try:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from shared.cli import CommandLine
+from shared.cli import CHECK_HELP, CommandLine
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -30,6 +30,11 @@ def main(
     openai_base_url: str = typer.Option(None, help="OpenAI-compatible base URL (openai)"),
     openai_model: str = typer.Option(None, help="model name on that server (openai)"),
     log_level: str = typer.Option(None, help="log level"),
+    check: bool = typer.Option(
+        False,
+        "--check",
+        help=CHECK_HELP,
+    ),
 ) -> None:
     """Trigger service. Every option also reads EAMP_TRIGGER_<NAME> (e.g. EAMP_TRIGGER_K);
     the API key only from EAMP_TRIGGER_OPENAI_API_KEY."""
@@ -39,7 +44,7 @@ def main(
     from services.trigger.node import run_trigger
     from services.trigger.settings import TriggerSettings
     from shared.runtime import run_service, setup_logging
-    from shared.settings import settings_or_exit
+    from shared.settings import print_checked, settings_or_exit
     from shared.vlm.errors import VLMError
 
     overrides = dict(
@@ -68,6 +73,9 @@ def main(
     except (ValueError, VLMError) as exc:  # unknown name, missing checkpoint or model
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if check:  # the policy and its models loaded
+        print_checked("trigger", settings)
+        return
 
     async def service(bus, stop):
         await run_trigger(bus, stop, settings, policy)

@@ -1,16 +1,15 @@
 # The world service alone. Build from the repository root:
 #   docker build -f services/world/Dockerfile -t eamp-world .
+#   docker run --rm -e EAMP_ZENOH__CONNECT='["tcp/ROUTER:7447"]' eamp-world
+# In a container 127.0.0.1 is the container itself: name your Zenoh router in EAMP_ZENOH__CONNECT.
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 \
     EAMP_ZENOH__MULTICAST=false
-# Optional: a pip index that serves CPU-only torch wheels (keeps the image small).
-ARG TORCH_INDEX_URL=""
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY shared shared
 COPY services services
 COPY eamp eamp
-RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --no-cache-dir --extra-index-url "$TORCH_INDEX_URL" '.[world]'; \
-    else pip install --no-cache-dir '.[world]'; fi
+RUN pip install --no-cache-dir '.[world]'
 USER nobody
 ENTRYPOINT ["python", "-m", "services.world"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from shared.cli import CommandLine
+from shared.cli import CHECK_HELP, CommandLine
 
 cli = CommandLine(add_completion=False)
 
@@ -27,6 +27,11 @@ def main(
     serve: bool = typer.Option(
         None, "--serve/--no-serve", help="run episodes on request (world/episode) until stopped"
     ),
+    check: bool = typer.Option(
+        False,
+        "--check",
+        help=CHECK_HELP,
+    ),
 ) -> None:
     """World service. Every option also reads EAMP_WORLD_<NAME> (e.g. EAMP_WORLD_SCENARIO,
     EAMP_WORLD_WAIT_FOR='controller,trigger', EAMP_WORLD_START_TIMEOUT_S; --time-limit-s is
@@ -38,7 +43,7 @@ def main(
     from services.world.scenarios import ScenarioError, load_scenario
     from services.world.settings import WorldSettings
     from shared.runtime import run_service
-    from shared.settings import settings_or_exit
+    from shared.settings import print_checked, settings_or_exit
 
     overrides = {
         "scenario": scenario,
@@ -51,6 +56,9 @@ def main(
         "serve": serve,
     }
     settings = settings_or_exit(WorldSettings, **overrides)
+    if check and settings.serve:  # its scenarios come with the requests
+        print_checked("world", settings)
+        return
     if settings.serve:  # episodes come as requests; each names its scenario
         from services.world.server import serve_episodes
 
@@ -63,6 +71,9 @@ def main(
     except ScenarioError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if check:
+        print_checked("world", settings)
+        return
 
     final = {}
 

@@ -1,11 +1,14 @@
 """docker-compose.yml cannot be brought up here (no Docker engine), so check what it says:
-every service's command is a real entry point with real options, every environment key is a
-setting that service knows, and the ports agree with the CLI defaults."""
+every service's command and environment pass the service's own ``--check``, every
+environment key is a setting that service knows, ports are published on loopback and agree
+with the CLI, secrets come from the shell, and the torch images take CPU wheels."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +20,7 @@ from services.controller.settings import ControllerSettings
 from services.strategy.config import Settings as StrategySettings
 from services.trigger.settings import TriggerSettings
 from services.world.settings import WorldSettings
-from shared.settings import ZenohSettings
+from shared.settings import ZenohSettings, is_secret_name
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -35,27 +38,74 @@ def entrypoint(dockerfile: Path) -> list[str]:
     return json.loads(m.group(1))
 
 
+def image_env(dockerfile: Path) -> dict[str, str]:
+    """The ENV the image sets (``ENV K=V K=V`` with continued lines)."""
+    text = dockerfile.read_text().replace("\\\n", " ")
+    env: dict[str, str] = {}
+    for line in re.findall(r"^ENV\s+(.*)$", text, re.M):
+        env.update(dict(pair.split("=", 1) for pair in shlex.split(line)))
+    return env
+
+
+def published(ports: list[str]) -> dict[int, str]:
+    """Container port -> the host address it is published on (compose "IP:HOST:CONTAINER")."""
+    out = {}
+    for spec in ports:
+        parts = spec.split(":")
+        assert len(parts) == 3, f"{spec!r}: give the host address (127.0.0.1:...)"
+        out[int(parts[2])] = parts[0]
+    return out
+
+
 def test_every_service_has_a_container_and_the_router_is_there() -> None:
     assert set(SETTINGS) | {"zenoh"} == set(COMPOSE["services"])
-    assert COMPOSE["services"]["zenoh"]["image"].startswith("eclipse/zenoh")
-    assert "7447:7447" in COMPOSE["services"]["zenoh"]["ports"]
+    router = COMPOSE["services"]["zenoh"]
+    assert router["image"].startswith("eclipse/zenoh")
+    cmd = router["command"]
+    assert "--no-multicast-scouting" in cmd  # nothing goes to 224.0.0.224
+    assert cmd[cmd.index("--listen") + 1] == "tcp/0.0.0.0:7447"  # where the services connect
+    assert published(router["ports"]) == {7447: "127.0.0.1"}  # the bus has no authentication
 
 
-@pytest.mark.parametrize("name", sorted(SETTINGS))
-def test_command_is_a_real_entry_point(name: str) -> None:
+def compose_run(name: str, extra: list[str]) -> subprocess.CompletedProcess[str]:
+    """The service's container command run here, with the image's and compose's environment
+    (values compose would substitute from the shell are left out, as an unset shell would)."""
     svc = COMPOSE["services"][name]
     dockerfile = ROOT / svc["build"]["dockerfile"]
     cmd = entrypoint(dockerfile)
     assert cmd[:3] == ["python", "-m", f"services.{name}"]
-    # Unknown options make the CLI fail before it reaches --help.
-    out = subprocess.run(
-        [sys.executable, *cmd[1:], *svc.get("command", []), "--help"],
+    env = {k: v for k, v in os.environ.items() if not k.startswith("EAMP_")}
+    env.update(image_env(dockerfile))
+    env.update({k: v for k, v in svc["environment"].items() if not v.startswith("${")})
+    return subprocess.run(
+        [sys.executable, *cmd[1:], *svc.get("command", []), *extra],
         capture_output=True,
         text=True,
         cwd=ROOT,
-        timeout=120,
+        env=env,
+        timeout=180,
     )
+
+
+@pytest.mark.parametrize("name", sorted(SETTINGS))
+def test_command_and_environment_pass_the_services_own_check(name: str) -> None:
+    # --check builds the settings from the command and the environment, and loads what the
+    # service loads before it joins the bus (scenario, models, solver): a bad value fails it
+    out = compose_run(name, ["--check"])
     assert out.returncode == 0, out.stderr[-2000:]
+    settings = json.loads(out.stdout.strip().splitlines()[-1])["settings"]
+    assert settings["zenoh"]["connect"] == ["tcp/zenoh:7447"]
+    assert settings["zenoh"]["mode"] == "client" and not settings["zenoh"]["multicast"]
+    cmd = COMPOSE["services"][name]["command"]
+    if "--mode" in cmd:
+        assert settings["mode"] == cmd[cmd.index("--mode") + 1]
+    if name == "strategy":
+        assert settings["host"] == "0.0.0.0" and settings["port"] == 8000
+
+
+def test_check_refuses_what_help_would_let_through() -> None:
+    out = compose_run("world", ["--mode", "realtme", "--check"])
+    assert out.returncode == 2 and "realtme" in out.stderr, out.stderr[-2000:]
 
 
 @pytest.mark.parametrize("name", sorted(SETTINGS))
@@ -73,23 +123,46 @@ def test_environment_keys_are_known_settings(name: str) -> None:
             assert field in cls.model_fields, f"{key}: {cls.__name__} has no field {field!r}"
 
 
-@pytest.mark.parametrize("name", sorted(SETTINGS))
-def test_bus_settings_point_at_the_router(name: str, monkeypatch) -> None:
-    env = COMPOSE["services"][name]["environment"]
-    for k, v in env.items():
-        if k.startswith("EAMP_") and not v.startswith("${"):
-            monkeypatch.setenv(k, v)
-    cls, _ = SETTINGS[name]
-    z = cls().zenoh
-    assert z.connect == ["tcp/zenoh:7447"] and z.mode == "client" and not z.multicast
-
-
 def test_strategy_port_matches_the_published_port() -> None:
     svc = COMPOSE["services"]["strategy"]
     cmd = svc["command"]
-    port = cmd[cmd.index("--port") + 1]
-    assert f"{port}:{port}" in svc["ports"]
-    assert StrategySettings.model_fields["port"].default == int(port)
+    port = int(cmd[cmd.index("--port") + 1])
+    assert published(svc["ports"]) == {port: "127.0.0.1"}
+    assert StrategySettings.model_fields["port"].default == port
+    dockerfile = (ROOT / "services" / "strategy" / "Dockerfile").read_text()
+    assert re.search(rf"^EXPOSE\s+{port}\s*$", dockerfile, re.M)
+    # the image listens on every interface of its container, or -p would reach nothing
+    assert (
+        image_env(ROOT / "services" / "strategy" / "Dockerfile")["EAMP_STRATEGY_HOST"] == "0.0.0.0"
+    )
+
+
+@pytest.mark.parametrize("name", sorted(SETTINGS))
+def test_secrets_only_come_from_the_shell(name: str) -> None:
+    for key, value in COMPOSE["services"][name]["environment"].items():
+        if is_secret_name(key):
+            assert value == f"${{{key}:-}}", f"{key}: a secret is never written in the file"
+
+
+@pytest.mark.parametrize("name", ["trigger", "strategy"])
+def test_torch_images_take_cpu_wheels(name: str) -> None:
+    """PyPI's torch pulls CUDA packages (GBs): the images install from the CPU index unless
+    told otherwise, and compose passes the same default."""
+    dockerfile = (ROOT / "services" / name / "Dockerfile").read_text()
+    m = re.search(r"^ARG TORCH_INDEX_URL=(\S+)$", dockerfile, re.M)
+    assert m and m.group(1) == "https://download.pytorch.org/whl/cpu"
+    assert '--extra-index-url "$TORCH_INDEX_URL"' in dockerfile
+    args = COMPOSE["services"][name]["build"]["args"]
+    assert args["TORCH_INDEX_URL"] == "${TORCH_INDEX_URL-" + m.group(1) + "}"
+
+
+@pytest.mark.parametrize("name", sorted(SETTINGS))
+def test_what_the_images_copy_is_in_the_repository(name: str) -> None:
+    text = (ROOT / "services" / name / "Dockerfile").read_text()
+    sources = [p for line in re.findall(r"^COPY\s+(.*)$", text, re.M) for p in line.split()[:-1]]
+    assert sources
+    for src in sources:
+        assert (ROOT / src).exists(), f"{name}: COPY {src}: no such file"
 
 
 @pytest.mark.parametrize("name", sorted(SETTINGS))
