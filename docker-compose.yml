@@ -14,6 +14,9 @@ x-bus: &bus
   EAMP_ZENOH__CONNECT: '["tcp/zenoh:7447"]'
   EAMP_ZENOH__MULTICAST: "false"
   EAMP_ZENOH__NAMESPACE: eamp/robot0
+  # the router container may start after a service: wait for it instead of exiting (a
+  # restart policy would not help, since --exit-code-from stops the stack at the first exit)
+  EAMP_ZENOH__JOIN_TIMEOUT_S: "60"
 
 x-torch: &torch
   TORCH_INDEX_URL: ${TORCH_INDEX_URL-https://download.pytorch.org/whl/cpu}
@@ -44,7 +47,6 @@ services:
       EAMP_TRIGGER_RATE_HZ: "3"
       EAMP_TRIGGER_OPENAI_API_KEY: ${EAMP_TRIGGER_OPENAI_API_KEY:-}
     depends_on: [zenoh]
-    restart: on-failure  # the bus is joined within 5 s or the service exits: try again
     # a gate checkpoint of your own: --checkpoint /models/gate.pt
     # volumes: ["./my-models:/models:ro"]
 
@@ -59,7 +61,6 @@ services:
     ports:
       - "127.0.0.1:8000:8000"
     depends_on: [zenoh]
-    restart: on-failure
     # a student checkpoint of your own: --checkpoint /models/student.pt
     # volumes: ["./my-models:/models:ro"]
 
@@ -73,4 +74,3 @@ services:
       <<: *bus
       EAMP_CONTROLLER_HOLD_S: "3.0"
     depends_on: [zenoh]
-    restart: on-failure

@@ -193,13 +193,15 @@ class Bus:
         self.declared_at: float | None = None  # monotonic time of the last subscribe/serve
         self.alive_holds: list[asyncio.Event] = []  # see hold_alive
 
-    async def open(self, timeout_s: float = 5.0) -> Bus:
-        """Open the session, retrying while no router answers (up to ``timeout_s``)."""
+    async def open(self, timeout_s: float | None = None) -> Bus:
+        """Open the session, retrying while no router answers (up to ``timeout_s``, by default
+        the settings' ``join_timeout_s``)."""
         import zenoh
 
         self._loop = asyncio.get_running_loop()
         conf = self.settings.to_config()
-        deadline = time.monotonic() + timeout_s
+        wait_s = self.settings.join_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + wait_s
         while True:
             try:
                 self.session = await asyncio.to_thread(zenoh.open, conf)

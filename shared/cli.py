@@ -97,5 +97,6 @@ class CommandLine(typer.Typer):
 #: the --check option of every service (``shared.settings.print_checked`` prints the result)
 CHECK_HELP = (
     "check the options, the environment and what the service loads before it joins the bus "
-    "(scenario, models, solver), print the settings as JSON and exit; no bus"
+    "(scenario, models, solver), print the settings as JSON and exit; no bus. Exit status 2 "
+    "if anything is wrong, a misspelt EAMP_ variable of the service included"
 )

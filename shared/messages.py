@@ -310,6 +310,12 @@ class LockstepAck(Message):
     )
 
 
+#: the ack gaps of a tick that did not run as the method is configured: the trigger's policy
+#: raised, or its gate gave no answer (a consumer sees them as ``trigger:<gap>``)
+GAP_POLICY_ERROR = "policy-error"
+GAP_GATE_ERROR = "gate-error"
+
+
 class StrategyQuery(Message):
     """Request body of the ``strategy/query`` queryable. ``POST /v1/strategy`` takes the same
     fields as JSON, with base64 images (``services.strategy.schemas.StrategyRequest``)."""

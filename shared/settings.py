@@ -79,6 +79,9 @@ class ZenohSettings(BaseModel):
     listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
     multicast: bool = False
     namespace: str = "eamp/robot0"
+    # how long a service keeps trying to reach a router before it gives up (exit 1); a
+    # container stack whose router starts alongside it gives it longer
+    join_timeout_s: float = Field(5.0, gt=0)
 
     _lists = field_validator("connect", "listen", mode="before")(csv_list)
 
@@ -185,7 +188,10 @@ def recordable(value: str) -> str:
 
 def _mask_secrets(obj: Any) -> Any:
     if isinstance(obj, dict):
-        return {k: "***" if is_secret_name(k) else _mask_secrets(v) for k, v in obj.items()}
+        return {
+            k: "***" if is_secret_name(k) and v not in (None, "") else _mask_secrets(v)
+            for k, v in obj.items()
+        }
     if isinstance(obj, list):
         return [_mask_secrets(v) for v in obj]
     return mask_url_credentials(obj) if isinstance(obj, str) else obj
@@ -298,19 +304,20 @@ def settings_or_exit(cls: type[S], **overrides: Any) -> S:
         raise SystemExit(2) from None
 
 
-def _shown(value: Any) -> Any:
-    """A settings dump with credentials in URLs masked (SecretStr fields already are)."""
-    if isinstance(value, dict):
-        return {k: _shown(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_shown(v) for v in value]
-    return mask_url_credentials(value) if isinstance(value, str) else value
-
-
 def print_checked(service: str, settings: BaseSettings, **extra: Any) -> None:
     """``--check``: the settings a service would run with, as one JSON line on stdout (secrets
-    hidden), after everything it checks before joining the bus has passed (``extra``: what
-    it loaded, by name)."""
-    dump = _shown(settings.model_dump(mode="json"))
-    out = {"service": service, "ok": True, "settings": dump, **_shown(extra)}
+    hidden: every secret-named field, at any depth, and a URL's credentials), after everything
+    it checks before joining the bus has passed (``extra``: what it loaded, by name).
+
+    A variable with the service's prefix that is not one of its settings fails the check
+    (status 2): at start it is only warned about, and a misspelt name is what a check is for.
+    """
+    unknown = unknown_settings(type(settings))
+    for var, close in unknown:
+        hint = f" (did you mean {close}?)" if close else ""
+        print(f"error: {var} is not a {type(settings).__name__} setting{hint}", file=sys.stderr)
+    if unknown:
+        raise SystemExit(2)
+    dump = _mask_secrets(settings.model_dump(mode="json"))
+    out = {"service": service, "ok": True, "settings": dump, **_mask_secrets(extra)}
     print(json.dumps(out, sort_keys=True))

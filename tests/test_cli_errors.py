@@ -147,14 +147,39 @@ def test_check_fails_on_what_the_service_would_fail_on_at_start(tmp_path: Path) 
     bad.write_text("[templates.cruise]\nspeed_scale = 'fast'\n")
     controller = _check("controller", "--templates", str(bad))
     assert controller.returncode == 2 and "controller.toml" in controller.stderr, controller.stderr
+    corrupt = tmp_path / "gate.pt"
+    corrupt.write_bytes(b"not a torch file")
+    for service in ("trigger", "strategy"):  # a file torch cannot read: one line, status 2
+        got = _check(service, "--checkpoint", str(corrupt))
+        assert got.returncode == 2, got.stderr[-2000:]
+        assert f"{corrupt}: not a readable torch checkpoint" in got.stderr
+        assert "Traceback" not in got.stderr and len(got.stderr.splitlines()) <= 2
+
+
+def test_check_fails_on_a_misspelt_setting() -> None:
+    """At start a variable of the service's prefix that is no setting is only warned about;
+    the check is for finding it."""
+    got = _check("world", EAMP_WORLD_SCENARO="logistics-hard")
+    assert got.returncode == 2 and not got.stdout
+    assert "error: EAMP_WORLD_SCENARO is not a WorldSettings setting" in got.stderr
+    assert "did you mean EAMP_WORLD_SCENARIO?" in got.stderr
 
 
 def test_check_prints_the_settings_with_secrets_hidden() -> None:
     import json
 
-    out = _check("strategy", EAMP_API_TOKEN="tok-123", EAMP_STRATEGY_TEACHER__API_KEY="key-456")
+    secrets = {
+        "EAMP_API_TOKEN": "tok-123",
+        "EAMP_STRATEGY_TEACHER__API_KEY": "key-456",
+        "EAMP_STRATEGY_TEACHER__EXTRA_BODY": '{"api_key": "key-789", "top_k": 1}',
+    }
+    out = _check("strategy", **secrets)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "tok-123" not in out.stdout + out.stderr and "key-456" not in out.stdout + out.stderr
+    for secret in ("tok-123", "key-456", "key-789"):
+        assert secret not in out.stdout + out.stderr
     got = json.loads(out.stdout)
-    assert got["service"] == "strategy" and got["settings"]["api_token"] == "**********"
+    assert got["service"] == "strategy" and got["settings"]["api_token"] == "***"
+    assert got["settings"]["teacher"]["extra_body"] == {"api_key": "***", "top_k": 1}
+    trigger = json.loads(_check("trigger").stdout)  # an unset key is shown as unset
+    assert trigger["settings"]["openai_api_key"] == ""
     assert [b["name"] for b in got["backends"] if b["loaded"]] == ["compact"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import signal
 import subprocess
 import sys
@@ -142,25 +143,27 @@ def test_eamp_up_external_service_is_waited_for_and_not_started() -> None:
     env.pop("EAMP_WORLD_WAIT_FOR", None)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
 
-    def up_until_the_start_timeout(*args: str) -> tuple[str, str]:
-        """``eamp up -s world ARGS``: its stderr and the world's start-timeout line."""
+    def up_until_the_start_timeout(*args: str) -> tuple[str, set[str]]:
+        """``eamp up -s world ARGS``: its stderr and whom the world still waited for at its
+        start timeout (the services it was told to wait for that had not come)."""
         cmd = [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "world", *args]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
         assert out.returncode == 1, out.stderr[-2000:]
-        line = next(ln for ln in out.stderr.splitlines() if "start timeout" in ln)
-        return out.stderr, line
+        line = next(ln for ln in out.stderr.splitlines() if '"msg": "start timeout"' in ln)
+        return out.stderr, set(json.loads(line)["waiting_for"])
 
-    err, timeout = up_until_the_start_timeout(
+    err, waiting = up_until_the_start_timeout(
         "-s", "controller", "--external", "trigger", "--scenario", "highway-brake"
     )
     assert "router, world, controller running" in err
-    assert '"waiting_for": ["trigger"]' in timeout
-    # a waiting list of yours (a JSON list too) replaces ours; --external adds to it
-    env["EAMP_WORLD_WAIT_FOR"] = '["controller", "trigger"]'
-    _, timeout = up_until_the_start_timeout(
-        "-s", "controller", "-s", "trigger", "--external", "strategy"
-    )
-    assert '"waiting_for": ["strategy"]' in timeout
+    # yours never comes; ours may or may not have come within the 2 s
+    assert "trigger" in waiting and waiting <= {"controller", "trigger"}
+    # a waiting list of yours (a JSON list too) replaces ours; --external adds to it. Nothing
+    # is started beside the world, so it still waits for all it was told at the timeout: not
+    # for ours (the controller), for yours and the external one
+    env["EAMP_WORLD_WAIT_FOR"] = '["trigger"]'
+    _, waiting = up_until_the_start_timeout("--external", "strategy")
+    assert waiting == {"strategy", "trigger"}
 
 
 @pytest.mark.parametrize(

@@ -24,6 +24,8 @@ from eamp.experiments.stack import LONG_LIVED, Stack, StackError
 from eamp.experiments.trace import Trace
 from shared.bus import Bus
 from shared.messages import (
+    GAP_GATE_ERROR,
+    GAP_POLICY_ERROR,
     ControlCommand,
     EgoState,
     EpisodeMetrics,
@@ -121,7 +123,9 @@ def evaluation_errors(kinds: Mapping[str, int]) -> dict[str, int]:
 
 
 #: the gap of a tick whose gate gave no answer (timeout, connection refused...): no traceback
-GATE_ERROR = "trigger:gate-error"
+GATE_ERROR = f"trigger:{GAP_GATE_ERROR}"
+#: the gap of a tick whose trigger policy raised (its traceback is in the trigger's log)
+POLICY_ERROR = f"trigger:{GAP_POLICY_ERROR}"
 
 
 def evaluation_error_message(errors: Mapping[str, int], log_dir: str) -> str:

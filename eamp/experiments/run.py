@@ -279,6 +279,7 @@ def run(
 
     from eamp.experiments.episode import (
         GATE_ERROR,
+        POLICY_ERROR,
         evaluation_error_message,
         evaluation_errors,
         gap_warning,
@@ -287,6 +288,7 @@ def run(
     from eamp.experiments.stack import StackError
     from eamp.figures import json_line
     from services.trigger.backends.base import UNPARSEABLE
+    from services.trigger.engine import is_gate_failure
     from services.world.scenarios import ScenarioError
     from shared.plugins import PluginError
 
@@ -319,12 +321,11 @@ def run(
         signal.signal(signal.SIGINT, old_int)
     kinds = summary.get("lockstep_gap_kinds") or {}
     errors = evaluation_errors(kinds)
-    if summary["policy_errors"] and "trigger:policy-error" not in errors:
-        errors["trigger:policy-error"] = summary["policy_errors"]  # realtime: no acks say it
+    if summary["policy_errors"] and POLICY_ERROR not in errors:
+        errors[POLICY_ERROR] = summary["policy_errors"]  # realtime: no acks say it
     gate = summary["gate_errors"]
-    if (
-        no_answer := sum(n for r, n in gate.items() if r != UNPARSEABLE)
-    ) and GATE_ERROR not in errors:
+    no_answer = sum(n for reason, n in gate.items() if is_gate_failure(reason))
+    if no_answer and GATE_ERROR not in errors:
         errors[GATE_ERROR] = no_answer  # the same
     if gate.get(UNPARSEABLE):  # the model's own answers: the episode is still the method's
         err.print(

@@ -25,11 +25,17 @@ async def serve_all(settings: Any, bus: Any, stop: asyncio.Event, sock: Any = No
     from services.strategy.engine import StrategyEngine
     from services.strategy.main import create_app
     from services.strategy.node import StrategyNode
-    from services.strategy.server import make_server
+    from services.strategy.server import make_server, only_local
 
     engine = StrategyEngine(settings)
     app = create_app(settings, engine)
     server = make_server(app, settings.host, settings.port, settings.log_level)
+    if settings.api_token is None and not only_local(settings.host):
+        log.warning(
+            "http on %s with no API token: anyone who reaches this address is served "
+            "(set EAMP_API_TOKEN to require 'Authorization: Bearer <token>')",
+            settings.host,
+        )
     node_task = loaded_task = None
     if bus is not None:
         node = StrategyNode(bus, engine, settings)

@@ -33,6 +33,18 @@ def make_server(app: Any, host: str, port: int, log_level: str = "warning") -> A
 BACKLOG = 2048  # uvicorn's default
 
 
+def only_local(host: str) -> bool:
+    """Whether a listening address is reachable from this machine only (loopback)."""
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name: it may resolve anywhere
+        return False
+
+
 def socket_url(sock: socket.socket) -> str:
     """The base URL a bound socket serves (port 0 was a free one: this names it)."""
     host, port = sock.getsockname()[:2]

@@ -35,6 +35,7 @@ from torch import nn
 
 from services.strategy.descriptions import EVENT_KINDS, event_kind_of
 from shared.messages import STRATEGIES, EgoState, ObjectClass, ObjectList, Strategy
+from shared.torchfile import load_weights_only
 
 CHECKPOINT_FORMAT = "eamp.student"
 CHECKPOINT_VERSION = 3  # 3: member count (ensembles) and relative object features
@@ -482,10 +483,7 @@ def load_checkpoint(path: str | Path) -> LoadedStudent:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no student checkpoint at {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"{path}: not a readable torch checkpoint ({exc})") from exc
+    payload = load_weights_only(path, CheckpointError)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not an EAMP student checkpoint")
     if payload.get("format_version") not in READABLE_VERSIONS:

@@ -28,10 +28,16 @@ def reports_policy_error(event: TriggerEvent) -> bool:
     return event.description.startswith(POLICY_ERROR_PREFIX)
 
 
+def is_gate_failure(reason: str) -> bool:
+    """Whether a gate error reason means no answer (timeout, connection refused...): the raw
+    0 is then the service's, not the model's, so the episode is no result of the method. An
+    answer out of format is the model's own."""
+    return bool(reason) and reason != UNPARSEABLE
+
+
 def reports_gate_failure(event: TriggerEvent) -> bool:
-    """Whether the gate gave no answer for this evaluation (timeout, connection refused...):
-    its raw 0 is the service's, not the model's, so the episode is no result of the method."""
-    return bool(event.gate_error) and event.gate_error != UNPARSEABLE
+    """Whether the gate gave no answer for this evaluation (:func:`is_gate_failure`)."""
+    return is_gate_failure(event.gate_error)
 
 
 class TriggerEngine:

@@ -32,6 +32,8 @@ from services.trigger.policies import Policy, build_policy
 from services.trigger.settings import TriggerSettings
 from shared.bus import Bus, QueryError, Subscription
 from shared.messages import (
+    GAP_GATE_ERROR,
+    GAP_POLICY_ERROR,
     CameraFrame,
     CameraFrames,
     CameraRequest,
@@ -284,7 +286,7 @@ class TriggerNode:
             events = await self.engine.step(k, tick.sim_time_s)
             if (exc := self.engine.last_error) is not None:
                 self._policy_error(k, exc)
-                gaps.append("policy-error")
+                gaps.append(GAP_POLICY_ERROR)
         except Exception:  # ack anyway: the chain must not wait out a failed evaluation
             self.stats["tick_errors"] += 1
             log_tick_failure(
@@ -297,7 +299,7 @@ class TriggerNode:
             self.stats["evaluations"] += 1
             if reports_gate_failure(ev):  # logged by the gate (why, how many so far)
                 self.stats["gate_failures"] += 1
-                gaps.append("gate-error")
+                gaps.append(GAP_GATE_ERROR)
         if lockstep:
             ack = LockstepAck(
                 sim_time_s=tick.sim_time_s,

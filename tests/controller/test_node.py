@@ -61,8 +61,8 @@ async def _wait_alive(bus: Bus, proc: subprocess.Popen, service: str) -> None:
 async def test_node_lockstep_one_command_per_tick(bus: Bus, controller_proc):
     keys = bus.keys
     commands = bus.subscribe(keys.command, ControlCommand, "queue")
+    # its token follows its subscriptions on the same link: what is published now reaches it
     await _wait_alive(bus, controller_proc, "controller")
-    await asyncio.sleep(0.3)  # let the node's subscriptions settle
     bus.publish(keys.route, straight_route())
     x, speed = 0.0, 3.0
     n_trig = n_dec = 0
@@ -164,7 +164,6 @@ async def test_node_waits_for_an_ack_stamped_with_the_ticks_time_and_logs_why(
         bus.declare_alive(svc)  # alive: the node waits for them, not past them
     commands = bus.subscribe(keys.command, ControlCommand, "queue")
     await _wait_alive(bus, controller_proc, "controller")
-    await asyncio.sleep(0.3)
     bus.publish(keys.route, straight_route())
     for k in range(2):
         t = k * DT

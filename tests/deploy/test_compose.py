@@ -20,7 +20,7 @@ from services.controller.settings import ControllerSettings
 from services.strategy.config import Settings as StrategySettings
 from services.trigger.settings import TriggerSettings
 from services.world.settings import WorldSettings
-from shared.settings import ZenohSettings, is_secret_name
+from shared.settings import ZenohSettings, is_secret_name, recordable
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -65,18 +65,23 @@ def test_every_service_has_a_container_and_the_router_is_there() -> None:
     assert "--no-multicast-scouting" in cmd  # nothing goes to 224.0.0.224
     assert cmd[cmd.index("--listen") + 1] == "tcp/0.0.0.0:7447"  # where the services connect
     assert published(router["ports"]) == {7447: "127.0.0.1"}  # the bus has no authentication
+    for name in SETTINGS:  # the router may come up after a service: it waits, not exits
+        svc = COMPOSE["services"][name]
+        assert float(svc["environment"]["EAMP_ZENOH__JOIN_TIMEOUT_S"]) >= 30
+        # --exit-code-from ends the stack at a container's first exit: a restart never comes
+        assert "restart" not in svc
 
 
 def compose_run(name: str, extra: list[str]) -> subprocess.CompletedProcess[str]:
     """The service's container command run here, with the image's and compose's environment
-    (values compose would substitute from the shell are left out, as an unset shell would)."""
+    (a value compose substitutes from the shell, ``${X:-}``, is empty, as with X unset)."""
     svc = COMPOSE["services"][name]
     dockerfile = ROOT / svc["build"]["dockerfile"]
     cmd = entrypoint(dockerfile)
     assert cmd[:3] == ["python", "-m", f"services.{name}"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("EAMP_")}
     env.update(image_env(dockerfile))
-    env.update({k: v for k, v in svc["environment"].items() if not v.startswith("${")})
+    env.update({k: "" if v.startswith("${") else v for k, v in svc["environment"].items()})
     return subprocess.run(
         [sys.executable, *cmd[1:], *svc.get("command", []), *extra],
         capture_output=True,
@@ -137,11 +142,22 @@ def test_strategy_port_matches_the_published_port() -> None:
     )
 
 
-@pytest.mark.parametrize("name", sorted(SETTINGS))
-def test_secrets_only_come_from_the_shell(name: str) -> None:
-    for key, value in COMPOSE["services"][name]["environment"].items():
-        if is_secret_name(key):
-            assert value == f"${{{key}:-}}", f"{key}: a secret is never written in the file"
+def test_secrets_only_come_from_the_shell() -> None:
+    """Every secret the stack takes is passed from the shell, and no value written in the
+    file holds one (a JSON block with an ``api_key`` in it, a URL with credentials)."""
+    secrets = set()
+    for name in SETTINGS:
+        for key, value in COMPOSE["services"][name]["environment"].items():
+            if is_secret_name(key):
+                secrets.add(key)
+                assert value == f"${{{key}:-}}", f"{key}: a secret is never written in the file"
+            else:
+                assert recordable(value) == value, f"{key} holds a secret"
+    assert secrets == {
+        "EAMP_API_TOKEN",
+        "EAMP_STRATEGY_TEACHER__API_KEY",
+        "EAMP_TRIGGER_OPENAI_API_KEY",
+    }
 
 
 @pytest.mark.parametrize("name", ["trigger", "strategy"])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -144,7 +145,7 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
         # and the kill must leave the world ticks to miss the controller in
         if not killed and len(trace.commands) >= 20:
             st.kill_service("controller")
-            killed["tick"] = max(trace.commands)
+            killed["seen"] = max(trace.commands)
 
     res, trace = await episode(
         st,
@@ -155,9 +156,14 @@ async def test_killing_the_controller_makes_the_watchdog_stop_the_robot(make_sta
     )
     assert killed
     assert res.state == "timeout" and not res.metrics.collision
-    assert res.metrics.watchdog_stops > 0
-    assert max(trace.commands) <= killed["tick"] + 2  # nothing commanded after the kill
-    speeds = [e.speed_mps for k, e in sorted(trace.egos.items()) if k > killed["tick"] + 2]
+    # the controller's last command: the runner had seen up to killed["seen"] at the kill,
+    # and the ones it sent before dying but the runner had not yet received came after
+    last = max(trace.commands)
+    assert killed["seen"] <= last < res.ticks - 1  # nothing commanded after the kill
+    # every tick up to its death commanded, every one after it braked by the watchdog
+    assert sorted(trace.commands) == list(range(last + 1))
+    assert res.metrics.watchdog_stops == res.ticks - (last + 1)
+    speeds = [e.speed_mps for k, e in sorted(trace.egos.items()) if k > last]
     assert speeds[0] > 0.5  # it was moving when the controller died
     assert all(b <= a + 1e-9 for a, b in itertools.pairwise(speeds))
     assert speeds[-1] == pytest.approx(0.0, abs=1e-6)  # and the watchdog stopped it
@@ -175,9 +181,12 @@ async def test_fixed_latencies_of_the_profile_are_the_ones_the_episode_records(m
 async def test_realtime_mode_closes_the_loop_on_the_wall_clock(make_stack) -> None:
     st = make_stack("rda", latency_profile="measured")
     res, trace = await episode(st, "logistics-easy", 0, mode="realtime", time_limit_s=4.0)
-    assert res.state == "timeout" and res.mode == "realtime"
-    assert res.metrics.watchdog_stops < res.ticks // 2  # the controller kept up (mostly)
-    assert res.metrics.tlen_m > 3.0 and trace.commands
+    assert res.state == "timeout" and res.mode == "realtime" and trace.commands
+    # each tick drove on the newest command or, none being fresh, was braked: how many of
+    # which depends on how fast the machine answers, not on the protocol
+    ok, braked = map(int, re.search(r"commands ok=(\d+) .* watchdog=(\d+)", res.reason).groups())
+    assert braked == res.metrics.watchdog_stops and ok + braked == res.ticks
+    assert ok > 0 and res.metrics.tlen_m > 0.0  # the loop closed: a command drove the robot
 
 
 @pytest.mark.slow

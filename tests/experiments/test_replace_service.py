@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import sys
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from eamp.experiments.stack import spawn
 from eamp.launch import stop_all
 from shared.bus import Bus
 from shared.messages import ControlCommand, EpisodeStatus
+from tests.support.waiting import until
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "replace-a-service.md"
@@ -61,6 +61,7 @@ async def test_an_outside_controller_replaces_the_controller_service(
     assert final.state == "timeout" and not m.collision  # 6 s of driving, no crash
     assert m.watchdog_stops == 0  # a command arrived for every tick
     assert m.tlen_m > 10.0  # it follows the route forward
-    await asyncio.sleep(0.2)
+    # one command per tick (the last ones may still be in flight to this listener)
+    await until(lambda: cmds.received >= final.tick, "a command per tick received")
     assert cmds.received == final.tick
     assert "road departures=0" in final.reason

@@ -18,6 +18,7 @@ import pytest
 from eamp.experiments.bench import controller_fingerprint
 from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.trace import load_trace
+from services.strategy.config import LatencyProfile
 
 pytestmark = pytest.mark.timeout(300)
 KEYS = {"success", "collision", "timeout", "min_ttc", "ftime", "tlen", "svar", "triggers"}
@@ -200,7 +201,12 @@ def test_realtime_uses_the_measured_latencies_unless_told_otherwise(model_env, t
     assert out["mode"] == "realtime" and out["latency_profile"] == "measured"
     decisions = load_trace(Path(out["trace"])).decisions
     assert decisions, "no decision: the strategy path was not exercised"
-    assert all(d["latency_ms"] < 1701.0 for d in decisions)  # the model's own time
+    # the model's own time, whatever it is on this machine: not the paper's fixed one
+    paper = LatencyProfile()
+    assert all(
+        d["latency_ms"] > 0.0 and d["latency_ms"] not in (paper.student_ms, paper.teacher_ms)
+        for d in decisions
+    ), [d["latency_ms"] for d in decisions]
 
 
 @pytest.mark.slow

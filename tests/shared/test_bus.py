@@ -12,6 +12,7 @@ from shared import messages as m
 from shared.bus import Bus
 from shared.codec import encode
 from tests.shared.samples import camera, ego, samples
+from tests.support.waiting import announced, until
 
 
 async def wait_alive(bus: Bus, name: str, present: bool = True, timeout_s: float = 15.0) -> None:
@@ -36,7 +37,8 @@ async def test_every_message_round_trips_through_another_process(bus, echo_proce
     subs = {
         type(s).__name__: bus.subscribe(f"{ns}/echo/{type(s).__name__}", type(s)) for s in samples()
     }
-    await asyncio.sleep(0.3)
+    async with Bus(bus.settings, "observer") as observer:  # the echo replies to our subscriptions
+        await announced(bus, observer, "test")
     for msg in samples():
         bus.publish(f"{ns}/in/{type(msg).__name__}", msg)
     for msg in samples():
@@ -49,7 +51,7 @@ async def test_garbage_and_wrong_schema_are_dropped_counted_and_told(zenoh_setti
         key = sub_bus.keys.ego
         lost: list[str] = []
         sub = sub_bus.subscribe(key, m.EgoState, on_drop=lost.append)
-        await asyncio.sleep(0.3)
+        await announced(sub_bus, pub, "sub")
         pub.put_raw(key, b"\x00\x01 not msgpack at all")
         pub.put_raw(key, encode(camera()))  # valid msgpack, wrong schema
         pub.put_raw(key, b"\x93\x01\x02\x03")  # msgpack array, not a map
@@ -66,7 +68,7 @@ async def test_slow_consumer_on_sensor_topic_gets_newest_not_backlog(zenoh_setti
     async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
         key = sub_bus.keys.camera
         sub = sub_bus.subscribe(key, m.CameraFrame, policy="latest")
-        await asyncio.sleep(0.3)
+        await announced(sub_bus, pub, "sub")
         for tick in range(50):
             pub.publish(key, camera(tick=tick))
         # Let every sample arrive while the consumer is "busy".
@@ -85,7 +87,7 @@ async def test_control_topic_queue_keeps_every_message(zenoh_settings):
     async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
         key = sub_bus.keys.command
         sub = sub_bus.subscribe(key, m.ControlCommand, policy="queue")
-        await asyncio.sleep(0.3)
+        await announced(sub_bus, pub, "sub")
         for tick in range(200):
             pub.publish(
                 key, m.ControlCommand(sim_time_s=0.0, tick=tick, speed_mps=1.0, steer_rad=0.0)
@@ -108,7 +110,7 @@ async def test_request_reply_and_bad_request(zenoh_settings):
             return req.model_copy(update={"tick": req.tick + 1})
 
         server.serve(server.keys.strategy_query, m.EgoState, handler)
-        await asyncio.sleep(0.3)
+        await announced(server, client, "server")
         rep = await client.query(client.keys.strategy_query, ego(tick=4), m.EgoState)
         assert rep.tick == 5
         from shared.bus import QueryError
@@ -131,7 +133,7 @@ async def test_callback_subscription_gets_every_message_in_order_on_the_loop(zen
             got.append(msg.tick)
 
         sub = sub_bus.subscribe(key, m.EgoState, callback=on_message)
-        await asyncio.sleep(0.3)
+        await announced(sub_bus, pub, "sub")
         pub.put_raw(key, b"\x00 garbage")
         for k in range(8):
             pub.publish(key, ego(tick=k))
@@ -148,7 +150,7 @@ async def test_unsubscribe_stops_delivery_and_ends_the_iterator(zenoh_settings):
     async with Bus(zenoh_settings, "a") as a, Bus(zenoh_settings, "b") as b:
         gone = a.subscribe(a.keys.ego, m.EgoState, "queue")
         kept = a.subscribe(a.keys.ego, m.EgoState, "queue")
-        await asyncio.sleep(0.3)
+        await announced(a, b, "a")
         b.publish(b.keys.ego, ego(1))
         assert (await gone.get(5.0)).tick == 1 and (await kept.get(5.0)).tick == 1
         a.unsubscribe(gone)
@@ -172,10 +174,34 @@ async def test_a_closed_recorder_leaves_no_subscription_behind(zenoh_settings):
         for full in (True, False):
             rec = TraceRecorder(bus, "ep", full=full)
             assert len(bus._subs) == len(before) + (8 if full else 1)
-            await asyncio.sleep(0.3)
-            assert pub.matching_status.matching == full  # the full trace reads ticks
+            # the full trace reads ticks
+            await until(
+                lambda full=full: pub.matching_status.matching == full, f"matching is {full}"
+            )
             await rec.close()
             assert bus._subs == before
-            await asyncio.sleep(0.3)
-            assert not pub.matching_status.matching
+            await until(lambda: not pub.matching_status.matching, "no subscriber left")
         pub.undeclare()
+
+
+async def test_a_service_waits_for_a_router_that_starts_after_it() -> None:
+    """The join retries for ``join_timeout_s`` (a compose stack's router may start last); with
+    no router at all it gives up with a message that says where it looked."""
+    from shared.bus import BusUnavailableError
+    from shared.router import open_router
+    from shared.settings import ZenohSettings
+    from tests.conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    nobody = ZenohSettings(connect=[endpoint], join_timeout_s=0.3)
+    with pytest.raises(BusUnavailableError, match=f"connect=\\['{endpoint}'\\]"):
+        await Bus(nobody).open()
+    joining = asyncio.create_task(Bus(nobody.model_copy(update={"join_timeout_s": 60.0})).open())
+    await asyncio.sleep(0.5)  # the service is retrying (no router yet)
+    assert not joining.done()
+    router = open_router([endpoint])
+    try:
+        bus = await asyncio.wait_for(joining, 60.0)
+        await bus.close()
+    finally:
+        router.close()

@@ -16,6 +16,23 @@ from tests.conftest import free_port
 from tests.strategy.test_node import ego, frame
 
 
+def _fail(proc: subprocess.Popen, what: str) -> None:
+    """Fail naming ``what`` and the process's last output; killed first, as reading its
+    output waits for it to end."""
+    proc.kill()
+    rc = proc.wait()
+    err = proc.stderr.read().decode(errors="replace")[-2000:]
+    raise AssertionError(f"{what} (exit code {rc}): {err}")
+
+
+def _check_up(proc: subprocess.Popen, deadline: float, what: str) -> None:
+    """The process must stay up, and ``what`` come before ``deadline``."""
+    if proc.poll() is not None:
+        _fail(proc, f"the process ended before {what}")
+    if time.monotonic() > deadline:
+        _fail(proc, f"not within the deadline: {what}")
+
+
 async def _wait_ready(proc: subprocess.Popen, port: int) -> None:
     """Until the process answers /readyz with 200 (it must stay up meanwhile)."""
     deadline = time.monotonic() + 60
@@ -26,8 +43,15 @@ async def _wait_ready(proc: subprocess.Popen, port: int) -> None:
                     return
             except httpx.TransportError:
                 pass
-            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            _check_up(proc, deadline, "/readyz answered 200")
             await asyncio.sleep(0.1)
+
+
+async def _wait_alive(proc: subprocess.Popen, bus, name: str) -> None:
+    """Until ``name``'s liveliness token is seen on ``bus`` (it may come after /readyz)."""
+    deadline = time.monotonic() + 60
+    while name not in await bus.alive_services(0.5):
+        _check_up(proc, deadline, f"{name}'s token seen")
 
 
 def _stop(proc: subprocess.Popen) -> int:
@@ -66,7 +90,7 @@ async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
     proc = _start(port, env)
     try:
         await _wait_ready(proc, port)
-        assert "strategy" in await bus.alive_services()
+        await _wait_alive(proc, bus, "strategy")
         q = StrategyQuery(sim_time_s=1.0, image=frame(1), ego=ego(1))
         d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
         assert d.backend == "compact" and d.model.startswith("test-student@")
@@ -97,9 +121,7 @@ async def test_a_run_that_needs_its_backend_ends_when_it_cannot_load(zenoh_env, 
     port = free_port()
     proc = _start(port, env)
     try:
-        deadline = time.monotonic() + 60
-        while "strategy" not in await bus.alive_services(0.5):
-            assert proc.poll() is None and time.monotonic() < deadline
+        await _wait_alive(proc, bus, "strategy")
         async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
             assert (await c.get("/readyz")).status_code == 503
     finally:

@@ -30,6 +30,7 @@ from shared.messages import (
     TriggerEvent,
     WorldTick,
 )
+from tests.support.waiting import announced, until
 
 DT = 0.05
 
@@ -91,9 +92,19 @@ def play_tick(
     return published
 
 
+async def started(node_bus: Bus, observer: Bus) -> None:
+    """Once a node's ``run`` (a task just created) has declared its subscriptions and
+    queryable, announce it and wait until ``observer`` sees it: from then on what ``observer``
+    publishes or asks reaches the node."""
+    # run() calls start() first, synchronously: once a declaration is seen, all were made
+    await until(lambda: node_bus.declared_at is not None, "the node's subscriptions declared")
+    await announced(node_bus, observer, "strategy")
+
+
 @contextlib.asynccontextmanager
-async def running_node(zenoh_settings, student_ckpt, **overrides):
-    """A StrategyNode on its own Zenoh session, with the tiny student, paper latencies."""
+async def running_node(observer: Bus, zenoh_settings, student_ckpt, **overrides):
+    """A StrategyNode on its own Zenoh session, with the tiny student, paper latencies;
+    yielded once what ``observer`` (the test's bus) publishes reaches it."""
     settings = Settings(
         checkpoint_path=student_ckpt,
         latency_profile="paper",
@@ -106,7 +117,7 @@ async def running_node(zenoh_settings, student_ckpt, **overrides):
     async with Bus(zenoh_settings, service="strategy") as b:
         node = StrategyNode(b, engine, settings)
         task = asyncio.create_task(node.run(stop))
-        await asyncio.sleep(0.3)  # subscriptions reach the router
+        await started(b, observer)
         yield node
         stop.set()
         await task
@@ -114,8 +125,8 @@ async def running_node(zenoh_settings, student_ckpt, **overrides):
 
 
 @pytest.fixture
-async def service(zenoh_settings, student_ckpt):
-    async with running_node(zenoh_settings, student_ckpt, requery_s=0.0) as node:
+async def service(bus, zenoh_settings, student_ckpt):
+    async with running_node(bus, zenoh_settings, student_ckpt, requery_s=0.0) as node:
         yield node
 
 
@@ -125,8 +136,7 @@ async def test_lockstep_persistent_anomaly_is_asked_again(bus, zenoh_settings, s
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    async with running_node(zenoh_settings, student_ckpt, requery_s=0.3) as node:
-        await asyncio.sleep(0.2)
+    async with running_node(bus, zenoh_settings, student_ckpt, requery_s=0.3) as node:
         published = 0
         for tick in range(26):  # one evaluation every 2 ticks (0.1 s), on from tick 2
             evs = []
@@ -135,9 +145,9 @@ async def test_lockstep_persistent_anomaly_is_asked_again(bus, zenoh_settings, s
                 ev = event(tick // 2, tick * DT, tick >= 2, latency_ms=0.0)
                 evs = [ev.model_copy(update={"description": kind})]
             published = play_tick(bus, tick, "ep-rq", evs, published)
-            await acks.get(timeout_s=10)
-        got = [await decisions.get(timeout_s=2) for _ in range(5)]
-        await asyncio.sleep(0.3)
+            ack = await acks.get(timeout_s=10)
+        assert ack.published == 5  # the decisions of the whole episode, counted by the node
+        got = [await decisions.get(timeout_s=10) for _ in range(5)]
         assert decisions.pending() == 0
         # rise at 0.1 s; refresh at 0.4, 0.7; kind change at 0.8 (hard_brake); refresh at 1.1
         assert [round(d.sim_time_s, 2) for d in got] == [0.1, 0.4, 0.7, 0.8, 1.1]
@@ -148,7 +158,6 @@ async def test_lockstep_rising_edge_gives_exactly_one_decision(bus, service):
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    await asyncio.sleep(0.3)
     # evaluations: 0 at tick 0 (off), 1 at tick 2 (on: the edge, effective 0.1 + 0.1 = 0.2 s =
     # tick 4), 2 at tick 4 (still on: no new edge), 3 at tick 6 (off)
     schedule = {
@@ -163,11 +172,10 @@ async def test_lockstep_rising_edge_gives_exactly_one_decision(bus, service):
         ack = await acks.get(timeout_s=10)
         assert (ack.service, ack.tick, ack.episode_id) == ("strategy", tick, "ep1")
         assert ack.published == (1 if tick >= 4 else 0), tick
-    d = await decisions.get(timeout_s=1)
+    d = await decisions.get(timeout_s=10)
     assert d.trigger_eval_id == 1 and d.sim_time_s == pytest.approx(4 * DT)
     assert d.latency_ms == 1701.0 and d.backend == "compact" and d.strategy in STRATEGIES
-    await asyncio.sleep(0.3)
-    assert decisions.pending() == 0  # exactly one
+    assert decisions.pending() == 0  # exactly one (the acks counted one, up to the last tick)
     assert service.engine.current == d.strategy
 
 
@@ -184,7 +192,6 @@ async def test_lockstep_camera_query_asks_for_the_edge_tick_frame_only(bus, serv
     bus.serve(k.camera_query, CameraRequest, serve)
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    await asyncio.sleep(0.3)
     got = {}
     for camera in ("stream", "query"):
         published = 0
@@ -192,7 +199,7 @@ async def test_lockstep_camera_query_asks_for_the_edge_tick_frame_only(bus, serv
             evs = [event(1, 0.1, True)] if tick == 2 else []
             published = play_tick(bus, tick, f"ep-{camera}", evs, published, camera=camera)
             assert (await acks.get(timeout_s=10)).tick == tick
-        got[camera] = await decisions.get(timeout_s=2)
+        got[camera] = await decisions.get(timeout_s=10)
     assert asked == [[4]] and service.frames_queried == 1
     same = ("strategy", "confidence", "sim_time_s", "trigger_eval_id")
     assert [getattr(got["query"], f) for f in same] == [getattr(got["stream"], f) for f in same]
@@ -204,7 +211,6 @@ async def test_lockstep_camera_query_without_a_world_skips_the_edge_and_acks(bus
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    await asyncio.sleep(0.3)
     published = 0
     for tick in range(6):
         evs = [event(1, 0.1, True)] if tick == 2 else []
@@ -213,8 +219,7 @@ async def test_lockstep_camera_query_without_a_world_skips_the_edge_and_acks(bus
         assert ack.tick == tick and ack.published == 0
         # the edge (effective at tick 4) went without its frame: that tick is not exact
         assert ack.gaps == (["camera", "edge inputs"] if tick == 4 else []), tick
-    await asyncio.sleep(0.3)
-    assert decisions.pending() == 0
+    assert decisions.pending() == 0  # (the acks counted none, up to the last tick)
     assert service.camera_query_errors == 1 and service.skipped == 1
 
 
@@ -223,10 +228,11 @@ async def test_lockstep_wait_that_runs_out_is_named_in_the_ack(bus, zenoh_settin
     anyway (the chain goes on) and says what the tick went without."""
     k = bus.keys
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    async with running_node(zenoh_settings, student_ckpt, wait_timeout_s=0.3):
-        await asyncio.sleep(0.2)
+    # long enough that the inputs that do come are never given up on (only the lost event)
+    wait_s = 2.0
+    async with running_node(bus, zenoh_settings, student_ckpt, wait_timeout_s=wait_s):
         published = play_tick(bus, 0, "ep-gap", [], 0)
-        assert (await acks.get(timeout_s=5)).gaps == []
+        assert (await acks.get(timeout_s=10)).gaps == []
         bus.publish(k.ego, ego(1))
         bus.publish(k.objects, objects(1))
         bus.publish(
@@ -236,11 +242,12 @@ async def test_lockstep_wait_that_runs_out_is_named_in_the_ack(bus, zenoh_settin
             sim_time_s=DT, service="trigger", tick=1, published=published + 1, episode_id="ep-gap"
         )
         bus.publish(k.lockstep("trigger"), lost)
-        ack = await acks.get(timeout_s=5)
+        ack = await acks.get(timeout_s=10 + wait_s)
         assert (ack.tick, ack.published) == (1, 0)
         assert ack.gaps == ["trigger events"]
         play_tick(bus, 2, "ep-gap", [], published + 1)  # the count goes on as the trigger's
-        assert (await acks.get(timeout_s=5)).gaps == ["trigger events"]  # still one short
+        ack = await acks.get(timeout_s=10 + wait_s)
+        assert (ack.tick, ack.gaps) == (2, ["trigger events"])  # still one short
 
 
 async def test_lockstep_does_not_wait_for_inputs_that_arrived_but_did_not_decode(
@@ -251,8 +258,7 @@ async def test_lockstep_does_not_wait_for_inputs_that_arrived_but_did_not_decode
     k = bus.keys
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
-    async with running_node(zenoh_settings, student_ckpt, wait_timeout_s=30.0, requery_s=0.0):
-        await asyncio.sleep(0.2)
+    async with running_node(bus, zenoh_settings, student_ckpt, wait_timeout_s=30.0, requery_s=0.0):
         # the episode's first event is lost before its first ack (which starts the episode)
         bus.put_raw(k.trigger, encode(ego(0)))  # the trigger counts it; it is no event
         published = play_tick(bus, 0, "ep-lost", [], 1)
@@ -281,47 +287,60 @@ async def test_lockstep_does_not_wait_for_inputs_that_arrived_but_did_not_decode
         )
         ack = await acks.get(timeout_s=10)
         assert ack.gaps == ["trigger:lost:2", "frame:lost"] and ack.published == 1
-        d = await decisions.get(timeout_s=5)  # answered with tick 1's frame
+        d = await decisions.get(timeout_s=10)  # answered with tick 1's frame
         assert d.trigger_eval_id == 1
 
 
-async def test_lockstep_waits_for_late_trigger_events(bus, service):
+async def test_lockstep_waits_for_late_trigger_events(bus, zenoh_settings, student_ckpt):
     """The ack counts 1 event that arrives after it: the node waits for it before acking."""
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    await asyncio.sleep(0.3)
-    bus.publish(k.camera, frame(0))
-    bus.publish(k.ego, ego(0))
-    bus.publish(k.objects, objects(0))
-    bus.publish(k.tick, WorldTick(sim_time_s=0.0, tick=0, dt_s=DT, mode="lockstep"))
-    bus.publish(
-        k.lockstep("trigger"), LockstepAck(sim_time_s=0.0, service="trigger", tick=0, published=1)
-    )
-    await asyncio.sleep(0.3)
-    assert acks.pending() == 0  # still waiting for the counted event
-    bus.publish(k.trigger, event(0, 0.0, True, latency_ms=0.0))
-    ack = await acks.get(timeout_s=5)
-    assert ack.published == 1
-    d = await decisions.get(timeout_s=1)
-    assert d.trigger_eval_id == 0 and d.sim_time_s == 0.0
+    # a wait that cannot run out however slowly this test goes on
+    async with running_node(
+        bus, zenoh_settings, student_ckpt, wait_timeout_s=60.0, requery_s=0.0
+    ) as node:
+        bus.publish(k.camera, frame(0))
+        bus.publish(k.ego, ego(0))
+        bus.publish(k.objects, objects(0))
+        bus.publish(k.tick, WorldTick(sim_time_s=0.0, tick=0, dt_s=DT, mode="lockstep"))
+        bus.publish(
+            k.lockstep("trigger"),
+            LockstepAck(sim_time_s=0.0, service="trigger", tick=0, published=1),
+        )
+        await until(lambda: node.last_ack_tick == 0, "the node took the trigger's ack")
+        assert node.received == 0 and acks.pending() == 0  # waiting for the counted event
+        bus.publish(k.trigger, event(0, 0.0, True, latency_ms=0.0))
+        ack = await acks.get(timeout_s=10)
+        # the only ack counts the late event: it was not sent before the event came
+        assert (ack.tick, ack.published, ack.gaps) == (0, 1, [])
+        d = await decisions.get(timeout_s=10)
+        assert d.trigger_eval_id == 0 and d.sim_time_s == 0.0
+
+
+def has_tick(node: StrategyNode, tick: int) -> bool:
+    """The node has every input of ``tick``: its WorldTick (hence its mode), frame, ego
+    state and objects (each topic arrives on its own)."""
+    stores = (node.tick_times, node.frames, node.egos, node.objects)
+    return all(tick in store for store in stores)
 
 
 async def test_realtime_edge_is_answered_on_arrival(bus, service):
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
-    await asyncio.sleep(0.3)
     bus.publish(k.tick, WorldTick(sim_time_s=1.0, tick=20, dt_s=DT, mode="realtime"))
     bus.publish(k.camera, frame(20))
     bus.publish(k.ego, ego(20))
     bus.publish(k.objects, objects(20))
-    await asyncio.sleep(0.2)
+    # (until the node has seen a realtime tick it takes events as lockstep ones)
+    await until(lambda: has_tick(service, 20), "tick 20's inputs at the node")
     for i, on in enumerate([False, True, True, True]):
         bus.publish(k.trigger, event(i, 1.0 + 0.3 * i, on))
     d = await decisions.get(timeout_s=10)
     assert d.trigger_eval_id == 1 and d.sim_time_s == pytest.approx(20 * DT)
-    await asyncio.sleep(0.5)
-    assert decisions.pending() == 0
+    await until(lambda: service.tracker.last_eval_id == 3, "every event at the node")
+    # the bit stayed on: no other edge, so no other decision
+    assert service.tracker.edges_seen == 1 and decisions.pending() == 0
     assert service.tracker.pending == []  # answered edges are not kept
 
 
@@ -330,7 +349,6 @@ async def test_realtime_new_episode_forgets_the_last_ones_inputs_and_trigger_sta
     Its first edge is a rise and is answered with tick 10's frame, not tick 500's."""
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
-    await asyncio.sleep(0.3)
 
     def world(tick: int, episode: str) -> None:
         bus.publish(
@@ -344,16 +362,15 @@ async def test_realtime_new_episode_forgets_the_last_ones_inputs_and_trigger_sta
         bus.publish(k.objects, objects(tick))
 
     world(500, "ep-a")
-    await asyncio.sleep(0.2)
+    await until(lambda: has_tick(service, 500), "tick 500's inputs at the node")
     bus.publish(k.trigger, event(0, 25.0, True))
     first = await decisions.get(timeout_s=10)
     assert first.sim_time_s == pytest.approx(500 * DT)
     world(10, "ep-b")
-    await asyncio.sleep(0.2)
+    await until(lambda: has_tick(service, 10), "tick 10's inputs at the node")
     assert 500 not in service.frames and 500 not in service.egos
     bus.publish(k.trigger, event(7, 24.8, True))  # the last episode's, arriving late
-    await asyncio.sleep(0.2)
-    assert service.dropped_at_restart == 1
+    await until(lambda: service.dropped_at_restart == 1, "the late event dropped")
     bus.publish(k.trigger, event(0, 0.5, True))  # the trigger restarted too: a rise
     d = await decisions.get(timeout_s=10)
     assert d.trigger_eval_id == 0 and d.sim_time_s == pytest.approx(10 * DT)
@@ -386,10 +403,10 @@ async def test_malformed_bus_input_is_dropped_counted_and_shown_in_metrics(bus, 
     bus.put_raw(bus.keys.ego, b"\xc1 not msgpack")
     bus.put_raw(bus.keys.camera, encode(ego(3)))  # msgpack, another schema
     bus.put_raw(bus.keys.camera, b"")
-    for _ in range(100):
-        if dropped(bus.keys.camera) == 2.0 and dropped(bus.keys.ego) == 1.0:
-            break
-        await asyncio.sleep(0.05)
+    await until(
+        lambda: dropped(bus.keys.camera) == 2.0 and dropped(bus.keys.ego) == 1.0,
+        "the malformed samples counted",
+    )
     assert [dropped(k) for k in keys] == [1.0, 2.0, 0.0, 0.0]
     q = StrategyQuery(sim_time_s=2.5, image=frame(3), ego=ego(3), description="cut-in")
     d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
@@ -428,7 +445,7 @@ async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
         k = bus.keys
         decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
         acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-        await asyncio.sleep(0.4)
+        await started(b, bus)
         bus.publish(k.camera, frame(0))
         bus.publish(k.ego, ego(0))
         bus.publish(k.objects, objects(0))
@@ -438,10 +455,9 @@ async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
             k.lockstep("trigger"),
             LockstepAck(sim_time_s=0.0, service="trigger", tick=0, published=1),
         )
-        ack = await acks.get(timeout_s=5)
-        assert ack.published == 0 and node.skipped == 1
+        ack = await acks.get(timeout_s=10)
+        assert ack.published == 0 and node.skipped == 1  # (published: none this episode)
         assert ack.gaps == ["answer"]  # the tick went on without its decision
-        await asyncio.sleep(0.2)
         assert decisions.pending() == 0  # never a made-up strategy
         stop.set()
         await task
@@ -454,7 +470,6 @@ async def test_each_episode_counts_its_own_decisions(bus, service, episode_ids):
     k = bus.keys
     decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
     acks = bus.subscribe(k.lockstep("strategy"), LockstepAck, "queue")
-    await asyncio.sleep(0.3)
     for episode in episode_ids:
         published = 0
         for tick in range(3):
@@ -462,6 +477,6 @@ async def test_each_episode_counts_its_own_decisions(bus, service, episode_ids):
             published = play_tick(bus, tick, episode, events, published)
             ack = await acks.get(timeout_s=10)
             assert (ack.tick, ack.published) == (tick, 1 if tick >= 1 else 0)
-        d = await decisions.get(timeout_s=2)
+        d = await decisions.get(timeout_s=10)
         assert d.trigger_eval_id == 0 and d.sim_time_s == pytest.approx(DT)
     assert decisions.pending() == 0

@@ -17,17 +17,17 @@ def test_accepted_connections_get_tcp_nodelay() -> None:
     seen: list[int] = []
 
     async def main() -> None:
+        accepted = asyncio.Event()
+
         async def on_conn(reader, writer) -> None:
             sock = writer.get_extra_info("socket")
             seen.append(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+            accepted.set()
             writer.close()
 
         server = await asyncio.start_server(on_conn, sock=listener)
         _, w = await asyncio.open_connection("127.0.0.1", port)
-        for _ in range(100):
-            if seen:
-                break
-            await asyncio.sleep(0.01)
+        await asyncio.wait_for(accepted.wait(), 10)  # a bound only: it is accepted at once
         w.close()
         server.close()
         await server.wait_closed()

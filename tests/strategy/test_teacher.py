@@ -167,19 +167,22 @@ def test_slow_teacher_times_out_into_the_fallback(serve, teacher):
 
 
 def test_a_teacher_that_never_answers_falls_back_within_the_call_deadline(serve, teacher):
-    """Three attempts of 0.4 s do not fit a 0.5 s deadline: the fallback answers when the
-    deadline is over, not after every attempt has run out (timers fire in time order, so the
-    third attempt never starts)."""
+    """Ten attempts of 0.3 s (and their pauses) do not fit a 1.5 s deadline: the fallback
+    answers when the deadline is over, not after every attempt has run out. (httpx bounds
+    each phase of an attempt, not the attempt: the deadline leaves room for the first one
+    to end, however slowly it connects.)"""
     _, server, settings = teacher
-    server.push(Reply.hang(5.0), Reply.hang(5.0), Reply.hang(5.0))
-    with serve(**settings(fallback="keep", timeout_s=0.4, retries=2, deadline_s=0.5)) as c:
+    server.default = Reply.hang(5.0)  # every attempt
+    retries = 9
+    kw = {"fallback": "keep", "timeout_s": 0.3, "retries": retries, "deadline_s": 1.5}
+    with serve(**settings(**kw)) as c:
         r = c.post("/v1/strategy", json=body(0))
     assert r.status_code == 200, r.text
     out = r.json()
-    assert out["backend"] == "keep" and "within its deadline of 0.5 s" in out["fallback"]
-    assert 1 <= len(server.requests) <= 2
+    assert out["backend"] == "keep" and "within its deadline of 1.5 s" in out["fallback"]
+    assert len(server.requests) < 1 + retries  # the attempts left were never made
     # and why the attempt before the deadline failed, which the retries would hide
-    assert "the last failed attempt:" in out["fallback"] and "within 0.4 s" in out["fallback"]
+    assert "the last failed attempt:" in out["fallback"] and "within 0.3 s" in out["fallback"]
 
 
 def test_a_deadline_shorter_than_one_attempt_is_refused():

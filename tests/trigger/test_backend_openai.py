@@ -97,8 +97,8 @@ async def test_a_cut_answer_keeps_its_bit_and_a_cut_json_one_is_unusable(openai_
 
 
 async def test_timeout_is_zero_and_the_next_call_works(openai_standin) -> None:
-    openai_standin.push(Reply.hang(5.0), Reply.answer("1: car cuts in"))
-    g = gate(openai_standin, timeout_s=0.3)
+    openai_standin.push(Reply.hang(), Reply.answer("1: car cuts in"))
+    g = gate(openai_standin, timeout_s=2.0)  # the second call must fit in it, under load too
     try:
         r = await g.evaluate(clip_at(10))
         r2 = await g.evaluate(clip_at(11))

@@ -27,9 +27,8 @@ from shared.messages import (
     WorldTick,
 )
 from tests.support.standins import Reply
+from tests.support.waiting import announced
 from tests.trigger.helpers import DT_S, ego, jpeg_frame, obj, objects
-
-SETTLE_S = 0.5  # let the router propagate fresh subscriptions before the first put
 
 
 class World:
@@ -70,7 +69,10 @@ async def world(bus: Bus) -> World:
     return World(bus)
 
 
-async def start_node(zenoh_settings, **kw) -> tuple[TriggerNode, asyncio.Task, asyncio.Event, Bus]:
+async def start_node(
+    zenoh_settings, observer: Bus, **kw
+) -> tuple[TriggerNode, asyncio.Task, asyncio.Event, Bus]:
+    """A trigger node on its own session, once ``observer`` (the test's world) reaches it."""
     settings = TriggerSettings(zenoh=zenoh_settings, **kw)
     policy = await asyncio.to_thread(build_policy, settings)
     nbus = Bus(zenoh_settings, service="trigger")
@@ -79,7 +81,7 @@ async def start_node(zenoh_settings, **kw) -> tuple[TriggerNode, asyncio.Task, a
     stop = asyncio.Event()
     task = asyncio.create_task(node.run(stop))
     await node.ready.wait()
-    await asyncio.sleep(SETTLE_S)
+    await announced(nbus, observer, "trigger")
     return node, task, stop, nbus
 
 
@@ -96,6 +98,7 @@ async def test_pcset_lockstep_events_acks_and_malformed_frames(
     openai_standin.push(*[Reply.answer(a) for a in answers])
     node, task, stop, nbus = await start_node(
         zenoh_settings,
+        world.bus,
         policy="pcset",
         backend="openai",
         openai_base_url=openai_standin.base_url,
@@ -103,7 +106,7 @@ async def test_pcset_lockstep_events_acks_and_malformed_frames(
         k=2,
         m=2,
         latency="paper",
-        lockstep_wait_s=0.5,
+        lockstep_wait_s=10.0,  # lost inputs are not waited for: a bound, not a pace
     )
     try:
         for k in range(5):
@@ -142,7 +145,7 @@ def _raw(frame) -> bytes:
 
 
 async def test_confidence_policy_rate_and_new_episode(world: World, zenoh_settings) -> None:
-    _node, task, stop, nbus = await start_node(zenoh_settings, policy="confidence")
+    _node, task, stop, nbus = await start_node(zenoh_settings, world.bus, policy="confidence")
     unknown = obj(2, 0.3, cls=ObjectClass.UNKNOWN)
     try:
         for k in range(16):
@@ -205,7 +208,6 @@ async def test_service_process_in_lockstep(world: World, zenoh_env) -> None:
         while "trigger" not in await world.bus.alive_services(0.5):
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.monotonic() < deadline, "trigger service never came up"
-        await asyncio.sleep(SETTLE_S)
         for k in range(15):
             await world.tick(k)
     finally:
@@ -253,10 +255,11 @@ class QueryWorld(World):
         return ack
 
 
-async def start_gate(zenoh_settings, standin, wait_s: float):
+async def start_gate(zenoh_settings, observer: Bus, standin, wait_s: float):
     """A PC-SET trigger at 3 Hz whose gate is the OpenAI stand-in (it records the images)."""
     return await start_node(
         zenoh_settings,
+        observer,
         policy="pcset",
         backend="openai",
         openai_base_url=standin.base_url,
@@ -275,7 +278,7 @@ async def test_camera_query_mode_gives_the_gate_the_streamed_clips(
         openai_standin.reset()
         openai_standin.push(*[Reply.answer("0")] * 3)
         world = World(bus) if mode == "stream" else QueryWorld(bus)
-        node, task, stop, nbus = await start_gate(zenoh_settings, openai_standin, 2.0)
+        node, task, stop, nbus = await start_gate(zenoh_settings, bus, openai_standin, 2.0)
         try:
             for k in range(16):
                 await world.tick(k, episode=f"ep-{mode}")
@@ -297,7 +300,7 @@ async def test_camera_query_failure_evaluates_on_the_frames_it_has(
     frame at all the gate has nothing to evaluate, so the next tick asks again."""
     openai_standin.push(*[Reply.answer("0")] * 3)
     world = QueryWorld(bus, serve=False)
-    node, task, stop, nbus = await start_gate(zenoh_settings, openai_standin, 0.3)
+    node, task, stop, nbus = await start_gate(zenoh_settings, bus, openai_standin, 0.3)
     try:
         for k in range(2):
             assert (await world.tick(k, episode="ep")).tick == k

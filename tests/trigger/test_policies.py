@@ -1,4 +1,5 @@
-"""Each coordination policy on a scripted object stream, through the engine."""
+"""Each coordination policy on a scripted object stream, through the engine (PC-SET's gate is
+the real OpenAI client, its answers scripted by the stand-in server)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 
 import services.trigger.policies as policies
-from services.trigger.backends.base import GateBackend, GateResult
+from services.trigger.backends import build_backend
 from services.trigger.clip import Clip, decode_frame
 from services.trigger.engine import TriggerEngine
 from services.trigger.latency import LatencyProfile
@@ -25,24 +26,8 @@ from services.trigger.policies import (
 )
 from services.trigger.settings import TriggerSettings
 from shared.messages import ObjectClass
+from tests.support.standins import Reply
 from tests.trigger.helpers import DT_S, ego, jpeg_frame, obj, objects
-
-
-class ScriptedGate(GateBackend):
-    """A gate whose raw bits follow a script indexed by evaluation (a test double of the
-    *model*, so the policy and filter logic under test are the real ones)."""
-
-    name = "scripted"
-
-    def __init__(self, bits: str) -> None:
-        super().__init__()
-        self.bits = bits
-        self.n = 0
-
-    async def evaluate(self, clip: Clip) -> GateResult:
-        bit = self.bits[self.n] == "1"
-        self.n += 1
-        return GateResult(bit, "scripted anomaly" if bit else "")
 
 
 def stream(tick: int):
@@ -93,16 +78,23 @@ async def test_confidence_triggers_while_a_low_confidence_object_is_seen() -> No
     assert not any(e.filtered for e in none)
 
 
-async def test_pcset_filters_the_gate_bits() -> None:
+async def test_pcset_filters_the_gate_bits(openai_standin) -> None:
+    """The gate's raw bits are the answers of a real OpenAI client to the stand-in, one per
+    evaluation; the k-of-m filter under test turns them into the filtered bits."""
     bits = "0100110111000" + "0" * 20
-    pol = PCSETPolicy(ScriptedGate(bits), k=3, m=2)
-    _, events = await run(pol, ticks=7 * len(bits))
+    openai_standin.push(*[Reply.answer("1: car cuts in" if b == "1" else "0") for b in bits])
+    settings = TriggerSettings(backend="openai", openai_base_url=openai_standin.base_url)
+    pol = PCSETPolicy(build_backend("openai", settings), k=3, m=2)
+    try:
+        _, events = await run(pol, ticks=7 * len(bits))
+    finally:
+        await pol.gate.aclose()
     assert "".join("1" if e.raw else "0" for e in events) == bits[: len(events)]
     filt = "".join("1" if e.filtered else "0" for e in events)
     assert filt[:13] == "0000011111100"
-    assert all(e.backend == "scripted" for e in events)
+    assert all(e.backend == "openai" and not e.gate_error for e in events)
     held = [e for e in events if e.filtered and not e.raw]
-    assert held and all(e.description == "scripted anomaly" for e in held)
+    assert held and all(e.description == "car cuts in" for e in held)
 
 
 async def test_measured_latency_is_wall_time() -> None:

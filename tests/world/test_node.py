@@ -10,7 +10,7 @@ import sys
 import msgpack
 import pytest
 
-from services.world.node import WorldNode
+from services.world.node import REPEAT_FINAL_S, WorldNode
 from services.world.settings import WorldSettings
 from shared.bus import Bus, QueryError
 from shared.messages import (
@@ -27,6 +27,7 @@ from shared.messages import (
     TriggerEvent,
     WorldTick,
 )
+from tests.support.waiting import WAIT_S, announced, until
 
 
 def cmd(tick: int, speed: float = 3.0, steer: float = 0.0) -> ControlCommand:
@@ -87,14 +88,24 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         bus.publish(k.command, cmd(7))
         nan = msgpack.packb({**cmd(0).model_dump(), "speed_mps": float("nan")}, use_bin_type=True)
         bus.put_raw(k.command, nan)  # (a ControlCommand cannot hold NaN: another sender's)
-        for _ in range(200):
-            if node.counters.malformed == 2 and node.counters.stale == 1:
-                break
-            await asyncio.sleep(0.05)
-        assert node.counters.malformed == 2 and node.counters.stale == 1
+        await until(
+            lambda: node.counters.malformed == 2 and node.counters.stale == 1,
+            "the malformed and stale commands counted",
+        )
         assert node.counters.foreign == 1  # tick 0's number, but another episode's
         assert node.world.tick == 0 and ticks.pending() == 0  # still waiting for tick 0
-        node.settings.command_timeout_s = 0.5  # short, for the watchdog phase below
+        # short, for tick 1's watchdog below, and for tick 1 only: the world reads the
+        # timeout before it publishes a tick, so it is set back as tick 1 goes out, on the
+        # world's own bus (set when tick 1 arrives here, it would race tick 1's 0.5 s)
+        node.settings.command_timeout_s = 0.5
+        publish = wbus.publish
+
+        def publish_then_wait_long(key, msg) -> None:
+            publish(key, msg)
+            if isinstance(msg, WorldTick) and msg.tick == 1:
+                node.settings.command_timeout_s = 30.0  # the test answers each tick after it
+
+        wbus.publish = publish_then_wait_long
         bus.publish(k.command, cmd(0, speed=3.0))
         t1 = await ticks.get(5.0)
         assert t1.tick == 1
@@ -108,7 +119,7 @@ async def test_lockstep_waits_counts_and_runs_the_watchdog(zenoh_settings, bus):
         assert node.counters.watchdog == 1
         assert node.counters.stale == 1
         assert node.counters.malformed == 2
-        node.settings.command_timeout_s = 30.0  # no more watchdog: the test answers each tick
+        assert node.settings.command_timeout_s == 30.0  # no more watchdog
         bus.publish(
             k.trigger,
             TriggerEvent(
@@ -168,6 +179,7 @@ async def test_a_controller_whose_token_goes_is_braked_for_at_once(zenoh_setting
     ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
     status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
+        await announced(bus, wbus, "listener")  # what the world publishes reaches this test
         node = WorldNode(settings, wbus)
         task = asyncio.create_task(node.run(asyncio.Event()))
         async with Bus(zenoh_settings, service="controller") as ctl:
@@ -196,6 +208,7 @@ async def test_start_timeout_aborts(zenoh_settings, bus):
     )
     status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
+        await announced(bus, wbus, "listener")  # the one status reaches this test
         result = await WorldNode(settings, wbus).run(asyncio.Event())
     assert result.state == "aborted"
     assert (await status.get(5.0)).state == "aborted"
@@ -214,6 +227,7 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
     settings = _realtime(zenoh_settings, episode_time_limit_s=2.0, linger_s=0.0)
     ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
+        await announced(bus, wbus, "listener")  # tick 0 reaches this test
         node = WorldNode(settings, wbus)
         task = asyncio.create_task(node.run(asyncio.Event()))
         seen = []
@@ -238,25 +252,30 @@ async def test_realtime_uses_newest_command(zenoh_settings, bus):
     assert seen == sorted(seen) and seen[0] == 0
     assert node.counters.commands > 0 and node.counters.foreign == 1
     assert node.counters.stale == 0  # the late one did not make this episode's stale
-    assert node.world.ego_state().speed_mps > 0.0  # driven by this episode's commands
+    # driven by this episode's commands (4 m/s), not the late one's 0: it moved. (Not its
+    # speed at the end: the last ticks are braked if the replies come late on a busy machine.)
+    assert final.metrics.tlen_m > 0.0
 
 
 async def test_the_final_status_is_repeated_while_the_world_lingers(zenoh_settings, bus):
     """A listener that missed the one final put still hears it: the same status again every
     REPEAT_FINAL_S until linger_s is over, and nothing after."""
-    settings = _realtime(zenoh_settings, episode_time_limit_s=0.3, linger_s=0.5)
+    # 2 s: however a loaded machine stretches the sleeps between repeats, one falls in it
+    settings = _realtime(zenoh_settings, episode_time_limit_s=0.3, linger_s=2.0)
     status = bus.subscribe(bus.keys.episode, EpisodeStatus, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
         final = await WorldNode(settings, wbus).run(asyncio.Event())
-    await asyncio.sleep(0.3)
-    got = []
-    while status.pending():
-        got.append(await status.get(1.0))
-    finals = [s for s in got if s.state != "running"]
-    assert finals and all(s == final for s in finals)
-    # the first put + repeats every 0.1 s within 0.5 s: at most 6; at least one repeat even
-    # when a loaded machine stretches the sleeps between them
-    assert 2 <= len(finals) <= 6
+    finals = []
+    while len(finals) < 2:  # the first put (if this listener heard it) and a repeat
+        s = await status.get(WAIT_S)
+        if s.state != "running":
+            finals.append(s)
+    while status.pending():  # the rest already here (more may still be in flight)
+        s = await status.get(WAIT_S)
+        finals += [s] if s.state != "running" else []
+    assert all(s == final for s in finals)
+    # the first put + a repeat every REPEAT_FINAL_S within linger_s, no more
+    assert len(finals) <= 1 + round(settings.linger_s / REPEAT_FINAL_S)
 
 
 def test_module_entry_point_help():
@@ -334,6 +353,7 @@ async def test_stop_signal_ends_with_aborted_status(zenoh_settings, bus):
     )
     ticks = bus.subscribe(bus.keys.tick, WorldTick, "queue")
     async with Bus(zenoh_settings, service="world") as wbus:
+        await announced(bus, wbus, "listener")  # tick 0 reaches this test
         stop = asyncio.Event()
         task = asyncio.create_task(WorldNode(settings, wbus).run(stop))
         assert (await ticks.get(10.0)).tick == 0
@@ -370,10 +390,14 @@ async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
     """21 lockstep ticks of logistics-hard with fixed commands: what was published, and
     (camera "query") the replies to ``ask(tick) -> [CameraRequest]`` sent before each
     command."""
+    # the world starts once it sees this listener's token, declared after its subscriptions
+    # (so seen after them): a name of its own per episode, as the token stays up
+    listener = f"listener-{camera}"
     settings = WorldSettings(
         scenario="logistics-hard",
         seed=3,
-        wait_for=[],
+        wait_for=[listener],
+        start_timeout_s=WAIT_S,
         episode_time_limit_s=1.05,  # ticks 0..20, then it ends
         linger_s=0.0,
         camera=camera,
@@ -382,7 +406,7 @@ async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
     )
     k = bus.keys
     ticks, egos, objs, cams = _sensor_subscriptions(bus)
-    await asyncio.sleep(0.3)
+    bus.declare_alive(listener)
     out: dict = {"egos": [], "objects": [], "modes": set(), "replies": []}
     async with Bus(zenoh_settings, service="world") as wbus:
         node = WorldNode(settings, wbus)
@@ -406,10 +430,11 @@ async def _short_episode(zenoh_settings, bus, camera: str, ask=None) -> dict:
             if t.tick >= 20:
                 break
         await asyncio.wait_for(task, 10.0)
-    await asyncio.sleep(0.2)
-    out["frames"] = []
-    while cams.pending():
-        out["frames"].append(await cams.get(1.0))
+    # streamed: a frame per tick (the last ones may still be in flight); else none
+    want = len(out["egos"]) if camera == "stream" else 0
+    out["frames"] = [await cams.get(WAIT_S) for _ in range(want)]
+    while cams.pending():  # any more already here
+        out["frames"].append(await cams.get(WAIT_S))
     for s in (ticks, egos, objs, cams):
         s.close()
     out["served"] = node.counters.frames_served

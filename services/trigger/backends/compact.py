@@ -19,6 +19,7 @@ from services.trigger.backends.base import GateBackend, GateResult
 from services.trigger.clip import Clip
 from services.trigger.features import clip_inputs
 from shared.messages import EventKind
+from shared.torchfile import load_weights_only
 
 if TYPE_CHECKING:
     from services.trigger.settings import TriggerSettings
@@ -32,8 +33,6 @@ class CheckpointError(ValueError):
 
 def load_checkpoint(path: Path):
     """(GateNet in eval mode, its ModelConfig, the checkpoint dict) from ``path``."""
-    import torch
-
     from services.trigger.model import GateNet, ModelConfig
 
     if not Path(path).is_file():
@@ -41,12 +40,15 @@ def load_checkpoint(path: Path):
             f"compact gate checkpoint {path} not found; train one with `eamp train gate` "
             "or set EAMP_TRIGGER_CHECKPOINT"
         )
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = load_weights_only(path, CheckpointError)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
-    cfg = ModelConfig.from_dict(ckpt["config"])
-    net = GateNet(cfg)
-    net.load_state_dict(ckpt["state_dict"])
+    try:
+        cfg = ModelConfig.from_dict(ckpt["config"])
+        net = GateNet(cfg)
+        net.load_state_dict(ckpt["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: config or weights do not fit the gate ({exc})") from exc
     net.eval()
     return net, cfg, ckpt
 
