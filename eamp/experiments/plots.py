@@ -32,6 +32,12 @@ CLASS_COLOURS = {
     "unknown": "#ff7f0e",
 }
 METHOD_COLOURS = {"rda": "#7f7f7f", "ocp": "#1f77b4", "pcs": "#2ca02c", "eamp": "#d62728"}
+TRIGGER_COLOUR = "#333333"  # apart from every strategy's (stop is a red)
+NOMINAL_COLOUR = "#dddddd"  # no strategy active: the controller's nominal template
+EGO_BOX_COLOUR = "#d62728"
+#: the ego's box in the BEV for a trace that does not say its size (eamp.trace/1)
+EGO_BOX_M = (1.6, 0.9)
+MAX_EDGE_BOXES = 6  # boxes for the first trigger edges only; more would hide the map
 
 
 def _plt():
@@ -76,7 +82,8 @@ def _title(trace: TraceFile) -> str:
     )
 
 
-def draw_bev(ax: Any, trace: TraceFile) -> None:
+def draw_bev(ax: Any, trace: TraceFile, legend_cols: int | None = None) -> None:
+    """``legend_cols``: the legend's columns (None: one row), fewer for a narrow panel."""
     import numpy as np
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Polygon
@@ -97,43 +104,81 @@ def draw_bev(ax: Any, trace: TraceFile) -> None:
     for tk in trace.ticks:
         for o in tk["objects"]:
             tracks.setdefault(o[0], []).append((o[2], o[3], o[1]))
-    for pts_ in tracks.values():
+    for pts_ in tracks.values():  # above the ego path: an agent in the ego's lane stays seen
         arr = np.asarray([(p[0], p[1]) for p in pts_])
-        ax.plot(arr[:, 0], arr[:, 1], lw=0.8, alpha=0.6, c=CLASS_COLOURS.get(pts_[0][2], "k"))
+        c = CLASS_COLOURS.get(pts_[0][2], "k")
+        ax.plot(arr[:, 0], arr[:, 1], lw=0.9, alpha=0.8, c=c, zorder=3)
     ego = [
         (t["ego"]["x_m"], t["ego"]["y_m"], t["ego"]["speed_mps"]) for t in trace.ticks if t["ego"]
     ]
     if len(ego) >= 2:
         e = np.asarray(ego)
         segs = np.stack([e[:-1, :2], e[1:, :2]], axis=1)
-        lc = LineCollection(segs, cmap="viridis", lw=2.5)
+        lc = LineCollection(segs, cmap="viridis", lw=2.0, alpha=0.9, zorder=2)
         lc.set_array(e[:-1, 2])
         ax.add_collection(lc)
-        ax.figure.colorbar(lc, ax=ax, label="ego speed (m/s)", fraction=0.02, pad=0.01, shrink=0.8)
-    # agent and ego boxes at each trigger edge
+        from mpl_toolkits.axes_grid1 import make_axes_locatable
+
+        cax = make_axes_locatable(ax).append_axes("right", size="1.2%", pad=0.08)
+        ax.figure.colorbar(lc, cax=cax, label="ego speed (m/s)")
+    # the ego and the perceived agents at each of the first trigger edges, numbered
     by_t = {round(t["t_s"], 3): t for t in trace.ticks}
     times = sorted(by_t)
-    for te in _edges(trace)[:6]:  # the first edges; more would hide the map
-        if not times:
-            break
+    edges = _edges(trace)
+    for i, te in enumerate(edges[:MAX_EDGE_BOXES] if times else []):
         tk = by_t[min(times, key=lambda x: abs(x - te))]
         for o in tk["objects"]:
             _box(ax, o[2], o[3], o[4], o[5], o[6], CLASS_COLOURS.get(o[1], "k"))
         if tk["ego"]:
             g = tk["ego"]
-            _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], 1.6, 0.9, "#d62728")
-            ax.annotate(f"trigger t={te:.1f}s", (g["x_m"], g["y_m"]), fontsize=7, color="#d62728")
+            size = (
+                trace.meta.get("ego_length_m", EGO_BOX_M[0]),
+                trace.meta.get("ego_width_m", EGO_BOX_M[1]),
+            )
+            _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], *size, EGO_BOX_COLOUR, zorder=5)
+            ax.annotate(  # above and below the path in turn, so neighbours do not overlap
+                f"T{i + 1} {te:.1f}s",
+                (g["x_m"], g["y_m"]),
+                xytext=(0, 9 if i % 2 == 0 else -14),
+                textcoords="offset points",
+                ha="center",
+                fontsize=7,
+                color=EGO_BOX_COLOUR,
+                zorder=6,
+            )
+    from matplotlib.patches import Patch
+
+    ax.plot([], [], c="#2a788e", lw=2.0, label="ego path (colour: speed)")
     for cls, c in CLASS_COLOURS.items():
         ax.plot([], [], c=c, label=cls)
+    extra = []
+    if edges:
+        shown = min(len(edges), MAX_EDGE_BOXES)
+        what = f"first {shown} of {len(edges)}" if len(edges) > shown else f"{shown}"
+        extra = [
+            Patch(fc=EGO_BOX_COLOUR, ec="k", lw=0.4, label=f"ego at trigger edge T ({what})"),
+            Patch(fc="#bbbbbb", ec="k", lw=0.4, label="agents at that edge"),
+        ]
     ax.set_aspect("equal")
     ax.autoscale_view()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(fontsize=6, ncol=5, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
-    ax.set_title(_title(trace), fontsize=9, pad=16)
+    handles = ax.get_legend_handles_labels()[0] + extra
+    ax.legend(
+        handles=handles,
+        fontsize=6,
+        ncol=legend_cols or len(handles),
+        loc="lower center",
+        bbox_to_anchor=(0.5, 1.0),
+        frameon=False,
+    )
+    rows = math.ceil(len(handles) / (legend_cols or len(handles)))
+    ax.set_title(_title(trace), fontsize=9, pad=6 + 10 * rows)  # above the legend
 
 
-def _box(ax: Any, x: float, y: float, yaw: float, length: float, width: float, c: str) -> None:
+def _box(
+    ax: Any, x: float, y: float, yaw: float, length: float, width: float, c: str, zorder: int = 4
+) -> None:
     from matplotlib.patches import Polygon
 
     cs, sn = math.cos(yaw), math.sin(yaw)
@@ -142,7 +187,7 @@ def _box(ax: Any, x: float, y: float, yaw: float, length: float, width: float, c
         (x + cs * lx - sn * ly, y + sn * lx + cs * ly)
         for lx, ly in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))
     ]
-    ax.add_patch(Polygon(corners, closed=True, fc=c, ec="k", lw=0.4, alpha=0.7))
+    ax.add_patch(Polygon(corners, closed=True, fc=c, ec="k", lw=0.4, alpha=0.7, zorder=zorder))
 
 
 def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
@@ -162,18 +207,32 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
     all_t = [t["t_s"] for t in trace.ticks]
     dt = (all_t[1] - all_t[0]) if len(all_t) > 1 else 0.05
     trig = _spans(all_t, [t["trigger_filtered"] for t in trace.ticks], dt)
-    bars.broken_barh([(s, w) for s, w, _ in trig], (1.1, 0.8), fc="#d62728")
+    bars.broken_barh([(s, w) for s, w, _ in trig], (1.1, 0.8), fc=TRIGGER_COLOUR)
+    if not trig:  # a method that never triggers (RDA), or an episode without an anomaly
+        bars.text(
+            0.5,
+            1.5,
+            "no trigger",
+            transform=bars.get_yaxis_transform(),
+            fontsize=7,
+            ha="center",
+            va="center",
+            color="#777777",
+        )
+    if all_t:  # nominal underneath: where no strategy is active
+        bars.broken_barh([(0.0, all_t[-1] + dt)], (0.1, 0.8), fc=NOMINAL_COLOUR)
     for s, w, name in _spans(all_t, [t["strategy"] for t in trace.ticks], dt):
         bars.broken_barh([(s, w)], (0.1, 0.8), fc=STRATEGY_COLOURS.get(name, "k"))
     from matplotlib.patches import Patch
 
-    handles = [Patch(fc="#d62728", label="trigger (filtered)")] + [
-        Patch(fc=c, label=name) for name, c in STRATEGY_COLOURS.items()
-    ]
+    handles = [
+        Patch(fc=TRIGGER_COLOUR, label="trigger (filtered)"),
+        Patch(fc=NOMINAL_COLOUR, label="nominal"),
+    ] + [Patch(fc=c, label=name) for name, c in STRATEGY_COLOURS.items()]
     bars.set_yticks([0.5, 1.5], ["strategy", "trigger"])
     bars.set_ylim(0, 2)
     bars.set_xlabel("sim time (s)")
-    bars.legend(handles=handles, fontsize=6, ncol=7, loc="lower center", bbox_to_anchor=(0.5, 1.0))
+    bars.legend(handles=handles, fontsize=6, ncol=8, loc="lower center", bbox_to_anchor=(0.5, 1.0))
     if all_t:
         ax.set_xlim(0, all_t[-1] + dt)
         bars.set_xlim(0, all_t[-1] + dt)
@@ -183,6 +242,9 @@ def plot_bev(trace: TraceFile, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(12, 3.8))
     draw_bev(ax, trace)
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    # the map's own aspect (it is drawn to scale) plus room for the title, legend and labels
+    fig.set_size_inches(12, min(max(11 * (y1 - y0) / max(x1 - x0, 1e-9) + 1.5, 2.8), 10))
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -208,7 +270,7 @@ def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
     fig = plt.figure(figsize=(6.5 * n, 7.0))
     gs = fig.add_gridspec(3, n, height_ratios=[1.4, 2, 0.8])
     for i, tr in enumerate(traces):
-        draw_bev(fig.add_subplot(gs[0, i]), tr)
+        draw_bev(fig.add_subplot(gs[0, i]), tr, legend_cols=4)
         ax = fig.add_subplot(gs[1, i])
         draw_speed(ax, fig.add_subplot(gs[2, i], sharex=ax), tr)
     fig.tight_layout()

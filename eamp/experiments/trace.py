@@ -2,13 +2,14 @@
 
 A trace has one record per line, each with a ``kind``:
 
-- ``meta``: scenario, seed, method, latency profile, mode, episode id, trace format;
+- ``meta``: scenario, seed, method, latency profile, mode, episode id, trace format, the
+  robot's length, width and wheelbase;
 - ``route``: the global route (points ``[x_m, y_m, left_bound_m, right_bound_m,
   speed_limit_mps]``) and lane width;
 - ``tick`` (one per world tick): sim time, ego state, the controller's command, the active
   strategy, the trigger bits in force (raw and filtered, zero-order held from the newest event
   whose effective time has passed) and the perceived objects
-  ``[id, cls, x_m, y_m, yaw_rad, length_m, width_m, confidence]``;
+  ``[id, cls, x_m, y_m, yaw_rad, length_m, width_m, confidence, vx_mps, vy_mps]``;
 - ``trigger`` / ``decision``: every trigger event and strategy decision, with its
   ``effective_s`` (sim time + latency);
 - ``status``: the world's final EpisodeStatus with the metrics.
@@ -35,7 +36,9 @@ from shared.messages import (
     WorldTick,
 )
 
-TRACE_FORMAT = "eamp.trace/1"
+TRACE_FORMAT = "eamp.trace/2"
+#: formats load_trace reads: /1 had no object velocities (its object rows end at confidence)
+READABLE_FORMATS = ("eamp.trace/1", TRACE_FORMAT)
 
 
 class TraceError(ValueError):
@@ -118,6 +121,8 @@ class Trace:
                             o.length_m,
                             o.width_m,
                             o.confidence,
+                            round(o.vx_mps, 4),
+                            round(o.vy_mps, 4),
                         ]
                         for o in objs.objects
                     ],
@@ -126,7 +131,15 @@ class Trace:
         return out
 
     def records(self) -> list[dict[str, Any]]:
-        recs: list[dict[str, Any]] = [{"kind": "meta", "format": TRACE_FORMAT, **self.meta}]
+        meta = {"kind": "meta", "format": TRACE_FORMAT, **self.meta}
+        if self.egos:  # the robot's box and wheelbase (a scenario may set its own)
+            first = self.egos[min(self.egos)]
+            meta.update(
+                ego_length_m=first.length_m,
+                ego_width_m=first.width_m,
+                ego_wheelbase_m=first.wheelbase_m,
+            )
+        recs: list[dict[str, Any]] = [meta]
         if self.route is not None:
             r = self.route
             recs.append(
@@ -203,6 +216,6 @@ def load_trace(path: Path) -> TraceFile:
                 status = rec
             else:
                 raise TraceError(f"{path}:{n}: unknown record kind {kind!r}")
-    if meta.get("format") != TRACE_FORMAT:
+    if meta.get("format") not in READABLE_FORMATS:
         raise TraceError(f"{path}: not an {TRACE_FORMAT} file (meta: {meta.get('format')!r})")
     return TraceFile(meta, route, ticks, triggers, decisions, status)
