@@ -238,13 +238,18 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
         bars.set_xlim(0, all_t[-1] + dt)
 
 
+def _data_aspect(ax: Any) -> float:
+    """Height over width of what an equal-aspect axis shows."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    return (y1 - y0) / max(x1 - x0, 1e-9)
+
+
 def plot_bev(trace: TraceFile, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(12, 3.8))
     draw_bev(ax, trace)
-    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     # the map's own aspect (it is drawn to scale) plus room for the title, legend and labels
-    fig.set_size_inches(12, min(max(11 * (y1 - y0) / max(x1 - x0, 1e-9) + 1.5, 2.8), 10))
+    fig.set_size_inches(12, min(max(11 * _data_aspect(ax) + 1.5, 2.8), 10))
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -268,11 +273,18 @@ def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
     plt = _plt()
     n = len(traces)
     fig = plt.figure(figsize=(6.5 * n, 7.0))
-    gs = fig.add_gridspec(3, n, height_ratios=[1.4, 2, 0.8])
+    gs = fig.add_gridspec(3, n)
+    bevs = []
     for i, tr in enumerate(traces):
-        draw_bev(fig.add_subplot(gs[0, i]), tr, legend_cols=4)
+        bevs.append(fig.add_subplot(gs[0, i]))
+        draw_bev(bevs[-1], tr, legend_cols=4)
         ax = fig.add_subplot(gs[1, i])
         draw_speed(ax, fig.add_subplot(gs[2, i], sharex=ax), tr)
+    # the BEV row as tall as the tallest map drawn to scale (plus its legend), no taller
+    aspect = max(_data_aspect(b) for b in bevs)
+    bev_in = min(max(5.8 * aspect + 1.3, 1.6), 6.0)
+    gs.set_height_ratios([bev_in, 3.3, 1.3])
+    fig.set_size_inches(6.5 * n, bev_in + 4.6)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
