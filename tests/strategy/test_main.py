@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import httpx
@@ -17,12 +18,17 @@ from tests.strategy.test_node import ego, frame
 
 
 def _fail(proc: subprocess.Popen, what: str) -> None:
-    """Fail naming ``what`` and the process's last output; killed first, as reading its
-    output waits for it to end."""
+    """Fail naming ``what`` and the process's last output, killed first so it ends."""
     proc.kill()
     rc = proc.wait()
-    err = proc.stderr.read().decode(errors="replace")[-2000:]
-    raise AssertionError(f"{what} (exit code {rc}): {err}")
+    raise AssertionError(f"{what} (exit code {rc}): {_output(proc)[-2000:]}")
+
+
+def _output(proc: subprocess.Popen) -> str:
+    """All the process wrote so far (to a file, not a pipe: a full pipe would block it)."""
+    log = proc.log  # type: ignore[attr-defined]
+    log.seek(0)
+    return log.read().decode(errors="replace")
 
 
 def _check_up(proc: subprocess.Popen, deadline: float, what: str) -> None:
@@ -75,13 +81,16 @@ def test_help():
 
 
 def _start(port: int, env: dict) -> subprocess.Popen:
-    """``python -m services.strategy`` on ``port``, its output captured."""
-    return subprocess.Popen(
+    """``python -m services.strategy`` on ``port``, its output captured in ``proc.log``."""
+    log = tempfile.TemporaryFile()  # noqa: SIM115 (it lives as long as the process)
+    proc = subprocess.Popen(
         [sys.executable, "-m", "services.strategy", "--port", str(port)],
         env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
+    proc.log = log  # type: ignore[attr-defined]
+    return proc
 
 
 async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
@@ -96,7 +105,7 @@ async def test_process_serves_rest_and_the_bus(zenoh_env, bus, student_ckpt):
         assert d.backend == "compact" and d.model.startswith("test-student@")
     finally:
         rc = _stop(proc)
-    assert rc == 0, proc.stderr.read().decode()[-2000:]
+    assert rc == 0, _output(proc)[-2000:]
 
 
 async def test_a_run_that_needs_its_backend_ends_when_it_cannot_load(zenoh_env, bus, tmp_path):
@@ -113,7 +122,7 @@ async def test_a_run_that_needs_its_backend_ends_when_it_cannot_load(zenoh_env, 
         rc = proc.wait()
     finally:
         proc.kill()
-    err = proc.stderr.read().decode()
+    err = _output(proc)
     assert rc == 3, err[-2000:]
     assert "error: backend 'compact' not loaded" in err and "none.pt" in err
     assert "Traceback" not in err
@@ -155,7 +164,7 @@ async def test_bus_setting_from_the_environment_is_honoured(student_ckpt):
         await _wait_ready(proc, port)
     finally:
         rc = _stop(proc)
-    assert rc == 0, proc.stderr.read().decode()[-2000:]
+    assert rc == 0, _output(proc)[-2000:]
 
 
 def test_busy_port_is_a_clean_error():
