@@ -257,15 +257,17 @@ def unknown_settings(
     return out
 
 
-def build_settings(cls: type[S], **overrides: Any) -> S:
+def build_settings(cls: type[S], *, warn_unknown: bool = True, **overrides: Any) -> S:
     """``cls`` from the environment plus ``overrides`` (command-line options win).
 
     An override that is ``None`` is an option not given: the environment or default stays.
+    A variable of the prefix that names no setting is warned about (``warn_unknown=False``
+    under ``--check``, where :func:`print_checked` reports it as the error it is there).
 
     A bad value raises :class:`SettingsError` naming each field and its environment variable,
     so an entry point can print one clear line instead of a traceback.
     """
-    for var, close in unknown_settings(cls):
+    for var, close in unknown_settings(cls) if warn_unknown else []:
         hint = f" (did you mean {close}?)" if close else ""
         print(f"warning: {var} is not a {cls.__name__} setting; ignored{hint}", file=sys.stderr)
     try:
@@ -294,11 +296,11 @@ def build_settings(cls: type[S], **overrides: Any) -> S:
         raise SettingsError(f"bad {cls.__name__}: " + "; ".join(problems)) from None
 
 
-def settings_or_exit(cls: type[S], **overrides: Any) -> S:
+def settings_or_exit(cls: type[S], *, warn_unknown: bool = True, **overrides: Any) -> S:
     """:func:`build_settings` for a service entry point: a bad value prints one ``error:``
     line on stderr and exits with status 2 (no traceback)."""
     try:
-        return build_settings(cls, **overrides)
+        return build_settings(cls, warn_unknown=warn_unknown, **overrides)
     except SettingsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

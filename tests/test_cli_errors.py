@@ -158,11 +158,21 @@ def test_check_fails_on_what_the_service_would_fail_on_at_start(tmp_path: Path) 
 
 def test_check_fails_on_a_misspelt_setting() -> None:
     """At start a variable of the service's prefix that is no setting is only warned about;
-    the check is for finding it."""
+    the check is for finding it: an error, once, and no warning that it was ignored."""
     got = _check("world", EAMP_WORLD_SCENARO="logistics-hard")
     assert got.returncode == 2 and not got.stdout
     assert "error: EAMP_WORLD_SCENARO is not a WorldSettings setting" in got.stderr
     assert "did you mean EAMP_WORLD_SCENARIO?" in got.stderr
+    for service, var in [
+        ("world", "EAMP_WORLD_SCENARO"),
+        ("trigger", "EAMP_TRIGGER_POLCY"),
+        ("strategy", "EAMP_STRATEGY_BACKND"),
+        ("controller", "EAMP_CONTROLLER_SOLVR"),
+    ]:
+        got = _check(service, **{var: "x"})
+        assert got.returncode == 2, (service, got.stderr[-2000:])
+        named = [line for line in got.stderr.splitlines() if var in line]
+        assert len(named) == 1 and named[0].startswith("error: "), (service, got.stderr)
 
 
 def test_check_prints_the_settings_with_secrets_hidden() -> None:
