@@ -277,7 +277,7 @@ class EpisodeMetrics(Record):
 
 
 class EpisodeStatus(Message):
-    """Episode life cycle; the final one carries the metrics."""
+    """Episode life cycle; the final one carries the metrics and the robot's final state."""
 
     SCHEMA: ClassVar[str] = "eamp.EpisodeStatus"
     episode_id: str
@@ -287,6 +287,11 @@ class EpisodeStatus(Message):
     state: Literal["running", "success", "collision", "timeout", "aborted"]
     reason: str = ""
     metrics: EpisodeMetrics | None = None
+    ego: EgoState | None = Field(
+        default=None,
+        description="in the final status: the robot's state at tick, the one the last command "
+        "led to (no EgoState is published for it)",
+    )
 
 
 class LockstepAck(Message):

@@ -133,6 +133,7 @@ class WorldNode:
             )
             if metrics
             else None,
+            ego=w.ego_state() if metrics else None,
         )
 
     def _publish_tick(self) -> None:

@@ -19,6 +19,7 @@ from eamp.experiments.bench import controller_fingerprint
 from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.trace import load_trace
 from services.strategy.config import LatencyProfile
+from services.world.metrics import path_length, speed_std
 
 pytestmark = pytest.mark.timeout(300)
 KEYS = {"success", "collision", "timeout", "min_ttc", "ftime", "tlen", "svar", "triggers"}
@@ -53,6 +54,14 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     assert [t["ego"] for t in ta.ticks] == [t["ego"] for t in tb.ticks]
     assert [t["strategy"] for t in ta.ticks] == [t["strategy"] for t in tb.ticks]
     assert len(ta.ticks) == a["ticks"] and ta.decisions and ta.triggers
+    # the ticks' ego states and the final one in the status: the states the metrics are of
+    final = ta.status["ego"]
+    assert final["tick"] == ta.status["tick"] == ta.ticks[-1]["tick"] + 1
+    egos = [t["ego"] for t in ta.ticks] + [final]
+    tlen = path_length([e["x_m"] for e in egos], [e["y_m"] for e in egos])
+    assert tlen == pytest.approx(ta.status["metrics"]["tlen_m"], rel=1e-12)
+    svar = speed_std([e["speed_mps"] for e in egos])
+    assert svar == pytest.approx(ta.status["metrics"]["svar_mps"], rel=1e-12)
     for name in ("bev.png", "speed.png", "metrics.json", "trace.jsonl"):
         assert (tmp_path / "run0" / name).stat().st_size > 0
     assert not (tmp_path / "run1" / "bev.png").exists()
