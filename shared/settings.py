@@ -27,6 +27,7 @@ from pydantic import (
     model_validator,
 )
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import SettingsError as PydanticSettingsError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -79,7 +80,7 @@ class ZenohSettings(BaseModel):
     listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
     multicast: bool = False
     namespace: str = "eamp/robot0"
-    # how long a service keeps trying to reach a router before it gives up (exit 1); a
+    # how long a service keeps trying to reach a router before it gives up (exit 2); a
     # container stack whose router starts alongside it gives it longer
     join_timeout_s: float = Field(5.0, gt=0)
 
@@ -257,21 +258,36 @@ def unknown_settings(
     return out
 
 
-def build_settings(cls: type[S], *, warn_unknown: bool = True, **overrides: Any) -> S:
+def build_settings(cls: type[S], *, strict: bool = False, **overrides: Any) -> S:
     """``cls`` from the environment plus ``overrides`` (command-line options win).
 
     An override that is ``None`` is an option not given: the environment or default stays.
-    A variable of the prefix that names no setting is warned about (``warn_unknown=False``
-    under ``--check``, where :func:`print_checked` reports it as the error it is there).
+    A variable of the prefix that names no setting (a typo, which pydantic-settings ignores)
+    is warned about; with ``strict`` (``--check``, which is for finding it) it is an error,
+    raised before anything else is validated or loaded.
 
     A bad value raises :class:`SettingsError` naming each field and its environment variable,
     so an entry point can print one clear line instead of a traceback.
     """
-    for var, close in unknown_settings(cls) if warn_unknown else []:
-        hint = f" (did you mean {close}?)" if close else ""
-        print(f"warning: {var} is not a {cls.__name__} setting; ignored{hint}", file=sys.stderr)
+    unknown = [
+        f"{var} is not a {cls.__name__} setting" + (f" (did you mean {close}?)" if close else "")
+        for var, close in unknown_settings(cls)
+    ]
+    if unknown and strict:
+        raise SettingsError("; ".join(unknown))
+    for line in unknown:
+        print(f"warning: {line}; ignored", file=sys.stderr)
     try:
         return cls(**{k: v for k, v in overrides.items() if v is not None})
+    except PydanticSettingsError as exc:  # a dict or list setting whose JSON does not parse
+        field = re.search(r'field "([^"]+)"', str(exc))
+        if field is None:
+            raise SettingsError(f"bad {cls.__name__}: {exc}") from None
+        env = str(cls.model_config.get("env_prefix", "")) + field.group(1).upper()
+        raise SettingsError(
+            f"bad {cls.__name__}: {field.group(1)} ({env}): not valid JSON (a setting of this "
+            "type is given as JSON)"
+        ) from None
     except ValidationError as exc:
         prefix = str(cls.model_config.get("env_prefix", ""))
         problems = []
@@ -296,11 +312,11 @@ def build_settings(cls: type[S], *, warn_unknown: bool = True, **overrides: Any)
         raise SettingsError(f"bad {cls.__name__}: " + "; ".join(problems)) from None
 
 
-def settings_or_exit(cls: type[S], *, warn_unknown: bool = True, **overrides: Any) -> S:
+def settings_or_exit(cls: type[S], *, strict: bool = False, **overrides: Any) -> S:
     """:func:`build_settings` for a service entry point: a bad value prints one ``error:``
     line on stderr and exits with status 2 (no traceback)."""
     try:
-        return build_settings(cls, warn_unknown=warn_unknown, **overrides)
+        return build_settings(cls, strict=strict, **overrides)
     except SettingsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -311,15 +327,9 @@ def print_checked(service: str, settings: BaseSettings, **extra: Any) -> None:
     hidden: every secret-named field, at any depth, and a URL's credentials), after everything
     it checks before joining the bus has passed (``extra``: what it loaded, by name).
 
-    A variable with the service's prefix that is not one of its settings fails the check
-    (status 2): at start it is only warned about, and a misspelt name is what a check is for.
+    The settings come from ``build_settings(..., strict=True)``, so a misspelt variable has
+    already failed the check (status 2) before anything was loaded.
     """
-    unknown = unknown_settings(type(settings))
-    for var, close in unknown:
-        hint = f" (did you mean {close}?)" if close else ""
-        print(f"error: {var} is not a {type(settings).__name__} setting{hint}", file=sys.stderr)
-    if unknown:
-        raise SystemExit(2)
     dump = _mask_secrets(settings.model_dump(mode="json"))
     out = {"service": service, "ok": True, "settings": dump, **_mask_secrets(extra)}
     print(json.dumps(out, sort_keys=True))

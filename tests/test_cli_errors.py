@@ -19,6 +19,7 @@ from shared.bus import BusUnavailableError
 from shared.cli import one_line
 from shared.plugins import PluginError
 from shared.settings import SettingsError
+from tests.conftest import free_port
 
 
 class _Limit(BaseModel):
@@ -173,6 +174,51 @@ def test_check_fails_on_a_misspelt_setting() -> None:
         assert got.returncode == 2, (service, got.stderr[-2000:])
         named = [line for line in got.stderr.splitlines() if var in line]
         assert len(named) == 1 and named[0].startswith("error: "), (service, got.stderr)
+
+
+def test_check_names_a_misspelt_setting_before_what_fails_to_load() -> None:
+    """The typo is often why the load fails: the check names it first, and loads nothing."""
+    got = _check("world", EAMP_WORLD_SCENARIO="nosuch", EAMP_WORLD_SEEED="3")
+    assert got.returncode == 2
+    assert "EAMP_WORLD_SEEED is not a WorldSettings setting" in got.stderr
+    assert "did you mean EAMP_WORLD_SEED?" in got.stderr
+
+
+def test_a_setting_whose_json_does_not_parse_is_one_line_without_its_value() -> None:
+    for args in ([], ["--check"]):
+        got = subprocess.run(
+            [sys.executable, "-m", "services.trigger", *args],
+            capture_output=True,
+            text=True,
+            env={
+                **{k: v for k, v in os.environ.items() if not k.startswith("EAMP_")},
+                "EAMP_ZENOH__MULTICAST": "false",
+                "EAMP_TRIGGER_OPENAI_EXTRA_BODY": '{"api_key": "sk-secret", ',
+            },
+            timeout=180,
+        )
+        assert got.returncode == 2 and "Traceback" not in got.stderr, got.stderr[-2000:]
+        assert "EAMP_TRIGGER_OPENAI_EXTRA_BODY" in got.stderr and "not valid JSON" in got.stderr
+        assert "sk-secret" not in got.stderr + got.stdout
+
+
+def test_a_service_that_cannot_reach_a_router_exits_2_in_one_line() -> None:
+    """As docs/protocol.md says (EAMP_ZENOH__JOIN_TIMEOUT_S): a script can tell it apart."""
+    nobody = free_port()
+    got = subprocess.run(
+        [sys.executable, "-m", "services.world"],
+        capture_output=True,
+        text=True,
+        env={
+            **{k: v for k, v in os.environ.items() if not k.startswith("EAMP_")},
+            "EAMP_ZENOH__MULTICAST": "false",
+            "EAMP_ZENOH__CONNECT": f"tcp/127.0.0.1:{nobody}",
+            "EAMP_ZENOH__JOIN_TIMEOUT_S": "0.5",
+        },
+        timeout=120,
+    )
+    assert got.returncode == 2, got.stderr[-2000:]
+    assert "cannot join the Zenoh bus" in got.stderr and "Traceback" not in got.stderr
 
 
 def test_check_prints_the_settings_with_secrets_hidden() -> None:

@@ -58,7 +58,7 @@ def main(
         "lockstep_wait_s": lockstep_wait_s,
         "log_level": log_level,
     }
-    settings = settings_or_exit(ControllerSettings, warn_unknown=not check, **overrides)
+    settings = settings_or_exit(ControllerSettings, strict=check, **overrides)
     setup_logging(settings.log_level)
     try:
         mpc = build_mpc(settings)  # the solver is built before the bus opens

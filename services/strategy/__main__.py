@@ -178,7 +178,7 @@ def main(
     from shared.settings import build_settings
 
     try:
-        settings = build_settings(Settings, warn_unknown=not check, **overrides)
+        settings = build_settings(Settings, strict=check, **overrides)
         check_names(settings)
     except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
         typer.echo(f"error: strategy service: bad configuration: {exc}", err=True)

@@ -62,7 +62,7 @@ def main(
         openai_model=openai_model,
         log_level=log_level,
     )
-    settings = settings_or_exit(TriggerSettings, warn_unknown=not check, **overrides)
+    settings = settings_or_exit(TriggerSettings, strict=check, **overrides)
     from services.trigger.policies import build_policy
 
     # models load before the bus session opens, so the liveliness token the world waits

@@ -55,7 +55,7 @@ def main(
         "log_level": log_level,
         "serve": serve,
     }
-    settings = settings_or_exit(WorldSettings, warn_unknown=not check, **overrides)
+    settings = settings_or_exit(WorldSettings, strict=check, **overrides)
     if check and settings.serve:  # its scenarios come with the requests
         print_checked("world", settings)
         return

@@ -86,6 +86,7 @@ def samples() -> list[m.Message]:
             tick=660,
             state="success",
             metrics=metrics,
+            ego=ego(660),
         ),
         m.LockstepAck(sim_time_s=0.15, service="trigger", tick=3, published=1),
         m.StrategyQuery(sim_time_s=0.15, image=camera(), ego=ego(), description="cut-in"),

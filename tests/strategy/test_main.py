@@ -58,6 +58,7 @@ async def _wait_alive(proc: subprocess.Popen, bus, name: str) -> None:
     deadline = time.monotonic() + 60
     while name not in await bus.alive_services(0.5):
         _check_up(proc, deadline, f"{name}'s token seen")
+        await asyncio.sleep(0.1)
 
 
 def _stop(proc: subprocess.Popen) -> int:

@@ -4,6 +4,7 @@ can take far longer than a quiet one, and a test must not depend on how fast it 
 from __future__ import annotations
 
 import asyncio
+import uuid
 from collections.abc import Callable
 
 from shared.bus import Bus
@@ -28,11 +29,13 @@ async def announced(node_bus: Bus, observer: Bus, name: str) -> None:
     Zenoh keeps a session's declarations in order on its link, and the router forwards them
     in order: a token declared after a node's subscriptions and queryables is seen only after
     them, so once it is seen, what ``observer`` publishes or asks reaches the node (the same
-    rule the services' own tokens follow in ``shared.runtime.serve``).
+    rule the services' own tokens follow in ``shared.runtime.serve``). The token's name gets
+    a unique suffix: a same-named token of a session just closed may not have gone yet.
     """
+    token = f"{name}-{uuid.uuid4().hex[:8]}"
     watch = observer.watch_alive()
     try:
-        node_bus.declare_alive(name)
-        await until(lambda: name in watch.alive, f"{name}'s token seen")
+        node_bus.declare_alive(token)
+        await until(lambda: token in watch.alive, f"{name}'s token seen")
     finally:
         observer.unwatch(watch)
