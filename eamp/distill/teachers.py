@@ -176,7 +176,7 @@ class PrivilegedTeacher(Teacher):
 class CloudTeacher(Teacher):
     """The strategy service's ``teacher`` backend, driven from a private event loop.
 
-    Settings come from :class:`services.strategy.config.Settings` (environment
+    StrategySettings come from :class:`services.strategy.config.StrategySettings` (environment
     ``EAMP_STRATEGY_TEACHER__PROVIDER``, ``__BASE_URL``, ``__MODEL``, ``__API_KEY``); pass
     ``settings`` to override. The API key is never logged.
     """
@@ -189,9 +189,9 @@ class CloudTeacher(Teacher):
         import httpx
 
         from services.strategy.backends import BackendContext, backend_class
-        from services.strategy.config import Settings
+        from services.strategy.config import StrategySettings
 
-        self.settings = settings or Settings(bus=False)
+        self.settings = settings or StrategySettings(bus=False)
         self._loop = asyncio.new_event_loop()
         self._http = httpx.AsyncClient()
         cls = backend_class("teacher")

@@ -159,7 +159,7 @@ def main(
     from shared.plugins import load_plugins_or_exit
 
     load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
     from shared.runtime import run_service
 
     overrides = {
@@ -178,7 +178,7 @@ def main(
     from shared.settings import build_settings
 
     try:
-        settings = build_settings(Settings, strict=check, **overrides)
+        settings = build_settings(StrategySettings, strict=check, **overrides)
         check_names(settings)
     except (KeyError, ValueError) as exc:  # SettingsError is a ValueError
         typer.echo(f"error: strategy service: bad configuration: {exc}", err=True)

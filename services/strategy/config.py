@@ -133,7 +133,7 @@ class TeacherSettings(BaseModel):
         return self.base_url or PROVIDER_URLS[self.provider]
 
 
-class Settings(ServiceSettings):
+class StrategySettings(ServiceSettings):
     """Everything the service reads; every field is an ``EAMP_STRATEGY_<NAME>`` variable."""
 
     model_config = SettingsConfigDict(

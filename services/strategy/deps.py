@@ -11,13 +11,13 @@ import secrets
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 from services.strategy.engine import StrategyEngine
 
 _bearer = HTTPBearer(auto_error=False, description="EAMP_API_TOKEN, when the service sets one")
 
 
-async def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> StrategySettings:
     return request.app.state.settings
 
 
@@ -26,7 +26,7 @@ async def get_engine(request: Request) -> StrategyEngine:
 
 
 async def require_token(
-    settings: Settings = Depends(get_settings),
+    settings: StrategySettings = Depends(get_settings),
     creds: HTTPAuthorizationCredentials | None = Depends(_bearer),
 ) -> None:
     """No-op without a configured token; otherwise 401 unless the bearer token matches."""

@@ -23,7 +23,7 @@ from services.strategy.backends import (
     backend_class,
     known_backends,
 )
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 from services.strategy.metrics import StrategyMetrics
 from shared.messages import Strategy
 
@@ -48,7 +48,7 @@ class Outcome:
     fallback: str | None = None  # why a fallback answered
 
 
-def check_names(settings: Settings) -> None:
+def check_names(settings: StrategySettings) -> None:
     """Fail fast on unknown backend / fallback names, listing the known ones."""
     for name in settings.backends_to_load():
         backend_class(name)
@@ -60,7 +60,7 @@ def check_names(settings: Settings) -> None:
 
 class StrategyEngine:
     def __init__(
-        self, settings: Settings, metrics: StrategyMetrics | None = None, http: Any = None
+        self, settings: StrategySettings, metrics: StrategyMetrics | None = None, http: Any = None
     ) -> None:
         check_names(settings)
         self.settings = settings

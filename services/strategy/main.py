@@ -8,17 +8,17 @@ from typing import Any
 from fastapi import FastAPI
 
 from services.strategy import errors
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 from services.strategy.engine import StrategyEngine
 from services.strategy.middleware import BodySizeLimit
 from services.strategy.routes import health, metrics, strategy
 
 
 def create_app(
-    settings: Settings | None = None, engine: StrategyEngine | None = None, http: Any = None
+    settings: StrategySettings | None = None, engine: StrategyEngine | None = None, http: Any = None
 ) -> FastAPI:
     """The strategy service app; pass ``engine`` to share it with the Zenoh node."""
-    settings = settings or Settings()
+    settings = settings or StrategySettings()
     engine = engine or StrategyEngine(settings, http=http)
 
     @asynccontextmanager

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 from services.strategy.backends import BackendNotLoadedError, StrategyInput, UnknownBackendError
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 from services.strategy.edges import EPS_S, Edge, EdgeTracker
 from services.strategy.engine import AnswerFailedError, Outcome, StrategyEngine
 from services.strategy.images import ImageError, SizeLimits, check_clip, decode_frame
@@ -61,7 +61,7 @@ def _decision(
 
 
 class StrategyNode:
-    def __init__(self, bus: Bus, engine: StrategyEngine, settings: Settings) -> None:
+    def __init__(self, bus: Bus, engine: StrategyEngine, settings: StrategySettings) -> None:
         self.bus = bus
         self.engine = engine
         self.settings = settings

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from services.controller.settings import ControllerSettings
-from services.strategy.config import Settings as StrategySettings
+from services.strategy.config import StrategySettings as StrategySettings
 from services.trigger.settings import TriggerSettings
 from services.world.settings import WorldSettings
 from shared.settings import ZenohSettings, is_secret_name, recordable

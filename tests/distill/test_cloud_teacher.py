@@ -11,14 +11,14 @@ KEY = "sk-test-distill-secret"
 
 
 def test_cloud_teacher_labels_a_keyframe_and_never_stores_the_key(openai_standin, tmp_path):
-    from services.strategy.config import Settings, TeacherSettings
+    from services.strategy.config import StrategySettings, TeacherSettings
     from tests.support.standins import Reply
 
     openai_standin.require_key = KEY
     openai_standin.default = Reply.answer(
         json.dumps({"strategy": "follow", "confidence": 0.8, "rationale": "lead ahead"})
     )
-    settings = Settings(
+    settings = StrategySettings(
         backend="teacher",
         bus=False,
         teacher=TeacherSettings(

@@ -12,7 +12,7 @@ from eamp.distill.train import train_lora_student
 def test_lora_student_trains_saves_and_serves(synthetic_dataset, tiny_qwen_dir, tmp_path):
     from services.strategy.backends.base import BackendContext
     from services.strategy.backends.hf_lora import HFLoraBackend, vlm_request
-    from services.strategy.config import DEFAULT_PROMPT, Settings
+    from services.strategy.config import DEFAULT_PROMPT, StrategySettings
     from services.strategy.prompt import StrategyPrompt
     from shared.vlm.qwen import QwenVL
 
@@ -49,7 +49,7 @@ def test_lora_student_trains_saves_and_serves(synthetic_dataset, tiny_qwen_dir, 
     assert a == b
     assert a != base
 
-    settings = Settings(
+    settings = StrategySettings(
         backend="hf-lora", model_path=tiny_qwen_dir, adapter_path=out, bus=False, max_new_tokens=6
     )
     backend = HFLoraBackend(BackendContext(settings=settings))

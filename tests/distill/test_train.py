@@ -71,7 +71,7 @@ def test_rebuild_command_writes_a_checkpoint_the_compact_backend_serves(
     from eamp.distill.dataset import strategy_input
     from services.strategy.backends.base import BackendContext
     from services.strategy.backends.compact import CompactBackend
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
 
     out = tmp_path / "compact_student.pt"
     res = CliRunner().invoke(
@@ -83,7 +83,9 @@ def test_rebuild_command_writes_a_checkpoint_the_compact_backend_serves(
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     assert out.is_file() and out.with_suffix(".json").is_file()
-    backend = CompactBackend(BackendContext(settings=Settings(checkpoint_path=out, bus=False)))
+    backend = CompactBackend(
+        BackendContext(settings=StrategySettings(checkpoint_path=out, bus=False))
+    )
     try:
         backend.load_sync()
         rec = json.loads((synthetic_dataset / "manifest.jsonl").read_text().splitlines()[0])

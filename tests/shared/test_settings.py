@@ -93,7 +93,7 @@ def test_csv_list_accepts_commas_json_and_empty(raw: str, expected: list[str]) -
             "EAMP_CONTROLLER_UPSTREAM",
             "upstream",
         ),
-        ("services.strategy.config", "Settings", "EAMP_STRATEGY_PRELOAD", "preload"),
+        ("services.strategy.config", "StrategySettings", "EAMP_STRATEGY_PRELOAD", "preload"),
     ],
 )
 def test_list_settings_read_csv_and_json_from_env(monkeypatch, module, cls, env, field) -> None:
@@ -134,16 +134,16 @@ def test_build_settings_names_each_bad_field_and_its_variable(monkeypatch) -> No
 
 
 def test_build_settings_never_echoes_a_secret(monkeypatch) -> None:
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
 
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER", '{"api_key": "sk-very-secret", "retries": "x"}')
     with pytest.raises(SettingsError) as info:
-        build_settings(Settings)
+        build_settings(StrategySettings)
     assert "teacher.retries (EAMP_STRATEGY_TEACHER__RETRIES)" in str(info.value)
     assert "sk-very-secret" not in str(info.value)
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER", '{"api_key": ["sk-very-secret"]}')
     with pytest.raises(SettingsError, match=r"teacher\.api_key") as info:
-        build_settings(Settings)
+        build_settings(StrategySettings)
     assert "sk-very-secret" not in str(info.value)
 
 
@@ -214,7 +214,7 @@ def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, c
             "ControllerSettings",
             "EAMP_CONTROLLER_BACKOFF__SPEED_MPS",
         ),
-        ("services.strategy.config", "Settings", "EAMP_STRATEGY_PAPER_LATENCY__TEACHER_MS"),
+        ("services.strategy.config", "StrategySettings", "EAMP_STRATEGY_PAPER_LATENCY__TEACHER_MS"),
         ("services.world.settings", "WorldSettings", "EAMP_WORLD_EPISODE_TIME_LIMIT_S"),
     ],
 )
@@ -236,55 +236,59 @@ def test_a_key_read_with_its_newline_is_one_word_and_a_key_with_a_space_is_refus
     monkeypatch,
 ) -> None:
     # an HTTP client refuses such a header, and its error would print the key
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
     from services.trigger.settings import TriggerSettings
 
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER__API_KEY", "sk-SECRET123\n")
     monkeypatch.setenv("EAMP_TRIGGER_OPENAI_API_KEY", " sk-SECRET123\r\n")
     monkeypatch.setenv("EAMP_API_TOKEN", "t0k\n")
-    s = build_settings(Settings)
+    s = build_settings(StrategySettings)
     assert s.teacher.api_key.get_secret_value() == "sk-SECRET123"
     assert s.api_token is not None and s.api_token.get_secret_value() == "t0k"
     assert build_settings(TriggerSettings).openai_api_key.get_secret_value() == "sk-SECRET123"
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER__API_KEY", "sk-SECRET 123")
     with pytest.raises(SettingsError, match=r"teacher\.api_key .*a key is one word") as info:
-        build_settings(Settings)
+        build_settings(StrategySettings)
     assert "SECRET" not in str(info.value)
     # a blank token is no "no token": that would turn the REST check off
     monkeypatch.delenv("EAMP_STRATEGY_TEACHER__API_KEY")
     monkeypatch.setenv("EAMP_API_TOKEN", "\n")
-    with pytest.raises(SettingsError, match=r"^bad Settings: EAMP_API_TOKEN \(EAMP_API_TOKEN\)"):
-        build_settings(Settings)
+    with pytest.raises(
+        SettingsError, match=r"^bad StrategySettings: EAMP_API_TOKEN \(EAMP_API_TOKEN\)"
+    ):
+        build_settings(StrategySettings)
     monkeypatch.setenv("EAMP_API_TOKEN", "")
-    assert build_settings(Settings).api_token is None  # empty: unset, as before
+    assert build_settings(StrategySettings).api_token is None  # empty: unset, as before
     monkeypatch.delenv("EAMP_API_TOKEN")
     monkeypatch.setenv("API_TOKEN", "another-programs")  # not ours: no prefix
-    assert build_settings(Settings).api_token is None
+    assert build_settings(StrategySettings).api_token is None
     monkeypatch.setenv("EAMP_STRATEGY_API_TOKEN", "t1k")  # the prefix of every other setting
-    assert build_settings(Settings).api_token.get_secret_value() == "t1k"
-    assert Settings(api_token="t2k").api_token.get_secret_value() == "t2k"  # by name in code
+    assert build_settings(StrategySettings).api_token.get_secret_value() == "t1k"
+    assert (
+        StrategySettings(api_token="t2k").api_token.get_secret_value() == "t2k"
+    )  # by name in code
 
 
 def test_credentials_in_an_endpoint_url_are_refused_and_not_echoed(monkeypatch) -> None:
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
     from services.trigger.settings import TriggerSettings
 
     # a password may hold "/", "#" or a space: none of it may reach the message
     for url in ("http://proxyuser:SECRET123@127.0.0.1:9/v1", "http://u:SE/CRET123#x@h:9/v1"):
         monkeypatch.setenv("EAMP_STRATEGY_TEACHER__BASE_URL", url)
         monkeypatch.setenv("EAMP_TRIGGER_OPENAI_BASE_URL", url)
-        for cls in (Settings, TriggerSettings):
+        for cls in (StrategySettings, TriggerSettings):
             with pytest.raises(SettingsError, match=r"base_url .*has an '@' in it") as info:
                 build_settings(cls)
             assert "CRET123" not in str(info.value) and "http://***@" in str(info.value)
 
 
 def test_a_mistyped_secret_field_is_named_without_its_value(monkeypatch) -> None:
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
 
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER__API_KY", "sk-SECRET123")
     with pytest.raises(SettingsError, match=r"teacher\.api_ky .*Extra inputs") as info:
-        build_settings(Settings)
+        build_settings(StrategySettings)
     assert "SECRET123" not in str(info.value)
 
 

@@ -14,7 +14,7 @@ from typing import Any
 import httpx
 import pytest
 
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 from services.strategy.images import encode_jpeg
 from services.strategy.synthetic import synthetic_image, synthetic_samples
 from shared.messages import STRATEGIES
@@ -56,7 +56,7 @@ def body(strategy_index: int = 0, **kw: Any) -> dict[str, Any]:
 
 
 @contextmanager
-def running(settings: Settings) -> Iterator[str]:
+def running(settings: StrategySettings) -> Iterator[str]:
     """The real app on real uvicorn (a thread, a free loopback port); yields the base URL."""
     from services.strategy.main import create_app
     from services.strategy.server import bind_socket, make_server
@@ -85,7 +85,7 @@ def serve() -> Callable[..., Any]:
     @contextmanager
     def _serve(**kw: Any) -> Iterator[httpx.Client]:
         kw.setdefault("bus", False)
-        with running(Settings(**kw)) as url, httpx.Client(base_url=url, timeout=30) as c:
+        with running(StrategySettings(**kw)) as url, httpx.Client(base_url=url, timeout=30) as c:
             yield c
 
     return _serve
@@ -94,7 +94,7 @@ def serve() -> Callable[..., Any]:
 @pytest.fixture(scope="module")
 def student_client(student_ckpt: Path) -> Iterator[httpx.Client]:
     """One server with the tiny student for a whole module (error-path tables)."""
-    settings = Settings(checkpoint_path=student_ckpt, bus=False)
+    settings = StrategySettings(checkpoint_path=student_ckpt, bus=False)
     with running(settings) as url, httpx.Client(base_url=url, timeout=30) as c:
         yield c
 

@@ -100,7 +100,7 @@ def test_hf_lora_sends_the_configured_system_prompt(tiny_qwen_dir, tiny_prompt):
     model's with that system prompt, which differs from its answer without one."""
     from services.strategy.backends.base import BackendContext, StrategyInput
     from services.strategy.backends.hf_lora import HFLoraBackend, vlm_request
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
     from services.strategy.prompt import StrategyPrompt
     from shared.messages import EgoState
     from shared.vlm.qwen import QwenVL
@@ -112,7 +112,7 @@ def test_hf_lora_sends_the_configured_system_prompt(tiny_qwen_dir, tiny_prompt):
     reference = QwenVL.load(tiny_qwen_dir)
     with_system = reference.generate(images, text, system=SYSTEM, max_new_tokens=12)
     assert with_system != reference.generate(images, text, max_new_tokens=12)  # it tells
-    settings = Settings(
+    settings = StrategySettings(
         backend="hf-lora",
         model_path=tiny_qwen_dir,
         prompt_path=prompt_path,

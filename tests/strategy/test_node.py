@@ -10,7 +10,7 @@ import random
 
 import pytest
 
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 from services.strategy.engine import StrategyEngine
 from services.strategy.images import encode_jpeg
 from services.strategy.node import StrategyNode
@@ -105,7 +105,7 @@ async def started(node_bus: Bus, observer: Bus) -> None:
 async def running_node(observer: Bus, zenoh_settings, student_ckpt, **overrides):
     """A StrategyNode on its own Zenoh session, with the tiny student, paper latencies;
     yielded once what ``observer`` (the test's bus) publishes reaches it."""
-    settings = Settings(
+    settings = StrategySettings(
         checkpoint_path=student_ckpt,
         latency_profile="paper",
         zenoh=zenoh_settings,
@@ -435,7 +435,7 @@ async def test_a_query_at_fault_is_refused_and_counted_not_logged_as_a_failure(
 async def test_without_a_student_edges_are_not_answered_but_ticks_are_acked(
     bus, zenoh_settings, tmp_path
 ):
-    settings = Settings(checkpoint_path=tmp_path / "none.pt", zenoh=zenoh_settings)
+    settings = StrategySettings(checkpoint_path=tmp_path / "none.pt", zenoh=zenoh_settings)
     engine = StrategyEngine(settings)
     await engine.start()
     stop = asyncio.Event()

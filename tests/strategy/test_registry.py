@@ -10,7 +10,7 @@ from services.strategy.backends import (
     backend_class,
     known_backends,
 )
-from services.strategy.config import Settings
+from services.strategy.config import StrategySettings
 
 
 def test_unknown_names_list_the_known_ones():
@@ -23,7 +23,7 @@ def test_unknown_names_list_the_known_ones():
 async def test_backend_without_its_resources_is_not_loaded_with_a_reason(name, tmp_path):
     from services.strategy.engine import StrategyEngine
 
-    settings = Settings(
+    settings = StrategySettings(
         backend=name,
         checkpoint_path=tmp_path / "none.pt",
         model_path=None,
@@ -46,9 +46,9 @@ def test_fallback_must_differ_and_exist():
     from services.strategy.engine import check_names
 
     with pytest.raises(ValueError, match="is the selected backend itself"):
-        check_names(Settings(backend="compact", fallback="compact", bus=False))
+        check_names(StrategySettings(backend="compact", fallback="compact", bus=False))
     with pytest.raises(UnknownBackendError, match="known: compact"):
-        check_names(Settings(backend="teacher", fallback="oracle", bus=False))
-    assert Settings(
+        check_names(StrategySettings(backend="teacher", fallback="oracle", bus=False))
+    assert StrategySettings(
         backend="teacher", fallback="compact", preload=["hf-lora"], bus=False
     ).backends_to_load() == ["teacher", "compact", "hf-lora"]

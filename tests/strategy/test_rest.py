@@ -188,12 +188,12 @@ def test_strategies_show_the_controller_templates(serve, student_ckpt, tmp_path)
 
 
 def test_strategies_follow_the_controllers_templates_by_default(tmp_path, monkeypatch):
-    from services.strategy.config import DEFAULT_TEMPLATES, Settings
+    from services.strategy.config import DEFAULT_TEMPLATES, StrategySettings
 
     monkeypatch.delenv("EAMP_CONTROLLER_TEMPLATES", raising=False)
-    assert Settings(bus=False).templates_path == DEFAULT_TEMPLATES
+    assert StrategySettings(bus=False).templates_path == DEFAULT_TEMPLATES
     monkeypatch.setenv("EAMP_CONTROLLER_TEMPLATES", str(tmp_path / "tuned.toml"))
-    assert Settings(bus=False).templates_path == tmp_path / "tuned.toml"  # what it drives
+    assert StrategySettings(bus=False).templates_path == tmp_path / "tuned.toml"  # what it drives
 
 
 def test_bearer_auth_on(serve, student_ckpt):
@@ -220,24 +220,24 @@ def test_auth_off_needs_no_header(student_client):
 
 
 def test_env_token_and_prefix(monkeypatch, student_ckpt):
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
 
     monkeypatch.setenv("EAMP_API_TOKEN", "tok-xyz-123")
     monkeypatch.setenv("EAMP_STRATEGY_BACKEND", "Teacher")
     monkeypatch.setenv("EAMP_STRATEGY_TEACHER__PROVIDER", "openai")
     monkeypatch.setenv("EAMP_STRATEGY_PRELOAD", "compact, hf-lora")
-    s = Settings()
+    s = StrategySettings()
     assert s.backends_to_load() == ["teacher", "compact", "hf-lora"]
     assert s.api_token.get_secret_value() == "tok-xyz-123" and s.backend == "teacher"
     assert s.teacher.provider == "openai" and "tok-xyz-123" not in repr(s)
 
 
 def test_unknown_backend_in_settings_fails_fast():
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
     from services.strategy.main import create_app
 
     with pytest.raises(KeyError, match="known: compact, hf-lora, teacher"):
-        create_app(Settings(backend="magic", bus=False))
+        create_app(StrategySettings(backend="magic", bus=False))
 
 
 def test_synthetic_samples_are_balanced_and_seeded():

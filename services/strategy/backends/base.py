@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal
 from shared.messages import EgoState, ObjectList, Strategy
 
 if TYPE_CHECKING:
-    from services.strategy.config import Settings
+    from services.strategy.config import StrategySettings
     from services.strategy.images import DecodedImage
 
 
@@ -60,7 +60,7 @@ class BackendAnswer:
 class BackendContext:
     """What the service hands a backend: its settings and shared clients."""
 
-    settings: Settings
+    settings: StrategySettings
     http: Any = None  # httpx.AsyncClient, opened by the service's lifespan
     extra: dict[str, Any] = field(default_factory=dict)
 
