@@ -123,15 +123,20 @@ def test_an_out_that_cannot_be_created_is_one_line(path: Path) -> None:
     assert "Traceback" not in p.stderr
 
 
-def _check(service: str, *args: str, **env: str) -> subprocess.CompletedProcess[str]:
+def _service(service: str, *args: str, **env: str) -> subprocess.CompletedProcess[str]:
+    """``python -m services.NAME`` with ``env`` as its only EAMP_ variables (and no scouting)."""
     clean = {k: v for k, v in os.environ.items() if not k.startswith("EAMP_")}
     return subprocess.run(
-        [sys.executable, "-m", f"services.{service}", *args, "--check"],
+        [sys.executable, "-m", f"services.{service}", *args],
         capture_output=True,
         text=True,
         env={**clean, "EAMP_ZENOH__MULTICAST": "false", **env},
         timeout=180,
     )
+
+
+def _check(service: str, *args: str, **env: str) -> subprocess.CompletedProcess[str]:
+    return _service(service, *args, "--check", **env)
 
 
 def test_check_fails_on_what_the_service_would_fail_on_at_start(tmp_path: Path) -> None:
@@ -186,17 +191,8 @@ def test_check_names_a_misspelt_setting_before_what_fails_to_load() -> None:
 
 def test_a_setting_whose_json_does_not_parse_is_one_line_without_its_value() -> None:
     for args in ([], ["--check"]):
-        got = subprocess.run(
-            [sys.executable, "-m", "services.trigger", *args],
-            capture_output=True,
-            text=True,
-            env={
-                **{k: v for k, v in os.environ.items() if not k.startswith("EAMP_")},
-                "EAMP_ZENOH__MULTICAST": "false",
-                "EAMP_TRIGGER_OPENAI_EXTRA_BODY": '{"api_key": "sk-secret", ',
-            },
-            timeout=180,
-        )
+        bad = {"EAMP_TRIGGER_OPENAI_EXTRA_BODY": '{"api_key": "sk-secret", '}
+        got = _service("trigger", *args, **bad)
         assert got.returncode == 2 and "Traceback" not in got.stderr, got.stderr[-2000:]
         assert "EAMP_TRIGGER_OPENAI_EXTRA_BODY" in got.stderr and "not valid JSON" in got.stderr
         assert "sk-secret" not in got.stderr + got.stdout
@@ -204,19 +200,8 @@ def test_a_setting_whose_json_does_not_parse_is_one_line_without_its_value() -> 
 
 def test_a_service_that_cannot_reach_a_router_exits_2_in_one_line() -> None:
     """As docs/protocol.md says (EAMP_ZENOH__JOIN_TIMEOUT_S): a script can tell it apart."""
-    nobody = free_port()
-    got = subprocess.run(
-        [sys.executable, "-m", "services.world"],
-        capture_output=True,
-        text=True,
-        env={
-            **{k: v for k, v in os.environ.items() if not k.startswith("EAMP_")},
-            "EAMP_ZENOH__MULTICAST": "false",
-            "EAMP_ZENOH__CONNECT": f"tcp/127.0.0.1:{nobody}",
-            "EAMP_ZENOH__JOIN_TIMEOUT_S": "0.5",
-        },
-        timeout=120,
-    )
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    got = _service("world", EAMP_ZENOH__CONNECT=nobody, EAMP_ZENOH__JOIN_TIMEOUT_S="0.5")
     assert got.returncode == 2, got.stderr[-2000:]
     assert "cannot join the Zenoh bus" in got.stderr and "Traceback" not in got.stderr
 

@@ -176,7 +176,7 @@ class PrivilegedTeacher(Teacher):
 class CloudTeacher(Teacher):
     """The strategy service's ``teacher`` backend, driven from a private event loop.
 
-    StrategySettings come from :class:`services.strategy.config.StrategySettings` (environment
+    Settings come from :class:`services.strategy.config.StrategySettings` (environment
     ``EAMP_STRATEGY_TEACHER__PROVIDER``, ``__BASE_URL``, ``__MODEL``, ``__API_KEY``); pass
     ``settings`` to override. The API key is never logged.
     """
