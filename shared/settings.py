@@ -31,7 +31,7 @@ from pydantic_settings import SettingsError as PydanticSettingsError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
-_LOG_ALIASES = {"WARN": "WARNING", "FATAL": "CRITICAL", "NOTSET": "NOTSET"}
+_LOG_ALIASES = {"WARN": "WARNING", "FATAL": "CRITICAL"}
 
 
 def _log_level(v: str) -> str:

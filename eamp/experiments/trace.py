@@ -12,7 +12,8 @@ A trace has one record per line, each with a ``kind``:
   ``[id, cls, x_m, y_m, yaw_rad, length_m, width_m, confidence, vx_mps, vy_mps]``;
 - ``trigger`` / ``decision``: every trigger event and strategy decision, with its
   ``effective_s`` (sim time + latency);
-- ``status``: the world's final EpisodeStatus with the metrics.
+- ``status``: the world's final EpisodeStatus with the metrics and the robot's final state
+  (``ego``: the one the last command led to, which no tick record holds).
 
 Pure: no bus here (the recorder in :mod:`eamp.experiments.episode` fills a :class:`Trace`).
 """
