@@ -108,9 +108,7 @@ def draw_bev(ax: Any, trace: TraceFile, legend_cols: int | None = None) -> None:
         arr = np.asarray([(p[0], p[1]) for p in pts_])
         c = CLASS_COLOURS.get(pts_[0][2], "k")
         ax.plot(arr[:, 0], arr[:, 1], lw=0.9, alpha=0.8, c=c, zorder=3)
-    ego = [
-        (t["ego"]["x_m"], t["ego"]["y_m"], t["ego"]["speed_mps"]) for t in trace.ticks if t["ego"]
-    ]
+    ego = [(g["x_m"], g["y_m"], g["speed_mps"]) for _, g in trace.ego_path()]
     if len(ego) >= 2:
         e = np.asarray(ego)
         segs = np.stack([e[:-1, :2], e[1:, :2]], axis=1)
@@ -191,8 +189,9 @@ def _box(
 
 
 def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
-    ts = [t["t_s"] for t in trace.ticks if t["ego"]]
-    v = [t["ego"]["speed_mps"] for t in trace.ticks if t["ego"]]
+    path = trace.ego_path()
+    ts = [t for t, _ in path]
+    v = [g["speed_mps"] for _, g in path]
     ax.plot(ts, v, c="k", lw=1.2, label="ego speed")
     cmd = [(t["t_s"], t["cmd"]["speed_mps"]) for t in trace.ticks if t["cmd"]]
     if cmd:

@@ -188,6 +188,18 @@ class TraceFile:
     decisions: list[dict[str, Any]]
     status: dict[str, Any] | None
 
+    def ego_path(self) -> list[tuple[float, dict[str, Any]]]:
+        """(sim time, ego) at every traced tick, then the final state the status carries.
+
+        The final state is the one the last command led to; without it a path ends one
+        step short of where the robot stopped.
+        """
+        out = [(t["t_s"], t["ego"]) for t in self.ticks if t["ego"]]
+        final = (self.status or {}).get("ego")
+        if final and (not out or final["sim_time_s"] > out[-1][0]):
+            out.append((final["sim_time_s"], final))
+        return out
+
 
 def load_trace(path: Path) -> TraceFile:
     """Read a trace written by :meth:`Trace.write_jsonl`; a bad line names its number."""

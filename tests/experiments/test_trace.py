@@ -10,6 +10,7 @@ from eamp.experiments.trace import Trace, load_trace
 from shared.messages import (
     ControlCommand,
     EgoState,
+    EpisodeStatus,
     ObjectClass,
     ObjectList,
     Strategy,
@@ -82,6 +83,21 @@ def test_a_trace_keeps_what_a_script_needs_and_reads_back(tmp_path: Path) -> Non
     assert [r["strategy"] for r in ticks] == [None] * 3 + ["follow"] * 3
     back = load_trace(path)
     assert back.meta["ego_width_m"] == 1.1 and len(back.ticks) == 6
+
+
+def test_the_ego_path_ends_at_the_final_state_of_the_status(tmp_path: Path) -> None:
+    """The last command's result is in the status only; the path (and the plots) end there."""
+    tr = _trace()
+    assert [t for t, _ in load_trace(tr.write_jsonl(tmp_path / "a.jsonl")).ego_path()] == [
+        k * DT for k in range(6)
+    ]
+    final = EgoState(sim_time_s=6 * DT, tick=6, x_m=0.6, y_m=0.0, yaw_rad=0.0, speed_mps=0.0)
+    tr.status = EpisodeStatus(
+        sim_time_s=6 * DT, episode_id="e", scenario="s", seed=1, tick=6, state="success", ego=final
+    )
+    path = load_trace(tr.write_jsonl(tmp_path / "b.jsonl")).ego_path()
+    assert len(path) == 7
+    assert path[-1][0] == 6 * DT and (path[-1][1]["x_m"], path[-1][1]["speed_mps"]) == (0.6, 0.0)
 
 
 def test_a_format_1_trace_still_reads_and_plots(tmp_path: Path) -> None:
