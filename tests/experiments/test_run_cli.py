@@ -57,7 +57,8 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     # the ticks' ego states and the final one in the status: the states the metrics are of
     final = ta.status["ego"]
     assert final["tick"] == ta.status["tick"] == ta.ticks[-1]["tick"] + 1
-    egos = [t["ego"] for t in ta.ticks] + [final]
+    egos = [g for _, g in ta.ego_path()]  # what the plots draw
+    assert len(egos) == len(ta.ticks) + 1 and egos[-1] == final
     tlen = path_length([e["x_m"] for e in egos], [e["y_m"] for e in egos])
     assert tlen == pytest.approx(ta.status["metrics"]["tlen_m"], rel=1e-12)
     svar = speed_std([e["speed_mps"] for e in egos])
