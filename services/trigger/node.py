@@ -352,8 +352,7 @@ class TriggerNode:
                 "trigger stats",
                 **dict(self.stats),
                 gate=dict(getattr(gate, "stats", {})),
-                dropped=self.bus.drops.total(),
-            )
+            )  # bus drops: the runtime's "stopped" line, by topic
 
 
 async def run_trigger(
