@@ -330,7 +330,7 @@ class StrategyQuery(Message):
     clip: list[CameraFrame] = Field(
         default_factory=list,
         max_length=3,
-        description="newest first, each the size of image; VLM backends see it instead",
+        description="newest first, each the size of image; the teacher sees it instead",
     )
     ego: EgoState
     description: str = ""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -315,29 +316,32 @@ def train_student(
         "lora: adapter directory (default data/distill/lora-adapter)",
     ),
     seed: int = typer.Option(0, "--seed", help="compact: member k is trained from seed + k"),
-    members: int = typer.Option(
-        5,
+    members: int | None = typer.Option(
+        None,
         "--members",
         min=1,
         max=16,
         help="compact: nets trained from successive seeds and averaged (one file); each "
-        "adds about 1 ms per decision on one CPU thread",
+        "adds about 1 ms per decision on one CPU thread (default 5)",
     ),
     epochs: int | None = typer.Option(
         None, "--epochs", min=1, help="max epochs (compact 200, lora 3)"
     ),
-    patience: int = typer.Option(
-        25, "--patience", min=1, help="compact: epochs without a lower validation loss"
+    patience: int | None = typer.Option(
+        None,
+        "--patience",
+        min=1,
+        help="epochs without a lower validation loss before stopping (compact 25, lora 2)",
     ),
     lr: float | None = typer.Option(None, "--lr", min=1e-12, help="learning rate"),
     threads: int = typer.Option(2, "--threads", min=1, max=64, help="torch threads"),
-    kind_dropout: float = typer.Option(
-        0.5,
+    kind_dropout: float | None = typer.Option(
+        None,
         "--kind-dropout",
         min=0.0,
         max=0.95,
         help="compact: hide each training sample's event kind with this probability, so the "
-        "student also decides when a trigger names no kind (PCS, OCP)",
+        "student also decides when a trigger names no kind (PCS, OCP; default 0.5)",
     ),
     model_path: Path | None = typer.Option(
         None, "--model-path", help="lora: local Qwen3-VL directory"
@@ -345,6 +349,16 @@ def train_student(
     rank: int | None = typer.Option(None, "--rank", min=1, help="lora rank (default 16)"),
     alpha: int | None = typer.Option(None, "--alpha", min=1, help="lora alpha (default 32)"),
     limit: int | None = typer.Option(None, "--limit", min=1, help="lora: use the first N samples"),
+    max_pixels: int | None = typer.Option(
+        None,
+        "--max-pixels",
+        min=1,
+        help="lora: cap on the resized image area (the checkpoint's own by default); the "
+        "adapter records it and the services load with it",
+    ),
+    device: str = typer.Option(
+        "auto", "--device", help="lora: auto (CUDA when torch sees one), cpu, cuda[:N]"
+    ),
 ) -> None:
     """Distil the verified dataset into a student (eq. 13); seeded, early-stopped."""
     from rich.console import Console
@@ -365,9 +379,31 @@ def train_student(
         if value not in LABEL_RULES:
             err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
             raise typer.Exit(2)
-    lora_only = {"--model-path": model_path, "--rank": rank, "--alpha": alpha, "--limit": limit}
+    lora_only = {
+        "--model-path": model_path,
+        "--rank": rank,
+        "--alpha": alpha,
+        "--limit": limit,
+        "--max-pixels": max_pixels,
+        "--device": None if device == "auto" else device,
+    }
     if kind == "compact" and (given := [k for k, v in lora_only.items() if v is not None]):
         err.print(f"[red]{', '.join(given)}: for --kind lora only")
+        raise typer.Exit(2)
+    compact_only = {
+        "--extra-data": extra_data or None,
+        "--label": None if label == "verified" else label,
+        "--extra-label": extra_label or None,
+        "--members": members,
+        "--kind-dropout": kind_dropout,
+    }
+    if kind == "lora" and (given := [k for k, v in compact_only.items() if v is not None]):
+        err.print(f"[red]{', '.join(given)}: for --kind compact only")
+        raise typer.Exit(2)
+    from shared.vlm.qwen import DEVICE_PATTERN
+
+    if not re.fullmatch(DEVICE_PATTERN, device):
+        err.print(f"[red]--device {device!r}: give auto, cpu, mps, cuda or cuda:N")
         raise typer.Exit(2)
     if kind == "compact" and out is None:
         from services.strategy.config import DEFAULT_CHECKPOINT
@@ -388,21 +424,18 @@ def train_student(
                 out,
                 err,
                 epochs=epochs or 200,
-                patience=patience,
+                patience=patience or 25,
                 lr=lr or 3e-3,
                 seed=seed,
-                members=members,
+                members=members or 5,
                 threads=threads,
-                kind_dropout=kind_dropout,
+                kind_dropout=0.5 if kind_dropout is None else kind_dropout,
                 extra_data=extra_data,
                 label_rule=label,
                 extra_label_rule=extra_label or None,
                 margin_m=margin_m,
             )
         elif kind == "lora":
-            if extra_data or label != "verified" or extra_label:
-                err.print("[red]--extra-data, --label and --extra-label are for --kind compact")
-                raise typer.Exit(2)
             if model_path is None:
                 err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")
                 raise typer.Exit(2)
@@ -419,6 +452,9 @@ def train_student(
                 seed=seed,
                 threads=threads,
                 limit=limit,
+                patience=patience or 2,
+                max_pixels=max_pixels,
+                device=device,
             )
             err.print(
                 f"adapter saved to {card['adapter_dir']}: train loss {card['train_loss']}, "

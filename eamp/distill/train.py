@@ -243,6 +243,9 @@ def train_lora_student(
     threads: int = 2,
     limit: int | None = None,
     progress: bool = True,
+    patience: int = 2,
+    max_pixels: int | None = None,
+    device: str = "auto",
 ) -> dict[str, Any]:
     """LoRA-distil the train split into ``model_path``; the adapter goes to ``out``."""
     from services.strategy.config import DEFAULT_PROMPT
@@ -265,9 +268,26 @@ def train_lora_student(
         alpha=alpha,
         seed=seed,
         val_samples=vl_samples(data, va, prompt) if va else None,
+        patience=patience,
         progress=progress,
         num_threads=threads,
+        max_pixels=max_pixels,
+        device=device,
     )
-    card = {"kind": "lora", "dataset": str(data), "prompt": str(prompt), **report.to_dict()}
+    command = (
+        f"eamp train student --kind lora --data {data} --model-path {model_path} --out {out} "
+        f"--epochs {epochs} --lr {lr} --rank {rank} --alpha {alpha} --seed {seed} "
+        f"--patience {patience}"
+        + (f" --limit {limit}" if limit is not None else "")
+        + (f" --max-pixels {max_pixels}" if max_pixels is not None else "")
+    )
+    card = {
+        "kind": "lora",
+        "dataset": str(data),
+        "dataset_content_sha256_16": content_digest(data),
+        "prompt": str(prompt),
+        "command": command,
+        **report.to_dict(),
+    }
     (Path(out) / "distill_card.json").write_text(json.dumps(card, indent=2) + "\n")
     return card

@@ -132,6 +132,8 @@ class Provenance:
         m = get_method(method)
         used = [n for n, yes in (("gate", m.needs_gate), ("student", m.needs_student)) if yes]
         stored = rec.get("models") or {}
+        if m.trigger_policy != "none":  # a local VLM the environment names answers it
+            used += [key for key, *_ in _VLM_PATHS if key in stored or key in self.models]
         for name in used:
             if stored.get(name) != self.models.get(name):
                 return f"{name} {stored.get(name)} (now {self.models.get(name)})"
@@ -243,8 +245,34 @@ def model_fingerprint() -> dict[str, str | None]:
             out[name] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
         except OSError:
             out[name] = None
+    out.update(_vlm_fingerprint())
     for name in plugin_names():
         out[PLUGIN_PREFIX + name] = _source_digest(name)
+    return out
+
+
+#: (fingerprint key, environment variable, digest kind) of the local VLMs a stack may load
+_VLM_PATHS = (
+    ("gate_vlm", "EAMP_TRIGGER_HF_MODEL_PATH", "model"),
+    ("gate_adapter", "EAMP_TRIGGER_HF_ADAPTER_PATH", "adapter"),
+    ("student_vlm", "EAMP_STRATEGY_MODEL_PATH", "model"),
+    ("student_adapter", "EAMP_STRATEGY_ADAPTER_PATH", "adapter"),
+)
+
+
+def _vlm_fingerprint() -> dict[str, str | None]:
+    """Digests of the hf-vlm / hf-lora directories the environment names (only those): an
+    adapter retrained into the same directory is other models, so not resumed."""
+    from shared.vlm.qwen import adapter_digest, model_digest
+
+    out: dict[str, str | None] = {}
+    for key, var, kind in _VLM_PATHS:
+        if path := os.environ.get(var, "").strip():
+            try:
+                digest = adapter_digest if kind == "adapter" else model_digest
+                out[key] = digest(Path(path))
+            except OSError:
+                out[key] = None
     return out
 
 

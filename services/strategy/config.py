@@ -24,6 +24,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 
 from shared.settings import ServiceSettings, clean_key, csv_list, no_url_credentials
 from shared.vlm.openai_chat import MaxTokensField
+from shared.vlm.qwen import DEVICE_PATTERN, DType
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_CHECKPOINT = PACKAGE_DIR / "checkpoints" / "compact_student.pt"
@@ -167,6 +168,15 @@ class StrategySettings(ServiceSettings):
     )
     max_new_tokens: int = Field(default=16, ge=1, le=512)
     hf_system: str | None = Field(default=None, description="hf-lora: system prompt, if any")
+    hf_dtype: DType = Field(default="float32", description="hf-lora: weights' dtype")
+    hf_device: str = Field(
+        default="auto", pattern=DEVICE_PATTERN, description="hf-lora: auto, cpu, cuda[:N], mps"
+    )
+    hf_max_pixels: int | None = Field(
+        default=None,
+        ge=1,
+        description="hf-lora: cap on the resized image area (default: the adapter's own)",
+    )
     teacher: TeacherSettings = Field(default_factory=TeacherSettings)
     latency_profile: Literal["measured", "paper"] = "measured"
     paper_latency: LatencyProfile = Field(default_factory=LatencyProfile)

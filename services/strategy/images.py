@@ -25,10 +25,15 @@ class ImageError(ValueError):
 
 @dataclass(frozen=True)
 class SizeLimits:
-    """Accepted image sizes in pixels (both sides, inclusive)."""
+    """Accepted image sizes in pixels (both sides, inclusive) and shapes.
+
+    ``max_aspect``: the longer side over the shorter; no camera frame is a strip, and
+    Qwen's image processor refuses one over 200 (as a backend failure, not a bad request).
+    """
 
     min_px: int = 16
     max_px: int = 4096
+    max_aspect: float = 200.0
 
 
 @dataclass(frozen=True)
@@ -89,6 +94,11 @@ def _check_size(field: str, w: int, h: int, limits: SizeLimits) -> None:
         raise ImageError(
             f"{field}: wrong size {w}x{h}; each side must be within "
             f"{limits.min_px}..{limits.max_px} px"
+        )
+    if max(w, h) > limits.max_aspect * min(w, h):
+        raise ImageError(
+            f"{field}: {w}x{h} is a strip ({max(w, h) / min(w, h):.0f}:1); the longer side may "
+            f"be at most {limits.max_aspect:.0f} times the shorter"
         )
 
 

@@ -38,8 +38,8 @@ class StrategyRequest(BaseModel):
     clip_b64: list[str] = Field(
         default_factory=list,
         max_length=3,
-        description="optional 3-frame clip (newest first), same size as the image; VLM "
-        "backends see it instead of the single image",
+        description="optional 3-frame clip (newest first), same size as the image; the "
+        "teacher sees it instead of the single image (the students see the image only)",
     )
     ego: EgoState = Field(description="ego state x_t (shared.messages.EgoState)")
     description: str = Field(default="", max_length=4000, description="trigger anomaly text y_c")

@@ -12,6 +12,7 @@ from services.trigger.latency import LatencyProfile
 from shared.messages import EventKind
 from shared.settings import ServiceSettings, clean_key, csv_list, no_url_credentials
 from shared.vlm.openai_chat import MaxTokensField
+from shared.vlm.qwen import DEVICE_PATTERN, DType
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_PROMPT = HERE / "prompts" / "pcset.txt"
@@ -46,6 +47,13 @@ class TriggerSettings(ServiceSettings):
     checkpoint: Path = Field(DEFAULT_CHECKPOINT, description="compact gate checkpoint")
     hf_model_path: Path | None = Field(None, description="local Qwen3-VL directory (hf-vlm)")
     hf_adapter_path: Path | None = Field(None, description="optional LoRA adapter (hf-vlm)")
+    hf_dtype: DType = Field("float32", description="hf-vlm: weights' dtype")
+    hf_device: str = Field(
+        "auto", pattern=DEVICE_PATTERN, description="hf-vlm: auto, cpu, cuda[:N]"
+    )
+    hf_max_pixels: int | None = Field(
+        None, ge=1, description="hf-vlm: cap on the resized image area (default: the adapter's)"
+    )
     max_new_tokens: int = Field(32, ge=1, le=512)
     openai_base_url: str = "http://127.0.0.1:8001/v1"  # 8000: the strategy service
     openai_model: str = "Qwen/Qwen3-VL-2B-Instruct"

@@ -60,11 +60,14 @@ class LoraReport:
     alpha: int
     lr: float
     seed: int
+    patience: int
     n_train: int
     n_val: int
     seconds: float
     target_modules: str = LORA_TARGET_REGEX
     adapted_modules: list[str] = field(default_factory=list)
+    max_pixels: int | None = None  # the image cap it was trained with (QwenVL.load takes it)
+    base_config_sha256: str = ""  # of the base's config.json (a load on another base warns)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -129,7 +132,12 @@ def train_lora(
     from peft import LoraConfig, get_peft_model
     from transformers import AutoModelForImageTextToText, AutoTokenizer
 
-    from shared.vlm.qwen import _check_model_dir, load_image_processor, resolve_device
+    from shared.vlm.qwen import (
+        _check_model_dir,
+        config_digest,
+        load_image_processor,
+        resolve_device,
+    )
 
     if not samples:
         raise VLMError("train_lora needs at least one sample")
@@ -191,10 +199,13 @@ def train_lora(
         alpha=alpha,
         lr=lr,
         seed=seed,
+        patience=patience,
         n_train=len(samples),
         n_val=len(val_samples or []),
         seconds=time.perf_counter() - started,
         adapted_modules=adapted,
+        max_pixels=max_pixels,
+        base_config_sha256=config_digest(model_path),
         **report,
     )
     (out / METRICS_FILE).write_text(json.dumps(result.to_dict(), indent=2) + "\n")

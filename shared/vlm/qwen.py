@@ -8,13 +8,15 @@ works for the tiny offline model and for real Qwen3-VL checkpoints.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from shared.vlm.errors import VLMError
 
@@ -29,7 +31,15 @@ VISION_START = "<|vision_start|>"
 VISION_END = "<|vision_end|>"
 IMAGE_PAD = "<|image_pad|>"
 
+DType = Literal["float32", "bfloat16", "float16", "auto"]
 _DTYPES = ("float32", "bfloat16", "float16", "auto")
+#: what a device setting may say: auto (CUDA when torch sees one), cpu, cuda, cuda:N, mps
+DEVICE_PATTERN = r"^(auto|cpu|mps|cuda(:\d+)?)$"
+#: the `model_type`s of config.json this path is written for (chat format, M-RoPE, deepstack)
+QWEN3_VL_TYPES = ("qwen3_vl", "qwen3_vl_moe")
+#: Qwen's image processor refuses a longer side over 200 times the shorter
+MAX_ASPECT = 200
+ADAPTER_WEIGHTS = ("adapter_model.safetensors", "adapter_model.bin")
 
 
 def _image_block(n_pad: int) -> str:
@@ -70,9 +80,16 @@ def build_inputs(
     head = ""
     if system is not None:
         head += f"{IM_START}system\n{system}{IM_END}\n"
-    head += f"{IM_START}user\n" + "".join(_image_block(n) for n in pads)
-    head += f"{prompt}{IM_END}\n{IM_START}assistant\n"
+    head += IM_START
+    user = "user\n"  # the user text is encoded apart when no image block closes it off
+    if pads:
+        head += user + "".join(_image_block(n) for n in pads)
+        user = ""
+    # the prompt (it holds a description from a gate or a client) is text: a special token
+    # spelt in it stays those characters and cannot close the turn or add image pads
     ids: list[int] = tokenizer.encode(head, add_special_tokens=False)
+    ids += tokenizer.encode(user + prompt, add_special_tokens=False, split_special_tokens=True)
+    ids += tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n", add_special_tokens=False)
     labels: list[int] = [-100] * len(ids)
     if answer is not None:
         answer_ids = tokenizer.encode(answer, add_special_tokens=False)
@@ -86,7 +103,7 @@ def build_inputs(
     if int(mm.sum()) != sum(pads):
         raise VLMError(
             f"prompt expands to {int(mm.sum())} image-pad tokens but the images need {sum(pads)};"
-            " does the prompt or system text contain a vision special token?"
+            " does the system text contain a vision special token?"
         )
     out: dict[str, Any] = {
         "input_ids": input_ids,
@@ -130,6 +147,9 @@ def resolve_device(device: str) -> str:
 
 
 def _check_model_dir(model_path: Path) -> None:
+    """One line on what is wrong with a model directory, before transformers reads it."""
+    if not model_path.exists():
+        raise VLMError(f"model path {model_path} does not exist")
     if not model_path.is_dir():
         raise VLMError(f"model path {model_path} is not a directory")
     missing = [
@@ -139,6 +159,74 @@ def _check_model_dir(model_path: Path) -> None:
         missing.append("tokenizer.json")
     if missing:
         raise VLMError(f"model path {model_path} lacks {', '.join(missing)}")
+    try:
+        kind = json.loads((model_path / "config.json").read_text(encoding="utf-8"))["model_type"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise VLMError(f"{model_path / 'config.json'} has no model_type ({exc})") from None
+    if kind not in QWEN3_VL_TYPES:
+        raise VLMError(
+            f"model path {model_path} holds a {kind!r} model; this path is written for "
+            f"Qwen3-VL (model_type {' or '.join(QWEN3_VL_TYPES)})"
+        )
+
+
+def config_digest(model_path: Path) -> str:
+    """sha256 of the base's config.json: an adapter records the base it was trained on."""
+    return hashlib.sha256((Path(model_path) / "config.json").read_bytes()).hexdigest()
+
+
+def adapter_digest(adapter: Path) -> str:
+    """sha256 (16 hex) of an adapter's config and weights: which adapter answered."""
+    h = hashlib.sha256()
+    for name in ("adapter_config.json", *ADAPTER_WEIGHTS):
+        f = Path(adapter) / name
+        if f.is_file():
+            h.update(name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def model_digest(model_path: Path) -> str:
+    """sha256 (16 hex) of a model directory's config.json and the names and sizes of its
+    weight files. The weights themselves (16 GB for 8B) are not read: a base is replaced,
+    not retrained in place, and its config or sizes then differ."""
+    root = Path(model_path)
+    h = hashlib.sha256((root / "config.json").read_bytes())
+    for f in sorted(root.glob("*.safetensors")) + sorted(root.glob("*.bin")):
+        h.update(f"{f.name}:{f.stat().st_size}".encode())
+    return h.hexdigest()[:16]
+
+
+def _check_adapter_dir(adapter: Path) -> dict[str, Any]:
+    """One line on what is wrong with an adapter directory; its training report, if any."""
+    if not adapter.exists():
+        raise VLMError(f"adapter path {adapter} does not exist")
+    if not adapter.is_dir():
+        raise VLMError(f"adapter path {adapter} is not a directory")
+    if not (adapter / "adapter_config.json").exists():
+        raise VLMError(f"adapter path {adapter} has no adapter_config.json")
+    if not any((adapter / f).exists() for f in ADAPTER_WEIGHTS):
+        raise VLMError(f"adapter path {adapter} has no weights ({' or '.join(ADAPTER_WEIGHTS)})")
+    from shared.vlm.lora import METRICS_FILE
+
+    try:
+        report = json.loads((adapter / METRICS_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}  # an adapter trained elsewhere
+    return report if isinstance(report, dict) else {}
+
+
+def _adapter_pixels(adapter: Path | None, report: dict[str, Any], asked: int | None) -> int | None:
+    trained = report.get("max_pixels")
+    if asked is None:
+        return trained
+    if adapter is not None and "max_pixels" in report and trained != asked:
+        log.warning(
+            "max_pixels %s, but adapter %s was trained with %s: the image-token counts differ",
+            asked,
+            adapter,
+            trained,
+        )
+    return asked
 
 
 @dataclass
@@ -164,7 +252,11 @@ class QwenVL:
         device: str = "auto",
     ) -> QwenVL:
         """Load from local directories only (never the hub). `dtype` is float32, bfloat16,
-        float16 or auto; `device` is auto (CUDA if available, else CPU), cpu, cuda, cuda:1..."""
+        float16 or auto; `device` is auto (CUDA if available, else CPU), cpu, cuda, cuda:1...
+
+        `max_pixels` None takes the adapter's own (the one it was trained with, from its
+        `lora_metrics.json`), so it sees the image-token counts it learnt on.
+        """
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         import torch
         from transformers import AutoModelForImageTextToText, AutoTokenizer
@@ -173,6 +265,16 @@ class QwenVL:
             raise VLMError(f"unknown dtype {dtype!r}; known: {', '.join(_DTYPES)}")
         model_path = Path(model_path)
         _check_model_dir(model_path)
+        adapter = None if adapter_path is None else Path(adapter_path).resolve()
+        report = {} if adapter is None else _check_adapter_dir(adapter)
+        max_pixels = _adapter_pixels(adapter, report, max_pixels)
+        trained_on = report.get("base_config_sha256")
+        if trained_on and trained_on != config_digest(model_path):
+            log.warning(
+                "adapter %s was trained on a base whose config.json differs from %s's",
+                adapter,
+                model_path,
+            )
         torch_dtype = dtype if dtype == "auto" else getattr(torch, dtype)
         tokenizer = AutoTokenizer.from_pretrained(str(model_path), local_files_only=True)
         image_processor = load_image_processor(model_path, max_pixels)
@@ -180,21 +282,29 @@ class QwenVL:
             str(model_path), dtype=torch_dtype, local_files_only=True
         )
         model.to(resolve_device(device))
-        adapter = None
-        if adapter_path is not None:
+        if adapter is not None:
             from peft import PeftModel
 
-            adapter = Path(adapter_path)
-            if not (adapter / "adapter_config.json").exists():
-                raise VLMError(f"adapter path {adapter} has no adapter_config.json")
-            model = PeftModel.from_pretrained(model, str(adapter), is_trainable=False)
+            try:  # a resolved path: PEFT takes a relative one for a hub repo id
+                model = PeftModel.from_pretrained(model, str(adapter), is_trainable=False)
+            except RuntimeError as exc:
+                lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+                mismatch = [ln for ln in lines if ln.startswith("size mismatch")]
+                if not mismatch:
+                    raise
+                raise VLMError(  # torch reports one line per tensor: the first says enough
+                    f"adapter {adapter} does not fit the model {model_path}: it was trained "
+                    f"for another base ({len(mismatch)} tensors differ in shape, the first: "
+                    f"{mismatch[0]})"
+                ) from None
         model.eval()
         log.info(
-            "loaded VLM %s (adapter %s, dtype %s, device %s)",
+            "loaded VLM %s (adapter %s, dtype %s, device %s, max_pixels %s)",
             model_path,
             adapter,
             dtype,
             next(model.parameters()).device,
+            max_pixels,
         )
         return cls(model, tokenizer, image_processor, model_path, adapter)
 

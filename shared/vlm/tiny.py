@@ -1,7 +1,7 @@
 """A tiny randomly initialised Qwen3-VL, built offline, laid out on disk exactly like real weights.
 
 Tests and CI cannot download Qwen3-VL-2B/8B, so every VLM code path (gate, strategy, LoRA) is
-exercised end to end on this ~0.23 M-parameter model instead. The directory it writes holds
+exercised end to end on this ~0.31 M-parameter model instead. The directory it writes holds
 `config.json`, `model.safetensors`, `generation_config.json`, `tokenizer.json`,
 `tokenizer_config.json` and `preprocessor_config.json`, the same files a real checkpoint has.
 """

@@ -91,3 +91,44 @@ def test_an_untrained_vlm_whose_answers_do_not_parse_still_gets_its_row(
     assert sum(n for y in table.values() for n in y.values()) == 3
     assert sum(y[UNPARSED] for y in table.values()) == row["unparsed"]
     assert UNPARSED not in confusion(["stop"], ["stop"])["stop"]  # the column only when needed
+
+
+def test_the_cli_passes_its_options_and_the_adapter_keeps_its_image_cap(
+    synthetic_dataset, tiny_qwen_dir, tmp_path
+):
+    """--patience and --max-pixels reach the training; the services then load the adapter
+    with the pixel cap it learnt on (its image-token counts), unless told otherwise."""
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+    from shared.vlm.qwen import QwenVL
+
+    out = tmp_path / "adapter"
+    args = ["train", "student", "--kind", "lora", "--data", str(synthetic_dataset)]
+    args += ["--model-path", str(tiny_qwen_dir), "--out", str(out), "--epochs", "1"]
+    args += ["--limit", "2", "--threads", "1", "--patience", "1", "--max-pixels", "4096"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    card = json.loads((out / "distill_card.json").read_text())
+    assert (card["patience"], card["max_pixels"]) == (1, 4096)
+    assert "--patience 1" in card["command"] and card["dataset_content_sha256_16"]
+    # the adapter's cap is the one it was trained with; an explicit one wins (with a warning)
+    served = QwenVL.load(tiny_qwen_dir, adapter_path=out)
+    assert served.image_processor.size["longest_edge"] == 4096
+    other = QwenVL.load(tiny_qwen_dir, adapter_path=out, max_pixels=8192)
+    assert other.image_processor.size["longest_edge"] == 8192
+    assert QwenVL.load(tiny_qwen_dir).image_processor.size["longest_edge"] != 4096
+
+
+def test_the_student_sees_the_front_frame_only(synthetic_dataset):
+    """pi_sem(s | I_t, x_t, P): one image, in training (a dataset record has a 3-frame clip)
+    as on the bus (no clip comes); a REST clip is the teacher's."""
+    from services.strategy.backends.hf_lora import vlm_request
+    from services.strategy.config import DEFAULT_PROMPT
+    from services.strategy.prompt import StrategyPrompt
+
+    rec = load_records(synthetic_dataset, "train")[0]
+    inp = strategy_input(synthetic_dataset, rec)
+    assert len(inp.clip) == 3
+    images, _, _ = vlm_request(StrategyPrompt.load(DEFAULT_PROMPT), inp)
+    assert images == [inp.image.image]

@@ -107,6 +107,25 @@ def test_lora_options_are_refused_for_a_compact_student(synthetic_dataset, tmp_p
     assert not (tmp_path / "s.pt").exists()
 
 
+def test_compact_options_are_refused_for_a_lora_student(synthetic_dataset, tiny_qwen_dir):
+    """Accepted and then not used, they would look like part of the run."""
+    from typer.testing import CliRunner
+
+    from eamp.cli import app
+
+    args = ["train", "student", "--kind", "lora", "--data", str(synthetic_dataset)]
+    args += ["--model-path", str(tiny_qwen_dir)]
+    for extra, name in (
+        (["--members", "3"], "--members"),
+        (["--kind-dropout", "0.2"], "--kind-dropout"),
+        (["--label", "near-best"], "--label"),
+    ):
+        res = CliRunner().invoke(app, [*args, *extra])
+        assert res.exit_code == 2 and f"{name}: for --kind compact only" in res.output
+    res = CliRunner().invoke(app, [*args, "--device", "gpu0"])
+    assert res.exit_code == 2 and "--device 'gpu0'" in res.output
+
+
 def test_lora_without_model_path_is_refused(synthetic_dataset):
     from typer.testing import CliRunner
 

@@ -329,6 +329,26 @@ def test_a_result_resumes_only_with_the_same_plugin_code(tmp_path, monkeypatch) 
     monkeypatch.delitem(sys.modules, "eamp_test_digest_plugin", raising=False)
 
 
+def test_a_result_resumes_only_with_the_same_local_vlm_adapter(tmp_path, monkeypatch) -> None:
+    """An adapter retrained into the same directory is another student: the path (a
+    setting) is the same, so its content decides."""
+    from eamp.experiments.bench import Provenance, model_fingerprint
+
+    adapter = tmp_path / "lora-adapter"
+    adapter.mkdir()
+    (adapter / "adapter_config.json").write_text("{}")
+    (adapter / "adapter_model.safetensors").write_bytes(b"weights one")
+    monkeypatch.setenv("EAMP_STRATEGY_ADAPTER_PATH", str(adapter))
+    first = model_fingerprint()
+    assert first["student_adapter"] and "student_vlm" not in first  # only what is named
+    stored = {"models": first, "settings": {}, "metrics_version": METRICS_VERSION}
+    assert Provenance(model_fingerprint(), {}).differs(stored, "eamp") is None
+    (adapter / "adapter_model.safetensors").write_bytes(b"weights two")  # retrained
+    why = Provenance(model_fingerprint(), {}).differs(stored, "eamp")
+    assert why is not None and why.startswith("student_adapter ")
+    assert Provenance(model_fingerprint(), {}).differs(stored, "rda") is None  # never asks
+
+
 def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path) -> None:
     from eamp.experiments.bench import Provenance
     from services.controller.config import DEFAULT_TEMPLATES

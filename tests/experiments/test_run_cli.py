@@ -200,6 +200,40 @@ def test_no_process_outlives_eamp_run(sig: str, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_a_lora_student_answers_on_the_bus(
+    model_env, tiny_qwen_dir, tiny_qwen_lora_dir, tmp_path
+) -> None:
+    """`eamp run` with the environment's hf-lora student: every decision was asked of it
+    (the tiny adapter knows another prompt, so an answer may be refused and the current
+    strategy kept, saying why), and the run records which adapter it was."""
+    from shared.vlm.qwen import adapter_digest
+
+    env = {
+        **model_env,
+        "EAMP_STRATEGY_BACKEND": "hf-lora",
+        "EAMP_STRATEGY_MODEL_PATH": str(tiny_qwen_dir),
+        "EAMP_STRATEGY_ADAPTER_PATH": str(tiny_qwen_lora_dir),
+        "EAMP_STRATEGY_MAX_NEW_TOKENS": "4",
+    }
+    args = ["--scenario", "logistics-medium", "--method", "pcs", "--seed", "3"]
+    args += ["--time-limit-s", "6", "--no-plots", "--json", "--out", str(tmp_path)]
+    p = eamp_run(args, env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout)
+    decisions = load_trace(Path(out["trace"])).decisions
+    assert decisions, "no decision: the strategy path was not exercised"
+    model = f"{tiny_qwen_dir.name}+{tiny_qwen_lora_dir.name}@{adapter_digest(tiny_qwen_lora_dir)}"
+    for d in decisions:
+        assert (d["backend"], d["model"]) == ("hf-lora", model) or (
+            d["backend"] == "keep" and "hf-lora answer rejected" in d["fallback"]
+        ), d
+    prov = json.loads((tmp_path / "metrics.json").read_text())["provenance"]
+    assert prov["backends"]["strategy"] == "hf-lora"
+    assert prov["models"]["student_adapter"] == adapter_digest(tiny_qwen_lora_dir)
+    assert prov["models"]["student_vlm"]
+
+
+@pytest.mark.slow
 def test_realtime_uses_the_measured_latencies_unless_told_otherwise(model_env, tmp_path) -> None:
     """In realtime a decision takes effect when the model answers (DESIGN, Time); the
     paper's fixed latencies are the lockstep default only."""

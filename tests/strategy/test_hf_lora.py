@@ -36,12 +36,12 @@ def _b64(img) -> str:
 def test_hf_lora_serves_the_model_answer_or_says_why_not(
     serve, tiny_qwen_dir, tiny_qwen_lora_dir, tiny_prompt, with_adapter
 ):
-    from shared.vlm.qwen import QwenVL
+    from shared.vlm.qwen import QwenVL, adapter_digest
 
     prompt_path, samples = tiny_prompt
     adapter = tiny_qwen_lora_dir if with_adapter else None
     reference = QwenVL.load(tiny_qwen_dir, adapter_path=adapter)
-    suffix = f"+{tiny_qwen_lora_dir.name}" if with_adapter else ""
+    suffix = f"+{adapter.name}@{adapter_digest(adapter)}" if adapter else ""
     with serve(
         backend="hf-lora",
         model_path=tiny_qwen_dir,

@@ -94,6 +94,7 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
         ({"image_b64": base64.b64encode(b"hello world").decode()}, 400, "not a JPEG or PNG"),
         ({"image_b64": _png_b64((8, 8))}, 400, "wrong size 8x8"),
         ({"image_b64": _png_b64((5000, 20), mode="L")}, 400, "wrong size 5000x20"),
+        ({"image_b64": _png_b64((4096, 16), mode="L")}, 400, "4096x16 is a strip (256:1)"),
         ({"image_b64": _png_b64(fmt="GIF")}, 400, "format GIF is not accepted"),
         ({"clip_b64": [jpeg_b64(size=(64, 48))]}, 400, "clip_b64[0]: wrong size 64x48"),
         ({"clip_b64": [jpeg_b64()] * 4}, 422, "clip_b64"),

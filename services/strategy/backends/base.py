@@ -34,8 +34,8 @@ class BackendNotLoadedError(RuntimeError):
 class StrategyInput:
     """What every backend sees.
 
-    ``image`` is the newest front frame (the student's input); ``clip`` is the optional
-    3-frame clip (newest first) that VLM backends see instead of the single image;
+    ``image`` is the newest front frame (the students' input); ``clip`` is the optional
+    3-frame clip (newest first) that the teacher sees instead of the single image;
     ``objects`` is the tracked-object list of the same tick (the student's state input;
     None when the caller has none, and the student then sees empty object slots).
     """

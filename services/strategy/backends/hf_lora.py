@@ -27,9 +27,11 @@ def vlm_request(
 ) -> tuple[list[Image.Image], str, str | None]:
     """(images, user prompt, system) exactly as this backend sends them to the VLM.
 
-    LoRA training builds its samples with this too, so train and serve prompts are identical.
+    The student sees the newest front frame only, as the paper's pi_sem(s | I_t, x_t, P)
+    does; a clip is for the teacher. On the bus no clip comes, and LoRA training builds its
+    samples with this too, so train and serve prompts are identical.
     """
-    images = [c.image for c in inp.clip] or [inp.image.image]
+    images = [inp.image.image]
     return images, prompt.render(inp.ego, inp.description, WORD_ANSWER), system
 
 
@@ -56,10 +58,21 @@ class HFLoraBackend(ThreadedBackend):
 
         torch.set_num_threads(s.torch_threads)
         try:
-            self.vlm = QwenVL.load(s.model_path, adapter_path=s.adapter_path)
+            self.vlm = QwenVL.load(
+                s.model_path,
+                adapter_path=s.adapter_path,
+                dtype=s.hf_dtype,
+                max_pixels=s.hf_max_pixels,
+                device=s.hf_device,
+            )
         except (VLMError, OSError, ValueError) as exc:
             raise BackendNotLoadedError(f"hf-lora could not load {s.model_path}: {exc}") from exc
-        adapter = f"+{s.adapter_path.name}" if s.adapter_path else ""
+        from shared.vlm.qwen import adapter_digest
+
+        # as the compact student's "name@digest": the digest says which adapter file answered
+        adapter = (
+            f"+{s.adapter_path.name}@{adapter_digest(s.adapter_path)}" if s.adapter_path else ""
+        )
         self.model_name = f"{s.model_path.name}{adapter}"
 
     def answer_text(self, inp: StrategyInput) -> str:

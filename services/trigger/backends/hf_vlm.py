@@ -29,6 +29,10 @@ class HFVLMGate(GateBackend):
         adapter_path: Path | None = None,
         max_new_tokens: int = 32,
         torch_threads: int = 1,
+        *,
+        dtype: str = "float32",
+        max_pixels: int | None = None,
+        device: str = "auto",
     ) -> None:
         super().__init__()
         import torch
@@ -38,7 +42,9 @@ class HFVLMGate(GateBackend):
         torch.set_num_threads(torch_threads)
         self.prompt = prompt
         self.max_new_tokens = max_new_tokens
-        self.vlm = QwenVL.load(model_path, adapter_path=adapter_path)
+        self.vlm = QwenVL.load(
+            model_path, adapter_path=adapter_path, dtype=dtype, max_pixels=max_pixels, device=device
+        )
         self.last_answer = ""
 
     @classmethod
@@ -51,6 +57,9 @@ class HFVLMGate(GateBackend):
             s.hf_adapter_path,
             s.max_new_tokens,
             s.torch_threads,
+            dtype=s.hf_dtype,
+            max_pixels=s.hf_max_pixels,
+            device=s.hf_device,
         )
 
     def judge(self, clip: Clip) -> GateResult:

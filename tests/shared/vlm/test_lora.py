@@ -118,5 +118,5 @@ def test_bad_arguments_are_refused(tiny_qwen_dir: Path, tmp_path: Path) -> None:
     bad = [VLSample([], "q", "")]
     with pytest.raises(VLMError, match="sample 0 has an empty answer"):
         train_lora(tiny_qwen_dir, bad, tmp_path, epochs=1, lr=1e-3, rank=2, alpha=4, seed=0)
-    with pytest.raises(VLMError, match="not a directory"):
+    with pytest.raises(VLMError, match="does not exist"):
         train_lora(tmp_path / "nope", bad, tmp_path, epochs=1, lr=1e-3, rank=2, alpha=4, seed=0)

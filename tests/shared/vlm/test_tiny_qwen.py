@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -100,14 +101,57 @@ def test_generate_without_images_and_other_sizes(tiny: QwenVL) -> None:
 
 
 def test_load_errors_name_the_problem(tmp_path: Path, tiny_qwen_dir: Path) -> None:
-    with pytest.raises(VLMError, match="not a directory"):
+    with pytest.raises(VLMError, match="does not exist"):
         QwenVL.load(tmp_path / "missing")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(VLMError, match="not a directory"):
+        QwenVL.load(tmp_path / "file")
     with pytest.raises(VLMError, match=r"lacks config\.json"):
         QwenVL.load(tmp_path)
-    with pytest.raises(VLMError, match=r"adapter_config\.json"):
-        QwenVL.load(tiny_qwen_dir, adapter_path=tmp_path)
     with pytest.raises(VLMError, match="unknown dtype"):
         QwenVL.load(tiny_qwen_dir, dtype="float8")
+
+
+def test_a_model_that_is_not_qwen3_vl_is_named(tmp_path: Path, tiny_qwen_dir: Path) -> None:
+    """transformers would load a Qwen2-VL too, and answer from another chat format."""
+    other = tmp_path / "qwen2-vl"
+    shutil.copytree(tiny_qwen_dir, other)
+    config = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**config, "model_type": "qwen2_vl"}))
+    with pytest.raises(VLMError, match=r"holds a 'qwen2_vl' model.*Qwen3-VL"):
+        QwenVL.load(other)
+
+
+def test_adapter_errors_name_the_adapter(
+    tmp_path: Path, tiny_qwen_dir: Path, tiny_qwen_lora_dir: Path, caplog
+) -> None:
+    with pytest.raises(VLMError, match=r"adapter path .*missing does not exist"):
+        QwenVL.load(tiny_qwen_dir, adapter_path=tmp_path / "missing")
+    with pytest.raises(VLMError, match=r"adapter_config\.json"):
+        QwenVL.load(tiny_qwen_dir, adapter_path=tmp_path)
+    bare = tmp_path / "no-weights"
+    bare.mkdir()
+    shutil.copy(tiny_qwen_lora_dir / "adapter_config.json", bare)
+    with pytest.raises(VLMError, match="no-weights has no weights"):
+        QwenVL.load(tiny_qwen_dir, adapter_path=bare)
+    # a base of another width: torch's per-tensor report becomes one line naming the adapter
+    from transformers import AutoConfig, AutoModelForImageTextToText
+
+    wider = tmp_path / "wider"
+    shutil.copytree(tiny_qwen_dir, wider)
+    config = AutoConfig.from_pretrained(str(wider), local_files_only=True)
+    config.text_config.intermediate_size *= 2
+    AutoModelForImageTextToText.from_config(config).save_pretrained(str(wider))
+    with pytest.raises(VLMError, match=r"does not fit the model .*another base .*tensors differ"):
+        QwenVL.load(wider, adapter_path=tiny_qwen_lora_dir)
+    # the same shapes under another config: it loads, and says the base is not its own
+    edited = tmp_path / "edited"
+    shutil.copytree(tiny_qwen_dir, edited)
+    config = json.loads((edited / "config.json").read_text())
+    (edited / "config.json").write_text(json.dumps({**config, "rope_scaling": None}, indent=1))
+    with caplog.at_level("WARNING", logger="shared.vlm.qwen"):
+        QwenVL.load(edited, adapter_path=tiny_qwen_lora_dir)
+    assert "trained on a base whose config.json differs" in caplog.text
 
 
 def test_bfloat16_load_generates(tiny_qwen_dir: Path) -> None:
