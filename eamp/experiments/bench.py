@@ -714,8 +714,10 @@ def _check(methods: Sequence[str], scenarios: Sequence[str] = ()) -> None:
     from rich.console import Console
 
     from eamp.experiments.methods import backend_notes, check_models, get_method
+    from eamp.experiments.stack import check_world_mode
     from services.world.scenarios import load_scenario
 
+    check_world_mode("lockstep")
     err = Console(stderr=True)
     if names := os.environ.get("EAMP_PLUGINS"):  # once: every method's stack imports them
         err.print(f"plug-in modules {names} (EAMP_PLUGINS)", highlight=False, markup=False)

@@ -219,16 +219,25 @@ class TraceRecorder:
             await asyncio.wait_for(self._final_evt.wait(), timeout_s)
         return self.final
 
-    async def settle(self, last_tick: int, timeout_s: float = 2.0) -> None:
-        """Wait until the commands up to ``last_tick`` are in (they are in flight)."""
+    async def settle(
+        self, last_tick: int, timeout_s: float = 2.0, quiet_s: float | None = None
+    ) -> None:
+        """Wait until the commands up to ``last_tick`` are in (they are in flight).
+
+        ``quiet_s`` (realtime): also stop once nothing has come for that long, since a tick
+        the controller skipped (tick 0, a watchdog tick) never gets a command.
+        """
         deadline = time.monotonic() + timeout_s
         t = self.trace
         while self.full and time.monotonic() < deadline:
             if all(k in t.commands and k in t.egos for k in range(last_tick + 1)):
                 return
             self._changed.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._changed.wait(), 0.1)
+            try:
+                await asyncio.wait_for(self._changed.wait(), quiet_s or 0.1)
+            except TimeoutError:
+                if quiet_s is not None:
+                    return
 
     async def close(self) -> None:
         """Stop and undeclare the subscriptions: a long-lived runner (a bench worker) would
@@ -261,6 +270,25 @@ async def wait_alive(
         await asyncio.sleep(0.1)
 
 
+#: wall seconds an episode may take before it counts as hung, at least
+WALL_TIMEOUT_S = 900.0
+
+
+def wall_limit_s(scenario: str, mode: str, time_limit_s: float | None = None) -> float:
+    """A lockstep episode runs many times faster than sim time; a realtime one takes its
+    whole sim time in wall time, so its limit grows with the scenario's time limit."""
+    if mode != "realtime":
+        return WALL_TIMEOUT_S
+    if time_limit_s is None:
+        from services.world.scenarios import ScenarioError, load_scenario
+
+        try:
+            time_limit_s = load_scenario(scenario).time_limit_s
+        except (ScenarioError, OSError):  # the world says what is wrong with it
+            return WALL_TIMEOUT_S
+    return max(WALL_TIMEOUT_S, 1.5 * time_limit_s + 60.0)
+
+
 def new_episode_id(scenario: str, seed: int, method: str) -> str:
     """Unique per run, so long-lived services reset even when the same seed repeats."""
     return f"{scenario}-s{seed}-{method}-{uuid.uuid4().hex[:8]}"
@@ -274,7 +302,7 @@ async def run_episode(
     *,
     mode: str = "lockstep",
     time_limit_s: float | None = None,
-    wall_timeout_s: float = 900.0,
+    wall_timeout_s: float | None = None,
     world_env: dict[str, str] | None = None,
     during: Callable[[Trace], Any] | None = None,
     record: bool = True,
@@ -284,6 +312,7 @@ async def run_episode(
     ``during`` (tests: fault injection) is called about every 50 ms of wall time with the trace
     so far while the episode runs. With ``record=False`` only the final status is heard
     (the trace is then empty apart from it): cheaper, for experiment episodes without figures.
+    ``wall_timeout_s`` (default :func:`wall_limit_s`): a run that takes longer is stopped.
     """
     if stack.world_server and world_env:
         raise ValueError("world_env needs a world process per episode (Stack world_server off)")
@@ -291,6 +320,8 @@ async def run_episode(
         raise StackError("the stack's serving world is not started (Stack.start)")
     episode_id = new_episode_id(scenario, seed, stack.method.name)
     rec = TraceRecorder(bus, episode_id, full=record)
+    if wall_timeout_s is None:
+        wall_timeout_s = wall_limit_s(scenario, mode, time_limit_s)
     t0 = time.monotonic()
     try:
         await wait_alive(bus, stack, stack.services)
@@ -316,7 +347,7 @@ async def run_episode(
                     )
             if time.monotonic() - t0 > wall_timeout_s:
                 raise StackError(f"episode {episode_id} did not end within {wall_timeout_s:.0f} s")
-        await rec.settle(final.tick - 1)
+        await rec.settle(final.tick - 1, quiet_s=0.25 if mode == "realtime" else None)
         # the world lingers (EAMP_WORLD_LINGER_S), repeating only its final status, and exits
         # on its own, so the next episode need not wait for it (Stack reaps it)
     finally:

@@ -186,7 +186,8 @@ def backend_notes(
 
 LATENCY_MODELS: tuple[str, ...] = ("trigger", "student", "teacher")
 LATENCY_OPTION_HELP = (
-    "paper (the paper's fixed model latencies: deterministic) | measured, optionally with "
+    "paper (the paper's fixed model latencies: deterministic in lockstep) | measured, "
+    "optionally with "
     "fixed latencies in ms: paper,student=MS,trigger=MS,teacher=MS"
 )
 _LATENCY_HELP = (

@@ -77,8 +77,10 @@ def _edges(trace: TraceFile) -> list[float]:
 def _title(trace: TraceFile) -> str:
     m = trace.meta
     st = trace.status or {}
-    return f"{m.get('method', '?').upper()} on {m.get('scenario')} seed {m.get('seed')}: " + str(
-        st.get("state", "?")
+    mode = " (realtime)" if m.get("mode") == "realtime" else ""
+    return (
+        f"{m.get('method', '?').upper()} on {m.get('scenario')} seed {m.get('seed')}{mode}: "
+        + str(st.get("state", "?"))
     )
 
 

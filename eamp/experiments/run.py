@@ -79,6 +79,7 @@ def run_once(
         get_method,
     )
     from eamp.experiments.outdir import claimed, clear_earlier_run
+    from eamp.experiments.stack import check_world_mode
     from services.world.scenarios import load_scenario, parse_scenario
     from services.world.sim import World
 
@@ -88,6 +89,7 @@ def run_once(
         say(note)
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"unknown mode {mode!r}; known: lockstep, realtime")
+    check_world_mode(mode)
     if latency_profile is None:
         latency_profile = "paper" if mode == "lockstep" else "measured"
     latency_profile = check_latency_profile(latency_profile)
@@ -169,6 +171,10 @@ def _run_in(
                 )
 
         result, trace = asyncio.run(episode())
+        # a service that died during the episode degraded it (the bench keeps no such one)
+        died = {
+            svc: f"exited with code {code}{stack.why(svc)}" for svc, code in stack.dead().items()
+        }
     finally:
         stack.close()
         router.close()
@@ -184,6 +190,7 @@ def _run_in(
             sorted(Counter(e.gate_error for e in trace.triggers if e.gate_error).items())
         ),
         "tick_failures": tick_failures(logs),
+        "services_died": died,
     }
     record = {
         **result.model_dump(mode="json"),
@@ -221,7 +228,8 @@ def _table(summary: dict[str, Any]):
     from rich.table import Table
 
     t = Table(
-        title=f"{summary['method'].upper()} on {summary['scenario']} (seed {summary['seed']})"
+        title=f"{summary['method'].upper()} on {summary['scenario']} (seed {summary['seed']}, "
+        f"{summary['mode']})"
     )
     t.add_column("metric")
     t.add_column("value", justify="right")
@@ -346,7 +354,13 @@ def run(
         typer.echo(f"trace: {summary['trace']}")
         for p in summary.get("plots") or []:
             typer.echo(f"plot:  {p}")
-    if errors:  # printed last, where it is seen; the metrics above are kept for debugging
+    for svc, why in summary["services_died"].items():  # printed last, where it is seen
+        err.print(
+            f"[red]error:[/red] the {svc} service {escape(why)}, during the episode: the "
+            "metrics above are of a stack without it"
+        )
+    if errors:  # the metrics above are kept for debugging
         logs = str(Path(summary["out"]) / "logs")
         err.print(f"[red]error:[/red] {escape(evaluation_error_message(errors, logs))}")
+    if errors or summary["services_died"]:
         raise typer.Exit(1)

@@ -31,6 +31,20 @@ from shared.bus import Bus, QueryError
 from shared.messages import EpisodeRequest, EpisodeStatus
 
 LONG_LIVED = ("trigger", "strategy", "controller")
+
+
+def check_world_mode(mode: str, env: Mapping[str, str] | None = None) -> None:
+    """The runner sets the world's mode: one the environment names otherwise would be
+    silently replaced, so it is refused (ValueError), as a trigger policy is."""
+    env = os.environ if env is None else env
+    given = env.get("EAMP_WORLD_MODE", "").strip().lower()
+    if given and given != mode:
+        raise ValueError(
+            f"EAMP_WORLD_MODE={given} in the environment, but this run is {mode}: the runner "
+            "sets the world's mode (eamp run --mode; the bench runs lockstep), so unset it"
+        )
+
+
 OLD_WORLD_GRACE_S = 15.0  # a finished episode's world that is still up after this is killed
 
 

@@ -42,6 +42,14 @@ def _service_of(missing: str) -> str | None:
     return next((svc for svc, topic in COUNTED_TOPIC.items() if topic == kind), None)
 
 
+def not_waited_for(upstream: list[str], gone: set[str]) -> set[str]:
+    """The upstreams a tick does not wait for: the gone ones and every one after the first
+    gone. The list is in chain order (the strategy acks after the trigger's ack), so the
+    later ones cannot ack while an earlier one is gone."""
+    first = next((i for i, svc in enumerate(upstream) if svc in gone), len(upstream))
+    return set(gone) | set(upstream[first:])
+
+
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:
     """Load the templates, with the settings' overrides, and build the solver (once)."""
     overrides: dict[str, object] = {}
@@ -108,6 +116,7 @@ async def run_controller(
 
     gone: set[str] = set()  # upstream services whose liveliness token has vanished
     told: set[str] = set()  # services whose ignored ack was logged this episode
+    told_after: set[str] = set()  # not waited for after a gone upstream (logged once)
     backoff_failed = False  # its traceback was logged this episode
     # followed, not polled: a poll under load can time out and call a live service gone,
     # after which the episode would race it (and the same seed give other metrics)
@@ -121,9 +130,14 @@ async def run_controller(
         probed = t0
         for svc in [s for s in gone if (s, tick.tick) in book.acks]:
             gone.discard(svc)
+            told_after.clear()
             log_event(log, "upstream back", service=svc, tick=tick.tick)
         while not stop.is_set():
-            missing = [m for m in book.missing(tick) if _service_of(m) not in gone]
+            skipped = not_waited_for(book.upstream, gone)
+            for svc in sorted(skipped - gone - told_after):
+                told_after.add(svc)
+                log_event(log, "not waiting for it: it acks after a gone upstream", service=svc)
+            missing = [m for m in book.missing(tick) if _service_of(m) not in skipped]
             if not missing:
                 return
             # an ack of the last episode's tick k is normal until this one's comes: said only
@@ -175,6 +189,7 @@ async def run_controller(
                 backoff_failed = False
                 gone.clear()  # the world saw every service alive before this episode's tick 0
                 told.clear()
+                told_after.clear()
                 last_gaps = []
                 log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
             gaps: list[str] = []

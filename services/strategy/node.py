@@ -437,7 +437,11 @@ class StrategyNode:
                 self.superseded += 1
             if self.tick_times:  # camera mode query: the newest tick's frame
                 newest = self._newest_tick()
-                await self._fetch_frame(newest, self.tick_times[newest])
+                if not await self._fetch_frame(newest, self.tick_times[newest]):
+                    # the newest frame we hold may be seconds old: not answered with it
+                    self.skipped += 1
+                    log.error("edge %d not answered: no frame of tick %d", edge.eval_id, newest)
+                    continue
             got = self._inputs_at(None)
             if got is None:
                 self.skipped += 1
@@ -500,3 +504,11 @@ class StrategyNode:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            log_event(  # the edges the log's decisions do not show (bus drops: "stopped")
+                log,
+                "strategy stats",
+                skipped=self.skipped,
+                superseded=self.superseded,
+                frames_queried=self.frames_queried,
+                camera_query_errors=self.camera_query_errors,
+            )

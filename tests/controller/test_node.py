@@ -191,3 +191,13 @@ async def test_node_waits_for_an_ack_stamped_with_the_ticks_time_and_logs_why(
     lines = [ln for ln in err.decode().splitlines() if "ack ignored" in ln]
     assert len(lines) == 1, err.decode()[-2000:]
     assert "trigger" in lines[0] and "sim_time_s 0 is not the tick's 0.05" in lines[0]
+
+
+def test_no_upstream_after_a_gone_one_is_waited_for() -> None:
+    from services.controller.node import not_waited_for
+
+    chain = ["trigger", "strategy"]
+    assert not_waited_for(chain, set()) == set()
+    assert not_waited_for(chain, {"trigger"}) == {"trigger", "strategy"}
+    assert not_waited_for(chain, {"strategy"}) == {"strategy"}  # the trigger still acks
+    assert not_waited_for(["strategy"], {"trigger"}) == {"trigger"}

@@ -214,6 +214,54 @@ def test_a_policy_that_raises_fails_a_realtime_run_too(buggy_env, tmp_path: Path
     assert f"trigger:policy-error on {n} tick(s) (traceback in {out}/logs/trigger.log)" in p.stderr
 
 
+DYING = """
+import os
+
+from eamp.experiments.methods import Method, register_method
+from services.trigger.policies import Decision, Policy, register_policy
+
+
+class Dying(Policy):
+    name = "dying"
+
+    async def evaluate(self, clip):
+        if clip.sim_time_s >= 2.0:
+            os._exit(9)  # the trigger process dies, as if killed
+        return Decision(True, True, "on from the start")
+
+
+register_policy("dying", lambda settings: Dying())
+register_method(Method(name="dying", label="Dying", trigger_policy="dying"))
+"""
+
+
+@pytest.mark.slow
+def test_a_trigger_that_dies_is_reported_and_the_lockstep_episode_goes_on(
+    model_env, tmp_path: Path
+) -> None:
+    """The strategy acks after the trigger's ack, so with the trigger gone it never acks:
+    the controller waits for neither (not 30 s per tick), keeps the last strategy, and the
+    run names the dead service and exits 1, with the metrics kept."""
+    (tmp_path / "eamp_test_dying.py").write_text(DYING, encoding="utf-8")
+    path = os.pathsep.join(p for p in (str(tmp_path), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**model_env, "EAMP_PLUGINS": "eamp_test_dying", "PYTHONPATH": path}
+    out = tmp_path / "run"
+    args = ["--scenario", "highway-brake", "--method", "dying", "--seed", "1"]
+    args += ["--time-limit-s", "8", "--json", "--no-plots", "--out", str(out)]
+    p = eamp_run(args, env)
+    assert p.returncode == 1, p.stderr[-3000:]
+    res = json.loads(p.stdout)
+    assert set(res["services_died"]) == {"trigger"}
+    assert res["services_died"]["trigger"].startswith("exited with code 9")
+    assert "error: the trigger service exited with code 9" in p.stderr
+    assert res["ticks"] >= 150  # the episode ran to its time limit (8 s of 0.05 s ticks)
+    log = (out / "logs" / "controller.log").read_text()
+    assert "upstream gone" in log and "acks after a gone upstream" in log
+    trace = load_trace(Path(res["trace"]))
+    held = {t["strategy"] for t in trace.ticks if t["t_s"] > 4.0}
+    assert len(held) == 1 and None not in held  # the last strategy, held to the end
+
+
 MINE = """
 from eamp.experiments.methods import Method, register_method
 

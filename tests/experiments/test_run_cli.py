@@ -103,6 +103,11 @@ def test_a_method_whose_model_is_missing_fails_clearly(tmp_path: Path) -> None:
     assert p.returncode == 2 and "exists and is not a folder" in p.stderr
     p = eamp_run(["--scenario", "logistics-easy", "--method", "rda", "--seed", "-1"], {})
     assert p.returncode == 2 and "--seed" in p.stderr
+    # the runner sets the world's mode: one in the environment is not silently replaced
+    p = eamp_run(
+        ["--scenario", "logistics-easy", "--method", "rda"], {"EAMP_WORLD_MODE": "realtime"}
+    )
+    assert p.returncode == 2 and "EAMP_WORLD_MODE=realtime in the environment" in p.stderr
     assert "Traceback" not in p.stderr
 
 

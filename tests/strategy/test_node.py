@@ -376,6 +376,41 @@ async def test_realtime_new_episode_forgets_the_last_ones_inputs_and_trigger_sta
     assert d.trigger_eval_id == 0 and d.sim_time_s == pytest.approx(10 * DT)
 
 
+async def test_realtime_edge_without_its_frame_is_not_answered_with_an_old_one(bus, service):
+    """Camera mode query: tick 80's frame cannot be had. The only frame held is tick 20's,
+    3 s old: the edge is skipped (as in lockstep), not answered with it."""
+    from shared.messages import CameraFrames, CameraRequest
+
+    k = bus.keys
+
+    async def serve(req: CameraRequest) -> CameraFrames:
+        frames = [frame(t) for t in req.ticks if t == 20]  # only tick 20 is ever had
+        return CameraFrames(sim_time_s=0.0, episode_id=req.episode_id, frames=frames)
+
+    bus.serve(k.camera_query, CameraRequest, serve)
+    decisions = bus.subscribe(k.decision, StrategyDecision, "queue")
+
+    def world(t: int) -> None:
+        tick = WorldTick(
+            sim_time_s=t * DT, tick=t, dt_s=DT, mode="realtime", episode_id="ep", camera="query"
+        )
+        bus.publish(k.tick, tick)
+        bus.publish(k.ego, ego(t))
+        bus.publish(k.objects, objects(t))
+
+    world(20)
+    await until(lambda: 20 in service.egos and 20 in service.tick_times, "tick 20")
+    bus.publish(k.trigger, event(0, 1.0, True))
+    first = await decisions.get(timeout_s=10)
+    assert first.sim_time_s == pytest.approx(20 * DT)
+    bus.publish(k.trigger, event(1, 1.3, False))
+    world(80)
+    await until(lambda: 80 in service.egos and 80 in service.tick_times, "tick 80")
+    bus.publish(k.trigger, event(2, 4.0, True))
+    await until(lambda: service.skipped == 1, "the edge skipped")
+    assert service.camera_query_errors == 1 and decisions.pending() == 0
+
+
 async def test_queryable_answers_a_strategy_query(bus, service):
     q = StrategyQuery(sim_time_s=2.5, image=frame(3), ego=ego(3), description="cut-in")
     d = await bus.query(bus.keys.strategy_query, q, StrategyDecision, timeout_s=10)
