@@ -365,6 +365,7 @@ def train_student(
 
     from eamp.distill.dataset import LABEL_RULES, DatasetError
     from eamp.distill.train import extra_rules
+    from shared.vlm.errors import VLMError
 
     err = Console(stderr=True)
     if extra_label and not extra_data:
@@ -463,7 +464,7 @@ def train_student(
         else:
             err.print(f"[red]unknown --kind {kind!r}; known: compact, lora")
             raise typer.Exit(2)
-    except DatasetError as exc:
+    except (DatasetError, VLMError) as exc:  # a model directory the docs say how to give
         err.print(f"[red]{exc}")
         raise typer.Exit(2) from None
     sys.stdout.write(

@@ -132,8 +132,13 @@ class Provenance:
         m = get_method(method)
         used = [n for n, yes in (("gate", m.needs_gate), ("student", m.needs_student)) if yes]
         stored = rec.get("models") or {}
-        if m.trigger_policy != "none":  # a local VLM the environment names answers it
-            used += [key for key, *_ in _VLM_PATHS if key in stored or key in self.models]
+        # a local VLM the environment names; a result that predates these digests is not
+        # compared on them (its settings still name the directories), as for plug-ins
+        gate = m.trigger_policy == "pcset" or m.uses_gate
+        for key, var, _ in _VLM_PATHS:
+            asks = gate if var.startswith("EAMP_TRIGGER_") else m.trigger_policy != "none"
+            if asks and key in stored:
+                used.append(key)
         for name in used:
             if stored.get(name) != self.models.get(name):
                 return f"{name} {stored.get(name)} (now {self.models.get(name)})"

@@ -320,8 +320,15 @@ async def run_episode(
         raise StackError("the stack's serving world is not started (Stack.start)")
     episode_id = new_episode_id(scenario, seed, stack.method.name)
     rec = TraceRecorder(bus, episode_id, full=record)
-    if wall_timeout_s is None:
-        wall_timeout_s = wall_limit_s(scenario, mode, time_limit_s)
+    if wall_timeout_s is None:  # the world's own limit: the request's, else its setting's
+        env_limit = (world_env or {}).get("EAMP_WORLD_EPISODE_TIME_LIMIT_S") or stack.env(
+            "world"
+        ).get("EAMP_WORLD_EPISODE_TIME_LIMIT_S")
+        limit = time_limit_s
+        if limit is None and env_limit:
+            with contextlib.suppress(ValueError):
+                limit = float(env_limit)
+        wall_timeout_s = wall_limit_s(scenario, mode, limit)
     t0 = time.monotonic()
     try:
         await wait_alive(bus, stack, stack.services)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -166,15 +167,13 @@ def _run_in(
             async with Bus(zs, service="runner") as bus:
                 up = await wait_alive(bus, stack)
                 say(f"stack up in {time.monotonic() - t0:.1f} s ({up:.1f} s waiting)")
-                return await run_episode(
+                got = await run_episode(
                     stack, bus, scenario, seed, mode=mode, time_limit_s=time_limit_s
                 )
+                return got, await bus.alive_services(timeout_s=0.5)
 
-        result, trace = asyncio.run(episode())
-        # a service that died during the episode degraded it (the bench keeps no such one)
-        died = {
-            svc: f"exited with code {code}{stack.why(svc)}" for svc, code in stack.dead().items()
-        }
+        (result, trace), alive = asyncio.run(episode())
+        died = _died(stack, alive)
     finally:
         stack.close()
         router.close()
@@ -222,6 +221,22 @@ def _run_in(
         ]
     summary["out"] = str(out)
     return summary
+
+
+def _died(stack: Any, alive: set[str], grace_s: float = 3.0) -> dict[str, str]:
+    """The long-lived services that died during the episode (the bench keeps no such one):
+    those that exited, and those whose token is gone and that exit within ``grace_s`` (one
+    that raised may still be closing its session)."""
+    import subprocess
+
+    for svc in [s for s in stack.procs if s not in alive and s != "world"]:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            stack.procs[svc].wait(timeout=grace_s)
+    return {
+        svc: f"exited with code {code}{stack.why(svc)}"
+        for svc, code in stack.dead().items()
+        if svc != "world"
+    }
 
 
 def _table(summary: dict[str, Any]):
@@ -343,7 +358,7 @@ def run(
         )
     for svc, n in summary["tick_failures"].items():  # the same: realtime has no acks
         errors.setdefault(f"{svc}:error", n)
-    if summary["lockstep_gaps"] and not errors:
+    if summary["lockstep_gaps"] and not errors and not summary["services_died"]:
         why = gap_warning(summary["lockstep_gaps"], kinds=kinds)
         why += ". If no service was down or misconfigured, run it again on a quieter machine"
         err.print(f"[yellow]warning:[/yellow] {escape(why)}")

@@ -42,12 +42,16 @@ def _service_of(missing: str) -> str | None:
     return next((svc for svc, topic in COUNTED_TOPIC.items() if topic == kind), None)
 
 
+#: whose ack a participant's ack follows (the protocol's chain): the strategy acks tick k
+#: after the trigger's ack of k, so it cannot ack while the trigger is gone
+ACKS_AFTER: dict[str, tuple[str, ...]] = {"strategy": ("trigger",)}
+
+
 def not_waited_for(upstream: list[str], gone: set[str]) -> set[str]:
-    """The upstreams a tick does not wait for: the gone ones and every one after the first
-    gone. The list is in chain order (the strategy acks after the trigger's ack), so the
-    later ones cannot ack while an earlier one is gone."""
-    first = next((i for i, svc in enumerate(upstream) if svc in gone), len(upstream))
-    return set(gone) | set(upstream[first:])
+    """The upstreams a tick does not wait for: the gone ones and those whose ack follows a
+    gone one's (:data:`ACKS_AFTER`)."""
+    after = {svc for svc in upstream if any(dep in gone for dep in ACKS_AFTER.get(svc, ()))}
+    return set(gone) | after
 
 
 def build_mpc(settings: ControllerSettings) -> SemanticMPC:
@@ -128,11 +132,13 @@ async def run_controller(
         t0 = time.monotonic()
         deadline = t0 + settings.lockstep_wait_s
         probed = t0
-        for svc in [s for s in gone if (s, tick.tick) in book.acks]:
-            gone.discard(svc)
-            told_after.clear()
-            log_event(log, "upstream back", service=svc, tick=tick.tick)
         while not stop.is_set():
+            # back: it acked this tick, or its token is there again (its ack comes after the
+            # tick, so it is waited for again, and so is whoever acks after it)
+            for svc in [s for s in gone if (s, tick.tick) in book.acks or s in watch.alive]:
+                gone.discard(svc)
+                told_after.clear()
+                log_event(log, "upstream back", service=svc, tick=tick.tick)
             skipped = not_waited_for(book.upstream, gone)
             for svc in sorted(skipped - gone - told_after):
                 told_after.add(svc)

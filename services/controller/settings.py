@@ -39,9 +39,8 @@ class ControllerSettings(ServiceSettings):
     )
     upstream: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["trigger", "strategy"],
-        description="lockstep participants whose acks tick k waits for, in chain order: "
-        "each acks after the one before it, so none after a gone one is waited for "
-        "(empty: none)",
+        description="lockstep participants whose acks tick k waits for (empty: none); "
+        "one that is gone is not, nor the strategy while the trigger is (it acks after it)",
     )
     hold_s: float = Field(3.0, ge=0.0, description="minimum hold of sigma_t after a trigger")
     lockstep_wait_s: float = Field(

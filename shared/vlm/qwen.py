@@ -37,8 +37,6 @@ _DTYPES = ("float32", "bfloat16", "float16", "auto")
 DEVICE_PATTERN = r"^(auto|cpu|mps|cuda(:\d+)?)$"
 #: the `model_type`s of config.json this path is written for (chat format, M-RoPE, deepstack)
 QWEN3_VL_TYPES = ("qwen3_vl", "qwen3_vl_moe")
-#: Qwen's image processor refuses a longer side over 200 times the shorter
-MAX_ASPECT = 200
 ADAPTER_WEIGHTS = ("adapter_model.safetensors", "adapter_model.bin")
 
 
@@ -318,16 +316,17 @@ class QwenVL:
         """Greedy decoding; the new token ids (end-of-turn included if reached)."""
         import torch
 
-        inputs = build_inputs(self.tokenizer, self.image_processor, images, prompt, system)
-        first = next(self.model.parameters())
-        inputs = {k: v.to(first.device) for k, v in inputs.items()}
-        if "pixel_values" in inputs:
-            inputs["pixel_values"] = inputs["pixel_values"].to(first.dtype)
         eos = [self.tokenizer.convert_tokens_to_ids(IM_END)]
         if self.tokenizer.eos_token_id is not None and self.tokenizer.eos_token_id not in eos:
             eos.append(self.tokenizer.eos_token_id)
         pad = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else eos[0]
+        # the inputs too: split_special_tokens sets a flag on the shared tokenizer per call
         with self._lock, torch.inference_mode():
+            inputs = build_inputs(self.tokenizer, self.image_processor, images, prompt, system)
+            first = next(self.model.parameters())
+            inputs = {k: v.to(first.device) for k, v in inputs.items()}
+            if "pixel_values" in inputs:
+                inputs["pixel_values"] = inputs["pixel_values"].to(first.dtype)
             out = self.model.generate(
                 **inputs,
                 max_new_tokens=max_new_tokens,

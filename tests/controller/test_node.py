@@ -193,11 +193,68 @@ async def test_node_waits_for_an_ack_stamped_with_the_ticks_time_and_logs_why(
     assert "trigger" in lines[0] and "sim_time_s 0 is not the tick's 0.05" in lines[0]
 
 
-def test_no_upstream_after_a_gone_one_is_waited_for() -> None:
+def test_no_upstream_whose_ack_follows_a_gone_ones_is_waited_for() -> None:
     from services.controller.node import not_waited_for
 
     chain = ["trigger", "strategy"]
     assert not_waited_for(chain, set()) == set()
     assert not_waited_for(chain, {"trigger"}) == {"trigger", "strategy"}
     assert not_waited_for(chain, {"strategy"}) == {"strategy"}  # the trigger still acks
-    assert not_waited_for(["strategy"], {"trigger"}) == {"trigger"}
+    assert not_waited_for(["strategy", "trigger"], {"strategy"}) == {"strategy"}  # any order
+
+
+async def test_a_gone_trigger_and_the_strategy_after_it_are_waited_for_again_when_it_is_back(
+    bus: Bus, controller_proc, zenoh_settings
+):
+    """Tick 1: the trigger's token is gone, so neither it nor the strategy (which acks after
+    it) is waited for. Tick 2: the token is back; its ack, then the strategy's, come after
+    the tick, and the command waits for both."""
+    keys = bus.keys
+    bus.declare_alive("strategy")
+    trigger = Bus(zenoh_settings, service="trigger")
+    await trigger.__aenter__()
+    trigger.declare_alive("trigger")
+    commands = bus.subscribe(keys.command, ControlCommand, "queue")
+    await _wait_alive(bus, controller_proc, "controller")
+    bus.publish(keys.route, straight_route())
+
+    def world(k: int) -> None:
+        t = k * DT
+        ego = EgoState(sim_time_s=t, tick=k, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=0.0)
+        bus.publish(keys.ego, ego)
+        bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[]))
+        bus.publish(
+            keys.tick, WorldTick(sim_time_s=t, tick=k, dt_s=DT, mode="lockstep", episode_id="e")
+        )
+
+    def ack(svc: str, k: int) -> None:
+        a = LockstepAck(sim_time_s=k * DT, service=svc, tick=k, published=0, episode_id="e")
+        bus.publish(keys.lockstep(svc), a)
+
+    world(0)
+    ack("trigger", 0)
+    ack("strategy", 0)
+    assert (await commands.get(timeout_s=15.0)).lockstep_gaps == []
+    await trigger.__aexit__(None, None, None)  # its token vanishes
+    world(1)  # no ack comes: the strategy cannot ack without the trigger's
+    cmd = await commands.get(timeout_s=15.0)
+    assert cmd.tick == 1 and set(cmd.lockstep_gaps) == {"ack:trigger", "ack:strategy"}
+    trigger = Bus(zenoh_settings, service="trigger")
+    await trigger.__aenter__()
+    try:
+        trigger.declare_alive("trigger")
+        # seen here, so seen by the node: the router sent it the token before this reply
+        # and sends it tick 2 after, on the same connection
+        while "trigger" not in await bus.alive_services(timeout_s=0.5):
+            await asyncio.sleep(0.05)
+        world(2)
+        with pytest.raises(TimeoutError):
+            await commands.get(timeout_s=1.5)  # waits for the trigger again
+        ack("trigger", 2)
+        with pytest.raises(TimeoutError):
+            await commands.get(timeout_s=1.5)  # and for the strategy after it
+        ack("strategy", 2)
+        cmd = await commands.get(timeout_s=15.0)
+        assert cmd.tick == 2 and cmd.lockstep_gaps == []
+    finally:
+        await trigger.__aexit__(None, None, None)

@@ -347,6 +347,9 @@ def test_a_result_resumes_only_with_the_same_local_vlm_adapter(tmp_path, monkeyp
     why = Provenance(model_fingerprint(), {}).differs(stored, "eamp")
     assert why is not None and why.startswith("student_adapter ")
     assert Provenance(model_fingerprint(), {}).differs(stored, "rda") is None  # never asks
+    # a result from before the digests is not compared on them (as for plug-ins)
+    before = {**stored, "models": {"gate": first["gate"], "student": first["student"]}}
+    assert Provenance(model_fingerprint(), {}).differs(before, "eamp") is None
 
 
 def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path) -> None:
