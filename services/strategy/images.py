@@ -27,8 +27,9 @@ class ImageError(ValueError):
 class SizeLimits:
     """Accepted image sizes in pixels (both sides, inclusive) and shapes.
 
-    ``max_aspect``: the longer side over the shorter; no camera frame is a strip, and
-    Qwen's image processor refuses one over 200 (as a backend failure, not a bad request).
+    ``max_aspect``: the longer side over the shorter. No camera frame is a strip, and
+    Qwen's image processor refuses one over 200: refused here, it is the client's 400, not
+    a backend failure.
     """
 
     min_px: int = 16

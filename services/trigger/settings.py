@@ -49,7 +49,7 @@ class TriggerSettings(ServiceSettings):
     hf_adapter_path: Path | None = Field(None, description="optional LoRA adapter (hf-vlm)")
     hf_dtype: DType = Field("float32", description="hf-vlm: weights' dtype")
     hf_device: str = Field(
-        "auto", pattern=DEVICE_PATTERN, description="hf-vlm: auto, cpu, cuda[:N]"
+        "auto", pattern=DEVICE_PATTERN, description="hf-vlm: auto, cpu, cuda[:N], mps"
     )
     hf_max_pixels: int | None = Field(
         None, ge=1, description="hf-vlm: cap on the resized image area (default: the adapter's)"

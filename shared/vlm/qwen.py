@@ -16,7 +16,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from shared.vlm.errors import VLMError
 
@@ -32,7 +32,7 @@ VISION_END = "<|vision_end|>"
 IMAGE_PAD = "<|image_pad|>"
 
 DType = Literal["float32", "bfloat16", "float16", "auto"]
-_DTYPES = ("float32", "bfloat16", "float16", "auto")
+_DTYPES: tuple[str, ...] = get_args(DType)
 #: what a device setting may say: auto (CUDA when torch sees one), cpu, cuda, cuda:N, mps
 DEVICE_PATTERN = r"^(auto|cpu|mps|cuda(:\d+)?)$"
 #: the `model_type`s of config.json this path is written for (chat format, M-RoPE, deepstack)
