@@ -30,7 +30,7 @@ from typing import Any
 import typer
 
 from eamp.experiments.methods import LATENCY_OPTION_HELP, check_latency_profile
-from eamp.provenance import code_version
+from eamp.provenance import code_version, numeric_platform, platform_label
 from shared.settings import recordable
 
 LEVELS: dict[str, str] = {
@@ -344,6 +344,7 @@ def write_result(
     models: dict[str, str | None] | None = None,
     settings: dict[str, str] | None = None,
     controller: str | None = None,
+    platform: dict[str, str] | None = None,
 ) -> Path:
     from services.world.metrics import METRICS_VERSION
 
@@ -358,6 +359,7 @@ def write_result(
     rec["controller_config"] = controller
     rec["scenario_digest"] = scenario_fingerprint(task.scenario)
     rec["metrics_version"] = METRICS_VERSION
+    rec["platform"] = platform or numeric_platform()
     tmp = p.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(rec, indent=1) + "\n")
     tmp.replace(p)
@@ -474,9 +476,11 @@ def _worker_main(
     latency_profile: str,
     tasks: Any,
     results: Any,
+    platform: dict[str, str],
 ) -> None:
     """Entry point of one worker process (spawned): run tasks until a None arrives. With a
-    ``cpu``, the worker and the stack it starts stay on that CPU."""
+    ``cpu``, the worker and the stack it starts stay on that CPU; ``platform`` is the
+    bench's (:func:`~eamp.provenance.numeric_platform`: one torch import, not one per worker)."""
     import asyncio
     import multiprocessing as mp
     import os
@@ -499,7 +503,9 @@ def _worker_main(
     holder: dict[str, Any] = {}
     try:
         asyncio.run(
-            _worker(index, endpoint, Path(out), latency_profile, tasks, results, holder, cpus)
+            _worker(
+                index, endpoint, Path(out), latency_profile, tasks, results, holder, cpus, platform
+            )
         )
     except KeyboardInterrupt:
         pass
@@ -525,6 +531,7 @@ async def _worker(
     results: Any,
     holder: dict[str, Any],
     cpus: list[int],
+    platform: dict[str, str],
 ) -> None:
     import asyncio
     import uuid
@@ -583,7 +590,9 @@ async def _worker(
                         res = res.model_copy(update={"trace": str(p)})
                     summary = res.summary()
                     summary["wall_with_setup_s"] = round(time.monotonic() - t0, 2)
-                    write_result(out, task, summary, version, models, settings, controller)
+                    write_result(
+                        out, task, summary, version, models, settings, controller, platform
+                    )
                     results.put(("ok", index, task, summary))
                 except Exception as exc:  # one bad episode must not stop the experiment
                     results.put(("error", index, task, f"{type(exc).__name__}: {exc}"))
@@ -640,6 +649,7 @@ def run_tasks(
         q_tasks.put(t)
     for _ in range(workers):
         q_tasks.put(None)
+    platform = numeric_platform()
     router = Router(out / "logs")
     procs = []
     console = Console(stderr=True)
@@ -657,6 +667,7 @@ def run_tasks(
                     latency_profile,
                     q_tasks,
                     q_results,
+                    platform,
                 ),
             )
             p.start()
@@ -804,6 +815,7 @@ def _run_experiment(
     for r in records:
         gap_kinds.update(r.get("lockstep_gap_kinds") or {})
     versions = dict(Counter(str(r.get("code_version") or "unknown") for r in records))
+    platforms = dict(Counter(platform_label(r.get("platform")) for r in records))
     by_level = exp == "exp2"
     rows = aggregate(records, by_level=by_level)
     md = markdown_table(rows, by_level=by_level)
@@ -851,6 +863,9 @@ def _run_experiment(
         # code version -> episodes; resuming compares models and settings, not the code, so
         # more than one version means the table mixes code (a warning says so)
         "code_versions": versions,
+        # numeric platform -> episodes: more than one means floats may differ in the last
+        # bits between the table's episodes (another CPU or library build; a warning says so)
+        "platforms": platforms,
         "wall_s": round(stats.get("wall_s", 0.0), 1),
         "episode_wall_mean_s": round(sum(walls) / len(walls), 2) if walls else None,
         "ms_per_tick": round(1000 * sum(walls) / sum(ticks), 2) if ticks else None,
@@ -890,6 +905,15 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
             + "): a resumed run keeps results produced with the same models and settings, "
             "whatever the code was; if the code changed what an episode does, run into an "
             "empty --out"
+        )
+    platforms = report.get("platforms") or {}
+    if len([p for p in platforms if p != "unknown"]) > 1:  # (unknown: stored before them)
+        err.print(
+            f"[yellow]warning:[/yellow] the results in {escape(report['out'])} come from "
+            f"{len(platforms)} numeric platforms ("
+            + escape("; ".join(f"{v}: {n}" for v, n in sorted(platforms.items())))
+            + "): lockstep repeats bit for bit on one platform; on another CPU or library "
+            "build a near tie can fall the other way"
         )
     if json_out:
         sys.stdout.write(json_line(report))

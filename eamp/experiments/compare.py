@@ -28,6 +28,7 @@ PROVENANCE_KEYS = (
     "scenario_digest",
     "metrics_version",
     "wall_with_setup_s",
+    "platform",
 )
 SHOW = 8  # episodes named per one-side-only list on the terminal
 REQUIRED = ("task_group", "success", "state", *CONDITION_KEYS)
@@ -137,6 +138,7 @@ def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
     """The distinct code versions, model digests, ``EAMP_*`` settings that matter (as the
     bench's resume check sees them) and modes a directory's results came from."""
     from eamp.experiments.bench import _relevant
+    from eamp.provenance import platform_label
 
     def distinct(values: Any) -> list[Any]:
         return [json.loads(v) for v in sorted({json.dumps(x, sort_keys=True) for x in values})]
@@ -150,7 +152,17 @@ def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
         "scenario_digest": distinct(r.get("scenario_digest") for r in recs),
         "metrics_version": distinct(r.get("metrics_version", 1) for r in recs),
         "mode": distinct(r["mode"] for r in recs),
+        "platform": distinct(platform_label(r.get("platform")) for r in recs),
     }
+
+
+def other_platforms(report: dict[str, Any]) -> bool:
+    """Whether the two sides' known numeric platforms differ (a result stored before they
+    were recorded is ``unknown``, and is not taken for another one)."""
+    a, b = (
+        {p for p in report[f"provenance_{s}"]["platform"] if p != "unknown"} for s in ("a", "b")
+    )
+    return bool(a and b and a != b)
 
 
 def _fmt(v: Any) -> str:
@@ -179,8 +191,15 @@ def _print(report: dict[str, Any], a: Path, b: Path) -> None:
             f"controller config {p['controller_config']}; settings {p['settings']}",
             highlight=False,
         )
+        c.print(f"{side.upper()}: platform {'; '.join(p['platform'])}", highlight=False)
         if p["mode"] != ["lockstep"]:
             c.print(f"[yellow]{side.upper()} has {p['mode']} episodes: only lockstep repeats")
+    if other_platforms(report):
+        c.print(
+            "[yellow]A and B ran on other numeric platforms: lockstep repeats bit for bit on "
+            "one; on another CPU or library build a near tie can fall the other way, and "
+            "floats can differ in their last bits (--rtol)"
+        )
     if report["changed"]:
         t = Table(title="changed episodes (A -> B)")
         for col in ("episode", "field", "A", "B"):
@@ -250,6 +269,7 @@ def bench_compare(
     report = compare_episodes(ea, eb, rtol)
     report["provenance_a"], report["provenance_b"] = provenance(ea), provenance(eb)
     report["a"], report["b"] = str(a), str(b)
+    report["other_platforms"] = other_platforms(report)
     if json_out:
         sys.stdout.write(json.dumps(report) + "\n")
     else:

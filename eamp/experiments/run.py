@@ -141,6 +141,7 @@ def _run_in(
     from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
     from eamp.experiments.episode import run_episode, tick_failures, wait_alive
     from eamp.experiments.stack import Router, Stack
+    from eamp.provenance import numeric_platform
     from services.trigger.engine import reports_policy_error
     from services.world.metrics import METRICS_VERSION
     from services.world.scenarios import scenario_digest, scenario_format
@@ -206,6 +207,7 @@ def _run_in(
             # which models answered: the method's compact ones unless the environment swapped
             "backends": {"trigger": method.trigger_backend, "strategy": method.strategy_backend},
             "controller_config": controller_fingerprint(),
+            "platform": numeric_platform(),
         },
     }
     (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")

@@ -191,6 +191,46 @@ def test_the_report_says_when_its_results_come_from_more_than_one_code_version(
     assert "run into an empty --out" in err
 
 
+def test_the_report_says_when_its_results_come_from_more_than_one_platform(
+    tmp_path, capsys
+) -> None:
+    """A directory resumed on another machine mixes numeric platforms: the report says so;
+    results stored before platforms were recorded do not count as another one."""
+    import dataclasses
+
+    from eamp.experiments.bench import _print
+    from eamp.provenance import numeric_platform, platform_label
+
+    tasks = [
+        dataclasses.replace(t, trace=False) for t in plan_exp2(3, methods=["rda"], levels=["easy"])
+    ]
+    summary = {"mode": "lockstep", "latency_profile": "paper"}
+    here = numeric_platform()
+    other = {**here, "machine": "aarch64", "cpu": "DEFAULT"}
+    for t, plat in zip(tasks, (here, here, None), strict=True):
+        rec = {**_rec("easy", "rda", True, 3.0, 30.0), **summary, "seed": t.seed}
+        write_result(tmp_path, t, rec, "abc123")
+        if plat is None:  # as stored before the field existed
+            p = result_path(tmp_path, t)
+            old = json.loads(p.read_text())
+            del old["platform"]
+            p.write_text(json.dumps(old))
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert report["platforms"] == {platform_label(here): 2, "unknown": 1}
+    capsys.readouterr()
+    _print(report, json_out=True)
+    assert "numeric platforms" not in capsys.readouterr().err
+
+    write_result(tmp_path, tasks[2], rec, "abc123", platform=other)
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert report["platforms"] == {platform_label(here): 2, platform_label(other): 1}
+    capsys.readouterr()
+    _print(report, json_out=True)
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"the results in {tmp_path} come from 2 numeric platforms" in err
+    assert "aarch64/DEFAULT torch" in err
+
+
 def test_plans_cover_the_paper_grid() -> None:
     t2 = plan_exp2(20)
     assert len(t2) == 240 and len({t.key for t in t2}) == 240

@@ -133,3 +133,31 @@ def test_bad_directories_and_files_are_named(real_run: Path, tmp_path: Path) -> 
     (b / "episodes" / "easy-rda-s1.json").write_text('{"state": "success"}')
     res = runner.invoke(app, ["bench", "compare", str(real_run), str(b)])
     assert res.exit_code == 2 and "missing" in res.output and "task_group" in res.output
+
+
+def test_another_numeric_platform_is_shown_not_counted_as_a_change(
+    real_run: Path, tmp_path: Path
+) -> None:
+    """Floats may round otherwise on another CPU or library build: compare says where each
+    side ran, and an identical episode from another platform is still identical."""
+    (rec,) = load_episodes(real_run).values()
+    here = rec["platform"]
+    assert here["machine"] and here["cpu"] != "" and here["torch"].startswith("2.13.0")
+    b = tmp_path / "b"
+    shutil.copytree(real_run, b)
+    _edit(b, platform={**here, "cpu": "AVX512"})
+    res = runner.invoke(app, ["bench", "compare", str(real_run), str(b), "--json"])
+    rep = json.loads(res.stdout)
+    assert rep["identical"] == 1 and rep["other_platforms"] is True
+    assert rep["provenance_b"]["platform"] == [
+        f"{here['machine']}/AVX512 torch {here['torch']} casadi {here['casadi']} "
+        f"numpy {here['numpy']} python {here['python']}"
+    ]
+    text = " ".join(runner.invoke(app, ["bench", "compare", str(real_run), str(b)]).output.split())
+    assert "A and B ran on other numeric platforms" in text and "/AVX512 torch" in text
+    # a result stored before platforms were recorded is not taken for another one
+    _edit(b, platform=None)
+    rep = json.loads(
+        runner.invoke(app, ["bench", "compare", str(real_run), str(b), "--json"]).stdout
+    )
+    assert rep["provenance_b"]["platform"] == ["unknown"] and rep["other_platforms"] is False

@@ -18,6 +18,7 @@ import pytest
 from eamp.experiments.bench import controller_fingerprint
 from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.trace import load_trace
+from eamp.provenance import numeric_platform
 from services.strategy.config import LatencyProfile
 from services.world.metrics import path_length, speed_std
 
@@ -71,6 +72,7 @@ def test_same_command_twice_gives_identical_metrics(model_env, tmp_path: Path) -
     assert prov["code_version"] and set(prov["models"]) == {"gate", "student"}
     assert prov["backends"] == {"trigger": "compact", "strategy": "compact"}
     assert prov["controller_config"] == controller_fingerprint()
+    assert prov["platform"] == numeric_platform()  # where the floats were rounded
     # the same command into run0 without plots: the earlier run's plots do not stay beside it
     p = eamp_run([*base, "--no-plots", "--out", str(tmp_path / "run0")], model_env)
     assert p.returncode == 0, p.stderr[-3000:]
