@@ -268,11 +268,11 @@ _VLM_PATHS = (
 def _vlm_fingerprint() -> dict[str, str | None]:
     """Digests of the hf-vlm / hf-lora directories the environment names (only those): an
     adapter retrained into the same directory is other models, so not resumed."""
-    from shared.vlm.qwen import adapter_digest, model_digest
-
     out: dict[str, str | None] = {}
     for key, var, kind in _VLM_PATHS:
         if path := os.environ.get(var, "").strip():
+            from shared.vlm.qwen import adapter_digest, model_digest  # (only then: httpx)
+
             try:
                 digest = adapter_digest if kind == "adapter" else model_digest
                 out[key] = digest(Path(path))
