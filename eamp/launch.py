@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import importlib.util
 import os
 import signal
 import site
+import socket
 import subprocess
 import sys
 import sysconfig
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import typer
@@ -59,10 +62,68 @@ def stack_env(endpoint: str, namespace: str | None = None) -> dict[str, str]:
     return env
 
 
+def die_with(parent: int) -> Callable[[], None]:
+    """preexec_fn: SIGKILL this child when ``parent`` dies (also if it already has).
+
+    SIGKILL, not SIGTERM: the parent crashed, nobody reads a clean shutdown any more, and a
+    Zenoh router can hang in ``close()`` after SIGTERM (observed), which would leave it behind.
+    """
+
+    def pre_exec() -> None:  # runs in the child between fork and exec
+        with contextlib.suppress(Exception):
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died between fork and prctl
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return pre_exec
+
+
+def dies_with_me() -> Callable[[], None] | None:
+    """The ``preexec_fn`` of a child that must not outlive this process (Linux; elsewhere
+    None: the orderly stop is all there is)."""
+    return die_with(os.getpid()) if sys.platform.startswith("linux") else None
+
+
 def start_router(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
-        module_command("eamp", "router", "--listen", endpoint), env=child_env(env)
+        module_command("eamp", "router", "--listen", endpoint),
+        env=child_env(env),
+        preexec_fn=dies_with_me(),
     )
+
+
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a ``tcp/HOST:PORT`` endpoint, else None."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto != "tcp" or not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def listening(address: tuple[str, int]) -> bool:
+    """Whether something accepts connections at ``address`` now."""
+    family = socket.AF_INET6 if ":" in address[0] else socket.AF_INET
+    with socket.socket(family) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(address) == 0
+
+
+def wait_listening(
+    address: tuple[str, int] | None, proc: subprocess.Popen[bytes], timeout_s: float = 20.0
+) -> bool:
+    """Wait until the router started as ``proc`` listens (False: it exited or never did).
+    Without an address to probe (not tcp), half a second, as before."""
+    if address is None:
+        time.sleep(0.5)
+        return proc.poll() is None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        if listening(address):
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 8.0) -> None:
@@ -149,12 +210,30 @@ def up(
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    address = tcp_address(endpoint)
+    if not no_router and address is not None and listening(address):
+        # our services would join that one's router and stack: say so instead
+        typer.echo(
+            f"error: something already listens on {endpoint} (another eamp up or router?): "
+            "join it with --no-router, or give another --endpoint",
+            err=True,
+        )
+        raise typer.Exit(2)
     try:
         if not no_router:
             procs["router"] = start_router(endpoint, env)
-            time.sleep(0.5)
+            if not wait_listening(address, procs["router"]) and not stopping:
+                code = procs["router"].poll()
+                why = "did not listen within 20 s" if code is None else f"exited with code {code}"
+                typer.echo(f"eamp up: the router on {endpoint} {why}", err=True)
+                raise typer.Exit(1)
         for name in names:
-            procs[name] = subprocess.Popen(module_command(f"services.{name}"), env=child_env(env))
+            if stopping:  # Ctrl-C while the router came up
+                break
+            # a killed eamp up (SIGKILL, a closed terminal) takes its processes with it
+            procs[name] = subprocess.Popen(
+                module_command(f"services.{name}"), env=child_env(env), preexec_fn=dies_with_me()
+            )
         typer.echo(f"eamp up: {', '.join(procs)} running (Ctrl-C stops them)", err=True)
         code = 0
         while not stopping:

@@ -11,9 +11,10 @@ EXTRA_OF = {
     "transformers": "trigger, strategy",
     "tokenizers": "trigger, strategy",
     "httpx": "trigger, strategy",
-    "peft": "strategy",
+    "peft": "trigger, strategy",
     "fastapi": "strategy",
     "uvicorn": "strategy",
+    "starlette": "strategy",
 }
 
 

@@ -37,6 +37,28 @@ def test_python_dash_m_eamp() -> None:
     assert "bench" in out.stdout
 
 
+def test_ctrl_c_while_the_cli_imports_exits_130_in_one_line(monkeypatch, capsys) -> None:
+    """The first second of every ``eamp`` command is imports: a Ctrl-C there ends like one
+    later on (exit 130), not with an import traceback."""
+    import importlib.abc
+
+    from eamp.__main__ import main
+
+    class Interrupted(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "eamp.cli":
+                raise KeyboardInterrupt
+            return None
+
+    monkeypatch.delitem(sys.modules, "eamp.cli")
+    monkeypatch.setattr(sys, "meta_path", [Interrupted(), *sys.meta_path])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code == 130 and capsys.readouterr().err == "interrupted\n"
+    scripts = Path(__file__).resolve().parent.parent / "pyproject.toml"
+    assert 'eamp = "eamp.__main__:main"' in scripts.read_text()  # the console script too
+
+
 def test_protocol_doc_matches_messages() -> None:
     text = DOC.read_text()
     assert render(text) == text, "docs/protocol.md is stale: run python -m eamp.protocol_doc"

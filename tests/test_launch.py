@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import signal
 import subprocess
@@ -249,3 +250,77 @@ def test_a_child_imports_the_code_its_parent_runs(monkeypatch) -> None:
         [*launch.module_command("json.tool", "--help")], capture_output=True, text=True
     )
     assert out.returncode == 0 and launch.module_command("m")[1:3] == ["-P", "-m"]
+
+
+def test_eamp_up_on_a_port_in_use_says_so_and_starts_nothing() -> None:
+    """A second ``eamp up`` on the first one's port would join that stack's router: it is
+    refused, naming the way out, before any process starts."""
+    import os
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        out = subprocess.run(
+            [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "controller"],
+            env=dict(os.environ),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert out.returncode == 2, out.stderr[-2000:]
+    err = " ".join(out.stderr.split())
+    assert f"something already listens on {endpoint}" in err and "--no-router" in err
+    assert "running" not in err  # nothing was started
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG")
+def test_a_killed_eamp_up_takes_its_processes_with_it() -> None:
+    """SIGKILL (an OOM kill, a terminal closed hard) leaves no router or service behind to
+    hold the port."""
+    import os
+    import time
+    from pathlib import Path
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "EAMP_ZENOH__NAMESPACE": f"eamp/up-{uuid.uuid4().hex[:6]}"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "eamp", "up", "--endpoint", endpoint, "-s", "controller"],
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    kids: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while len(kids) < 2 and time.monotonic() < deadline:  # the router and the controller
+            ps = subprocess.run(
+                ["ps", "-o", "pid=", "--ppid", str(proc.pid)], capture_output=True, text=True
+            )
+            kids = {int(x) for x in ps.stdout.split()}
+            time.sleep(0.2)
+        assert len(kids) >= 2, "eamp up did not start its processes"
+        proc.kill()
+        proc.wait(30)
+        deadline = time.monotonic() + 30
+
+        def alive() -> set[int]:
+            out = set()
+            for k in kids:
+                try:
+                    stat = Path(f"/proc/{k}/stat").read_text()
+                except OSError:
+                    continue
+                if stat.rsplit(")", 1)[1].split()[0] != "Z":
+                    out.add(k)
+            return out
+
+        while alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = alive()
+    finally:
+        for k in kids:
+            with contextlib.suppress(OSError):
+                os.kill(k, signal.SIGKILL)
+    assert not left, f"still running after eamp up was killed: {left}"

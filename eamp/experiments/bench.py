@@ -208,9 +208,9 @@ def load_result(
     """The stored result of ``task`` if it is complete and was run the same way (with
     ``same_as``: also with the same models and settings: resumable)."""
     p = result_path(out, task)
-    try:
-        rec = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError):
+    try:  # a file cut short or garbled (a crash mid-write, a bad disk) is run again
+        rec = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError are ValueErrors)
         return None
     ok = (
         isinstance(rec, dict)
@@ -488,7 +488,19 @@ def _worker_main(
     from eamp.experiments.affinity import pin_or_run_free
     from eamp.experiments.stack import die_with_parent
 
+    # Python handlers that do nothing, not SIG_IGN: a signal already pending when SIG_IGN
+    # is set prints "Signal 15 ignored due to race condition" with a traceback
+    def ignore(*_: object) -> None:
+        pass
+
+    def end(*_: object) -> None:
+        os._exit(128 + signal.SIGTERM)
+
     def on_term(*_: object) -> None:
+        # once: a Ctrl-C reaches the whole process group, and the bench's SIGTERM follows
+        # it; a second KeyboardInterrupt inside the stack's shutdown is a traceback wall
+        signal.signal(signal.SIGINT, ignore)
+        signal.signal(signal.SIGTERM, ignore)
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
@@ -512,14 +524,14 @@ def _worker_main(
     finally:
         # a second Ctrl-C or the bench's SIGTERM must not cut the stack's shutdown short
         # (a KeyboardInterrupt traceback from inside it); the bench kills what hangs
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, ignore)
+        signal.signal(signal.SIGTERM, ignore)
         stack = holder.get("stack")
         if stack is not None:
             stack.close()
         # its stack is gone: a SIGTERM now (the bench ending while this process flushes its
         # queue) just ends it, instead of a KeyboardInterrupt traceback from the flush
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, end)
 
 
 async def _worker(

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import IO
 
 from eamp.experiments.methods import Method, check_latency_profile, service_env
-from eamp.launch import child_env, module_command, stack_env, stop_all
+from eamp.launch import child_env, dies_with_me, module_command, stack_env, stop_all
 from shared.bus import Bus, QueryError
 from shared.messages import EpisodeRequest, EpisodeStatus
 
@@ -96,23 +96,6 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _die_with(parent: int):
-    """preexec_fn: SIGKILL this child when ``parent`` dies (also if it already has).
-
-    SIGKILL, not SIGTERM: the parent crashed, nobody reads a clean shutdown any more, and a
-    Zenoh router can hang in ``close()`` after SIGTERM (observed), which would leave it behind.
-    """
-
-    def pre_exec() -> None:  # runs in the child between fork and exec
-        with contextlib.suppress(Exception):
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # the parent died between fork and prctl
-            os.kill(os.getpid(), signal.SIGKILL)
-
-    return pre_exec
-
-
 def die_with_parent(sig: int = signal.SIGTERM) -> None:
     """Ask the kernel to send ``sig`` to this process when its parent dies (Linux only)."""
     if sys.platform.startswith("linux"):
@@ -135,7 +118,7 @@ def spawn(
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
-            preexec_fn=_die_with(os.getpid()) if sys.platform.startswith("linux") else None,
+            preexec_fn=dies_with_me(),
         )
     finally:
         if not isinstance(out, int):

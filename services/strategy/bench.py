@@ -105,6 +105,22 @@ def run_bench(
     seed: int,
     checkpoint: Path | None,
 ) -> dict:
+    """Serve the student over REST on a free port and time it (see the module doc); a
+    student trained for the purpose lives in a temporary directory, removed afterwards."""
+    with tempfile.TemporaryDirectory(prefix="eamp-bench-strategy-") as tmp:
+        return _run_bench(n, concurrency, n_concurrent, width, height, seed, checkpoint, Path(tmp))
+
+
+def _run_bench(
+    n: int,
+    concurrency: int,
+    n_concurrent: int,
+    width: int,
+    height: int,
+    seed: int,
+    checkpoint: Path | None,
+    workdir: Path,
+) -> dict:
     import random
 
     import httpx
@@ -112,7 +128,6 @@ def run_bench(
     from services.strategy.images import encode_jpeg
     from services.strategy.synthetic import synthetic_image
 
-    workdir = Path(tempfile.mkdtemp(prefix="eamp-bench-strategy-"))
     ckpt, source = _student(checkpoint, seed, workdir)
     jpeg = encode_jpeg(synthetic_image(2, random.Random(seed), (width, height)))
     payload = {
@@ -151,13 +166,17 @@ def run_bench(
     port = _free_port()
     env = dict(os.environ, EAMP_STRATEGY_TORCH_THREADS="1", EAMP_STRATEGY_CHECKPOINT_PATH=str(ckpt))
     env["EAMP_STRATEGY_REQUIRE_READY"] = "1"  # a student that cannot load ends the server
-    from eamp.launch import child_env, module_command
+    from eamp.launch import child_env, dies_with_me, module_command
 
     cmd = module_command("services.strategy", "--no-bus", "--port", str(port))
     cmd += ["--log-level", "warning"]
     _say(f"starting {' '.join(cmd[1:])}")
-    proc = subprocess.Popen(
-        cmd, env=child_env(env), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    proc = subprocess.Popen(  # a killed bench takes its server with it
+        cmd,
+        env=child_env(env),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        preexec_fn=dies_with_me(),
     )
     url = f"http://127.0.0.1:{port}"
     try:

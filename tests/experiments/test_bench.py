@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -106,6 +107,11 @@ def test_the_report_names_the_episodes_that_were_not_exact_lockstep(tmp_path, ca
     write_result(tmp_path, tasks[0], {**summary, "seed": tasks[0].seed, "state": "aborted"})
     assert load_result(tmp_path, tasks[0], "paper") is None
     assert load_result(tmp_path, tasks[1], "paper") is not None
+    # a file cut short, emptied or garbled is no result either: run again, not an error
+    for garbage in (b'{"state": "succ', b"", b"\xff\xfe"):
+        result_path(tmp_path, tasks[2]).write_bytes(garbage)
+        assert load_result(tmp_path, tasks[2], "paper") is None
+    write_result(tmp_path, tasks[2], {**summary, "seed": tasks[2].seed, "lockstep_gaps": 0})
     capsys.readouterr()  # (the report-only run's own messages)
     _print(report, json_out=True)  # the JSON on stdout, the warning on stderr
     got = capsys.readouterr()
@@ -495,3 +501,71 @@ def test_a_run_that_leaves_planned_episodes_without_a_result_exits_1(tmp_path, c
         _print(report, json_out=True)
     assert ended.value.exit_code == 1
     assert "1 of 1 planned episode(s) have no result" in " ".join(capsys.readouterr().err.split())
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (read from /proc: no ps needed)."""
+    kids: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d.name))
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        for k in kids.get(todo.pop(), []):
+            if k not in out:
+                out.add(k)
+                todo.append(k)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_on_the_whole_group_stops_the_bench_in_one_line(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C reaches every process of the group, workers too, and the bench's
+    SIGTERM follows: the workers stop their stacks once, without a wall of tracebacks, and
+    nothing outlives the bench."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    cmd = [sys.executable, "-m", "eamp", "bench", "exp2", "--levels", "easy"]
+    cmd += ["--methods", "rda", "--trials", "2", "--workers", "1", "--no-pin"]
+    cmd += ["--out", str(tmp_path)]
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        seen: set[int] = set()
+        started = tmp_path / "logs" / "worker0" / "world.log"
+        # router, worker and its four services, and an episode under way
+        while time.monotonic() < deadline and not (len(seen) >= 6 and started.is_file()):
+            seen |= _descendants(p.pid)
+            time.sleep(0.2)
+        assert len(seen) >= 6 and started.is_file(), "the bench's stack did not come up"
+        time.sleep(1.0)
+        seen |= _descendants(p.pid)
+        os.killpg(p.pid, signal.SIGINT)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    deadline = time.monotonic() + 30
+    while (
+        left := {q for q in seen if Path(f"/proc/{q}").exists()}
+    ) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for q in left:  # zombies of a reaped parent are gone by now; report the others
+        with contextlib.suppress(OSError):
+            os.kill(q, signal.SIGKILL)
+    assert not left, f"still running after Ctrl-C: {left}"
+    assert p.returncode == 130, err[-3000:]
+    assert "interrupted; finished episodes are kept" in err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]

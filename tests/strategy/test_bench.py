@@ -11,7 +11,10 @@ from typer.testing import CliRunner
 from services.strategy.bench import bench_strategy
 
 
-def test_bench_strategy_json(student_ckpt):
+def test_bench_strategy_json(student_ckpt, tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where its scratch goes
     app = typer.Typer()
     app.command()(bench_strategy)
     args = [
@@ -37,3 +40,4 @@ def test_bench_strategy_json(student_ckpt):
     assert res["rest_p99_ms"] >= res["rest_p50_ms"]
     assert res["student"].startswith("given:") and res["requests"] == 10
     assert res["concurrency"] == 2
+    assert not list(tmp_path.glob("eamp-bench-strategy-*"))  # its scratch is removed
