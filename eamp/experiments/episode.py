@@ -310,7 +310,8 @@ async def run_episode(
     """Start the world for one episode, wait for its end, return (result, trace).
 
     ``during`` (tests: fault injection) is called about every 50 ms of wall time with the trace
-    so far while the episode runs. With ``record=False`` only the final status is heard
+    so far while the episode runs (``eamp run`` keeps it that way, to write it if the run
+    fails). With ``record=False`` only the final status is heard
     (the trace is then empty apart from it): cheaper, for experiment episodes without figures.
     ``wall_timeout_s`` (default :func:`wall_limit_s`): a run that takes longer is stopped.
     """

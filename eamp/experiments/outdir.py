@@ -12,7 +12,15 @@ from pathlib import Path
 
 LOCK_NAME = ".eamp.lock"
 # what an `eamp run` writes into its folder (the logs are logs/*.log)
-RUN_FILES = ("metrics.json", "trace.jsonl", "bev.png", "speed.png")
+# (and what one that stopped early left: its trace so far, a file cut off mid-write)
+RUN_FILES = (
+    "metrics.json",
+    "trace.jsonl",
+    "bev.png",
+    "speed.png",
+    "trace.partial.jsonl",
+    "trace.jsonl.tmp",
+)
 
 
 class OutDirBusyError(ValueError):

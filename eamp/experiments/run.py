@@ -11,11 +11,36 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from eamp.experiments.methods import LATENCY_OPTION_HELP, METHODS
+
+if TYPE_CHECKING:
+    from eamp.experiments.trace import Trace
+
+
+PARTIAL_TRACE = "trace.partial.jsonl"  # an interrupted or failed run's trace so far
+
+
+@contextlib.contextmanager
+def _signals_held() -> Any:
+    """Ctrl-C and SIGTERM wait while the stack stops (each process gets SIGTERM, then
+    SIGKILL after a deadline, so this ends); the first one held is raised afterwards."""
+    got: list[int] = []
+
+    def hold(signum: int, _frame: object) -> None:
+        got.append(signum)
+
+    old = {sig: signal.signal(sig, hold) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    if got and sys.exc_info()[0] is None:  # (an exception on its way out already stops it)
+        raise _Terminated() if got[0] == signal.SIGTERM else KeyboardInterrupt()
 
 
 class _Terminated(KeyboardInterrupt):
@@ -140,7 +165,7 @@ def _run_in(
 
     from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
     from eamp.experiments.episode import run_episode, tick_failures, wait_alive
-    from eamp.experiments.stack import Router, Stack
+    from eamp.experiments.stack import Router, Stack, StackError
     from eamp.provenance import numeric_platform
     from services.trigger.engine import reports_policy_error
     from services.world.metrics import METRICS_VERSION
@@ -160,6 +185,7 @@ def _run_in(
     t0 = time.monotonic()
     router = Router(logs)
     stack = Stack(router.endpoint, method, latency_profile, log_dir=logs)
+    live: dict[str, Trace] = {}  # the trace while it is recorded: kept if the run fails
     try:
         stack.start()
 
@@ -169,15 +195,37 @@ def _run_in(
                 up = await wait_alive(bus, stack)
                 say(f"stack up in {time.monotonic() - t0:.1f} s ({up:.1f} s waiting)")
                 got = await run_episode(
-                    stack, bus, scenario, seed, mode=mode, time_limit_s=time_limit_s
+                    stack,
+                    bus,
+                    scenario,
+                    seed,
+                    mode=mode,
+                    time_limit_s=time_limit_s,
+                    during=lambda tr: live.setdefault("trace", tr),
                 )
                 return got, await bus.alive_services(timeout_s=0.5)
 
         (result, trace), alive = asyncio.run(episode())
         died = _died(stack, alive)
+    except (KeyboardInterrupt, StackError) as exc:
+        # what a user stopped, or what ran out or crashed, is what they will want to look at
+        if (partial := live.get("trace")) is not None and partial.ticks:
+            partial.meta = {
+                "scenario": scenario,
+                "seed": seed,
+                "method": method.name,
+                "latency_profile": latency_profile,
+                "mode": mode,
+                "partial": "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed",
+            }
+            with contextlib.suppress(OSError):
+                p = partial.write_jsonl(out / PARTIAL_TRACE)
+                say(f"the trace so far ({len(partial.ticks)} ticks, no final status): {p}")
+        raise
     finally:
-        stack.close()
-        router.close()
+        with _signals_held():  # a second Ctrl-C must not cut the stack's shutdown short
+            stack.close()
+            router.close()
     trace_path = trace.write_jsonl(out / "trace.jsonl")
     result = result.model_copy(update={"trace": str(trace_path)})
     # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack

@@ -282,3 +282,41 @@ def test_an_episode_that_was_not_exact_lockstep_says_so(model_env, tmp_path) -> 
     assert all("ack:nobody" in t["cmd"]["lockstep_gaps"] for t in ticks if t["cmd"])
     warning = " ".join(p.stderr.split())
     assert f"this episode solved {out['ticks']} lockstep tick(s) without all" in warning
+
+
+def test_an_interrupted_run_keeps_its_trace_so_far(tmp_path: Path) -> None:
+    """Ctrl-C on an episode that seems stuck: what it did until then is on disk to look at,
+    marked partial, and the next run into the folder clears it."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "eamp", "run", "--scenario", "logistics-hard"]
+    args += ["--method", "rda", "--no-plots", "--out", str(out)]
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        log = out / "logs" / "world.log"
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and p.poll() is None:
+            if log.is_file() and '"episode start"' in log.read_text(errors="replace"):
+                break
+            time.sleep(0.2)
+        time.sleep(3.0)  # some ticks (the whole episode takes far longer)
+        assert p.poll() is None, p.stderr.read()[-3000:]
+        p.send_signal(signal.SIGINT)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err[-3000:]
+    partial = out / "trace.partial.jsonl"
+    assert f"no final status): {partial}" in " ".join(err.split())
+    tr = load_trace(partial)
+    assert tr.meta["partial"] == "interrupted" and tr.meta["method"] == "rda"
+    assert tr.ticks and tr.status is None
+    assert not (out / "metrics.json").exists() and not (out / "trace.jsonl").exists()
+    assert [t["tick"] for t in tr.ticks] == list(range(len(tr.ticks)))
+    from eamp.experiments.outdir import clear_earlier_run
+
+    assert clear_earlier_run(out, used_before=True) and not partial.exists()
