@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import itertools
 import math
+import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -147,7 +148,10 @@ class Renderer:
         pitch_deg: float = 5.0,
         max_range_m: float = 120.0,
     ) -> None:
-        self.world = world
+        # a proxy, not the world itself: the world keeps its renderer, and a strong reference
+        # back made a cycle that only the cyclic GC's rare full collection frees, so a world
+        # that serves episodes held every past episode's ~9 MB map texture until then
+        self.world = weakref.proxy(world)
         self.fov_deg = fov_deg
         self.cam_height_m = cam_height_m
         self.pitch = math.radians(pitch_deg)

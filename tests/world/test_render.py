@@ -89,3 +89,22 @@ def test_box_beside_the_camera_is_clipped_not_dropped():
     _ys, xs = np.nonzero(mask)
     assert len(xs) > 50
     assert xs.max() < 320 * 0.25  # on the left edge of the image
+
+
+def test_a_world_that_rendered_is_freed_without_the_cyclic_gc() -> None:
+    """The renderer must not hold its world strongly: the cycle kept every episode's map
+    texture (~9 MB) of a serving world alive until a rare full collection."""
+    import gc
+    import weakref
+
+    from services.world.sim import World
+
+    w = World.from_scenario("logistics-easy", 0)
+    w.camera_frame(64, 48)
+    ref = weakref.ref(w)
+    gc.disable()
+    try:
+        del w
+        assert ref() is None
+    finally:
+        gc.enable()
