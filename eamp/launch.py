@@ -102,25 +102,33 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-def listening(address: tuple[str, int]) -> bool:
-    """Whether something accepts connections at ``address`` now."""
-    family = socket.AF_INET6 if ":" in address[0] else socket.AF_INET
-    with socket.socket(family) as s:
-        s.settimeout(0.2)
-        return s.connect_ex(address) == 0
+def listening(address: tuple[str, int]) -> bool | None:
+    """Whether something accepts connections at ``address`` now (every address the name
+    resolves to, IPv6 too); None when the name does not resolve (the router will say so)."""
+    try:
+        with socket.create_connection(address, timeout=0.2):
+            return True
+    except socket.gaierror:
+        return None
+    except OSError:
+        return False
 
 
 def wait_listening(
-    address: tuple[str, int] | None, proc: subprocess.Popen[bytes], timeout_s: float = 20.0
+    address: tuple[str, int] | None,
+    proc: subprocess.Popen[bytes],
+    stopped: Callable[[], bool] = lambda: False,
+    timeout_s: float = 20.0,
 ) -> bool:
-    """Wait until the router started as ``proc`` listens (False: it exited or never did).
-    Without an address to probe (not tcp), half a second, as before."""
-    if address is None:
-        time.sleep(0.5)
-        return proc.poll() is None
+    """Wait until the router started as ``proc`` listens (False: it exited, never did, or
+    ``stopped``). Without an address to probe, half a second and whether it still runs."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and proc.poll() is None:
-        if listening(address):
+    while time.monotonic() < deadline and proc.poll() is None and not stopped():
+        up = None if address is None else listening(address)
+        if up is None:  # (not tcp, or a name that does not resolve: the router tells)
+            time.sleep(0.5)
+            return proc.poll() is None
+        if up:
             return True
         time.sleep(0.05)
     return False
@@ -222,7 +230,7 @@ def up(
     try:
         if not no_router:
             procs["router"] = start_router(endpoint, env)
-            if not wait_listening(address, procs["router"]) and not stopping:
+            if not wait_listening(address, procs["router"], lambda: stopping) and not stopping:
                 code = procs["router"].poll()
                 why = "did not listen within 20 s" if code is None else f"exited with code {code}"
                 typer.echo(f"eamp up: the router on {endpoint} {why}", err=True)
@@ -234,7 +242,8 @@ def up(
             procs[name] = subprocess.Popen(
                 module_command(f"services.{name}"), env=child_env(env), preexec_fn=dies_with_me()
             )
-        typer.echo(f"eamp up: {', '.join(procs)} running (Ctrl-C stops them)", err=True)
+        if not stopping:
+            typer.echo(f"eamp up: {', '.join(procs)} running (Ctrl-C stops them)", err=True)
         code = 0
         while not stopping:
             for name, p in procs.items():

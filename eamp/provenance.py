@@ -8,6 +8,7 @@ import platform
 import subprocess
 from collections.abc import Mapping
 from importlib import metadata
+from pathlib import Path
 
 from shared.checkout import ROOT, in_checkout
 
@@ -56,7 +57,7 @@ def numeric_platform(environ: Mapping[str, str] | None = None) -> dict[str, str]
     other way, so results record it and ``eamp bench compare`` shows it."""
     env = os.environ if environ is None else environ
     out = {"machine": platform.machine() or "unknown", "python": platform.python_version()}
-    out["cpu"] = _torch_capability()
+    out["cpu"] = _vector_unit(env)
     for name in _LIBRARIES:
         try:
             out[name] = metadata.version(name)
@@ -66,21 +67,38 @@ def numeric_platform(environ: Mapping[str, str] | None = None) -> dict[str, str]
     return out
 
 
-def _torch_capability() -> str:
-    """torch's CPU kernel level (``AVX2``, ``AVX512``, ``DEFAULT``, ...), where installed."""
-    try:
-        import torch
-    except ImportError:
-        return "unknown"
-    try:
-        return str(torch.backends.cpu.get_cpu_capability())
-    except (AttributeError, RuntimeError):
-        return "unknown"
+# what torch's CPU dispatch needs for each kernel level (aten/src/ATen/native/DispatchStub)
+_X86_LEVELS = (
+    ("AVX512", {"avx512f", "avx512bw", "avx512vl", "avx512dq"}),
+    ("AVX2", {"avx2", "fma"}),
+)
 
 
-def platform_label(p: Mapping[str, str] | None) -> str:
+def _vector_unit(environ: Mapping[str, str]) -> str:
+    """The kernel level torch dispatches to here (``AVX512``, ``AVX2``, ``SVE``,
+    ``DEFAULT``), read from the CPU's flags rather than by importing torch (1.5 s and 250 MB
+    in a process that does no maths); ``ATEN_CPU_CAPABILITY`` lowers it as it does torch's."""
+    forced = environ.get("ATEN_CPU_CAPABILITY", "").strip().upper()
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return forced or "unknown"
+    flags: set[str] = set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            flags = set(value.split())
+            break
+    if "asimd" in flags or "sve" in flags:  # aarch64
+        level = "SVE" if "sve" in flags else "DEFAULT"
+    else:
+        level = next((name for name, need in _X86_LEVELS if need <= flags), "DEFAULT")
+    return forced or level
+
+
+def platform_label(p: object) -> str:
     """One line for a platform record (``unknown`` for a result that predates them)."""
-    if not p:
+    if not isinstance(p, Mapping) or not p:  # (a value garbled by hand is no platform)
         return "unknown"
     head = f"{p.get('machine', '?')}/{p.get('cpu', '?')}"
     libs = " ".join(f"{k} {p[k]}" for k in (*_LIBRARIES, "python") if k in p)

@@ -53,7 +53,10 @@ def test_ctrl_c_while_the_cli_imports_exits_130_in_one_line(monkeypatch, capsys)
     monkeypatch.delitem(sys.modules, "eamp.cli")
     monkeypatch.setattr(sys, "meta_path", [Interrupted(), *sys.meta_path])
     with pytest.raises(SystemExit) as exc:
-        main()
+        try:
+            main()
+        except KeyboardInterrupt:  # (uncaught, it would stop the whole test session)
+            pytest.fail("a Ctrl-C during the imports escaped main()")
     assert exc.value.code == 130 and capsys.readouterr().err == "interrupted\n"
     scripts = Path(__file__).resolve().parent.parent / "pyproject.toml"
     assert 'eamp = "eamp.__main__:main"' in scripts.read_text()  # the console script too

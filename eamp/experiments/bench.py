@@ -505,6 +505,8 @@ def _worker_main(
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
+    # blocked by the bench while it started the workers: one that came meanwhile lands now
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     die_with_parent(signal.SIGTERM)  # the bench process crashed: stop this stack too
     parent = mp.parent_process()
     if parent is not None and parent.pid != os.getppid():
@@ -667,6 +669,11 @@ def run_tasks(
     console = Console(stderr=True)
     t0 = time.monotonic()
     done_workers = 0
+    # a worker takes Ctrl-C and SIGTERM only once its handlers are in (before, it is still
+    # importing, and a signal there is a traceback): blocked here, inherited blocked, held
+    # pending in the worker until it unblocks them; here they arrive after the starts
+    stop_signals = {signal.SIGINT, signal.SIGTERM}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     try:
         for i in range(workers):
             p = ctx.Process(
@@ -684,6 +691,7 @@ def run_tasks(
             )
             p.start()
             procs.append(p)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         with Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -717,6 +725,7 @@ def run_tasks(
                     console.print(f"[red]episode {task.key} failed:[/red] {payload}")
                 bar.update(pid, advance=1, last=last)
     finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # (if a start failed)
         if done_workers >= workers:
             # every worker said "done" from inside its event loop; let the loops shut down
             # (a SIGTERM there ends asyncio.run with a "loop stopped" traceback)
@@ -919,10 +928,11 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
             "empty --out"
         )
     platforms = report.get("platforms") or {}
-    if len([p for p in platforms if p != "unknown"]) > 1:  # (unknown: stored before them)
+    known = [p for p in platforms if p != "unknown"]  # (unknown: stored before them)
+    if len(known) > 1:
         err.print(
             f"[yellow]warning:[/yellow] the results in {escape(report['out'])} come from "
-            f"{len(platforms)} numeric platforms ("
+            f"{len(known)} numeric platforms ("
             + escape("; ".join(f"{v}: {n}" for v, n in sorted(platforms.items())))
             + "): lockstep repeats bit for bit on one platform; on another CPU or library "
             "build a near tie can fall the other way"

@@ -20,6 +20,7 @@ RUN_FILES = (
     "speed.png",
     "trace.partial.jsonl",
     "trace.jsonl.tmp",
+    "trace.partial.jsonl.tmp",
 )
 
 

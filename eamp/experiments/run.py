@@ -24,23 +24,31 @@ if TYPE_CHECKING:
 PARTIAL_TRACE = "trace.partial.jsonl"  # an interrupted or failed run's trace so far
 
 
-@contextlib.contextmanager
-def _signals_held() -> Any:
-    """Ctrl-C and SIGTERM wait while the stack stops (each process gets SIGTERM, then
-    SIGKILL after a deadline, so this ends); the first one held is raised afterwards."""
-    got: list[int] = []
+class _HeldSignals:
+    """Ctrl-C and SIGTERM wait while the stack stops and the run's files are written (each
+    process gets SIGTERM, then SIGKILL after a deadline, so this ends): a second Ctrl-C must
+    not cut either short. :meth:`release` puts the handlers back and says what came."""
 
-    def hold(signum: int, _frame: object) -> None:
-        got.append(signum)
+    def __init__(self) -> None:
+        self.got: list[int] = []
+        self._old: dict[int, Any] = {}
 
-    old = {sig: signal.signal(sig, hold) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in old.items():
+    def hold(self) -> None:
+        def note(signum: int, _frame: object) -> None:
+            self.got.append(signum)
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old.setdefault(sig, signal.signal(sig, note))
+
+    def release(self) -> None:
+        for sig, handler in self._old.items():
             signal.signal(sig, handler)
-    if got and sys.exc_info()[0] is None:  # (an exception on its way out already stops it)
-        raise _Terminated() if got[0] == signal.SIGTERM else KeyboardInterrupt()
+        self._old.clear()
+
+    def raise_held(self) -> None:
+        """The first signal held, raised as it would have been (the run was interrupted)."""
+        if self.got:
+            raise _Terminated() if self.got[0] == signal.SIGTERM else KeyboardInterrupt()
 
 
 class _Terminated(KeyboardInterrupt):
@@ -164,10 +172,9 @@ def _run_in(
     import asyncio
 
     from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
-    from eamp.experiments.episode import run_episode, tick_failures, wait_alive
-    from eamp.experiments.stack import Router, Stack, StackError
+    from eamp.experiments.episode import run_episode, wait_alive
+    from eamp.experiments.stack import Router, Stack
     from eamp.provenance import numeric_platform
-    from services.trigger.engine import reports_policy_error
     from services.world.metrics import METRICS_VERSION
     from services.world.scenarios import scenario_digest, scenario_format
     from shared.bus import Bus
@@ -186,6 +193,8 @@ def _run_in(
     router = Router(logs)
     stack = Stack(router.endpoint, method, latency_profile, log_dir=logs)
     live: dict[str, Trace] = {}  # the trace while it is recorded: kept if the run fails
+    failure: BaseException | None = None
+    held = _HeldSignals()
     try:
         stack.start()
 
@@ -207,58 +216,56 @@ def _run_in(
 
         (result, trace), alive = asyncio.run(episode())
         died = _died(stack, alive)
-    except (KeyboardInterrupt, StackError) as exc:
-        # what a user stopped, or what ran out or crashed, is what they will want to look at
-        if (partial := live.get("trace")) is not None and partial.ticks:
-            partial.meta = {
-                "scenario": scenario,
-                "seed": seed,
-                "method": method.name,
-                "latency_profile": latency_profile,
-                "mode": mode,
-                "partial": "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed",
-            }
-            with contextlib.suppress(OSError):
-                p = partial.write_jsonl(out / PARTIAL_TRACE)
-                say(f"the trace so far ({len(partial.ticks)} ticks, no final status): {p}")
+    except BaseException as exc:  # (Ctrl-C, a StackError, or a bug: its trace helps too)
+        failure = exc
         raise
     finally:
-        with _signals_held():  # a second Ctrl-C must not cut the stack's shutdown short
+        held.hold()  # a second Ctrl-C must cut short neither the shutdown nor the files
+        try:
             stack.close()
             router.close()
-    trace_path = trace.write_jsonl(out / "trace.jsonl")
-    result = result.model_copy(update={"trace": str(trace_path)})
-    # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack
-    # carries the gap, so this is where a broken policy shows (in lockstep the gaps say it
-    # too); and, per service, the ticks whose work raised, from its log
-    failed = {
-        "policy_errors": sum(reports_policy_error(e) for e in trace.triggers),
-        # per reason, the evaluations whose gate answer was unusable and so raw 0
-        "gate_errors": dict(
-            sorted(Counter(e.gate_error for e in trace.triggers if e.gate_error).items())
-        ),
-        "tick_failures": tick_failures(logs),
-        "services_died": died,
-    }
-    record = {
-        **result.model_dump(mode="json"),
-        **failed,  # in the file too: a script reading it must not take a failed run as good
-        # what produced it: the scenario file (a copy may keep a shipped scenario's name),
-        # the code and the model files the method loaded
-        "provenance": {
-            "scenario_source": sc.source,
-            "scenario_digest": scenario_digest(sc),
-            "metrics_version": METRICS_VERSION,
-            "scenario_copy": str(kept) if kept is not None else None,
-            "code_version": code_version(),
-            "models": model_fingerprint(),
-            # which models answered: the method's compact ones unless the environment swapped
-            "backends": {"trigger": method.trigger_backend, "strategy": method.strategy_backend},
-            "controller_config": controller_fingerprint(),
-            "platform": numeric_platform(),
-        },
-    }
-    (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")
+            if failure is not None:
+                # what a user stopped, or what ran out or crashed, is what they will look at
+                meta = {
+                    "scenario": scenario,
+                    "seed": seed,
+                    "method": method.name,
+                    "latency_profile": latency_profile,
+                    "mode": mode,
+                }
+                _keep_partial(live.get("trace"), failure, out, say, meta)
+        finally:
+            if failure is not None:  # (on its way out: a signal held now changes nothing)
+                held.release()
+    try:  # (still held: a Ctrl-C after the episode had ended gets its files, then 130)
+        failed = _failed(trace, died, logs)
+        trace_path = trace.write_jsonl(out / "trace.jsonl")
+        result = result.model_copy(update={"trace": str(trace_path)})
+        record = {
+            **result.model_dump(mode="json"),
+            **failed,  # in the file too: a script must not take a failed run as good
+            # what produced it: the scenario file (a copy may keep a shipped scenario's
+            # name), the code and the model files the method loaded
+            "provenance": {
+                "scenario_source": sc.source,
+                "scenario_digest": scenario_digest(sc),
+                "metrics_version": METRICS_VERSION,
+                "scenario_copy": str(kept) if kept is not None else None,
+                "code_version": code_version(),
+                "models": model_fingerprint(),
+                # which models answered: the method's unless the environment swapped them
+                "backends": {
+                    "trigger": method.trigger_backend,
+                    "strategy": method.strategy_backend,
+                },
+                "controller_config": controller_fingerprint(),
+                "platform": numeric_platform(),
+            },
+        }
+        (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")
+    finally:
+        held.release()
+    held.raise_held()
     summary = {**result.summary(), **failed}
     if plots:
         from eamp.experiments.plots import plot_bev, plot_speed
@@ -271,6 +278,38 @@ def _run_in(
         ]
     summary["out"] = str(out)
     return summary
+
+
+def _keep_partial(
+    partial: Trace | None, failure: BaseException, out: Path, say: Any, meta: dict[str, Any]
+) -> None:
+    """Write the trace so far of a run that was interrupted or failed after its first tick."""
+    if partial is None or not partial.ticks:
+        return
+    why = "interrupted" if isinstance(failure, KeyboardInterrupt) else "failed"
+    partial.meta = {**meta, "partial": why}
+    with contextlib.suppress(OSError):
+        p = partial.write_jsonl(out / PARTIAL_TRACE)
+        say(f"the trace so far ({len(partial.ticks)} ticks, no final status): {p}")
+
+
+def _failed(trace: Trace, died: dict[str, str], logs: Path) -> dict[str, Any]:
+    """What degraded the episode: from its trace, its services' logs and which died."""
+    from eamp.experiments.episode import tick_failures
+    from services.trigger.engine import reports_policy_error
+
+    # evaluations whose policy raised, as the trace's events say: in realtime no lockstep ack
+    # carries the gap, so this is where a broken policy shows (in lockstep the gaps say it
+    # too); and, per service, the ticks whose work raised, from its log
+    return {
+        "policy_errors": sum(reports_policy_error(e) for e in trace.triggers),
+        # per reason, the evaluations whose gate answer was unusable and so raw 0
+        "gate_errors": dict(
+            sorted(Counter(e.gate_error for e in trace.triggers if e.gate_error).items())
+        ),
+        "tick_failures": tick_failures(logs),
+        "services_died": died,
+    }
 
 
 def _died(stack: Any, alive: set[str], grace_s: float = 3.0) -> dict[str, str]:

@@ -284,9 +284,10 @@ def test_an_episode_that_was_not_exact_lockstep_says_so(model_env, tmp_path) -> 
     assert f"this episode solved {out['ticks']} lockstep tick(s) without all" in warning
 
 
-def test_an_interrupted_run_keeps_its_trace_so_far(tmp_path: Path) -> None:
-    """Ctrl-C on an episode that seems stuck: what it did until then is on disk to look at,
-    marked partial, and the next run into the folder clears it."""
+@pytest.mark.parametrize("how", ["ctrl-c twice", "world killed"])
+def test_an_interrupted_or_failed_run_keeps_its_trace_so_far(how: str, tmp_path: Path) -> None:
+    """Ctrl-C (twice, as on a run that seems stuck) or a world that dies: what the episode
+    did until then is on disk to look at, marked partial, and the next run clears it."""
     import signal
     import time
 
@@ -303,20 +304,58 @@ def test_an_interrupted_run_keeps_its_trace_so_far(tmp_path: Path) -> None:
             time.sleep(0.2)
         time.sleep(3.0)  # some ticks (the whole episode takes far longer)
         assert p.poll() is None, p.stderr.read()[-3000:]
-        p.send_signal(signal.SIGINT)
+        if how == "ctrl-c twice":
+            p.send_signal(signal.SIGINT)
+            time.sleep(0.02)
+            p.send_signal(signal.SIGINT)
+        else:
+            (world,) = [
+                k
+                for k in _children(p.pid)
+                if b"services.world" in Path(f"/proc/{k}/cmdline").read_bytes()
+            ]
+            os.kill(world, signal.SIGKILL)
         err = p.communicate(timeout=60)[1]
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert p.returncode == 130, err[-3000:]
+    assert p.returncode == (130 if how == "ctrl-c twice" else 1), err[-3000:]
     partial = out / "trace.partial.jsonl"
-    assert f"no final status): {partial}" in " ".join(err.split())
+    assert f"no final status): {partial}" in " ".join(err.split()), err[-3000:]
     tr = load_trace(partial)
-    assert tr.meta["partial"] == "interrupted" and tr.meta["method"] == "rda"
-    assert tr.ticks and tr.status is None
+    assert tr.meta["partial"] == ("interrupted" if how == "ctrl-c twice" else "failed")
+    assert tr.meta["method"] == "rda" and tr.ticks and tr.status is None
     assert not (out / "metrics.json").exists() and not (out / "trace.jsonl").exists()
     assert [t["tick"] for t in tr.ticks] == list(range(len(tr.ticks)))
+    assert not list(out.glob("*.tmp"))
     from eamp.experiments.outdir import clear_earlier_run
 
     assert clear_earlier_run(out, used_before=True) and not partial.exists()
+
+
+def test_signals_held_while_the_stack_stops_are_raised_after() -> None:
+    """A Ctrl-C during the shutdown and the writing of the files waits for them, then
+    interrupts as it would have (SIGTERM as _Terminated), and the handlers come back."""
+    import signal
+
+    from eamp.experiments.run import _HeldSignals, _Terminated
+
+    before = signal.getsignal(signal.SIGINT)
+    held = _HeldSignals()
+    held.hold()
+    os.kill(os.getpid(), signal.SIGINT)
+    os.kill(os.getpid(), signal.SIGTERM)
+    held.release()
+    assert held.got == [signal.SIGINT, signal.SIGTERM]
+    assert signal.getsignal(signal.SIGINT) is before
+    with pytest.raises(KeyboardInterrupt) as exc:
+        held.raise_held()
+    assert not isinstance(exc.value, _Terminated)
+    held = _HeldSignals()
+    held.hold()
+    os.kill(os.getpid(), signal.SIGTERM)
+    held.release()
+    with pytest.raises(_Terminated):
+        held.raise_held()
+    _HeldSignals().raise_held()  # nothing held: nothing raised
