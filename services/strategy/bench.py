@@ -104,23 +104,15 @@ def run_bench(
     height: int,
     seed: int,
     checkpoint: Path | None,
+    workdir: Path | None = None,
 ) -> dict:
     """Serve the student over REST on a free port and time it (see the module doc); a
-    student trained for the purpose lives in a temporary directory, removed afterwards."""
-    with tempfile.TemporaryDirectory(prefix="eamp-bench-strategy-") as tmp:
-        return _run_bench(n, concurrency, n_concurrent, width, height, seed, checkpoint, Path(tmp))
-
-
-def _run_bench(
-    n: int,
-    concurrency: int,
-    n_concurrent: int,
-    width: int,
-    height: int,
-    seed: int,
-    checkpoint: Path | None,
-    workdir: Path,
-) -> dict:
+    student trained for the purpose goes to ``workdir`` (default: a temporary directory,
+    removed afterwards)."""
+    if workdir is None:
+        with tempfile.TemporaryDirectory(prefix="eamp-bench-strategy-") as tmp:
+            args = (n, concurrency, n_concurrent, width, height, seed, checkpoint)
+            return run_bench(*args, workdir=Path(tmp))
     import random
 
     import httpx
