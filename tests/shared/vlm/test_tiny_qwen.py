@@ -148,7 +148,7 @@ def test_adapter_errors_name_the_adapter(
     edited = tmp_path / "edited"
     shutil.copytree(tiny_qwen_dir, edited)
     config = json.loads((edited / "config.json").read_text())
-    (edited / "config.json").write_text(json.dumps({**config, "rope_scaling": None}, indent=1))
+    (edited / "config.json").write_text(json.dumps({**config, "eamp_edited": True}, indent=1))
     with caplog.at_level("WARNING", logger="shared.vlm.qwen"):
         QwenVL.load(edited, adapter_path=tiny_qwen_lora_dir)
     assert "trained on a base whose config.json differs" in caplog.text
