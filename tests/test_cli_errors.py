@@ -3,6 +3,7 @@ its traceback (shared.cli)."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -224,3 +225,33 @@ def test_check_prints_the_settings_with_secrets_hidden() -> None:
     trigger = json.loads(_check("trigger").stdout)  # an unset key is shown as unset
     assert trigger["settings"]["openai_api_key"] == ""
     assert [b["name"] for b in got["backends"] if b["loaded"]] == ["compact"]
+
+
+def test_an_interrupted_dataset_build_says_how_to_go_on(tmp_path: Path) -> None:
+    """Ctrl-C on a build: exit 130, the way to continue named, and --resume completes it."""
+    out = tmp_path / "d"
+    args = [sys.executable, "-m", "eamp", "dataset", "build", "--out", str(out)]
+    args += ["--n-train", "40", "--n-heldout", "0", "--workers", "1"]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false"}
+    p = subprocess.Popen(
+        args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        manifest = out / "manifest.jsonl"  # a sample written: something to keep
+        while not (manifest.is_file() and manifest.read_text().strip()):
+            assert p.poll() is None and time.monotonic() < deadline, "no sample was written"
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err[-2000:]
+    text = " ".join(err.split())
+    assert f"the samples in {out} are kept" in text and "--resume" in text
+    done = _eamp(*args[3:], "--resume", timeout_s=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    card = json.loads((out / "dataset_card.json").read_text())
+    assert card["splits"]["train"]["samples"] == 40  # the kept ones and the rest, once each

@@ -78,6 +78,7 @@ def dataset_build(
     """Build the physically verified distillation dataset (Algorithm 2)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from rich.console import Console
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from eamp.distill.build import BuildConfig, build_dataset
@@ -149,6 +150,13 @@ def dataset_build(
         except (FileExistsError, ValueError) as exc:
             err.print(f"[red]{exc}")
             raise typer.Exit(2) from None
+        except KeyboardInterrupt:  # the samples written so far stay: say how to go on
+            err.print(
+                f"[yellow]interrupted: the samples in {escape(str(out))} are kept; the same "
+                "command with --resume continues the build[/yellow]",
+                highlight=False,
+            )
+            raise typer.Exit(130) from None
     err.print((out / "DATASET_CARD.md").read_text(encoding="utf-8"))
     sys.stdout.write(json.dumps(card["splits"], sort_keys=True) + "\n")
 
