@@ -476,11 +476,9 @@ def _worker_main(
     latency_profile: str,
     tasks: Any,
     results: Any,
-    platform: dict[str, str],
 ) -> None:
     """Entry point of one worker process (spawned): run tasks until a None arrives. With a
-    ``cpu``, the worker and the stack it starts stay on that CPU; ``platform`` is the
-    bench's (:func:`~eamp.provenance.numeric_platform`: one torch import, not one per worker)."""
+    ``cpu``, the worker and the stack it starts stay on that CPU."""
     import asyncio
     import multiprocessing as mp
     import os
@@ -517,9 +515,7 @@ def _worker_main(
     holder: dict[str, Any] = {}
     try:
         asyncio.run(
-            _worker(
-                index, endpoint, Path(out), latency_profile, tasks, results, holder, cpus, platform
-            )
+            _worker(index, endpoint, Path(out), latency_profile, tasks, results, holder, cpus)
         )
     except KeyboardInterrupt:
         pass
@@ -545,7 +541,6 @@ async def _worker(
     results: Any,
     holder: dict[str, Any],
     cpus: list[int],
-    platform: dict[str, str],
 ) -> None:
     import asyncio
     import uuid
@@ -563,6 +558,7 @@ async def _worker(
     models = model_fingerprint()
     settings = user_settings()
     controller = controller_fingerprint()
+    platform = numeric_platform()
     zs = ZenohSettings(mode="client", connect=[endpoint], namespace=ns)
     try:
         async with Bus(zs, service="bench") as bus:
@@ -663,7 +659,6 @@ def run_tasks(
         q_tasks.put(t)
     for _ in range(workers):
         q_tasks.put(None)
-    platform = numeric_platform()
     router = Router(out / "logs")
     procs = []
     console = Console(stderr=True)
@@ -686,7 +681,6 @@ def run_tasks(
                     latency_profile,
                     q_tasks,
                     q_results,
-                    platform,
                 ),
             )
             p.start()

@@ -26,7 +26,14 @@ from pathlib import Path
 from typing import IO
 
 from eamp.experiments.methods import Method, check_latency_profile, service_env
-from eamp.launch import child_env, dies_with_me, module_command, stack_env, stop_all
+from eamp.launch import (
+    child_env,
+    dies_with_me,
+    module_command,
+    stack_env,
+    stop_all,
+    wait_listening,
+)
 from shared.bus import Bus, QueryError
 from shared.messages import EpisodeRequest, EpisodeStatus
 
@@ -125,17 +132,12 @@ def spawn(
             out.close()
 
 
-def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen[bytes] | None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
+def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen[bytes]) -> None:
+    """Until the router ``proc`` listens on the loopback ``port``, or a StackError why not."""
+    if not wait_listening(("127.0.0.1", port), proc, timeout_s=timeout_s):
+        if proc.poll() is not None:
             raise StackError(f"the Zenoh router exited with code {proc.returncode}")
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise StackError(f"the Zenoh router did not listen on port {port} within {timeout_s:.0f} s")
+        raise StackError(f"the Zenoh router did not listen on port {port} within {timeout_s:.0f} s")
 
 
 class Router:
