@@ -174,10 +174,12 @@ def up(
         None, min=0, max=2**63 - 1, help="The world's seed (EAMP_WORLD_SEED)."
     ),
 ) -> None:
-    """Start the router and the services as local processes; all stop when the world's
-    episode ends (exit 0), when one of them exits (exit 1), or on Ctrl-C or SIGTERM (exit
-    130, as eamp run: the episode did not finish). The strategy's REST port is
-    EAMP_STRATEGY_PORT (8000): a second stack beside this one needs another (0: any free)."""
+    """Start the router and the services as local processes, until the episode ends.
+
+    All stop when the world's episode ends (exit 0), when one of them exits (exit 1), or on
+    Ctrl-C or SIGTERM (exit 130, as eamp run: the episode did not finish). The strategy's REST
+    port is EAMP_STRATEGY_PORT (8000): a second stack beside this one needs another (0: any
+    free)."""
     external = external or []
     names = service or [s for s in available_services() if s not in external]
     unknown = sorted(set(names) - set(SERVICES))

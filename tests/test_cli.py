@@ -25,6 +25,30 @@ def test_help_lists_commands() -> None:
         assert cmd in res.output
 
 
+def _leaves(cmd, path: tuple[str, ...] = ("eamp",)):
+    subs = getattr(cmd, "commands", None)
+    if not subs:
+        yield path, cmd
+        return
+    for name, sub in subs.items():
+        yield from _leaves(sub, (*path, name))
+
+
+def test_every_command_has_a_one_line_summary_for_the_listings() -> None:
+    """A group's listing shows each command's first paragraph; a line break inside it is
+    kept by the rich help and breaks the listing mid-sentence."""
+    import inspect
+
+    leaves = list(_leaves(typer.main.get_command(app)))
+    assert len(leaves) > 15  # every group is walked, not only the root
+    broken = [
+        " ".join(path)
+        for path, cmd in leaves
+        if "\n" in inspect.cleandoc(cmd.help or "").split("\n\n")[0]
+    ]
+    assert broken == [], f"a first paragraph over several lines: {broken}"
+
+
 def test_version() -> None:
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0

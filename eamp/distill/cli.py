@@ -166,8 +166,9 @@ def dataset_outcomes(
     split: str = typer.Option("train", "--split", help="train, heldout or all"),
     workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
 ) -> None:
-    """Roll out every strategy for samples that lack the outcome table (resumable); the
-    `near-best` training label needs it."""
+    """Roll out every strategy for the samples that lack an outcome table (resumable).
+
+    The `near-best` training label needs the table."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
@@ -229,8 +230,9 @@ def dataset_reverify(
     workers: int = typer.Option(2, "--workers", min=1, help="worker processes"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
 ) -> None:
-    """The labels the dataset would get under other verification settings, against the
-    ones it has (read only: every strategy rolled out again from the stored snapshots)."""
+    """The labels the dataset would get under other verification settings, against its own.
+
+    Read only: every strategy is rolled out again from the stored snapshots."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from rich.console import Console
     from rich.markup import escape

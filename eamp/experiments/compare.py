@@ -255,8 +255,9 @@ def bench_compare(
         False, "--allow-missing", help="with --fail-on-change: episodes on one side only pass"
     ),
 ) -> None:
-    """Compare two experiment result directories episode by episode (lockstep runs are
-    deterministic: did a change alter any outcome, and which seeds moved?)."""
+    """Compare two experiment result directories episode by episode.
+
+    Lockstep runs are deterministic: did a change alter any outcome, and which seeds moved?"""
     if allow_missing and not fail_on_change:  # it would change nothing: say so
         raise typer.BadParameter(
             "only has an effect with --fail-on-change", param_hint="--allow-missing"
