@@ -193,6 +193,7 @@ def _run_in(
     router = Router(logs)
     stack = Stack(router.endpoint, method, latency_profile, log_dir=logs)
     live: dict[str, Trace] = {}  # the trace while it is recorded: kept if the run fails
+    ended: dict[str, Any] = {}  # (result, trace) once the world's final status came
     failure: BaseException | None = None
     held = _HeldSignals()
     try:
@@ -212,13 +213,19 @@ def _run_in(
                     time_limit_s=time_limit_s,
                     during=lambda tr: live.setdefault("trace", tr),
                 )
+                ended["episode"] = got
                 return got, await bus.alive_services(timeout_s=0.5)
 
         (result, trace), alive = asyncio.run(episode())
         died = _died(stack, alive)
     except BaseException as exc:  # (Ctrl-C, a StackError, or a bug: its trace helps too)
-        failure = exc
-        raise
+        if not _interrupted_after_the_end(exc, ended):
+            failure = exc
+            raise
+        # the episode is whole: its files are written below, then the run stops as told
+        # (which services died is not asked any more: none is named)
+        (result, trace), died = ended["episode"], {}
+        held.got.append(signal.SIGTERM if isinstance(exc, _Terminated) else signal.SIGINT)
     finally:
         held.hold()  # a second Ctrl-C must cut short neither the shutdown nor the files
         try:
@@ -278,6 +285,12 @@ def _run_in(
         ]
     summary["out"] = str(out)
     return summary
+
+
+def _interrupted_after_the_end(exc: BaseException, ended: dict[str, Any]) -> bool:
+    """A Ctrl-C or SIGTERM that came once the final status was in (while the services'
+    liveness was asked): the episode is complete, so it gets its full files, not a partial."""
+    return isinstance(exc, KeyboardInterrupt) and "episode" in ended
 
 
 def _keep_partial(

@@ -359,3 +359,16 @@ def test_signals_held_while_the_stack_stops_are_raised_after() -> None:
     with pytest.raises(_Terminated):
         held.raise_held()
     _HeldSignals().raise_held()  # nothing held: nothing raised
+
+
+def test_an_interrupt_after_the_final_status_keeps_the_whole_episode() -> None:
+    """Once the final status is in, the runner still asks which services are alive (up to
+    0.5 s): a Ctrl-C or SIGTERM there is after a complete episode, which gets its full
+    files; before the status, or any other error, is a partial run."""
+    from eamp.experiments.run import _interrupted_after_the_end, _Terminated
+
+    whole = {"episode": ("result", "trace")}
+    assert _interrupted_after_the_end(KeyboardInterrupt(), whole)
+    assert _interrupted_after_the_end(_Terminated(), whole)
+    assert not _interrupted_after_the_end(KeyboardInterrupt(), {})
+    assert not _interrupted_after_the_end(RuntimeError("a bug"), whole)
