@@ -461,12 +461,9 @@ def _build_locked(
             finally:
                 _W.pop("teacher").close()
         else:
-            import multiprocessing as mp
+            from eamp.distill.pool import fork_pool
 
-            ctx = mp.get_context("fork")
-            with ctx.Pool(
-                workers, initializer=_init_worker, initargs=(cfg.model_dump_json(), teacher_kwargs)
-            ) as pool:
+            with fork_pool(workers, _init_worker, (cfg.model_dump_json(), teacher_kwargs)) as pool:
                 # bounded window: results are handled in submission (seed) order, so the
                 # kept samples do not depend on which worker finished first
                 pending: deque[Any] = deque()

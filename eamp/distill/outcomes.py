@@ -107,11 +107,9 @@ def _fill_locked(
         on_batch(done, total)
     pool = None
     if workers > 1 and total:
-        import multiprocessing as mp
+        from eamp.distill.pool import fork_pool
 
-        pool = mp.get_context("fork").Pool(
-            workers, initializer=init_worker, initargs=(verify_json,)
-        )
+        pool = fork_pool(workers, init_worker, (verify_json,))
     else:
         init_worker(verify_json)
     try:

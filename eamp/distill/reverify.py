@@ -121,9 +121,8 @@ def reverify(
 ) -> dict[str, Any]:
     """Roll out every strategy of the selected samples under the build's verification
     settings with ``changes`` (validated); compare the labels with the stored ones."""
-    import multiprocessing as mp
-
     from eamp.distill.outcomes import init_worker
+    from eamp.distill.pool import fork_pool
     from services.controller.config import loaded_digest
 
     root = Path(root)
@@ -149,9 +148,7 @@ def reverify(
 
     if workers > 1:
         # the context manager terminates the workers on an error or Ctrl-C
-        with mp.get_context("fork").Pool(
-            workers, initializer=init_worker, initargs=(verify_json,)
-        ) as pool:
+        with fork_pool(workers, init_worker, (verify_json,)) as pool:
             collect(pool.imap(_job, jobs, chunksize=2))
     else:
         init_worker(verify_json)
