@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
-from typing import Any
+from typing import Any, NoReturn
 
 import typer
 
@@ -92,6 +92,13 @@ class CommandLine(typer.Typer):
             message, status = said
             print(f"error: {message}", file=sys.stderr)
             raise SystemExit(status) from None
+
+
+def fail(message: str, status: int = 2) -> NoReturn:
+    """End a command with one plain ``error:`` line (no markup, no wrapping: a path in it
+    stays whole), as :class:`CommandLine` ends the errors it catches."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(status)
 
 
 #: the --check option of every service (``shared.settings.print_checked`` prints the result)

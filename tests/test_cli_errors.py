@@ -227,14 +227,21 @@ def test_check_prints_the_settings_with_secrets_hidden() -> None:
     assert [b["name"] for b in got["backends"] if b["loaded"]] == ["compact"]
 
 
-def test_an_interrupted_dataset_build_says_how_to_go_on(tmp_path: Path) -> None:
-    """Ctrl-C on a build: exit 130, the way to continue named, and --resume completes it."""
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_interrupted_dataset_build_says_how_to_go_on(workers: int, tmp_path: Path) -> None:
+    """Ctrl-C on a build (a terminal's: the whole group, its pool too): exit 130, the way to
+    continue named and nothing else said, and --resume completes it."""
     out = tmp_path / "d"
     args = [sys.executable, "-m", "eamp", "dataset", "build", "--out", str(out)]
-    args += ["--n-train", "40", "--n-heldout", "0", "--workers", "1"]
+    args += ["--n-train", "40", "--n-heldout", "0", "--workers", str(workers)]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false"}
     p = subprocess.Popen(
-        args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        args,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
     )
     try:
         deadline = time.monotonic() + 120
@@ -242,16 +249,41 @@ def test_an_interrupted_dataset_build_says_how_to_go_on(tmp_path: Path) -> None:
         while not (manifest.is_file() and manifest.read_text().strip()):
             assert p.poll() is None and time.monotonic() < deadline, "no sample was written"
             time.sleep(0.05)
-        p.send_signal(signal.SIGINT)
+        os.killpg(p.pid, signal.SIGINT)
         err = p.communicate(timeout=60)[1]
     finally:
         if p.poll() is None:
-            p.kill()
+            os.killpg(p.pid, signal.SIGKILL)
             p.wait()
     assert p.returncode == 130, err[-2000:]
     text = " ".join(err.split())
     assert f"the samples in {out} are kept" in text and "--resume" in text
+    assert "Process ForkPoolWorker" not in err and "Traceback" not in err, err[-2000:]
+    if workers > 1:
+        return  # (the resume is the same)
     done = _eamp(*args[3:], "--resume", timeout_s=240)
     assert done.returncode == 0, done.stderr[-2000:]
     card = json.loads((out / "dataset_card.json").read_text())
     assert card["splits"]["train"]["samples"] == 40  # the kept ones and the rest, once each
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["bench", "exp1"],
+        ["dataset", "outcomes"],
+        ["dataset", "reverify"],
+        ["train", "student", "--kind", "compact", "--out", "{tmp}/s.pt"],
+    ],
+)
+def test_a_dataset_command_on_no_dataset_ends_in_one_error_line(
+    command: list[str], tmp_path: Path
+) -> None:
+    """What is missing, in one plain line a script can grep (no markup, not wrapped)."""
+    data = tmp_path / "no dataset [here]"  # markup-like and with spaces: printed as it is
+    data.mkdir()
+    p = _eamp(*[a.format(tmp=tmp_path) for a in command], "--data", str(data))
+    assert p.returncode == 2, p.stderr
+    (line,) = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert str(data) in line and ("manifest" in line or "build_config" in line), p.stderr
+    assert "Traceback" not in p.stderr

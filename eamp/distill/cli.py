@@ -11,6 +11,8 @@ from pathlib import Path
 
 import typer
 
+from shared.cli import fail
+
 DEFAULT_DATA = Path("data/distill")
 
 
@@ -87,14 +89,11 @@ def dataset_build(
 
     err = Console(stderr=True)
     if teacher not in TEACHERS:
-        err.print(f"[red]unknown teacher {teacher!r}; known: {', '.join(sorted(TEACHERS))}")
-        raise typer.Exit(2)
+        fail(f"unknown teacher {teacher!r}; known: {', '.join(sorted(TEACHERS))}")
     if train_label not in ("verified", "teacher"):
-        err.print(f"[red]--train-label must be verified or teacher, not {train_label!r}")
-        raise typer.Exit(2)
+        fail(f"--train-label must be verified or teacher, not {train_label!r}")
     if keyframes not in ("scripted", "onpolicy"):
-        err.print(f"[red]--keyframes must be scripted or onpolicy, not {keyframes!r}")
-        raise typer.Exit(2)
+        fail(f"--keyframes must be scripted or onpolicy, not {keyframes!r}")
     onpolicy = keyframes == "onpolicy"
     if train_seed0 is None:
         train_seed0 = 2_000_000 if onpolicy else 0
@@ -105,11 +104,9 @@ def dataset_build(
 
         student = student or DEFAULT_CHECKPOINT
     elif student is not None:
-        err.print("[red]--student is only used with --keyframes onpolicy")
-        raise typer.Exit(2)
+        fail("--student is only used with --keyframes onpolicy")
     if heldout_seed0 < train_seed0 + 40 * max(n_train, 1) and heldout_seed0 >= train_seed0:
-        err.print("[red]--heldout-seed0 must leave room for the train seeds (disjoint ranges)")
-        raise typer.Exit(2)
+        fail("--heldout-seed0 must leave room for the train seeds (disjoint ranges)")
     cfg = BuildConfig(
         teacher=teacher,
         n_train=n_train,
@@ -148,8 +145,7 @@ def dataset_build(
         try:
             card = build_dataset(out, cfg, workers=workers, resume=resume, on_result=on_result)
         except (FileExistsError, ValueError) as exc:
-            err.print(f"[red]{exc}")
-            raise typer.Exit(2) from None
+            fail(str(exc))
         except KeyboardInterrupt:  # the samples written so far stay: say how to go on
             err.print(
                 f"[yellow]interrupted: the samples in {escape(str(out))} are kept; the same "
@@ -178,8 +174,7 @@ def dataset_outcomes(
 
     err = Console(stderr=True)
     if split not in ("train", "heldout", "all"):
-        err.print(f"[red]--split must be train, heldout or all, not {split!r}")
-        raise typer.Exit(2)
+        fail(f"--split must be train, heldout or all, not {split!r}")
     try:
         load_records(data)
         with Progress(BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
@@ -192,8 +187,7 @@ def dataset_outcomes(
                 data, split=None if split == "all" else split, workers=workers, on_batch=on_batch
             )
     except (DatasetError, ValueError) as exc:
-        err.print(f"[red]{exc}")
-        raise typer.Exit(2) from None
+        fail(str(exc))
     sys.stdout.write(json.dumps(res) + "\n")
 
 
@@ -235,15 +229,13 @@ def dataset_reverify(
     Read only: every strategy is rolled out again from the stored snapshots."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from rich.console import Console
-    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from eamp.distill.reverify import reverify
 
     err = Console(stderr=True, soft_wrap=True)  # never cut a path in an error message
     if split not in ("train", "heldout", "all"):
-        err.print(f"[red]--split must be train, heldout or all, not {escape(repr(split))}")
-        raise typer.Exit(2)
+        fail(f"--split must be train, heldout or all, not {split!r}")
     given = {
         "control_every": control_every,
         "horizon_s": horizon_s,
@@ -265,8 +257,7 @@ def dataset_reverify(
                 on_done=lambda done, total: bar.update(task, completed=done, total=total),
             )
     except ValueError as exc:  # DatasetError and pydantic's ValidationError included
-        err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
-        raise typer.Exit(2) from None
+        fail(str(exc))
     except KeyboardInterrupt:
         err.print("[yellow]interrupted (nothing was written)[/yellow]")
         raise typer.Exit(130) from None
@@ -379,17 +370,14 @@ def train_student(
 
     err = Console(stderr=True)
     if extra_label and not extra_data:
-        err.print("[red]--extra-label needs --extra-data")
-        raise typer.Exit(2)
+        fail("--extra-label needs --extra-data")
     try:
         extra_rules(extra_label or None, label, len(extra_data))
     except ValueError as exc:
-        err.print(f"[red]--extra-label: {exc}")
-        raise typer.Exit(2) from None
+        fail(f"--extra-label: {exc}")
     for name, value in (("--label", label), *(("--extra-label", v) for v in extra_label)):
         if value not in LABEL_RULES:
-            err.print(f"[red]{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
-            raise typer.Exit(2)
+            fail(f"{name} must be one of {', '.join(LABEL_RULES)}, not {value!r}")
     lora_only = {
         "--model-path": model_path,
         "--rank": rank,
@@ -399,8 +387,7 @@ def train_student(
         "--device": None if device == "auto" else device,
     }
     if kind == "compact" and (given := [k for k, v in lora_only.items() if v is not None]):
-        err.print(f"[red]{', '.join(given)}: for --kind lora only")
-        raise typer.Exit(2)
+        fail(f"{', '.join(given)}: for --kind lora only")
     compact_only = {
         "--extra-data": extra_data or None,
         "--label": None if label == "verified" else label,
@@ -409,13 +396,11 @@ def train_student(
         "--kind-dropout": kind_dropout,
     }
     if kind == "lora" and (given := [k for k, v in compact_only.items() if v is not None]):
-        err.print(f"[red]{', '.join(given)}: for --kind compact only")
-        raise typer.Exit(2)
+        fail(f"{', '.join(given)}: for --kind compact only")
     from shared.vlm.qwen import DEVICE_PATTERN
 
     if not re.fullmatch(DEVICE_PATTERN, device):
-        err.print(f"[red]--device {device!r}: give auto, cpu, mps, cuda or cuda:N")
-        raise typer.Exit(2)
+        fail(f"--device {device!r}: give auto, cpu, mps, cuda or cuda:N")
     if kind == "compact" and out is None:
         from services.strategy.config import DEFAULT_CHECKPOINT
         from shared.checkout import ShippedCheckpointError, default_output
@@ -423,11 +408,9 @@ def train_student(
         try:
             out = default_output(DEFAULT_CHECKPOINT, "EAMP_STRATEGY_CHECKPOINT_PATH")
         except ShippedCheckpointError as exc:
-            err.print(f"[red]{exc}")
-            raise typer.Exit(2) from None
+            fail(str(exc))
     if kind == "compact" and out.is_dir():  # found now, not after the training
-        err.print(f"[red]--out {out} is a directory: give the checkpoint's file name")
-        raise typer.Exit(2)
+        fail(f"--out {out} is a directory: give the checkpoint's file name")
     try:
         if kind == "compact":
             card = _train_compact_cli(
@@ -448,8 +431,7 @@ def train_student(
             )
         elif kind == "lora":
             if model_path is None:
-                err.print("[red]--kind lora needs --model-path (a local Qwen3-VL directory)")
-                raise typer.Exit(2)
+                fail("--kind lora needs --model-path (a local Qwen3-VL directory)")
             from eamp.distill.train import train_lora_student
 
             card = train_lora_student(
@@ -472,11 +454,9 @@ def train_student(
                 f"val loss {card['val_loss']}"
             )
         else:
-            err.print(f"[red]unknown --kind {kind!r}; known: compact, lora")
-            raise typer.Exit(2)
+            fail(f"unknown --kind {kind!r}; known: compact, lora")
     except (DatasetError, VLMError) as exc:  # a model directory the docs say how to give
-        err.print(f"[red]{exc}")
-        raise typer.Exit(2) from None
+        fail(str(exc))
     sys.stdout.write(
         json.dumps({k: v for k, v in card.items() if k not in ("history", "members")}, default=str)
         + "\n"
@@ -548,8 +528,7 @@ def bench_exp1(
                 data, checkpoint, hf_model=hf_model, hf_adapter=hf_adapter, limit=limit
             )
     except DatasetError as exc:
-        err.print(f"[red]{exc}")
-        raise typer.Exit(2) from None
+        fail(str(exc))
     target = out_dir or (data / "exp1")
     target.mkdir(parents=True, exist_ok=True)
     md = markdown_table(result)

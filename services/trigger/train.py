@@ -17,6 +17,7 @@ import typer
 
 from services.trigger.dataset import ClipSet
 from shared.checkout import ShippedCheckpointError, default_output
+from shared.cli import fail
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 
@@ -226,14 +227,12 @@ def gate(
 
     console = _stderr_console()
     if no_image and no_objects:
-        console.print("[red]--no-image and --no-objects together leave the gate no input")
-        raise typer.Exit(2)
+        fail("--no-image and --no-objects together leave the gate no input")
     if out is None:
         try:
             out = default_output(CHECKPOINTS / "compact.pt", "EAMP_TRIGGER_CHECKPOINT")
         except ShippedCheckpointError as exc:
-            console.print(f"[red]{exc}")
-            raise typer.Exit(2) from None
+            fail(str(exc))
     scen = splits.available()
     tr_specs = splits.episodes("train", train_per_scenario, scen, keyframes_factor)
     va_specs = splits.episodes("val", val_per_scenario, scen, keyframes_factor)
