@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import os
+from typing import Any
 
 import typer
 
@@ -73,22 +74,14 @@ def _root(
     """EAMP command line."""
 
 
-def _load(target: str):
+def _load(target: str) -> Any:
     module, _, attr = target.partition(":")
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name and module.startswith(exc.name):
-            return None  # the module is not built (yet): its command is not offered
-        raise
-    return getattr(mod, attr)
+    return getattr(importlib.import_module(module), attr)
 
 
 _groups: dict[str, typer.Typer] = {"bench": bench_app}
 for group, name, target in COMMANDS:
     obj = _load(target)
-    if obj is None:
-        continue
     if isinstance(obj, typer.Typer):
         app.add_typer(obj, name=name)
         continue

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -163,9 +162,3 @@ def vl_samples(root: str | Path, records: list[dict[str, Any]], prompt_path: Pat
         images, text, system = vlm_request(prompt, strategy_input(root, r))
         out.append(VLSample(images=images, prompt=text, answer=r["label"], system=system))
     return out
-
-
-def jpeg_bytes(image: Any) -> bytes:
-    buf = io.BytesIO()
-    image.save(buf, format="JPEG", quality=90)
-    return buf.getvalue()

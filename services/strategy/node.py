@@ -107,9 +107,6 @@ class StrategyNode:
             return self.settings.mode == "realtime"
         return self.world_mode == "realtime"
 
-    async def _notify(self) -> None:
-        self._changed.set()
-
     async def _wait(self, pred: Callable[[], bool], what: str, gaps: list[str]) -> bool:
         """Wait (lockstep) until ``pred``; on giving up, log and add ``what`` to ``gaps``."""
         loop = asyncio.get_running_loop()

@@ -31,10 +31,6 @@ MEANINGS: dict[Strategy, str] = {
 assert set(MEANINGS) == set(STRATEGIES), "every strategy needs a meaning"
 
 
-def strategy_names() -> list[str]:
-    return [s.value for s in STRATEGIES]
-
-
 def strategy_table(templates_path: Path | None) -> list[dict[str, Any]]:
     """One row per strategy: name, meaning and, if the controller's template file is readable,
     its ``description``, ``theta`` and ``path`` rule (read as data, never imported)."""

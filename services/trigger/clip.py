@@ -100,11 +100,6 @@ def decode_frame(msg: CameraFrame, lazy: bool = False) -> Frame:
     return Frame(msg.tick, msg.sim_time_s, jpeg=data)
 
 
-def frame_from_rgb(tick: int, sim_time_s: float, rgb: np.ndarray) -> Frame:
-    """Wrap pixels rendered in-process (training, benchmark) as a Frame."""
-    return Frame(tick, sim_time_s, np.ascontiguousarray(rgb, dtype=np.uint8))
-
-
 @dataclass
 class Sample:
     tick: int

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from services.world.geometry import wrap_angle
 from shared.messages import EgoState, Route
 
 
@@ -32,7 +33,7 @@ class PurePursuit:
             j += 1
         tx, ty = self.xy[j]
         alpha = math.atan2(ty - ego.y_m, tx - ego.x_m) - ego.yaw_rad
-        alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+        alpha = wrap_angle(alpha)
         ld = max(math.hypot(tx - ego.x_m, ty - ego.y_m), 0.5)
         steer = math.atan(2.0 * ego.wheelbase_m * math.sin(alpha) / ld)
         return self.speed_mps, steer

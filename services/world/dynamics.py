@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.world.geometry import wrap_angle
+
 
 class EgoLimits(BaseModel):
     """Physical limits of the delivery robot (documented in docs/world.md)."""
@@ -81,5 +83,5 @@ def bicycle_step(
     x = st.x_m + v * math.cos(st.yaw_rad + beta) * dt_s
     y = st.y_m + v * math.sin(st.yaw_rad + beta) * dt_s
     yaw = st.yaw_rad + v * math.sin(beta) / (lim.wheelbase_m / 2.0) * dt_s
-    yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+    yaw = wrap_angle(yaw)
     return EgoDynState(x, y, yaw, v, delta, (v - st.speed_mps) / dt_s)

@@ -671,10 +671,7 @@ class World:
 
     def _finish(self, state: Literal["success", "collision", "timeout"], reason: str) -> None:
         self._st.outcome = Outcome(state, reason)
-        self._st.end_time_s = self._st.time_s
-        for b in self._st.behaviours:
-            if b.anomaly is not None and b.anomaly.onset_s is not None and b.anomaly.end_s is None:
-                pass  # still active at the end: metrics treat end as the episode end
+        self._st.end_time_s = self._st.time_s  # (an anomaly still on counts to here)
 
     def abort(self, reason: str) -> None:
         """End the episode from outside (e.g. the node's watchdog policy); counts as timeout."""
