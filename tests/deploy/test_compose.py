@@ -172,6 +172,26 @@ def test_torch_images_take_cpu_wheels(name: str) -> None:
     assert args["TORCH_INDEX_URL"] == "${TORCH_INDEX_URL-" + m.group(1) + "}"
 
 
+def test_make_setup_takes_the_same_cpu_index_when_given() -> None:
+    """Outside docker the index is opt-in (a pip configured with its own torch, as here and in
+    CI, must not wait on an index it cannot reach): given, it reaches pip; not given, nothing."""
+    url = "https://download.pytorch.org/whl/cpu"
+
+    def setup_lines(*args: str) -> str:
+        p = subprocess.run(
+            ["make", "-n", "-W", "pyproject.toml", "setup", *args],
+            cwd=ROOT,
+            env={k: v for k, v in os.environ.items() if k != "TORCH_INDEX_URL"},
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return next(ln for ln in p.stdout.splitlines() if "pip install" in ln and "-e" in ln)
+
+    assert f"--extra-index-url {url} -e '.[dev]'" in setup_lines(f"TORCH_INDEX_URL={url}")
+    assert "--extra-index-url" not in setup_lines()
+
+
 @pytest.mark.parametrize("name", sorted(SETTINGS))
 def test_what_the_images_copy_is_in_the_repository(name: str) -> None:
     text = (ROOT / "services" / name / "Dockerfile").read_text()
