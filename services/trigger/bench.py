@@ -35,7 +35,6 @@ from pathlib import Path
 import typer
 
 RECALL_WINDOW_S = 2.0
-PAPER_MS = 333.0
 
 
 def _episode(spec, engine, rate_hz: float, stride: int, max_time_s: float):
@@ -76,6 +75,7 @@ def run_bench(
 ) -> dict:
     from services.trigger import splits
     from services.trigger.engine import TriggerEngine
+    from services.trigger.latency import PAPER_TRIGGER_MS
     from services.trigger.policies import build_policy
     from services.world import metrics as mx
 
@@ -118,7 +118,7 @@ def run_bench(
                 (o.onset_s, (o.end_s if o.end_s is not None else end) + mx.TRIGGER_GRACE_S)
                 for o in onsets
             ]
-            for extra_s, tag in ((0.0, ""), (PAPER_MS / 1000.0, "_paper")):
+            for extra_s, tag in ((0.0, ""), (PAPER_TRIGGER_MS / 1000.0, "_paper")):
                 eff = [(e.sim_time_s + e.latency_ms / 1000.0 + extra_s, e.filtered) for e in events]
                 samples = [mx.TriggerSample(t, f) for t, f in eff]
                 edges = mx.rising_edges(samples)
