@@ -1,8 +1,11 @@
 """Bus wiring of the controller: subscriptions into the TickBook, one solve per world tick.
 
-No control logic lives here: the barrier is :mod:`services.controller.lockstep`, switching is
-:mod:`services.controller.switching`, the MPC is :mod:`services.controller.smpc`. Each solve
-runs in a worker thread so message handling never blocks.
+The control logic lives elsewhere: the barrier is :mod:`services.controller.lockstep`,
+switching is :mod:`services.controller.switching`, the MPC is :mod:`services.controller.smpc`,
+the back-off is :mod:`services.controller.backoff`. What stays here is the bus side of the
+loop: which upstream is gone (followed by liveliness, so a dead one is not waited for), and in
+what order a tick's back-off and solve are tried. Each solve runs in a worker thread so message
+handling never blocks.
 """
 
 from __future__ import annotations
