@@ -10,9 +10,8 @@ backend and the training command.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from services.trigger.features import GLOBAL_FEATURES, OBJ_FEATURES
@@ -21,25 +20,25 @@ from shared.messages import EventKind
 KINDS: tuple[EventKind, ...] = tuple(EventKind)
 
 
-@dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(BaseModel):
+    """The gate's shape, stored in its checkpoint: validated when one is loaded, so a
+    checkpoint of another shape is refused with the field that does not fit."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
     use_image: bool = True
     use_objects: bool = True
-    image_channels: int = 16
-    object_hidden: int = 64
-    head_hidden: int = 64
+    image_channels: int = Field(16, ge=1)
+    object_hidden: int = Field(64, ge=1)
+    head_hidden: int = Field(64, ge=1)
     kinds: tuple[str, ...] = tuple(k.value for k in KINDS)
 
     def to_dict(self) -> dict[str, object]:
-        d = asdict(self)
-        d["kinds"] = list(self.kinds)
-        return d
+        return self.model_dump(mode="json")
 
     @classmethod
     def from_dict(cls, d: dict[str, object]) -> ModelConfig:
-        d = dict(d)
-        d["kinds"] = tuple(d.get("kinds", ()))  # type: ignore[arg-type]
-        return cls(**d)  # type: ignore[arg-type]
+        return cls.model_validate(d)
 
 
 class GateNet(nn.Module):

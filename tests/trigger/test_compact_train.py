@@ -96,3 +96,25 @@ def test_shipped_checkpoint_loads_and_is_small() -> None:
     assert DEFAULT_CHECKPOINT.stat().st_size < 5 * 1024 * 1024
     gate = CompactGate(DEFAULT_CHECKPOINT, kinds=[EventKind.HARD_BRAKE])
     assert [gate.cfg.kinds[i] for i in gate.kind_index] == ["hard_brake"]
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [({"image_chanels": 16}, "image_chanels"), ({"head_hidden": 0}, "head_hidden")],
+)
+def test_a_gate_checkpoint_of_another_shape_is_refused_naming_the_field(
+    change: dict, field: str, tmp_path
+) -> None:
+    """The stored config is validated: a misspelt or impossible field is named (a zero width
+    used to build a gate with no units)."""
+    import torch
+
+    from services.trigger.backends.compact import CheckpointError, load_checkpoint
+    from services.trigger.settings import DEFAULT_CHECKPOINT
+
+    ckpt = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
+    ckpt["config"] = {**ckpt["config"], **change}
+    bad = tmp_path / "gate.pt"
+    torch.save(ckpt, bad)
+    with pytest.raises(CheckpointError, match=field):
+        load_checkpoint(bad)
