@@ -40,16 +40,10 @@ RECALL_WINDOW_S = 2.0
 def _episode(spec, engine, rate_hz: float, stride: int, max_time_s: float):
     import asyncio
 
-    import numpy as np
-
     from services.trigger.clip import decode_frame
-    from services.trigger.dataset import period_ticks
-    from services.trigger.driver import DriverConfig, ScriptedDriver
-    from services.world.sim import World
+    from services.trigger.dataset import period_ticks, scripted_episode
 
-    world = World.from_scenario(spec.scenario, spec.seed)
-    rng = np.random.default_rng([spec.seed, 7411])
-    driver = ScriptedDriver(world.route(), DriverConfig(speed_scale=float(rng.uniform(0.6, 1.0))))
+    world, driver, _ = scripted_episode(spec)
     period = period_ticks(rate_hz, world.dt_s)
     need = {(-i * stride) % period for i in range(3)}
     engine.reset(f"{spec.scenario}:{spec.seed}")

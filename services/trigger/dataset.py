@@ -15,6 +15,7 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from services.trigger.clip import ClipBuilder, decode_frame
 from services.trigger.driver import DriverConfig, ScriptedDriver
 from services.trigger.features import clip_inputs
 from shared.messages import EventKind
+
+if TYPE_CHECKING:
+    from services.world.sim import World
 
 POS_AFTER_END_S = 1.0
 IGNORE_AFTER_END_S = 2.0
@@ -88,6 +92,18 @@ class ClipSet:
         )
 
 
+def scripted_episode(spec: EpisodeSpec) -> tuple[World, ScriptedDriver, np.random.Generator]:
+    """The world of ``spec``, its scripted driver and the generator that drew the driver's
+    speed (drawn on: the clip phase of the training data comes next), as the gate's training
+    data and its benchmark both drive it."""
+    from services.world.sim import World
+
+    world = World.from_scenario(spec.scenario, spec.seed)
+    rng = np.random.default_rng([spec.seed, 7411])
+    driver = ScriptedDriver(world.route(), DriverConfig(speed_scale=float(rng.uniform(0.6, 1.0))))
+    return world, driver, rng
+
+
 def period_ticks(rate_hz: float, dt_s: float) -> int:
     """Ticks between evaluations of :class:`services.trigger.schedule.EvalSchedule`."""
     return max(1, math.ceil((1.0 / rate_hz - 1e-6) / dt_s - 1e-9))
@@ -122,11 +138,7 @@ def render_episode(
     kinds: tuple[str, ...] = KIND_ORDER,
 ) -> ClipSet:
     """Drive one episode and return its clips (deterministic in scenario and seed)."""
-    from services.world.sim import World
-
-    world = World.from_scenario(spec.scenario, spec.seed)
-    rng = np.random.default_rng([spec.seed, 7411])
-    driver = ScriptedDriver(world.route(), DriverConfig(speed_scale=float(rng.uniform(0.6, 1.0))))
+    world, driver, rng = scripted_episode(spec)
     period = period_ticks(rate_hz, world.dt_s)
     phase = int(rng.integers(0, period))
     need = {(phase - i * stride_ticks) % period for i in range(3)}
