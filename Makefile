@@ -27,7 +27,7 @@ solver: setup  # (re)build the controller's compiled solver cache
 
 run: setup
 	$(VENV)/bin/eamp run --scenario logistics-hard --method eamp --seed 0 --out runs/demo
-	@echo "plots: runs/demo/bev.png runs/demo/speed.png (trace: runs/demo/trace.jsonl)"
+	@echo "wrote runs/demo/: metrics.json trace.jsonl bev.png speed.png logs/"
 
 test: setup
 	$(PY) -m pytest -q
@@ -43,8 +43,10 @@ format: setup
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
-# The ten commands of the README that rebuild the shipped student from empty data/ folders
-# (about 4.5 h on 2 cores); the last one overwrites services/strategy/checkpoints/.
+# The README's ten commands that rebuild the shipped student's recipe from empty data/ folders
+# (about 4.5 h on 2 cores), then Experiment 1; the last training overwrites
+# services/strategy/checkpoints/. They build a close sibling of the shipped file, not its bytes
+# (services/strategy/checkpoints/README.md says why).
 EAMP := $(VENV)/bin/eamp
 # numpy's and oneDNN's AVX-512 kernels round some floats differently: without them an AVX-512
 # machine builds the same datasets and students as one without (docs/distillation.md,
