@@ -95,7 +95,8 @@ class EpisodeResult(BaseModel):
 
 def deterministic_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     """The part of a summary that must repeat exactly in lockstep (drops wall time, paths)."""
-    return {k: v for k, v in summary.items() if k not in ("wall_s", "trace", "out", "plots")}
+    dropped = ("wall_s", "trace", "out", "plots", "plot_error")
+    return {k: v for k, v in summary.items() if k not in dropped}
 
 
 def gap_warning(

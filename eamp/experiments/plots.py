@@ -1,4 +1,9 @@
-"""Figures from traces and experiment rows (matplotlib, Agg, imported inside functions).
+"""Figures from traces and experiment rows (matplotlib, imported inside functions).
+
+Each figure is a :class:`matplotlib.figure.Figure` on its own Agg canvas, never pyplot: the
+process's backend and pyplot's figure list are left as they were (a notebook keeps its own),
+and a figure is freed with its last reference, also when drawing it raised. The format is
+the file's suffix (``.png``, ``.pdf``, ``.svg``, ...).
 
 - :func:`plot_bev`: bird's-eye view of the road corridor, the ego path (coloured by speed),
   the tracks of the perceived agents and boxes at the trigger edges;
@@ -11,11 +16,15 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from eamp.experiments.trace import TraceFile
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 STRATEGY_COLOURS = {
     "cruise": "#4c72b0",
@@ -40,13 +49,29 @@ EGO_BOX_M = (1.6, 0.9)
 MAX_EDGE_BOXES = 6  # boxes for the first trigger edges only; more would hide the map
 
 
-def _plt():
-    import matplotlib
+@contextmanager
+def _figure(width_in: float, height_in: float) -> Iterator[Figure]:
+    """A figure outside pyplot (no backend switch, nothing to close), cleared on the way out
+    so that a traceback holding it keeps no drawing alive."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    fig = Figure(figsize=(width_in, height_in))
+    FigureCanvasAgg(fig)
+    try:
+        yield fig
+    finally:
+        fig.clear()
 
-    return plt
+
+def _save(fig: Figure, path: Path, dpi: int = 200) -> Path:
+    """Write ``fig`` in the format of ``path``'s suffix, cropped to what is drawn."""
+    fmt = Path(path).suffix.lstrip(".").lower()
+    known = fig.canvas.get_supported_filetypes()
+    if fmt not in known:
+        raise ValueError(f"{path}: no figure format {fmt!r}; known: {', '.join(sorted(known))}")
+    fig.savefig(path, format=fmt, dpi=dpi, bbox_inches="tight", pad_inches=0.03)
+    return Path(path)
 
 
 def _spans(ts: Sequence[float], on: Sequence[Any], dt: float) -> list[tuple[float, float, Any]]:
@@ -246,58 +271,54 @@ def _data_aspect(ax: Any) -> float:
 
 
 def plot_bev(trace: TraceFile, path: Path) -> Path:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(12, 3.8))
-    draw_bev(ax, trace)
-    # the map's own aspect (it is drawn to scale) plus room for the title, legend and labels
-    fig.set_size_inches(12, min(max(11 * _data_aspect(ax) + 1.5, 2.8), 10))
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    with _figure(12, 3.8) as fig:
+        ax = fig.add_subplot()
+        draw_bev(ax, trace)
+        # the map's own aspect (it is drawn to scale) plus room for the title, legend, labels
+        fig.set_size_inches(12, min(max(11 * _data_aspect(ax) + 1.5, 2.8), 10))
+        fig.tight_layout()
+        return _save(fig, path)
 
 
 def plot_speed(trace: TraceFile, path: Path) -> Path:
-    plt = _plt()
-    fig, (ax, bars) = plt.subplots(
-        2, 1, figsize=(9, 4.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
-    )
-    draw_speed(ax, bars, trace)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    with _figure(9, 4.5) as fig:
+        ax, bars = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+        draw_speed(ax, bars, trace)
+        fig.tight_layout()
+        return _save(fig, path)
 
 
 def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
     """Methods side by side: BEV on top, speed profile with trigger/strategy bars below."""
-    plt = _plt()
     n = len(traces)
-    fig = plt.figure(figsize=(6.5 * n, 7.0))
-    gs = fig.add_gridspec(3, n)
-    bevs = []
-    for i, tr in enumerate(traces):
-        bevs.append(fig.add_subplot(gs[0, i]))
-        draw_bev(bevs[-1], tr, legend_cols=4)
-        ax = fig.add_subplot(gs[1, i])
-        draw_speed(ax, fig.add_subplot(gs[2, i], sharex=ax), tr)
-    # the BEV row as tall as the tallest map drawn to scale (plus its legend), no taller
-    aspect = max(_data_aspect(b) for b in bevs)
-    bev_in = min(max(5.8 * aspect + 1.3, 1.6), 6.0)
-    gs.set_height_ratios([bev_in, 3.3, 1.3])
-    fig.set_size_inches(6.5 * n, bev_in + 4.6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    with _figure(6.5 * n, 7.0) as fig:
+        gs = fig.add_gridspec(3, n)
+        bevs = []
+        for i, tr in enumerate(traces):
+            bevs.append(fig.add_subplot(gs[0, i]))
+            draw_bev(bevs[-1], tr, legend_cols=4)
+            ax = fig.add_subplot(gs[1, i])
+            draw_speed(ax, fig.add_subplot(gs[2, i], sharex=ax), tr)
+        # the BEV row as tall as the tallest map drawn to scale (plus its legend), no taller
+        aspect = max(_data_aspect(b) for b in bevs)
+        bev_in = min(max(5.8 * aspect + 1.3, 1.6), 6.0)
+        gs.set_height_ratios([bev_in, 3.3, 1.3])
+        fig.set_size_inches(6.5 * n, bev_in + 4.6)
+        fig.tight_layout()
+        return _save(fig, path)
 
 
 def _grouped(rows: Sequence[dict[str, Any]], group_key: str | None, metrics: list[str], path: Path):
-    plt = _plt()
     groups = sorted({r[group_key] for r in rows}, key=_level_order) if group_key else [""]
+    with _figure(3.6 * len(metrics), 3.4) as fig:
+        axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+        _draw_grouped(axes, rows, group_key, groups, metrics)
+        fig.tight_layout()
+        return _save(fig, path)
+
+
+def _draw_grouped(axes: Any, rows: Any, group_key: Any, groups: Any, metrics: Any) -> None:
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.4))
-    axes = axes if len(metrics) > 1 else [axes]
     w = 0.8 / max(len(methods), 1)
     for ax, metric in zip(axes, metrics, strict=True):
         for j, meth in enumerate(methods):
@@ -313,10 +334,6 @@ def _grouped(rows: Sequence[dict[str, Any]], group_key: str | None, metrics: lis
         ax.set_xticks(range(len(groups)), [str(g) for g in groups])
         ax.set_title(metric)
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
 
 
 def _level_order(level: str) -> int:

@@ -275,16 +275,29 @@ def _run_in(
     held.raise_held()
     summary = {**result.summary(), **failed}
     if plots:
-        from eamp.experiments.plots import plot_bev, plot_speed
-        from eamp.experiments.trace import load_trace
-
-        tf = load_trace(trace_path)
-        summary["plots"] = [
-            str(plot_bev(tf, out / "bev.png")),
-            str(plot_speed(tf, out / "speed.png")),
-        ]
+        summary["plots"], plot_error = write_plots(trace_path, out)
+        if plot_error:
+            summary["plot_error"] = plot_error
     summary["out"] = str(out)
     return summary
+
+
+def write_plots(trace_path: Path, out: Path) -> tuple[list[str], str | None]:
+    """bev.png and speed.png of a written trace: (the figures written, why the others were
+    not). The metrics and trace are on disk by now, so a figure that fails is a warning: the
+    episode's result and exit status stay what the episode earned."""
+    from eamp.experiments.plots import plot_bev, plot_speed
+    from eamp.experiments.trace import load_trace
+
+    written: list[str] = []
+    try:
+        tf = load_trace(trace_path)
+        for plot, name in ((plot_bev, "bev.png"), (plot_speed, "speed.png")):
+            written.append(str(plot(tf, out / name)))
+    except Exception as exc:  # any drawing failure, reported in one line
+        first = (str(exc).splitlines() or [""])[0]
+        return written, f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+    return written, None
 
 
 def _interrupted_after_the_end(exc: BaseException, ended: dict[str, Any]) -> bool:
@@ -471,6 +484,12 @@ def run(
         typer.echo(f"trace: {summary['trace']}")
         for p in summary.get("plots") or []:
             typer.echo(f"plot:  {p}")
+    if summary.get("plot_error"):
+        err.print(
+            f"[yellow]warning:[/yellow] figures not written ({escape(summary['plot_error'])}); "
+            f"metrics and trace are in {escape(summary['out'])}",
+            highlight=False,
+        )
     for svc, why in summary["services_died"].items():  # printed last, where it is seen
         err.print(
             f"[red]error:[/red] the {svc} service {escape(why)}, during the episode: the "

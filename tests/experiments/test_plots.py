@@ -1,0 +1,127 @@
+"""The figures drawn from traces and rows: what they show matches the data, and drawing
+them leaves the process's matplotlib state as it was (pure: no bus, synthetic traces built
+with the real :class:`Trace`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+import pytest
+
+from eamp.experiments import plots
+from eamp.experiments.run import write_plots
+from eamp.experiments.trace import Trace, TraceFile, load_trace
+from shared.messages import (
+    ControlCommand,
+    EgoState,
+    EpisodeStatus,
+    ObjectClass,
+    ObjectList,
+    Strategy,
+    TrackedObject,
+    TriggerEvent,
+)
+
+DT = 0.05
+
+
+def synthetic(
+    tmp_path: Path,
+    name: str = "eamp",
+    ticks: int = 40,
+    on: tuple[tuple[int, bool], ...] = ((5, True), (12, False), (20, True)),
+    strategy: dict[int, Strategy] | None = None,
+    gone: tuple[int, ...] = (),
+    state: str = "success",
+) -> TraceFile:
+    """A written and read-back trace: the ego at 2 m/s along x, a car ahead (not perceived
+    at the ticks in ``gone``), the trigger events in ``on`` (tick, filtered bit)."""
+    strategy = strategy if strategy is not None else {k: Strategy.FOLLOW for k in range(8, 25)}
+    tr = Trace(meta={"scenario": "s", "seed": 1, "method": name})
+    for k in range(ticks):
+        t = k * DT
+        tr.egos[k] = EgoState(
+            sim_time_s=t, tick=k, x_m=2.0 * t, y_m=0.0, yaw_rad=0.0, speed_mps=2.0 + 0.01 * k
+        )
+        car = TrackedObject(
+            id=7,
+            cls=ObjectClass.CAR,
+            x_m=10.0 + 1.5 * t,
+            y_m=0.5,
+            yaw_rad=0.0,
+            vx_mps=1.5,
+            vy_mps=0.0,
+            length_m=4.0,
+            width_m=1.8,
+            confidence=0.9,
+        )
+        tr.objects[k] = ObjectList(sim_time_s=t, tick=k, objects=[] if k in gone else [car])
+        tr.commands[k] = ControlCommand(
+            sim_time_s=t, tick=k, speed_mps=2.0, steer_rad=0.0, active_strategy=strategy.get(k)
+        )
+    for k, bit in on:
+        tr.triggers.append(
+            TriggerEvent(
+                sim_time_s=k * DT, eval_id=k, raw=bit, filtered=bit, policy="p", latency_ms=0.0
+            )
+        )
+    final = EgoState(
+        sim_time_s=ticks * DT, tick=ticks, x_m=2.0 * ticks * DT, y_m=0.0, yaw_rad=0.0, speed_mps=0
+    )
+    tr.status = EpisodeStatus(
+        sim_time_s=ticks * DT,
+        episode_id="e",
+        scenario="s",
+        seed=1,
+        tick=ticks,
+        state=state,
+        ego=final,
+    )
+    return load_trace(tr.write_jsonl(tmp_path / f"{name}.jsonl"))
+
+
+def test_drawing_leaves_the_backend_and_pyplot_as_they_were(tmp_path: Path) -> None:
+    """A notebook on another backend stays on it; no figure is left in pyplot's list."""
+    import matplotlib.pyplot as plt
+
+    old = matplotlib.get_backend()
+    matplotlib.use("svg")
+    try:
+        tf = synthetic(tmp_path)
+        plots.plot_bev(tf, tmp_path / "bev.png")
+        plots.plot_speed(tf, tmp_path / "speed.png")
+        plots.plot_fig7([tf, synthetic(tmp_path, "rda", on=())], tmp_path / "fig7.png")
+        assert matplotlib.get_backend() == "svg"
+        assert plt.get_fignums() == []
+    finally:
+        matplotlib.use(old)
+
+
+def test_the_format_is_the_suffix(tmp_path: Path) -> None:
+    tf = synthetic(tmp_path)
+    assert plots.plot_speed(tf, tmp_path / "s.pdf").read_bytes().startswith(b"%PDF")
+    assert plots.plot_bev(tf, tmp_path / "b.svg").read_text().lstrip().startswith("<?xml")
+    assert plots.plot_fig7([tf], tmp_path / "f.png").read_bytes().startswith(b"\x89PNG")
+    with pytest.raises(ValueError, match="no figure format 'xyz'"):
+        plots.plot_bev(tf, tmp_path / "b.xyz")
+
+
+def test_a_figure_that_fails_is_a_warning_after_the_metrics(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``eamp run``: the episode's files are written by then; the figure error is one line."""
+    import matplotlib.pyplot as plt
+
+    synthetic(tmp_path)
+
+    def broken(ax: object, bars: object, trace: object) -> None:
+        raise RuntimeError("no room\nfor the legend")
+
+    monkeypatch.setattr(plots, "draw_speed", broken)
+    written, why = write_plots(tmp_path / "eamp.jsonl", tmp_path)
+    assert written == [str(tmp_path / "bev.png")] and why == "RuntimeError: no room"
+    assert plt.get_fignums() == []
+    (tmp_path / "bad.jsonl").write_text("{}\n")
+    written, why = write_plots(tmp_path / "bad.jsonl", tmp_path)
+    assert written == [] and why is not None and why.startswith("TraceError")
