@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -50,13 +51,13 @@ MAX_EDGE_BOXES = 6  # boxes for the first trigger edges only; more would hide th
 
 
 @contextmanager
-def _figure(width_in: float, height_in: float) -> Iterator[Figure]:
+def _figure(width_in: float, height_in: float, layout: str | None = None) -> Iterator[Figure]:
     """A figure outside pyplot (no backend switch, nothing to close), cleared on the way out
     so that a traceback holding it keeps no drawing alive."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in))
+    fig = Figure(figsize=(width_in, height_in), layout=layout)
     FigureCanvasAgg(fig)
     try:
         yield fig
@@ -89,6 +90,41 @@ def _spans(ts: Sequence[float], on: Sequence[Any], dt: float) -> list[tuple[floa
     return out
 
 
+@dataclass(frozen=True)
+class Scales:
+    """What panels side by side share, so that they compare: one time axis (0 to
+    ``t_end_s``), one speed range (0 to ``v_max_mps``: the colour of the ego path and the
+    speed axis) and, for the maps, one extent (None: each map its own)."""
+
+    t_end_s: float
+    v_max_mps: float
+    xlim: tuple[float, float] | None = None
+    ylim: tuple[float, float] | None = None
+
+
+def _dt(trace: TraceFile) -> float:
+    ts = [t["t_s"] for t in trace.ticks]
+    return (ts[1] - ts[0]) if len(ts) > 1 else 0.05
+
+
+def scales_of(traces: Sequence[TraceFile]) -> Scales:
+    """The common scales of ``traces``: the latest end (last tick + dt, or the final state),
+    and the highest of the routes' speed limits and the speeds driven or commanded (a speed
+    above the limit is not clipped)."""
+    t_end, v_max = 0.0, 0.0
+    for tr in traces:
+        if tr.ticks:
+            t_end = max(t_end, tr.ticks[-1]["t_s"] + _dt(tr))
+        path = tr.ego_path()
+        if path:
+            t_end = max(t_end, path[-1][0])
+        v_max = max([v_max, *(g["speed_mps"] for _, g in path)])
+        v_max = max([v_max, *(t["cmd"]["speed_mps"] for t in tr.ticks if t["cmd"])])
+        if tr.route is not None and tr.route["points"]:
+            v_max = max(v_max, max(p[4] for p in tr.route["points"]))
+    return Scales(t_end_s=t_end or 1.0, v_max_mps=v_max or 1.0)
+
+
 def _edges(trace: TraceFile) -> list[float]:
     """Effective times of the rising edges of the filtered trigger bit."""
     out, prev = [], False
@@ -109,11 +145,26 @@ def _title(trace: TraceFile) -> str:
     )
 
 
-def draw_bev(ax: Any, trace: TraceFile, legend_cols: int | None = None) -> None:
-    """``legend_cols``: the legend's columns (None: one row), fewer for a narrow panel."""
+def draw_bev(
+    ax: Any,
+    trace: TraceFile,
+    legend_cols: int | None = None,
+    *,
+    scales: Scales | None = None,
+    colorbar: bool = True,
+) -> Any:
+    """The map of one episode on ``ax``; returns the ego path's colour mapping (for a shared
+    colour bar). ``legend_cols``: the legend's columns (None: one row), fewer for a narrow
+    panel; ``scales``: the speed colour range and map extent shared with other panels (None:
+    this trace's own); ``colorbar``: a colour bar beside this map."""
     import numpy as np
+    from matplotlib.cm import ScalarMappable
     from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize
     from matplotlib.patches import Polygon
+
+    sc = scales or scales_of([trace])
+    mappable = ScalarMappable(norm=Normalize(0.0, sc.v_max_mps), cmap="viridis")
 
     if trace.route is not None:
         pts = np.asarray(trace.route["points"], dtype=float)
@@ -139,13 +190,16 @@ def draw_bev(ax: Any, trace: TraceFile, legend_cols: int | None = None) -> None:
     if len(ego) >= 2:
         e = np.asarray(ego)
         segs = np.stack([e[:-1, :2], e[1:, :2]], axis=1)
-        lc = LineCollection(segs, cmap="viridis", lw=2.0, alpha=0.9, zorder=2)
+        lc = LineCollection(
+            segs, cmap=mappable.cmap, norm=mappable.norm, lw=2.0, alpha=0.9, zorder=2
+        )
         lc.set_array(e[:-1, 2])
         ax.add_collection(lc)
+    if colorbar:
         from mpl_toolkits.axes_grid1 import make_axes_locatable
 
         cax = make_axes_locatable(ax).append_axes("right", size="1.2%", pad=0.08)
-        ax.figure.colorbar(lc, cax=cax, label="ego speed (m/s)")
+        ax.figure.colorbar(mappable, cax=cax, label="ego speed (m/s)")
     # the ego and the perceived agents at each of the first trigger edges, numbered
     by_t = {round(t["t_s"], 3): t for t in trace.ticks}
     times = sorted(by_t)
@@ -186,6 +240,10 @@ def draw_bev(ax: Any, trace: TraceFile, legend_cols: int | None = None) -> None:
         ]
     ax.set_aspect("equal")
     ax.autoscale_view()
+    if sc.xlim is not None:
+        ax.set_xlim(*sc.xlim)
+    if sc.ylim is not None:
+        ax.set_ylim(*sc.ylim)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     handles = ax.get_legend_handles_labels()[0] + extra
@@ -199,6 +257,7 @@ def draw_bev(ax: Any, trace: TraceFile, legend_cols: int | None = None) -> None:
     )
     rows = math.ceil(len(handles) / (legend_cols or len(handles)))
     ax.set_title(_title(trace), fontsize=9, pad=6 + 10 * rows)  # above the legend
+    return mappable
 
 
 def _box(
@@ -215,7 +274,10 @@ def _box(
     ax.add_patch(Polygon(corners, closed=True, fc=c, ec="k", lw=0.4, alpha=0.7, zorder=zorder))
 
 
-def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
+def draw_speed(ax: Any, bars: Any, trace: TraceFile, *, scales: Scales | None = None) -> None:
+    """Speed over time on ``ax``, the trigger and strategy bars on ``bars``; ``scales``: the
+    time and speed range shared with other panels (None: this trace's own)."""
+    sc = scales or scales_of([trace])
     path = trace.ego_path()
     ts = [t for t, _ in path]
     v = [g["speed_mps"] for _, g in path]
@@ -225,13 +287,13 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
         ax.plot([c[0] for c in cmd], [c[1] for c in cmd], c="#888888", lw=0.7, label="command")
     ax.set_ylabel("speed (m/s)")
     low = min([0.0, *v, *(c[1] for c in cmd)])
-    ax.set_ylim(bottom=low)  # below 0 only when the robot backed up
+    ax.set_ylim(low, 1.05 * sc.v_max_mps)  # below 0 only when the robot backed up
     if low < 0.0:
         ax.axhline(0.0, c="#bbbbbb", lw=0.6)
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title(_title(trace), fontsize=9)
     all_t = [t["t_s"] for t in trace.ticks]
-    dt = (all_t[1] - all_t[0]) if len(all_t) > 1 else 0.05
+    dt = _dt(trace)
     trig = _spans(all_t, [t["trigger_filtered"] for t in trace.ticks], dt)
     bars.broken_barh([(s, w) for s, w, _ in trig], (1.1, 0.8), fc=TRIGGER_COLOUR)
     if not trig:  # a method that never triggers (RDA), or an episode without an anomaly
@@ -259,15 +321,25 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile) -> None:
     bars.set_ylim(0, 2)
     bars.set_xlabel("sim time (s)")
     bars.legend(handles=handles, fontsize=6, ncol=8, loc="lower center", bbox_to_anchor=(0.5, 1.0))
-    if all_t:
-        ax.set_xlim(0, all_t[-1] + dt)
-        bars.set_xlim(0, all_t[-1] + dt)
+    ax.set_xlim(0, sc.t_end_s)
+    bars.set_xlim(0, sc.t_end_s)
 
 
 def _data_aspect(ax: Any) -> float:
     """Height over width of what an equal-aspect axis shows."""
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     return (y1 - y0) / max(x1 - x0, 1e-9)
+
+
+def _share_extent(axes: Sequence[Any]) -> None:
+    """One map extent for maps side by side: the union of what each one holds."""
+    boxes = [a.dataLim for a in axes]
+    xlim = (min(b.x0 for b in boxes), max(b.x1 for b in boxes))
+    ylim = (min(b.y0 for b in boxes), max(b.y1 for b in boxes))
+    pad = 0.02 * max(xlim[1] - xlim[0], ylim[1] - ylim[0])
+    for a in axes:
+        a.set_xlim(xlim[0] - pad, xlim[1] + pad)
+        a.set_ylim(ylim[0] - pad, ylim[1] + pad)
 
 
 def plot_bev(trace: TraceFile, path: Path) -> Path:
@@ -288,23 +360,46 @@ def plot_speed(trace: TraceFile, path: Path) -> Path:
         return _save(fig, path)
 
 
-def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
-    """Methods side by side: BEV on top, speed profile with trigger/strategy bars below."""
+@dataclass
+class Fig7Axes:
+    """The axes :func:`draw_fig7` drew, one per method and row (for a caller or a test)."""
+
+    maps: list[Any]
+    speeds: list[Any]
+    bars: list[Any]
+    scales: Scales
+
+
+def draw_fig7(fig: Figure, traces: Sequence[TraceFile]) -> Fig7Axes:
+    """Methods side by side on ``fig``: map on top, speed, trigger and strategy bars below,
+    on shared scales (one time axis, one speed range and colour bar, one map extent) so
+    that the columns compare."""
     n = len(traces)
-    with _figure(6.5 * n, 7.0) as fig:
-        gs = fig.add_gridspec(3, n)
-        bevs = []
-        for i, tr in enumerate(traces):
-            bevs.append(fig.add_subplot(gs[0, i]))
-            draw_bev(bevs[-1], tr, legend_cols=4)
-            ax = fig.add_subplot(gs[1, i])
-            draw_speed(ax, fig.add_subplot(gs[2, i], sharex=ax), tr)
-        # the BEV row as tall as the tallest map drawn to scale (plus its legend), no taller
-        aspect = max(_data_aspect(b) for b in bevs)
-        bev_in = min(max(5.8 * aspect + 1.3, 1.6), 6.0)
-        gs.set_height_ratios([bev_in, 3.3, 1.3])
-        fig.set_size_inches(6.5 * n, bev_in + 4.6)
-        fig.tight_layout()
+    sc = scales_of(traces)
+    gs = fig.add_gridspec(3, n)
+    out = Fig7Axes([], [], [], sc)
+    mappable = None
+    for i, tr in enumerate(traces):
+        out.maps.append(fig.add_subplot(gs[0, i]))
+        mappable = draw_bev(out.maps[-1], tr, legend_cols=4, scales=sc, colorbar=False)
+        first = out.speeds[0] if out.speeds else None
+        out.speeds.append(fig.add_subplot(gs[1, i], sharex=first, sharey=first))
+        out.bars.append(fig.add_subplot(gs[2, i], sharex=out.speeds[0]))
+        draw_speed(out.speeds[-1], out.bars[-1], tr, scales=sc)
+    _share_extent(out.maps)
+    fig.colorbar(mappable, ax=out.maps, label="ego speed (m/s)", shrink=0.8, aspect=12, pad=0.01)
+    # the map row as tall as the tallest map drawn to scale (plus its legend), no taller
+    aspect = max(_data_aspect(b) for b in out.maps)
+    bev_in = min(max(5.8 * aspect + 1.3, 1.6), 6.0)
+    gs.set_height_ratios([bev_in, 3.3, 1.3])
+    fig.set_size_inches(6.5 * n, bev_in + 4.6)
+    return out
+
+
+def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
+    """:func:`draw_fig7` into a file (the format of its suffix)."""
+    with _figure(6.5 * len(traces), 7.0, layout="constrained") as fig:
+        draw_fig7(fig, traces)
         return _save(fig, path)
 
 

@@ -125,3 +125,37 @@ def test_a_figure_that_fails_is_a_warning_after_the_metrics(
     (tmp_path / "bad.jsonl").write_text("{}\n")
     written, why = write_plots(tmp_path / "bad.jsonl", tmp_path)
     assert written == [] and why is not None and why.startswith("TraceError")
+
+
+def _new_figure() -> object:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def test_panels_side_by_side_share_time_speed_and_map_scales(tmp_path: Path) -> None:
+    """A shorter episode ends early on the common time axis, not stretched to the width;
+    the same colour is the same speed in every map; every map shows the same extent."""
+    from matplotlib.collections import LineCollection
+
+    long = synthetic(tmp_path, "rda", ticks=60, on=())
+    short = synthetic(tmp_path, "eamp", ticks=30)
+    axes = plots.draw_fig7(_new_figure(), [long, short])
+    end = 60 * DT  # the longer episode's last tick + dt (= its final state)
+    assert axes.scales.t_end_s == pytest.approx(end)
+    for ax in axes.speeds + axes.bars:
+        assert ax.get_xlim() == pytest.approx((0.0, end))
+    assert axes.speeds[0].get_ylim() == axes.speeds[1].get_ylim()
+    assert axes.maps[0].get_xlim() == axes.maps[1].get_xlim()
+    assert axes.maps[0].get_ylim() == axes.maps[1].get_ylim()
+    top = 2.0 + 0.01 * 59  # the fastest speed driven, in either trace (no route here)
+    norms = [
+        (c.norm.vmin, c.norm.vmax)
+        for ax in axes.maps
+        for c in ax.collections
+        if isinstance(c, LineCollection) and c.get_array() is not None
+    ]
+    assert norms == [(0.0, pytest.approx(top))] * 2
