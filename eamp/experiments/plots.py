@@ -44,7 +44,10 @@ CLASS_COLOURS = {
 METHOD_COLOURS = {"rda": "#7f7f7f", "ocp": "#1f77b4", "pcs": "#2ca02c", "eamp": "#d62728"}
 TRIGGER_COLOUR = "#333333"  # apart from every strategy's (stop is a red)
 NOMINAL_COLOUR = "#dddddd"  # no strategy active: the controller's nominal template
-EGO_BOX_COLOUR = "#d62728"
+EGO_BOX_COLOUR = "#ffffff"  # opaque, black outline: apart from the path and every class
+#: the ego path's speed colours: greys (light: slow, black: fast), a hue no class has, and
+#: in print still a speed; the path is outlined and drawn over the agents' tracks
+EGO_CMAP = ("Greys", 0.3, 1.0)
 #: the ego's box in the BEV for a trace that does not say its size (eamp.trace/1)
 EGO_BOX_M = (1.6, 0.9)
 MAX_EDGE_BOXES = 6  # boxes for the first trigger edges only; more would hide the map
@@ -135,6 +138,28 @@ def _edges(trace: TraceFile) -> list[float]:
     return out
 
 
+def _tracks(trace: TraceFile) -> dict[int, list[list[tuple[float, float, float]]]]:
+    """Each perceived object's track, (t, x, y) per tick, cut where it was not perceived for
+    more than 2 ticks: a line through a perception gap would draw positions nobody saw."""
+    gap = 2.0 * _dt(trace) + 1e-6
+    out: dict[int, list[list[tuple[float, float, float]]]] = {}
+    for tk in trace.ticks:
+        for o in tk["objects"]:
+            segs = out.setdefault(o[0], [])
+            if not segs or tk["t_s"] - segs[-1][-1][0] > gap:
+                segs.append([])
+            segs[-1].append((tk["t_s"], o[2], o[3]))
+    return out
+
+
+def _ego_cmap() -> Any:
+    from matplotlib import colormaps
+    from matplotlib.colors import ListedColormap
+
+    name, lo, hi = EGO_CMAP
+    return ListedColormap(colormaps[name]([lo + (hi - lo) * i / 255 for i in range(256)]))
+
+
 def _title(trace: TraceFile) -> str:
     m = trace.meta
     st = trace.status or {}
@@ -164,7 +189,9 @@ def draw_bev(
     from matplotlib.patches import Polygon
 
     sc = scales or scales_of([trace])
-    mappable = ScalarMappable(norm=Normalize(0.0, sc.v_max_mps), cmap="viridis")
+    from matplotlib import patheffects
+
+    mappable = ScalarMappable(norm=Normalize(0.0, sc.v_max_mps), cmap=_ego_cmap())
 
     if trace.route is not None:
         pts = np.asarray(trace.route["points"], dtype=float)
@@ -178,20 +205,30 @@ def draw_bev(
             Polygon(np.vstack([left, right[::-1]]), closed=True, fc="#e8e8e8", ec="#999999")
         )
         ax.plot(xy[:, 0], xy[:, 1], ls="--", lw=0.8, c="#777777", label="route")
-    tracks: dict[int, list[tuple[float, float, str]]] = {}
-    for tk in trace.ticks:
-        for o in tk["objects"]:
-            tracks.setdefault(o[0], []).append((o[2], o[3], o[1]))
-    for pts_ in tracks.values():  # above the ego path: an agent in the ego's lane stays seen
-        arr = np.asarray([(p[0], p[1]) for p in pts_])
-        c = CLASS_COLOURS.get(pts_[0][2], "k")
-        ax.plot(arr[:, 0], arr[:, 1], lw=0.9, alpha=0.8, c=c, zorder=3)
+    cls_of = {o[0]: o[1] for tk in trace.ticks for o in tk["objects"]}
+    for oid, segs in _tracks(trace).items():  # thin, under the ego path
+        c = CLASS_COLOURS.get(cls_of[oid], "k")
+        for seg in segs:
+            arr = np.asarray([(p[1], p[2]) for p in seg])
+            ax.plot(
+                arr[:, 0],
+                arr[:, 1],
+                lw=0.7,
+                alpha=0.75,
+                c=c,
+                zorder=3,
+                marker=None if len(seg) > 1 else ".",
+                ms=2,
+            )
     ego = [(g["x_m"], g["y_m"], g["speed_mps"]) for _, g in trace.ego_path()]
     if len(ego) >= 2:
         e = np.asarray(ego)
         segs = np.stack([e[:-1, :2], e[1:, :2]], axis=1)
         lc = LineCollection(
-            segs, cmap=mappable.cmap, norm=mappable.norm, lw=2.0, alpha=0.9, zorder=2
+            segs, cmap=mappable.cmap, norm=mappable.norm, lw=2.2, zorder=4, capstyle="round"
+        )
+        lc.set_path_effects(
+            [patheffects.Stroke(linewidth=3.4, foreground="k"), patheffects.Normal()]
         )
         lc.set_array(e[:-1, 2])
         ax.add_collection(lc)
@@ -214,7 +251,7 @@ def draw_bev(
                 trace.meta.get("ego_length_m", EGO_BOX_M[0]),
                 trace.meta.get("ego_width_m", EGO_BOX_M[1]),
             )
-            _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], *size, EGO_BOX_COLOUR, zorder=5)
+            _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], *size, EGO_BOX_COLOUR, zorder=6, ego=True)
             ax.annotate(  # above and below the path in turn, so neighbours do not overlap
                 f"T{i + 1} {te:.1f}s",
                 (g["x_m"], g["y_m"]),
@@ -222,12 +259,19 @@ def draw_bev(
                 textcoords="offset points",
                 ha="center",
                 fontsize=7,
-                color=EGO_BOX_COLOUR,
-                zorder=6,
+                color="k",
+                zorder=7,
             )
     from matplotlib.patches import Patch
 
-    ax.plot([], [], c="#2a788e", lw=2.0, label="ego path (colour: speed)")
+    ax.plot(
+        [],
+        [],
+        c="#777777",
+        lw=2.2,
+        path_effects=[patheffects.Stroke(linewidth=3.4, foreground="k"), patheffects.Normal()],
+        label="ego path (grey: speed)",
+    )
     for cls, c in CLASS_COLOURS.items():
         ax.plot([], [], c=c, label=cls)
     extra = []
@@ -235,7 +279,7 @@ def draw_bev(
         shown = min(len(edges), MAX_EDGE_BOXES)
         what = f"first {shown} of {len(edges)}" if len(edges) > shown else f"{shown}"
         extra = [
-            Patch(fc=EGO_BOX_COLOUR, ec="k", lw=0.4, label=f"ego at trigger edge T ({what})"),
+            Patch(fc=EGO_BOX_COLOUR, ec="k", lw=0.9, label=f"ego at trigger edge T ({what})"),
             Patch(fc="#bbbbbb", ec="k", lw=0.4, label="agents at that edge"),
         ]
     ax.set_aspect("equal")
@@ -261,7 +305,15 @@ def draw_bev(
 
 
 def _box(
-    ax: Any, x: float, y: float, yaw: float, length: float, width: float, c: str, zorder: int = 4
+    ax: Any,
+    x: float,
+    y: float,
+    yaw: float,
+    length: float,
+    width: float,
+    c: str,
+    zorder: int = 5,
+    ego: bool = False,
 ) -> None:
     from matplotlib.patches import Polygon
 
@@ -271,7 +323,17 @@ def _box(
         (x + cs * lx - sn * ly, y + sn * lx + cs * ly)
         for lx, ly in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))
     ]
-    ax.add_patch(Polygon(corners, closed=True, fc=c, ec="k", lw=0.4, alpha=0.7, zorder=zorder))
+    ax.add_patch(  # the ego's opaque with a heavier outline; an agent's lets its track show
+        Polygon(
+            corners,
+            closed=True,
+            fc=c,
+            ec="k",
+            lw=0.9 if ego else 0.4,
+            alpha=1.0 if ego else 0.75,
+            zorder=zorder,
+        )
+    )
 
 
 def draw_speed(ax: Any, bars: Any, trace: TraceFile, *, scales: Scales | None = None) -> None:

@@ -159,3 +159,27 @@ def test_panels_side_by_side_share_time_speed_and_map_scales(tmp_path: Path) -> 
         if isinstance(c, LineCollection) and c.get_array() is not None
     ]
     assert norms == [(0.0, pytest.approx(top))] * 2
+
+
+def test_a_track_is_cut_where_the_agent_was_not_perceived_for_more_than_two_ticks(
+    tmp_path: Path,
+) -> None:
+    one = plots._tracks(synthetic(tmp_path, "a", ticks=20, gone=(10,)))  # 2 dt: one line
+    assert [len(seg) for seg in one[7]] == [19]
+    three = plots._tracks(synthetic(tmp_path, "b", ticks=20, gone=(10, 11, 12)))
+    assert [[round(p[0], 2) for p in (seg[0], seg[-1])] for seg in three[7]] == [
+        [0.0, 0.45],
+        [0.65, 0.95],
+    ]
+
+
+def test_the_ego_path_is_drawn_over_the_agent_tracks(tmp_path: Path) -> None:
+    from matplotlib.collections import LineCollection
+
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    plots.draw_bev(ax, synthetic(tmp_path, gone=(10, 11, 12)))
+    (ego,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    tracks = [ln for ln in ax.lines if ln.get_xydata().size and ln.get_linestyle() != "--"]
+    assert len(tracks) == 2  # the car's track, in two pieces at its gap
+    assert all(ego.get_zorder() > ln.get_zorder() for ln in tracks)
