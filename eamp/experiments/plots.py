@@ -160,14 +160,99 @@ def _ego_cmap() -> Any:
     return ListedColormap(colormaps[name]([lo + (hi - lo) * i / 255 for i in range(256)]))
 
 
-def _title(trace: TraceFile) -> str:
+def _title(trace: TraceFile, short: bool = False) -> str:
+    """``METHOD on scenario seed N: outcome``; ``short``: ``METHOD: outcome`` (a column of a
+    figure whose title names the scenario and seed)."""
     m = trace.meta
     st = trace.status or {}
     mode = " (realtime)" if m.get("mode") == "realtime" else ""
-    return (
-        f"{m.get('method', '?').upper()} on {m.get('scenario')} seed {m.get('seed')}{mode}: "
-        + str(st.get("state", "?"))
-    )
+    method = str(m.get("method", "?")).upper()
+    if short:
+        return f"{method}{mode}: {st.get('state', '?')}"
+    return f"{method} on {m.get('scenario')} seed {m.get('seed')}{mode}: {st.get('state', '?')}"
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """A moment the map draws the ego and the perceived agents at: a rising trigger edge
+    (``T1``, ``T2``, ... at its effective time) or, in an episode without one (RDA), the
+    closest approach to a perceived agent and the last tick (``S1``, ``S2``)."""
+
+    label: str
+    t_s: float
+    tick: dict[str, Any]
+    why: str  # "edge", "closest", "end"
+
+
+def snapshots(trace: TraceFile) -> tuple[list[Snapshot], int]:
+    """(the snapshots drawn, the number of trigger edges): the first ``MAX_EDGE_BOXES``
+    edges, each at the tick nearest its effective time; with no edge the closest approach
+    (smallest distance between the ego's and an agent's centre over the ticks) and the last
+    tick, so that the map still shows where the agents were."""
+    ticks = [t for t in trace.ticks if t["ego"]]
+    if not ticks:
+        return [], 0
+    edges = _edges(trace)
+    if edges:
+        out = []
+        for i, te in enumerate(edges[:MAX_EDGE_BOXES]):
+            tk = min(ticks, key=lambda t, te=te: abs(t["t_s"] - te))
+            out.append(Snapshot(f"T{i + 1}", te, tk, "edge"))
+        return out, len(edges)
+    near = [
+        (min(math.hypot(o[2] - t["ego"]["x_m"], o[3] - t["ego"]["y_m"]) for o in t["objects"]), t)
+        for t in ticks
+        if t["objects"]
+    ]
+    out = []
+    if near:
+        tk = min(near, key=lambda p: p[0])[1]
+        out.append(Snapshot("S1", tk["t_s"], tk, "closest"))
+    if not out or out[0].tick is not ticks[-1]:
+        out.append(Snapshot(f"S{len(out) + 1}", ticks[-1]["t_s"], ticks[-1], "end"))
+    return out, 0
+
+
+def _final(trace: TraceFile) -> tuple[float, dict[str, Any], str] | None:
+    """(time, ego, outcome) where the episode ended: the status's final state."""
+    path = trace.ego_path()
+    if not path:
+        return None
+    t, g = path[-1]
+    return t, g, str((trace.status or {}).get("state", "?"))
+
+
+#: the final state's marker by outcome: (marker, colour, size, filled)
+FINAL_MARKERS = {
+    "collision": ("x", "#e41a1c", 9.0, True),
+    "success": ("*", "#000000", 9.0, True),
+    "timeout": ("s", "#000000", 6.0, False),
+}
+OTHER_FINAL = ("s", "#777777", 6.0, False)
+
+
+def _final_marker(ax: Any, x: float, y: float, state: str, zorder: float = 9) -> Any:
+    marker, c, ms, filled = FINAL_MARKERS.get(state, OTHER_FINAL)
+    return ax.plot(
+        [x],
+        [y],
+        ls="none",
+        c=c,
+        marker=marker,
+        ms=ms,
+        mew=2.2 if marker == "x" else 0.8,
+        mec=c if marker == "x" else "k",
+        mfc=c if filled else "white",
+        zorder=zorder,
+        clip_on=False,  # at the end of the time axis: whole, not halved
+        label=f"end: {state}",
+    )[0]
+
+
+def _halo(width: float = 2.0) -> list[Any]:
+    from matplotlib import patheffects
+
+    return [patheffects.withStroke(linewidth=width, foreground="white")]
 
 
 def draw_bev(
@@ -177,22 +262,27 @@ def draw_bev(
     *,
     scales: Scales | None = None,
     colorbar: bool = True,
-) -> Any:
-    """The map of one episode on ``ax``; returns the ego path's colour mapping (for a shared
-    colour bar). ``legend_cols``: the legend's columns (None: one row), fewer for a narrow
-    panel; ``scales``: the speed colour range and map extent shared with other panels (None:
-    this trace's own); ``colorbar``: a colour bar beside this map."""
+    legend: bool = True,
+    title: str | None = None,
+) -> tuple[Any, list[Any]]:
+    """The map of one episode on ``ax``: road, route, agents' tracks, the ego path (grey by
+    speed, on top), start and end markers and the boxes at the snapshots. Returns the ego
+    path's colour mapping (for a shared colour bar) and the legend's handles (for a shared
+    legend). ``legend_cols``: the legend's columns (None: one row); ``scales``: the speed
+    colours and map extent shared with other panels (None: this trace's own); ``legend``:
+    a legend above the map; ``title``: instead of the full one."""
     import numpy as np
+    from matplotlib import patheffects
     from matplotlib.cm import ScalarMappable
     from matplotlib.collections import LineCollection
     from matplotlib.colors import Normalize
-    from matplotlib.patches import Polygon
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Polygon
 
     sc = scales or scales_of([trace])
-    from matplotlib import patheffects
-
     mappable = ScalarMappable(norm=Normalize(0.0, sc.v_max_mps), cmap=_ego_cmap())
-
+    outline = [patheffects.Stroke(linewidth=3.4, foreground="k"), patheffects.Normal()]
+    handles: list[Any] = []
     if trace.route is not None:
         pts = np.asarray(trace.route["points"], dtype=float)
         xy = pts[:, :2]
@@ -202,9 +292,9 @@ def draw_bev(
         left = xy + n * pts[:, 2:3]
         right = xy - n * pts[:, 3:4]
         ax.add_patch(
-            Polygon(np.vstack([left, right[::-1]]), closed=True, fc="#e8e8e8", ec="#999999")
+            Polygon(np.vstack([left, right[::-1]]), closed=True, fc="#ececec", ec="#999999")
         )
-        ax.plot(xy[:, 0], xy[:, 1], ls="--", lw=0.8, c="#777777", label="route")
+        handles += ax.plot(xy[:, 0], xy[:, 1], ls="--", lw=0.8, c="#777777", label="route")
     cls_of = {o[0]: o[1] for tk in trace.ticks for o in tk["objects"]}
     for oid, segs in _tracks(trace).items():  # thin, under the ego path
         c = CLASS_COLOURS.get(cls_of[oid], "k")
@@ -220,6 +310,8 @@ def draw_bev(
                 marker=None if len(seg) > 1 else ".",
                 ms=2,
             )
+    handles.append(Line2D([], [], c="#777777", lw=2.2, path_effects=outline, label="ego path"))
+    handles += [Line2D([], [], c=c, lw=1.0, label=cls) for cls, c in CLASS_COLOURS.items()]
     ego = [(g["x_m"], g["y_m"], g["speed_mps"]) for _, g in trace.ego_path()]
     if len(ego) >= 2:
         e = np.asarray(ego)
@@ -227,60 +319,85 @@ def draw_bev(
         lc = LineCollection(
             segs, cmap=mappable.cmap, norm=mappable.norm, lw=2.2, zorder=4, capstyle="round"
         )
-        lc.set_path_effects(
-            [patheffects.Stroke(linewidth=3.4, foreground="k"), patheffects.Normal()]
-        )
+        lc.set_path_effects(outline)
         lc.set_array(e[:-1, 2])
         ax.add_collection(lc)
+    if ego:
+        handles += ax.plot(
+            [ego[0][0]],
+            [ego[0][1]],
+            ls="none",
+            marker="o",
+            ms=5,
+            mfc="white",
+            mec="k",
+            mew=1.0,
+            zorder=8,
+            label="start",
+        )
+    end = _final(trace)
+    if end is not None:
+        t_end, g_end, state = end
+        handles.append(_final_marker(ax, g_end["x_m"], g_end["y_m"], state))
+        ax.annotate(
+            f"{state} {t_end:.1f} s",
+            (g_end["x_m"], g_end["y_m"]),
+            xytext=(6, 6),
+            textcoords="offset points",
+            fontsize=6.5,
+            path_effects=_halo(),
+            zorder=9,
+        )
     if colorbar:
         from mpl_toolkits.axes_grid1 import make_axes_locatable
 
-        cax = make_axes_locatable(ax).append_axes("right", size="1.2%", pad=0.08)
+        cax = make_axes_locatable(ax).append_axes("right", size="1.5%", pad=0.08)
         ax.figure.colorbar(mappable, cax=cax, label="ego speed (m/s)")
-    # the ego and the perceived agents at each of the first trigger edges, numbered
-    by_t = {round(t["t_s"], 3): t for t in trace.ticks}
-    times = sorted(by_t)
-    edges = _edges(trace)
-    for i, te in enumerate(edges[:MAX_EDGE_BOXES] if times else []):
-        tk = by_t[min(times, key=lambda x: abs(x - te))]
-        for o in tk["objects"]:
+    shots, n_edges = snapshots(trace)
+    size = (
+        trace.meta.get("ego_length_m", EGO_BOX_M[0]),
+        trace.meta.get("ego_width_m", EGO_BOX_M[1]),
+    )
+    for i, snap in enumerate(shots):
+        num = snap.label[1:]
+        for o in snap.tick["objects"]:  # each box numbered by its snapshot
             _box(ax, o[2], o[3], o[4], o[5], o[6], CLASS_COLOURS.get(o[1], "k"))
-        if tk["ego"]:
-            g = tk["ego"]
-            size = (
-                trace.meta.get("ego_length_m", EGO_BOX_M[0]),
-                trace.meta.get("ego_width_m", EGO_BOX_M[1]),
-            )
-            _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], *size, EGO_BOX_COLOUR, zorder=6, ego=True)
-            ax.annotate(  # above and below the path in turn, so neighbours do not overlap
-                f"T{i + 1} {te:.1f}s",
-                (g["x_m"], g["y_m"]),
-                xytext=(0, 9 if i % 2 == 0 else -14),
-                textcoords="offset points",
+            ax.text(
+                o[2],
+                o[3],
+                num,
+                fontsize=5.5,
                 ha="center",
-                fontsize=7,
-                color="k",
+                va="center",
+                path_effects=_halo(1.5),
                 zorder=7,
             )
-    from matplotlib.patches import Patch
-
-    ax.plot(
-        [],
-        [],
-        c="#777777",
-        lw=2.2,
-        path_effects=[patheffects.Stroke(linewidth=3.4, foreground="k"), patheffects.Normal()],
-        label="ego path (grey: speed)",
-    )
-    for cls, c in CLASS_COLOURS.items():
-        ax.plot([], [], c=c, label=cls)
-    extra = []
-    if edges:
-        shown = min(len(edges), MAX_EDGE_BOXES)
-        what = f"first {shown} of {len(edges)}" if len(edges) > shown else f"{shown}"
-        extra = [
-            Patch(fc=EGO_BOX_COLOUR, ec="k", lw=0.9, label=f"ego at trigger edge T ({what})"),
-            Patch(fc="#bbbbbb", ec="k", lw=0.4, label="agents at that edge"),
+        g = snap.tick["ego"]
+        _box(ax, g["x_m"], g["y_m"], g["yaw_rad"], *size, EGO_BOX_COLOUR, zorder=6, ego=True)
+        ax.annotate(  # off the path, above and below in turn, with a leader line
+            f"{snap.label} {snap.t_s:.1f} s",
+            (g["x_m"], g["y_m"]),
+            xytext=(0, 16 if i % 2 == 0 else -16),
+            textcoords="offset points",
+            ha="center",
+            va="center",
+            fontsize=6.5,
+            path_effects=_halo(),
+            arrowprops={"arrowstyle": "-", "lw": 0.5, "color": "k", "shrinkA": 0, "shrinkB": 3},
+            zorder=8,
+        )
+    if shots:
+        if n_edges:
+            shown = len(shots)
+            what = f"first {shown} of {n_edges}" if n_edges > shown else f"{shown}"
+            ego_label = f"ego at trigger edge Tk ({what})"
+        else:
+            ego_label = "ego at S1 closest approach, S2 last tick (no trigger)"
+            if len(shots) == 1:
+                ego_label = "ego at S1, the last tick (no trigger)"
+        handles += [
+            Patch(fc=EGO_BOX_COLOUR, ec="k", lw=0.9, label=ego_label),
+            Patch(fc="none", ec="k", lw=0.5, label="agents there (numbered k, colour: class)"),
         ]
     ax.set_aspect("equal")
     ax.autoscale_view()
@@ -290,18 +407,20 @@ def draw_bev(
         ax.set_ylim(*sc.ylim)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    handles = ax.get_legend_handles_labels()[0] + extra
-    ax.legend(
-        handles=handles,
-        fontsize=6,
-        ncol=legend_cols or len(handles),
-        loc="lower center",
-        bbox_to_anchor=(0.5, 1.0),
-        frameon=False,
-    )
-    rows = math.ceil(len(handles) / (legend_cols or len(handles)))
-    ax.set_title(_title(trace), fontsize=9, pad=6 + 10 * rows)  # above the legend
-    return mappable
+    rows = 0
+    if legend:
+        cols = legend_cols or len(handles)
+        ax.legend(
+            handles=handles,
+            ncol=cols,
+            loc="lower center",
+            bbox_to_anchor=(0.5, 1.0),
+            frameon=False,
+            fontsize=6.5,
+        )
+        rows = math.ceil(len(handles) / cols)
+    ax.set_title(title or _title(trace), fontsize=8, pad=6 + 12 * rows)  # above the legend
+    return mappable, handles
 
 
 def _box(
@@ -336,24 +455,72 @@ def _box(
     )
 
 
-def draw_speed(ax: Any, bars: Any, trace: TraceFile, *, scales: Scales | None = None) -> None:
-    """Speed over time on ``ax``, the trigger and strategy bars on ``bars``; ``scales``: the
-    time and speed range shared with other panels (None: this trace's own)."""
+def draw_speed(
+    ax: Any,
+    bars: Any,
+    trace: TraceFile,
+    *,
+    scales: Scales | None = None,
+    legend: bool = True,
+    title: str | None = "",
+) -> list[Any]:
+    """Speed over time on ``ax`` (the command as the step it is held for a tick), the
+    trigger and strategy bars on ``bars``, a dashed line at each snapshot of the map (T1..Tn
+    or S1, S2, same labels) and the end marker. Returns the legend's handles; ``scales``:
+    the time and speed range shared with other panels (None: this trace's own);
+    ``legend``: one legend above the speed axes; ``title``: "" for the full one, None for
+    none."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     sc = scales or scales_of([trace])
     path = trace.ego_path()
     ts = [t for t, _ in path]
     v = [g["speed_mps"] for _, g in path]
-    ax.plot(ts, v, c="k", lw=1.2, label="ego speed")
+    handles = ax.plot(ts, v, c="k", lw=1.2, zorder=3, label="ego speed")
     cmd = [(t["t_s"], t["cmd"]["speed_mps"]) for t in trace.ticks if t["cmd"]]
     if cmd:
-        ax.plot([c[0] for c in cmd], [c[1] for c in cmd], c="#888888", lw=0.7, label="command")
+        handles += ax.plot(
+            [c[0] for c in cmd],
+            [c[1] for c in cmd],
+            c="#999999",
+            lw=0.8,
+            zorder=2,
+            drawstyle="steps-post",
+            label="command",
+        )
     ax.set_ylabel("speed (m/s)")
     low = min([0.0, *v, *(c[1] for c in cmd)])
     ax.set_ylim(low, 1.05 * sc.v_max_mps)  # below 0 only when the robot backed up
     if low < 0.0:
         ax.axhline(0.0, c="#bbbbbb", lw=0.6)
-    ax.legend(fontsize=7, loc="upper right")
-    ax.set_title(_title(trace), fontsize=9)
+    end = _final(trace)
+    if end is not None:
+        _final_marker(ax, end[0], end[1]["speed_mps"], end[2])
+    edges = _edges(trace)  # every edge is marked here (the map has boxes at the first few)
+    marks = (
+        [(f"T{i + 1}", t) for i, t in enumerate(edges)]
+        if edges
+        else [(s.label, s.t_s) for s in snapshots(trace)[0]]
+    )
+    for label, t in marks:
+        for a in (ax, bars):
+            a.axvline(t, ls="--", lw=0.6, c="#555555", zorder=1.5)
+        ax.text(
+            t,
+            1.0,
+            label,
+            transform=ax.get_xaxis_transform(),
+            fontsize=6,
+            ha="center",
+            va="bottom",
+            clip_on=False,
+        )
+    if marks:
+        what = "trigger edge Tk" if edges else "snapshot Sk of the map"
+        handles.append(Line2D([], [], ls="--", lw=0.6, c="#555555", label=what))
+    if title is not None:
+        ax.set_title(title or _title(trace), fontsize=8, pad=10)
     all_t = [t["t_s"] for t in trace.ticks]
     dt = _dt(trace)
     trig = _spans(all_t, [t["trigger_filtered"] for t in trace.ticks], dt)
@@ -364,7 +531,7 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile, *, scales: Scales | None = 
             1.5,
             "no trigger",
             transform=bars.get_yaxis_transform(),
-            fontsize=7,
+            fontsize=6.5,
             ha="center",
             va="center",
             color="#777777",
@@ -373,18 +540,26 @@ def draw_speed(ax: Any, bars: Any, trace: TraceFile, *, scales: Scales | None = 
         bars.broken_barh([(0.0, all_t[-1] + dt)], (0.1, 0.8), fc=NOMINAL_COLOUR)
     for s, w, name in _spans(all_t, [t["strategy"] for t in trace.ticks], dt):
         bars.broken_barh([(s, w)], (0.1, 0.8), fc=STRATEGY_COLOURS.get(name, "k"))
-    from matplotlib.patches import Patch
-
-    handles = [
+    handles += [
         Patch(fc=TRIGGER_COLOUR, label="trigger (filtered)"),
         Patch(fc=NOMINAL_COLOUR, label="nominal"),
     ] + [Patch(fc=c, label=name) for name, c in STRATEGY_COLOURS.items()]
     bars.set_yticks([0.5, 1.5], ["strategy", "trigger"])
     bars.set_ylim(0, 2)
     bars.set_xlabel("sim time (s)")
-    bars.legend(handles=handles, fontsize=6, ncol=8, loc="lower center", bbox_to_anchor=(0.5, 1.0))
     ax.set_xlim(0, sc.t_end_s)
     bars.set_xlim(0, sc.t_end_s)
+    ax.tick_params(labelbottom=False)
+    if legend:
+        ax.legend(
+            handles=handles,
+            ncol=6,
+            loc="lower center",
+            bbox_to_anchor=(0.5, 1.0 if title is None else 1.12),
+            frameon=False,
+            fontsize=6.5,
+        )
+    return handles
 
 
 def _data_aspect(ax: Any) -> float:
@@ -405,20 +580,21 @@ def _share_extent(axes: Sequence[Any]) -> None:
 
 
 def plot_bev(trace: TraceFile, path: Path) -> Path:
+    """:func:`draw_bev` into a file (the format of its suffix), as tall as the map needs."""
     with _figure(12, 3.8) as fig:
         ax = fig.add_subplot()
-        draw_bev(ax, trace)
+        draw_bev(ax, trace, legend_cols=7)
         # the map's own aspect (it is drawn to scale) plus room for the title, legend, labels
-        fig.set_size_inches(12, min(max(11 * _data_aspect(ax) + 1.5, 2.8), 10))
+        fig.set_size_inches(12, min(max(11 * _data_aspect(ax) + 1.8, 2.8), 10))
         fig.tight_layout()
         return _save(fig, path)
 
 
 def plot_speed(trace: TraceFile, path: Path) -> Path:
-    with _figure(9, 4.5) as fig:
+    """:func:`draw_speed` into a file (the format of its suffix)."""
+    with _figure(9, 4.5, layout="constrained") as fig:
         ax, bars = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
         draw_speed(ax, bars, trace)
-        fig.tight_layout()
         return _save(fig, path)
 
 
@@ -430,31 +606,60 @@ class Fig7Axes:
     speeds: list[Any]
     bars: list[Any]
     scales: Scales
+    legend: Any = None
+
+
+def _common_title(traces: Sequence[TraceFile]) -> str | None:
+    """``scenario seed N`` when every trace is of the same one (else None: each its own)."""
+    keys = {(tr.meta.get("scenario"), tr.meta.get("seed")) for tr in traces}
+    if len(keys) != 1:
+        return None
+    scenario, seed = next(iter(keys))
+    return f"{scenario}, seed {seed}"
 
 
 def draw_fig7(fig: Figure, traces: Sequence[TraceFile]) -> Fig7Axes:
     """Methods side by side on ``fig``: map on top, speed, trigger and strategy bars below,
     on shared scales (one time axis, one speed range and colour bar, one map extent) so
-    that the columns compare."""
+    that the columns compare, with one legend for the figure above them all."""
     n = len(traces)
     sc = scales_of(traces)
     gs = fig.add_gridspec(3, n)
     out = Fig7Axes([], [], [], sc)
+    common = _common_title(traces)
     mappable = None
+    handles: dict[str, Any] = {}
     for i, tr in enumerate(traces):
         out.maps.append(fig.add_subplot(gs[0, i]))
-        mappable = draw_bev(out.maps[-1], tr, legend_cols=4, scales=sc, colorbar=False)
+        title = _title(tr, short=True) if common else _title(tr)
+        mappable, hs = draw_bev(
+            out.maps[-1], tr, scales=sc, colorbar=False, legend=False, title=title
+        )
         first = out.speeds[0] if out.speeds else None
         out.speeds.append(fig.add_subplot(gs[1, i], sharex=first, sharey=first))
         out.bars.append(fig.add_subplot(gs[2, i], sharex=out.speeds[0]))
-        draw_speed(out.speeds[-1], out.bars[-1], tr, scales=sc)
+        hs += draw_speed(out.speeds[-1], out.bars[-1], tr, scales=sc, legend=False, title=None)
+        for h in hs:  # one entry per label (the first trace's wording of it)
+            key = h.get_label()
+            if key.startswith("ego at") or key.startswith("agents there"):
+                key = key.split(" (")[0].split(" T")[0].split(" S")[0]
+            handles.setdefault(key, h)
     _share_extent(out.maps)
-    fig.colorbar(mappable, ax=out.maps, label="ego speed (m/s)", shrink=0.8, aspect=12, pad=0.01)
-    # the map row as tall as the tallest map drawn to scale (plus its legend), no taller
+    fig.colorbar(mappable, ax=out.maps, label="ego speed (m/s)", shrink=0.9, aspect=10, pad=0.01)
+    if common:
+        fig.suptitle(common, fontsize=9)
+    out.legend = fig.legend(
+        handles=list(handles.values()),
+        loc="outside lower center",
+        ncol=min(len(handles), 7),
+        frameon=False,
+        fontsize=6.5,
+    )
+    # the map row as tall as the tallest map drawn to scale, no taller
     aspect = max(_data_aspect(b) for b in out.maps)
-    bev_in = min(max(5.8 * aspect + 1.3, 1.6), 6.0)
-    gs.set_height_ratios([bev_in, 3.3, 1.3])
-    fig.set_size_inches(6.5 * n, bev_in + 4.6)
+    bev_in = min(max(5.8 * aspect + 0.8, 1.2), 6.0)
+    gs.set_height_ratios([bev_in, 3.0, 1.2])
+    fig.set_size_inches(6.5 * n, bev_in + 5.2)
     return out
 
 

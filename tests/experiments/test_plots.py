@@ -34,6 +34,7 @@ def synthetic(
     strategy: dict[int, Strategy] | None = None,
     gone: tuple[int, ...] = (),
     state: str = "success",
+    car_vx: float = 1.5,
 ) -> TraceFile:
     """A written and read-back trace: the ego at 2 m/s along x, a car ahead (not perceived
     at the ticks in ``gone``), the trigger events in ``on`` (tick, filtered bit)."""
@@ -47,10 +48,10 @@ def synthetic(
         car = TrackedObject(
             id=7,
             cls=ObjectClass.CAR,
-            x_m=10.0 + 1.5 * t,
+            x_m=10.0 + car_vx * t,
             y_m=0.5,
             yaw_rad=0.0,
-            vx_mps=1.5,
+            vx_mps=car_vx,
             vy_mps=0.0,
             length_m=4.0,
             width_m=1.8,
@@ -180,6 +181,73 @@ def test_the_ego_path_is_drawn_over_the_agent_tracks(tmp_path: Path) -> None:
     ax = fig.add_subplot()
     plots.draw_bev(ax, synthetic(tmp_path, gone=(10, 11, 12)))
     (ego,) = [c for c in ax.collections if isinstance(c, LineCollection)]
-    tracks = [ln for ln in ax.lines if ln.get_xydata().size and ln.get_linestyle() != "--"]
+    tracks = [ln for ln in ax.lines if len(ln.get_xdata()) > 1 and ln.get_linestyle() == "-"]
     assert len(tracks) == 2  # the car's track, in two pieces at its gap
     assert all(ego.get_zorder() > ln.get_zorder() for ln in tracks)
+
+
+def _overlaps(a: object, b: object) -> bool:
+    return a.get_window_extent().overlaps(b.get_window_extent())  # type: ignore[attr-defined]
+
+
+def test_legends_are_outside_the_data(tmp_path: Path) -> None:
+    tf = synthetic(tmp_path)
+    fig = _new_figure()
+    ax, bars = fig.subplots(2, 1)
+    plots.draw_speed(ax, bars, tf)
+    fig.canvas.draw()
+    assert not _overlaps(ax.get_legend(), ax) and not _overlaps(ax.get_legend(), bars)
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    plots.draw_bev(ax, tf, legend_cols=4)
+    fig.canvas.draw()
+    assert not _overlaps(ax.get_legend(), ax)
+    fig = _new_figure()
+    axes = plots.draw_fig7(fig, [tf, synthetic(tmp_path, "rda", on=())])
+    fig.canvas.draw()
+    for a in axes.maps + axes.speeds + axes.bars:
+        assert a.get_legend() is None and not _overlaps(axes.legend, a)
+
+
+def test_the_speed_plot_marks_every_edge_as_the_map_labels_it(tmp_path: Path) -> None:
+    """Dashed lines at T1..Tn, at the edges' effective times; the map's boxes carry the
+    same labels, each agent box its edge's number."""
+    tf = synthetic(tmp_path, on=((5, True), (12, False), (20, True), (22, True)))
+    fig = _new_figure()
+    ax, bars = fig.subplots(2, 1)
+    plots.draw_speed(ax, bars, tf)
+    dashed = [ln.get_xdata()[0] for ln in ax.lines if ln.get_linestyle() == "--"]
+    assert dashed == pytest.approx([5 * DT, 20 * DT])  # 22 repeats the on bit: no edge
+    assert [t.get_text() for t in ax.texts] == ["T1", "T2"]
+    m = fig.add_subplot()
+    plots.draw_bev(m, tf)
+    labels = [t.get_text() for t in m.texts]
+    assert [x for x in labels if x.startswith("T")] == ["T1 0.2 s", "T2 1.0 s"]
+    assert labels.count("1") == labels.count("2") == 1  # the car's box at each edge
+
+
+def test_without_an_edge_the_map_shows_the_closest_approach_and_the_end(tmp_path: Path) -> None:
+    tf = synthetic(tmp_path, "rda", ticks=30, on=(), car_vx=3.0)  # pulls away: closest at 0
+    shots, n_edges = plots.snapshots(tf)
+    assert n_edges == 0
+    assert [(s.label, s.why, s.tick["tick"]) for s in shots] == [
+        ("S1", "closest", 0),
+        ("S2", "end", 29),
+    ]
+    fig = _new_figure()
+    ax, bars = fig.subplots(2, 1)
+    plots.draw_speed(ax, bars, tf)
+    assert [t.get_text() for t in ax.texts] == ["S1", "S2"]
+
+
+def test_a_collision_ends_in_a_red_x_where_the_robot_stopped(tmp_path: Path) -> None:
+    tf = synthetic(tmp_path, ticks=20, state="collision")
+    fig = _new_figure()
+    m = fig.add_subplot(3, 1, 1)
+    plots.draw_bev(m, tf)
+    ax, bars = fig.add_subplot(3, 1, 2), fig.add_subplot(3, 1, 3)
+    plots.draw_speed(ax, bars, tf)
+    for a, xy in ((m, (2.0 * 20 * DT, 0.0)), (ax, (20 * DT, 0.0))):
+        (x,) = [ln for ln in a.lines if ln.get_marker() == "x"]
+        assert x.get_color() == plots.FINAL_MARKERS["collision"][1]
+        assert (x.get_xdata()[0], x.get_ydata()[0]) == pytest.approx(xy)
