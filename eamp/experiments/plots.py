@@ -27,22 +27,42 @@ from eamp.experiments.trace import TraceFile
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+# Colours from the Okabe-Ito palette (told apart with every common colour-vision deficiency);
+# where two of a set have a similar grey, a hatch, a letter or a line style tells them apart
+# in print too.
 STRATEGY_COLOURS = {
-    "cruise": "#4c72b0",
-    "follow": "#55a868",
-    "yield": "#dd8452",
-    "nudge": "#8172b3",
-    "overtake": "#937860",
-    "stop": "#c44e52",
+    "cruise": "#56B4E9",  # sky blue
+    "follow": "#009E73",  # bluish green
+    "yield": "#F0E442",  # yellow
+    "nudge": "#CC79A7",  # reddish purple
+    "overtake": "#E69F00",  # orange
+    "stop": "#D55E00",  # vermillion (the paper's red)
 }
+STRATEGY_HATCHES = {
+    "cruise": "",
+    "follow": "///",
+    "yield": "...",
+    "nudge": "xxx",
+    "overtake": "\\\\\\",
+    "stop": "",
+}
+#: a strategy a plug-in adds: grey, its initial in the bar, and named in the legend
+OTHER_STRATEGY_COLOUR = "#999999"
 CLASS_COLOURS = {
-    "car": "#1f77b4",
-    "two_wheeler": "#9467bd",
-    "pedestrian": "#2ca02c",
-    "unknown": "#ff7f0e",
+    "car": "#0072B2",  # blue
+    "two_wheeler": "#D55E00",  # vermillion
+    "pedestrian": "#009E73",  # bluish green
+    "unknown": "#E69F00",  # orange
 }
-METHOD_COLOURS = {"rda": "#7f7f7f", "ocp": "#1f77b4", "pcs": "#2ca02c", "eamp": "#d62728"}
-TRIGGER_COLOUR = "#333333"  # apart from every strategy's (stop is a red)
+CLASS_STYLES = {
+    "car": "-",
+    "two_wheeler": (0, (4, 1.5)),
+    "pedestrian": (0, (1, 1)),
+    "unknown": "-.",
+}
+METHOD_COLOURS = {"rda": "#999999", "ocp": "#56B4E9", "pcs": "#009E73", "eamp": "#D55E00"}
+METHOD_HATCHES = {"rda": "", "ocp": "////", "pcs": "\\\\\\\\", "eamp": ""}
+TRIGGER_COLOUR = "#333333"  # dark grey, not the paper's red: stop is the red here
 NOMINAL_COLOUR = "#dddddd"  # no strategy active: the controller's nominal template
 EGO_BOX_COLOUR = "#ffffff"  # opaque, black outline: apart from the path and every class
 #: the ego path's speed colours: greys (light: slow, black: fast), a hue no class has, and
@@ -303,7 +323,8 @@ def draw_bev(
             ax.plot(
                 arr[:, 0],
                 arr[:, 1],
-                lw=0.7,
+                ls=CLASS_STYLES.get(cls_of[oid], "-"),
+                lw=0.8,
                 alpha=0.75,
                 c=c,
                 zorder=3,
@@ -311,7 +332,10 @@ def draw_bev(
                 ms=2,
             )
     handles.append(Line2D([], [], c="#777777", lw=2.2, path_effects=outline, label="ego path"))
-    handles += [Line2D([], [], c=c, lw=1.0, label=cls) for cls, c in CLASS_COLOURS.items()]
+    handles += [
+        Line2D([], [], c=c, ls=CLASS_STYLES[cls], lw=1.0, label=cls.replace("_", "-"))
+        for cls, c in CLASS_COLOURS.items()
+    ]
     ego = [(g["x_m"], g["y_m"], g["speed_mps"]) for _, g in trace.ego_path()]
     if len(ego) >= 2:
         e = np.asarray(ego)
@@ -538,12 +562,24 @@ def draw_speed(
         )
     if all_t:  # nominal underneath: where no strategy is active
         bars.broken_barh([(0.0, all_t[-1] + dt)], (0.1, 0.8), fc=NOMINAL_COLOUR)
+    names = dict.fromkeys(STRATEGY_COLOURS)
     for s, w, name in _spans(all_t, [t["strategy"] for t in trace.ticks], dt):
-        bars.broken_barh([(s, w)], (0.1, 0.8), fc=STRATEGY_COLOURS.get(name, "k"))
+        names[name] = None  # (a plug-in's strategy too)
+        bars.broken_barh([(s, w)], (0.1, 0.8), **_strategy_style(name))
+        if w >= 0.03 * sc.t_end_s:  # its initial, where the bar is wide enough to hold it
+            bars.text(
+                s + w / 2,
+                0.5,
+                name[:1].upper(),
+                fontsize=6,
+                ha="center",
+                va="center",
+                path_effects=_halo(1.5),
+            )
     handles += [
         Patch(fc=TRIGGER_COLOUR, label="trigger (filtered)"),
         Patch(fc=NOMINAL_COLOUR, label="nominal"),
-    ] + [Patch(fc=c, label=name) for name, c in STRATEGY_COLOURS.items()]
+    ] + [Patch(**_strategy_style(name), label=f"{name[:1].upper()} {name}") for name in names]
     bars.set_yticks([0.5, 1.5], ["strategy", "trigger"])
     bars.set_ylim(0, 2)
     bars.set_xlabel("sim time (s)")
@@ -560,6 +596,16 @@ def draw_speed(
             fontsize=6.5,
         )
     return handles
+
+
+def _strategy_style(name: str) -> dict[str, Any]:
+    """A strategy's bar: its colour and hatch (a plug-in's strategy grey, no hatch)."""
+    return {
+        "fc": STRATEGY_COLOURS.get(name, OTHER_STRATEGY_COLOUR),
+        "hatch": STRATEGY_HATCHES.get(name, ""),
+        "ec": "#333333",
+        "lw": 0.0,
+    }
 
 
 def _data_aspect(ax: Any) -> float:

@@ -251,3 +251,41 @@ def test_a_collision_ends_in_a_red_x_where_the_robot_stopped(tmp_path: Path) -> 
         (x,) = [ln for ln in a.lines if ln.get_marker() == "x"]
         assert x.get_color() == plots.FINAL_MARKERS["collision"][1]
         assert (x.get_xdata()[0], x.get_ydata()[0]) == pytest.approx(xy)
+
+
+def _grey(colour: str) -> float:
+    from matplotlib.colors import to_rgb
+
+    r, g, b = to_rgb(colour)
+    return 0.299 * r + 0.587 * g + 0.114 * b
+
+
+@pytest.mark.parametrize(
+    ("colours", "marks"),
+    [
+        (plots.STRATEGY_COLOURS, plots.STRATEGY_HATCHES),
+        (plots.METHOD_COLOURS, plots.METHOD_HATCHES),
+        (plots.CLASS_COLOURS, plots.CLASS_STYLES),
+    ],
+)
+def test_two_entries_of_similar_grey_differ_in_hatch_or_line_style(
+    colours: dict[str, str], marks: dict[str, object]
+) -> None:
+    """In print (greyscale) a set stays readable: colours closer than 0.12 in grey have
+    different hatches (bars) or line styles (tracks); every colour is distinct."""
+    assert len(set(colours.values())) == len(colours) and set(marks) == set(colours)
+    names = list(colours)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            if abs(_grey(colours[a]) - _grey(colours[b])) < 0.12:
+                assert marks[a] != marks[b], (a, b)
+
+
+def test_a_strategy_bar_carries_its_hatch_and_initial(tmp_path: Path) -> None:
+    tf = synthetic(tmp_path, strategy={k: Strategy.OVERTAKE for k in range(10, 30)})
+    fig = _new_figure()
+    ax, bars = fig.subplots(2, 1)
+    plots.draw_speed(ax, bars, tf)
+    hatched = [c for c in bars.collections if c.get_hatch()]
+    assert [c.get_hatch() for c in hatched] == [plots.STRATEGY_HATCHES["overtake"]]
+    assert [t.get_text() for t in bars.texts] == ["O"]
