@@ -846,9 +846,14 @@ def _run_experiment(
     (out / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
     figures = []
     if rows:
-        figures.append(
-            str((plots.plot_exp2 if by_level else plots.plot_exp3)(rows, out / f"{exp}.png"))
+        bars = plots.plot_exp2 if by_level else plots.plot_exp3
+        note = (  # the table's caption, in plain text
+            f"{exp} on {', '.join(scenarios)}, seeds {seeds[0]}-{seeds[-1]}, "
+            f"latency profile {latency_profile}"
+            if tasks
+            else None
         )
+        figures.append(str(bars(rows, out / f"{exp}.png", records=records, note=note)))
     # the qualitative figures: first trial of each cell, methods side by side
     groups = sorted({t.group for t in tasks})
     for g in groups:
