@@ -345,3 +345,55 @@ def test_the_bar_charts_write_with_and_without_records(tmp_path: Path) -> None:
     assert out.read_bytes().startswith(b"%PDF")
     rows = aggregate(records, by_level=False)
     assert plots.plot_exp3(rows, tmp_path / "exp3.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_spans_merge_equal_ticks_and_the_last_runs_to_the_final_tick_plus_dt() -> None:
+    ts = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
+    got = plots._spans(ts, [None, "a", "a", "b", None, "c"], 0.1)
+    assert [(round(s, 6), round(w, 6), v) for s, w, v in got] == [
+        (0.1, 0.2, "a"),  # two ticks merged
+        (0.3, 0.1, "b"),  # a straight change of value starts a new span
+        (0.5, 0.1, "c"),  # the last tick holds for its dt
+    ]
+    assert plots._spans(ts, [False] * 6, 0.1) == [] and plots._spans([], [], 0.1) == []
+    assert plots._spans(ts, [True] * 6, 0.1) == [(0.0, pytest.approx(0.6), True)]
+
+
+def _extents(bars: object, y0: float) -> list[tuple[float, float]]:
+    """(start, end) of the bars drawn in the row starting at height ``y0``."""
+    out = []
+    for coll in bars.collections:  # type: ignore[attr-defined]
+        for p in coll.get_paths():
+            e = p.get_extents()
+            if abs(e.y0 - y0) < 1e-9 and e.width > 0:
+                out.append((round(e.x0, 6), round(e.x1, 6)))
+    return sorted(out)
+
+
+def test_the_bars_span_the_ticks_where_the_bit_or_strategy_is_in_force(tmp_path: Path) -> None:
+    strategy = {k: Strategy.FOLLOW for k in range(8, 15)}
+    strategy.update({k: Strategy.STOP for k in range(15, 40)})
+    tf = synthetic(tmp_path, ticks=40, strategy=strategy)  # trigger on 5-11 and from 20
+    fig = _new_figure()
+    ax, bars = fig.subplots(2, 1)
+    plots.draw_speed(ax, bars, tf)
+    assert _extents(bars, 1.1) == [(0.25, 0.6), (1.0, 2.0)]  # to the last tick + dt
+    strat = _extents(bars, 0.1)
+    assert strat[0] == (0.0, 2.0)  # nominal underneath, the whole episode
+    assert strat[1:] == [(0.4, 0.75), (0.75, 2.0)]
+
+
+def test_the_edges_are_the_worlds_count_of_triggers(tmp_path: Path) -> None:
+    """The T labels are metrics.triggers' rising edges (the world's own function), also with
+    events out of order and a repeated on bit; every edge gets its dashed line."""
+    from services.world.metrics import TriggerSample, rising_edges
+
+    on = ((30, True), (2, True), (8, False), (4, True), (12, True), (16, False), (20, True))
+    tf = synthetic(tmp_path, ticks=40, on=on)
+    samples = [TriggerSample(ev["effective_s"], ev["filtered"]) for ev in tf.triggers]
+    assert plots._edges(tf) == pytest.approx(rising_edges(samples))
+    assert len(plots._edges(tf)) == 3
+    fig = _new_figure()
+    ax, bars = fig.subplots(2, 1)
+    plots.draw_speed(ax, bars, tf)
+    assert len([ln for ln in bars.lines if ln.get_linestyle() == "--"]) == 3
