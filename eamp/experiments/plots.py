@@ -1,16 +1,21 @@
 """Figures from traces and experiment rows (matplotlib, imported inside functions).
 
+- :func:`plot_bev`: bird's-eye view of the road corridor, the agents' tracks, the ego path
+  (grey by speed, on top), start and end markers and boxes at the trigger edges (or, with
+  none, at the closest approach and the end);
+- :func:`plot_speed`: the speed profile with the trigger and the active-strategy bars over
+  time and a dashed line at each edge (the paper's Fig. 7 bottom row);
+- :func:`plot_fig7`: both for several methods side by side on shared scales (Fig. 7 / 9);
+- :func:`plot_exp2` / :func:`plot_exp3`: grouped bars of the experiment tables.
+
+The ``draw_*`` functions take Axes (or a Figure) and data and return what they drew; the
+``plot_*`` ones only add the file. Colours are Okabe-Ito's, with hatches, letters and line
+styles where two would print as the same grey.
+
 Each figure is a :class:`matplotlib.figure.Figure` on its own Agg canvas, never pyplot: the
 process's backend and pyplot's figure list are left as they were (a notebook keeps its own),
 and a figure is freed with its last reference, also when drawing it raised. The format is
 the file's suffix (``.png``, ``.pdf``, ``.svg``, ...).
-
-- :func:`plot_bev`: bird's-eye view of the road corridor, the ego path (coloured by speed),
-  the tracks of the perceived agents and boxes at the trigger edges;
-- :func:`plot_speed`: the speed profile with the trigger and the active-strategy bars over
-  time (the paper's Fig. 7 bottom row);
-- :func:`plot_fig7`: both for several methods side by side (Fig. 7 / Fig. 9 comparisons);
-- :func:`plot_exp2` / :func:`plot_exp3`: grouped bars of the experiment tables.
 """
 
 from __future__ import annotations
