@@ -310,12 +310,10 @@ def _confusion_table(row: dict[str, Any]) -> list[str]:
 
 
 def plot_fig4(result: dict[str, Any], out_dir: Path) -> list[Path]:
-    """The two panels of Fig. 4: SAcc per difficulty (left) and per strategy (right)."""
-    import matplotlib
+    """The two panels of Fig. 4: SAcc per difficulty (left) and per strategy (right). A
+    category without held-out samples is marked n/a, not drawn as 0 %."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    from eamp.experiments.plots import figure, save_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = result["rows"]
@@ -334,21 +332,33 @@ def plot_fig4(result: dict[str, Any], out_dir: Path) -> list[Path]:
             "SAcc per verified strategy",
         ),
     ):
-        fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=120)
-        x = np.arange(len(cats))
-        w = 0.8 / max(len(rows), 1)
-        for i, r in enumerate(rows):
-            vals = [100 * (r[key][c] or 0.0) for c in cats]
-            ax.bar(x + (i - (len(rows) - 1) / 2) * w, vals, w, label=r["model"])
-        ax.set_xticks(x, cats)
-        ax.set_ylim(0, 105)
-        ax.set_ylabel("SAcc (%)")
-        ax.set_title(title)
-        ax.legend(fontsize=7, loc="lower right")
-        ax.grid(axis="y", alpha=0.3)
-        fig.tight_layout()
-        p = out_dir / fname
-        fig.savefig(p)
-        plt.close(fig)
-        paths.append(p)
+        with figure(6.4, 3.6, layout="constrained") as fig:
+            ax = fig.add_subplot()
+            draw_sacc_bars(ax, rows, key, cats)
+            ax.set_title(title)
+            paths.append(save_figure(fig, out_dir / fname, dpi=120))
     return paths
+
+
+def draw_sacc_bars(ax: Any, rows: list[dict[str, Any]], key: str, cats: list[str]) -> list[str]:
+    """SAcc (%) of each model per category of ``key``; returns the categories marked n/a
+    (some model had no held-out sample there), in drawing order."""
+    import numpy as np
+
+    x = np.arange(len(cats))
+    w = 0.8 / max(len(rows), 1)
+    missing = []
+    for i, r in enumerate(rows):
+        at = x + (i - (len(rows) - 1) / 2) * w
+        vals = [r[key][c] for c in cats]
+        ax.bar(at, [100 * (v or 0.0) for v in vals], w, label=r["model"])
+        for xi, c, v in zip(at, cats, vals, strict=True):
+            if v is None:
+                ax.text(xi, 2, "n/a", ha="center", va="bottom", rotation=90, fontsize=6)
+                missing.append(c)
+    ax.set_xticks(x, cats)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("SAcc (%) ↑")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(axis="y", alpha=0.3)
+    return missing

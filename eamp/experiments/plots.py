@@ -80,7 +80,7 @@ MAX_EDGE_BOXES = 6  # boxes for the first trigger edges only; more would hide th
 
 
 @contextmanager
-def _figure(width_in: float, height_in: float, layout: str | None = None) -> Iterator[Figure]:
+def figure(width_in: float, height_in: float, layout: str | None = None) -> Iterator[Figure]:
     """A figure outside pyplot (no backend switch, nothing to close), cleared on the way out
     so that a traceback holding it keeps no drawing alive."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -94,7 +94,7 @@ def _figure(width_in: float, height_in: float, layout: str | None = None) -> Ite
         fig.clear()
 
 
-def _save(fig: Figure, path: Path, dpi: int = 200) -> Path:
+def save_figure(fig: Figure, path: Path, dpi: int = 200) -> Path:
     """Write ``fig`` in the format of ``path``'s suffix, cropped to what is drawn."""
     fmt = Path(path).suffix.lstrip(".").lower()
     known = fig.canvas.get_supported_filetypes()
@@ -633,21 +633,21 @@ def _share_extent(axes: Sequence[Any]) -> None:
 
 def plot_bev(trace: TraceFile, path: Path) -> Path:
     """:func:`draw_bev` into a file (the format of its suffix), as tall as the map needs."""
-    with _figure(12, 3.8) as fig:
+    with figure(12, 3.8) as fig:
         ax = fig.add_subplot()
         draw_bev(ax, trace, legend_cols=7)
         # the map's own aspect (it is drawn to scale) plus room for the title, legend, labels
         fig.set_size_inches(12, min(max(11 * _data_aspect(ax) + 1.8, 2.8), 10))
         fig.tight_layout()
-        return _save(fig, path)
+        return save_figure(fig, path)
 
 
 def plot_speed(trace: TraceFile, path: Path) -> Path:
     """:func:`draw_speed` into a file (the format of its suffix)."""
-    with _figure(9, 4.5, layout="constrained") as fig:
+    with figure(9, 4.5, layout="constrained") as fig:
         ax, bars = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
         draw_speed(ax, bars, trace)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
 
 @dataclass
@@ -717,9 +717,9 @@ def draw_fig7(fig: Figure, traces: Sequence[TraceFile]) -> Fig7Axes:
 
 def plot_fig7(traces: Sequence[TraceFile], path: Path) -> Path:
     """:func:`draw_fig7` into a file (the format of its suffix)."""
-    with _figure(6.5 * len(traces), 7.0, layout="constrained") as fig:
+    with figure(6.5 * len(traces), 7.0, layout="constrained") as fig:
         draw_fig7(fig, traces)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
 
 #: the tables' column heads (bench.markdown_table), and the factor from a row's value
@@ -883,7 +883,7 @@ def _grouped(
     records: Sequence[dict[str, Any]] | None = None,
     note: str | None = None,
 ) -> Path:
-    with _figure(1.45 * len(metrics) + 0.3, 2.3, layout="constrained") as fig:
+    with figure(1.45 * len(metrics) + 0.3, 2.3, layout="constrained") as fig:
         axes = fig.subplots(1, len(metrics), squeeze=False)[0]
         bars = draw_grouped(axes, rows, group_key, metrics, records)
         cap = _caption(rows, metrics, note)
@@ -898,7 +898,7 @@ def _grouped(
                 fontsize=7,
             )
         fig.text(0.5, 0.0, textwrap.fill(cap, 130), ha="center", va="top", fontsize=6)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
 
 def _level_order(level: str) -> int:

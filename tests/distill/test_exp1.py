@@ -92,3 +92,26 @@ def test_rows_tell_teacher_labels_from_best_feasible_ones():
     md = markdown_table({"n_heldout": 4, "dataset": "x", "label_counts": {}, "label_sources": {},
                          "difficulty_counts": {}, "rows": [compact]})  # fmt: skip
     assert "| overtake | 0 | 0 | 0 | 0 | 0 | 1 |" in md  # one overtake answered stop
+
+
+def test_fig4_marks_a_category_without_samples_instead_of_drawing_zero(tmp_path) -> None:
+    """No held-out sample of a strategy is no measurement: n/a on the figure, not a 0 % bar."""
+    from eamp.distill.exp1 import DIFFICULTIES
+    from services.strategy.strategies import STRATEGIES
+
+    per_strategy = {s.value: 0.9 for s in STRATEGIES} | {"stop": None}
+    row = {"model": "m", "per_difficulty": dict.fromkeys(DIFFICULTIES, 0.95)}
+    row["per_strategy"] = per_strategy
+    from eamp.distill.exp1 import draw_sacc_bars
+    from eamp.experiments.plots import figure
+
+    with figure(4, 3) as fig:
+        ax = fig.add_subplot()
+        assert draw_sacc_bars(ax, [row], "per_strategy", list(per_strategy)) == ["stop"]
+        assert [t.get_text() for t in ax.texts] == ["n/a"]
+    paths = plot_fig4({"rows": [row]}, tmp_path)
+    assert [p.name for p in paths] == ["exp1_difficulty.png", "exp1_strategy.png"]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+    import matplotlib.pyplot as plt
+
+    assert plt.get_fignums() == []  # nothing left open in pyplot either
