@@ -1,8 +1,15 @@
-"""What produced a result or a dataset: the code's version and the numeric platform,
-recorded beside it."""
+"""What produced a result or a dataset, recorded beside it: the code's version, the numeric
+platform, and the digests of what an episode loads (the gate and student files, local VLMs,
+plug-in sources, the scenario's content, the controller's configuration) with the ``EAMP_*``
+settings that can change a result (:func:`relevant_settings`). The bench resumes a stored
+result only when these match, and ``eamp bench compare`` shows them. Cheap to import (the
+CLI imports it at start): whatever reads a model, a scenario or the controller's
+configuration is imported inside the function that needs it.
+"""
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import subprocess
@@ -104,3 +111,140 @@ def platform_label(p: object) -> str:
     libs = " ".join(f"{k} {p[k]}" for k in (*_LIBRARIES, "python") if k in p)
     extra = " ".join(f"{k}={p[k]}" for k in KERNEL_VARS if k in p)
     return " ".join(x for x in (head, libs, extra) if x)
+
+
+PLUGIN_PREFIX = "plugin:"
+
+
+def model_fingerprint() -> dict[str, str | None]:
+    """sha256 (first 16 hex) of the gate and student files the services will load, and of
+    the source file of each ``EAMP_PLUGINS`` module (``plugin:NAME``), whose code is part
+    of the method: a stored result of other plug-in code is not resumed."""
+    import hashlib
+
+    from eamp.experiments.methods import model_paths
+    from shared.plugins import plugin_names
+
+    out: dict[str, str | None] = {}
+    for name, path in zip(("gate", "student"), model_paths(), strict=True):
+        try:
+            out[name] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        except OSError:
+            out[name] = None
+    out.update(_vlm_fingerprint())
+    for name in plugin_names():
+        out[PLUGIN_PREFIX + name] = _source_digest(name)
+    return out
+
+
+#: (fingerprint key, environment variable, digest kind) of the local VLMs a stack may load
+VLM_PATHS = (
+    ("gate_vlm", "EAMP_TRIGGER_HF_MODEL_PATH", "model"),
+    ("gate_adapter", "EAMP_TRIGGER_HF_ADAPTER_PATH", "adapter"),
+    ("student_vlm", "EAMP_STRATEGY_MODEL_PATH", "model"),
+    ("student_adapter", "EAMP_STRATEGY_ADAPTER_PATH", "adapter"),
+)
+
+
+def _vlm_fingerprint() -> dict[str, str | None]:
+    """Digests of the hf-vlm / hf-lora directories the environment names (only those): an
+    adapter retrained into the same directory is other models, so not resumed."""
+    out: dict[str, str | None] = {}
+    for key, var, kind in VLM_PATHS:
+        if path := os.environ.get(var, "").strip():
+            from shared.vlm.qwen import adapter_digest, model_digest  # (only then: httpx)
+
+            try:
+                digest = adapter_digest if kind == "adapter" else model_digest
+                out[key] = digest(Path(path))
+            except OSError:
+                out[key] = None
+    return out
+
+
+def _source_digest(module: str) -> str | None:
+    """sha256 (16 hex) of a module's source file (:func:`shared.plugins.source_file`); None
+    if there is none (a module that does not import fails before any episode anyway)."""
+    import hashlib
+
+    from shared.plugins import source_file
+
+    path = source_file(module)
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16] if path else None
+    except OSError:
+        return None
+
+
+@functools.cache
+def scenario_fingerprint(scenario: str) -> str | None:
+    """Digest of a scenario's validated content (not its path or name): an edited file under
+    the same path counts as another scenario. None if it does not load (its episodes fail,
+    and say why). Cached: one bench run reads each file once."""
+    from services.world.scenarios import ScenarioError, load_scenario, scenario_digest
+
+    try:
+        return scenario_digest(load_scenario(scenario))
+    except (ScenarioError, OSError):
+        return None
+
+
+def controller_fingerprint(environ: Mapping[str, str] | None = None) -> str | None:
+    """Digest of the configuration the controller will load (``EAMP_CONTROLLER_TEMPLATES``
+    or the packaged ``templates.toml``): an edited copy under the same path counts as
+    different. None if it cannot be loaded (the controller then refuses to start, and says
+    why)."""
+    from services.controller.config import ConfigError, loaded_digest
+
+    env = os.environ if environ is None else environ
+    try:
+        return loaded_digest(env.get("EAMP_CONTROLLER_TEMPLATES") or None)
+    except ConfigError:
+        return None
+
+
+def user_settings(environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The ``EAMP_*`` variables the services inherit from the bench's environment (secrets
+    left out, and masked inside a value): an ablation such as ``EAMP_STRATEGY_REQUERY_S=0``
+    is recorded with its results instead of living only in the name of the output directory."""
+    from shared.settings import is_secret_name, recordable
+
+    env = os.environ if environ is None else environ
+    return {
+        k: recordable(v)
+        for k, v in sorted(env.items())
+        if k.startswith("EAMP_") and not is_secret_name(k)
+    }
+
+
+# settings that cannot change a result: bus addressing, logging, threads and caches; model
+# and controller config paths (their contents are compared instead); what the stack sets
+# itself
+_NEUTRAL_SUFFIXES = ("LOG_LEVEL", "TORCH_THREADS", "THREADS", "JIT_CACHE_DIR")
+_NEUTRAL_KEYS = {
+    "EAMP_TRIGGER_CHECKPOINT",
+    "EAMP_STRATEGY_CHECKPOINT_PATH",
+    "EAMP_TRIGGER_POLICY",
+    "EAMP_WORLD_SCENARIO",
+    "EAMP_WORLD_SEED",
+    "EAMP_WORLD_MODE",
+    "EAMP_WORLD_EPISODE_ID",
+    "EAMP_WORLD_WAIT_FOR",
+    "EAMP_WORLD_LINGER_S",
+    "EAMP_WORLD_EPISODE_TIME_LIMIT_S",
+    "EAMP_WORLD_CAMERA",  # frames are the same in every mode
+    "EAMP_WORLD_SERVE",  # the stack sets it; a served episode is the same episode
+    "EAMP_CONTROLLER_TEMPLATES",  # its content is compared instead (controller_config)
+}
+
+
+def relevant_settings(settings: Mapping[str, str]) -> dict[str, str]:
+    """The ``settings`` that can change a result (bus addressing and the neutral ones above
+    left out): what the bench's resume check and ``eamp bench compare`` look at."""
+    return {
+        k: v
+        for k, v in settings.items()
+        if not k.startswith("EAMP_ZENOH__")
+        and not k.endswith(_NEUTRAL_SUFFIXES)
+        and k not in _NEUTRAL_KEYS
+    }

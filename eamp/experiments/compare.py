@@ -137,8 +137,7 @@ def compare_episodes(
 def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
     """The distinct code versions, model digests, ``EAMP_*`` settings that matter (as the
     bench's resume check sees them) and modes a directory's results came from."""
-    from eamp.experiments.bench import _relevant
-    from eamp.provenance import platform_label
+    from eamp.provenance import platform_label, relevant_settings
 
     def distinct(values: Any) -> list[Any]:
         return [json.loads(v) for v in sorted({json.dumps(x, sort_keys=True) for x in values})]
@@ -147,7 +146,7 @@ def provenance(episodes: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
     return {
         "code_version": distinct(str(r.get("code_version", "")) for r in recs),
         "models": distinct(r.get("models") or {} for r in recs),
-        "settings": distinct(_relevant(r.get("settings") or {}) for r in recs),
+        "settings": distinct(relevant_settings(r.get("settings") or {}) for r in recs),
         "controller_config": distinct(r.get("controller_config") for r in recs),
         "scenario_digest": distinct(r.get("scenario_digest") for r in recs),
         "metrics_version": distinct(r.get("metrics_version", 1) for r in recs),

@@ -171,10 +171,14 @@ def _run_in(
     """The part of :func:`run_once` that writes into ``out`` (held by this process)."""
     import asyncio
 
-    from eamp.experiments.bench import code_version, controller_fingerprint, model_fingerprint
     from eamp.experiments.episode import run_episode, wait_alive
     from eamp.experiments.stack import Router, Stack
-    from eamp.provenance import numeric_platform
+    from eamp.provenance import (
+        code_version,
+        controller_fingerprint,
+        model_fingerprint,
+        numeric_platform,
+    )
     from services.world.metrics import METRICS_VERSION
     from services.world.scenarios import scenario_digest, scenario_format
     from shared.bus import Bus

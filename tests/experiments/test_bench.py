@@ -9,20 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from eamp.experiments.bench import (
-    TTC_HORIZON_S,
-    aggregate,
-    controller_fingerprint,
-    load_result,
-    markdown_table,
-    pending,
-    plan_exp2,
-    plan_exp3,
-    result_path,
-    run_experiment,
-    user_settings,
-    write_result,
-)
+from eamp.experiments.bench import plan_exp2, plan_exp3, run_experiment
+from eamp.experiments.results import load_result, pending, result_path, write_result
+from eamp.experiments.tables import TTC_HORIZON_S, aggregate, markdown_table
+from eamp.provenance import controller_fingerprint, user_settings
 from services.world.metrics import METRICS_VERSION
 
 
@@ -312,7 +302,7 @@ def test_the_runner_resumes_from_the_results_already_written(
 
 
 def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
-    from eamp.experiments.bench import Provenance
+    from eamp.experiments.results import Provenance
 
     now = Provenance(
         {"gate": "g1", "student": "s1"},
@@ -356,7 +346,8 @@ def test_a_result_resumes_only_with_the_same_models_and_settings() -> None:
 
 
 def test_a_result_resumes_only_with_the_same_plugin_code(tmp_path, monkeypatch) -> None:
-    from eamp.experiments.bench import Provenance, model_fingerprint
+    from eamp.experiments.results import Provenance
+    from eamp.provenance import model_fingerprint
 
     (tmp_path / "eamp_test_digest_plugin.py").write_text("RADIUS_M = 10.0\n")
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -378,7 +369,8 @@ def test_a_result_resumes_only_with_the_same_plugin_code(tmp_path, monkeypatch) 
 def test_a_result_resumes_only_with_the_same_local_vlm_adapter(tmp_path, monkeypatch) -> None:
     """An adapter retrained into the same directory is another student: the path (a
     setting) is the same, so its content decides."""
-    from eamp.experiments.bench import Provenance, model_fingerprint
+    from eamp.experiments.results import Provenance
+    from eamp.provenance import model_fingerprint
 
     adapter = tmp_path / "lora-adapter"
     adapter.mkdir()
@@ -399,7 +391,7 @@ def test_a_result_resumes_only_with_the_same_local_vlm_adapter(tmp_path, monkeyp
 
 
 def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path) -> None:
-    from eamp.experiments.bench import Provenance
+    from eamp.experiments.results import Provenance
     from services.controller.config import DEFAULT_TEMPLATES
 
     shipped = controller_fingerprint({})
@@ -426,7 +418,8 @@ def test_a_result_resumes_only_under_the_same_controller_configuration(tmp_path)
 def test_a_result_resumes_only_with_the_same_scenario_content(tmp_path) -> None:
     """An edited scenario file under the same path is another scenario: its stored results
     are run again, as an edited controller file's are."""
-    from eamp.experiments.bench import Provenance, scenario_fingerprint
+    from eamp.experiments.results import Provenance
+    from eamp.provenance import scenario_fingerprint
     from services.world.scenarios import SCENARIO_DIR
 
     f = tmp_path / "mine.toml"

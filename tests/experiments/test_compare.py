@@ -10,8 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from eamp.cli import app
-from eamp.experiments.bench import plan_exp2, result_path, run_experiment
+from eamp.experiments.bench import plan_exp2, run_experiment
 from eamp.experiments.compare import compare_episodes, load_episodes
+from eamp.experiments.results import result_path
 
 runner = CliRunner()
 

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from eamp.experiments.bench import controller_fingerprint
 from eamp.experiments.episode import deterministic_metrics
 from eamp.experiments.trace import load_trace
-from eamp.provenance import numeric_platform
+from eamp.provenance import controller_fingerprint, numeric_platform
 from services.strategy.config import LatencyProfile
 from services.world.metrics import path_length, speed_std
 
