@@ -49,6 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from eamp.distill.onpolicy import OnPolicyConfig
 from eamp.distill.verify import VerifyConfig
 from eamp.provenance import code_version
+from shared.files import write_atomic
 
 MANIFEST = "manifest.jsonl"
 REJECTIONS = "rejections.jsonl"
@@ -580,8 +581,8 @@ def write_card(out: Path, cfg: BuildConfig, seconds: float | None = None) -> dic
                 sorted(Counter(r["teacher_strategy"] for r in infeasible).items())
             ),
         }
-    (out / CARD_JSON).write_text(json.dumps(card, indent=2, sort_keys=True), encoding="utf-8")
-    (out / CARD_MD).write_text(card_markdown(card), encoding="utf-8")
+    write_atomic(out / CARD_JSON, json.dumps(card, indent=2, sort_keys=True))  # (no newline)
+    write_atomic(out / CARD_MD, card_markdown(card))
     return card
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import typer
 
 from shared.cli import fail
+from shared.files import write_atomic, write_json
 
 DEFAULT_DATA = Path("data/distill")
 
@@ -532,8 +533,8 @@ def bench_exp1(
     target = out_dir or (data / "exp1")
     target.mkdir(parents=True, exist_ok=True)
     md = markdown_table(result)
-    (target / "exp1.md").write_text(md, encoding="utf-8")
-    (target / "exp1.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    write_atomic(target / "exp1.md", md)
+    write_json(target / "exp1.json", result, indent=2)
     result["table_md"] = str(target / "exp1.md")
     result["plots"] = [str(p) for p in plot_fig4(result, target)]
     if as_json:

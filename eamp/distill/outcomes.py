@@ -25,6 +25,7 @@ from eamp.distill.build import (
     read_build_config,
     read_jsonl,
 )
+from shared.files import write_atomic
 
 _W: dict[str, Any] = {}
 
@@ -131,10 +132,4 @@ def _fill_locked(
 
 
 def _write_manifest(root: Path, records: list[dict[str, Any]]) -> None:
-    tmp = root / (MANIFEST + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        for r in records:
-            fh.write(json.dumps(r, sort_keys=True) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    tmp.replace(root / MANIFEST)
+    write_atomic(root / MANIFEST, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))

@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -31,6 +30,7 @@ from eamp.distill.dataset import (
     train_val_split,
     vl_samples,
 )
+from shared.files import write_json
 
 SHIPPED_NAME = "compact_student"
 
@@ -225,7 +225,7 @@ def train_compact(
         f"--patience {patience} --kind-dropout {kind_dropout}",
     }
     save_checkpoint(out, model, meta=card)
-    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")
+    write_json(out.with_suffix(".json"), card, indent=2)
     return card
 
 
@@ -289,5 +289,5 @@ def train_lora_student(
         "command": command,
         **report.to_dict(),
     }
-    (Path(out) / "distill_card.json").write_text(json.dumps(card, indent=2) + "\n")
+    write_json(Path(out) / "distill_card.json", card, indent=2)
     return card

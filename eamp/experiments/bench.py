@@ -25,6 +25,7 @@ from eamp.experiments.pool import run_tasks
 from eamp.experiments.results import LEVELS, Provenance, Task, load_result, trace_path
 from eamp.experiments.tables import METHOD_ORDER, aggregate, format_value, markdown_table
 from eamp.provenance import platform_label
+from shared.files import write_atomic, write_json
 
 EXP2_METHODS = ("rda", "ocp", "pcs", "eamp")
 EXP3_SCENARIO = "highway-brake"
@@ -164,8 +165,8 @@ def _run_experiment(
         if tasks
         else ""
     )
-    (out / "table.md").write_text(caption + md)
-    (out / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
+    write_atomic(out / "table.md", caption + md)
+    write_json(out / "rows.json", rows, indent=1)
     figures = []
     if rows:
         bars = plots.plot_exp2 if by_level else plots.plot_exp3

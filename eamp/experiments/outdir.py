@@ -19,6 +19,7 @@ RUN_FILES = (
     "bev.png",
     "speed.png",
     "trace.partial.jsonl",
+    "metrics.json.tmp",
     "trace.jsonl.tmp",
     "trace.partial.jsonl.tmp",
 )

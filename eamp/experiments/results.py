@@ -24,6 +24,7 @@ from eamp.provenance import (
     scenario_fingerprint,
     user_settings,
 )
+from shared.files import write_json
 
 LEVELS: dict[str, str] = {
     "easy": "logistics-easy",
@@ -182,7 +183,4 @@ def write_result(
     rec["scenario_digest"] = scenario_fingerprint(task.scenario)
     rec["metrics_version"] = METRICS_VERSION
     rec["platform"] = platform or numeric_platform()
-    tmp = p.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(rec, indent=1) + "\n")
-    tmp.replace(p)
-    return p
+    return write_json(p, rec, indent=1)

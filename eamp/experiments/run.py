@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import re
 import signal
@@ -16,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from eamp.experiments.methods import LATENCY_OPTION_HELP, METHODS
+from shared.files import write_json
 
 if TYPE_CHECKING:
     from eamp.experiments.trace import Trace
@@ -273,7 +273,7 @@ def _run_in(
                 "platform": numeric_platform(),
             },
         }
-        (out / "metrics.json").write_text(json.dumps(record, indent=2) + "\n")
+        write_json(out / "metrics.json", record, indent=2)
     finally:
         held.release()
     held.raise_held()

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared.files import write_atomic
 from shared.messages import (
     ControlCommand,
     EgoState,
@@ -169,12 +170,8 @@ class Trace:
 
     def write_jsonl(self, path: Path) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with tmp.open("w") as f:
-            for rec in self.records():
-                f.write(json.dumps(rec, separators=(",", ":")) + "\n")
-        tmp.replace(path)
-        return path
+        lines = (json.dumps(rec, separators=(",", ":")) + "\n" for rec in self.records())
+        return write_atomic(path, "".join(lines))
 
 
 @dataclass

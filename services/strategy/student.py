@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from torch import nn
 
 from services.strategy.descriptions import EVENT_KINDS, event_kind_of
+from shared.files import replacing
 from shared.messages import STRATEGIES, EgoState, ObjectClass, ObjectList, Strategy
 from shared.torchfile import load_weights_only
 
@@ -472,9 +473,8 @@ def save_checkpoint(path: str | Path, model: Student, meta: dict[str, Any] | Non
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta_json": json.dumps(meta, sort_keys=True),
     }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    with replacing(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 

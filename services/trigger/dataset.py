@@ -22,6 +22,7 @@ import numpy as np
 from services.trigger.clip import ClipBuilder, decode_frame
 from services.trigger.driver import DriverConfig, ScriptedDriver
 from services.trigger.features import clip_inputs
+from shared.files import replacing
 from shared.messages import EventKind
 
 if TYPE_CHECKING:
@@ -187,19 +188,19 @@ def _cache_path(cache_dir: Path, spec: EpisodeSpec, kw: dict[str, object]) -> Pa
 
 def _save(path: Path, cs: ClipSet) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(
-        tmp,
-        image=cs.image,
-        objects=cs.objects,
-        mask=cs.mask,
-        ego=cs.ego,
-        labels=cs.labels,
-        weight=cs.weight,
-        time_s=cs.time_s,
-        kinds=np.array(cs.kinds),
-    )
-    tmp.replace(path)
+    # (a file object: given a path not ending in .npz, numpy would add one)
+    with replacing(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(
+            fh,
+            image=cs.image,
+            objects=cs.objects,
+            mask=cs.mask,
+            ego=cs.ego,
+            labels=cs.labels,
+            weight=cs.weight,
+            time_s=cs.time_s,
+            kinds=np.array(cs.kinds),
+        )
 
 
 def _load(path: Path, spec: EpisodeSpec) -> ClipSet:

@@ -7,7 +7,6 @@ card: data, seeds, metrics, the command) to services/trigger/checkpoints/.
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ import typer
 from services.trigger.dataset import ClipSet
 from shared.checkout import ShippedCheckpointError, default_output
 from shared.cli import fail
+from shared.files import write_json
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 
@@ -186,7 +186,7 @@ def save_checkpoint(net, path: Path, card: dict) -> None:
     torch.save(
         {"format": CHECKPOINT_FORMAT, "config": net.cfg.to_dict(), "state_dict": state}, path
     )
-    path.with_suffix(".json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    write_json(path.with_suffix(".json"), card, indent=2, sort_keys=True)
 
 
 def _stderr_console():

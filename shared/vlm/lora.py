@@ -8,7 +8,6 @@ training stops early on validation loss. The adapter directory reloads with
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -17,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shared.files import write_json
 from shared.vlm.errors import VLMError
 
 if TYPE_CHECKING:
@@ -208,7 +208,7 @@ def train_lora(
         base_config_sha256=config_digest(model_path),
         **report,
     )
-    (out / METRICS_FILE).write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    write_json(out / METRICS_FILE, result.to_dict(), indent=2)
     log.info(
         "LoRA adapter saved to %s: %d epochs, train loss %.4f -> %.4f",
         out,
