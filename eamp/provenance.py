@@ -18,6 +18,7 @@ from importlib import metadata
 from pathlib import Path
 
 from shared.checkout import ROOT, in_checkout
+from shared.files import file_digest
 
 
 def code_version() -> str:
@@ -120,15 +121,13 @@ def model_fingerprint() -> dict[str, str | None]:
     """sha256 (first 16 hex) of the gate and student files the services will load, and of
     the source file of each ``EAMP_PLUGINS`` module (``plugin:NAME``), whose code is part
     of the method: a stored result of other plug-in code is not resumed."""
-    import hashlib
-
     from eamp.experiments.methods import model_paths
     from shared.plugins import plugin_names
 
     out: dict[str, str | None] = {}
     for name, path in zip(("gate", "student"), model_paths(), strict=True):
         try:
-            out[name] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+            out[name] = file_digest(path)
         except OSError:
             out[name] = None
     out.update(_vlm_fingerprint())
@@ -165,13 +164,11 @@ def _vlm_fingerprint() -> dict[str, str | None]:
 def _source_digest(module: str) -> str | None:
     """sha256 (16 hex) of a module's source file (:func:`shared.plugins.source_file`); None
     if there is none (a module that does not import fails before any episode anyway)."""
-    import hashlib
-
     from shared.plugins import source_file
 
     path = source_file(module)
     try:
-        return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16] if path else None
+        return file_digest(path) if path else None
     except OSError:
         return None
 

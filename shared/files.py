@@ -1,15 +1,18 @@
-"""Writing a file whole or not at all.
+"""Writing a file whole or not at all, and the digest that names a file.
 
 A result, trace, manifest or checkpoint is written to ``<name>.tmp`` beside it, flushed to
 disk and renamed over the old one (:func:`write_atomic`, :func:`write_json`, or
 :func:`replacing` for a library that writes the file itself): a reader, a resumed run or a
 crash sees the old file or the new one, never half of one. What a crash mid-write leaves is
 that ``<name>.tmp`` (``eamp run`` clears those of its own files: ``RUN_FILES`` in
-:mod:`eamp.experiments.outdir`). Standard library only: cheap to import anywhere.
+:mod:`eamp.experiments.outdir`). A file is named by the
+first 16 hex digits of its sha256 (:func:`file_digest`). Standard library only: cheap to
+import anywhere.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterator
@@ -48,3 +51,13 @@ def write_atomic(path: str | Path, data: bytes | str) -> Path:
 def write_json(path: str | Path, obj: Any, **dumps: Any) -> Path:
     """``json.dumps(obj, **dumps)`` and a newline, written by :func:`write_atomic`."""
     return write_atomic(path, json.dumps(obj, **dumps) + "\n")
+
+
+def file_digest(path: str | Path, n: int = 16) -> str:
+    """sha256 of a file's bytes, its first ``n`` hex digits (16: how results, datasets and
+    model names record a file), read in 1 MiB pieces (a checkpoint is not held whole)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:n]

@@ -31,7 +31,6 @@ so an interrupted build resumes (``--resume``) from the seeds already processed.
 from __future__ import annotations
 
 import gzip
-import hashlib
 import json
 import logging
 import os
@@ -49,7 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from eamp.distill.onpolicy import OnPolicyConfig
 from eamp.distill.verify import VerifyConfig
 from eamp.provenance import code_version
-from shared.files import write_atomic
+from shared.files import file_digest, write_atomic
 
 MANIFEST = "manifest.jsonl"
 REJECTIONS = "rejections.jsonl"
@@ -164,14 +163,6 @@ def read_build_config(root: str | Path) -> BuildConfig:
     raw = json.loads(cfg_path.read_text(encoding="utf-8"))
     raw.setdefault("train_label", "teacher")  # builds before the option were strict
     return BuildConfig.model_validate(raw)
-
-
-def file_digest(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
 
 
 @contextmanager

@@ -9,7 +9,7 @@ import json
 import pytest
 from pydantic import ValidationError
 
-from eamp.distill.build import BuildConfig, build_dataset, file_digest
+from eamp.distill.build import BuildConfig, build_dataset
 from eamp.distill.dataset import load_records
 from eamp.distill.onpolicy import (
     OnPolicyConfig,
@@ -21,6 +21,7 @@ from eamp.distill.onpolicy import (
 from eamp.distill.verify import VerifyConfig
 from services.strategy.config import DEFAULT_CHECKPOINT
 from services.strategy.student import load_checkpoint
+from shared.files import file_digest
 
 SEED = 2_000_001
 

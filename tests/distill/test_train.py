@@ -236,8 +236,9 @@ def test_two_builds_of_the_same_data_give_the_student_the_same_name(synthetic_da
     """The name carries the data's digest without wall times: a rebuild changes only those."""
     import shutil
 
-    from eamp.distill.build import MANIFEST, file_digest
+    from eamp.distill.build import MANIFEST
     from eamp.distill.dataset import content_digest
+    from shared.files import file_digest
 
     rebuilt = tmp_path / "rebuilt"
     shutil.copytree(synthetic_dataset, rebuilt)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.files import replacing, write_atomic, write_json
+from shared.files import file_digest, replacing, write_atomic, write_json
 
 
 def test_write_atomic_replaces_the_file_and_leaves_no_temporary(tmp_path: Path) -> None:
@@ -35,3 +35,12 @@ def test_a_failed_write_leaves_the_old_file(tmp_path: Path) -> None:
         tmp.write_text("half")
         raise RuntimeError("cut off")
     assert p.read_text() == "old"
+
+
+def test_file_digest_is_the_head_of_the_sha256_of_the_bytes(tmp_path: Path) -> None:
+    import hashlib
+
+    p = tmp_path / "weights.pt"
+    p.write_bytes(bytes(range(256)) * 5000)  # more than one 1 MiB piece
+    full = hashlib.sha256(p.read_bytes()).hexdigest()
+    assert file_digest(p) == full[:16] and file_digest(str(p), n=64) == full

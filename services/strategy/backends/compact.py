@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ from services.strategy.backends.base import (
     StrategyInput,
     ThreadedBackend,
 )
+from shared.files import file_digest
 from shared.messages import Strategy
 
 
@@ -45,7 +45,7 @@ class CompactBackend(ThreadedBackend):
         meta = self.loaded_student.meta
         # the card's name says what it was trained on; the file digest tells two students
         # trained on the same data apart (the README names students by it)
-        sha = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+        sha = file_digest(path)
         self.model_name = f"{meta.get('name', f'student:{Path(path).name}')}@{sha}"
         self._student = student
 
