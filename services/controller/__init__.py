@@ -20,6 +20,6 @@ Public in-process API (no bus needed; the distillation pipeline rolls out with i
   ``update(t_s) -> Activation(sigma, strategy, ...)``, ``reset()``.
 - ``services.controller.config.load_config(path=None, **overrides) -> ControllerConfig``:
   the validated templates file (default ``services/controller/templates.toml``).
-- ``services.controller.ocp.SOLVERS``: the solver registry (``fatrop`` default,
-  ``fatrop_jit``, ``ipopt``, ``ipopt_jit``).
+- ``services.controller.solvers.SOLVERS``: the solver registry (``fatrop`` default,
+  ``fatrop_jit``, ``ipopt``, ``ipopt_jit``); ``register_solver(name)`` adds one.
 """

@@ -44,8 +44,8 @@ def main(
     load_plugins_or_exit()  # EAMP_PLUGINS: out-of-tree backends register before lookup
     from services.controller.config import ConfigError
     from services.controller.node import build_mpc, run_controller
-    from services.controller.ocp import UnknownSolverError
     from services.controller.settings import ControllerSettings
+    from services.controller.solvers import UnknownSolverError
     from shared.runtime import run_service, setup_logging
     from shared.settings import print_checked, settings_or_exit
 
@@ -69,7 +69,7 @@ def main(
         print_checked("controller", settings)
         return
     if build_solver:
-        from services.controller.ocp import jit_cache_dir
+        from services.controller.jit import jit_cache_dir
 
         ocp = mpc.ocp
         where = f" (cache {jit_cache_dir()})" if ocp.solver_name.endswith("_jit") else ""

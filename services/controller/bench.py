@@ -15,7 +15,7 @@ import typer
 
 CYCLE = [None, "cruise", "follow", "nudge", "overtake", "yield"]
 # the compiled FATROP: its first build on a machine compiles for ~15-60 s, later builds load the
-# cached object (see ocp.jit_cache_dir); without a C compiler it falls back to ``fatrop``
+# cached object (see jit.jit_cache_dir); without a C compiler it falls back to ``fatrop``
 BENCH_SOLVER: str | None = None  # None: the controller config's solver (what the node runs)
 
 

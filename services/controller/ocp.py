@@ -9,30 +9,26 @@ Decision variables are ordered stage by stage, ``z_0, w_0, z_1, w_1, ..., z_T`` 
 turns the rate limits into stage-wise constraints) and ``w_k = [v, delta, eps]``. Constraints
 follow the same order (dynamics, then that stage's path constraints), the structure FATROP's
 ``structure_detection`` expects; every other solver accepts the same NLP.
+
+The solvers of that NLP are :mod:`services.controller.solvers` (the registry) and, compiled,
+:mod:`services.controller.jit`.
 """
 
 from __future__ import annotations
 
-import atexit
-import contextlib
-import logging
-import os
-import shlex
-import shutil
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import InitVar, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from services.controller.model import NU, NX, BicycleModel
 
-log = logging.getLogger("eamp.controller.ocp")
+# the registry stays importable from here, as before services.controller.solvers existed (a
+# plug-in may register its solver so)
+from services.controller.solvers import SOLVERS, make_solver, register_solver
 
 NZ = NX + NU  # stage state: bicycle state + previous input
 NW = NU + 1  # stage control: input + slack
@@ -213,189 +209,6 @@ def build_nlp(spec: OcpSpec, model: BicycleModel | None = None) -> Nlp:
 
     problem = {"x": ca.vertcat(*xs), "p": P, "f": f, "g": ca.vertcat(*g)}
     return Nlp(spec, problem, eq, n, rate_rows, road_rows, obst_rows)
-
-
-# --- solvers ------------------------------------------------------------------------------
-SolverFactory = Callable[[Nlp, int], Any]
-SOLVERS: dict[str, SolverFactory] = {}
-
-
-def register_solver(name: str) -> Callable[[SolverFactory], SolverFactory]:
-    def deco(fn: SolverFactory) -> SolverFactory:
-        SOLVERS[name] = fn
-        return fn
-
-    return deco
-
-
-JIT_CACHE_ENV = "EAMP_CONTROLLER_JIT_CACHE_DIR"
-JIT_FLAGS = ["-O1"]  # -O2 compiles ~3x longer for a few per cent
-
-
-def jit_cache_dir() -> Path:
-    """Where compiled NLP functions are kept (``$EAMP_CONTROLLER_JIT_CACHE_DIR`` or XDG)."""
-    env = os.environ.get(JIT_CACHE_ENV)
-    if env:
-        return Path(env).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "eamp" / "jit"
-
-
-def _jit_opts() -> dict[str, Any]:
-    """CasADi jit through :mod:`jit_cc`, which caches object files keyed by the source hash."""
-    cache = jit_cache_dir()
-    work = _build_dir(cache / "build")
-    wrapper = Path(__file__).with_name("jit_cc.py")
-    cc = os.environ.get("CC", "gcc")
-    compiler = " ".join(
-        shlex.quote(a) for a in (sys.executable, str(wrapper), "--cache", str(cache), "--cc", cc)
-    )
-    return {
-        "jit": True,
-        "compiler": "shell",
-        "jit_name": "smpc_jit",
-        "jit_temp_suffix": True,  # per-process file names; the cache key is the content
-        "jit_cleanup": False,  # the whole scratch directory goes at exit (see _build_dir)
-        "jit_options": {
-            "compiler": compiler,
-            "flags": JIT_FLAGS,
-            "directory": f"{work}{os.sep}",
-            "cleanup": False,
-            "verbose": False,
-        },
-    }
-
-
-def _build_dir(root: Path) -> Path:
-    """This process's scratch directory for CasADi's jit files (removed at exit).
-
-    CasADi deletes its temporary objects only when the solver is destroyed, which a process
-    exiting with the solver alive never does; so each process gets ``<pid>-<random>`` under
-    ``root``, removed at exit, and directories of processes that are gone are swept here.
-    """
-    root.mkdir(parents=True, exist_ok=True)
-    for d in root.iterdir():
-        pid = d.name.split("-", 1)[0]
-        if d.is_dir() and pid.isdigit() and not _alive(int(pid)):
-            shutil.rmtree(d, ignore_errors=True)
-    work = Path(tempfile.mkdtemp(prefix=f"{os.getpid()}-", dir=root))
-    atexit.register(shutil.rmtree, work, ignore_errors=True)
-    return work
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process
-        return True
-    return True
-
-
-def _have_compiler() -> bool:
-    return shutil.which(os.environ.get("CC", "gcc")) is not None
-
-
-def _compiled(name: str, plugin: str, nlp: Nlp, opts: dict[str, Any]) -> Any:
-    """The jit-compiled solver, or None (no C compiler, or the build failed) for a fallback.
-
-    CasADi writes the generated C source into the *working directory* whatever its
-    ``directory`` option says, so the build runs inside this process's scratch directory: a
-    service whose cwd is not writable (a container running as ``nobody``) still compiles.
-    The solver is built once at start-up, before any thread that cares about the cwd.
-    """
-    import casadi as ca
-
-    if not _have_compiler():
-        log.warning("no C compiler found: using the interpreted solver")
-        return None
-    try:
-        jit = _jit_opts()
-        with contextlib.chdir(jit["jit_options"]["directory"]):
-            return ca.nlpsol(name, plugin, nlp.problem, {**opts, **jit})
-    except Exception as exc:  # compile/link errors surface as RuntimeError
-        log.warning("jit compilation failed, using the interpreted solver: %s", str(exc)[:300])
-        return None
-
-
-def _fatrop(nlp: Nlp, max_iter: int, jit: bool) -> Any:
-    import casadi as ca
-
-    opts: dict[str, Any] = {
-        "expand": True,
-        "structure_detection": "auto",
-        "equality": nlp.equality,
-        "print_time": False,
-        "fatrop": {"print_level": 0, "max_iter": max_iter, "tol": 1e-4, "mu_init": 1e-1},
-    }
-    if jit:
-        compiled = _compiled("smpc_fatrop_jit", "fatrop", nlp, opts)
-        if compiled is not None:
-            return compiled
-    return ca.nlpsol("smpc_fatrop", "fatrop", nlp.problem, opts)
-
-
-def _ipopt(nlp: Nlp, max_iter: int, jit: bool) -> Any:
-    import casadi as ca
-
-    opts: dict[str, Any] = {
-        "expand": True,
-        "print_time": False,
-        "ipopt": {
-            "print_level": 0,
-            "sb": "yes",
-            "max_iter": max_iter,
-            "tol": 1e-4,
-            "acceptable_tol": 1e-3,
-            "warm_start_init_point": "yes",
-            "mu_init": 1e-2,
-        },
-    }
-    if jit:
-        compiled = _compiled("smpc_ipopt_jit", "ipopt", nlp, opts)
-        if compiled is not None:
-            return compiled
-    return ca.nlpsol("smpc_ipopt", "ipopt", nlp.problem, opts)
-
-
-@register_solver("fatrop")
-def fatrop_solver(nlp: Nlp, max_iter: int) -> Any:
-    """FATROP with stage-wise structure detection (Riccati-based interior point)."""
-    return _fatrop(nlp, max_iter, jit=False)
-
-
-@register_solver("fatrop_jit")
-def fatrop_jit_solver(nlp: Nlp, max_iter: int) -> Any:
-    """FATROP with the NLP functions jit-compiled by gcc."""
-    return _fatrop(nlp, max_iter, jit=True)
-
-
-@register_solver("ipopt")
-def ipopt_solver(nlp: Nlp, max_iter: int) -> Any:
-    """IPOPT (MUMPS) on the expanded SX problem."""
-    return _ipopt(nlp, max_iter, jit=False)
-
-
-@register_solver("ipopt_jit")
-def ipopt_jit_solver(nlp: Nlp, max_iter: int) -> Any:
-    """IPOPT with the NLP functions jit-compiled by gcc."""
-    return _ipopt(nlp, max_iter, jit=True)
-
-
-class UnknownSolverError(ValueError):
-    pass
-
-
-def make_solver(nlp: Nlp, name: str, max_iter: int = 50) -> Any:
-    """Build the named solver for ``nlp``; an unknown name lists the known ones."""
-    try:
-        factory = SOLVERS[name]
-    except KeyError:
-        raise UnknownSolverError(
-            f"unknown MPC solver {name!r}; known solvers: {', '.join(sorted(SOLVERS))}"
-        ) from None
-    return factory(nlp, max_iter)
 
 
 @dataclass

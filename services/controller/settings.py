@@ -18,8 +18,9 @@ class ControllerSettings(ServiceSettings):
     model_config = SettingsConfigDict(
         env_prefix="EAMP_CONTROLLER_", env_nested_delimiter="__", extra="ignore"
     )
-    # ocp.JIT_CACHE_ENV, read where the compiled solver is built (not imported: ocp imports
-    # what imports these settings); a test checks that the two agree
+    # jit.JIT_CACHE_ENV, read where the compiled solver is built (kept literal here, as before
+    # it moved out of ocp, which imports what imports these settings); a test checks that
+    # the two agree
     EXTRA_ENV: ClassVar[tuple[str, ...]] = ("EAMP_CONTROLLER_JIT_CACHE_DIR",)
 
     templates: Path | None = Field(None, description="controller TOML (default: packaged)")

@@ -166,7 +166,7 @@ def test_scalar_speed_limit_equals_the_interpolation():
 
 
 def test_jit_scratch_directories_of_dead_processes_are_swept(tmp_path: Path):
-    from services.controller.ocp import _build_dir
+    from services.controller.jit import _build_dir
 
     root = tmp_path / "build"
     stale = root / "999999999-dead"  # no such pid

@@ -12,9 +12,9 @@ import pytest
 
 from services.controller.config import load_config
 from services.controller.node import build_mpc
-from services.controller.ocp import UnknownSolverError
 from services.controller.settings import ControllerSettings
 from services.controller.smpc import FALLBACK_RESCUE, SemanticMPC, solve_fits
+from services.controller.solvers import UnknownSolverError
 from shared.messages import ObjectList
 from tests.controller.canned import ego_at, obj, straight_route
 

@@ -6,8 +6,9 @@ import casadi
 import pytest
 
 from services.controller.config import ConfigError, load_config
-from services.controller.ocp import SOLVERS, OcpSolver, UnknownSolverError
+from services.controller.ocp import OcpSolver
 from services.controller.smpc import SemanticMPC
+from services.controller.solvers import SOLVERS, UnknownSolverError
 from shared.messages import ObjectList, Strategy
 from tests.controller.canned import ego_at, obj, straight_route
 

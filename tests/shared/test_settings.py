@@ -195,7 +195,7 @@ def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, c
         "EAMP_ZENOH_CONNECT": "EAMP_ZENOH__CONNECT",
     }
     assert dict(unknown_settings(BusSettings)) == {"EAMP_ZENOH_CONNECT": "EAMP_ZENOH__CONNECT"}
-    from services.controller.ocp import JIT_CACHE_ENV
+    from services.controller.jit import JIT_CACHE_ENV
 
     assert ControllerSettings.EXTRA_ENV == (JIT_CACHE_ENV,)
     build_settings(ControllerSettings)
