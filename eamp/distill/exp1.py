@@ -313,7 +313,7 @@ def plot_fig4(result: dict[str, Any], out_dir: Path) -> list[Path]:
     """The two panels of Fig. 4: SAcc per difficulty (left) and per strategy (right). A
     category without held-out samples is marked n/a, not drawn as 0 %."""
 
-    from eamp.experiments.plots import figure, save_figure
+    from eamp.experiments.figure import figure, save_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = result["rows"]

@@ -14,7 +14,7 @@ import json
 import os
 import sys
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -119,7 +119,8 @@ def _run_experiment(
     run: bool,
     pin: bool | None,
 ) -> dict[str, Any]:
-    from eamp.experiments import plots
+    from eamp.experiments import bars, plots
+    from eamp.experiments.figure import why_not_drawn
     from eamp.experiments.trace import load_trace
 
     # a stored result resumes only if it was produced with this run's models and settings;
@@ -167,25 +168,33 @@ def _run_experiment(
     )
     write_atomic(out / "table.md", caption + md)
     write_json(out / "rows.json", rows, indent=1)
-    figures = []
+    figures: list[str] = []
+    figure_errors: dict[str, str] = {}  # file name -> why it was not drawn (a warning)
+
+    def draw(name: str, make: Callable[[Path], Path]) -> None:
+        try:
+            figures.append(str(make(out / name)))
+        except Exception as exc:  # the results are on disk: their report must not be lost
+            figure_errors[name] = why_not_drawn(exc)
+
     if rows:
-        bars = plots.plot_exp2 if by_level else plots.plot_exp3
+        chart = bars.plot_exp2 if by_level else bars.plot_exp3
         note = (  # the table's caption, in plain text
             f"{exp} on {', '.join(scenarios)}, seeds {seeds[0]}-{seeds[-1]}, "
             f"latency profile {latency_profile}"
             if tasks
             else None
         )
-        figures.append(str(bars(rows, out / f"{exp}.png", records=records, note=note)))
+        draw(f"{exp}.png", lambda p: chart(rows, p, records=records, note=note))
     # the qualitative figures: first trial of each cell, methods side by side
     groups = sorted({t.group for t in tasks})
     for g in groups:
         cell = [t for t in tasks if t.group == g and t.trace]
         cell.sort(key=lambda t: METHOD_ORDER.get(t.method, 9))
-        traces = [load_trace(trace_path(out, t)) for t in cell if trace_path(out, t).is_file()]
-        if traces:
+        paths = [trace_path(out, t) for t in cell if trace_path(out, t).is_file()]
+        if paths:
             name = "fig7.png" if exp == "exp3" else f"traj-{g}.png"
-            figures.append(str(plots.plot_fig7(traces, out / name)))
+            draw(name, lambda p, paths=paths: plots.plot_fig7([load_trace(t) for t in paths], p))
     walls = stats["episode_wall_s"]
     ticks = stats["ticks"]
     return {
@@ -217,6 +226,7 @@ def _run_experiment(
         "worker_cpus": [cpus for _, cpus in sorted(stats.get("worker_cpus", {}).items())],
         "table_md": str(out / "table.md"),
         "figures": figures,
+        "figure_errors": figure_errors,
         "out": str(out),
     }
 
@@ -239,6 +249,11 @@ def _print(report: dict[str, Any], json_out: bool) -> None:
             + escape(", ".join(sorted(gaps)))
             + ". To run them again, delete their files in "
             + f"{escape(report['out'])}/episodes and give the same command"
+        )
+    for name, why in (report.get("figure_errors") or {}).items():
+        err.print(
+            f"[yellow]warning:[/yellow] figure {escape(name)} not drawn ({escape(why)}); the "
+            f"results and table are in {escape(report['out'])}"
         )
     if len(versions := report["code_versions"]) > 1:
         err.print(

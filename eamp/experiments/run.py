@@ -290,6 +290,7 @@ def write_plots(trace_path: Path, out: Path) -> tuple[list[str], str | None]:
     """bev.png and speed.png of a written trace: (the figures written, why the others were
     not). The metrics and trace are on disk by now, so a figure that fails is a warning: the
     episode's result and exit status stay what the episode earned."""
+    from eamp.experiments.figure import why_not_drawn
     from eamp.experiments.plots import plot_bev, plot_speed
     from eamp.experiments.trace import load_trace
 
@@ -299,8 +300,7 @@ def write_plots(trace_path: Path, out: Path) -> tuple[list[str], str | None]:
         for plot, name in ((plot_bev, "bev.png"), (plot_speed, "speed.png")):
             written.append(str(plot(tf, out / name)))
     except Exception as exc:  # any drawing failure, reported in one line
-        first = (str(exc).splitlines() or [""])[0]
-        return written, f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+        return written, why_not_drawn(exc)
     return written, None
 
 

@@ -103,7 +103,7 @@ def test_fig4_marks_a_category_without_samples_instead_of_drawing_zero(tmp_path)
     row = {"model": "m", "per_difficulty": dict.fromkeys(DIFFICULTIES, 0.95)}
     row["per_strategy"] = per_strategy
     from eamp.distill.exp1 import draw_sacc_bars
-    from eamp.experiments.plots import figure
+    from eamp.experiments.figure import figure
 
     with figure(4, 3) as fig:
         ax = fig.add_subplot()

@@ -227,6 +227,30 @@ def test_the_report_says_when_its_results_come_from_more_than_one_platform(
     assert "aarch64/DEFAULT torch" in err
 
 
+def test_a_figure_that_cannot_be_drawn_is_a_warning_and_the_report_stands(tmp_path, capsys) -> None:
+    """The figures come after every result is on disk: one that fails (here an unreadable
+    trace) is named in the report and a warning, and the table and the others are written."""
+    from eamp.experiments.bench import _print
+    from eamp.experiments.results import trace_path
+
+    tasks = plan_exp2(1, methods=["rda", "eamp"], levels=["easy"])  # the first trial: traced
+    assert all(t.trace for t in tasks)
+    summary = {"mode": "lockstep", "latency_profile": "paper"}
+    for t in tasks:
+        rec = {**_rec("easy", t.method, True, 3.0, 30.0), **summary, "seed": t.seed}
+        write_result(tmp_path, t, rec, "abc123")
+        trace_path(tmp_path, t).parent.mkdir(parents=True, exist_ok=True)
+        trace_path(tmp_path, t).write_text("not a trace\n")
+    report = run_experiment("exp2", tasks, tmp_path, 1, "paper", show_progress=False, run=False)
+    assert list(report["figure_errors"]) == ["traj-easy.png"]
+    assert report["figures"] == [str(tmp_path / "exp2.png")]
+    assert (tmp_path / "table.md").is_file() and (tmp_path / "exp2.png").is_file()
+    capsys.readouterr()
+    _print(report, json_out=True)
+    err = " ".join(capsys.readouterr().err.split())
+    assert "warning: figure traj-easy.png not drawn (" in err
+
+
 def test_plans_cover_the_paper_grid() -> None:
     t2 = plan_exp2(20)
     assert len(t2) == 240 and len({t.key for t in t2}) == 240
