@@ -34,6 +34,12 @@ log = logging.getLogger("eamp.bus")
 Policy = Literal["latest", "queue"]
 
 
+def _expire(waiter: asyncio.Future[None]) -> None:
+    """A :meth:`Subscription.get` timer: wake the waiter (it then sees the deadline)."""
+    if not waiter.done():
+        waiter.set_result(None)
+
+
 class AliveWatch:
     """The services whose liveliness token is up now, and those seen up at least once (so a
     service that has not appeared yet is not mistaken for one that died)."""
@@ -157,8 +163,31 @@ class Subscription(Generic[M]):
         return self._buf.popleft()
 
     async def get(self, timeout_s: float | None = None) -> M:
-        """The next message, or TimeoutError."""
-        return await asyncio.wait_for(self.__anext__(), timeout_s)
+        """The next message, or TimeoutError (StopAsyncIteration once closed and empty).
+
+        The same as ``asyncio.wait_for(self.__anext__(), timeout_s)``, without the task
+        that wait_for wraps the wait in: a lockstep world and controller each wait here once
+        per tick, and that task cost two more event-loop passes per message."""
+        if self._buf:
+            return self._buf.popleft()
+        if timeout_s is None:
+            return await self.__anext__()
+        if timeout_s <= 0:
+            raise TimeoutError
+        deadline = self._loop.time() + timeout_s
+        while not self._buf:
+            if self._closed:
+                raise StopAsyncIteration
+            left = deadline - self._loop.time()
+            if left <= 0:
+                raise TimeoutError
+            waiter = self._waiter = self._loop.create_future()
+            timer = self._loop.call_later(left, _expire, waiter)
+            try:
+                await waiter
+            finally:
+                timer.cancel()
+        return self._buf.popleft()
 
     def pending(self) -> int:
         return len(self._buf)
