@@ -21,7 +21,7 @@ from services.controller.config import load_config
 from services.controller.lockstep import COUNTED_TOPIC, TickBook
 from services.controller.settings import ControllerSettings
 from services.controller.smpc import SemanticMPC
-from shared.bus import Bus, Subscription
+from shared.bus import Bus
 from shared.messages import (
     EgoState,
     LockstepAck,
@@ -79,13 +79,18 @@ async def run_controller(
     changed = asyncio.Event()
     budget_ms = mpc.config.time_budget_ms
 
-    async def pump(sub: Subscription, add: Callable[[object], None]) -> None:
-        async for msg in sub:
+    def recorder(key: str, add: Callable[[object], None]) -> Callable[[object], None]:
+        """The bus callback of one input: stored straight from the bus (no task wake-up
+        per message), in arrival order, as the trigger and the strategy store theirs."""
+
+        def record(msg: object) -> None:
             try:
                 add(msg)
             except Exception:  # one bad message must not silence this input for good
-                log.exception("input on %s not recorded", sub.key)
+                log.exception("input on %s not recorded", key)
             changed.set()
+
+        return record
 
     def lost(topic: str) -> Callable[[str], None]:
         """A counted message that did not decode: the book stops waiting for it (a lockstep
@@ -105,12 +110,10 @@ async def run_controller(
         (keys.decision, StrategyDecision, "queue", book.add_decision, "decision"),
         (keys.lockstep("*"), LockstepAck, "queue", book.add_ack, None),
     ]
-    tasks = [
-        asyncio.create_task(
-            pump(bus.subscribe(key, model, policy, on_drop=lost(t) if t else None), add)
+    for key, model, policy, add, t in feeds:
+        bus.subscribe(
+            key, model, policy, callback=recorder(key, add), on_drop=lost(t) if t else None
         )
-        for key, model, policy, add, t in feeds
-    ]
     ticks = bus.subscribe(keys.tick, WorldTick, "queue")
     log_event(
         log,
@@ -183,94 +186,89 @@ async def run_controller(
 
     last_strategy: object = None
     last_gaps: list[str] = []
-    try:
-        while not stop.is_set():
-            try:
-                tick = await ticks.get(timeout_s=0.5)
-            except TimeoutError:
-                continue
-            if tick.mode == "realtime":
-                while ticks.pending():  # use the newest tick, skip a backlog
-                    tick = await ticks.get()  # returns at once (wait_for(..., 0) would raise)
-            if book.begin_tick(tick):
-                mpc.reset()
-                backoff.reset()
-                backoff_failed = False
-                gone.clear()  # the world saw every service alive before this episode's tick 0
-                told.clear()
-                told_after.clear()
-                last_gaps = []
-                log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
-            gaps: list[str] = []
-            if tick.mode == "lockstep":
-                await wait_ready(tick)
-                mpc.time_budget_ms = budget_ms if settings.budget_in_lockstep else None
-                gaps = book.gaps(tick)
-                if gaps != last_gaps:  # logged when they change: a gone service is every tick
-                    log_event(
-                        log, "lockstep gaps", episode_id=tick.episode_id, tick=tick.tick, gaps=gaps
-                    )
-                    last_gaps = gaps
-            else:
-                mpc.time_budget_ms = budget_ms
-            ego, objects, route = book.inputs(tick)
-            if ego is None or objects is None or route is None:
+    while not stop.is_set():
+        try:
+            tick = await ticks.get(timeout_s=0.5)
+        except TimeoutError:
+            continue
+        if tick.mode == "realtime":
+            while ticks.pending():  # use the newest tick, skip a backlog
+                tick = await ticks.get()  # returns at once (wait_for(..., 0) would raise)
+        if book.begin_tick(tick):
+            mpc.reset()
+            backoff.reset()
+            backoff_failed = False
+            gone.clear()  # the world saw every service alive before this episode's tick 0
+            told.clear()
+            told_after.clear()
+            last_gaps = []
+            log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
+        gaps: list[str] = []
+        if tick.mode == "lockstep":
+            await wait_ready(tick)
+            mpc.time_budget_ms = budget_ms if settings.budget_in_lockstep else None
+            gaps = book.gaps(tick)
+            if gaps != last_gaps:  # logged when they change: a gone service is every tick
                 log_event(
-                    log,
-                    "no inputs for tick; skipped",
-                    tick=tick.tick,
-                    has_ego=ego is not None,
-                    has_route=route is not None,
+                    log, "lockstep gaps", episode_id=tick.episode_id, tick=tick.tick, gaps=gaps
                 )
-                continue
-            act = book.activation(tick.sim_time_s)
-            was_backing = backoff.active
-            cmd = None
-            try:
-                geom = mpc.geometry(route)
-                reverse = backoff.update(
-                    ego,
-                    objects,
-                    act.strategy,
-                    geom,
-                    keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
-                    heading_margin_rad=mpc.config.heading_margin_rad,
-                )
-                if reverse is not None:
-                    if not was_backing:
-                        mpc.reset()  # its warm start is a plan from where the robot was stuck
-                        log_event(
-                            log, "back off", tick=tick.tick, n=backoff.count, strategy=act.strategy
-                        )
-                    steer = backoff.steer(ego, geom, reverse, mpc.config.limits.steer_max_rad)
-                    cmd = backoff_command(ego, reverse, act.strategy, steer)
-            except Exception:  # the SMPC step below meets the same input and stops safely
-                if not backoff_failed:  # once per episode, not at 20 Hz
-                    log.exception("back-off failed on tick %d; the SMPC steps instead", tick.tick)
-                backoff_failed = True
-                cmd = None
-            if cmd is None:  # (make_step never raises: a failure is its fallback command)
-                cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
-            cmd = cmd.model_copy(
-                update={"tick": tick.tick, "episode_id": tick.episode_id, "lockstep_gaps": gaps}
+                last_gaps = gaps
+        else:
+            mpc.time_budget_ms = budget_ms
+        ego, objects, route = book.inputs(tick)
+        if ego is None or objects is None or route is None:
+            log_event(
+                log,
+                "no inputs for tick; skipped",
+                tick=tick.tick,
+                has_ego=ego is not None,
+                has_route=route is not None,
             )
-            bus.publish(keys.command, cmd)
-            book.mark_solved()
-            if act.strategy != last_strategy:
-                log_event(
-                    log,
-                    "strategy",
-                    tick=tick.tick,
-                    sim_time_s=tick.sim_time_s,
-                    strategy=act.strategy,
-                    sigma=act.sigma,
-                )
-                last_strategy = act.strategy
-            if cmd.fallback not in (None, FALLBACK_BACK_OFF):  # (a back-off is logged once, above)
-                log_event(
-                    log, "fallback", tick=tick.tick, fallback=cmd.fallback, status=cmd.solver_status
-                )
-    finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+            continue
+        act = book.activation(tick.sim_time_s)
+        was_backing = backoff.active
+        cmd = None
+        try:
+            geom = mpc.geometry(route)
+            reverse = backoff.update(
+                ego,
+                objects,
+                act.strategy,
+                geom,
+                keep_out_m=mpc.config.template(act.strategy).theta.d_min_m,
+                heading_margin_rad=mpc.config.heading_margin_rad,
+            )
+            if reverse is not None:
+                if not was_backing:
+                    mpc.reset()  # its warm start is a plan from where the robot was stuck
+                    log_event(
+                        log, "back off", tick=tick.tick, n=backoff.count, strategy=act.strategy
+                    )
+                steer = backoff.steer(ego, geom, reverse, mpc.config.limits.steer_max_rad)
+                cmd = backoff_command(ego, reverse, act.strategy, steer)
+        except Exception:  # the SMPC step below meets the same input and stops safely
+            if not backoff_failed:  # once per episode, not at 20 Hz
+                log.exception("back-off failed on tick %d; the SMPC steps instead", tick.tick)
+            backoff_failed = True
+            cmd = None
+        if cmd is None:  # (make_step never raises: a failure is its fallback command)
+            cmd = await asyncio.to_thread(mpc.make_step, ego, objects, route, act.strategy)
+        cmd = cmd.model_copy(
+            update={"tick": tick.tick, "episode_id": tick.episode_id, "lockstep_gaps": gaps}
+        )
+        bus.publish(keys.command, cmd)
+        book.mark_solved()
+        if act.strategy != last_strategy:
+            log_event(
+                log,
+                "strategy",
+                tick=tick.tick,
+                sim_time_s=tick.sim_time_s,
+                strategy=act.strategy,
+                sigma=act.sigma,
+            )
+            last_strategy = act.strategy
+        if cmd.fallback not in (None, FALLBACK_BACK_OFF):  # (a back-off is logged once, above)
+            log_event(
+                log, "fallback", tick=tick.tick, fallback=cmd.fallback, status=cmd.solver_status
+            )
