@@ -15,7 +15,7 @@ import itertools
 import math
 import weakref
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -283,8 +283,9 @@ class Renderer:
         x, y, yaw, _, _ = w._poses() if w.n else (np.empty(0),) * 5
         return SceneState(w.tick, w.time_s, self.camera_pose(), (x.copy(), y.copy(), yaw.copy()))
 
-    def camera(self, w: int = 320, h: int = 240, scene: SceneState | None = None) -> np.ndarray:
-        """The camera image of ``scene`` (default: the world now); a pure function of it."""
+    def _camera(self, w: int, h: int, scene: SceneState | None) -> tuple[np.ndarray, Any]:
+        """The ground and sky in an array, and the PIL image the agents were drawn on (None:
+        none in view, the array is the image)."""
         scene = scene or self.scene()
         f, cx, cy, v0, gx, gy, sky_img, fwd, left, up = self._ray_table(w, h)
         camx, camy, yaw = scene.camera
@@ -301,8 +302,23 @@ class Renderer:
         out = np.empty((h, w, 3), dtype=np.uint8)
         out[:v0] = sky_img
         np.take(self.tex_flat, ri, axis=0, out=out[v0:].reshape(-1, 3))
-        self._draw_agents(out, scene.agents, f, cx, cy, camx, camy, yaw, fwd, left, up)
+        drawn = self._draw_agents(out, scene.agents, f, cx, cy, camx, camy, yaw, fwd, left, up)
+        return out, drawn
+
+    def camera(self, w: int = 320, h: int = 240, scene: SceneState | None = None) -> np.ndarray:
+        """The camera image of ``scene`` (default: the world now); a pure function of it."""
+        out, drawn = self._camera(w, h, scene)
+        if drawn is not None:
+            out[...] = np.asarray(drawn)
         return out
+
+    def camera_jpeg(
+        self, w: int = 320, h: int = 240, quality: int = 80, scene: SceneState | None = None
+    ) -> bytes:
+        """``jpeg(camera(w, h, scene), quality)``, the same bytes, without copying the drawn
+        image back into an array and out again."""
+        out, drawn = self._camera(w, h, scene)
+        return self._jpeg(drawn if drawn is not None else Image.fromarray(out), quality)
 
     def _part_table(self):
         """Static per-part arrays (agent index, dx, z0, L, W, H, colour) built once."""
@@ -321,8 +337,9 @@ class Renderer:
             self._parts = (arr[:, 0].astype(int), arr[:, 1:], np.array(cols).reshape(-1, 3))
         return self._parts
 
-    def _draw_agents(self, img, agents, f, cx, cy, camx, camy, yaw, fwd, left, up) -> None:
-        """Agents (class parts) and scenery blocks as shaded 3D boxes, far to near."""
+    def _draw_agents(self, img, agents, f, cx, cy, camx, camy, yaw, fwd, left, up) -> Any:
+        """Agents (class parts) and scenery blocks as shaded 3D boxes, far to near, drawn on
+        a PIL copy of ``img`` that is returned (None: nothing in view, ``img`` is the image)."""
         world = self.world
         c, s = math.cos(yaw), math.sin(yaw)
         blocks = []  # (bx, by, byaw, L, W, H, z0, colour, radius) per source
@@ -360,14 +377,14 @@ class Renderer:
                 )
             )
         if not blocks:
-            return
+            return None
         bx, by, pyaw, L, W, H, z0, pcol, rad = (
             np.concatenate(v) for v in zip(*blocks, strict=True)
         )
         rx, ry = bx - camx, by - camy
         keep = ((rx * c + ry * s) > -rad - 3.0) & (np.hypot(rx, ry) - rad < self.max_range_m)
         if not keep.any():
-            return
+            return None
         bx, by, pyaw, L, W, H, z0, pcol = (v[keep] for v in (bx, by, pyaw, L, W, H, z0, pcol))
         ca, sa = np.cos(pyaw), np.sin(pyaw)
         # 8 corners per part: bottom ring then top ring (front-left, back-left, back-right,
@@ -388,7 +405,7 @@ class Renderer:
         in_front = zc.min(axis=1) > 0
         ok &= ~(in_front & ((xc > zc * half).all(axis=1) | (xc < -zc * half).all(axis=1)))
         if not ok.any():
-            return
+            return None
         wx, wy, wz, xc, zc, vf = wx[ok], wy[ok], wz[ok], xc[ok], zc[ok], vf[ok]
         pcol, ca, sa = pcol[ok], ca[ok], sa[ok]
         yc = -(vf * up[0] + wz * up[2])
@@ -428,12 +445,16 @@ class Renderer:
                     dr.polygon(pts, fill=tuple(cols[n]))
             else:
                 dr.polygon([tuple(q) for q in uv[n]], fill=tuple(cols[n]))
-        img[...] = np.asarray(pil)
+        return pil
 
     @staticmethod
     def jpeg(img: np.ndarray, quality: int = 80) -> bytes:
+        return Renderer._jpeg(Image.fromarray(img), quality)
+
+    @staticmethod
+    def _jpeg(img: Image.Image, quality: int) -> bytes:
         buf = io.BytesIO()
-        Image.fromarray(img).save(buf, format="JPEG", quality=quality)
+        img.save(buf, format="JPEG", quality=quality)
         return buf.getvalue()
 
     # --- bird's-eye ---------------------------------------------------------------------------

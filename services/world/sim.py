@@ -792,7 +792,7 @@ class World:
             encoding="jpeg",
             width=width,
             height=height,
-            data=r.jpeg(r.camera(width, height, scene), quality),
+            data=r.camera_jpeg(width, height, quality, scene),
             fov_deg=r.fov_deg,
             camera_height_m=r.cam_height_m,
         )

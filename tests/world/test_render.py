@@ -108,3 +108,18 @@ def test_a_world_that_rendered_is_freed_without_the_cyclic_gc() -> None:
         assert ref() is None
     finally:
         gc.enable()
+
+
+def test_camera_jpeg_is_the_jpeg_of_the_camera_image() -> None:
+    """The frame a world publishes or serves skips the array copy of the drawn image, and
+    must still be the very bytes of encoding the camera image (with agents in view, and of
+    an empty road where nothing is drawn)."""
+    for agents in ([cargo(25.0), cargo(12.0, lane=1, h=2.0)], []):
+        w = make_world(agents)
+        r = w._get_renderer()
+        for _ in range(3):
+            scene = r.scene()
+            want = r.jpeg(r.camera(320, 240, scene), 80)
+            assert r.camera_jpeg(320, 240, 80, scene) == want
+            assert w.camera_frame(320, 240, 80, scene).data == want
+            w.step(2.0, 0.05)
