@@ -205,3 +205,30 @@ async def test_a_service_waits_for_a_router_that_starts_after_it() -> None:
         await bus.close()
     finally:
         router.close()
+
+
+def test_get_times_out_returns_what_arrives_and_ends_when_closed() -> None:
+    """Subscription.get (no wait_for task): TimeoutError on time, the message that arrives
+    while it waits, what is buffered at once (even with timeout 0 only when buffered), and
+    StopAsyncIteration once closed; no session needed."""
+    from shared.bus import Subscription
+    from shared.codec import DropCounter
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        sub = Subscription(loop, "k", m.EgoState, DropCounter(), "queue", 8)
+        t0 = loop.time()
+        with pytest.raises(TimeoutError):
+            await sub.get(timeout_s=0.05)
+        assert loop.time() - t0 >= 0.05
+        with pytest.raises(TimeoutError):
+            await sub.get(timeout_s=0)
+        loop.call_later(0.02, sub._deliver, ego(tick=3))
+        assert (await sub.get(timeout_s=5.0)).tick == 3
+        sub._deliver(ego(tick=4))
+        assert (await sub.get(timeout_s=0)).tick == 4
+        loop.call_later(0.02, sub.close)
+        with pytest.raises(StopAsyncIteration):
+            await sub.get(timeout_s=5.0)
+
+    asyncio.run(main())
