@@ -108,14 +108,20 @@ def image_array(image: Image.Image, config: StudentConfig) -> np.ndarray:
     return ((arr - _MEAN) / _STD).transpose(2, 0, 1).copy()
 
 
+def _bounded(values: Sequence[float]) -> np.ndarray:
+    """Features in [-5, 5] as float32, a non-finite one as 0 (NaN) or the bound: bounded
+    before the cast, so a value beyond float32's range is the bound, not an overflow."""
+    arr = np.nan_to_num(np.asarray(values, dtype=np.float64), nan=0.0, posinf=5.0, neginf=-5.0)
+    return np.clip(arr, -5.0, 5.0).astype(np.float32)
+
+
 def ego_array(ego: EgoState, config: StudentConfig) -> np.ndarray:
     """The ego features named in the config, scaled; non-finite values become 0."""
     out = []
     for name in config.ego_features:
         attr, scale = EGO_FEATURES[name]
         out.append(float(getattr(ego, attr)) / scale)
-    arr = np.nan_to_num(np.asarray(out, dtype=np.float32), nan=0.0, posinf=5.0, neginf=-5.0)
-    return np.clip(arr, -5.0, 5.0)
+    return _bounded(out)
 
 
 def kind_array(description: str) -> np.ndarray:
@@ -192,9 +198,8 @@ def object_array(
         ]
         if relative:
             row.extend(relative_features(ego, x, y, vx, vy, o.length_m, o.width_m))
-        out[i, n_cls:] = (*row, 1.0)
-    out = np.nan_to_num(out, nan=0.0, posinf=5.0, neginf=-5.0)
-    return np.clip(out, -5.0, 5.0).reshape(-1)
+        out[i, n_cls:] = _bounded((*row, 1.0))
+    return out.reshape(-1)
 
 
 def state_array(

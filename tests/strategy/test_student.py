@@ -272,3 +272,30 @@ def test_kind_dropout_teaches_the_student_that_no_kind_is_not_a_calm_scene():
 def test_kind_dropout_must_be_a_probability():
     with pytest.raises(ValueError, match="kind_dropout"):
         st.train_student(_kind_samples(4), config=CFG, epochs=1, kind_dropout=1.0)
+
+
+def test_features_beyond_float32_are_the_bound_without_an_overflow_warning() -> None:
+    """An ego or object far out of range (a bad upstream, not a crash): each feature is
+    bounded to [-5, 5] before the float32 cast, so no overflow is warned about."""
+    import warnings
+
+    cfg = st.StudentConfig(relative_features=True)
+    ego = _ego(speed=1e300)
+    far = TrackedObject(
+        id=1,
+        cls=ObjectClass.CAR,
+        x_m=5.0,
+        y_m=0.5,
+        yaw_rad=0.0,
+        vx_mps=1e300,
+        vy_mps=0.0,
+        length_m=4.0,
+        width_m=1.8,
+        confidence=0.9,
+    )
+    objects = ObjectList(sim_time_s=0, tick=0, objects=[far])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # RuntimeWarning: overflow encountered in cast
+        x = st.state_array(ego, cfg, objects, "a car brakes hard")
+    assert x.dtype.name == "float32" and float(abs(x).max()) == 5.0
+    assert x[cfg.ego_features.index("speed")] == 5.0
