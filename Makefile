@@ -6,7 +6,8 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export EAMP_ZENOH__MULTICAST := false
 # PyPI's Linux torch wheel bundles CUDA (GBs more); on a machine whose pip takes torch from
-# PyPI, `make setup TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu` gets the CPU build
+# PyPI, `make setup TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu` in a new .venv gets the
+# CPU build (pip keeps a torch already installed)
 TORCH_INDEX_URL ?=
 
 .PHONY: setup solver run test test-quick lint format student clean
@@ -18,7 +19,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(if $(TORCH_INDEX_URL),--extra-index-url $(TORCH_INDEX_URL)) -e '.[dev]'
 	@$(PY) -c "import torch; torch.version.cuda and print('note: torch', torch.__version__, \
-	'was installed with CUDA; for the CPU build: make setup TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu')"
+	'was installed with CUDA; for the CPU build: rm -rf $(VENV) && make setup TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu')"
 	$(PY) -m services.controller --build-solver
 	touch $(STAMP)
 

@@ -165,9 +165,10 @@ class Subscription(Generic[M]):
     async def get(self, timeout_s: float | None = None) -> M:
         """The next message, or TimeoutError (StopAsyncIteration once closed and empty).
 
-        The same as ``asyncio.wait_for(self.__anext__(), timeout_s)``, without the task
-        that wait_for wraps the wait in: a lockstep world and controller each wait here once
-        per tick, and that task cost two more event-loop passes per message."""
+        As ``asyncio.wait_for(self.__anext__(), timeout_s)``, without the task that wait_for
+        wraps the wait in: a lockstep world and controller each wait here once per tick, and
+        that task cost two more event-loop passes per message. (One difference: a message
+        already buffered is returned even with ``timeout_s <= 0``.)"""
         if self._buf:
             return self._buf.popleft()
         if timeout_s is None:

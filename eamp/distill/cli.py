@@ -8,6 +8,7 @@ import os
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -82,9 +83,8 @@ def dataset_build(
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from rich.console import Console
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from eamp.distill.build import BuildConfig, build_dataset
+    from eamp.distill.build import BuildConfig
     from eamp.distill.teachers import TEACHERS
     from eamp.distill.verify import VerifyConfig
 
@@ -124,6 +124,31 @@ def dataset_build(
         keyframes=keyframes,
         student=None if student is None else str(student),
     )
+    # what ends the build is said after the bars stop (their last redraw would erase a line
+    # printed while they run)
+    try:
+        card = _build_with_bars(out, cfg, workers, resume, n_train, n_heldout, err)
+    except (FileExistsError, ValueError) as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:  # the samples written so far stay: say how to go on
+        err.print(
+            f"[yellow]interrupted: the samples in {escape(str(out))} are kept; the same "
+            "command with --resume continues the build[/yellow]",
+            highlight=False,
+        )
+        raise typer.Exit(130) from None
+    err.print((out / "DATASET_CARD.md").read_text(encoding="utf-8"))
+    sys.stdout.write(json.dumps(card["splits"], sort_keys=True) + "\n")
+
+
+def _build_with_bars(
+    out: Path, cfg: Any, workers: int, resume: bool, n_train: int, n_heldout: int, err: Any
+) -> dict[str, Any]:
+    """``build_dataset`` with a progress bar per split; returns the card."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from eamp.distill.build import build_dataset
+
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -143,19 +168,7 @@ def dataset_build(
             bar.update(t_train, completed=counts["train"], info=info)
             bar.update(t_held, completed=counts["heldout"], info="")
 
-        try:
-            card = build_dataset(out, cfg, workers=workers, resume=resume, on_result=on_result)
-        except (FileExistsError, ValueError) as exc:
-            fail(str(exc))
-        except KeyboardInterrupt:  # the samples written so far stay: say how to go on
-            err.print(
-                f"[yellow]interrupted: the samples in {escape(str(out))} are kept; the same "
-                "command with --resume continues the build[/yellow]",
-                highlight=False,
-            )
-            raise typer.Exit(130) from None
-    err.print((out / "DATASET_CARD.md").read_text(encoding="utf-8"))
-    sys.stdout.write(json.dumps(card["splits"], sort_keys=True) + "\n")
+        return build_dataset(out, cfg, workers=workers, resume=resume, on_result=on_result)
 
 
 def dataset_outcomes(

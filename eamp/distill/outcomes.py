@@ -124,6 +124,12 @@ def _fill_locked(
             done += len(chunk)
             if on_batch is not None:
                 on_batch(done, total)
+    except BaseException:  # Ctrl-C or an error: stop the workers now, not after the batch
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+            pool = None
+        raise
     finally:
         if pool is not None:
             pool.close()

@@ -92,6 +92,7 @@ def draw_grouped(
         label, factor = METRIC_LABELS.get(metric, (metric, 1.0))
         top = 0.0
         for j, meth in enumerate(methods):
+            labelled = False  # a method's first bar names it in the legend, at any level
             for gi, g in enumerate(groups):
                 row = next(
                     (
@@ -133,8 +134,9 @@ def draw_grouped(
                     hatch=METHOD_HATCHES.get(meth, ""),
                     edgecolor="#333333",
                     lw=0.4,
-                    label=meth.upper() if gi == 0 else None,
+                    label=None if labelled else meth.upper(),
                 )
+                labelled = True
                 top = max(top, h + (factor * spread if spread else 0.0))
                 if capped:
                     ax.text(x, h, "*", ha="center", va="bottom", fontsize=8)

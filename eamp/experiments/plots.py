@@ -89,11 +89,13 @@ def _spans(ts: Sequence[float], on: Sequence[Any], dt: float) -> list[tuple[floa
 @dataclass(frozen=True)
 class Scales:
     """What panels side by side share, so that they compare: one time axis (0 to
-    ``t_end_s``), one speed range (0 to ``v_max_mps``: the colour of the ego path and the
-    speed axis) and, for the maps, one extent (None: each map its own)."""
+    ``t_end_s``), one speed range (``v_min_mps``, below 0 only if a robot backed up, to
+    ``v_max_mps``: the colour of the ego path and the speed axis) and, for the maps, one
+    extent (None: each map its own)."""
 
     t_end_s: float
     v_max_mps: float
+    v_min_mps: float = 0.0
     xlim: tuple[float, float] | None = None
     ylim: tuple[float, float] | None = None
 
@@ -107,7 +109,7 @@ def scales_of(traces: Sequence[TraceFile]) -> Scales:
     """The common scales of ``traces``: the latest end (last tick + dt, or the final state),
     and the highest of the routes' speed limits and the speeds driven or commanded (a speed
     above the limit is not clipped)."""
-    t_end, v_max = 0.0, 0.0
+    t_end, v_max, v_min = 0.0, 0.0, 0.0
     for tr in traces:
         if tr.ticks:
             t_end = max(t_end, tr.ticks[-1]["t_s"] + _dt(tr))
@@ -116,9 +118,11 @@ def scales_of(traces: Sequence[TraceFile]) -> Scales:
             t_end = max(t_end, path[-1][0])
         v_max = max([v_max, *(g["speed_mps"] for _, g in path)])
         v_max = max([v_max, *(t["cmd"]["speed_mps"] for t in tr.ticks if t["cmd"])])
+        v_min = min([v_min, *(g["speed_mps"] for _, g in path)])
+        v_min = min([v_min, *(t["cmd"]["speed_mps"] for t in tr.ticks if t["cmd"])])
         if tr.route is not None and tr.route["points"]:
             v_max = max(v_max, max(p[4] for p in tr.route["points"]))
-    return Scales(t_end_s=t_end or 1.0, v_max_mps=v_max or 1.0)
+    return Scales(t_end_s=t_end or 1.0, v_max_mps=v_max or 1.0, v_min_mps=v_min)
 
 
 def _edges(trace: TraceFile) -> list[float]:
@@ -487,8 +491,9 @@ def draw_speed(
             label="command",
         )
     ax.set_ylabel("speed (m/s)")
-    low = min([0.0, *v, *(c[1] for c in cmd)])
-    ax.set_ylim(low, 1.05 * sc.v_max_mps)  # below 0 only when the robot backed up
+    # below 0 only when a robot backed up; the same for every panel that shares the axis
+    low = min([sc.v_min_mps, *v, *(c[1] for c in cmd)])
+    ax.set_ylim(low, 1.05 * sc.v_max_mps)
     if low < 0.0:
         ax.axhline(0.0, c="#bbbbbb", lw=0.6)
     end = _final(trace)

@@ -227,8 +227,8 @@ def _run_in(
             failure = exc
             raise
         # the episode is whole: its files are written below, then the run stops as told
-        # (which services died is not asked any more: none is named)
-        (result, trace), died = ended["episode"], {}
+        # (which services died is not checked any more: null, not "none")
+        (result, trace), died = ended["episode"], None
         held.got.append(signal.SIGTERM if isinstance(exc, _Terminated) else signal.SIGINT)
     finally:
         held.hold()  # a second Ctrl-C must cut short neither the shutdown nor the files
@@ -276,6 +276,8 @@ def _run_in(
         write_json(out / "metrics.json", record, indent=2)
     finally:
         held.release()
+    if held.got:
+        say(f"the episode had ended: its trace and metrics are in {out} (no figures)")
     held.raise_held()
     summary = {**result.summary(), **failed}
     if plots:
@@ -323,8 +325,9 @@ def _keep_partial(
         say(f"the trace so far ({len(partial.ticks)} ticks, no final status): {p}")
 
 
-def _failed(trace: Trace, died: dict[str, str], logs: Path) -> dict[str, Any]:
-    """What degraded the episode: from its trace, its services' logs and which died."""
+def _failed(trace: Trace, died: dict[str, str] | None, logs: Path) -> dict[str, Any]:
+    """What degraded the episode: from its trace, its services' logs and which died (None:
+    not checked)."""
     from eamp.experiments.episode import tick_failures
     from services.trigger.engine import reports_policy_error
 

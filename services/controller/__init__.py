@@ -20,6 +20,6 @@ Public in-process API (no bus needed; the distillation pipeline rolls out with i
   ``update(t_s) -> Activation(sigma, strategy, ...)``, ``reset()``.
 - ``services.controller.config.load_config(path=None, **overrides) -> ControllerConfig``:
   the validated templates file (default ``services/controller/templates.toml``).
-- ``services.controller.solvers.SOLVERS``: the solver registry (``fatrop`` default,
-  ``fatrop_jit``, ``ipopt``, ``ipopt_jit``); ``register_solver(name)`` adds one.
+- ``services.controller.solvers.SOLVERS``: the solver registry (``fatrop``, ``fatrop_jit``:
+  the shipped templates' choice, ``ipopt``, ``ipopt_jit``); ``register_solver(name)`` adds one.
 """

@@ -24,11 +24,21 @@ from typing import Any
 
 import numpy as np
 
+# what lived here before services.controller.solvers and .jit existed stays importable from
+# here (a plug-in may register its solver so, or point the cache elsewhere)
+from services.controller.jit import JIT_CACHE_ENV, jit_cache_dir
 from services.controller.model import NU, NX, BicycleModel
-
-# the registry stays importable from here, as before services.controller.solvers existed (a
-# plug-in may register its solver so)
-from services.controller.solvers import SOLVERS, make_solver, register_solver
+from services.controller.solvers import (
+    SOLVERS,
+    SolverFactory,
+    UnknownSolverError,
+    fatrop_jit_solver,
+    fatrop_solver,
+    ipopt_jit_solver,
+    ipopt_solver,
+    make_solver,
+    register_solver,
+)
 
 NZ = NX + NU  # stage state: bicycle state + previous input
 NW = NU + 1  # stage control: input + slack
@@ -410,16 +420,24 @@ def dummy_obstacle(x_m: float, y_m: float) -> np.ndarray:
 
 __all__ = [
     "FAR_M",
+    "JIT_CACHE_ENV",
     "SOLVERS",
     "Limits",
     "Nlp",
     "OcpSolution",
     "OcpSolver",
     "OcpSpec",
+    "SolverFactory",
     "StageData",
     "Theta",
+    "UnknownSolverError",
     "build_nlp",
     "dummy_obstacle",
+    "fatrop_jit_solver",
+    "fatrop_solver",
+    "ipopt_jit_solver",
+    "ipopt_solver",
+    "jit_cache_dir",
     "make_solver",
     "pack_params",
     "register_solver",

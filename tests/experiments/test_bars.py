@@ -61,3 +61,11 @@ def test_the_bar_charts_write_with_and_without_records(tmp_path: Path) -> None:
     assert out.read_bytes().startswith(b"%PDF")
     rows = aggregate(records, by_level=False)
     assert bars.plot_exp3(rows, tmp_path / "exp3.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_method_without_a_row_at_the_first_level_is_in_the_legend() -> None:
+    records = [_record("easy", "eamp", True, 2.0, 30.0), _record("hard", "ocp", True, 2.5, 31.0)]
+    with figure(9, 3) as fig:
+        axes = fig.subplots(1, 2)
+        bars.draw_grouped(axes, aggregate(records), "level", ["srate", "ftime"], records)
+        assert sorted(axes[0].get_legend_handles_labels()[1]) == ["EAMP", "OCP"]

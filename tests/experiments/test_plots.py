@@ -35,6 +35,7 @@ def synthetic(
     gone: tuple[int, ...] = (),
     state: str = "success",
     car_vx: float = 1.5,
+    speed0: float = 2.0,
 ) -> TraceFile:
     """A written and read-back trace: the ego at 2 m/s along x, a car ahead (not perceived
     at the ticks in ``gone``), the trigger events in ``on`` (tick, filtered bit)."""
@@ -43,7 +44,7 @@ def synthetic(
     for k in range(ticks):
         t = k * DT
         tr.egos[k] = EgoState(
-            sim_time_s=t, tick=k, x_m=2.0 * t, y_m=0.0, yaw_rad=0.0, speed_mps=2.0 + 0.01 * k
+            sim_time_s=t, tick=k, x_m=2.0 * t, y_m=0.0, yaw_rad=0.0, speed_mps=speed0 + 0.01 * k
         )
         car = TrackedObject(
             id=7,
@@ -160,6 +161,21 @@ def test_panels_side_by_side_share_time_speed_and_map_scales(tmp_path: Path) -> 
         if isinstance(c, LineCollection) and c.get_array() is not None
     ]
     assert norms == [(0.0, pytest.approx(top))] * 2
+
+
+@pytest.mark.parametrize("backing_first", [True, False])
+def test_a_robot_that_backed_up_is_below_zero_in_every_panel(
+    backing_first: bool, tmp_path: Path
+) -> None:
+    """The panels share the speed axis: a negative speed of one method is shown whichever
+    panel it is drawn in (the last panel's own limits used to win), with the zero line."""
+    backing = synthetic(tmp_path, "pcs", ticks=30, speed0=-0.5)
+    forward = synthetic(tmp_path, "eamp", ticks=30)
+    order = [backing, forward] if backing_first else [forward, backing]
+    axes = plots.draw_fig7(_new_figure(), order)
+    for ax in axes.speeds:
+        assert ax.get_ylim()[0] == pytest.approx(-0.5)
+        assert any(list(ln.get_ydata()) == [0.0, 0.0] for ln in ax.lines)
 
 
 def test_a_track_is_cut_where_the_agent_was_not_perceived_for_more_than_two_ticks(
