@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.controller.reference import ellipse_axes
+from services.controller.prediction import ellipse_axes
 from services.controller.route import RouteGeometry
 from shared.messages import ControlCommand, EgoState, ObjectList, Strategy, TrackedObject
 
@@ -65,7 +65,7 @@ class BackoffSettings(BaseModel):
 
 def keep_out_reach(ego: EgoState, o: TrackedObject, d_min_m: float, margin_rad: float) -> float:
     """How far across the ego's heading, from the object's centre, the SMPC keeps the ego's
-    centre away: its ellipse (:func:`~services.controller.reference.predict_obstacles`,
+    centre away: its ellipse (:func:`~services.controller.prediction.predict_obstacles`,
     the same semi-axes) widened by ``d_min_m``, as the constraint widens it unless it pays
     for slack."""
     delta = o.yaw_rad - ego.yaw_rad

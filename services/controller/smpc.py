@@ -28,13 +28,8 @@ from services.controller.ocp import (
     Theta,
     pack_params,
 )
-from services.controller.reference import (
-    Reference,
-    build_reference,
-    clear_of_obstacles,
-    predict_obstacles,
-    route_tracks,
-)
+from services.controller.prediction import clear_of_obstacles, predict_obstacles, route_tracks
+from services.controller.reference import Reference, build_reference
 from services.controller.route import RouteGeometry
 from shared.messages import ControlCommand, EgoState, ObjectList, Route, Strategy
 

@@ -15,7 +15,7 @@ from services.controller.backoff import (
     path_gaps,
     rear_edge_margins,
 )
-from services.controller.reference import predict_obstacles
+from services.controller.prediction import predict_obstacles
 from services.controller.route import RouteGeometry
 from services.world.dynamics import EgoDynState, EgoLimits, bicycle_step
 from shared.messages import EgoState, ObjectClass, ObjectList, Strategy, TrackedObject

@@ -101,7 +101,7 @@ def test_garbage_state_never_raises(mpc: SemanticMPC):
 def test_clear_of_obstacles_judges_the_future_rows_against_the_ellipses():
     import numpy as np
 
-    from services.controller.reference import clear_of_obstacles
+    from services.controller.prediction import clear_of_obstacles
 
     # one object at (5, 0), heading +x, semi-axes 2 (along) and 1 (across), not moving
     obstacles = np.tile(np.array([5.0, 0.0, 1.0, 0.0, 2.0, 1.0]), (3, 1, 1))

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from services.controller.reference import SQRT2, predict_obstacles, turned_extents
+from services.controller.prediction import SQRT2, predict_obstacles, turned_extents
 from services.world.geometry import box_corners, boxes_overlap
 from shared.messages import ObjectClass
 from tests.controller.canned import ego_at, obj

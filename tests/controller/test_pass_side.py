@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from services.controller.reference import Track, _pass_side
+from services.controller.prediction import Track
+from services.controller.reference import _pass_side
 from shared.messages import ObjectClass, TrackedObject
 
 LANE = 3.5

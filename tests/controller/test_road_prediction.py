@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from services.controller.config import config_digest, load_config
-from services.controller.reference import predict_obstacles, route_tracks
+from services.controller.prediction import predict_obstacles, route_tracks
 from services.controller.route import RouteGeometry
 from services.world.scenarios import parse_scenario
 from services.world.sim import World

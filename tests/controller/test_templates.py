@@ -98,7 +98,7 @@ def test_nudge_from_a_standstill_close_behind_an_obstacle_still_passes(mpc: Sema
     then parks it behind the box for good).
 
     So close, the ego passes turned, and the obstacle ellipse holds for its turned box
-    (reference.predict_obstacles): its centre swings about 0.6 m into the free lane on the
+    (prediction.predict_obstacles): its centre swings about 0.6 m into the free lane on the
     left (the ellipse before 2026-12-22, which took the ego aligned, kept it in its lane)."""
     route = straight_route()
     box = obj(1, 6.0, -0.4, cls=ObjectClass.UNKNOWN, length_m=1.1, width_m=1.1)
