@@ -6,6 +6,7 @@ import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import TypeVar
 
 import msgpack
@@ -43,7 +44,9 @@ def decode(data: bytes, model: type[M]) -> M:
 class DropCounter:
     """Counts dropped payloads per topic and logs at most once per second per topic."""
 
-    def __init__(self, log_interval_s: float = 1.0, clock=time.monotonic) -> None:
+    def __init__(
+        self, log_interval_s: float = 1.0, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.counts: Counter[str] = Counter()
         self._last_log: dict[str, float] = {}
         self._interval = log_interval_s

@@ -9,9 +9,13 @@ from __future__ import annotations
 import json
 import signal
 import threading
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
 
 
-def router_config(listen: list[str]):
+def router_config(listen: list[str]) -> zenoh.Config:
     import zenoh
 
     conf = zenoh.Config()
@@ -22,7 +26,7 @@ def router_config(listen: list[str]):
     return conf
 
 
-def open_router(listen: list[str]):
+def open_router(listen: list[str]) -> zenoh.Session:
     """Open and return a router session (the caller closes it)."""
     import zenoh
 

@@ -13,7 +13,7 @@ import os
 import re
 import sys
 from collections.abc import Mapping
-from typing import Annotated, Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
 from pydantic import (
     AfterValidator,
@@ -28,6 +28,9 @@ from pydantic import (
 )
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from pydantic_settings import SettingsError as PydanticSettingsError
+
+if TYPE_CHECKING:
+    import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -86,7 +89,7 @@ class ZenohSettings(BaseModel):
 
     _lists = field_validator("connect", "listen", mode="before")(csv_list)
 
-    def to_config(self):
+    def to_config(self) -> zenoh.Config:
         """Build a ``zenoh.Config``; imported lazily so pure modules never import zenoh."""
         import zenoh
 

@@ -5,10 +5,13 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from eamp.distill.build import CARD_JSON, MANIFEST, read_jsonl
 from shared.messages import EgoState, ObjectList, Strategy
+
+if TYPE_CHECKING:
+    from PIL import Image
 
 
 class DatasetError(ValueError):
@@ -94,7 +97,7 @@ def relabel(
     return out
 
 
-def open_image(root: Path, rel: str):
+def open_image(root: Path, rel: str) -> Image.Image:
     from PIL import Image
 
     p = root / rel

@@ -23,11 +23,11 @@ _RAW = os.environ.get("EAMP_ZENOH__CONNECT", "tcp/127.0.0.1:7447").strip()  # or
 CONNECT = json.loads(_RAW) if _RAW.startswith("[") else [e for e in _RAW.split(",") if e.strip()]
 
 
-def unpack(sample):
+def unpack(sample: zenoh.Sample) -> dict:
     return msgpack.unpackb(sample.payload.to_bytes(), raw=False)
 
 
-def steer_and_speed(ego, route, objects):
+def steer_and_speed(ego: dict, route: dict, objects: list[dict]) -> tuple[float, float]:
     """Pure pursuit to the route point ~lookahead ahead; slow down for the corridor ahead."""
     pts = route["points"]
     x, y, yaw, v = ego["x_m"], ego["y_m"], ego["yaw_rad"], ego["speed_mps"]
@@ -50,7 +50,7 @@ def steer_and_speed(ego, route, objects):
     return max(-0.5, min(0.5, steer)), speed
 
 
-def main():
+def main() -> None:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps(CONNECT))

@@ -10,8 +10,17 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import typer
+
+if TYPE_CHECKING:
+    import casadi as ca
+    import numpy as np
+
+    from services.controller.ocp import Theta
+    from services.controller.smpc import SemanticMPC
 
 CYCLE = [None, "cruise", "follow", "nudge", "overtake", "yield"]
 # the compiled FATROP: its first build on a machine compiles for ~15-60 s, later builds load the
@@ -115,7 +124,7 @@ def run_sequence(seed: int = 0, solves: int = 500, solver: str | None = None) ->
     }
 
 
-def build_opti_baseline(mpc) -> tuple:
+def build_opti_baseline(mpc: SemanticMPC) -> tuple[ca.Opti, ca.MX, ca.MX, ca.MX, ca.MX]:
     """A straightforward Opti + IPOPT formulation of the same OCP (same parameter vector)."""
     import casadi as ca
 
@@ -179,7 +188,9 @@ def build_opti_baseline(mpc) -> tuple:
     return opti, X, U, E, P
 
 
-def run_baseline(mpc, records, progress_every: int = 100) -> dict:
+def run_baseline(
+    mpc: SemanticMPC, records: Sequence[tuple[np.ndarray, Theta]], progress_every: int = 100
+) -> dict:
     import numpy as np
 
     opti, X, U, _E, P = build_opti_baseline(mpc)

@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 NX = 3  # x_m, y_m, yaw_rad
 NU = 2  # speed_mps, steer_rad
@@ -37,7 +41,7 @@ class BicycleModel:
         mid = x + 0.5 * dt_s * self.rate(x, u)
         return x + dt_s * self.rate(mid, u)
 
-    def casadi_step(self, dt_s: float):
+    def casadi_step(self, dt_s: float) -> ca.Function:
         """CasADi ``F(x, u, wheelbase) -> x_next`` with the same midpoint rule."""
         import casadi as ca
 

@@ -7,10 +7,14 @@ strategy) so a real student can be trained in seconds where no distilled data ex
 from __future__ import annotations
 
 import random
+from typing import TYPE_CHECKING
 
 from PIL import Image, ImageDraw
 
 from shared.messages import STRATEGIES, EgoState
+
+if TYPE_CHECKING:
+    from services.strategy.student import StudentSample
 
 _COLOURS = [
     (220, 40, 40),
@@ -22,7 +26,9 @@ _COLOURS = [
 ]
 
 
-def synthetic_image(strategy_index: int, rng: random.Random, size=(128, 96)) -> Image.Image:
+def synthetic_image(
+    strategy_index: int, rng: random.Random, size: tuple[int, int] = (128, 96)
+) -> Image.Image:
     """A grey road scene with one block; strategy i puts colour i in column band i."""
     w, h = size
     img = Image.new("RGB", size, (90 + rng.randint(-10, 10),) * 3)
@@ -34,7 +40,9 @@ def synthetic_image(strategy_index: int, rng: random.Random, size=(128, 96)) -> 
     return img
 
 
-def synthetic_samples(n: int, seed: int = 0, size=(128, 96)):
+def synthetic_samples(
+    n: int, seed: int = 0, size: tuple[int, int] = (128, 96)
+) -> list[StudentSample]:
     """``n`` StudentSample objects, classes balanced, deterministic for a seed."""
     from services.strategy.student import StudentSample
 

@@ -31,8 +31,12 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+
+if TYPE_CHECKING:
+    from services.trigger.settings import TriggerSettings
 
 RECALL_WINDOW_S = 2.0
 
@@ -65,7 +69,11 @@ def _episode(spec, engine, rate_hz: float, stride: int, max_time_s: float):
 
 
 def run_bench(
-    settings, per_scenario: int, max_time_s: float, progress: bool = True, split: str = "test"
+    settings: TriggerSettings,
+    per_scenario: int,
+    max_time_s: float,
+    progress: bool = True,
+    split: str = "test",
 ) -> dict:
     from services.trigger import splits
     from services.trigger.engine import TriggerEngine

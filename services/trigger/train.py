@@ -8,8 +8,10 @@ card: data, seeds, metrics, the command) to services/trigger/checkpoints/.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import typer
@@ -18,6 +20,9 @@ from services.trigger.dataset import ClipSet
 from shared.checkout import ShippedCheckpointError, default_output
 from shared.cli import fail
 from shared.files import write_json
+
+if TYPE_CHECKING:
+    from services.trigger.model import GateNet, ModelConfig
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 
@@ -50,7 +55,9 @@ def _forward(net, image, objects, mask, ego):
     return net(image.float() / 255.0, objects, mask, ego)
 
 
-def evaluate(net, cs: ClipSet, kind_index: list[int] | None = None, threshold: float = 0.5):
+def evaluate(
+    net: GateNet, cs: ClipSet, kind_index: list[int] | None = None, threshold: float = 0.5
+) -> tuple[dict[str, Any], np.ndarray]:
     """Loss-free metrics on a clip set: the gate bit (any counted kind) and per kind."""
     import torch
 
@@ -99,11 +106,11 @@ def evaluate(net, cs: ClipSet, kind_index: list[int] | None = None, threshold: f
 def train_gate(
     train: ClipSet,
     val: ClipSet,
-    model_cfg=None,
+    model_cfg: ModelConfig | None = None,
     cfg: TrainConfig | None = None,
     progress: bool = True,
-    log=print,
-):
+    log: Callable[[str], object] = print,
+) -> tuple[GateNet, dict[str, Any]]:
     """Train a GateNet on ``train`` with early stopping on ``val``; (net, history)."""
     import torch
 
@@ -176,7 +183,7 @@ def train_gate(
     return net, {"history": history, "best_epoch": best[2], "best_val_loss": best[0]}
 
 
-def save_checkpoint(net, path: Path, card: dict) -> None:
+def save_checkpoint(net: GateNet, path: Path, card: dict) -> None:
     import torch
 
     from services.trigger.backends.compact import CHECKPOINT_FORMAT

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from services.world.geometry import wrap_angle
-from shared.messages import EgoState, Route
+from shared.messages import EgoState, ObjectList, Route
 
 
 class PurePursuit:
@@ -56,7 +56,7 @@ class CautiousPursuit(PurePursuit):
         self.brake_mps2 = brake_mps2
         self.margin_m = margin_m
 
-    def command_with_objects(self, ego: EgoState, objects) -> tuple[float, float]:
+    def command_with_objects(self, ego: EgoState, objects: ObjectList) -> tuple[float, float]:
         speed, steer = self.command(ego)
         c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
         best = math.inf

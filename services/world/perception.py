@@ -77,7 +77,9 @@ def visibility(
 _FRAC = (np.arange(RAYS_PER_OBJECT) + 0.5) / RAYS_PER_OBJECT
 
 
-def confidence(is_unknown: np.ndarray, dist_m: np.ndarray, visible: np.ndarray, range_m: float):
+def confidence(
+    is_unknown: np.ndarray, dist_m: np.ndarray, visible: np.ndarray, range_m: float
+) -> np.ndarray:
     """Detection confidence per object (see module doc)."""
     # np.minimum(np.maximum(.)) is np.clip, value for value, at half the call cost
     base = np.where(is_unknown, UNKNOWN_CONF, KNOWN_CONF)
@@ -86,7 +88,9 @@ def confidence(is_unknown: np.ndarray, dist_m: np.ndarray, visible: np.ndarray, 
     return np.minimum(np.maximum(base * far * occl, 0.0), 1.0)
 
 
-def confidence_in_range(base: np.ndarray, dist_m: np.ndarray, visible: np.ndarray, range_m: float):
+def confidence_in_range(
+    base: np.ndarray, dist_m: np.ndarray, visible: np.ndarray, range_m: float
+) -> np.ndarray:
     """:func:`confidence` for objects within range, given ``base`` (KNOWN_CONF/UNKNOWN_CONF per
     object): the same floats with the clips left out, because inside the range every clip is
     the identity (0 <= dist/range <= 1 as IEEE division is monotonic, the visible fraction is

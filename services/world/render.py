@@ -100,7 +100,9 @@ def clip_near(poly: np.ndarray, f: float, cx: float, cy: float) -> list[tuple[fl
     return [(cx + f * x / z, cy + f * y / z) for x, y, z in out]
 
 
-def parts(cls: ObjectClass, L: float, W: float, H: float, colour: tuple[int, int, int]):
+def parts(
+    cls: ObjectClass, L: float, W: float, H: float, colour: tuple[int, int, int]
+) -> list[tuple[float, float, float, float, float, tuple[int, int, int]]]:
     """Boxes (dx, z0, length, width, height, colour) making up one agent, in its own frame."""
     if cls == ObjectClass.CAR:
         return [

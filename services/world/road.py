@@ -177,7 +177,9 @@ class RoadMap:
         lat = -px * hy + py * hx
         return self._s_l[k0] + along, lat, self._h_l[k0]
 
-    def lane_polyline(self, index: int, s0: float = 0.0, s1: float | None = None, step_m=1.0):
+    def lane_polyline(
+        self, index: int, s0: float = 0.0, s1: float | None = None, step_m: float = 1.0
+    ) -> np.ndarray:
         """Centreline of a lane as (N, 2) world points between s0 and s1."""
         s1 = self.length_m if s1 is None else s1
         s = np.arange(s0, s1 + 1e-9, step_m)
@@ -258,7 +260,9 @@ def astar(road: RoadMap, start: LaneNode, goal: LaneNode) -> list[LaneNode]:
     raise NoRouteError(f"no route from {start} to {goal} on map {road.name!r}")
 
 
-def make_reference(length_m: float, bend_rad: float, step_m: float = 1.0):
+def make_reference(
+    length_m: float, bend_rad: float, step_m: float = 1.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A reference line from the origin heading +x with a smooth bend of ``bend_rad`` in the
     middle third (heading follows a smoothstep), sampled every ``step_m``."""
     s = np.arange(0.0, length_m + 1e-9, step_m)

@@ -9,6 +9,10 @@ exercised end to end on this ~0.31 M-parameter model instead. The directory it w
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from transformers import Qwen2Tokenizer
 
 #: Special tokens, in id order right after the byte-level BPE vocabulary.
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -75,7 +79,7 @@ def _train_bpe() -> tuple[dict[str, int], list[tuple[str, str]]]:
     return vocab, [(a, b) for a, b in merges]
 
 
-def build_tiny_tokenizer():
+def build_tiny_tokenizer() -> Qwen2Tokenizer:
     """A `Qwen2Tokenizer` with a locally trained byte-level BPE and the Qwen special tokens."""
     from transformers import AddedToken, Qwen2Tokenizer
 

@@ -7,6 +7,7 @@ import asyncio
 from fastapi import APIRouter, Depends, Response
 
 from services.strategy.backends import StrategyInput, known_backends
+from services.strategy.config import StrategySettings
 from services.strategy.deps import get_engine, get_settings, require_token
 from services.strategy.engine import StrategyEngine
 from services.strategy.images import SizeLimits, check_clip, decode_b64, decode_image
@@ -55,7 +56,7 @@ def _inputs(req: StrategyRequest, limits: SizeLimits) -> StrategyInput:
 async def decide_strategy(
     req: StrategyRequest,
     engine: StrategyEngine = Depends(get_engine),
-    settings=Depends(get_settings),
+    settings: StrategySettings = Depends(get_settings),
 ) -> Response:
     """Pick one strategy s in S for the image and ego state (eq. 9)."""
     limits = SizeLimits(settings.image_min_px, settings.image_max_px)
@@ -83,7 +84,7 @@ async def decide_strategy(
 
 
 @router.get("/strategies", response_model=StrategySet)
-async def list_strategies(settings=Depends(get_settings)) -> StrategySet:
+async def list_strategies(settings: StrategySettings = Depends(get_settings)) -> StrategySet:
     """The strategy set S with what each MPC template means."""
     rows = strategy_table(settings.templates_path)
     return StrategySet(strategies=[StrategyInfo(**r) for r in rows])

@@ -11,7 +11,7 @@ import asyncio
 import time
 from collections import deque
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +22,9 @@ from shared.messages import EventKind
 from shared.torchfile import load_weights_only
 
 if TYPE_CHECKING:
+    import torch
+
+    from services.trigger.model import GateNet, ModelConfig
     from services.trigger.settings import TriggerSettings
 
 CHECKPOINT_FORMAT = "eamp-compact-gate/1"
@@ -31,7 +34,7 @@ class CheckpointError(ValueError):
     pass
 
 
-def load_checkpoint(path: Path):
+def load_checkpoint(path: Path) -> tuple[GateNet, ModelConfig, dict[str, Any]]:
     """(GateNet in eval mode, its ModelConfig, the checkpoint dict) from ``path``."""
     from services.trigger.model import GateNet, ModelConfig
 
@@ -53,7 +56,7 @@ def load_checkpoint(path: Path):
     return net, cfg, ckpt
 
 
-def stack_inputs(items: list[dict[str, np.ndarray]]):
+def stack_inputs(items: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
     import torch
 
     return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
