@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from eamp.experiments.figure import figure, save_figure
+from eamp.experiments.results import LEVELS
 from eamp.experiments.tables import TTC_HORIZON_S
 
 METHOD_COLOURS = {"rda": "#999999", "ocp": "#56B4E9", "pcs": "#009E73", "eamp": "#D55E00"}
@@ -198,7 +199,7 @@ def _grouped(
 
 
 def _level_order(level: str) -> int:
-    order = ["easy", "medium", "hard"]
+    order = list(LEVELS)  # easy, medium, hard; a level of one's own after them
     return order.index(level) if level in order else len(order)
 
 
