@@ -21,6 +21,7 @@ from shared.cli import one_line
 from shared.plugins import PluginError
 from shared.settings import SettingsError
 from tests.conftest import free_port
+from tests.support.processes import eamp_in_own_group
 
 
 class _Limit(BaseModel):
@@ -81,16 +82,7 @@ def _group(pgid: int) -> list[str]:
 def test_sigterm_stops_a_command_and_the_processes_it_started() -> None:
     """SIGTERM is Ctrl-C for `eamp`: `bench strategy` stops the server it started (by
     default SIGTERM ended the bench at once and left its server running)."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false"}
-    p = subprocess.Popen(
-        [sys.executable, "-m", "eamp", "bench", "strategy", "--n", "1000000"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
+    with eamp_in_own_group("bench", "strategy", "--n", "1000000") as p:
         deadline = time.monotonic() + 90
         while len(_group(p.pid)) < 2:  # the bench and its server
             assert p.poll() is None and time.monotonic() < deadline, "no server started"
@@ -98,11 +90,10 @@ def test_sigterm_stops_a_command_and_the_processes_it_started() -> None:
         p.send_signal(signal.SIGTERM)
         p.wait(timeout=60)
         left = _group(p.pid)
+        if left:  # what the test catches is not left running
+            os.killpg(p.pid, signal.SIGKILL)
         assert not left, f"processes left behind: {left}"
         assert p.returncode != 0
-    finally:
-        if _group(p.pid):
-            os.killpg(p.pid, signal.SIGKILL)
 
 
 def test_a_fork_pool_of_workers_still_ends_on_its_terminate(tmp_path: Path) -> None:
@@ -232,18 +223,9 @@ def test_an_interrupted_dataset_build_says_how_to_go_on(workers: int, tmp_path: 
     """Ctrl-C on a build (a terminal's: the whole group, its pool too): exit 130, the way to
     continue named and nothing else said, and --resume completes it."""
     out = tmp_path / "d"
-    args = [sys.executable, "-m", "eamp", "dataset", "build", "--out", str(out)]
+    args = ["dataset", "build", "--out", str(out)]
     args += ["--n-train", "40", "--n-heldout", "0", "--workers", str(workers)]
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "EAMP_ZENOH__MULTICAST": "false"}
-    p = subprocess.Popen(
-        args,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
+    with eamp_in_own_group(*args) as p:
         deadline = time.monotonic() + 120
         manifest = out / "manifest.jsonl"  # a sample written: something to keep
         while not (manifest.is_file() and manifest.read_text().strip()):
@@ -251,17 +233,13 @@ def test_an_interrupted_dataset_build_says_how_to_go_on(workers: int, tmp_path: 
             time.sleep(0.05)
         os.killpg(p.pid, signal.SIGINT)
         err = p.communicate(timeout=60)[1]
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
     assert p.returncode == 130, err[-2000:]
     text = " ".join(err.split())
     assert f"the samples in {out} are kept" in text and "--resume" in text
     assert "Process ForkPoolWorker" not in err and "Traceback" not in err, err[-2000:]
     if workers > 1:
         return  # (the resume is the same)
-    done = _eamp(*args[3:], "--resume", timeout_s=240)
+    done = _eamp(*args, "--resume", timeout_s=240)
     assert done.returncode == 0, done.stderr[-2000:]
     card = json.loads((out / "dataset_card.json").read_text())
     assert card["splits"]["train"]["samples"] == 40  # the kept ones and the rest, once each

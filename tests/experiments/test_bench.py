@@ -548,16 +548,14 @@ def test_ctrl_c_on_the_whole_group_stops_the_bench_in_one_line(tmp_path: Path) -
     nothing outlives the bench."""
     import os
     import signal
-    import subprocess
     import time
 
-    cmd = [sys.executable, "-m", "eamp", "bench", "exp2", "--levels", "easy"]
+    from tests.support.processes import eamp_in_own_group
+
+    cmd = ["bench", "exp2", "--levels", "easy"]
     cmd += ["--methods", "rda", "--trials", "2", "--workers", "1", "--no-pin"]
     cmd += ["--out", str(tmp_path)]
-    p = subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
-    )
-    try:
+    with eamp_in_own_group(*cmd) as p:
         deadline = time.monotonic() + 120
         seen: set[int] = set()
         started = tmp_path / "logs" / "worker0" / "world.log"
@@ -570,10 +568,6 @@ def test_ctrl_c_on_the_whole_group_stops_the_bench_in_one_line(tmp_path: Path) -
         seen |= _descendants(p.pid)
         os.killpg(p.pid, signal.SIGINT)
         err = p.communicate(timeout=60)[1]
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
     deadline = time.monotonic() + 30
     while (
         left := {q for q in seen if Path(f"/proc/{q}").exists()}
