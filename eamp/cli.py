@@ -14,7 +14,7 @@ from typing import Any
 import typer
 
 from eamp import __version__
-from shared.cli import CommandLine
+from shared.cli import CommandLine, HelpedTyper
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -25,7 +25,7 @@ app = CommandLine(
     add_completion=False,
     sigterm_interrupts=True,
 )
-bench_app = typer.Typer(
+bench_app = HelpedTyper(
     help="Benchmarks: print figures (--json for machines).", no_args_is_help=True
 )
 app.add_typer(bench_app, name="bench")
@@ -79,14 +79,14 @@ def _load(target: str) -> Any:
     return getattr(importlib.import_module(module), attr)
 
 
-_groups: dict[str, typer.Typer] = {"bench": bench_app}
+_groups: dict[str, HelpedTyper] = {"bench": bench_app}
 for group, name, target in COMMANDS:
     obj = _load(target)
     if isinstance(obj, typer.Typer):
         app.add_typer(obj, name=name)
         continue
     if group and group not in _groups:
-        _groups[group] = typer.Typer(no_args_is_help=True, help=GROUP_HELP.get(group))
+        _groups[group] = HelpedTyper(no_args_is_help=True, help=GROUP_HELP.get(group))
         app.add_typer(_groups[group], name=group)
     (_groups[group] if group else app).command(name)(obj)
 

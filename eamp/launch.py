@@ -18,6 +18,8 @@ from pathlib import Path
 
 import typer
 
+from shared.cli import check_seed
+
 SERVICES = ("world", "trigger", "strategy", "controller")
 
 
@@ -171,7 +173,7 @@ def up(
         None, help="The world's scenario, a shipped name or a file (EAMP_WORLD_SCENARIO)."
     ),
     seed: int | None = typer.Option(
-        None, min=0, max=2**63 - 1, help="The world's seed (EAMP_WORLD_SEED)."
+        None, callback=check_seed, help="The world's seed (EAMP_WORLD_SEED)."
     ),
 ) -> None:
     """Start the router and the services as local processes, until the episode ends.

@@ -10,9 +10,11 @@ bus that cannot be opened. Anything else is a bug and keeps its traceback, a bar
 
 from __future__ import annotations
 
+import inspect
 import os
 import signal
 import sys
+from collections.abc import Callable
 from typing import Any, NoReturn
 
 import typer
@@ -71,7 +73,46 @@ def _default_sigterm_in_child() -> None:
 os.register_at_fork(after_in_child=_default_sigterm_in_child)
 
 
-class CommandLine(typer.Typer):
+#: the largest seed: seeds travel as signed 64-bit integers (msgpack) and seed numpy
+MAX_SEED = 2**63 - 1
+
+
+def check_seed(value: int | None) -> int | None:
+    """A seed option's check. Not typer's ``max=``, whose 19-digit range fills the help."""
+    if value is not None and not 0 <= value <= MAX_SEED:
+        raise typer.BadParameter(f"a seed is an integer from 0 to 2**63-1, not {value}")
+    return value
+
+
+def as_help(doc: str | None) -> str | None:
+    """A docstring as command help, each paragraph on one line. Typer keeps the line breaks
+    of the later paragraphs, so a terminal narrower than the source wraps every source line
+    again, mid-sentence. A paragraph that starts with ``\\b`` (click's "as written") is kept."""
+    if not doc:
+        return doc
+    paragraphs = inspect.cleandoc(doc).split("\n\n")
+    return "\n\n".join(
+        p if p.startswith("\b") else " ".join(line.strip() for line in p.splitlines())
+        for p in paragraphs
+    )
+
+
+class HelpedTyper(typer.Typer):
+    """A Typer app whose help is :func:`as_help` of the docstrings and texts it is given."""
+
+    def __init__(self, *args: Any, help: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, help=as_help(help), **kwargs)
+
+    def command(self, name: str | None = None, *, help: str | None = None, **kwargs: Any):
+        register = super().command
+
+        def decorator(f: Callable[..., Any]) -> Callable[..., Any]:
+            return register(name, help=as_help(help or f.__doc__), **kwargs)(f)
+
+        return decorator
+
+
+class CommandLine(HelpedTyper):
     """A Typer app whose user-facing failures end in one ``error:`` line. With
     ``sigterm_interrupts``, SIGTERM is handled as Ctrl-C, so the processes a command started
     are stopped too (the default action would end it at once and orphan them)."""

@@ -34,19 +34,37 @@ def _leaves(cmd, path: tuple[str, ...] = ("eamp",)):
         yield from _leaves(sub, (*path, name))
 
 
-def test_every_command_has_a_one_line_summary_for_the_listings() -> None:
-    """A group's listing shows each command's first paragraph; a line break inside it is
-    kept by the rich help and breaks the listing mid-sentence."""
-    import inspect
+def _service_commands():
+    import importlib
 
-    leaves = list(_leaves(typer.main.get_command(app)))
-    assert len(leaves) > 15  # every group is walked, not only the root
+    for name in ("world", "trigger", "strategy", "controller"):
+        cli = importlib.import_module(f"services.{name}.__main__").cli
+        yield (f"python -m services.{name}",), typer.main.get_command(cli)
+
+
+def test_every_help_paragraph_is_one_line_for_the_terminal_to_wrap() -> None:
+    """A listing shows each command's first paragraph and --help all of them; typer keeps a
+    line break inside a paragraph, so an 80-column terminal broke the source's lines again,
+    mid-sentence. Every command of eamp and of each service, in every paragraph."""
+    leaves = [*_leaves(typer.main.get_command(app)), *_service_commands()]
+    assert len(leaves) > 19  # every group is walked, not only the root, and the services
     broken = [
         " ".join(path)
         for path, cmd in leaves
-        if "\n" in inspect.cleandoc(cmd.help or "").split("\n\n")[0]
+        for paragraph in (cmd.help or "").split("\n\n")
+        if "\n" in paragraph
     ]
-    assert broken == [], f"a first paragraph over several lines: {broken}"
+    assert broken == [], f"a paragraph over several lines: {broken}"
+    assert any("\n\n" in (cmd.help or "") for _, cmd in leaves)  # paragraphs stay apart
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2**63)])
+def test_a_seed_out_of_range_is_refused_by_the_option(seed: str) -> None:
+    res = runner.invoke(app, ["scenario", "show", "logistics-easy", "--seed", seed])
+    assert res.exit_code == 2
+    assert "a seed is an integer from 0 to 2**63-1" in " ".join(res.output.split())
+    res = runner.invoke(app, ["run", "--help"], env={"COLUMNS": "200"})
+    assert "9223372036854775807" not in res.output  # (the range is not in the help)
 
 
 def test_version() -> None:

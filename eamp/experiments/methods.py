@@ -186,9 +186,9 @@ def backend_notes(
 
 LATENCY_MODELS: tuple[str, ...] = ("trigger", "student", "teacher")
 LATENCY_OPTION_HELP = (
-    "paper (the paper's fixed model latencies: deterministic in lockstep) | measured, "
-    "optionally with "
-    "fixed latencies in ms: paper,student=MS,trigger=MS,teacher=MS"
+    "paper (the paper's fixed model latencies: deterministic in lockstep) | measured; "
+    "either with fixed latencies in ms for some of trigger, student, teacher, such as "
+    "paper,student=500,trigger=100"
 )
 _LATENCY_HELP = (
     "use measured, paper, or a base with fixed latencies in ms, such as "

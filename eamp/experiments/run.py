@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from eamp.experiments.methods import LATENCY_OPTION_HELP, METHODS
+from shared.cli import check_seed
 from shared.files import write_json
 
 if TYPE_CHECKING:
@@ -403,7 +404,7 @@ def run(
     method: str = typer.Option(
         "eamp", help=f"one of {', '.join(METHODS)}, or a method a plug-in registers (EAMP_PLUGINS)"
     ),
-    seed: int = typer.Option(0, min=0, max=2**63 - 1, help="scenario seed"),
+    seed: int = typer.Option(0, callback=check_seed, help="scenario seed"),
     mode: str = typer.Option("lockstep", help="lockstep (deterministic) | realtime"),
     latency_profile: str = typer.Option(
         None,

@@ -237,8 +237,8 @@ def bench_mpc(
 ) -> None:
     """SMPC per-tick time over a seeded closed loop with 8 moving obstacles, vs Opti + IPOPT.
 
-    ``p50_ms``/``p95_ms``/``max_ms`` time the whole ``SemanticMPC.make_step`` (the controller's
-    cost per tick); ``solver_*`` is the nlpsol call alone and ``overhead_*`` the rest.
+    `p50_ms`/`p95_ms`/`max_ms` time the whole `SemanticMPC.make_step` (the controller's
+    cost per tick); `solver_*` is the nlpsol call alone and `overhead_*` the rest.
     """
     import numpy as np
 

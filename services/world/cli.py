@@ -6,7 +6,9 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(help="Scenarios of the embedded world.", no_args_is_help=True)
+from shared.cli import HelpedTyper, check_seed
+
+app = HelpedTyper(help="Scenarios of the embedded world.", no_args_is_help=True)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
@@ -41,7 +43,7 @@ def list_cmd(json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> 
 @app.command("show")
 def show_cmd(
     name: str = typer.Argument(..., help="scenario name or file path"),
-    seed: int = typer.Option(0, min=0, max=2**63 - 1, help="seed of the draw"),
+    seed: int = typer.Option(0, callback=check_seed, help="seed of the draw"),
     out: Path = typer.Option(
         None,
         help="BEV PNG path, or a folder to write it in (default: "
