@@ -9,6 +9,9 @@ export EAMP_ZENOH__MULTICAST := false
 # PyPI, `make setup TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu` in a new .venv gets the
 # CPU build (pip keeps a torch already installed)
 TORCH_INDEX_URL ?=
+# pytest-xdist workers: the suite waits on subprocesses and the bus more than it computes, so
+# two workers on two cores take about half the time; 0 runs it in this one process
+TEST_WORKERS ?= 2
 
 .PHONY: setup solver run test test-quick lint format student clean
 
@@ -31,10 +34,10 @@ run: setup
 	@echo "wrote runs/demo/: metrics.json trace.jsonl bev.png speed.png logs/"
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS)
 
 test-quick: setup  # the same without the whole-stack episodes marked slow (CI runs `make test`)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "not slow"
 
 lint: setup
 	$(VENV)/bin/ruff check .

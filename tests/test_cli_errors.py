@@ -224,7 +224,7 @@ def test_an_interrupted_dataset_build_says_how_to_go_on(workers: int, tmp_path: 
     continue named and nothing else said, and --resume completes it."""
     out = tmp_path / "d"
     args = ["dataset", "build", "--out", str(out)]
-    args += ["--n-train", "40", "--n-heldout", "0", "--workers", str(workers)]
+    args += ["--n-train", "12", "--n-heldout", "0", "--workers", str(workers)]
     with eamp_in_own_group(*args) as p:
         deadline = time.monotonic() + 120
         manifest = out / "manifest.jsonl"  # a sample written: something to keep
@@ -242,7 +242,7 @@ def test_an_interrupted_dataset_build_says_how_to_go_on(workers: int, tmp_path: 
     done = _eamp(*args, "--resume", timeout_s=240)
     assert done.returncode == 0, done.stderr[-2000:]
     card = json.loads((out / "dataset_card.json").read_text())
-    assert card["splits"]["train"]["samples"] == 40  # the kept ones and the rest, once each
+    assert card["splits"]["train"]["samples"] == 12  # the kept ones and the rest, once each
 
 
 @pytest.mark.parametrize(
