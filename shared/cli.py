@@ -98,18 +98,30 @@ def as_help(doc: str | None) -> str | None:
 
 
 class HelpedTyper(typer.Typer):
-    """A Typer app whose help is :func:`as_help` of the docstrings and texts it is given."""
+    """A Typer app whose help is :func:`as_help` of the docstrings and texts it is given, in
+    click's plain layout: typer's rich tables cut an option's name or a path in its help short
+    with an ellipsis in an 80-column terminal, and plain text wraps instead."""
 
     def __init__(self, *args: Any, help: str | None = None, **kwargs: Any) -> None:
+        kwargs.setdefault("rich_markup_mode", None)
+        kwargs.setdefault("short_help", _summary(help))
         super().__init__(*args, help=as_help(help), **kwargs)
 
     def command(self, name: str | None = None, *, help: str | None = None, **kwargs: Any):
         register = super().command
 
         def decorator(f: Callable[..., Any]) -> Callable[..., Any]:
-            return register(name, help=as_help(help or f.__doc__), **kwargs)(f)
+            text = as_help(help or f.__doc__)
+            kwargs.setdefault("short_help", _summary(text))
+            return register(name, help=text, **kwargs)(f)
 
         return decorator
+
+
+def _summary(text: str | None) -> str | None:
+    """The first paragraph, whole: click would cut a listing's summary at about 45 characters
+    ("until..."), where an explicit one is wrapped."""
+    return as_help(text).split("\n\n", 1)[0] if text else None
 
 
 class CommandLine(HelpedTyper):

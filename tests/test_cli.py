@@ -58,6 +58,24 @@ def test_every_help_paragraph_is_one_line_for_the_terminal_to_wrap() -> None:
     assert any("\n\n" in (cmd.help or "") for _, cmd in leaves)  # paragraphs stay apart
 
 
+def test_help_in_80_columns_names_every_option_whole_and_every_summary() -> None:
+    """Typer's rich tables cut a long option name (`--release-after-event…`) or a path in
+    its help short in an 80-column terminal; the plain layout wraps them instead."""
+    root = typer.main.get_command(app)
+    for path, cmd in _leaves(root):
+        res = runner.invoke(app, [*path[1:], "--help"], env={"COLUMNS": "80"})
+        assert res.exit_code == 0, (path, res.output)
+        assert "…" not in res.output, (path, res.output)
+        words = set(re.findall(r"--[\w-]+", res.output))
+        for param in cmd.params:
+            for opt in param.opts:
+                if opt.startswith("--"):
+                    assert opt in words, (path, opt)
+    listing = " ".join(runner.invoke(app, ["--help"], env={"COLUMNS": "80"}).output.split())
+    for name, sub in root.commands.items():  # whole, not cut at "..."
+        assert f"{name} {sub.get_short_help_str(limit=1000)}" in listing
+
+
 @pytest.mark.parametrize("seed", ["-1", str(2**63)])
 def test_a_seed_out_of_range_is_refused_by_the_option(seed: str) -> None:
     res = runner.invoke(app, ["scenario", "show", "logistics-easy", "--seed", seed])
