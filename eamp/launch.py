@@ -274,8 +274,10 @@ def _check_external(external: list[str], started: list[str]) -> None:
     for name in external:
         if name == "world":
             raise typer.BadParameter(
-                "the world is the one that waits: leave it out of --service and start yours "
-                "with EAMP_WORLD_WAIT_FOR naming what it should wait for",
+                "the world is the one that waits, so eamp up cannot wait for yours: start the "
+                "rest with --service trigger --service strategy --service controller, and "
+                "have your world wait for their liveliness tokens before its first tick "
+                "(docs/replace-a-service.md, section 4)",
                 param_hint="--external",
             )
         if name not in SERVICES:
