@@ -26,6 +26,7 @@ Definitions (also in docs/world.md):
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -33,6 +34,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.world.geometry import box_corners, box_distance
+from shared.messages import (
+    ControlCommand,
+    EgoState,
+    EpisodeMetrics,
+    StrategyDecision,
+    TriggerEvent,
+)
 
 #: Which definitions a result was measured with; stored with every bench result, whose
 #: resume runs an older one again. 2 (2026-12-24): SVar of the speed's magnitude, the
@@ -311,3 +319,95 @@ def false_triggers_per_min(
 def strategy_counts(strategies: Iterable[str]) -> dict[str, int]:
     """How often each strategy was decided."""
     return dict(sorted(Counter(str(s) for s in strategies).items()))
+
+
+def gap_kind(gap: str) -> str:
+    """A gap's name with its counts as ``#`` (``trigger:41/42`` -> ``trigger:#/#``), so an
+    episode has a few kinds, not one per count."""
+    return re.sub(r"\d+", "#", gap)
+
+
+def ego_box(ego: EgoState) -> Box:
+    """The robot's footprint with its centre's velocity, along yaw + slip angle as the
+    centre-of-gravity bicycle moves it (what :func:`ttc_constant_velocity` takes)."""
+    course = ego.yaw_rad + math.atan(math.tan(ego.steer_rad) / 2.0)
+    vx, vy = ego.speed_mps * math.cos(course), ego.speed_mps * math.sin(course)
+    return Box(ego.x_m, ego.y_m, ego.yaw_rad, ego.length_m, ego.width_m, vx, vy)
+
+
+class EpisodeRecorder:
+    """The records behind :class:`EpisodeMetrics`, for a world of one's own (a simulator
+    bridge, docs/replace-a-service.md section 4): feed it every tick's ground truth and the
+    command it was stepped on, and :meth:`metrics` gives the definitions above.
+    ``services.world.World`` keeps the same records in its own state (a test checks that
+    both give the same metrics)."""
+
+    def __init__(self) -> None:
+        self.xs: list[float] = []
+        self.ys: list[float] = []
+        self.speeds: list[float] = []
+        self.ttcs: list[float | None] = []
+        self.clearances: list[float] = []
+        self.watchdog_stops = 0
+        self.lockstep_gaps = 0
+        self.gap_kinds: Counter[str] = Counter()
+        self.fallbacks: Counter[str] = Counter()
+
+    def tick(self, ego: EgoState, agents: Sequence[Box] | np.ndarray) -> None:
+        """One state of the episode, from tick 0 to the final one: the robot and every
+        agent as they are (ground truth, not only what perception reports)."""
+        self.xs.append(ego.x_m)
+        self.ys.append(ego.y_m)
+        self.speeds.append(ego.speed_mps)
+        a = _as_array(agents)
+        if not len(a):
+            self.ttcs.append(None)
+            return
+        box = ego_box(ego)
+        clearance, ttc = pair_geometry(box, a)
+        best = float(front_ttc(box, a, clearance, ttc).min())
+        self.ttcs.append(best if math.isfinite(best) else None)
+        self.clearances.append(max(float(clearance.min()), 0.0))
+
+    def command(self, cmd: ControlCommand | None) -> None:
+        """The command a tick was stepped on; None: none came in time (the watchdog braked)."""
+        if cmd is None:
+            self.watchdog_stops += 1
+            return
+        self.lockstep_gaps += bool(cmd.lockstep_gaps)
+        self.gap_kinds.update({gap_kind(g) for g in cmd.lockstep_gaps})
+        if cmd.fallback is not None:
+            self.fallbacks[cmd.fallback] += 1
+
+    def metrics(
+        self,
+        state: str,
+        end_s: float,
+        events: Sequence[TriggerEvent] = (),
+        decisions: Sequence[StrategyDecision] = (),
+        onsets: Sequence[Onset] = (),
+        road_departures: int = 0,
+    ) -> EpisodeMetrics:
+        """The final metrics of an episode that ended in ``state`` at sim time ``end_s``;
+        ``events`` and ``decisions`` as heard on the bus, ``onsets`` the anomalies of the
+        scenario (key ``"<kind>:<agent>"``, for the trigger delays)."""
+        samples = [TriggerSample(e.sim_time_s + e.latency_ms / 1000.0, e.filtered) for e in events]
+        return EpisodeMetrics(
+            success=state == "success",
+            collision=state == "collision",
+            timeout=state == "timeout",
+            min_ttc_s=min_ttc(self.ttcs),
+            ftime_s=end_s,
+            tlen_m=path_length(self.xs, self.ys),
+            svar_mps=speed_std(self.speeds),
+            min_distance_m=min(self.clearances) if self.clearances else None,
+            triggers=len(rising_edges(samples)),
+            false_triggers_per_min=false_triggers_per_min(onsets, samples, end_s),
+            trigger_delays_s=trigger_delays(onsets, samples, end_s),
+            strategies=strategy_counts(d.strategy.value for d in decisions),
+            watchdog_stops=self.watchdog_stops,
+            road_departures=road_departures,
+            lockstep_gaps=self.lockstep_gaps,
+            lockstep_gap_kinds=dict(sorted(self.gap_kinds.items())),
+            fallbacks=dict(sorted(self.fallbacks.items())),
+        )

@@ -26,11 +26,11 @@ import asyncio
 import contextlib
 import logging
 import math
-import re
 import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
+from services.world.metrics import gap_kind
 from services.world.render import SceneState
 from services.world.settings import WorldSettings
 from services.world.sim import World
@@ -53,12 +53,6 @@ REPEAT_FINAL_S = 0.1  # while lingering, the final status is published again thi
 # only this long for a command, so a dead controller stops the robot in about the episode's
 # sim time instead of command_timeout_s per tick; a restarted one declares it again
 GONE_WAIT_S = 0.05
-
-
-def gap_kind(gap: str) -> str:
-    """A gap's name with its counts as ``#`` (``trigger:41/42`` -> ``trigger:#/#``), so an
-    episode has a few kinds, not one per count."""
-    return re.sub(r"\d+", "#", gap)
 
 
 @dataclass

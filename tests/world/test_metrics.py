@@ -156,3 +156,70 @@ def test_false_triggers_per_minute():
 
 def test_strategy_counts():
     assert mx.strategy_counts(["stop", "yield", "stop"]) == {"stop": 2, "yield": 1}
+
+
+@pytest.mark.parametrize(
+    ("scenario", "seed"), [("highway-brake", 0), ("logistics-hard", 0), ("logistics-medium", 3)]
+)
+def test_the_recorder_of_a_world_of_ones_own_measures_as_the_world_does(
+    scenario: str, seed: int
+) -> None:
+    """A bridge that records its episode with EpisodeRecorder (docs/replace-a-service.md,
+    section 4) gets the metrics World computes from its own state: a braking lead car,
+    jaywalkers and cut-ins, a collision, commands with gaps and a fallback, a watchdog stop,
+    trigger events and a decision."""
+    from services.world import World
+    from services.world.autopilot import CautiousPursuit
+    from services.world.metrics import EpisodeRecorder, Onset
+    from shared.messages import ControlCommand, StrategyDecision, TriggerEvent
+
+    world = World.from_scenario(scenario, seed)
+    driver = CautiousPursuit(world.route())
+    rec = EpisodeRecorder()
+    rec.tick(world.ego_state(), world.agent_array())
+    events, decisions = [], []
+    while not world.done and world.tick < 300:
+        ego = world.ego_state()
+        speed, steer = driver.command_with_objects(ego, world.perceive())
+        cmd = ControlCommand(
+            sim_time_s=ego.sim_time_s, tick=ego.tick, speed_mps=speed, steer_rad=steer
+        )
+        if ego.tick % 40 == 7:  # some of the ticks that a controller solves inexactly
+            cmd = cmd.model_copy(update={"lockstep_gaps": [f"trigger:{ego.tick}/9"]})
+        if ego.tick % 50 == 3:
+            cmd = cmd.model_copy(update={"fallback": "shifted_plan"})
+        rec.command(None if ego.tick == 11 else cmd)  # tick 11: the watchdog braked
+        world.step(0.0 if ego.tick == 11 else speed, steer)
+        rec.tick(world.ego_state(), world.agent_array())
+        if ego.tick % 7 == 0:  # a trigger evaluation, on from 4 s
+            on = ego.sim_time_s >= 4.0
+            events.append(
+                TriggerEvent(
+                    sim_time_s=ego.sim_time_s,
+                    eval_id=len(events),
+                    raw=on,
+                    filtered=on,
+                    policy="pcset",
+                    latency_ms=333.0,
+                )
+            )
+        if ego.tick == 100:
+            decisions.append(
+                StrategyDecision(
+                    sim_time_s=ego.sim_time_s,
+                    strategy="follow",
+                    confidence=0.9,
+                    backend="b",
+                    latency_ms=1.0,
+                )
+            )
+    gaps = sum(1 for k in range(world.tick) if k % 40 == 7 and k != 11)
+    fallbacks = {"shifted_plan": sum(1 for k in range(world.tick) if k % 50 == 3 and k != 11)}
+    ours = world.metrics(events, decisions, 1, gaps, fallbacks, {"trigger:#/#": gaps})
+    onsets = [Onset(a.key, a.onset_s, a.end_s) for a in world.anomalies]
+    end = world.outcome.state if world.done else "timeout"
+    theirs = rec.metrics(end, world.time_s, events, decisions, onsets, len(world.road_departures))
+    assert world.anomalies and ours.min_ttc_s is not None  # something to measure
+    if not world.done:  # stopped here, not by the world: only the outcome differs
+        ours = ours.model_copy(update={"timeout": True})
+    assert theirs == ours
