@@ -28,11 +28,12 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from services.world.dynamics import slip_angle
 from services.world.geometry import box_corners, box_distance
 from shared.messages import (
     ControlCommand,
@@ -330,7 +331,7 @@ def gap_kind(gap: str) -> str:
 def ego_box(ego: EgoState) -> Box:
     """The robot's footprint with its centre's velocity, along yaw + slip angle as the
     centre-of-gravity bicycle moves it (what :func:`ttc_constant_velocity` takes)."""
-    course = ego.yaw_rad + math.atan(math.tan(ego.steer_rad) / 2.0)
+    course = ego.yaw_rad + slip_angle(ego.steer_rad)
     vx, vy = ego.speed_mps * math.cos(course), ego.speed_mps * math.sin(course)
     return Box(ego.x_m, ego.y_m, ego.yaw_rad, ego.length_m, ego.width_m, vx, vy)
 
@@ -339,8 +340,9 @@ class EpisodeRecorder:
     """The records behind :class:`EpisodeMetrics`, for a world of one's own (a simulator
     bridge, docs/replace-a-service.md section 4): feed it every tick's ground truth and the
     command it was stepped on, and :meth:`metrics` gives the definitions above.
-    ``services.world.World`` keeps the same records in its own state (a test checks that
-    both give the same metrics)."""
+    ``services.world.World`` keeps the same records itself, with a faster per-tick geometry
+    that skips agents too far to matter; both end in :func:`episode_metrics`, and a test
+    checks that they agree."""
 
     def __init__(self) -> None:
         self.xs: list[float] = []
@@ -391,23 +393,62 @@ class EpisodeRecorder:
         """The final metrics of an episode that ended in ``state`` at sim time ``end_s``;
         ``events`` and ``decisions`` as heard on the bus, ``onsets`` the anomalies of the
         scenario (key ``"<kind>:<agent>"``, for the trigger delays)."""
-        samples = [TriggerSample(e.sim_time_s + e.latency_ms / 1000.0, e.filtered) for e in events]
-        return EpisodeMetrics(
-            success=state == "success",
-            collision=state == "collision",
-            timeout=state == "timeout",
-            min_ttc_s=min_ttc(self.ttcs),
-            ftime_s=end_s,
-            tlen_m=path_length(self.xs, self.ys),
-            svar_mps=speed_std(self.speeds),
-            min_distance_m=min(self.clearances) if self.clearances else None,
-            triggers=len(rising_edges(samples)),
-            false_triggers_per_min=false_triggers_per_min(onsets, samples, end_s),
-            trigger_delays_s=trigger_delays(onsets, samples, end_s),
-            strategies=strategy_counts(d.strategy.value for d in decisions),
+        return episode_metrics(
+            state,
+            end_s,
+            xs=self.xs,
+            ys=self.ys,
+            speeds=self.speeds,
+            ttcs=self.ttcs,
+            clearances=self.clearances,
+            events=events,
+            decisions=decisions,
+            onsets=onsets,
             watchdog_stops=self.watchdog_stops,
             road_departures=road_departures,
             lockstep_gaps=self.lockstep_gaps,
-            lockstep_gap_kinds=dict(sorted(self.gap_kinds.items())),
-            fallbacks=dict(sorted(self.fallbacks.items())),
+            gap_kinds=self.gap_kinds,
+            fallbacks=self.fallbacks,
         )
+
+
+def episode_metrics(
+    state: str,
+    end_s: float,
+    *,
+    xs: Sequence[float],
+    ys: Sequence[float],
+    speeds: Sequence[float],
+    ttcs: Iterable[float | None],
+    clearances: Sequence[float],
+    events: Sequence[TriggerEvent] = (),
+    decisions: Sequence[StrategyDecision] = (),
+    onsets: Sequence[Onset] = (),
+    watchdog_stops: int = 0,
+    road_departures: int = 0,
+    lockstep_gaps: int = 0,
+    gap_kinds: Mapping[str, int] | None = None,
+    fallbacks: Mapping[str, int] | None = None,
+) -> EpisodeMetrics:
+    """An episode's :class:`EpisodeMetrics` from its per-tick records, the one assembly of
+    our world (``World.metrics``) and of a world of one's own (:class:`EpisodeRecorder`)."""
+    samples = [TriggerSample(e.sim_time_s + e.latency_ms / 1000.0, e.filtered) for e in events]
+    return EpisodeMetrics(
+        success=state == "success",
+        collision=state == "collision",
+        timeout=state == "timeout",
+        min_ttc_s=min_ttc(ttcs),
+        ftime_s=end_s,
+        tlen_m=path_length(xs, ys),
+        svar_mps=speed_std(speeds),
+        min_distance_m=min(clearances) if clearances else None,
+        triggers=len(rising_edges(samples)),
+        false_triggers_per_min=false_triggers_per_min(onsets, samples, end_s),
+        trigger_delays_s=trigger_delays(onsets, samples, end_s),
+        strategies=strategy_counts(d.strategy.value for d in decisions),
+        watchdog_stops=watchdog_stops,
+        road_departures=road_departures,
+        lockstep_gaps=lockstep_gaps,
+        lockstep_gap_kinds=dict(sorted((gap_kinds or {}).items())),
+        fallbacks=dict(sorted((fallbacks or {}).items())),
+    )

@@ -847,29 +847,20 @@ class World:
     ) -> m.EpisodeMetrics:
         """Episode metrics so far (final once ``done``); see services.world.metrics."""
         st = self._st
-        end = st.end_time_s if st.end_time_s is not None else st.time_s
-        onsets = [mx.Onset(a.key, a.onset_s, a.end_s) for a in self.anomalies]
-        samples = [
-            mx.TriggerSample(ev.sim_time_s + ev.latency_ms / 1000.0, ev.filtered)
-            for ev in trigger_events
-        ]
-        dists = [v for v in st.min_dist if v is not None]
-        return m.EpisodeMetrics(
-            success=st.outcome.state == "success",
-            collision=st.outcome.state == "collision",
-            timeout=st.outcome.state == "timeout",
-            min_ttc_s=mx.min_ttc(st.ttc),
-            ftime_s=end,
-            tlen_m=mx.path_length(st.xs, st.ys),
-            svar_mps=mx.speed_std(st.speeds),
-            min_distance_m=min(dists) if dists else None,
-            triggers=len(mx.rising_edges(samples)),
-            false_triggers_per_min=mx.false_triggers_per_min(onsets, samples, end),
-            trigger_delays_s=mx.trigger_delays(onsets, samples, end),
-            strategies=mx.strategy_counts(d.strategy.value for d in decisions),
+        return mx.episode_metrics(
+            st.outcome.state,
+            st.end_time_s if st.end_time_s is not None else st.time_s,
+            xs=st.xs,
+            ys=st.ys,
+            speeds=st.speeds,
+            ttcs=st.ttc,
+            clearances=[v for v in st.min_dist if v is not None],
+            events=trigger_events,
+            decisions=decisions,
+            onsets=[mx.Onset(a.key, a.onset_s, a.end_s) for a in self.anomalies],
             watchdog_stops=watchdog_stops,
             road_departures=len(st.departures),
             lockstep_gaps=lockstep_gaps,
-            lockstep_gap_kinds=dict(sorted((gap_kinds or {}).items())),
-            fallbacks=dict(sorted((fallbacks or {}).items())),
+            gap_kinds=gap_kinds,
+            fallbacks=fallbacks,
         )
