@@ -203,6 +203,13 @@ async def run_controller(
             told_after.clear()
             last_gaps = []
             log_event(log, "episode start", episode_id=tick.episode_id, tick=tick.tick)
+            if abs(tick.dt_s - mpc.config.tick_dt_s) > 1e-9:  # a world of one's own, say
+                log.warning(
+                    "the world ticks every %g s, but the SMPC plans its first step for %g s: "
+                    "set tick_dt_s in the controller's templates (EAMP_CONTROLLER_TEMPLATES)",
+                    tick.dt_s,
+                    mpc.config.tick_dt_s,
+                )
         gaps: list[str] = []
         if tick.mode == "lockstep":
             await wait_ready(tick)

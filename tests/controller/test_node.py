@@ -193,6 +193,39 @@ async def test_node_waits_for_an_ack_stamped_with_the_ticks_time_and_logs_why(
     assert "trigger" in lines[0] and "sim_time_s 0 is not the tick's 0.05" in lines[0]
 
 
+async def test_a_world_whose_tick_is_not_the_plans_is_warned_of_once_an_episode(
+    bus: Bus, controller_proc
+):
+    """A world of one's own at 10 Hz: the SMPC still plans its first step for 0.05 s, so
+    its log says so at that episode's start, and not for an episode at 20 Hz."""
+    keys = bus.keys
+    for svc in ("trigger", "strategy"):
+        bus.declare_alive(svc)
+    commands = bus.subscribe(keys.command, ControlCommand, "queue")
+    await _wait_alive(bus, controller_proc, "controller")
+    for episode, dt, ticks in (("ten-hz", 0.1, 2), ("twenty-hz", DT, 1)):
+        bus.publish(keys.route, straight_route())  # (a new episode forgets the last one's)
+        for k in range(ticks):
+            t = k * dt
+            ego = EgoState(sim_time_s=t, tick=k, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=0.0)
+            bus.publish(keys.ego, ego)
+            bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[]))
+            tick = WorldTick(sim_time_s=t, tick=k, dt_s=dt, mode="lockstep", episode_id=episode)
+            bus.publish(keys.tick, tick)
+            for svc in ("trigger", "strategy"):
+                ack = LockstepAck(
+                    sim_time_s=t, service=svc, tick=k, published=0, episode_id=episode
+                )
+                bus.publish(keys.lockstep(svc), ack)
+            cmd = await commands.get(timeout_s=15.0)
+            assert (cmd.episode_id, cmd.tick) == (episode, k)
+    controller_proc.terminate()
+    _, err = controller_proc.communicate(timeout=15)
+    lines = [ln for ln in err.decode().splitlines() if "the world ticks every" in ln]
+    assert len(lines) == 1, err.decode()[-2000:]
+    assert "every 0.1 s" in lines[0] and "for 0.05 s" in lines[0]
+
+
 def test_no_upstream_whose_ack_follows_a_gone_ones_is_waited_for() -> None:
     from services.controller.node import not_waited_for
 
