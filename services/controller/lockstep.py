@@ -73,14 +73,18 @@ class TickBook:
         # the last tick was solved: a new episode's own come after)
         self.lost: Counter[str] = Counter()
         self._lost_solved: Counter[str] = Counter()
+        # the tick inputs whose newest payload did not decode (see lose_input)
+        self.undecoded: set[str] = set()
 
     # --- inputs --------------------------------------------------------------------------
     def add_ego(self, msg: EgoState) -> None:
+        self.undecoded.discard("ego")
         _put(self.egos, msg.tick, msg)
         self._arrive("ego", msg.tick)
         self.latest_ego = msg
 
     def add_objects(self, msg: ObjectList) -> None:
+        self.undecoded.discard("objects")
         _put(self.objects, msg.tick, msg)
         self._arrive("objects", msg.tick)
         self.latest_objects = msg
@@ -117,6 +121,15 @@ class TickBook:
         if topic not in COUNTED_TOPIC.values():
             raise ValueError(f"not a counted topic: {topic!r}")
         self.lost[topic] += 1
+
+    def lose_input(self, kind: str) -> None:
+        """An ``ego`` or ``objects`` payload that did not decode. While it is the newest of
+        its topic, a tick without that input does not wait for it (:meth:`waits_for`): the
+        world sends a tick's inputs before the tick, so it was the tick's own. A stray one
+        before a valid input changes nothing; the valid one clears it."""
+        if kind not in self._arrived:
+            raise ValueError(f"not a tick input: {kind!r}")
+        self.undecoded.add(kind)
 
     def received(self, service: str) -> int | None:
         topic = COUNTED_TOPIC.get(service)
@@ -206,6 +219,12 @@ class TickBook:
                 out.append(f"{COUNTED_TOPIC[svc]}:{got}/{ack.published}")
         return out
 
+    def waits_for(self, tick: WorldTick) -> list[str]:
+        """What of :meth:`missing` is still to come: not an input whose newest payload did
+        not decode (a gap of the tick, ``objects:lost``: a world that sent it malformed would
+        otherwise have every tick wait out the lockstep timeout)."""
+        return [m for m in self.missing(tick) if m not in self.undecoded]
+
     def _lost_gaps(self, tick: WorldTick) -> list[str]:
         """The counted messages of this episode that an ack counts and only losses account
         for (``trigger:lost:1``); a loss that no ack counts (a stray payload) is no gap."""
@@ -223,7 +242,8 @@ class TickBook:
         """What solving tick k now goes without: its own missing inputs, and what each
         upstream ack says its service went without (``service:what``). Empty: tick k is
         exact, as a lockstep run that repeats needs it to be."""
-        out = self.missing(tick) + self._lost_gaps(tick)
+        lost = [f"{m}:lost" if m in self.undecoded else m for m in self.missing(tick)]
+        out = lost + self._lost_gaps(tick)
         for svc in self.upstream:
             ack = self.acks.get((svc, tick.tick))
             if ack is not None and self._ack_matches(ack, tick):

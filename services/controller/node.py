@@ -92,28 +92,26 @@ async def run_controller(
 
         return record
 
-    def lost(topic: str) -> Callable[[str], None]:
-        """A counted message that did not decode: the book stops waiting for it (a lockstep
-        wait would otherwise run out on every later tick of the episode)."""
+    def lost(lose: Callable[[str], None], topic: str) -> Callable[[str], None]:
+        """A counted message or a tick input that did not decode: the book stops waiting for
+        it (a lockstep wait would otherwise run out on every later tick of the episode)."""
 
         def on_drop(_key: str) -> None:
-            book.lose(topic)
+            lose(topic)
             changed.set()
 
         return on_drop
 
     feeds = [
-        (keys.ego, EgoState, "queue", book.add_ego, None),
-        (keys.objects, ObjectList, "queue", book.add_objects, None),
+        (keys.ego, EgoState, "queue", book.add_ego, lost(book.lose_input, "ego")),
+        (keys.objects, ObjectList, "queue", book.add_objects, lost(book.lose_input, "objects")),
         (keys.route, Route, "latest", book.add_route, None),
-        (keys.trigger, TriggerEvent, "queue", book.add_trigger, "trigger"),
-        (keys.decision, StrategyDecision, "queue", book.add_decision, "decision"),
+        (keys.trigger, TriggerEvent, "queue", book.add_trigger, lost(book.lose, "trigger")),
+        (keys.decision, StrategyDecision, "queue", book.add_decision, lost(book.lose, "decision")),
         (keys.lockstep("*"), LockstepAck, "queue", book.add_ack, None),
     ]
-    for key, model, policy, add, t in feeds:
-        bus.subscribe(
-            key, model, policy, callback=recorder(key, add), on_drop=lost(t) if t else None
-        )
+    for key, model, policy, add, on_drop in feeds:
+        bus.subscribe(key, model, policy, callback=recorder(key, add), on_drop=on_drop)
     ticks = bus.subscribe(keys.tick, WorldTick, "queue")
     log_event(
         log,
@@ -149,7 +147,7 @@ async def run_controller(
             for svc in sorted(skipped - gone - told_after):
                 told_after.add(svc)
                 log_event(log, "not waiting for it: it acks after a gone upstream", service=svc)
-            missing = [m for m in book.missing(tick) if _service_of(m) not in skipped]
+            missing = [m for m in book.waits_for(tick) if _service_of(m) not in skipped]
             if not missing:
                 return
             # an ack of the last episode's tick k is normal until this one's comes: said only

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from shared.bus import Bus
@@ -29,10 +30,18 @@ DT = 0.05
 
 
 @pytest.fixture
-def controller_proc(zenoh_env):
+def controller_proc(zenoh_env, request):
+    """The controller service, logging at WARNING (a test's ``log_level`` mark says else)."""
     env = dict(zenoh_env, EAMP_CONTROLLER_HOLD_S="1.0", EAMP_CONTROLLER_LOCKSTEP_WAIT_S="20")
+    mark = request.node.get_closest_marker("log_level")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.controller", "--log-level", "WARNING"],
+        [
+            sys.executable,
+            "-m",
+            "services.controller",
+            "--log-level",
+            mark.args[0] if mark else "WARNING",
+        ],
         cwd=ROOT,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -224,6 +233,41 @@ async def test_a_world_whose_tick_is_not_the_plans_is_warned_of_once_an_episode(
     lines = [ln for ln in err.decode().splitlines() if "the world ticks every" in ln]
     assert len(lines) == 1, err.decode()[-2000:]
     assert "every 0.1 s" in lines[0] and "for 0.05 s" in lines[0]
+
+
+@pytest.mark.log_level("INFO")  # the wait's timeout is an INFO line
+async def test_a_tick_whose_objects_came_malformed_goes_without_them_at_once(
+    bus: Bus, controller_proc
+):
+    """A world of one's own that sends a tick's objects in a shape that does not validate:
+    the tick is solved without them and says so, not after the lockstep wait (20 s here)."""
+    keys = bus.keys
+    for svc in ("trigger", "strategy"):
+        bus.declare_alive(svc)
+    commands = bus.subscribe(keys.command, ControlCommand, "queue")
+    await _wait_alive(bus, controller_proc, "controller")
+    bus.publish(keys.route, straight_route())
+    got = []
+    for k in range(3):
+        t = k * DT
+        ego = EgoState(sim_time_s=t, tick=k, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=0.0)
+        bus.publish(keys.ego, ego)
+        if k == 1:  # an object without its class, its size or its confidence
+            objects = {"sim_time_s": t, "tick": k, "objects": [{"id": 1, "x_m": 9.0}]}
+            bus.put_raw(keys.objects, msgpack.packb(objects))
+        else:
+            bus.publish(keys.objects, ObjectList(sim_time_s=t, tick=k, objects=[]))
+        bus.publish(keys.tick, WorldTick(sim_time_s=t, tick=k, dt_s=DT, mode="lockstep"))
+        for svc in ("trigger", "strategy"):
+            ack = LockstepAck(sim_time_s=t, service=svc, tick=k, published=0)
+            bus.publish(keys.lockstep(svc), ack)
+        got.append(await commands.get(timeout_s=40.0))  # (past the wait, were it waited out)
+    assert [(c.tick, c.lockstep_gaps) for c in got] == [(0, []), (1, ["objects:lost"]), (2, [])]
+    controller_proc.terminate()
+    _, err = controller_proc.communicate(timeout=15)
+    assert "episode start" in err.decode()  # (INFO lines are there)
+    assert "lockstep wait timed out" not in err.decode(), err.decode()[-2000:]
+    assert "dropped payload on" in err.decode()  # and the drop is in the log
 
 
 def test_no_upstream_whose_ack_follows_a_gone_ones_is_waited_for() -> None:

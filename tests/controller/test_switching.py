@@ -187,6 +187,36 @@ def test_a_lost_counted_message_is_not_waited_for_and_is_a_gap_of_its_episode():
     assert book.lost == {"trigger": 1}  # counted per episode, its own kept
 
 
+def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
+    """A world that sends tick 1's objects malformed: tick 1 goes without them at once (not
+    after the lockstep timeout); once a valid one has come, a missing one is waited for."""
+    book, _ = _at_tick0()
+
+    def solve(k: int, objects: bool) -> WorldTick:
+        book.inputs(book.last_tick)
+        book.mark_solved()
+        tick = _tick(k)
+        book.begin_tick(tick)
+        book.add_ego(_ego(k))
+        if objects:
+            book.add_objects(ObjectList(sim_time_s=0.05 * k, tick=k))
+        book.add_ack(_ack("trigger", k, 0))
+        book.add_ack(_ack("strategy", k, 0))
+        return tick
+
+    t1 = solve(1, objects=False)
+    assert book.waits_for(t1) == ["objects"]  # late: waited for
+    book.lose_input("objects")  # it came, malformed
+    assert book.waits_for(t1) == [] and book.missing(t1) == ["objects"]
+    assert book.gaps(t1) == ["objects:lost"]  # solved without them, and said so
+    t2 = solve(2, objects=True)  # a valid one again
+    assert book.waits_for(t2) == [] and book.gaps(t2) == []
+    t3 = solve(3, objects=False)
+    assert book.waits_for(t3) == ["objects"]  # late again, not malformed: waited for
+    with pytest.raises(ValueError, match="tick input"):
+        book.lose_input("route")
+
+
 def test_an_ack_stamped_with_another_time_or_episode_is_ignored_and_says_why():
     book, t0 = _at_tick0()
     assert book.ignored_acks(t0) == {}
