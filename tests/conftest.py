@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import itertools
 import os
+import random
 import socket
 import uuid
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -20,10 +25,43 @@ from shared.router import open_router  # noqa: E402
 from shared.settings import ZenohSettings  # noqa: E402
 
 
+@functools.cache
+def _own_ports() -> Iterator[int] | None:
+    """Ports only this pytest process hands out, in turn from a random one: outside the range
+    the kernel draws from for a bind to port 0 and for every outgoing connection, and under
+    pytest-xdist a share of its own per worker. A port a subprocess binds seconds after
+    free_port() returned it (a router, a service) is then not taken meanwhile by another
+    worker's port-0 bind, as a port from the kernel's range could be. None where the range
+    cannot be read (not Linux): free_port() asks the kernel then."""
+    try:
+        text = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text()
+        low, high = map(int, text.split())
+    except (OSError, ValueError):
+        return None
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw")
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    ports = [*range(10000, low), *range(high + 1, 65536)][int(worker) :: workers]
+    if not ports:
+        return None
+    start = random.randrange(len(ports))
+    return itertools.cycle(ports[start:] + ports[:start])
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback TCP port that nothing listens on now (see _own_ports)."""
+    ports = _own_ports()
+    if ports is None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+    for port in itertools.islice(ports, 65536):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))  # (no SO_REUSEADDR: a port in TIME_WAIT is busy)
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free loopback port outside the kernel's ephemeral range")
 
 
 @pytest.fixture(scope="session")
