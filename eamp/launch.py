@@ -116,6 +116,26 @@ def listening(address: tuple[str, int]) -> bool | None:
         return False
 
 
+def listens_on(pid: int, port: int) -> bool | None:
+    """Whether process ``pid`` holds a TCP socket listening on ``port`` (Linux's /proc);
+    None where that cannot be read."""
+    try:
+        sockets = {
+            f"socket:[{fields[9]}]"
+            for name in ("/proc/net/tcp", "/proc/net/tcp6")
+            for fields in (line.split() for line in Path(name).read_text().splitlines()[1:])
+            if fields[3] == "0A" and int(fields[1].rsplit(":", 1)[1], 16) == port
+        }
+        fds = list(Path(f"/proc/{pid}/fd").iterdir())
+    except (OSError, ValueError, IndexError):
+        return None
+    for fd in fds:
+        with contextlib.suppress(OSError):  # (closed since it was listed)
+            if os.readlink(fd) in sockets:
+                return True
+    return False
+
+
 def wait_listening(
     address: tuple[str, int] | None,
     proc: subprocess.Popen[bytes],
@@ -123,14 +143,16 @@ def wait_listening(
     timeout_s: float = 20.0,
 ) -> bool:
     """Wait until the router started as ``proc`` listens (False: it exited, never did, or
-    ``stopped``). Without an address to probe, half a second and whether it still runs."""
+    ``stopped``). Without an address to probe, half a second and whether it still runs.
+    Something else listening there (it took the port first) is not the router: it is waited
+    past, and the router, unable to bind, exits."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None and not stopped():
         up = None if address is None else listening(address)
         if up is None:  # (not tcp, or a name that does not resolve: the router tells)
             time.sleep(0.5)
             return proc.poll() is None
-        if up:
+        if up and address is not None and listens_on(proc.pid, address[1]) is not False:
             return True
         time.sleep(0.05)
     return False

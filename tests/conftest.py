@@ -43,7 +43,7 @@ def _own_ports() -> Iterator[int] | None:
     ports = [*range(10000, low), *range(high + 1, 65536)][int(worker) :: workers]
     if not ports:
         return None
-    start = random.randrange(len(ports))
+    start = random.Random().randrange(len(ports))  # (its own: a test seeding random is not)
     return itertools.cycle(ports[start:] + ports[:start])
 
 

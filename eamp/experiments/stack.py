@@ -143,21 +143,30 @@ def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen[bytes]) ->
 class Router:
     """A Zenoh router process on a free loopback port (``eamp router``)."""
 
+    #: Ports tried: the free port found is free only until the router binds it, and another
+    #: process (a parallel run, any outgoing connection) may take it in between.
+    ATTEMPTS = 3
+
     def __init__(self, log_dir: Path | None = None, timeout_s: float = 30.0) -> None:
-        port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{port}"
         log = None if log_dir is None else log_dir / "router.log"
-        self.proc = spawn(
-            module_command("eamp", "router", "--listen", self.endpoint), os.environ, log
-        )
-        try:
-            wait_for_port(port, timeout_s, self.proc)
-        except StackError as exc:
-            self.close()
-            raise StackError(f"{exc} (its output: {log})" if log else str(exc)) from None
-        except BaseException:
-            self.close()
-            raise
+        for attempt in range(1, self.ATTEMPTS + 1):
+            port = free_port()
+            self.endpoint = f"tcp/127.0.0.1:{port}"
+            self.proc = spawn(
+                module_command("eamp", "router", "--listen", self.endpoint), os.environ, log
+            )
+            try:
+                wait_for_port(port, timeout_s, self.proc)
+                return
+            except StackError as exc:
+                exited = self.proc.poll() is not None
+                self.close()
+                if exited and attempt < self.ATTEMPTS:
+                    continue  # (most likely its port was taken since free_port: another one)
+                raise StackError(f"{exc} (its output: {log})" if log else str(exc)) from None
+            except BaseException:
+                self.close()
+                raise
 
     def close(self) -> None:
         stop_all({"router": self.proc}, timeout_s=3.0)

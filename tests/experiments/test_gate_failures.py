@@ -8,22 +8,16 @@ the method, exit status 1). Both against real HTTP: the OpenAI stand-in, and a c
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import pytest
 
 from eamp.experiments.trace import load_trace
+from tests.conftest import free_port
 from tests.experiments.test_run_cli import eamp_run
 
 pytestmark = pytest.mark.timeout(300)
 ARGS = ["--scenario", "highway-brake", "--method", "eamp", "--seed", "1", "--time-limit-s", "3"]
-
-
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _openai_gate(model_env: dict[str, str], base_url: str) -> dict[str, str]:
@@ -38,7 +32,7 @@ def _openai_gate(model_env: dict[str, str], base_url: str) -> dict[str, str]:
 @pytest.mark.slow
 def test_a_gate_that_cannot_be_reached_fails_the_run(model_env, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    env = _openai_gate(model_env, f"http://127.0.0.1:{_closed_port()}/v1")
+    env = _openai_gate(model_env, f"http://127.0.0.1:{free_port()}/v1")
     p = eamp_run([*ARGS, "--json", "--no-plots", "--out", str(out)], env)
     assert p.returncode == 1, p.stderr[-3000:]
     res = json.loads(p.stdout)  # the metrics are still printed
