@@ -19,7 +19,7 @@ import typer
 from services.trigger.dataset import ClipSet
 from shared.checkout import ShippedCheckpointError, default_output
 from shared.cli import fail
-from shared.files import write_json
+from shared.files import replacing, write_json
 
 if TYPE_CHECKING:
     from services.trigger.model import GateNet, ModelConfig
@@ -190,9 +190,9 @@ def save_checkpoint(net: GateNet, path: Path, card: dict) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-    torch.save(
-        {"format": CHECKPOINT_FORMAT, "config": net.cfg.to_dict(), "state_dict": state}, path
-    )
+    payload = {"format": CHECKPOINT_FORMAT, "config": net.cfg.to_dict(), "state_dict": state}
+    with replacing(path) as tmp:  # (an interrupted save leaves the old checkpoint whole)
+        torch.save(payload, tmp)
     write_json(path.with_suffix(".json"), card, indent=2, sort_keys=True)
 
 

@@ -118,3 +118,30 @@ def test_a_gate_checkpoint_of_another_shape_is_refused_naming_the_field(
     torch.save(ckpt, bad)
     with pytest.raises(CheckpointError, match=field):
         load_checkpoint(bad)
+
+
+def test_a_gate_save_that_fails_midway_leaves_the_old_checkpoint_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A save is written beside the checkpoint and renamed over it only once complete, so
+    Ctrl-C or a full disk during ``eamp train gate`` does not leave a truncated gate."""
+    import torch
+
+    from services.trigger.backends.compact import load_checkpoint
+    from services.trigger.model import GateNet, ModelConfig
+
+    cfg = ModelConfig(image_channels=4, object_hidden=8, head_hidden=8, kinds=["hard_brake"])
+    torch.manual_seed(0)
+    path = tmp_path / "gate.pt"
+    save_checkpoint(GateNet(cfg), path, {"first": True})
+    before = path.read_bytes()
+
+    def half_written(obj: object, f: Path) -> None:
+        Path(f).write_bytes(b"PK\x03\x04 half a checkpoint")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", half_written)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(GateNet(cfg), path, {"second": True})
+    assert path.read_bytes() == before
+    load_checkpoint(path)
