@@ -9,6 +9,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
 from services.controller.backoff import BackoffSettings
+from services.controller.jit import JIT_CACHE_ENV
 from shared.settings import ServiceSettings, csv_list
 
 
@@ -18,10 +19,8 @@ class ControllerSettings(ServiceSettings):
     model_config = SettingsConfigDict(
         env_prefix="EAMP_CONTROLLER_", env_nested_delimiter="__", extra="ignore"
     )
-    # jit.JIT_CACHE_ENV, read where the compiled solver is built (kept literal here, as before
-    # it moved out of ocp, which imports what imports these settings); a test checks that
-    # the two agree
-    EXTRA_ENV: ClassVar[tuple[str, ...]] = ("EAMP_CONTROLLER_JIT_CACHE_DIR",)
+    # read where the compiled solver is built, not a setting of its own
+    EXTRA_ENV: ClassVar[tuple[str, ...]] = (JIT_CACHE_ENV,)
 
     templates: Path | None = Field(None, description="controller TOML (default: packaged)")
     solver: str | None = Field(None, description="override the config's solver name")

@@ -195,9 +195,6 @@ def test_a_misspelt_service_setting_is_named_with_the_closest_one(monkeypatch, c
         "EAMP_ZENOH_CONNECT": "EAMP_ZENOH__CONNECT",
     }
     assert dict(unknown_settings(BusSettings)) == {"EAMP_ZENOH_CONNECT": "EAMP_ZENOH__CONNECT"}
-    from services.controller.jit import JIT_CACHE_ENV
-
-    assert ControllerSettings.EXTRA_ENV == (JIT_CACHE_ENV,)
     build_settings(ControllerSettings)
     err = capsys.readouterr().err
     assert "EAMP_CONTROLLER_SOLVR is not a ControllerSettings setting" in err
