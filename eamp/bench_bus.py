@@ -6,7 +6,6 @@ Latency is half the round trip of a ping echoed by a second process (one clock, 
 from __future__ import annotations
 
 import asyncio
-import io
 import json
 import os
 import subprocess
@@ -21,6 +20,7 @@ from eamp.figures import print_figures
 from eamp.launch import child_env, module_command
 from shared import messages as m
 from shared.bus import Bus
+from shared.jpeg import encode_jpeg
 from shared.settings import ZenohSettings
 
 
@@ -31,15 +31,11 @@ def _percentiles(samples_ns: list[int]) -> tuple[float, float]:
 
 def test_frame(width: int = 640, height: int = 360) -> bytes:
     """A deterministic 640x360 JPEG with road-like structure (not flat, not pure noise)."""
-    from PIL import Image
-
     rng = np.random.default_rng(0)
     y, x = np.mgrid[0:height, 0:width]
     img = np.stack([(x * 255 // width), (y * 255 // height), ((x + y) % 64) * 4], -1)
     img = (img + rng.integers(0, 24, img.shape)).clip(0, 255).astype(np.uint8)
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="JPEG", quality=80)
-    return buf.getvalue()
+    return encode_jpeg(img, 80)
 
 
 def _spawn(prefix: str, env: dict[str, str], raw: bool) -> subprocess.Popen[bytes]:

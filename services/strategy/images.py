@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from PIL import Image, UnidentifiedImageError
 
+import shared.jpeg
 from shared.messages import CameraFrame
 
 ACCEPTED_FORMATS = ("JPEG", "PNG")
@@ -137,7 +138,5 @@ def check_clip(front: DecodedImage, clip: Sequence[DecodedImage], field: str = "
 
 
 def encode_jpeg(img: Image.Image, quality: int = 90) -> bytes:
-    """JPEG bytes of an image (tests, bench and the bus use this)."""
-    buf = io.BytesIO()
-    img.convert("RGB").save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
+    """JPEG bytes of an image at the quality the strategy's tests and bench send."""
+    return shared.jpeg.encode_jpeg(img, quality)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from PIL import Image
 
+from shared.jpeg import encode_jpeg
 from shared.messages import CameraFrame, EgoState, ObjectList
 
 CLIP_LEN = 3
@@ -63,9 +64,7 @@ class Frame:
     def to_jpeg(self, quality: int = 85) -> bytes:
         if self.jpeg is not None:
             return self.jpeg
-        buf = io.BytesIO()
-        self.to_pil().save(buf, format="JPEG", quality=quality)
-        return buf.getvalue()
+        return encode_jpeg(self.rgb, quality)
 
 
 def _decode_jpeg(data: bytes, tick: int) -> np.ndarray:

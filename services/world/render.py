@@ -10,7 +10,6 @@ farther ones.
 
 from __future__ import annotations
 
-import io
 import itertools
 import math
 import weakref
@@ -20,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image, ImageDraw
 
+from shared.jpeg import encode_jpeg
 from shared.messages import ObjectClass
 
 if TYPE_CHECKING:
@@ -320,7 +320,7 @@ class Renderer:
         """``jpeg(camera(w, h, scene), quality)``, the same bytes, without copying the drawn
         image back into an array and out again."""
         out, drawn = self._camera(w, h, scene)
-        return self._jpeg(drawn if drawn is not None else Image.fromarray(out), quality)
+        return encode_jpeg(drawn if drawn is not None else out, quality)
 
     def _part_table(self):
         """Static per-part arrays (agent index, dx, z0, L, W, H, colour) built once."""
@@ -451,13 +451,7 @@ class Renderer:
 
     @staticmethod
     def jpeg(img: np.ndarray, quality: int = 80) -> bytes:
-        return Renderer._jpeg(Image.fromarray(img), quality)
-
-    @staticmethod
-    def _jpeg(img: Image.Image, quality: int) -> bytes:
-        buf = io.BytesIO()
-        img.save(buf, format="JPEG", quality=quality)
-        return buf.getvalue()
+        return encode_jpeg(img, quality)
 
     # --- bird's-eye ---------------------------------------------------------------------------
     def bev(

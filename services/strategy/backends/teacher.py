@@ -8,7 +8,6 @@ only inside the shared.vlm client; it is never logged or echoed.
 from __future__ import annotations
 
 import asyncio
-import io
 import logging
 
 from services.strategy.backends import register
@@ -21,6 +20,7 @@ from services.strategy.backends.base import (
 )
 from services.strategy.parsing import AnswerError, parse_strategy_json
 from services.strategy.prompt import JSON_ANSWER, PromptError, StrategyPrompt
+from shared.jpeg import encode_jpeg
 from shared.messages import STRATEGIES
 
 log = logging.getLogger("eamp.strategy.teacher")
@@ -55,9 +55,7 @@ def _jpeg(data: bytes, mime: str, image) -> bytes:
     """The teacher clients send image/jpeg: re-encode PNG input."""
     if mime == "image/jpeg":
         return data
-    buf = io.BytesIO()
-    image.save(buf, format="JPEG", quality=92)
-    return buf.getvalue()
+    return encode_jpeg(image, 92)
 
 
 @register
