@@ -116,14 +116,24 @@ def listening(address: tuple[str, int]) -> bool | None:
         return False
 
 
+#: Linux's tables of TCP sockets; the IPv6 one is absent where IPv6 is disabled at boot
+PROC_NET_TCP = ("/proc/net/tcp", "/proc/net/tcp6")
+
+
 def listens_on(pid: int, port: int) -> bool | None:
     """Whether process ``pid`` holds a TCP socket listening on ``port`` (Linux's /proc);
     None where that cannot be read."""
+    tables = []
     try:
+        for name in PROC_NET_TCP:
+            with contextlib.suppress(FileNotFoundError):  # (one missing: the other tells)
+                tables.append(Path(name).read_text())
+        if not tables:
+            return None
         sockets = {
             f"socket:[{fields[9]}]"
-            for name in ("/proc/net/tcp", "/proc/net/tcp6")
-            for fields in (line.split() for line in Path(name).read_text().splitlines()[1:])
+            for text in tables
+            for fields in (line.split() for line in text.splitlines()[1:])
             if fields[3] == "0A" and int(fields[1].rsplit(":", 1)[1], 16) == port
         }
         fds = list(Path(f"/proc/{pid}/fd").iterdir())

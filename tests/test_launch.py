@@ -324,3 +324,25 @@ def test_a_killed_eamp_up_takes_its_processes_with_it() -> None:
             with contextlib.suppress(OSError):
                 os.kill(k, signal.SIGKILL)
     assert not left, f"still running after eamp up was killed: {left}"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_listener_is_told_apart_without_the_ipv6_table(monkeypatch, tmp_path) -> None:
+    """Whose listener a port has: this process's own, nobody's for a port it does not
+    listen on, and that also where IPv6 is disabled at boot (no /proc/net/tcp6), not
+    "cannot tell", which would take another process's listener for the router's."""
+    import os
+    import socket
+
+    from eamp import launch
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", free_port()))
+        s.listen()
+        port = s.getsockname()[1]
+        assert launch.listens_on(os.getpid(), port) is True
+        assert launch.listens_on(os.getpid(), free_port()) is False
+        monkeypatch.setattr(launch, "PROC_NET_TCP", ("/proc/net/tcp", str(tmp_path / "tcp6")))
+        assert launch.listens_on(os.getpid(), port) is True
+        monkeypatch.setattr(launch, "PROC_NET_TCP", (str(tmp_path / "tcp"),))
+        assert launch.listens_on(os.getpid(), port) is None  # (no table: cannot tell)
