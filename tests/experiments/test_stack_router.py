@@ -4,6 +4,7 @@ in between, the router exits and another port is tried instead of failing the ru
 from __future__ import annotations
 
 import socket
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,6 +13,10 @@ import pytest
 from eamp.experiments import stack
 from eamp.launch import listening
 from tests.conftest import free_port
+
+# a listener is told from the router's own through Linux's /proc (eamp.launch.listens_on);
+# elsewhere any listener on the port is taken for the router, as before, and nothing retried
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
 
 @pytest.fixture
