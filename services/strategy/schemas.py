@@ -8,6 +8,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.messages import EgoState, ObjectList, Strategy
 
+# a real 16x16 grey PNG (the smallest size accepted): the spec's example is a request the
+# service answers with 200, so /docs "Try it out" and schema-driven clients start from one
+EXAMPLE_IMAGE_B64 = (
+    "iVBORw0KGgoAAAANSUhEUgAAABAAAAAQCAIAAACQkWg2AAAAGUlEQVR42mOMiopiIAUw"
+    "MZAIRjWMahg6GgBtAQEuFSRqdgAAAABJRU5ErkJggg=="
+)
+
 
 class StrategyRequest(BaseModel):
     """``POST /v1/strategy``: the paper's eq. 9 inputs (I_t, x_t) plus the trigger's text."""
@@ -17,7 +24,7 @@ class StrategyRequest(BaseModel):
         json_schema_extra={
             "examples": [
                 {
-                    "image_b64": "<base64 JPEG or PNG>",
+                    "image_b64": EXAMPLE_IMAGE_B64,
                     "ego": {
                         "sim_time_s": 12.3,
                         "tick": 246,

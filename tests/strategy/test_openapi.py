@@ -1,0 +1,18 @@
+"""The served OpenAPI spec says what the service really answers (found with schemathesis)."""
+
+from __future__ import annotations
+
+
+def _spec(client) -> dict:
+    r = client.get("/openapi.json")
+    assert r.status_code == 200
+    return r.json()
+
+
+def test_the_request_example_in_the_spec_is_answered_with_200(student_client):
+    # /docs "Try it out" and schema-driven clients start from the example: a placeholder
+    # image there made every one of their requests a 400
+    schema = _spec(student_client)["components"]["schemas"]["StrategyRequest"]
+    (example,) = schema["examples"]
+    r = student_client.post("/v1/strategy", json=example)
+    assert r.status_code == 200, r.text
