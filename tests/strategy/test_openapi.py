@@ -16,3 +16,10 @@ def test_the_request_example_in_the_spec_is_answered_with_200(student_client):
     (example,) = schema["examples"]
     r = student_client.post("/v1/strategy", json=example)
     assert r.status_code == 200, r.text
+
+
+def test_metrics_are_documented_as_the_text_they_are(student_client):
+    content = _spec(student_client)["paths"]["/metrics"]["get"]["responses"]["200"]["content"]
+    r = student_client.get("/metrics")
+    assert r.headers["content-type"].startswith("text/plain")
+    assert list(content) == ["text/plain"]  # was application/json
