@@ -13,6 +13,15 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.strategy.config import StrategySettings
 from services.strategy.engine import StrategyEngine
+from services.strategy.schemas import ErrorBody
+
+# for the routers behind require_token: their spec documents the 401 they answer with a token set
+UNAUTHORIZED: dict = {
+    401: {
+        "model": ErrorBody,
+        "description": "EAMP_API_TOKEN is set and the bearer token is missing or wrong",
+    }
+}
 
 _bearer = HTTPBearer(auto_error=False, description="EAMP_API_TOKEN, when the service sets one")
 

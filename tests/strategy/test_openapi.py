@@ -23,3 +23,26 @@ def test_metrics_are_documented_as_the_text_they_are(student_client):
     r = student_client.get("/metrics")
     assert r.headers["content-type"].startswith("text/plain")
     assert list(content) == ["text/plain"]  # was application/json
+
+
+def test_every_route_behind_the_token_documents_its_401(serve, student_ckpt):
+    with serve(checkpoint_path=student_ckpt, api_token="s3cret-token") as c:
+        guarded = [
+            (path, method, op)
+            for path, ops in _spec(c)["paths"].items()
+            for method, op in ops.items()
+            if op.get("security")
+        ]
+        assert {(p, m) for p, m, _ in guarded} == {
+            ("/v1/strategy", "post"),
+            ("/v1/strategies", "get"),
+            ("/v1/backends", "get"),
+            ("/metrics", "get"),
+        }
+        for path, method, op in guarded:
+            r = c.request(method, path)
+            assert r.status_code == 401 and r.json()["detail"], (path, r.text)
+            doc = op["responses"].get("401")  # the GETs had none
+            assert doc, path
+            ref = doc["content"]["application/json"]["schema"]["$ref"]
+            assert ref.endswith("/ErrorBody"), path

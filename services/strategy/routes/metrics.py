@@ -5,10 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from services.strategy.deps import get_engine, require_token
+from services.strategy.deps import UNAUTHORIZED, get_engine, require_token
 from services.strategy.engine import StrategyEngine
 
-router = APIRouter(tags=["metrics"], dependencies=[Depends(require_token)])
+router = APIRouter(tags=["metrics"], dependencies=[Depends(require_token)], responses=UNAUTHORIZED)
 
 
 # response_class=Response: no JSON media type of its own, so the spec says text/plain for

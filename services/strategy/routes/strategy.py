@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Response
 
 from services.strategy.backends import StrategyInput, known_backends
 from services.strategy.config import StrategySettings
-from services.strategy.deps import get_engine, get_settings, require_token
+from services.strategy.deps import UNAUTHORIZED, get_engine, get_settings, require_token
 from services.strategy.engine import StrategyEngine
 from services.strategy.images import SizeLimits, check_clip, decode_b64, decode_image
 from services.strategy.schemas import (
@@ -20,7 +20,9 @@ from services.strategy.schemas import (
 )
 from services.strategy.strategies import strategy_table
 
-router = APIRouter(prefix="/v1", tags=["strategy"], dependencies=[Depends(require_token)])
+router = APIRouter(
+    prefix="/v1", tags=["strategy"], dependencies=[Depends(require_token)], responses=UNAUTHORIZED
+)
 
 _INLINE_DECODE_BYTES = 256 * 1024  # bigger payloads decode on a worker thread
 
@@ -46,7 +48,6 @@ def _inputs(req: StrategyRequest, limits: SizeLimits) -> StrategyInput:
     response_model=StrategyResponse,
     responses={
         400: {"model": ErrorBody, "description": "bad image or unknown backend"},
-        401: {"model": ErrorBody},
         413: {"model": ErrorBody, "description": "body over the size limit"},
         422: {"model": ErrorBody, "description": "missing or invalid field"},
         502: {"model": ErrorBody, "description": "backend and fallback gave no valid answer"},
