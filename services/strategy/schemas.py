@@ -89,3 +89,15 @@ class StrategySet(BaseModel):
 
 class ErrorBody(BaseModel):
     detail: str
+
+
+class Readiness(BaseModel):
+    """``GET /readyz``: the same body with 200 (ready) and 503 (not ready, ``reason`` says why)."""
+
+    ready: bool
+    backend: str = Field(description="the selected backend")
+    reason: str | None = Field(description="why it is not ready; null when ready")
+    degraded: bool = Field(description="ready, but the selected backend's last answer failed")
+    backends: list[dict[str, Any]] = Field(
+        description="each loaded backend's status with its failed_in_a_row"
+    )

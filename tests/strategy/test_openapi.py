@@ -46,3 +46,17 @@ def test_every_route_behind_the_token_documents_its_401(serve, student_ckpt):
             assert doc, path
             ref = doc["content"]["application/json"]["schema"]["$ref"]
             assert ref.endswith("/ErrorBody"), path
+
+
+def test_readyz_documents_its_503(serve, tmp_path):
+    with serve(checkpoint_path=tmp_path / "none.pt") as c:
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json()["reason"]
+        spec = _spec(c)
+        doc = spec["paths"]["/readyz"]["get"]["responses"].get("503")  # was undocumented
+        assert doc, spec["paths"]["/readyz"]
+        ref = doc["content"]["application/json"]["schema"]["$ref"].rsplit("/", 1)[-1]
+        schema = spec["components"]["schemas"][ref]
+        assert set(schema["required"]) <= set(r.json()) and set(r.json()) <= set(
+            schema["properties"]
+        )
