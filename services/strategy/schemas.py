@@ -91,6 +91,18 @@ class ErrorBody(BaseModel):
     detail: str
 
 
+class FieldError(BaseModel):
+    loc: list[str | int] = Field(description='where, e.g. ["body", "ego", "sim_time_s"]')
+    msg: str
+    type: str = Field(description="pydantic's error type, e.g. missing, finite_number")
+
+
+class ValidationErrorBody(ErrorBody):
+    """A 422: ``detail`` says it in one line, ``errors`` lists each field (errors.py)."""
+
+    errors: list[FieldError]
+
+
 class Readiness(BaseModel):
     """``GET /readyz``: the same body with 200 (ready) and 503 (not ready, ``reason`` says why)."""
 

@@ -60,3 +60,16 @@ def test_readyz_documents_its_503(serve, tmp_path):
         assert set(schema["required"]) <= set(r.json()) and set(r.json()) <= set(
             schema["properties"]
         )
+
+
+def test_a_422_body_is_documented_with_its_errors_list(student_client):
+    r = student_client.post("/v1/strategy", json={"ego": {}})
+    assert r.status_code == 422
+    got = r.json()
+    schemas = _spec(student_client)["components"]["schemas"]
+    post = _spec(student_client)["paths"]["/v1/strategy"]["post"]
+    ref = post["responses"]["422"]["content"]["application/json"]["schema"]["$ref"]
+    schema = schemas[ref.rsplit("/", 1)[-1]]
+    assert set(got) == set(schema["properties"]) == set(schema["required"])  # errors was not
+    item = schemas[schema["properties"]["errors"]["items"]["$ref"].rsplit("/", 1)[-1]]
+    assert all(set(e) == set(item["properties"]) for e in got["errors"])

@@ -17,6 +17,7 @@ from services.strategy.schemas import (
     StrategyRequest,
     StrategyResponse,
     StrategySet,
+    ValidationErrorBody,
 )
 from services.strategy.strategies import strategy_table
 
@@ -49,7 +50,7 @@ def _inputs(req: StrategyRequest, limits: SizeLimits) -> StrategyInput:
     responses={
         400: {"model": ErrorBody, "description": "bad image or unknown backend"},
         413: {"model": ErrorBody, "description": "body over the size limit"},
-        422: {"model": ErrorBody, "description": "missing or invalid field"},
+        422: {"model": ValidationErrorBody, "description": "missing or invalid field"},
         502: {"model": ErrorBody, "description": "backend and fallback gave no valid answer"},
         503: {"model": ErrorBody, "description": "backend not loaded (e.g. no student)"},
     },
