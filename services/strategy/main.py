@@ -42,4 +42,17 @@ def create_app(
     app.include_router(health.router)
     app.include_router(metrics.router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    if settings.api_token is None:
+        app.openapi = lambda: _without_security(app)  # type: ignore[method-assign]
     return app
+
+
+def _without_security(app: FastAPI) -> dict[str, Any]:
+    """The spec of a service with no token: its routes ask for none (the scheme stays listed,
+    and the 401s are documented for when one is set)."""
+    if app.openapi_schema is None:
+        schema = FastAPI.openapi(app)
+        for ops in schema["paths"].values():
+            for op in ops.values():
+                op.pop("security", None)
+    return app.openapi_schema

@@ -73,3 +73,15 @@ def test_a_422_body_is_documented_with_its_errors_list(student_client):
     assert set(got) == set(schema["properties"]) == set(schema["required"])  # errors was not
     item = schemas[schema["properties"]["errors"]["items"]["$ref"].rsplit("/", 1)[-1]]
     assert all(set(e) == set(item["properties"]) for e in got["errors"])
+
+
+def test_the_spec_asks_for_a_token_only_when_one_is_set(serve, student_ckpt, student_client):
+    # an OpenAPI security requirement is mandatory: a service without a token answered the
+    # requests its spec said needed one (schemathesis: "API accepts requests without auth")
+    ops = [op for ops in _spec(student_client)["paths"].values() for op in ops.values()]
+    assert not any(op.get("security") for op in ops)
+    assert student_client.get("/v1/backends").status_code == 200
+    with serve(checkpoint_path=student_ckpt, api_token="s3cret-token") as c:
+        post = _spec(c)["paths"]["/v1/strategy"]["post"]
+        assert post["security"] == [{"HTTPBearer": []}]
+        assert c.get("/v1/backends").status_code == 401
