@@ -13,6 +13,7 @@ from eamp.cli import app
 from eamp.experiments.bench import plan_exp2, run_experiment
 from eamp.experiments.compare import compare_episodes, load_episodes
 from eamp.experiments.results import result_path
+from eamp.provenance import KERNEL_VARS
 
 runner = CliRunner()
 
@@ -146,16 +147,18 @@ def test_another_numeric_platform_is_shown_not_counted_as_a_change(
     assert here["machine"] and here["cpu"] != "" and here["torch"].startswith("2.13.0")
     b = tmp_path / "b"
     shutil.copytree(real_run, b)
-    _edit(b, platform={**here, "cpu": "AVX512"})
+    other = "AVX2" if here["cpu"] == "AVX512" else "AVX512"  # (this machine's may be either)
+    _edit(b, platform={**here, "cpu": other})
     res = runner.invoke(app, ["bench", "compare", str(real_run), str(b), "--json"])
     rep = json.loads(res.stdout)
     assert rep["identical"] == 1 and rep["other_platforms"] is True
+    kernels = "".join(f" {k}={here[k]}" for k in KERNEL_VARS if k in here)  # (set here or not)
     assert rep["provenance_b"]["platform"] == [
-        f"{here['machine']}/AVX512 torch {here['torch']} casadi {here['casadi']} "
-        f"numpy {here['numpy']} python {here['python']}"
+        f"{here['machine']}/{other} torch {here['torch']} casadi {here['casadi']} "
+        f"numpy {here['numpy']} python {here['python']}{kernels}"
     ]
     text = " ".join(runner.invoke(app, ["bench", "compare", str(real_run), str(b)]).output.split())
-    assert "A and B ran on other numeric platforms" in text and "/AVX512 torch" in text
+    assert "A and B ran on other numeric platforms" in text and f"/{other} torch" in text
     # a result stored before platforms were recorded is not taken for another one
     _edit(b, platform=None)
     rep = json.loads(
