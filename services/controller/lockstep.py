@@ -104,6 +104,9 @@ class TickBook:
         nt, nd, nr, self._solved_at = self._taken
         self._mark = (nt, nd, nr)
         self._lost_solved = Counter(self.lost)
+        # a payload that did not decode was this tick's (its wait ended on it): the next
+        # tick's inputs come after its command, and its own loss is its own
+        self.undecoded.clear()
 
     def add_ack(self, msg: LockstepAck) -> None:
         _put(self.acks, (msg.service, msg.tick), msg)
@@ -123,10 +126,12 @@ class TickBook:
         self.lost[topic] += 1
 
     def lose_input(self, kind: str) -> None:
-        """An ``ego`` or ``objects`` payload that did not decode. While it is the newest of
-        its topic, a tick without that input does not wait for it (:meth:`waits_for`): the
-        world sends a tick's inputs before the tick, so it was the tick's own. A stray one
-        before a valid input changes nothing; the valid one clears it."""
+        """An ``ego`` or ``objects`` payload that did not decode. Until the tick being waited
+        for is solved (:meth:`mark_solved`), a tick without that input does not wait for it
+        (:meth:`waits_for`): in lockstep the world sends tick k's inputs only after command
+        k-1, so it was tick k's own, whether it came before the WorldTick or after (topics
+        arrive on separate threads, in either order). A stray one before a valid input
+        changes nothing; the valid one clears it."""
         if kind not in self._arrived:
             raise ValueError(f"not a tick input: {kind!r}")
         self.undecoded.add(kind)

@@ -217,6 +217,32 @@ def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
         book.lose_input("route")
 
 
+def test_a_lost_tick_input_is_that_ticks_own_not_the_next_whose_input_trails_its_tick():
+    """Topics arrive on separate threads: tick 2's valid objects may come after its
+    WorldTick. Tick 1's malformed ones must not spare tick 2 the wait for them (it was
+    solved without them and said ``objects:lost``, as this CI run once saw)."""
+    book, _ = _at_tick0()
+    book.inputs(book.last_tick)
+    book.mark_solved()
+    t1 = _tick(1)
+    book.begin_tick(t1)
+    book.add_ego(_ego(1))
+    book.lose_input("objects")
+    for svc in ("trigger", "strategy"):
+        book.add_ack(_ack(svc, 1, 0))
+    assert book.waits_for(t1) == [] and book.gaps(t1) == ["objects:lost"]
+    book.inputs(t1)
+    book.mark_solved()
+    t2 = _tick(2)
+    book.begin_tick(t2)  # its objects not here yet
+    book.add_ego(_ego(2))
+    for svc in ("trigger", "strategy"):
+        book.add_ack(_ack(svc, 2, 0))
+    assert book.waits_for(t2) == ["objects"]  # waited for
+    book.add_objects(ObjectList(sim_time_s=0.1, tick=2))
+    assert book.waits_for(t2) == [] and book.gaps(t2) == []
+
+
 def test_an_ack_stamped_with_another_time_or_episode_is_ignored_and_says_why():
     book, t0 = _at_tick0()
     assert book.ignored_acks(t0) == {}
