@@ -8,11 +8,12 @@ deterministic. Units are in the field names. docs/protocol.md documents the same
 from __future__ import annotations
 
 import math
+import operator
 from enum import StrEnum
 from itertools import pairwise
-from typing import ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, field_validator
 
 
 class Strategy(StrEnum):
@@ -46,6 +47,31 @@ class EventKind(StrEnum):
     SLOW_TRAFFIC = "slow_traffic"
 
 
+def _integer(value: object) -> object:
+    """A numpy integer as the int it is (the world builds messages from arrays); anything
+    else is left for the strict check, which refuses a bool, a string or a float."""
+    if type(value) is int or isinstance(value, bool) or not hasattr(value, "__index__"):
+        return value
+    return operator.index(value)
+
+
+def _boolean(value: object) -> object:
+    """A numpy bool (a comparison of array values) as the bool it is; anything else is left
+    for the strict check, which refuses 1, "true" and the like."""
+    kind = type(value)
+    if kind.__module__ == "numpy" and kind.__name__ in ("bool", "bool_"):
+        return bool(value)
+    return value
+
+
+# Numbers on the wire are numbers, and flags are booleans: pydantic's lax mode would take
+# "4.2" or false for a speed, 5.0 or "5" for a tick and 1 or "yes" for a flag, and a
+# publisher's bug would pass as data. A float field still takes an int (a hand-written 0).
+Bool = Annotated[bool, BeforeValidator(_boolean), Strict()]
+Float = Annotated[float, Strict()]
+Int = Annotated[int, BeforeValidator(_integer), Strict()]
+
+
 class Record(BaseModel):
     """Base of nested records: strict, immutable, no unknown keys, and no NaN or infinity
     (msgpack carries them, and one would reach the solver or a model as a number)."""
@@ -58,58 +84,58 @@ class Message(Record):
 
     SCHEMA: ClassVar[str] = "eamp.Message"
     schema_version: Literal[1] = 1
-    sim_time_s: float = Field(ge=0.0, description="sim time of the input data, seconds")
+    sim_time_s: Float = Field(ge=0.0, description="sim time of the input data, seconds")
 
 
 class CameraFrame(Message):
     """One front-camera image (JPEG bytes, or raw rgb8 with width/height)."""
 
     SCHEMA: ClassVar[str] = "eamp.CameraFrame"
-    tick: int = Field(ge=0)
+    tick: Int = Field(ge=0)
     encoding: Literal["jpeg", "rgb8"]
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
+    width: Int = Field(gt=0)
+    height: Int = Field(gt=0)
     data: bytes
-    fov_deg: float = Field(default=90.0, gt=0.0, lt=180.0)
-    camera_height_m: float = 1.2
+    fov_deg: Float = Field(default=90.0, gt=0.0, lt=180.0)
+    camera_height_m: Float = 1.2
 
 
 class EgoState(Message):
     """The robot's pose and motion at one tick (world frame)."""
 
     SCHEMA: ClassVar[str] = "eamp.EgoState"
-    tick: int = Field(ge=0)
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    speed_mps: float
-    steer_rad: float = 0.0
-    accel_mps2: float = 0.0
-    wheelbase_m: float = Field(default=1.0, gt=0.0)
-    length_m: float = Field(default=1.6, gt=0.0)
-    width_m: float = Field(default=0.9, gt=0.0)
+    tick: Int = Field(ge=0)
+    x_m: Float
+    y_m: Float
+    yaw_rad: Float
+    speed_mps: Float
+    steer_rad: Float = 0.0
+    accel_mps2: Float = 0.0
+    wheelbase_m: Float = Field(default=1.0, gt=0.0)
+    length_m: Float = Field(default=1.6, gt=0.0)
+    width_m: Float = Field(default=0.9, gt=0.0)
 
 
 class TrackedObject(Record):
     """One perceived road user or obstacle (centre of its box, world frame)."""
 
-    id: int
+    id: Int
     cls: ObjectClass
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    vx_mps: float
-    vy_mps: float
-    length_m: float = Field(gt=0.0)
-    width_m: float = Field(gt=0.0)
-    confidence: float = Field(ge=0.0, le=1.0)
+    x_m: Float
+    y_m: Float
+    yaw_rad: Float
+    vx_mps: Float
+    vy_mps: Float
+    length_m: Float = Field(gt=0.0)
+    width_m: Float = Field(gt=0.0)
+    confidence: Float = Field(ge=0.0, le=1.0)
 
 
 class ObjectList(Message):
     """Everything perception tracks at one tick, within sensor range and not occluded."""
 
     SCHEMA: ClassVar[str] = "eamp.ObjectList"
-    tick: int = Field(ge=0)
+    tick: Int = Field(ge=0)
     objects: list[TrackedObject] = Field(default_factory=list)
 
 
@@ -126,11 +152,11 @@ class RoutePoint(Record):
     a lane in the ego's direction; what is in it is in the object list.
     """
 
-    x_m: float
-    y_m: float
-    left_bound_m: float = Field(gt=0.0)
-    right_bound_m: float = Field(gt=0.0)
-    speed_limit_mps: float = Field(gt=0.0)
+    x_m: Float
+    y_m: Float
+    left_bound_m: Float = Field(gt=0.0)
+    right_bound_m: Float = Field(gt=0.0)
+    speed_limit_mps: Float = Field(gt=0.0)
 
 
 class Route(Message):
@@ -138,7 +164,7 @@ class Route(Message):
 
     SCHEMA: ClassVar[str] = "eamp.Route"
     route_id: str
-    lane_width_m: float = Field(gt=0.0)
+    lane_width_m: Float = Field(gt=0.0)
     points: list[RoutePoint] = Field(min_length=2)
 
     @field_validator("points")
@@ -156,8 +182,8 @@ class WorldTick(Message):
     """The world has published all sensor data of tick ``tick``."""
 
     SCHEMA: ClassVar[str] = "eamp.WorldTick"
-    tick: int = Field(ge=0)
-    dt_s: float = Field(gt=0.0)
+    tick: Int = Field(ge=0)
+    dt_s: Float = Field(gt=0.0)
     mode: Literal["lockstep", "realtime"]
     episode_id: str = ""
     camera: Literal["stream", "query", "off"] = Field(
@@ -176,9 +202,9 @@ class TriggerEvent(Message):
     """One gate evaluation (eq. 5-8); takes effect at sim_time_s + latency_ms / 1000."""
 
     SCHEMA: ClassVar[str] = "eamp.TriggerEvent"
-    eval_id: int = Field(ge=0)
-    raw: bool
-    filtered: bool
+    eval_id: Int = Field(ge=0)
+    raw: Bool
+    filtered: Bool
     description: str = ""
     gate_error: str = Field(
         default="",
@@ -192,7 +218,7 @@ class TriggerEvent(Message):
         "trigger's own name (informational: no reader acts on it)",
     )
     backend: str = ""
-    latency_ms: float = Field(ge=0.0)
+    latency_ms: Float = Field(ge=0.0)
 
 
 class StrategyDecision(Message):
@@ -200,12 +226,12 @@ class StrategyDecision(Message):
 
     SCHEMA: ClassVar[str] = "eamp.StrategyDecision"
     strategy: Strategy
-    confidence: float = Field(ge=0.0, le=1.0)
+    confidence: Float = Field(ge=0.0, le=1.0)
     rationale: str = ""
     backend: str
     model: str = ""
-    latency_ms: float = Field(ge=0.0)
-    trigger_eval_id: int | None = None
+    latency_ms: Float = Field(ge=0.0)
+    trigger_eval_id: Int | None = None
     fallback: str | None = Field(default=None, description="why a fallback answered, if one did")
 
 
@@ -213,16 +239,16 @@ class ControlCommand(Message):
     """The controller's input for one tick, with how the solve went."""
 
     SCHEMA: ClassVar[str] = "eamp.ControlCommand"
-    tick: int = Field(ge=0)
+    tick: Int = Field(ge=0)
     episode_id: str = Field(
         default="",
         description="the WorldTick's episode_id; a world ignores a command of another "
         "episode (a late one of the last), empty: not said",
     )
-    speed_mps: float
-    steer_rad: float
+    speed_mps: Float
+    steer_rad: Float
     active_strategy: Strategy | None = None
-    solve_ms: float = Field(ge=0.0, default=0.0)
+    solve_ms: Float = Field(ge=0.0, default=0.0)
     solver_status: str = "ok"
     fallback: str | None = Field(
         default=None,
@@ -241,35 +267,35 @@ class ControlCommand(Message):
 class EpisodeMetrics(Record):
     """End-of-episode metrics; see docs/world.md (section Metrics) for the definitions."""
 
-    success: bool
-    collision: bool
-    timeout: bool
-    min_ttc_s: float | None = Field(description="worst-case constant-velocity TTC; None: never")
-    ftime_s: float
-    tlen_m: float
-    svar_mps: float = Field(description="standard deviation of the ego speed over the episode")
-    min_distance_m: float | None = None
-    triggers: int = 0
-    false_triggers_per_min: float = 0.0
-    trigger_delays_s: dict[str, float | None] = Field(default_factory=dict)
-    strategies: dict[str, int] = Field(default_factory=dict)
-    watchdog_stops: int = 0
-    road_departures: int = Field(
+    success: Bool
+    collision: Bool
+    timeout: Bool
+    min_ttc_s: Float | None = Field(description="worst-case constant-velocity TTC; None: never")
+    ftime_s: Float
+    tlen_m: Float
+    svar_mps: Float = Field(description="standard deviation of the ego speed over the episode")
+    min_distance_m: Float | None = None
+    triggers: Int = 0
+    false_triggers_per_min: Float = 0.0
+    trigger_delays_s: dict[str, Float | None] = Field(default_factory=dict)
+    strategies: dict[str, Int] = Field(default_factory=dict)
+    watchdog_stops: Int = 0
+    road_departures: Int = Field(
         default=0, ge=0, description="times the ego's footprint left the drivable road"
     )
-    lockstep_gaps: int = Field(
+    lockstep_gaps: Int = Field(
         default=0,
         ge=0,
         description="lockstep ticks whose command carried gaps: the episode may not repeat exactly",
     )
-    lockstep_gap_kinds: dict[str, int] = Field(
+    lockstep_gap_kinds: dict[str, Int] = Field(
         default_factory=dict,
         description="per kind of gap in the commands (ControlCommand.lockstep_gaps, counts "
         "as '#': 'trigger:#/#'), the ticks that carried it; a kind ending in 'error' means a "
         "service's tick raised there ('trigger:policy-error': the trigger's policy) or its "
         "model gave no answer ('trigger:gate-error'), so the episode is not the method's",
     )
-    fallbacks: dict[str, int] = Field(
+    fallbacks: dict[str, Int] = Field(
         default_factory=dict,
         description="ticks driven by a controller fallback, by its kind (ControlCommand.fallback; "
         "rescue_solver counts plans the primary solver gave up on)",
@@ -282,8 +308,8 @@ class EpisodeStatus(Message):
     SCHEMA: ClassVar[str] = "eamp.EpisodeStatus"
     episode_id: str
     scenario: str
-    seed: int
-    tick: int = Field(ge=0)
+    seed: Int
+    tick: Int = Field(ge=0)
     state: Literal["running", "success", "collision", "timeout", "aborted"]
     reason: str = ""
     metrics: EpisodeMetrics | None = None
@@ -304,8 +330,8 @@ class LockstepAck(Message):
 
     SCHEMA: ClassVar[str] = "eamp.LockstepAck"
     service: str
-    tick: int = Field(ge=0)
-    published: int = Field(ge=0)
+    tick: Int = Field(ge=0)
+    published: Int = Field(ge=0)
     episode_id: str = ""
     gaps: list[str] = Field(
         default_factory=list,
@@ -342,7 +368,7 @@ class CameraRequest(Message):
     """Request body of the world's ``world/camera`` queryable: the frames of recent ticks."""
 
     SCHEMA: ClassVar[str] = "eamp.CameraRequest"
-    ticks: list[int] = Field(min_length=1, max_length=8)
+    ticks: list[Int] = Field(min_length=1, max_length=8)
     episode_id: str = Field(default="", description="empty: the world's current episode")
 
     @field_validator("ticks")
@@ -371,10 +397,10 @@ class EpisodeRequest(Message):
 
     SCHEMA: ClassVar[str] = "eamp.EpisodeRequest"
     scenario: str = Field(min_length=1, description="shipped scenario name or file path")
-    seed: int = Field(ge=0)
+    seed: Int = Field(ge=0)
     episode_id: str = Field(min_length=1)
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    time_limit_s: float | None = Field(
+    time_limit_s: Float | None = Field(
         default=None, gt=0.0, description="override the scenario's time limit (sim s)"
     )
     camera: Literal["stream", "query", "off"] | None = Field(

@@ -51,6 +51,44 @@ def test_an_unparsable_byte_says_why() -> None:
     assert str(err.value) != "not msgpack: " and str(err.value).startswith("not msgpack: ")
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("speed_mps", "4.2"),  # a number as text
+        ("speed_mps", False),  # a flag for a number
+        ("tick", 5.0),  # a float for a count
+        ("tick", "5"),
+        ("tick", True),
+    ],
+)
+def test_a_number_of_another_type_is_rejected_naming_the_field(field: str, value: object) -> None:
+    """Lax validation would take these as 4.2, 0.0 and 5: a publisher's bug passing as data."""
+    data = msgpack.packb({**ego().model_dump(), field: value}, use_bin_type=True)
+    with pytest.raises(DecodeError, match=field):
+        decode(data, m.EgoState)
+
+
+def test_a_flag_must_be_a_boolean_and_an_integer_float_is_still_a_float() -> None:
+    import numpy as np
+
+    (ev,) = [s for s in samples() if isinstance(s, m.TriggerEvent)]
+    data = msgpack.packb({**ev.model_dump(mode="json"), "filtered": 1}, use_bin_type=True)
+    with pytest.raises(DecodeError, match="filtered"):
+        decode(data, m.TriggerEvent)
+    sent = msgpack.packb({**ego().model_dump(), "speed_mps": 3, "x_m": 0}, use_bin_type=True)
+    assert decode(sent, m.EgoState).speed_mps == 3.0  # (a hand-written 3 for 3.0)
+    # built in-process from arrays, as the world does: numpy scalars are their numbers
+    obj = m.TrackedObject(
+        id=np.int64(7), cls="car", x_m=np.float32(1.5), y_m=0.0, yaw_rad=0.0, vx_mps=0.0,
+        vy_mps=0.0, length_m=4.5, width_m=1.8, confidence=np.float64(0.9),
+    )  # fmt: skip
+    assert type(obj.id) is int and obj.id == 7 and obj.x_m == 1.5
+    flag = m.TriggerEvent.model_validate(
+        {**ev.model_dump(), "raw": np.float64(0.7) >= 0.5, "filtered": np.bool_(False)}
+    )
+    assert flag.raw is True and flag.filtered is False
+
+
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
 def test_a_non_finite_number_is_rejected_where_it_is_nested_too(value: float) -> None:
     """msgpack carries NaN and infinity; they must not reach a solver or a model."""

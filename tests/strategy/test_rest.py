@@ -102,6 +102,8 @@ def test_endpoints_with_a_loaded_student(serve, student_ckpt):
         ({"backend": "teacher"}, 503, "not loaded in this service"),
         ({"ego": ego_json(speed_mps=float("nan"))}, 422, "ego.speed_mps: Input should be a finite"),
         ({"ego": {"tick": 1}}, 422, "ego.sim_time_s: missing field"),
+        ({"ego": ego_json(speed_mps="4.2")}, 422, "ego.speed_mps: Input should be a valid number"),
+        ({"ego": ego_json(tick=True)}, 422, "ego.tick: Input should be a valid integer"),
         (
             {"objects": {"sim_time_s": 0.0, "tick": 1, "objects": [_car(x_m=float("inf"))]}},
             422,
