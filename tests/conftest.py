@@ -21,7 +21,6 @@ pytest_plugins = ["tests.support.fixtures"]
 
 from eamp.launch import stack_env  # noqa: E402
 from shared.bus import Bus  # noqa: E402
-from shared.router import open_router  # noqa: E402
 from shared.settings import ZenohSettings  # noqa: E402
 
 
@@ -65,12 +64,14 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="session")
-def router_endpoint() -> str:
-    """A router for the whole test session, listening on a free loopback port."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_router([endpoint])
-    yield endpoint
-    session.close()
+def router_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A router for the whole test session on a free loopback port, in a process of its own
+    as ``eamp run``'s and docker-compose's are: in this process its threads would share
+    zenoh's runtime with the test's sessions, whose Python callbacks wait for the GIL."""
+    from eamp.experiments.stack import Router
+
+    with Router(tmp_path_factory.mktemp("router")) as router:
+        yield router.endpoint
 
 
 @pytest.fixture
