@@ -6,11 +6,12 @@ a test fails when the file and the models disagree, so the doc cannot drift.
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, BeforeValidator, Strict
 
 from shared import messages as m
 
@@ -19,9 +20,14 @@ END = "<!-- END GENERATED FIELDS -->"
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
 
 
+# messages.Int/Float/Bool: the plain type (every field is strict, the text says so)
+_STRICT = re.compile(r"Annotated\[(\w+), [^\[\]]*?Strict\(strict=True\)\]")
+_OPTIONAL = re.compile(r"Optional\[(\w+)\]")
+
+
 def _type_name(annotation: Any) -> str:
     text = getattr(annotation, "__name__", None) or str(annotation)
-    return (
+    name = (
         (
             str(annotation).replace("typing.", "").replace("shared.messages.", "")
             if text in ("Optional", "Union", "Literal") or "[" in str(annotation)
@@ -30,9 +36,12 @@ def _type_name(annotation: Any) -> str:
         .replace("<class '", "")
         .replace("'>", "")
     )
+    return _OPTIONAL.sub(r"\1 | None", _STRICT.sub(r"\1", name))
 
 
 def _constraint(c: Any) -> str:
+    if isinstance(c, Strict | BeforeValidator):  # every field is strict (the text says so)
+        return ""
     for attr, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
         if hasattr(c, attr):
             return f"{sym} {getattr(c, attr)}"
@@ -46,7 +55,7 @@ def model_table(model: type[BaseModel]) -> str:
     rows = ["| field | type | required | notes |", "|---|---|---|---|"]
     for name, f in model.model_fields.items():
         notes = f.description or ""
-        cons = [_constraint(c) for c in f.metadata]
+        cons = [text for c in f.metadata if (text := _constraint(c))]
         if cons:
             notes = (notes + " " + ", ".join(cons)).strip()
         req = (

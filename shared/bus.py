@@ -101,18 +101,19 @@ class Subscription(Generic[M]):
         self._closed = False
         self._zsub: Any = None
         self.callback: Callable[[M], None] | None = None  # see Bus.subscribe
-        self.on_drop: Callable[[str], None] | None = None  # see Bus.subscribe
+        self.on_drop: Callable[[str, bytes], None] | None = None  # see Bus.subscribe
 
     # --- zenoh thread -------------------------------------------------------------------
     def _on_sample(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
         try:
-            msg = decode(sample.payload.to_bytes(), self.model)
+            msg = decode(payload, self.model)
         except DecodeError as exc:
             key = str(sample.key_expr)
             self._drops.drop(key, str(exc))
             if self.on_drop is not None:
                 with contextlib.suppress(RuntimeError):  # loop closed during shutdown
-                    self._loop.call_soon_threadsafe(self._dropped, key)
+                    self._loop.call_soon_threadsafe(self._dropped, key, payload)
             return
         try:
             self._loop.call_soon_threadsafe(self._deliver, msg)
@@ -120,11 +121,11 @@ class Subscription(Generic[M]):
             pass
 
     # --- event loop ---------------------------------------------------------------------
-    def _dropped(self, key: str) -> None:
+    def _dropped(self, key: str, payload: bytes) -> None:
         if self._closed or self.on_drop is None:
             return
         try:
-            self.on_drop(key)
+            self.on_drop(key, payload)
         except Exception:
             log.exception("drop callback on %s failed", self.key)
 
@@ -286,7 +287,7 @@ class Bus:
         policy: Policy = "queue",
         depth: int | None = None,
         callback: Callable[[M], None] | None = None,
-        on_drop: Callable[[str], None] | None = None,
+        on_drop: Callable[[str, bytes], None] | None = None,
     ) -> Subscription[M]:
         """Subscribe to ``key``; ``depth`` defaults to 1 for ``latest``, 4096 for ``queue``.
 
@@ -294,9 +295,10 @@ class Bus:
         of buffering it (the iterator then stays empty); it saves a task wake-up per message
         on high-rate topics. An exception in it is logged, never raised.
 
-        ``on_drop``: called on the event loop with the sample's key whenever a payload on
-        ``key`` does not decode (it is counted in :attr:`drops` either way), so that a
-        lockstep reader knows an input it waits for is lost rather than late.
+        ``on_drop``: called on the event loop with the sample's key and payload whenever a
+        payload on ``key`` does not decode (it is counted in :attr:`drops` either way), so
+        that a lockstep reader knows an input it waits for is lost rather than late (and,
+        with :func:`shared.codec.payload_tick`, which tick's).
         """
         assert self._loop is not None, "open the bus first"
         depth = depth if depth is not None else (1 if policy == "latest" else 4096)

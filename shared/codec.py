@@ -27,6 +27,18 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
 
 
+def payload_tick(data: bytes) -> int | None:
+    """The ``tick`` of a payload that did not decode, where it can still be read (a map with
+    a non-negative integer ``tick``), so a lockstep reader knows which tick went without it;
+    None otherwise."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:  # (any of msgpack's errors: it is not msgpack)
+        return None
+    tick = obj.get("tick") if isinstance(obj, dict) else None
+    return tick if type(tick) is int and tick >= 0 else None
+
+
 def decode(data: bytes, model: type[M]) -> M:
     """Parse and validate ``data`` as ``model``; raise DecodeError with the reason."""
     try:

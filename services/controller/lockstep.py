@@ -73,18 +73,18 @@ class TickBook:
         # the last tick was solved: a new episode's own come after)
         self.lost: Counter[str] = Counter()
         self._lost_solved: Counter[str] = Counter()
-        # the tick inputs whose newest payload did not decode (see lose_input)
-        self.undecoded: set[str] = set()
+        # the ticks whose ego state or objects came but did not decode (see lose_input)
+        self.undecoded: dict[str, set[int]] = {"ego": set(), "objects": set()}
 
     # --- inputs --------------------------------------------------------------------------
     def add_ego(self, msg: EgoState) -> None:
-        self.undecoded.discard("ego")
+        self.undecoded["ego"].discard(msg.tick)
         _put(self.egos, msg.tick, msg)
         self._arrive("ego", msg.tick)
         self.latest_ego = msg
 
     def add_objects(self, msg: ObjectList) -> None:
-        self.undecoded.discard("objects")
+        self.undecoded["objects"].discard(msg.tick)
         _put(self.objects, msg.tick, msg)
         self._arrive("objects", msg.tick)
         self.latest_objects = msg
@@ -104,9 +104,9 @@ class TickBook:
         nt, nd, nr, self._solved_at = self._taken
         self._mark = (nt, nd, nr)
         self._lost_solved = Counter(self.lost)
-        # a payload that did not decode was this tick's (its wait ended on it): the next
-        # tick's inputs come after its command, and its own loss is its own
-        self.undecoded.clear()
+        if self.last_tick is not None:  # (what is solved can no longer go without anything)
+            for ticks in self.undecoded.values():
+                ticks.difference_update([k for k in ticks if k <= self.last_tick.tick])
 
     def add_ack(self, msg: LockstepAck) -> None:
         _put(self.acks, (msg.service, msg.tick), msg)
@@ -125,16 +125,17 @@ class TickBook:
             raise ValueError(f"not a counted topic: {topic!r}")
         self.lost[topic] += 1
 
-    def lose_input(self, kind: str) -> None:
-        """An ``ego`` or ``objects`` payload that did not decode. Until the tick being waited
-        for is solved (:meth:`mark_solved`), a tick without that input does not wait for it
-        (:meth:`waits_for`): in lockstep the world sends tick k's inputs only after command
-        k-1, so it was tick k's own, whether it came before the WorldTick or after (topics
-        arrive on separate threads, in either order). A stray one before a valid input
-        changes nothing; the valid one clears it."""
+    def lose_input(self, kind: str, tick: int | None) -> None:
+        """An ``ego`` or ``objects`` payload that did not decode, of ``tick`` where it could
+        still be read (:func:`shared.codec.payload_tick`): that tick does not wait for it
+        (:meth:`waits_for`) and says so (``objects:lost``), whether it came before the
+        WorldTick or after (topics arrive on separate threads, in either order). Of no
+        readable tick, it cannot be told apart from a stray payload, and the tick's input is
+        waited for as usual. A valid input of the same tick clears it."""
         if kind not in self._arrived:
             raise ValueError(f"not a tick input: {kind!r}")
-        self.undecoded.add(kind)
+        if tick is not None:
+            self.undecoded[kind].add(tick)
 
     def received(self, service: str) -> int | None:
         topic = COUNTED_TOPIC.get(service)
@@ -225,10 +226,13 @@ class TickBook:
         return out
 
     def waits_for(self, tick: WorldTick) -> list[str]:
-        """What of :meth:`missing` is still to come: not an input whose newest payload did
-        not decode (a gap of the tick, ``objects:lost``: a world that sent it malformed would
-        otherwise have every tick wait out the lockstep timeout)."""
-        return [m for m in self.missing(tick) if m not in self.undecoded]
+        """What of :meth:`missing` is still to come: not an input of this tick that came but
+        did not decode (a gap of the tick, ``objects:lost``: a world that sent it malformed
+        would otherwise have every tick wait out the lockstep timeout)."""
+        return [m for m in self.missing(tick) if not self._undecoded(m, tick)]
+
+    def _undecoded(self, what: str, tick: WorldTick) -> bool:
+        return tick.tick in self.undecoded.get(what, ())
 
     def _lost_gaps(self, tick: WorldTick) -> list[str]:
         """The counted messages of this episode that an ack counts and only losses account
@@ -247,7 +251,7 @@ class TickBook:
         """What solving tick k now goes without: its own missing inputs, and what each
         upstream ack says its service went without (``service:what``). Empty: tick k is
         exact, as a lockstep run that repeats needs it to be."""
-        lost = [f"{m}:lost" if m in self.undecoded else m for m in self.missing(tick)]
+        lost = [f"{m}:lost" if self._undecoded(m, tick) else m for m in self.missing(tick)]
         out = lost + self._lost_gaps(tick)
         for svc in self.upstream:
             ack = self.acks.get((svc, tick.tick))

@@ -22,6 +22,7 @@ from services.controller.lockstep import COUNTED_TOPIC, TickBook
 from services.controller.settings import ControllerSettings
 from services.controller.smpc import SemanticMPC
 from shared.bus import Bus
+from shared.codec import payload_tick
 from shared.messages import (
     EgoState,
     LockstepAck,
@@ -92,22 +93,25 @@ async def run_controller(
 
         return record
 
-    def lost(lose: Callable[[str], None], topic: str) -> Callable[[str], None]:
-        """A counted message or a tick input that did not decode: the book stops waiting for
+    def lost(topic: str) -> Callable[[str, bytes], None]:
+        """A counted message, or a tick input, that did not decode: the book stops waiting for
         it (a lockstep wait would otherwise run out on every later tick of the episode)."""
 
-        def on_drop(_key: str) -> None:
-            lose(topic)
+        def on_drop(_key: str, payload: bytes) -> None:
+            if topic in ("ego", "objects"):
+                book.lose_input(topic, payload_tick(payload))
+            else:
+                book.lose(topic)
             changed.set()
 
         return on_drop
 
     feeds = [
-        (keys.ego, EgoState, "queue", book.add_ego, lost(book.lose_input, "ego")),
-        (keys.objects, ObjectList, "queue", book.add_objects, lost(book.lose_input, "objects")),
+        (keys.ego, EgoState, "queue", book.add_ego, lost("ego")),
+        (keys.objects, ObjectList, "queue", book.add_objects, lost("objects")),
         (keys.route, Route, "latest", book.add_route, None),
-        (keys.trigger, TriggerEvent, "queue", book.add_trigger, lost(book.lose, "trigger")),
-        (keys.decision, StrategyDecision, "queue", book.add_decision, lost(book.lose, "decision")),
+        (keys.trigger, TriggerEvent, "queue", book.add_trigger, lost("trigger")),
+        (keys.decision, StrategyDecision, "queue", book.add_decision, lost("decision")),
         (keys.lockstep("*"), LockstepAck, "queue", book.add_ack, None),
     ]
     for key, model, policy, add, on_drop in feeds:

@@ -141,10 +141,10 @@ class StrategyNode:
 
         return on_message
 
-    def _lost_input(self, what: str) -> Callable[[str], None]:
+    def _lost_input(self, what: str) -> Callable[[str, bytes], None]:
         """A payload that did not decode: a lockstep wait for it would only run out."""
 
-        def on_drop(_key: str) -> None:
+        def on_drop(_key: str, _payload: bytes) -> None:
             if what == "events":
                 if not self.realtime:
                     self.lost_events_total += 1

@@ -79,10 +79,10 @@ class TriggerNode:
 
         return on_message
 
-    def _drop(self, key: str) -> Callable[[str], None]:
+    def _drop(self, key: str) -> Callable[[str, bytes], None]:
         name = {self.bus.keys.camera: "frame", self.bus.keys.objects: "objects"}.get(key, "ego")
 
-        def on_drop(_key: str) -> None:
+        def on_drop(_key: str, _payload: bytes) -> None:
             self._lost.add(name)
             self._changed.set()
 

@@ -206,7 +206,7 @@ def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
 
     t1 = solve(1, objects=False)
     assert book.waits_for(t1) == ["objects"]  # late: waited for
-    book.lose_input("objects")  # it came, malformed
+    book.lose_input("objects", 1)  # it came, malformed
     assert book.waits_for(t1) == [] and book.missing(t1) == ["objects"]
     assert book.gaps(t1) == ["objects:lost"]  # solved without them, and said so
     t2 = solve(2, objects=True)  # a valid one again
@@ -214,7 +214,7 @@ def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
     t3 = solve(3, objects=False)
     assert book.waits_for(t3) == ["objects"]  # late again, not malformed: waited for
     with pytest.raises(ValueError, match="tick input"):
-        book.lose_input("route")
+        book.lose_input("route", 1)
 
 
 def test_a_lost_tick_input_is_that_ticks_own_not_the_next_whose_input_trails_its_tick():
@@ -227,7 +227,7 @@ def test_a_lost_tick_input_is_that_ticks_own_not_the_next_whose_input_trails_its
     t1 = _tick(1)
     book.begin_tick(t1)
     book.add_ego(_ego(1))
-    book.lose_input("objects")
+    book.lose_input("objects", 1)
     for svc in ("trigger", "strategy"):
         book.add_ack(_ack(svc, 1, 0))
     assert book.waits_for(t1) == [] and book.gaps(t1) == ["objects:lost"]
@@ -241,6 +241,27 @@ def test_a_lost_tick_input_is_that_ticks_own_not_the_next_whose_input_trails_its
     assert book.waits_for(t2) == ["objects"]  # waited for
     book.add_objects(ObjectList(sim_time_s=0.1, tick=2))
     assert book.waits_for(t2) == [] and book.gaps(t2) == []
+
+
+def test_a_malformed_payload_of_no_readable_tick_spares_no_tick_its_wait():
+    """A stray payload that is not even a map (or has no tick) may have come before the
+    tick's valid one or instead of it; its WorldTick may come before either: the tick's input
+    is waited for as usual (its arrival, or the wait's end, decides), so a stray payload
+    cannot turn a valid input that trails its tick into a gap."""
+    book, _ = _at_tick0()
+    book.inputs(book.last_tick)
+    book.mark_solved()
+    t1 = _tick(1)
+    book.begin_tick(t1)
+    book.add_ego(_ego(1))
+    book.lose_input("objects", None)  # b"\x00not msgpack", say
+    assert book.waits_for(t1)[0] == "objects"
+    book.add_objects(ObjectList(sim_time_s=0.05, tick=1))  # the valid one, after its tick
+    for svc in ("trigger", "strategy"):
+        book.add_ack(_ack(svc, 1, 0))
+    assert book.waits_for(t1) == [] and book.gaps(t1) == []
+    book.lose_input("objects", 2)  # a readable one of the next tick: that tick's own only
+    assert book.gaps(t1) == [] and book.undecoded["objects"] == {2}
 
 
 def test_an_ack_stamped_with_another_time_or_episode_is_ignored_and_says_why():

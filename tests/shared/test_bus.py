@@ -50,7 +50,7 @@ async def test_garbage_and_wrong_schema_are_dropped_counted_and_told(zenoh_setti
     async with Bus(zenoh_settings) as pub, Bus(zenoh_settings) as sub_bus:
         key = sub_bus.keys.ego
         lost: list[str] = []
-        sub = sub_bus.subscribe(key, m.EgoState, on_drop=lost.append)
+        sub = sub_bus.subscribe(key, m.EgoState, on_drop=lambda k, _payload: lost.append(k))
         await announced(sub_bus, pub, "sub")
         pub.put_raw(key, b"\x00\x01 not msgpack at all")
         pub.put_raw(key, encode(camera()))  # valid msgpack, wrong schema

@@ -156,3 +156,23 @@ def test_drop_counter_rate_limits_logging(caplog) -> None:
         drops.drop("b", "bad")
     assert drops.counts == {"a": 6, "b": 1}
     assert len(caplog.records) == 3
+
+
+@pytest.mark.parametrize(
+    ("payload", "tick"),
+    [
+        (msgpack.packb({"tick": 4, "objects": [{"id": 1}]}), 4),  # the wrong shape, its tick
+        (b"\x00not msgpack", None),
+        (msgpack.packb([1, 2]), None),  # not a map
+        (msgpack.packb({"tick": "4"}), None),
+        (msgpack.packb({"tick": True}), None),
+        (msgpack.packb({"tick": -1}), None),
+        (msgpack.packb({1: 2}), None),  # a map with another key type
+    ],
+)
+def test_the_tick_of_a_payload_that_does_not_decode_is_read_where_it_can_be(
+    payload: bytes, tick: int | None
+) -> None:
+    from shared.codec import payload_tick
+
+    assert payload_tick(payload) == tick
