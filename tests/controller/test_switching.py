@@ -217,27 +217,27 @@ def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
         book.lose_input("route", 1)
 
 
+def _next_tick(book: TickBook, k: int) -> WorldTick:
+    """Solve the last tick and begin tick k with its ego state and acks (not its objects)."""
+    book.inputs(book.last_tick)
+    book.mark_solved()
+    tick = _tick(k)
+    book.begin_tick(tick)
+    book.add_ego(_ego(k))
+    for svc in ("trigger", "strategy"):
+        book.add_ack(_ack(svc, k, 0))
+    return tick
+
+
 def test_a_lost_tick_input_is_that_ticks_own_not_the_next_whose_input_trails_its_tick():
     """Topics arrive on separate threads: tick 2's valid objects may come after its
     WorldTick. Tick 1's malformed ones must not spare tick 2 the wait for them (it was
     solved without them and said ``objects:lost``, as this CI run once saw)."""
     book, _ = _at_tick0()
-    book.inputs(book.last_tick)
-    book.mark_solved()
-    t1 = _tick(1)
-    book.begin_tick(t1)
-    book.add_ego(_ego(1))
+    t1 = _next_tick(book, 1)
     book.lose_input("objects", 1)
-    for svc in ("trigger", "strategy"):
-        book.add_ack(_ack(svc, 1, 0))
     assert book.waits_for(t1) == [] and book.gaps(t1) == ["objects:lost"]
-    book.inputs(t1)
-    book.mark_solved()
-    t2 = _tick(2)
-    book.begin_tick(t2)  # its objects not here yet
-    book.add_ego(_ego(2))
-    for svc in ("trigger", "strategy"):
-        book.add_ack(_ack(svc, 2, 0))
+    t2 = _next_tick(book, 2)  # its objects not here yet
     assert book.waits_for(t2) == ["objects"]  # waited for
     book.add_objects(ObjectList(sim_time_s=0.1, tick=2))
     assert book.waits_for(t2) == [] and book.gaps(t2) == []
@@ -249,16 +249,10 @@ def test_a_malformed_payload_of_no_readable_tick_spares_no_tick_its_wait():
     is waited for as usual (its arrival, or the wait's end, decides), so a stray payload
     cannot turn a valid input that trails its tick into a gap."""
     book, _ = _at_tick0()
-    book.inputs(book.last_tick)
-    book.mark_solved()
-    t1 = _tick(1)
-    book.begin_tick(t1)
-    book.add_ego(_ego(1))
+    t1 = _next_tick(book, 1)
     book.lose_input("objects", None)  # b"\x00not msgpack", say
-    assert book.waits_for(t1)[0] == "objects"
+    assert book.waits_for(t1) == ["objects"]
     book.add_objects(ObjectList(sim_time_s=0.05, tick=1))  # the valid one, after its tick
-    for svc in ("trigger", "strategy"):
-        book.add_ack(_ack(svc, 1, 0))
     assert book.waits_for(t1) == [] and book.gaps(t1) == []
     book.lose_input("objects", 2)  # a readable one of the next tick: that tick's own only
     assert book.gaps(t1) == [] and book.undecoded["objects"] == {2}
