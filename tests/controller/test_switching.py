@@ -187,21 +187,27 @@ def test_a_lost_counted_message_is_not_waited_for_and_is_a_gap_of_its_episode():
     assert book.lost == {"trigger": 1}  # counted per episode, its own kept
 
 
+def _next_tick(book: TickBook, k: int) -> WorldTick:
+    """Solve the last tick and begin tick k with its ego state and acks (not its objects)."""
+    book.inputs(book.last_tick)
+    book.mark_solved()
+    tick = _tick(k)
+    book.begin_tick(tick)
+    book.add_ego(_ego(k))
+    for svc in ("trigger", "strategy"):
+        book.add_ack(_ack(svc, k, 0))
+    return tick
+
+
 def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
     """A world that sends tick 1's objects malformed: tick 1 goes without them at once (not
     after the lockstep timeout); once a valid one has come, a missing one is waited for."""
     book, _ = _at_tick0()
 
     def solve(k: int, objects: bool) -> WorldTick:
-        book.inputs(book.last_tick)
-        book.mark_solved()
-        tick = _tick(k)
-        book.begin_tick(tick)
-        book.add_ego(_ego(k))
+        tick = _next_tick(book, k)
         if objects:
             book.add_objects(ObjectList(sim_time_s=0.05 * k, tick=k))
-        book.add_ack(_ack("trigger", k, 0))
-        book.add_ack(_ack("strategy", k, 0))
         return tick
 
     t1 = solve(1, objects=False)
@@ -215,18 +221,6 @@ def test_a_tick_input_that_did_not_decode_is_not_waited_for_and_is_a_gap():
     assert book.waits_for(t3) == ["objects"]  # late again, not malformed: waited for
     with pytest.raises(ValueError, match="tick input"):
         book.lose_input("route", 1)
-
-
-def _next_tick(book: TickBook, k: int) -> WorldTick:
-    """Solve the last tick and begin tick k with its ego state and acks (not its objects)."""
-    book.inputs(book.last_tick)
-    book.mark_solved()
-    tick = _tick(k)
-    book.begin_tick(tick)
-    book.add_ego(_ego(k))
-    for svc in ("trigger", "strategy"):
-        book.add_ack(_ack(svc, k, 0))
-    return tick
 
 
 def test_a_lost_tick_input_is_that_ticks_own_not_the_next_whose_input_trails_its_tick():
